@@ -1,0 +1,47 @@
+"""mvstta: test-time adaptation for multi-view stereo via meta-auxiliary learning (MVS-TTA).
+
+Wrap any MVS model in two lines::
+
+    from mvstta import TTAWrapper, PhotometricConsistencyLoss
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-4)
+"""
+
+from .adapters import (
+    CascadeAdapter,
+    ExpectationDepth,
+    ModelAdapter,
+    PhotoTarget,
+    ProjectionAdapter,
+    auto_adapter,
+    compose_projection,
+    decompose_projection,
+)
+from .geometry import inverse_warp, relative_pose
+from .losses import CascadeDepthLoss, ExpectationDepthLoss, PhotometricConsistencyLoss, PhotometricMaps
+from .meta import MetaAuxTrainer
+from .metrics import DepthMetricAccumulator, depth_metrics
+from .tta import TTAWrapper
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CascadeAdapter",
+    "CascadeDepthLoss",
+    "DepthMetricAccumulator",
+    "ExpectationDepth",
+    "ExpectationDepthLoss",
+    "MetaAuxTrainer",
+    "ModelAdapter",
+    "PhotoTarget",
+    "PhotometricConsistencyLoss",
+    "PhotometricMaps",
+    "ProjectionAdapter",
+    "TTAWrapper",
+    "__version__",
+    "auto_adapter",
+    "compose_projection",
+    "decompose_projection",
+    "depth_metrics",
+    "inverse_warp",
+    "relative_pose",
+]

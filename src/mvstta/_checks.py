@@ -1,0 +1,133 @@
+"""Input validation shared by the public functions (private).
+
+Every check raises :class:`ValueError` naming the tensor, its shape and what was expected, before any
+work is done.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+
+def _shape(t: Tensor) -> str:
+    return "(" + ", ".join(str(s) for s in t.shape) + ")"
+
+
+def check_tensor(x: object, name: str) -> Tensor:
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    return x
+
+
+def check_rank(x: Tensor, name: str, rank: int, layout: str) -> None:
+    check_tensor(x, name)
+    if x.dim() != rank:
+        raise ValueError(f"{name} must have shape {layout} ({rank} dims), got {_shape(x)}")
+
+
+def check_trailing(x: Tensor, name: str, trailing: Sequence[int], layout: str) -> None:
+    if tuple(x.shape[-len(trailing):]) != tuple(trailing):
+        raise ValueError(f"{name} must have shape {layout}, got {_shape(x)}")
+
+
+def check_finite(x: Tensor, name: str) -> None:
+    if not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise ValueError(f"{name} {_shape(x)} holds {bad} non-finite value(s) (NaN or inf)")
+
+
+def check_dim_equal(a: Tensor, a_name: str, a_dim: int, b: Tensor, b_name: str, b_dim: int, what: str) -> None:
+    if a.shape[a_dim] != b.shape[b_dim]:
+        raise ValueError(
+            f"{what} differs: {a_name} {_shape(a)} has {a.shape[a_dim]} but {b_name} {_shape(b)} has "
+            f"{b.shape[b_dim]}"
+        )
+
+
+def check_images(imgs: Tensor, name: str = "imgs") -> None:
+    """imgs: (B, V, 3, H, W) in [0, 1]."""
+    check_rank(imgs, name, 5, "(B, V, 3, H, W)")
+    if imgs.shape[2] != 3:
+        raise ValueError(f"{name} must have shape (B, V, 3, H, W) with 3 colour channels, got {_shape(imgs)}")
+    if imgs.shape[1] < 2:
+        raise ValueError(f"{name} {_shape(imgs)} holds {imgs.shape[1]} view(s); a reference and >= 1 source needed")
+    if imgs.shape[-1] < 2 or imgs.shape[-2] < 2:
+        raise ValueError(f"{name} {_shape(imgs)} is smaller than 2x2 pixels")
+    check_finite(imgs, name)
+    lo, hi = float(imgs.min()), float(imgs.max())
+    if lo < -1e-3 or hi > 1.0 + 1e-3:
+        raise ValueError(
+            f"{name} {_shape(imgs)} has values in [{lo:.4g}, {hi:.4g}]; expected raw colours in [0, 1] "
+            "(divide 8-bit images by 255; do not mean/std-normalise, a model that wants it does it inside)"
+        )
+
+
+def check_intrinsics(K: Tensor, name: str = "intrinsics") -> None:
+    """K: (..., 3, 3), finite and invertible."""
+    check_tensor(K, name)
+    if K.dim() < 2:
+        raise ValueError(f"{name} must end in (3, 3), got {_shape(K)}")
+    check_trailing(K, name, (3, 3), "(..., 3, 3)")
+    check_finite(K, name)
+    det = torch.linalg.det(K.double())
+    scale = K.double().abs().amax(dim=(-2, -1)).clamp_min(1e-300) ** 3
+    singular = det.abs() <= 1e-12 * scale
+    if bool(singular.any()):
+        idx = tuple(int(i) for i in torch.nonzero(singular)[0])
+        raise ValueError(f"{name} {_shape(K)} is singular at index {idx} (det = {float(det[idx]):.3g})")
+
+
+def check_extrinsics(E: Tensor, name: str = "extrinsics") -> None:
+    """E: (..., 4, 4) world-to-camera, finite, invertible, last row [0, 0, 0, 1]."""
+    check_tensor(E, name)
+    if E.dim() < 2:
+        raise ValueError(f"{name} must end in (4, 4), got {_shape(E)}")
+    check_trailing(E, name, (4, 4), "(..., 4, 4)")
+    check_finite(E, name)
+    last = E[..., 3, :]
+    want = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=E.dtype, device=E.device)
+    if not bool(torch.allclose(last, want.expand_as(last), atol=1e-6)):
+        raise ValueError(f"{name} {_shape(E)} must be homogeneous 4x4 matrices with last row [0, 0, 0, 1]")
+    det = torch.linalg.det(E[..., :3, :3].double())
+    if bool((det.abs() < 1e-12).any()):
+        raise ValueError(f"{name} {_shape(E)} has a singular rotation block")
+
+
+def check_depth_values(depth_values: Tensor, batch: int, name: str = "depth_values") -> None:
+    """depth_values: (B, D) increasing and positive, or per-pixel (B, D, h, w)."""
+    check_tensor(depth_values, name)
+    if depth_values.dim() not in (2, 4):
+        raise ValueError(f"{name} must have shape (B, D) or (B, D, h, w), got {_shape(depth_values)}")
+    if depth_values.shape[0] != batch:
+        raise ValueError(f"{name} {_shape(depth_values)} has batch {depth_values.shape[0]}, imgs has {batch}")
+    if depth_values.shape[1] < 2:
+        raise ValueError(f"{name} {_shape(depth_values)} needs at least 2 depth hypotheses (min and max)")
+    check_finite(depth_values, name)
+    if bool((depth_values <= 0).any()):
+        raise ValueError(
+            f"{name} {_shape(depth_values)} holds non-positive depths (min {float(depth_values.min()):.4g})"
+        )
+    steps = depth_values[:, 1:] - depth_values[:, :-1]
+    if bool((steps <= 0).any()):
+        raise ValueError(f"{name} {_shape(depth_values)} is not strictly increasing along the hypothesis dim 1")
+
+
+def check_depth_map(depth: Tensor, name: str = "depth") -> None:
+    check_rank(depth, name, 3, "(B, h, w)")
+    check_finite(depth, name)
+
+
+def tensors_in(x: object) -> list[Tensor]:
+    """All tensors in a nested dict/list structure."""
+    if isinstance(x, Tensor):
+        return [x]
+    if isinstance(x, Mapping):
+        return [t for v in x.values() for t in tensors_in(v)]
+    if isinstance(x, (list, tuple)):
+        return [t for v in x for t in tensors_in(v)]
+    return []

@@ -1,0 +1,309 @@
+"""Adapters: the small objects that know how to call one family of MVS models.
+
+An adapter answers four questions for the library, so that a model is never forked:
+
+1. how to call the model (:meth:`ModelAdapter.call`, default ``model(imgs, proj_matrices, depth_values)``);
+2. how to give it only its first ``N`` views (:meth:`ModelAdapter.select_views`);
+3. where the depth the photometric loss should see is, with the cameras at that depth's resolution
+   (:meth:`ModelAdapter.photo_targets`);
+4. whether a batch of inputs is well formed (:meth:`ModelAdapter.validate`).
+
+Write your own by subclassing :class:`ModelAdapter` (see ``docs/adapters.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from .. import _checks
+
+__all__ = [
+    "CascadeAdapter",
+    "ModelAdapter",
+    "PhotoTarget",
+    "ProjectionAdapter",
+    "auto_adapter",
+    "compose_projection",
+    "decompose_projection",
+]
+
+ModelFn = Callable[..., dict]
+
+
+class PhotoTarget(NamedTuple):
+    """One depth map for the photometric loss and the cameras at its resolution.
+
+    Attributes:
+        depth: ``(B, h, w)`` depth of the reference view.
+        intrinsics: ``(B, V, 3, 3)`` K of every view at ``(h, w)``.
+        extrinsics: ``(B, V, 4, 4)`` world-to-camera of every view.
+        weight: multiplier of this target's loss.
+    """
+
+    depth: Tensor
+    intrinsics: Tensor
+    extrinsics: Tensor
+    weight: float = 1.0
+
+
+class ModelAdapter:
+    """Base class and protocol of an adapter. Subclasses override what differs from the default contract.
+
+    The default :meth:`call` is the MVSNet-family signature ``model(imgs, proj_matrices, depth_values, **kw)``
+    with ``imgs`` ``(B, V, 3, H, W)`` and ``depth_values`` ``(B, D)``.
+    """
+
+    def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
+        """Run ``model`` (the user's module, or a functional stand-in with the same signature) on the inputs.
+
+        Returns the model's output dict, possibly post-processed (see :class:`~mvstta.ExpectationDepth`).
+        """
+        out = model(imgs, proj_matrices, depth_values, **kwargs)
+        if not isinstance(out, Mapping):
+            raise ValueError(f"the model must return a dict of outputs, got {type(out).__name__}")
+        return out
+
+    def num_views(self, proj_matrices: Any) -> int:
+        """Number of views the camera input describes."""
+        raise NotImplementedError
+
+    def select_views(self, proj_matrices: Any, n: int) -> Any:
+        """The camera input restricted to its first ``n`` views."""
+        raise NotImplementedError
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        """Depth map(s) in ``outputs`` to score, each with the cameras of *all* views at its resolution."""
+        raise NotImplementedError
+
+    def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
+        """``(name, K (B, V, 3, 3), E (B, V, 4, 4))`` for every resolution the input carries (for validation)."""
+        raise NotImplementedError
+
+    def validate(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> None:
+        """Raise ``ValueError`` naming the tensor, its shape and what was expected, for malformed inputs."""
+        _checks.check_images(imgs, "imgs")
+        B, V = imgs.shape[:2]
+        for name, K, E in self.camera_sets(proj_matrices):
+            if K.shape[0] != B or E.shape[0] != B:
+                raise ValueError(f"{name} has batch size {K.shape[0]}, imgs {tuple(imgs.shape)} has {B}")
+            if K.shape[1] != V:
+                raise ValueError(
+                    f"number of views differs: imgs {tuple(imgs.shape)} has {V} views but {name} has {K.shape[1]}"
+                )
+            _checks.check_intrinsics(K, f"{name} intrinsics")
+            _checks.check_extrinsics(E, f"{name} extrinsics")
+        _checks.check_depth_values(depth_values, B, "depth_values")
+
+
+def _split_cascade(P: Tensor, name: str) -> tuple[Tensor, Tensor]:
+    _checks.check_tensor(P, name)
+    if P.dim() != 5 or tuple(P.shape[2:]) != (2, 4, 4):
+        raise ValueError(f"{name} must have shape (B, V, 2, 4, 4) (extrinsic, intrinsic), got {tuple(P.shape)}")
+    return P[:, :, 1, :3, :3], P[:, :, 0]
+
+
+def _stage_sort_key(k: str) -> tuple[int, str]:
+    digits = "".join(c for c in k if c.isdigit())
+    return (int(digits) if digits else 0, k)
+
+
+class CascadeAdapter(ModelAdapter):
+    """Adapter for the cascade layout (CasMVSNet, TransMVSNet, UniMVSNet, MVSFormer++, ...).
+
+    ``proj_matrices`` is ``{"stage1": P1, "stage2": P2, ...}``, each ``(B, V, 2, 4, 4)`` with
+    ``P[:, :, 0]`` the world-to-camera extrinsic and ``P[:, :, 1, :3, :3]`` the K of that stage's resolution.
+    A bare ``(B, V, 2, 4, 4)`` tensor is accepted as a single stage. Outputs hold ``out["stageK"]["depth"]``
+    and the final depth at ``out["depth"]``.
+
+    Args:
+        stages: stages whose depth the photometric loss scores, each with its own K and the images resized
+            to its resolution. ``None`` (default) scores only the final depth ``out["depth"]`` with the last
+            stage's cameras. Scoring every stage lets all stage regularisers adapt (the public CasMVSNet
+            detaches each stage's depth before the next).
+        stage_weights: per-stage multipliers of the loss, same length as ``stages``.
+
+    Example:
+        >>> adapter = CascadeAdapter()
+        >>> P = torch.eye(4).expand(1, 3, 2, 4, 4).clone()
+        >>> adapter.num_views({"stage1": P}), adapter.select_views({"stage1": P}, 2)["stage1"].shape
+        (3, torch.Size([1, 2, 2, 4, 4]))
+    """
+
+    def __init__(self, stages: Sequence[str] | None = None, stage_weights: Sequence[float] | None = None) -> None:
+        self.stages = list(stages) if stages is not None else None
+        if stage_weights is not None and (self.stages is None or len(stage_weights) != len(self.stages)):
+            raise ValueError(f"stage_weights {stage_weights} needs one weight per entry of stages {stages}")
+        self.stage_weights = [float(w) for w in stage_weights] if stage_weights is not None else None
+
+    @staticmethod
+    def _as_dict(proj_matrices: Any) -> dict[str, Tensor]:
+        if isinstance(proj_matrices, Tensor):
+            return {"stage1": proj_matrices}
+        if not isinstance(proj_matrices, Mapping) or not proj_matrices:
+            raise ValueError(
+                "proj_matrices for the cascade layout must be a non-empty dict {'stage1': (B, V, 2, 4, 4), ...}, "
+                f"got {type(proj_matrices).__name__}"
+            )
+        return {k: proj_matrices[k] for k in sorted(proj_matrices, key=_stage_sort_key)}
+
+    def num_views(self, proj_matrices: Any) -> int:
+        return int(next(iter(self._as_dict(proj_matrices).values())).shape[1])
+
+    def select_views(self, proj_matrices: Any, n: int) -> Any:
+        if isinstance(proj_matrices, Tensor):
+            return proj_matrices[:, :n]
+        return {k: v[:, :n] for k, v in proj_matrices.items()}
+
+    def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
+        out = []
+        views = None
+        for k, P in self._as_dict(proj_matrices).items():
+            K, E = _split_cascade(P, f"proj_matrices[{k!r}]")
+            if views is not None and P.shape[1] != views:
+                raise ValueError(f"proj_matrices[{k!r}] {tuple(P.shape)} has {P.shape[1]} views, other stages {views}")
+            views = P.shape[1]
+            out.append((f"proj_matrices[{k!r}]", K, E))
+        return out
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        projs = self._as_dict(proj_matrices)
+        last = list(projs)[-1]
+        if self.stages is None:
+            if "depth" not in outputs:
+                raise ValueError(f"model outputs lack 'depth', got keys {sorted(outputs)}")
+            K, E = _split_cascade(projs[last], f"proj_matrices[{last!r}]")
+            return [PhotoTarget(outputs["depth"], K, E)]
+        targets = []
+        weights = self.stage_weights or [1.0] * len(self.stages)
+        for s, w in zip(self.stages, weights):
+            if s not in projs:
+                raise ValueError(f"stage {s!r} is not in proj_matrices (stages {list(projs)})")
+            if s in outputs and isinstance(outputs[s], Mapping) and "depth" in outputs[s]:
+                depth = outputs[s]["depth"]
+            elif s == last and "depth" in outputs:
+                depth = outputs["depth"]
+            else:
+                raise ValueError(f"model outputs lack {s!r}['depth'], got keys {sorted(outputs)}")
+            K, E = _split_cascade(projs[s], f"proj_matrices[{s!r}]")
+            targets.append(PhotoTarget(depth, K, E, w))
+        return targets
+
+
+def compose_projection(intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+    """The single-layout projection ``P = [[K @ E[:3, :4]], [0, 0, 0, 1]]`` (MVSNet).
+
+    Args:
+        intrinsics: ``(..., 3, 3)``.
+        extrinsics: ``(..., 4, 4)`` world-to-camera.
+
+    Returns:
+        ``(..., 4, 4)``.
+    """
+    P = extrinsics.clone()
+    P[..., :3, :4] = intrinsics @ extrinsics[..., :3, :4]
+    return P
+
+
+def decompose_projection(P: Tensor) -> tuple[Tensor, Tensor]:
+    """Split ``P = K @ [R | t]`` (4x4, last row ``[0, 0, 0, 1]``) into K and the world-to-camera extrinsic.
+
+    RQ decomposition of ``P[:3, :3]`` with K's diagonal made positive and ``K[2, 2] = 1``; inverse of
+    :func:`compose_projection`.
+
+    Args:
+        P: ``(..., 4, 4)``.
+
+    Returns:
+        ``(K (..., 3, 3), E (..., 4, 4))``.
+
+    Example:
+        >>> K = torch.tensor([[50.0, 0, 20], [0, 40.0, 15], [0, 0, 1]])
+        >>> E = torch.eye(4); E[:3, 3] = torch.tensor([0.1, -0.2, 2.0])
+        >>> K2, E2 = decompose_projection(compose_projection(K, E))
+        >>> torch.allclose(K2, K, atol=1e-4) and torch.allclose(E2, E, atol=1e-5)
+        True
+    """
+    A = P[..., :3, :3]
+    J = torch.flip(torch.eye(3, dtype=P.dtype, device=P.device), dims=(0,))
+    Q, U = torch.linalg.qr((J @ A).transpose(-1, -2))
+    K = J @ U.transpose(-1, -2) @ J
+    R = J @ Q.transpose(-1, -2)
+    D = torch.diag_embed(torch.sign(torch.diagonal(K, dim1=-2, dim2=-1)))
+    K = K @ D
+    R = D @ R
+    K = K / K[..., 2:3, 2:3]
+    t = torch.linalg.solve(K, P[..., :3, 3:4])
+    E = torch.zeros_like(P)
+    E[..., :3, :3] = R
+    E[..., :3, 3:4] = t
+    E[..., 3, 3] = 1.0
+    return K, E
+
+
+class ProjectionAdapter(ModelAdapter):
+    """Adapter for the single projection layout (MVSNet, R-MVSNet-style models).
+
+    ``proj_matrices`` is ``(B, V, 4, 4)`` holding ``K @ [R | t]`` with K at the depth map's resolution (1/4 of
+    the image in MVSNet); the final depth is ``out["depth"]``.
+
+    Example:
+        >>> ProjectionAdapter().num_views(torch.eye(4).expand(2, 5, 4, 4))
+        5
+    """
+
+    @staticmethod
+    def _check(proj_matrices: Any) -> Tensor:
+        _checks.check_tensor(proj_matrices, "proj_matrices")
+        if proj_matrices.dim() != 4 or tuple(proj_matrices.shape[2:]) != (4, 4):
+            raise ValueError(
+                f"proj_matrices for the single layout must have shape (B, V, 4, 4), got {tuple(proj_matrices.shape)}"
+            )
+        return proj_matrices
+
+    def num_views(self, proj_matrices: Any) -> int:
+        return int(self._check(proj_matrices).shape[1])
+
+    def select_views(self, proj_matrices: Any, n: int) -> Any:
+        return proj_matrices[:, :n]
+
+    def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
+        P = self._check(proj_matrices)
+        _checks.check_finite(P, "proj_matrices")
+        _checks.check_intrinsics(P[..., :3, :3], "proj_matrices[..., :3, :3] (K @ R)")
+        K, E = decompose_projection(P)
+        return [("proj_matrices", K, E)]
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        if "depth" not in outputs:
+            raise ValueError(f"model outputs lack 'depth', got keys {sorted(outputs)}")
+        K, E = decompose_projection(self._check(proj_matrices))
+        return [PhotoTarget(outputs["depth"], K, E)]
+
+
+def auto_adapter(proj_matrices: Any) -> ModelAdapter:
+    """Choose the adapter from the camera input's layout.
+
+    * dict of per-stage ``(B, V, 2, 4, 4)``, or one ``(B, V, 2, 4, 4)`` tensor: :class:`CascadeAdapter`;
+    * ``(B, V, 4, 4)`` tensor: :class:`ProjectionAdapter`.
+
+    Raises:
+        ValueError: for any other layout, with what was found.
+    """
+    if isinstance(proj_matrices, Mapping):
+        return CascadeAdapter()
+    if isinstance(proj_matrices, Tensor):
+        if proj_matrices.dim() == 5 and tuple(proj_matrices.shape[2:]) == (2, 4, 4):
+            return CascadeAdapter()
+        if proj_matrices.dim() == 4 and tuple(proj_matrices.shape[2:]) == (4, 4):
+            return ProjectionAdapter()
+        raise ValueError(
+            f"proj_matrices {tuple(proj_matrices.shape)} is in no known layout: expected (B, V, 4, 4) "
+            "(single) or (B, V, 2, 4, 4) / a dict of them per stage (cascade); pass adapter= for other models"
+        )
+    raise ValueError(
+        f"proj_matrices of type {type(proj_matrices).__name__} is in no known layout; pass adapter= for this model"
+    )

@@ -1,0 +1,79 @@
+"""Expectation depth in place of winner-take-all depth, so that photometric gradients reach the model."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from torch import Tensor
+
+from ..losses.primary import expectation_depth
+from .base import ModelAdapter, ModelFn, PhotoTarget, auto_adapter
+
+__all__ = ["ExpectationDepth"]
+
+
+class ExpectationDepth(ModelAdapter):
+    """Wrap an adapter and replace winner-take-all depth by ``sum(prob_volume * depth_values, 1)``.
+
+    Classification heads (TransMVSNet, GeoMVSNet, MVSFormer++ in train mode) compute depth by argmax and
+    gather, which has no gradient; the photometric loss then cannot adapt anything. After the model runs,
+    every output level that holds ``prob_volume`` ``(B, D, h, w)`` and ``depth_values`` (``(B, D, h, w)`` or
+    ``(B, D)``), the top level and each ``stageK`` dict, gets ``depth`` replaced by the expectation; the
+    original is kept as ``depth_argmax``. When the top level has no probability volume its ``depth`` becomes
+    the last stage's new depth. The model's internals (e.g. hypotheses of the next stage) are unchanged.
+
+    Args:
+        adapter: the adapter of the model's layout; ``None`` chooses it from the inputs (:func:`auto_adapter`).
+
+    Example:
+        >>> from mvstta import CascadeAdapter
+        >>> adapter = ExpectationDepth()          # layout chosen at the first call
+        >>> adapter = ExpectationDepth(CascadeAdapter(stages=["stage1", "stage2"]))
+    """
+
+    def __init__(self, adapter: ModelAdapter | None = None) -> None:
+        self.inner = adapter
+
+    def _inner(self, proj_matrices: Any) -> ModelAdapter:
+        return self.inner if self.inner is not None else auto_adapter(proj_matrices)
+
+    def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
+        out = dict(self._inner(proj_matrices).call(model, imgs, proj_matrices, depth_values, **kwargs))
+        last_stage = None
+        for key in sorted((k for k in out if isinstance(k, str) and k.startswith("stage")),
+                          key=lambda k: (len(k), k)):
+            level = out[key]
+            if isinstance(level, Mapping) and "prob_volume" in level and "depth_values" in level:
+                level = dict(level)
+                level["depth_argmax"] = level.get("depth")
+                level["depth"] = expectation_depth(level["prob_volume"], level["depth_values"])
+                out[key] = level
+                last_stage = level
+        if "prob_volume" in out and "depth_values" in out:
+            out["depth_argmax"] = out.get("depth")
+            out["depth"] = expectation_depth(out["prob_volume"], out["depth_values"])
+        elif last_stage is not None:
+            out["depth_argmax"] = out.get("depth")
+            out["depth"] = last_stage["depth"]
+        else:
+            raise ValueError(
+                "ExpectationDepth found no 'prob_volume' with 'depth_values' in the model outputs "
+                f"(keys {sorted(out)}); the model must return them at the top level or per stage"
+            )
+        return out
+
+    def num_views(self, proj_matrices: Any) -> int:
+        return self._inner(proj_matrices).num_views(proj_matrices)
+
+    def select_views(self, proj_matrices: Any, n: int) -> Any:
+        return self._inner(proj_matrices).select_views(proj_matrices, n)
+
+    def camera_sets(self, proj_matrices: Any) -> list:
+        return self._inner(proj_matrices).camera_sets(proj_matrices)
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        return self._inner(proj_matrices).photo_targets(outputs, proj_matrices)
+
+    def validate(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> None:
+        self._inner(proj_matrices).validate(imgs, proj_matrices, depth_values)

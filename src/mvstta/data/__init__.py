@@ -1,0 +1,1 @@
+"""Data: procedural scenes (and, later, readers for MVS dataset formats)."""

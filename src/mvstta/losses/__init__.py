@@ -1,0 +1,7 @@
+"""Losses: the self-supervised photometric consistency and the supervised primary losses."""
+
+from .photometric import PhotometricConsistencyLoss, PhotometricMaps, resize_images
+from .primary import CascadeDepthLoss, ExpectationDepthLoss
+
+__all__ = ["CascadeDepthLoss", "ExpectationDepthLoss", "PhotometricConsistencyLoss", "PhotometricMaps",
+           "resize_images"]

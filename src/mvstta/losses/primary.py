@@ -1,0 +1,135 @@
+"""Supervised primary losses (paper Eq. 5): the backbone's own depth loss."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["CascadeDepthLoss", "ExpectationDepthLoss", "expectation_depth"]
+
+
+def _stage_keys(outputs: Mapping) -> list[str]:
+    keys = [k for k in outputs if isinstance(k, str) and k.startswith("stage") and k[5:].isdigit()]
+    return sorted(keys, key=lambda k: int(k[5:]))
+
+
+def _pairs(
+    outputs: Mapping, batch: Mapping, weights: Sequence[float] | None
+) -> list[tuple[Mapping, Tensor, Tensor, float]]:
+    """(stage outputs, gt depth, gt mask, weight) for every supervised stage."""
+    if "depth" not in batch or "mask" not in batch:
+        raise ValueError(f"batch must hold 'depth' and 'mask' ground truth, got keys {sorted(batch)}")
+    gt, mask = batch["depth"], batch["mask"]
+    if isinstance(gt, Mapping):
+        if not isinstance(mask, Mapping):
+            raise ValueError("batch['depth'] is per stage (a dict) but batch['mask'] is not")
+        stages = _stage_keys(gt)
+        missing = [s for s in stages if s not in outputs or s not in mask]
+        if missing:
+            raise ValueError(f"ground truth has stages {stages} but outputs/mask lack {missing}")
+        w = list(weights) if weights is not None else [1.0] * len(stages)
+        if len(w) < len(stages):
+            raise ValueError(f"{len(stages)} supervised stages {stages} but only {len(w)} stage weights {w}")
+        w = w[len(w) - len(stages):]  # the last weights go with the last stages
+        return [(outputs[s], gt[s], mask[s], float(wi)) for s, wi in zip(stages, w)]
+    return [(outputs, gt, mask, 1.0)]
+
+
+def _check_pair(est: Tensor, gt: Tensor, mask: Tensor, where: str) -> None:
+    if est.shape != gt.shape or gt.shape != mask.shape:
+        raise ValueError(
+            f"{where}: predicted depth {tuple(est.shape)}, ground-truth depth {tuple(gt.shape)} and mask "
+            f"{tuple(mask.shape)} must have the same shape (B, h, w)"
+        )
+
+
+class _StagewiseDepthLoss(nn.Module):
+    """Sum over supervised stages of ``weight * term(stage outputs, gt, mask)``."""
+
+    def __init__(self, stage_weights: Sequence[float] = (0.5, 1.0, 2.0)) -> None:
+        super().__init__()
+        self.stage_weights = tuple(float(w) for w in stage_weights)
+
+    def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, outputs: Mapping, batch: Mapping) -> Tensor:
+        total = None
+        for i, (out, gt, mask, w) in enumerate(_pairs(outputs, batch, self.stage_weights)):
+            term = w * self._term(out, gt, mask, f"stage {i + 1}")
+            total = term if total is None else total + term
+        return total
+
+
+class CascadeDepthLoss(_StagewiseDepthLoss):
+    """CasMVSNet's supervised loss: smooth-L1 on ``mask > 0.5`` pixels, summed over stages with weights.
+
+    For single-stage models (``batch["depth"]`` a tensor) it is the MVSNet loss: smooth-L1 on the final depth.
+
+    Args:
+        stage_weights: weight of each stage, first to last (CasMVSNet: ``(0.5, 1.0, 2.0)``). With fewer
+            supervised stages than weights, the last weights are used.
+
+    Call:
+        ``loss(outputs, batch)``: ``outputs["stageK"]["depth"]`` ``(B, h_K, w_K)`` (or ``outputs["depth"]``),
+        ``batch["depth"]`` and ``batch["mask"]``: dicts ``{"stageK": (B, h_K, w_K)}`` (or tensors). Returns a
+        scalar.
+
+    Example:
+        >>> gt = {"stage1": torch.ones(1, 4, 4)}
+        >>> CascadeDepthLoss()({"stage1": {"depth": torch.ones(1, 4, 4)}}, {"depth": gt, "mask": gt})
+        tensor(0.)
+    """
+
+    def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
+        est = out["depth"]
+        _check_pair(est, gt, mask, where)
+        m = mask > 0.5
+        return F.smooth_l1_loss(est[m], gt[m], reduction="mean") if bool(m.any()) else est.sum() * 0.0
+
+
+def expectation_depth(prob_volume: Tensor, depth_values: Tensor) -> Tensor:
+    """Soft-argmax depth ``sum_d prob(d) * d``.
+
+    Args:
+        prob_volume: ``(B, D, h, w)`` probabilities over hypotheses.
+        depth_values: ``(B, D)`` or per-pixel ``(B, D, h, w)`` hypotheses.
+
+    Returns:
+        ``(B, h, w)``.
+    """
+    if prob_volume.dim() != 4:
+        raise ValueError(f"prob_volume must have shape (B, D, h, w), got {tuple(prob_volume.shape)}")
+    if depth_values.dim() == 2:
+        depth_values = depth_values[:, :, None, None]
+    if depth_values.dim() != 4 or depth_values.shape[:2] != prob_volume.shape[:2]:
+        raise ValueError(
+            f"depth_values {tuple(depth_values.shape)} does not match prob_volume {tuple(prob_volume.shape)}: "
+            "expected (B, D) or (B, D, h, w) with the same B and D"
+        )
+    return (prob_volume * depth_values).sum(1)
+
+
+class ExpectationDepthLoss(_StagewiseDepthLoss):
+    """L1 loss on the expectation depth, for classification (winner-take-all) backbones (paper Sec. 3.1).
+
+    Per supervised stage, the depth is ``sum(prob_volume * depth_values, 1)`` from that stage's outputs, and
+    the loss is the mean absolute error over ``mask > 0.5``, weighted as in :class:`CascadeDepthLoss`.
+
+    Args:
+        stage_weights: weight of each stage, first to last.
+
+    Call:
+        ``loss(outputs, batch)``: outputs per stage (or at the top level) hold ``prob_volume`` ``(B, D, h, w)``
+        and ``depth_values`` ``(B, D, h, w)`` or ``(B, D)``; ground truth as in :class:`CascadeDepthLoss`.
+    """
+
+    def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
+        if "prob_volume" not in out or "depth_values" not in out:
+            raise ValueError(f"{where} outputs lack 'prob_volume'/'depth_values', got {sorted(out)}")
+        est = expectation_depth(out["prob_volume"], out["depth_values"])
+        _check_pair(est, gt, mask, where)
+        m = mask > 0.5
+        return (est[m] - gt[m]).abs().mean() if bool(m.any()) else est.sum() * 0.0

@@ -1,0 +1,5 @@
+"""Depth metrics."""
+
+from .depth import DepthMetricAccumulator, depth_metrics
+
+__all__ = ["DepthMetricAccumulator", "depth_metrics"]

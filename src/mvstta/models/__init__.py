@@ -1,0 +1,5 @@
+"""Reference MVS backbones."""
+
+from .tiny import TinyMVSNet
+
+__all__ = ["TinyMVSNet"]

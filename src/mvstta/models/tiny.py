@@ -1,0 +1,211 @@
+"""TinyMVSNet: a small plane-sweep MVS network with the public call and output contract.
+
+It follows the MVSNet / CasMVSNet recipe at toy size: a small feature pyramid with batch norm, homography
+warping of source features onto fronto-parallel planes (sampling grid computed without gradient, as the
+public code does), a variance cost volume, a small 3D CNN per stage, softmax over hypotheses and expectation
+(or winner-take-all) depth. Like the public CasMVSNet, its eval-mode path builds the cost volume in place
+(``+=``, ``pow_``, ``div_``), which breaks autograd: the hazard adapters and the wrapper must survive.
+It is meant for tests, examples and CPU experiments, not for accuracy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["TinyMVSNet", "homography_warp"]
+
+
+def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_hyp: Tensor) -> Tensor:
+    """Warp source features onto the reference's depth planes.
+
+    Args:
+        src_fea: ``(B, C, h, w)``.
+        src_proj, ref_proj: ``(B, 4, 4)`` combined projections ``K @ E`` at the features' resolution.
+        depth_hyp: ``(B, D, h, w)`` per-pixel depth hypotheses of the reference.
+
+    Returns:
+        ``(B, C, D, h, w)``.
+    """
+    B, C, h, w = src_fea.shape
+    D = depth_hyp.shape[1]
+    with torch.no_grad():
+        proj = src_proj @ torch.linalg.inv(ref_proj)
+        rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
+        y, x = torch.meshgrid(torch.arange(h, dtype=src_fea.dtype, device=src_fea.device),
+                              torch.arange(w, dtype=src_fea.dtype, device=src_fea.device), indexing="ij")
+        xyz = torch.stack((x.reshape(-1), y.reshape(-1), torch.ones_like(x).reshape(-1)))  # (3, h*w)
+        rot_xyz = rot @ xyz  # (B, 3, h*w)
+        pts = rot_xyz[:, :, None] * depth_hyp.reshape(B, 1, D, h * w) + trans[:, :, None]  # (B, 3, D, h*w)
+        z = pts[:, 2:3].clamp_min(1e-6)
+        uv = pts[:, :2] / z
+        gx = uv[:, 0] / ((w - 1) / 2) - 1
+        gy = uv[:, 1] / ((h - 1) / 2) - 1
+        grid = torch.stack((gx, gy), dim=-1)  # (B, D, h*w, 2)
+    warped = F.grid_sample(src_fea, grid.reshape(B, D * h, w, 2), mode="bilinear", padding_mode="zeros",
+                           align_corners=True)
+    return warped.reshape(B, C, D, h, w)
+
+
+def _conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Features(nn.Module):
+    """Three-level feature pyramid (full, 1/2, 1/4 resolution) with top-down fusion."""
+
+    def __init__(self, base: int, out_channels: Sequence[int]) -> None:
+        super().__init__()
+        self.conv0 = _conv_bn(3, base)
+        self.conv1 = _conv_bn(base, base * 2, 2)
+        self.conv2 = _conv_bn(base * 2, base * 2, 2)
+        self.lat1 = nn.Conv2d(base * 2, base * 2, 1)
+        self.lat0 = nn.Conv2d(base, base * 2, 1)
+        self.out = nn.ModuleList(nn.Conv2d(base * 2, c, 3, padding=1) for c in out_channels)
+
+    def forward(self, img: Tensor) -> list[Tensor]:
+        c0 = self.conv0(img)
+        c1 = self.conv1(c0)
+        c2 = self.conv2(c1)
+        f2 = c2
+        f1 = F.interpolate(f2, size=c1.shape[-2:], mode="bilinear", align_corners=False) + self.lat1(c1)
+        f0 = F.interpolate(f1, size=c0.shape[-2:], mode="bilinear", align_corners=False) + self.lat0(c0)
+        levels = [f2, f1, f0]  # coarse to fine
+        return [head(level) for head, level in zip(self.out, levels[: len(self.out)])]
+
+
+class _CostRegularizer(nn.Module):
+    def __init__(self, channels: int, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv3d(channels, hidden, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+                                 nn.Conv3d(hidden, hidden, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+                                 nn.Conv3d(hidden, 1, 3, padding=1))
+
+    def forward(self, cost: Tensor) -> Tensor:
+        return self.net(cost).squeeze(1)
+
+
+class TinyMVSNet(nn.Module):
+    """Small cascade or single-stage plane-sweep MVS model.
+
+    Args:
+        layout: ``"cascade"``: ``proj_matrices`` is ``{"stage1", "stage2", "stage3"}`` of ``(B, V, 2, 4, 4)``
+            at 1/4, 1/2 and full resolution (CasMVSNet). ``"projection"``: one stage, ``(B, V, 4, 4)``
+            combined ``K @ E`` at 1/4 resolution, depth at 1/4 resolution (MVSNet).
+        head: ``"expectation"`` (soft-argmax depth) or ``"argmax"`` (winner-take-all, no depth gradient).
+        ndepths: hypotheses per stage (cascade: three values; projection: the first one is used).
+        interval_ratios: hypothesis spacing of each stage relative to the finest, CasMVSNet style.
+        base_channels: width of the feature network.
+        inplace_eval: build the eval-mode cost volume in place, as the public CasMVSNet does.
+
+    Call:
+        ``model(imgs, proj_matrices, depth_values)`` with ``imgs`` ``(B, V, 3, H, W)`` in [0, 1] (H and W
+        divisible by 4) and ``depth_values`` ``(B, D)``. Returns ``{"depth", "photometric_confidence",
+        "prob_volume", "depth_values"}`` and, for the cascade, ``"stageK"`` dicts with the same keys.
+
+    Example:
+        >>> model = TinyMVSNet()
+        >>> sum(p.numel() for p in model.parameters()) < 20000
+        True
+    """
+
+    def __init__(
+        self,
+        layout: str = "cascade",
+        head: str = "expectation",
+        ndepths: Sequence[int] = (16, 8, 4),
+        interval_ratios: Sequence[float] = (4.0, 2.0, 1.0),
+        base_channels: int = 4,
+        inplace_eval: bool = True,
+    ) -> None:
+        super().__init__()
+        if layout not in ("cascade", "projection"):
+            raise ValueError(f"layout must be 'cascade' or 'projection', got {layout!r}")
+        if head not in ("expectation", "argmax"):
+            raise ValueError(f"head must be 'expectation' or 'argmax', got {head!r}")
+        self.layout, self.head, self.inplace_eval = layout, head, inplace_eval
+        self.num_stages = 3 if layout == "cascade" else 1
+        if len(ndepths) < self.num_stages or len(interval_ratios) < self.num_stages:
+            raise ValueError(f"ndepths {ndepths} and interval_ratios {interval_ratios} need {self.num_stages} values")
+        self.ndepths = [int(d) for d in ndepths[: self.num_stages]]
+        self.interval_ratios = [float(r) for r in interval_ratios[: self.num_stages]]
+        chans = [base_channels * 2, base_channels, base_channels][: self.num_stages]
+        self.features = _Features(base_channels, chans)
+        self.regularizers = nn.ModuleList(_CostRegularizer(c, max(4, c)) for c in chans)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _variance(self, ref: Tensor, srcs: list[Tensor]) -> Tensor:
+        n = len(srcs) + 1
+        D = srcs[0].shape[2]
+        ref_volume = ref.unsqueeze(2).repeat(1, 1, D, 1, 1)
+        volume_sum = ref_volume
+        volume_sq_sum = ref_volume**2
+        for warped in srcs:
+            if self.training or not self.inplace_eval:
+                volume_sum = volume_sum + warped
+                volume_sq_sum = volume_sq_sum + warped**2
+            else:  # the public code's memory-saving eval path
+                volume_sum += warped
+                volume_sq_sum += warped.pow_(2)
+        if self.training or not self.inplace_eval:
+            return volume_sq_sum / n - (volume_sum / n) ** 2
+        return volume_sq_sum.div_(n).sub_(volume_sum.div_(n).pow_(2))
+
+    def _stage(self, stage: int, feats: list[Tensor], projs: Tensor, depth_hyp: Tensor) -> dict[str, Tensor]:
+        ref, srcs = feats[0], feats[1:]
+        warped = [homography_warp(f, projs[:, v + 1], projs[:, 0], depth_hyp) for v, f in enumerate(srcs)]
+        cost = self._variance(ref, warped)
+        prob = torch.softmax(self.regularizers[stage](cost), dim=1)
+        if self.head == "expectation":
+            depth = (prob * depth_hyp).sum(1)
+        else:
+            depth = torch.gather(depth_hyp, 1, prob.argmax(1, keepdim=True)).squeeze(1)
+        conf = prob.max(1).values
+        return {"depth": depth, "photometric_confidence": conf, "prob_volume": prob, "depth_values": depth_hyp}
+
+    @staticmethod
+    def _combined(P: Tensor) -> Tensor:
+        """(B, V, 2, 4, 4) extrinsic/intrinsic pairs -> (B, V, 4, 4) K @ E."""
+        out = P[:, :, 0].clone()
+        out[:, :, :3, :4] = P[:, :, 1, :3, :3] @ P[:, :, 0, :3, :4]
+        return out
+
+    # -- forward -----------------------------------------------------------------------------
+    def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> dict[str, Any]:
+        B, V, _, H, W = imgs.shape
+        if H % 4 or W % 4:
+            raise ValueError(f"TinyMVSNet needs image sizes divisible by 4, got imgs {tuple(imgs.shape)}")
+        per_view = [self.features(imgs[:, v]) for v in range(V)]  # per view: coarse to fine
+        dmin, dmax = depth_values[:, 0], depth_values[:, -1]
+        base_interval = (dmax - dmin) / ((self.ndepths[0] - 1) * self.interval_ratios[0])
+        outputs: dict[str, Any] = {}
+        prev_depth = None
+        for s in range(self.num_stages):
+            feats = [f[s] for f in per_view]
+            h, w = feats[0].shape[-2:]
+            if self.layout == "cascade":
+                if not isinstance(proj_matrices, Mapping):
+                    raise ValueError("TinyMVSNet(layout='cascade') needs proj_matrices as a dict of stages")
+                projs = self._combined(proj_matrices[f"stage{s + 1}"])
+            else:
+                projs = proj_matrices
+            D = self.ndepths[s]
+            steps = torch.arange(D, dtype=imgs.dtype, device=imgs.device).view(1, D, 1, 1)
+            if prev_depth is None:
+                hyp = dmin.view(B, 1, 1, 1) + steps * (dmax - dmin).view(B, 1, 1, 1) / (D - 1)
+                hyp = hyp.expand(B, D, h, w)
+            else:
+                centre = F.interpolate(prev_depth[:, None], size=(h, w), mode="bilinear", align_corners=False)
+                interval = (base_interval * self.interval_ratios[s]).view(B, 1, 1, 1)
+                start = (centre - (D / 2) * interval).clamp_min(1e-3)
+                hyp = start + steps * interval
+            out = self._stage(s, feats, projs, hyp)
+            if self.layout == "cascade":
+                outputs[f"stage{s + 1}"] = out
+            prev_depth = out["depth"].detach()
+        outputs.update(out)
+        return outputs

@@ -1,0 +1,60 @@
+"""Small models and helpers for the tests."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class ScaledDepthToy(nn.Module):
+    """Predicts ``depth = prior * (scale + 0.05 * tanh(mean(BN(conv(reference image)))))``.
+
+    ``prior`` is a fixed depth map (a buffer), so the photometric loss has its minimum where the predicted
+    depth equals the truth: ``scale`` near 1 when ``prior`` is the ground truth. It has batch norm (running
+    statistics that a training-mode forward would update) and a dropout layer, and follows the cascade
+    contract (``out["stageK"]`` and ``out["depth"]`` at the last stage's resolution).
+    """
+
+    def __init__(self, prior: Tensor, init_scale: float = 0.9, stage: str = "stage3") -> None:
+        super().__init__()
+        self.register_buffer("prior", prior.clone())
+        self.scale = nn.Parameter(torch.tensor(float(init_scale), dtype=prior.dtype))
+        self.conv = nn.Conv2d(3, 2, 3, padding=1).to(prior.dtype)
+        self.bn = nn.BatchNorm2d(2).to(prior.dtype)
+        self.drop = nn.Dropout(0.5)
+        self.stage = stage
+        self.calls: list[tuple[int, ...]] = []
+
+    def forward(self, imgs: Tensor, proj_matrices, depth_values: Tensor) -> dict:
+        self.calls.append(tuple(imgs.shape))
+        h, w = self.prior.shape[-2:]
+        ref = torch.nn.functional.interpolate(imgs[:, 0], size=(h, w), mode="bilinear", align_corners=False)
+        feat = self.drop(self.bn(self.conv(ref)))
+        corr = 0.05 * torch.tanh(feat.mean(dim=(1, 2, 3)))
+        depth = self.prior * (self.scale + corr)[:, None, None]
+        return {self.stage: {"depth": depth}, "depth": depth}
+
+
+def snapshot(model: nn.Module) -> dict:
+    """Everything TTA must leave untouched, cloned."""
+    return {
+        "params": {k: v.detach().clone() for k, v in model.named_parameters()},
+        "buffers": {k: v.clone() for k, v in model.named_buffers()},
+        "grads": {k: None if v.grad is None else v.grad.clone() for k, v in model.named_parameters()},
+        "requires_grad": {k: v.requires_grad for k, v in model.named_parameters()},
+        "training": {k: m.training for k, m in model.named_modules()},
+    }
+
+
+def assert_same_snapshot(a: dict, b: dict) -> None:
+    for k in a["params"]:
+        assert torch.equal(a["params"][k], b["params"][k]), f"parameter {k} changed"
+    for k in a["buffers"]:
+        assert torch.equal(a["buffers"][k], b["buffers"][k]), f"buffer {k} changed"
+    for k in a["grads"]:
+        ga, gb = a["grads"][k], b["grads"][k]
+        assert (ga is None) == (gb is None), f".grad of {k} appeared or vanished"
+        if ga is not None:
+            assert torch.equal(ga, gb), f".grad of {k} changed"
+    assert a["requires_grad"] == b["requires_grad"]
+    assert a["training"] == b["training"]
