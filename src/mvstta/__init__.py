@@ -13,6 +13,7 @@ from .adapters import (
     PhotoTarget,
     ProjectionAdapter,
     auto_adapter,
+    cascade_proj_matrices,
     compose_projection,
     decompose_projection,
 )
@@ -39,6 +40,7 @@ __all__ = [
     "TTAWrapper",
     "__version__",
     "auto_adapter",
+    "cascade_proj_matrices",
     "compose_projection",
     "decompose_projection",
     "depth_metrics",

@@ -6,10 +6,11 @@ from .base import (
     PhotoTarget,
     ProjectionAdapter,
     auto_adapter,
+    cascade_proj_matrices,
     compose_projection,
     decompose_projection,
 )
 from .expectation import ExpectationDepth
 
 __all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter",
-           "compose_projection", "decompose_projection"]
+           "cascade_proj_matrices", "compose_projection", "decompose_projection"]

@@ -27,6 +27,7 @@ __all__ = [
     "PhotoTarget",
     "ProjectionAdapter",
     "auto_adapter",
+    "cascade_proj_matrices",
     "compose_projection",
     "decompose_projection",
 ]
@@ -206,6 +207,35 @@ def compose_projection(intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
     P = extrinsics.clone()
     P[..., :3, :4] = intrinsics @ extrinsics[..., :3, :4]
     return P
+
+
+def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 3) -> dict[str, Tensor]:
+    """The cascade layout from full-resolution cameras.
+
+    Args:
+        intrinsics: ``(..., V, 3, 3)`` K at full resolution.
+        extrinsics: ``(..., V, 4, 4)`` world-to-camera.
+        stages: number of stages; the last is at full resolution, each earlier one at half the next (K's first
+            two rows halved), as CasMVSNet's stage 1 at 1/4 for three stages.
+
+    Returns:
+        ``{"stage1": (..., V, 2, 4, 4), ...}``: ``P[..., 0]`` the extrinsic, ``P[..., 1, :3, :3]`` the stage's K.
+
+    Example:
+        >>> P = cascade_proj_matrices(torch.eye(3).expand(1, 2, 3, 3), torch.eye(4).expand(1, 2, 4, 4))
+        >>> sorted(P), P["stage1"].shape, float(P["stage1"][0, 0, 1, 0, 0])
+        (['stage1', 'stage2', 'stage3'], torch.Size([1, 2, 2, 4, 4]), 0.25)
+    """
+    out = {}
+    for s in range(stages):
+        K = intrinsics.clone()
+        K[..., :2, :] *= 0.5 ** (stages - 1 - s)
+        P = torch.zeros(*extrinsics.shape[:-2], 2, 4, 4, dtype=extrinsics.dtype, device=extrinsics.device)
+        P[..., 0, :, :] = extrinsics
+        P[..., 1, :3, :3] = K
+        P[..., 1, 3, 3] = 1.0
+        out[f"stage{s + 1}"] = P
+    return out
 
 
 def decompose_projection(P: Tensor) -> tuple[Tensor, Tensor]:

@@ -1,1 +1,44 @@
-"""Data: procedural scenes (and, later, readers for MVS dataset formats)."""
+"""Data: readers for the MVSNet-family formats and datasets over them (DTU, BlendedMVS, plain folders);
+procedural scenes in :mod:`mvstta.data.synthetic`."""
+
+from .datasets import (
+    BlendedMVSDataset,
+    DTUTestDataset,
+    DTUTrainDataset,
+    FolderDataset,
+    MVSDataset,
+    detect_layout,
+    open_dataset,
+)
+from .io import (
+    Camera,
+    MVSFormatError,
+    read_cam,
+    read_image,
+    read_pair,
+    read_pfm,
+    write_cam,
+    write_image,
+    write_pair,
+    write_pfm,
+)
+
+__all__ = [
+    "BlendedMVSDataset",
+    "Camera",
+    "DTUTestDataset",
+    "DTUTrainDataset",
+    "FolderDataset",
+    "MVSDataset",
+    "MVSFormatError",
+    "detect_layout",
+    "open_dataset",
+    "read_cam",
+    "read_image",
+    "read_pair",
+    "read_pfm",
+    "write_cam",
+    "write_image",
+    "write_pair",
+    "write_pfm",
+]

@@ -1,4 +1,4 @@
-"""Procedural multi-view scenes with exact ground-truth depth (analytic ray casting)."""
+"""A textured plane seen by a ring of cameras, in memory and in the batch-dict contract (for tests and examples)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["look_at", "textured_plane_scene", "cascade_proj_matrices"]
+from ...adapters.base import cascade_proj_matrices, compose_projection
+
+__all__ = ["look_at", "textured_plane_scene"]
 
 
 def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
@@ -23,30 +25,6 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     E[:3, :3] = R
     E[:3, 3] = -R @ eye
     return E
-
-
-def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 3) -> dict[str, Tensor]:
-    """Cascade-layout cameras from full-resolution K.
-
-    Args:
-        intrinsics: ``(B, V, 3, 3)`` at full resolution.
-        extrinsics: ``(B, V, 4, 4)`` world-to-camera.
-        stages: number of stages; the last is at full resolution, each earlier one at half the next.
-
-    Returns:
-        ``{"stage1": (B, V, 2, 4, 4), ...}``.
-    """
-    out = {}
-    for s in range(stages):
-        scale = 0.5 ** (stages - 1 - s)
-        K = intrinsics.clone()
-        K[..., :2, :] *= scale
-        P = torch.zeros(*extrinsics.shape[:2], 2, 4, 4, dtype=extrinsics.dtype, device=extrinsics.device)
-        P[:, :, 0] = extrinsics
-        P[:, :, 1, :3, :3] = K
-        P[:, :, 1, 3, 3] = 1.0
-        out[f"stage{s + 1}"] = P
-    return out
 
 
 def _render_plane(K: Tensor, E: Tensor, h: int, w: int, normal: Tensor, offset: float,
@@ -156,9 +134,7 @@ def textured_plane_scene(
     else:
         K4 = Ks.clone()
         K4[..., :2, :] *= 0.25
-        P = Es.clone()
-        P[..., :3, :4] = K4 @ Es[..., :3, :4]
-        result["proj_matrices"] = P
+        result["proj_matrices"] = compose_projection(K4, Es)
         result["depth"] = gt_at(0.25)
         result["mask"] = (result["depth"] > 0).to(f64)
     return _to(result, dtype, device)

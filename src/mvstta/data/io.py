@@ -1,0 +1,301 @@
+"""Readers and writers of the MVSNet-family file formats: PFM depth maps, cam files, pair.txt, images.
+
+Every reader raises :class:`MVSFormatError` (a ``ValueError``) naming the file, the line where it applies, and
+what was expected.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "Camera",
+    "MVSFormatError",
+    "read_cam",
+    "read_image",
+    "read_pair",
+    "read_pfm",
+    "write_cam",
+    "write_image",
+    "write_pair",
+    "write_pfm",
+]
+
+PathLike = str | os.PathLike
+
+
+class MVSFormatError(ValueError):
+    """A file that breaks its format; the message names the file, the line and what was expected."""
+
+    def __init__(self, path: PathLike, message: str, line: int | None = None) -> None:
+        where = f"{path}" + (f", line {line}" if line is not None else "")
+        super().__init__(f"{where}: {message}")
+        self.path = Path(path)
+        self.line = line
+
+
+def _require_file(path: PathLike, what: str) -> Path:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"missing {what}: {p}")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------- PFM
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM image: ``(H, W)`` float32 for ``Pf`` (grey), ``(H, W, 3)`` for ``PF`` (colour).
+
+    Rows are stored bottom-up; the sign of the scale gives the endianness (negative: little-endian).
+    """
+    p = _require_file(path, "PFM file")
+    data = p.read_bytes()
+    pos = 0
+    header: list[str] = []
+    line_no = 0
+    while len(header) < 4 and pos < len(data):
+        end = data.find(b"\n", pos)
+        if end < 0:
+            end = len(data)
+        line_no += 1
+        text = data[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if text.startswith("#"):
+            continue
+        header.extend(text.split())
+        if header and header[0] not in ("PF", "Pf"):
+            raise MVSFormatError(p, f"expected 'PF' or 'Pf' as the PFM header, got {header[0]!r}", 1)
+    if len(header) < 4:
+        raise MVSFormatError(p, "truncated PFM header: expected 'Pf'/'PF', width height, and scale", line_no)
+    try:
+        width, height = int(header[1]), int(header[2])
+        scale = float(header[3])
+    except ValueError:
+        raise MVSFormatError(p, f"expected integer width and height and a float scale, got {header[1:4]}",
+                             line_no) from None
+    if width <= 0 or height <= 0 or scale == 0:
+        raise MVSFormatError(p, f"expected positive width/height and a nonzero scale, got {header[1:4]}", line_no)
+    channels = 3 if header[0] == "PF" else 1
+    count = width * height * channels
+    body = data[pos:]
+    if len(body) < 4 * count:
+        raise MVSFormatError(p, f"truncated PFM data: {len(body)} bytes, expected {4 * count} for "
+                                f"{width}x{height}x{channels} float32")
+    dtype = "<f4" if scale < 0 else ">f4"
+    arr = np.frombuffer(body, dtype=dtype, count=count).astype(np.float32)
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    return np.ascontiguousarray(np.flipud(arr.reshape(shape)))
+
+
+def write_pfm(path: PathLike, image: np.ndarray) -> None:
+    """Write ``(H, W)`` or ``(H, W, 3)`` float data as little-endian PFM (rows bottom-up)."""
+    arr = np.asarray(image, dtype=np.float32)
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        kind = "PF"
+    elif arr.ndim == 2:
+        kind = "Pf"
+    else:
+        raise ValueError(f"write_pfm: image must be (H, W) or (H, W, 3), got {arr.shape} for {path}")
+    h, w = arr.shape[:2]
+    with open(path, "wb") as f:
+        f.write(f"{kind}\n{w} {h}\n-1\n".encode("ascii"))
+        f.write(np.flipud(arr).astype("<f4").tobytes())
+
+
+# ----------------------------------------------------------------------------------------------- cams
+@dataclass
+class Camera:
+    """One MVSNet cam file.
+
+    Attributes:
+        extrinsic: ``(4, 4)`` world-to-camera.
+        intrinsic: ``(3, 3)`` K.
+        depth_min: smallest depth hypothesis (> 0).
+        depth_interval: spacing of hypotheses.
+        num_depth: number of hypotheses, when the file gives it.
+        depth_max: largest depth, when the file gives it.
+    """
+
+    extrinsic: np.ndarray
+    intrinsic: np.ndarray
+    depth_min: float
+    depth_interval: float
+    num_depth: int | None = None
+    depth_max: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _numbers(p: Path, line_no: int, text: str, n: int, what: str) -> list[float]:
+    parts = text.split()
+    if len(parts) != n:
+        raise MVSFormatError(p, f"expected {n} numbers ({what}), got {len(parts)}: {text.strip()!r}", line_no)
+    try:
+        return [float(x) for x in parts]
+    except ValueError:
+        raise MVSFormatError(p, f"expected numbers ({what}), got {text.strip()!r}", line_no) from None
+
+
+def read_cam(path: PathLike) -> Camera:
+    """Read a cam file: ``extrinsic`` + 4 rows of 4, ``intrinsic`` + 3 rows of 3, then
+    ``depth_min depth_interval [num_depth [depth_max]]`` (blank lines between blocks are optional)."""
+    p = _require_file(path, "cam file")
+    lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
+
+    def expect_word(k: int, word: str) -> None:
+        if k >= len(lines) or lines[k][1].strip().lower() != word:
+            got = lines[k][1].strip() if k < len(lines) else "end of file"
+            raise MVSFormatError(p, f"expected the word {word!r}, got {got!r}", lines[k][0] if k < len(lines) else None)
+
+    expect_word(0, "extrinsic")
+    ext = []
+    for r in range(4):
+        k = 1 + r
+        if k >= len(lines):
+            raise MVSFormatError(p, f"extrinsic has {r} rows, expected 4 rows of 4 numbers")
+        if lines[k][1].strip().lower() == "intrinsic":
+            raise MVSFormatError(p, f"extrinsic has {r} rows, expected a 4x4 matrix (4 rows of 4 numbers)",
+                                 lines[k][0])
+        ext.append(_numbers(p, lines[k][0], lines[k][1], 4, f"extrinsic row {r + 1} of 4"))
+    expect_word(5, "intrinsic")
+    K = []
+    for r in range(3):
+        k = 6 + r
+        if k >= len(lines):
+            raise MVSFormatError(p, f"intrinsic has {r} rows, expected 3 rows of 3 numbers")
+        K.append(_numbers(p, lines[k][0], lines[k][1], 3, f"intrinsic row {r + 1} of 3"))
+    if len(lines) < 10:
+        raise MVSFormatError(p, "missing the depth line 'depth_min depth_interval [num_depth [depth_max]]'")
+    line_no, text = lines[9]
+    parts = text.split()
+    if not 2 <= len(parts) <= 4:
+        raise MVSFormatError(p, f"expected 'depth_min depth_interval [num_depth [depth_max]]', got {text.strip()!r}",
+                             line_no)
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        raise MVSFormatError(p, f"expected numbers on the depth line, got {text.strip()!r}", line_no) from None
+    E = np.array(ext, dtype=np.float64)
+    if not np.allclose(E[3], [0, 0, 0, 1]):
+        raise MVSFormatError(p, f"extrinsic's last row must be 0 0 0 1, got {E[3].tolist()}", lines[4][0])
+    Km = np.array(K, dtype=np.float64)
+    if abs(np.linalg.det(Km)) < 1e-12:
+        raise MVSFormatError(p, f"intrinsic is singular: {Km.tolist()}", lines[6][0])
+    if not vals[0] > 0:
+        raise MVSFormatError(p, f"depth_min must be > 0, got {vals[0]}", line_no)
+    if not vals[1] > 0:
+        raise MVSFormatError(p, f"depth_interval must be > 0, got {vals[1]}", line_no)
+    num_depth = int(vals[2]) if len(vals) > 2 else None
+    depth_max = vals[3] if len(vals) > 3 else None
+    if depth_max is not None and depth_max <= vals[0]:
+        raise MVSFormatError(p, f"depth_max {depth_max} must exceed depth_min {vals[0]}", line_no)
+    return Camera(E, Km, vals[0], vals[1], num_depth, depth_max)
+
+
+def write_cam(path: PathLike, cam: Camera) -> None:
+    """Write a cam file in the MVSNet layout (the inverse of :func:`read_cam`)."""
+    rows = ["extrinsic"]
+    rows += [" ".join(f"{v:.10g}" for v in r) for r in np.asarray(cam.extrinsic, dtype=np.float64)]
+    rows += ["", "intrinsic"]
+    rows += [" ".join(f"{v:.10g}" for v in r) for r in np.asarray(cam.intrinsic, dtype=np.float64)]
+    depth = [f"{cam.depth_min:.10g}", f"{cam.depth_interval:.10g}"]
+    if cam.num_depth is not None:
+        depth.append(str(int(cam.num_depth)))
+        if cam.depth_max is not None:
+            depth.append(f"{cam.depth_max:.10g}")
+    rows += ["", " ".join(depth), ""]
+    Path(path).write_text("\n".join(rows))
+
+
+# ----------------------------------------------------------------------------------------------- pairs
+def read_pair(path: PathLike, num_views: int | None = None) -> dict[int, list[tuple[int, float]]]:
+    """Read ``pair.txt``: ``{ref_view: [(src_view, score), ...]}`` in file order.
+
+    Args:
+        path: the file.
+        num_views: when given, every view id must be in ``[0, num_views)``; otherwise the count on the first
+            line bounds them.
+    """
+    p = _require_file(path, "pair file")
+    lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
+    if not lines:
+        raise MVSFormatError(p, "empty pair file; expected the number of views on the first line")
+    try:
+        n = int(lines[0][1].strip())
+    except ValueError:
+        raise MVSFormatError(p, f"expected the number of views, got {lines[0][1].strip()!r}", lines[0][0]) from None
+    bound = num_views if num_views is not None else n
+    if len(lines) < 1 + 2 * n:
+        raise MVSFormatError(p, f"declares {n} views but holds {(len(lines) - 1) // 2} entries "
+                                "(each: a view id line, then 'count id score id score ...')")
+    out: dict[int, list[tuple[int, float]]] = {}
+    for i in range(n):
+        ln_ref, ref_text = lines[1 + 2 * i]
+        ln_src, src_text = lines[2 + 2 * i]
+        try:
+            ref = int(ref_text.strip())
+        except ValueError:
+            raise MVSFormatError(p, f"expected a reference view id, got {ref_text.strip()!r}", ln_ref) from None
+        if not 0 <= ref < bound:
+            raise MVSFormatError(p, f"reference view {ref} does not exist (views 0..{bound - 1})", ln_ref)
+        parts = src_text.split()
+        try:
+            count = int(parts[0])
+            ids = [int(x) for x in parts[1::2]]
+            scores = [float(x) for x in parts[2::2]]
+        except (ValueError, IndexError):
+            raise MVSFormatError(p, f"expected 'count id score id score ...', got {src_text.strip()!r}",
+                                 ln_src) from None
+        if len(parts) != 1 + 2 * count or len(ids) != count or len(scores) != count:
+            raise MVSFormatError(p, f"entry says {count} source views but lists {(len(parts) - 1) / 2:g}", ln_src)
+        for v in ids:
+            if not 0 <= v < bound:
+                raise MVSFormatError(p, f"source view {v} of reference {ref} does not exist (views 0..{bound - 1})",
+                                     ln_src)
+        out[ref] = list(zip(ids, scores))
+    return out
+
+
+def write_pair(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:
+    """Write ``pair.txt`` (the inverse of :func:`read_pair`)."""
+    rows = [str(len(pairs))]
+    for ref in sorted(pairs):
+        rows.append(str(ref))
+        rows.append(" ".join([str(len(pairs[ref]))] + [f"{v} {s:.6g}" for v, s in pairs[ref]]))
+    Path(path).write_text("\n".join(rows) + "\n")
+
+
+# ----------------------------------------------------------------------------------------------- images
+def read_image(path: PathLike) -> np.ndarray:
+    """Read an 8-bit image as ``(H, W, 3)`` float32 in [0, 1] (grey is repeated, alpha dropped)."""
+    import imageio.v3 as iio
+
+    p = _require_file(path, "image")
+    try:
+        arr = np.asarray(iio.imread(p))
+    except Exception as e:  # imageio raises many types
+        raise MVSFormatError(p, f"cannot decode image: {e}") from None
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+        raise MVSFormatError(p, f"expected an RGB image, got an array of shape {arr.shape}")
+    arr = arr[..., :3]
+    scale = 65535.0 if arr.dtype == np.uint16 else 255.0
+    return arr.astype(np.float32) / scale
+
+
+def write_image(path: PathLike, image: np.ndarray) -> None:
+    """Write ``(H, W, 3)`` floats in [0, 1] as an 8-bit image (format from the suffix; PNG is lossless)."""
+    import imageio.v3 as iio
+
+    arr = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
+    iio.imwrite(path, np.round(arr * 255.0).astype(np.uint8))
+
+
+def _natural_key(s: str) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+

@@ -1,0 +1,15 @@
+"""Procedural multi-view scenes with exact ground-truth depth.
+
+* :func:`render_scene` / :func:`write_scene` / :func:`generate_dataset`: textured primitives (planes, boxes,
+  spheres, cylinders on a ground plane) ray-cast from a DTU-like camera cap or a free trajectory, in domain
+  presets (:data:`PRESETS`), written in the DTU test-tree layout plus depth maps.
+* :func:`textured_plane_scene`: a one-plane scene in memory, in the batch-dict contract, for tests.
+"""
+
+from ...adapters.base import cascade_proj_matrices
+from .plane import look_at, textured_plane_scene
+from .presets import PRESETS, DomainPreset, get_preset
+from .render import SyntheticScene, generate_dataset, render_scene, write_scene
+
+__all__ = ["PRESETS", "DomainPreset", "SyntheticScene", "cascade_proj_matrices", "generate_dataset", "get_preset",
+           "look_at", "render_scene", "textured_plane_scene", "write_scene"]

@@ -1,0 +1,187 @@
+"""Readers and writers of the MVSNet file formats (mvstta.data.io)."""
+
+import numpy as np
+import pytest
+
+from mvstta.data import (
+    Camera,
+    MVSFormatError,
+    read_cam,
+    read_image,
+    read_pair,
+    read_pfm,
+    write_cam,
+    write_image,
+    write_pair,
+    write_pfm,
+)
+
+CAM_TEXT = """extrinsic
+1 0 0 0.5
+0 1 0 -0.25
+0 0 1 2
+0 0 0 1
+
+intrinsic
+100 0 20
+0 110 16
+0 0 1
+
+{depth}
+"""
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------- PFM
+def test_pfm_round_trip_grey_is_exact_and_bottom_up(tmp_path):
+    arr = np.arange(12, dtype=np.float32).reshape(3, 4) * 0.5 - 1.25
+    path = tmp_path / "d.pfm"
+    write_pfm(path, arr)
+    back = read_pfm(path)
+    assert back.dtype == np.float32 and back.shape == (3, 4)
+    np.testing.assert_array_equal(back, arr)
+    raw = path.read_bytes()
+    assert raw.startswith(b"Pf\n4 3\n-1\n")
+    body = np.frombuffer(raw[len(b"Pf\n4 3\n-1\n"):], dtype="<f4").reshape(3, 4)
+    np.testing.assert_array_equal(body[0], arr[2])  # first stored row is the bottom one
+
+
+def test_pfm_round_trip_colour(tmp_path):
+    arr = np.random.default_rng(0).normal(size=(5, 6, 3)).astype(np.float32)
+    path = tmp_path / "c.pfm"
+    write_pfm(path, arr)
+    assert path.read_bytes().startswith(b"PF\n6 5\n")
+    np.testing.assert_array_equal(read_pfm(path), arr)
+
+
+def test_pfm_big_endian_positive_scale(tmp_path):
+    arr = np.array([[1.5, -2.0, 3.25], [4.0, 5.5, 1e6]], dtype=np.float32)
+    path = tmp_path / "be.pfm"
+    path.write_bytes(b"Pf\n3 2\n1.0\n" + np.flipud(arr).astype(">f4").tobytes())
+    np.testing.assert_array_equal(read_pfm(path), arr)
+
+
+def test_pfm_truncated_data_names_the_file(tmp_path):
+    path = tmp_path / "short.pfm"
+    path.write_bytes(b"Pf\n4 3\n-1\n" + np.zeros(5, dtype="<f4").tobytes())
+    with pytest.raises(MVSFormatError, match="truncated PFM data") as e:
+        read_pfm(path)
+    assert str(path) in str(e.value) and e.value.path == path
+
+
+def test_pfm_truncated_header_and_bad_magic(tmp_path):
+    path = _write(tmp_path / "h.pfm", "Pf\n4 3\n")
+    with pytest.raises(MVSFormatError, match="truncated PFM header") as e:
+        read_pfm(path)
+    assert str(path) in str(e.value)
+    bad = _write(tmp_path / "bad.pfm", "P6\n4 3\n255\n")
+    with pytest.raises(MVSFormatError, match=r"line 1: expected 'PF' or 'Pf'"):
+        read_pfm(bad)
+
+
+def test_pfm_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pfm"):
+        read_pfm(tmp_path / "nope.pfm")
+
+
+def test_write_pfm_rejects_bad_shape(tmp_path):
+    with pytest.raises(ValueError, match=r"\(2, 2, 2\)"):
+        write_pfm(tmp_path / "x.pfm", np.zeros((2, 2, 2)))
+
+
+# ----------------------------------------------------------------------------------------------- cams
+def test_read_cam_values(tmp_path):
+    cam = read_cam(_write(tmp_path / "c.txt", CAM_TEXT.format(depth="425 2.5 192 905")))
+    np.testing.assert_array_equal(cam.extrinsic[:3, 3], [0.5, -0.25, 2.0])
+    np.testing.assert_array_equal(cam.intrinsic, [[100, 0, 20], [0, 110, 16], [0, 0, 1]])
+    assert (cam.depth_min, cam.depth_interval, cam.num_depth, cam.depth_max) == (425.0, 2.5, 192, 905.0)
+    short = read_cam(_write(tmp_path / "s.txt", CAM_TEXT.format(depth="2.0 0.01")))
+    assert (short.depth_min, short.depth_interval, short.num_depth, short.depth_max) == (2.0, 0.01, None, None)
+
+
+def test_cam_with_3x3_extrinsic_names_the_line(tmp_path):
+    text = "extrinsic\n1 0 0\n0 1 0\n0 0 1\n\nintrinsic\n100 0 20\n0 110 16\n0 0 1\n\n425 2.5\n"
+    path = _write(tmp_path / "bad_cam.txt", text)
+    with pytest.raises(MVSFormatError, match=r"line 2: expected 4 numbers \(extrinsic row 1 of 4\), got 3") as e:
+        read_cam(path)
+    assert e.value.line == 2 and str(path) in str(e.value)
+
+
+@pytest.mark.parametrize("dmin", ["0", "-3.5"])
+def test_cam_non_positive_depth_min(tmp_path, dmin):
+    path = _write(tmp_path / "c.txt", CAM_TEXT.format(depth=f"{dmin} 2.5"))
+    with pytest.raises(MVSFormatError, match=r"line 12: depth_min must be > 0") as e:
+        read_cam(path)
+    assert str(path) in str(e.value)
+
+
+def test_cam_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    E = np.eye(4)
+    E[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    E[:3, 3] = rng.normal(size=3)
+    K = np.array([[361.54, 0.0, 82.9], [0.0, 360.4, 66.3], [0.0, 0.0, 1.0]])
+    for nd, dmax in ((None, None), (128, None), (192, 935.5)):
+        cam = Camera(E, K, 425.0, 2.65, nd, dmax)
+        write_cam(tmp_path / "c.txt", cam)
+        back = read_cam(tmp_path / "c.txt")
+        np.testing.assert_allclose(back.extrinsic, E, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(back.intrinsic, K, rtol=1e-9)
+        assert (back.depth_min, back.depth_interval, back.num_depth, back.depth_max) == (425.0, 2.65, nd, dmax)
+
+
+def test_cam_missing_intrinsic_word(tmp_path):
+    path = _write(tmp_path / "c.txt", CAM_TEXT.format(depth="1 1").replace("intrinsic", "intrinsics"))
+    with pytest.raises(MVSFormatError, match="line 7: expected the word 'intrinsic'"):
+        read_cam(path)
+
+
+# ----------------------------------------------------------------------------------------------- pairs
+def test_pair_round_trip_keeps_file_order(tmp_path):
+    pairs = {0: [(2, 10.5), (1, 3.0)], 1: [(0, 7.25), (2, 1.0)], 2: [(1, 2.0), (0, 0.5)]}
+    write_pair(tmp_path / "pair.txt", pairs)
+    assert (tmp_path / "pair.txt").read_text().splitlines()[:3] == ["3", "0", "2 2 10.5 1 3"]
+    assert read_pair(tmp_path / "pair.txt") == pairs
+
+
+def test_pair_unknown_view_names_the_line(tmp_path):
+    path = _write(tmp_path / "pair.txt", "2\n0\n1 1 5.0\n1\n1 7 5.0\n")
+    with pytest.raises(MVSFormatError, match=r"line 5: source view 7 of reference 1 does not exist") as e:
+        read_pair(path)
+    assert str(path) in str(e.value)
+    with pytest.raises(MVSFormatError, match=r"line 3: source view 1 of reference 0 does not exist"):
+        read_pair(path, num_views=1)
+
+
+def test_pair_count_mismatch(tmp_path):
+    path = _write(tmp_path / "pair.txt", "1\n0\n2 1 5.0\n")
+    with pytest.raises(MVSFormatError, match="line 3: entry says 2 source views but lists 1"):
+        read_pair(path)
+
+
+# ----------------------------------------------------------------------------------------------- images
+def test_image_round_trip_png_and_grey(tmp_path):
+    import imageio.v3 as iio
+
+    arr = np.random.default_rng(2).integers(0, 256, size=(4, 5, 3)) / 255.0
+    write_image(tmp_path / "a.png", arr)
+    back = read_image(tmp_path / "a.png")
+    assert back.dtype == np.float32 and back.shape == (4, 5, 3)
+    np.testing.assert_allclose(back, arr, atol=1e-6)
+    iio.imwrite(tmp_path / "g.png", np.array([[0, 255], [51, 102]], dtype=np.uint8))
+    grey = read_image(tmp_path / "g.png")
+    np.testing.assert_allclose(grey[..., 1], [[0, 1], [0.2, 0.4]], atol=1e-6)
+    np.testing.assert_array_equal(grey[..., 0], grey[..., 2])
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # imageio tries its legacy plugins on junk
+def test_image_missing_and_undecodable(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing image"):
+        read_image(tmp_path / "none.png")
+    _write(tmp_path / "junk.png", "not an image")
+    with pytest.raises(MVSFormatError, match="cannot decode image"):
+        read_image(tmp_path / "junk.png")
