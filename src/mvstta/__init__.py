@@ -18,7 +18,13 @@ from .adapters import (
     decompose_projection,
 )
 from .geometry import inverse_warp, relative_pose
-from .losses import CascadeDepthLoss, ExpectationDepthLoss, PhotometricConsistencyLoss, PhotometricMaps
+from .losses import (
+    CascadeDepthLoss,
+    ExpectationDepthLoss,
+    HypothesisCrossEntropyLoss,
+    PhotometricConsistencyLoss,
+    PhotometricMaps,
+)
 from .meta import MetaAuxTrainer
 from .metrics import DepthMetricAccumulator, depth_metrics
 from .tta import TTAWrapper
@@ -31,6 +37,7 @@ __all__ = [
     "DepthMetricAccumulator",
     "ExpectationDepth",
     "ExpectationDepthLoss",
+    "HypothesisCrossEntropyLoss",
     "MetaAuxTrainer",
     "ModelAdapter",
     "PhotoTarget",

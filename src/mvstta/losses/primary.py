@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["CascadeDepthLoss", "ExpectationDepthLoss", "expectation_depth"]
+__all__ = ["CascadeDepthLoss", "ExpectationDepthLoss", "HypothesisCrossEntropyLoss", "expectation_depth"]
 
 
 def _stage_keys(outputs: Mapping) -> list[str]:
@@ -133,3 +134,41 @@ class ExpectationDepthLoss(_StagewiseDepthLoss):
         _check_pair(est, gt, mask, where)
         m = mask > 0.5
         return (est[m] - gt[m]).abs().mean() if bool(m.any()) else est.sum() * 0.0
+
+
+class HypothesisCrossEntropyLoss(_StagewiseDepthLoss):
+    """Cross-entropy over depth hypotheses, for winner-take-all backbones (TransMVSNet-style training).
+
+    Per supervised stage the target is the hypothesis nearest to the ground truth at each pixel; pixels with
+    ``mask > 0.5`` whose ground truth lies inside the stage's hypothesis range are used.
+
+    Args:
+        stage_weights: weight of each stage, first to last.
+
+    Call:
+        ``loss(outputs, batch)``: outputs per stage hold ``prob_volume`` ``(B, D, h, w)`` and ``depth_values``
+        ``(B, D, h, w)`` or ``(B, D)``; ground truth as in :class:`CascadeDepthLoss`.
+
+    Example:
+        >>> prob = torch.tensor([0.1, 0.7, 0.2]).view(1, 3, 1, 1)
+        >>> out = {"prob_volume": prob, "depth_values": torch.tensor([[1.0, 2.0, 3.0]])}
+        >>> gt = torch.full((1, 1, 1), 2.2)
+        >>> round(float(HypothesisCrossEntropyLoss()(out, {"depth": gt, "mask": torch.ones(1, 1, 1)})), 4)
+        0.3567
+    """
+
+    def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
+        if "prob_volume" not in out or "depth_values" not in out:
+            raise ValueError(f"{where} outputs lack 'prob_volume'/'depth_values', got {sorted(out)}")
+        prob, hyp = out["prob_volume"], out["depth_values"]
+        if hyp.dim() == 2:
+            hyp = hyp[:, :, None, None].expand_as(prob)
+        _check_pair(prob[:, 0], gt, mask, where)
+        target = (hyp - gt[:, None]).abs().argmin(1)  # (B, h, w)
+        inside = (gt >= hyp[:, 0]) & (gt <= hyp[:, -1])
+        m = (mask > 0.5) & inside
+        if not bool(m.any()):
+            return prob.sum() * 0.0
+        logp = torch.log(prob.clamp_min(1e-12))
+        picked = torch.gather(logp, 1, target[:, None])[:, 0]
+        return -picked[m].mean()

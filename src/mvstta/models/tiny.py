@@ -17,38 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["TinyMVSNet", "homography_warp"]
+from ._common import check_head, combined_projection, homography_warp, regress_depth, variance_volume
 
-
-def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_hyp: Tensor) -> Tensor:
-    """Warp source features onto the reference's depth planes.
-
-    Args:
-        src_fea: ``(B, C, h, w)``.
-        src_proj, ref_proj: ``(B, 4, 4)`` combined projections ``K @ E`` at the features' resolution.
-        depth_hyp: ``(B, D, h, w)`` per-pixel depth hypotheses of the reference.
-
-    Returns:
-        ``(B, C, D, h, w)``.
-    """
-    B, C, h, w = src_fea.shape
-    D = depth_hyp.shape[1]
-    with torch.no_grad():
-        proj = src_proj @ torch.linalg.inv(ref_proj)
-        rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
-        y, x = torch.meshgrid(torch.arange(h, dtype=src_fea.dtype, device=src_fea.device),
-                              torch.arange(w, dtype=src_fea.dtype, device=src_fea.device), indexing="ij")
-        xyz = torch.stack((x.reshape(-1), y.reshape(-1), torch.ones_like(x).reshape(-1)))  # (3, h*w)
-        rot_xyz = rot @ xyz  # (B, 3, h*w)
-        pts = rot_xyz[:, :, None] * depth_hyp.reshape(B, 1, D, h * w) + trans[:, :, None]  # (B, 3, D, h*w)
-        z = pts[:, 2:3].clamp_min(1e-6)
-        uv = pts[:, :2] / z
-        gx = uv[:, 0] / ((w - 1) / 2) - 1
-        gy = uv[:, 1] / ((h - 1) / 2) - 1
-        grid = torch.stack((gx, gy), dim=-1)  # (B, D, h*w, 2)
-    warped = F.grid_sample(src_fea, grid.reshape(B, D * h, w, 2), mode="bilinear", padding_mode="zeros",
-                           align_corners=True)
-    return warped.reshape(B, C, D, h, w)
+__all__ = ["TinyMVSNet"]
 
 
 def _conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -125,9 +96,7 @@ class TinyMVSNet(nn.Module):
         super().__init__()
         if layout not in ("cascade", "projection"):
             raise ValueError(f"layout must be 'cascade' or 'projection', got {layout!r}")
-        if head not in ("expectation", "argmax"):
-            raise ValueError(f"head must be 'expectation' or 'argmax', got {head!r}")
-        self.layout, self.head, self.inplace_eval = layout, head, inplace_eval
+        self.layout, self.head, self.inplace_eval = layout, check_head(head), inplace_eval
         self.num_stages = 3 if layout == "cascade" else 1
         if len(ndepths) < self.num_stages or len(interval_ratios) < self.num_stages:
             raise ValueError(f"ndepths {ndepths} and interval_ratios {interval_ratios} need {self.num_stages} values")
@@ -137,42 +106,14 @@ class TinyMVSNet(nn.Module):
         self.features = _Features(base_channels, chans)
         self.regularizers = nn.ModuleList(_CostRegularizer(c, max(4, c)) for c in chans)
 
-    # -- helpers ---------------------------------------------------------------------------
-    def _variance(self, ref: Tensor, srcs: list[Tensor]) -> Tensor:
-        n = len(srcs) + 1
-        D = srcs[0].shape[2]
-        ref_volume = ref.unsqueeze(2).repeat(1, 1, D, 1, 1)
-        volume_sum = ref_volume
-        volume_sq_sum = ref_volume**2
-        for warped in srcs:
-            if self.training or not self.inplace_eval:
-                volume_sum = volume_sum + warped
-                volume_sq_sum = volume_sq_sum + warped**2
-            else:  # the public code's memory-saving eval path
-                volume_sum += warped
-                volume_sq_sum += warped.pow_(2)
-        if self.training or not self.inplace_eval:
-            return volume_sq_sum / n - (volume_sum / n) ** 2
-        return volume_sq_sum.div_(n).sub_(volume_sum.div_(n).pow_(2))
-
     def _stage(self, stage: int, feats: list[Tensor], projs: Tensor, depth_hyp: Tensor) -> dict[str, Tensor]:
         ref, srcs = feats[0], feats[1:]
         warped = [homography_warp(f, projs[:, v + 1], projs[:, 0], depth_hyp) for v, f in enumerate(srcs)]
-        cost = self._variance(ref, warped)
+        cost = variance_volume(ref, warped, inplace=self.inplace_eval and not self.training)
         prob = torch.softmax(self.regularizers[stage](cost), dim=1)
-        if self.head == "expectation":
-            depth = (prob * depth_hyp).sum(1)
-        else:
-            depth = torch.gather(depth_hyp, 1, prob.argmax(1, keepdim=True)).squeeze(1)
+        depth = regress_depth(prob, depth_hyp, self.head)
         conf = prob.max(1).values
         return {"depth": depth, "photometric_confidence": conf, "prob_volume": prob, "depth_values": depth_hyp}
-
-    @staticmethod
-    def _combined(P: Tensor) -> Tensor:
-        """(B, V, 2, 4, 4) extrinsic/intrinsic pairs -> (B, V, 4, 4) K @ E."""
-        out = P[:, :, 0].clone()
-        out[:, :, :3, :4] = P[:, :, 1, :3, :3] @ P[:, :, 0, :3, :4]
-        return out
 
     # -- forward -----------------------------------------------------------------------------
     def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> dict[str, Any]:
@@ -190,7 +131,8 @@ class TinyMVSNet(nn.Module):
             if self.layout == "cascade":
                 if not isinstance(proj_matrices, Mapping):
                     raise ValueError("TinyMVSNet(layout='cascade') needs proj_matrices as a dict of stages")
-                projs = self._combined(proj_matrices[f"stage{s + 1}"])
+                P = proj_matrices[f"stage{s + 1}"]
+                projs = torch.stack([combined_projection(P[:, v]) for v in range(V)], 1)
             else:
                 projs = proj_matrices
             D = self.ndepths[s]

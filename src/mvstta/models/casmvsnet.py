@@ -1,0 +1,146 @@
+"""CasMVSNet (Gu et al., CVPR 2020), reimplemented with the public code's architecture and call contract."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._common import (
+    ConvBnReLU,
+    CostRegNet,
+    check_head,
+    combined_projection,
+    homography_warp,
+    photometric_confidence,
+    regress_depth,
+    variance_volume,
+)
+
+__all__ = ["CasMVSNet", "FeaturePyramid"]
+
+
+class FeaturePyramid(nn.Module):
+    """CasMVSNet's FPN feature extractor: three outputs at 1/4, 1/2 and full resolution with
+    ``4b``, ``2b`` and ``b`` channels (``b = base_channels``)."""
+
+    def __init__(self, base_channels: int = 8) -> None:
+        super().__init__()
+        b = base_channels
+        self.conv0 = nn.Sequential(ConvBnReLU(3, b), ConvBnReLU(b, b))
+        self.conv1 = nn.Sequential(ConvBnReLU(b, 2 * b, 5, 2, 2), ConvBnReLU(2 * b, 2 * b), ConvBnReLU(2 * b, 2 * b))
+        self.conv2 = nn.Sequential(ConvBnReLU(2 * b, 4 * b, 5, 2, 2), ConvBnReLU(4 * b, 4 * b),
+                                   ConvBnReLU(4 * b, 4 * b))
+        self.out1 = nn.Conv2d(4 * b, 4 * b, 1, bias=False)
+        self.inner1 = nn.Conv2d(2 * b, 4 * b, 1, bias=True)
+        self.inner2 = nn.Conv2d(b, 4 * b, 1, bias=True)
+        self.out2 = nn.Conv2d(4 * b, 2 * b, 3, padding=1, bias=False)
+        self.out3 = nn.Conv2d(4 * b, b, 3, padding=1, bias=False)
+        self.out_channels = [4 * b, 2 * b, b]
+
+    def forward(self, img: Tensor) -> dict[str, Tensor]:
+        conv0 = self.conv0(img)
+        conv1 = self.conv1(conv0)
+        conv2 = self.conv2(conv1)
+        intra = conv2
+        out = {"stage1": self.out1(intra)}
+        intra = F.interpolate(intra, scale_factor=2.0, mode="nearest") + self.inner1(conv1)
+        out["stage2"] = self.out2(intra)
+        intra = F.interpolate(intra, scale_factor=2.0, mode="nearest") + self.inner2(conv0)
+        out["stage3"] = self.out3(intra)
+        return out
+
+
+class CasMVSNet(nn.Module):
+    """Cascade cost-volume MVS network.
+
+    Three stages at 1/4, 1/2 and full resolution with ``ndepths`` hypotheses spaced ``interval_ratios`` times
+    the input interval ``(depth_max - depth_min) / D``; stage 1 spans ``[depth_min, depth_max]``, later stages
+    centre their hypotheses on the previous stage's depth (detached, upsampled). Variance cost volume, one
+    3D U-Net per stage, softmax over hypotheses, expectation depth and MVSNet's photometric confidence.
+    With default arguments it has the public model's 934,304 parameters (48,920 in the features, 885,384 in
+    the three regularisers). Unlike the public code, its eval path builds the cost volume out of place, so it
+    is autograd-safe in both modes.
+
+    Args:
+        ndepths: hypotheses per stage (each divisible by 8).
+        interval_ratios: hypothesis spacing per stage relative to the input interval.
+        base_channels: feature-network width (8 in the public model).
+        cr_base_channels: regulariser widths per stage (8, 8, 8).
+        head: ``"expectation"`` (soft-argmax) or ``"argmax"`` (winner-take-all, like TransMVSNet/GeoMVSNet:
+            no depth gradient; train it with :class:`~mvstta.ExpectationDepthLoss` or
+            :class:`~mvstta.HypothesisCrossEntropyLoss`, adapt it through :class:`~mvstta.ExpectationDepth`).
+
+    Call:
+        ``model(imgs, proj_matrices, depth_values)``: ``imgs`` ``(B, V, 3, H, W)`` in [0, 1] (H, W divisible by
+        32), ``proj_matrices`` ``{"stage1", "stage2", "stage3"}`` each ``(B, V, 2, 4, 4)``, ``depth_values``
+        ``(B, D)``. Returns ``{"stageK": {"depth" (B, h_K, w_K), "photometric_confidence", "prob_volume"
+        (B, D_K, h_K, w_K), "depth_values" (B, D_K, h_K, w_K)}}`` and the last stage's keys at the top level.
+
+    Example:
+        >>> sum(p.numel() for p in CasMVSNet().parameters())
+        934304
+    """
+
+    def __init__(
+        self,
+        ndepths: Sequence[int] = (48, 32, 8),
+        interval_ratios: Sequence[float] = (4.0, 2.0, 1.0),
+        base_channels: int = 8,
+        cr_base_channels: Sequence[int] = (8, 8, 8),
+        head: str = "expectation",
+    ) -> None:
+        super().__init__()
+        if not (len(ndepths) == len(interval_ratios) == len(cr_base_channels) == 3):
+            raise ValueError(f"CasMVSNet has 3 stages: got ndepths={ndepths}, interval_ratios={interval_ratios}, "
+                             f"cr_base_channels={cr_base_channels}")
+        bad = [d for d in ndepths if d % 8 or d <= 0]
+        if bad:
+            raise ValueError(f"every entry of ndepths must be a positive multiple of 8 (3D U-Net), got {ndepths}")
+        self.ndepths = [int(d) for d in ndepths]
+        self.interval_ratios = [float(r) for r in interval_ratios]
+        self.head = check_head(head)
+        self.feature = FeaturePyramid(base_channels)
+        self.cost_regularization = nn.ModuleList(
+            CostRegNet(c, b) for c, b in zip(self.feature.out_channels, cr_base_channels))
+
+    def forward(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor) -> dict[str, Any]:
+        B, V, _, H, W = imgs.shape
+        if H % 32 or W % 32:
+            raise ValueError(f"CasMVSNet needs H and W divisible by 32, got imgs {tuple(imgs.shape)}")
+        missing = [k for k in ("stage1", "stage2", "stage3") if k not in proj_matrices]
+        if missing:
+            raise ValueError(f"CasMVSNet needs proj_matrices stages stage1..stage3; missing {missing}")
+        features = [self.feature(imgs[:, v]) for v in range(V)]
+        depth_min, depth_max = depth_values[:, 0], depth_values[:, -1]
+        depth_interval = (depth_max - depth_min) / depth_values.shape[1]
+        outputs: dict[str, Any] = {}
+        depth = None
+        for s in range(3):
+            key = f"stage{s + 1}"
+            feats = [f[key] for f in features]
+            h, w = feats[0].shape[-2:]
+            D = self.ndepths[s]
+            steps = torch.arange(D, dtype=imgs.dtype, device=imgs.device).view(1, D, 1, 1)
+            if depth is None:
+                step = ((depth_max - depth_min) / (D - 1)).view(B, 1, 1, 1)
+                hyp = (depth_min.view(B, 1, 1, 1) + steps * step).expand(B, D, h, w)
+            else:
+                centre = F.interpolate(depth.detach()[:, None], size=(h, w), mode="bilinear", align_corners=False)
+                interval = (self.interval_ratios[s] * depth_interval).view(B, 1, 1, 1)
+                start = (centre - (D / 2) * interval).clamp_min(1e-6)
+                hyp = start + steps * interval * (D / (D - 1))  # D/2 intervals either side, as the public code
+            projs = proj_matrices[key]
+            ref_proj = combined_projection(projs[:, 0])
+            warped = [homography_warp(f, combined_projection(projs[:, v]), ref_proj, hyp)
+                      for v, f in enumerate(feats[1:], start=1)]
+            cost = variance_volume(feats[0], warped)
+            prob = torch.softmax(self.cost_regularization[s](cost), dim=1)
+            depth = regress_depth(prob, hyp, self.head)
+            outputs[key] = {"depth": depth, "photometric_confidence": photometric_confidence(prob),
+                            "prob_volume": prob, "depth_values": hyp}
+        outputs.update(outputs["stage3"])
+        return outputs
