@@ -237,6 +237,11 @@ class MVSDataset(Dataset):
         return {}
 
     # ---- Dataset -----------------------------------------------------------------------------------------
+    @property
+    def samples(self) -> list[tuple[str, int]]:
+        """``(scene, reference view)`` of every item, in item order (to select items without reading them)."""
+        return [(s.scene, s.ref) for s in self._samples]
+
     def __len__(self) -> int:
         return len(self._samples)
 

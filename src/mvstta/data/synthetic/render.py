@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..._progress import Progress
 from ..io import Camera, write_cam, write_image, write_pair, write_pfm
 from ._primitives import Box, Cylinder, Plane, Sphere, intersect
 from .plane import look_at
@@ -443,26 +444,9 @@ def generate_dataset(
             raise FileExistsError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass overwrite=True "
                                   "(--overwrite) to replace them")
     paths = []
-    for n, s in _progress(jobs, progress, "synth"):
+    bar = Progress(len(jobs), "synth", enabled=progress, every=1)
+    for i, (n, s) in enumerate(jobs):
         scene = render_scene(n, seed=s, views=views, height=height, width=width)
         paths.append(write_scene(scene, out, f"{n}_{s:05d}", overwrite=overwrite))
+        bar.update(i + 1)
     return paths
-
-
-def _progress(items: Iterable, enabled: bool, desc: str) -> Iterable:
-    items = list(items)
-    if not enabled:
-        yield from items
-        return
-    import sys
-    import time
-
-    start = time.perf_counter()
-    for i, item in enumerate(items):
-        yield item
-        done = i + 1
-        elapsed = time.perf_counter() - start
-        left = elapsed / done * (len(items) - done)
-        sys.stderr.write(f"\r{desc}: {done}/{len(items)}  {elapsed:.0f}s elapsed, ~{left:.0f}s left")
-        sys.stderr.flush()
-    sys.stderr.write("\n")

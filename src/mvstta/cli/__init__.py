@@ -1,0 +1,42 @@
+"""The ``mvstta`` command line: synth, train, meta-train, eval, demo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._common import CLIError, fail
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .demo import add_demo_parser
+    from .evaluate import add_eval_parser
+    from .synth import add_synth_parser
+    from .train import add_meta_parser, add_train_parser
+
+    p = argparse.ArgumentParser(prog="mvstta", description="Test-time adaptation for multi-view stereo (MVS-TTA).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    add_demo_parser(sub)
+    add_synth_parser(sub)
+    add_train_parser(sub)
+    add_meta_parser(sub)
+    add_eval_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as e:
+        return fail(str(e))
+    except KeyboardInterrupt:
+        return fail("interrupted; run the same command again to resume from the last checkpoint")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

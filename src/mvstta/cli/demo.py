@@ -1,0 +1,112 @@
+"""``mvstta demo``: the shipped checkpoints on a procedural scene from a shifted domain."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+DEMO_PRESET = "lighting"
+DEMO_SEED = 4242  # outside the seed ranges of the training, validation and test scenes
+
+
+def add_demo_parser(sub: argparse._SubParsersAction) -> None:
+    from ._common import add_common
+
+    p = sub.add_parser("demo", help="baseline vs MVS-TTA on a shifted-domain scene (no arguments needed)",
+                       description="Runs the shipped supervised CasMVSNet (baseline) and the shipped meta-trained "
+                                   "one with test-time adaptation (MVS-TTA) on a procedural scene of the "
+                                   f"'{DEMO_PRESET}' domain, prints their metrics and times, and writes a figure.")
+    p.add_argument("--out", default="mvstta_demo", help="folder for the figure and metrics (default: ./mvstta_demo)")
+    p.add_argument("--preset", default=DEMO_PRESET, help=f"domain of the scene (default: {DEMO_PRESET})")
+    add_common(p)
+    p.set_defaults(func=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from torch.utils.data import default_collate
+
+    from ..adapters import auto_adapter
+    from ..data import FolderDataset
+    from ..data.io import write_image
+    from ..data.synthetic import PRESETS, render_scene, write_scene
+    from ..losses import PhotometricConsistencyLoss
+    from ..metrics import DepthMetricAccumulator
+    from ..models.registry import load_checkpoint
+    from ..tta import TTAWrapper
+    from ._common import CLIError, device_of, to_device, write_json
+    from ._figures import depth_rgb, error_rgb, labelled_grid
+
+    if args.preset not in PRESETS:
+        raise CLIError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    device = device_of(args.device)
+    torch.manual_seed(args.seed)
+    try:
+        base_model, base_ckpt = load_checkpoint("casmvsnet-cpu-baseline", map_location=device)
+        meta_model, meta_ckpt = load_checkpoint("casmvsnet-cpu-meta", map_location=device)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(f"shipped checkpoint: {e}") from None
+    tta_cfg = meta_ckpt["config"].get("tta")
+    if not tta_cfg:
+        raise CLIError("the shipped meta checkpoint has no recommended TTA settings ('tta' in its config)")
+    cfg = base_ckpt["config"]
+    h, w = cfg["image_size"] or (96, 128)
+    views, photo = cfg["views"], tta_cfg.get("photo_views", 1)
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="mvstta_demo_") as tmp:
+        write_scene(render_scene(args.preset, seed=DEMO_SEED, views=views + photo + 2, height=h, width=w), tmp,
+                    "scene")
+        ds = FolderDataset(tmp, num_views=views, extra_views=photo, num_depth=cfg["num_depth"])
+        items = [ds[i] for i in range(len(ds))]
+    print(f"scene: '{args.preset}' domain, {len(items)} reference views at {w}x{h} (WxH) "
+          f"(rendered in {time.perf_counter() - t0:.1f}s)")
+    tta = TTAWrapper(meta_model, PhotometricConsistencyLoss(top_k=tta_cfg["top_k"]), steps=tta_cfg["steps"],
+                     lr=tta_cfg["lr"], params=tta_cfg.get("params"), model_views=views)
+    accs = {"baseline": DepthMetricAccumulator(), "MVS-TTA": DepthMetricAccumulator()}
+    seconds = {"baseline": 0.0, "MVS-TTA": 0.0}
+    first = {}
+    for i, item in enumerate(items):
+        b = to_device(default_collate([item]), device)
+        gt, mask = b["depth"]["stage3"], b["mask"]["stage3"]
+        adapter = auto_adapter(b["proj_matrices"])
+        t = time.perf_counter()
+        with torch.no_grad():
+            base = base_model(b["imgs"][:, :views], adapter.select_views(b["proj_matrices"], views),
+                              b["depth_values"])["depth"]
+        seconds["baseline"] += time.perf_counter() - t
+        t = time.perf_counter()
+        full = tta(b["imgs"], b["proj_matrices"], b["depth_values"])["depth"]
+        seconds["MVS-TTA"] += time.perf_counter() - t
+        accs["baseline"].update(base, gt, mask)
+        accs["MVS-TTA"].update(full, gt, mask)
+        if i == 0:
+            first = {"img": b["imgs"][0, 0].permute(1, 2, 0).cpu().numpy(), "gt": gt[0].cpu().numpy(),
+                     "valid": (mask[0] > 0.5).cpu().numpy(), "base": base[0].cpu().numpy(),
+                     "full": full[0].detach().cpu().numpy()}
+
+    rows = {}
+    print(f"\n{'':10s}{'rel':>8s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
+    for name, acc in accs.items():
+        m = acc.compute()
+        rows[name] = {**m, "seconds_per_sample": seconds[name] / len(items)}
+        print(f"{name:10s}{m['rel']:8.3f}{m['tau_1.03']:10.2f}{m['tau_1.10']:10.2f}{rows[name]['seconds_per_sample']:10.3f}")
+    print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg['steps']} adaptation "
+          f"step(s), lr {tta_cfg['lr']:g}. One scene: see docs/results.md for the measured effect and its spread.")
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    g, v = first["gt"], first["valid"]
+    lo, hi = float(g[v].min()), float(g[v].max())
+    tiles = [("reference image", first["img"]), ("ground truth", depth_rgb(g, lo, hi, v)),
+             ("baseline depth", depth_rgb(first["base"], lo, hi)), ("MVS-TTA depth", depth_rgb(first["full"], lo, hi)),
+             ("baseline error (0-10%)", error_rgb(first["base"], g, v)),
+             ("MVS-TTA error (0-10%)", error_rgb(first["full"], g, v))]
+    write_image(out / "demo.png", labelled_grid(tiles, columns=3).astype(np.float64) / 255.0)
+    write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg})
+    print(f"wrote {out / 'demo.png'}")
+    return 0

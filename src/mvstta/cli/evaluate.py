@@ -1,0 +1,158 @@
+"""``mvstta eval``: depth metrics of a checkpoint on a dataset, with or without test-time adaptation."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .._progress import Progress
+from ..adapters import auto_adapter
+from ..data.io import write_image, write_pfm
+from ..losses import PhotometricConsistencyLoss
+from ..metrics import depth_metrics
+from ..models.registry import load_checkpoint
+from ..tta import TTAWrapper
+from ._common import CLIError, add_common, add_data_options, batch_of, dataset, device_of, write_json
+from ._figures import depth_rgb, error_rgb
+from .train import adapter_for
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a checkpoint, with or without test-time adaptation",
+                       description="Depth metrics (rel, tau_1.03, tau_1.10) per sample and on average. Writes "
+                                   "OUT/metrics.json, OUT/metrics.csv, OUT/depth/*.pfm and OUT/vis/*.png.")
+    p.add_argument("--data", required=True, help="dataset folder (any layout the readers support)")
+    p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, or a shipped name")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--backbone", help="refuse a checkpoint of another backbone")
+    p.add_argument("--tta-steps", type=int, default=0, help="adaptation steps (0: the plain model)")
+    p.add_argument("--tta-lr", type=float, default=1e-4, help="adaptation learning rate alpha")
+    p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
+    p.add_argument("--params", help="regex of the parameters that adapt (default: all)")
+    p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
+    p.add_argument("--max-samples", type=int, help="evaluate only the first samples")
+    p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
+    p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
+    add_data_options(p, views=3, photo_views=1)
+    add_common(p)
+    p.set_defaults(func=run_eval)
+
+
+def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
+    """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict."""
+    device = device_of(args.device)
+    try:
+        model, ckpt = load_checkpoint(args.checkpoint, backbone=getattr(args, "backbone", None), map_location=device)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    backbone = ckpt["backbone"]
+    ds = dataset(args, backbone, need_gt=True)
+    torch.manual_seed(args.seed)
+    n = args.views
+    tta = None
+    if args.tta_steps > 0:
+        try:
+            tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=args.top_k), steps=args.tta_steps,
+                             lr=args.tta_lr, adapter=adapter_for(backbone), params=args.params, model_views=n,
+                             episodic=not args.continual)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+    out = Path(args.out)
+    if not args.no_files:
+        (out / "depth").mkdir(parents=True, exist_ok=True)
+        (out / "vis").mkdir(parents=True, exist_ok=True)
+    order = list(range(len(ds)))
+    if getattr(args, "refs", None):
+        order = [i for i, (_, ref) in enumerate(ds.samples) if ref in set(args.refs)]
+        if not order:
+            raise CLIError(f"--refs {args.refs}: no scene of {args.data} has these reference views")
+    if args.max_samples is not None:
+        order = order[: args.max_samples]
+    total = len(order)
+    bar = Progress(total, "eval", enabled=not quiet, every=20)
+    samples = []
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    for step, i in enumerate(order):
+        batch = batch_of(ds, [i], device)
+        imgs, proj, dv = batch["imgs"], batch["proj_matrices"], batch["depth_values"]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        if tta is None:
+            adapter = adapter_for(backbone) or auto_adapter(proj)
+            with torch.no_grad():
+                pred = adapter.call(model, imgs[:, :n], adapter.select_views(proj, n), dv)
+            info = {}
+        else:
+            pred = tta(imgs, proj, dv)
+            info = pred["tta"]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds = time.perf_counter() - t0
+        gt = batch["depth"]["stage3"] if isinstance(batch["depth"], dict) else batch["depth"]
+        mask = batch["mask"]["stage3"] if isinstance(batch["mask"], dict) else batch["mask"]
+        depth = pred["depth"].detach()
+        m = {k: float(v[0]) for k, v in depth_metrics(depth, gt, mask).items()}
+        row = {"scene": batch["scene"][0], "ref_view": int(batch["ref_view"][0]), **m, "seconds": seconds}
+        if info:
+            row.update(tta_steps=info["steps"], tta_loss_first=info["loss"][0], tta_loss_last=info["loss"][-1],
+                       tta_nonfinite=info["nonfinite"])
+        samples.append(row)
+        if not args.no_files:
+            _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+        bar.update(step + 1, rel=m["rel"])
+    valid = [s for s in samples if s["rel"] == s["rel"]]
+    if not valid:
+        raise CLIError(f"no sample of {args.data} has valid ground truth")
+    summary = {k: statistics.fmean(s[k] for s in valid) for k in ("rel", "tau_1.03", "tau_1.10")}
+    summary["seconds_per_sample"] = statistics.fmean(s["seconds"] for s in samples)
+    summary["samples"] = len(valid)
+    try:
+        import resource
+
+        summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    except ImportError:  # not on Windows
+        pass
+    if device.type == "cuda":
+        summary["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    result = {"summary": summary, "samples": samples,
+              "config": {k: v for k, v in vars(args).items() if k != "func"}}
+    if not getattr(args, "no_write", False):
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "metrics.json", result)
+        with open(out / "metrics.csv", "w", newline="") as f:
+            fields = sorted({k for s in samples for k in s}, key=lambda k: list(samples[0]).index(k)
+                            if k in samples[0] else 99)
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(samples)
+    return result
+
+
+def _write_sample(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> None:
+    name = f"{row['scene']}_{row['ref_view']:08d}"
+    write_pfm(out / "depth" / f"{name}.pfm", depth)
+    g = gt[valid] if valid.any() else depth.reshape(-1)
+    lo, hi = float(g.min()), float(g.max())
+    if depth.shape != gt.shape:
+        import torch.nn.functional as F
+
+        depth = F.interpolate(torch.from_numpy(depth)[None, None], size=gt.shape, mode="nearest")[0, 0].numpy()
+    write_image(out / "vis" / f"{name}_depth.png", depth_rgb(depth, lo, hi))
+    write_image(out / "vis" / f"{name}_error.png", error_rgb(depth, gt, valid))
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    res = evaluate(args)
+    s = res["summary"]
+    print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
+    print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
+    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0

@@ -1,0 +1,224 @@
+"""``mvstta train`` (supervised pre-training) and ``mvstta meta-train`` (meta-auxiliary training, Alg. 1)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .._progress import Progress
+from ..adapters import ExpectationDepth
+from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
+from ..meta import MetaAuxTrainer
+from ..models.registry import BACKBONES, build_model, load_checkpoint, read_checkpoint, save_checkpoint
+from ._common import (
+    CLIError,
+    add_common,
+    add_data_options,
+    batch_of,
+    check_backbone,
+    dataset,
+    device_of,
+    step_indices,
+    write_json,
+)
+
+LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
+          "cross-entropy": HypothesisCrossEntropyLoss}
+
+
+def primary_loss(name: str, backbone: str):
+    if name == "auto":
+        name = "cross-entropy" if BACKBONES[backbone][1].get("head") == "argmax" else "smooth-l1"
+    return name, LOSSES[name]()
+
+
+def adapter_for(backbone: str):
+    """Argmax backbones adapt through expectation depth; the rest through their layout's adapter."""
+    return ExpectationDepth() if BACKBONES[backbone][1].get("head") == "argmax" else None
+
+
+def add_train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="supervised pre-training of a backbone",
+                       description="Supervised pre-training. Resumes from OUT/last.pt when it exists.")
+    p.add_argument("--data", required=True, help="training dataset folder (any layout the readers support)")
+    p.add_argument("--out", required=True, help="output folder (last.pt, model.pt, config.json, log.csv)")
+    p.add_argument("--backbone", default="casmvsnet-cpu", help=f"one of {', '.join(sorted(BACKBONES))}")
+    p.add_argument("--iters", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate, halved at 60%% and 80%% of --iters")
+    p.add_argument("--loss", default="auto", choices=["auto", *LOSSES], help="primary loss (auto: by head)")
+    p.add_argument("--save-every", type=int, default=50, help="checkpoint interval in iterations")
+    add_data_options(p)
+    add_common(p)
+    p.set_defaults(func=run_train)
+
+
+def add_meta_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("meta-train", help="meta-auxiliary training from a checkpoint (paper Alg. 1)",
+                       description="Meta-auxiliary training (Eq. 11-12). Resumes from OUT/last.pt when it exists.")
+    p.add_argument("--data", required=True, help="training dataset folder")
+    p.add_argument("--init", required=True, help="checkpoint to start from (model.pt of mvstta train)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--iters", type=int, default=200, help="meta-iterations (200 in the paper)")
+    p.add_argument("--batch-size", type=int, default=2, help="meta-batch size B")
+    p.add_argument("--inner-steps", type=int, default=1, help="inner photometric steps per sample")
+    p.add_argument("--alpha", type=float, default=1e-4, help="inner learning rate")
+    p.add_argument("--beta", type=float, default=1e-4, help="outer (meta) learning rate, Adam")
+    p.add_argument("--first-order", action="store_true", help="drop second-order terms")
+    p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
+    p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
+    p.add_argument("--loss", default="auto", choices=["auto", *LOSSES], help="primary loss (auto: by head)")
+    p.add_argument("--bn", default="frozen", choices=["frozen", "train"],
+                   help="batch norm during meta-training: frozen (running statistics, as at test-time adaptation; "
+                        "default) or train (batch statistics, updated)")
+    p.add_argument("--save-every", type=int, default=20)
+    add_data_options(p, views=3, photo_views=1)
+    add_common(p)
+    p.set_defaults(func=run_meta)
+
+
+def _resume(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device")) -> dict | None:
+    """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside)."""
+    last = out / "last.pt"
+    if not last.is_file():
+        return None
+    state = read_checkpoint(last)
+    old = {k: v for k, v in state["config"].items() if k not in ignore}
+    new = {k: v for k, v in config.items() if k not in ignore}
+    if old != new:
+        diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
+        raise CLIError(f"{last} was made with other settings {diff} (saved, given); use another --out to start anew")
+    return state
+
+
+def _log(out: Path, rows: list[dict], resumed_step: int) -> None:
+    path = out / "log.csv"
+    keep = []
+    if path.is_file() and resumed_step > 0:
+        with open(path, newline="") as f:
+            keep = [r for r in csv.DictReader(f) if int(r["step"]) <= resumed_step]
+    fields = list(rows[0]) if rows else (list(keep[0]) if keep else ["step"])
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(keep + rows)
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state()}
+
+
+def run_train(args: argparse.Namespace) -> int:
+    backbone = check_backbone(args.backbone)
+    device = device_of(args.device)
+    out = Path(args.out)
+    loss_name, loss_fn = primary_loss(args.loss, backbone)
+    config = {"command": "train", "backbone": backbone, "data": str(Path(args.data).resolve()), "iters": args.iters,
+              "batch_size": args.batch_size, "lr": args.lr, "loss": loss_name, "views": args.views,
+              "num_depth": args.num_depth, "interval_scale": args.interval_scale,
+              "image_size": list(args.image_size) if args.image_size else None, "scenes": args.scenes,
+              "seed": args.seed, "save_every": args.save_every}
+    ds = dataset(args, backbone, need_gt=True, extra_views=0)
+    torch.manual_seed(args.seed)
+    model = build_model(backbone).to(device).train()
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    milestones = [int(0.6 * args.iters), int(0.8 * args.iters)]
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones, gamma=0.5)
+    start = 0
+    state = _resume(out, config)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["rng"]["torch"])
+        start = int(state["step"])
+        print(f"resuming {out / 'last.pt'} at iteration {start}/{args.iters}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", config)
+    rows: list[dict] = []
+    bar = Progress(args.iters, f"train {backbone}", start=start)
+    t0 = time.perf_counter()
+    for step in range(start, args.iters):
+        batch = batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device)
+        loss = loss_fn(model(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
+        if not torch.isfinite(loss):
+            raise CLIError(f"non-finite training loss at iteration {step}; lower --lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        rows.append({"step": step + 1, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"],
+                     "seconds": time.perf_counter() - t0})
+        bar.update(step + 1, loss=float(loss.detach()))
+        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
+            save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(),
+                            scheduler=sched.state_dict(), step=step + 1, rng=_rng_state())
+            _log(out, rows, start)
+    save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
+    print(f"wrote {out / 'model.pt'}")
+    return 0
+
+
+def run_meta(args: argparse.Namespace) -> int:
+    device = device_of(args.device)
+    out = Path(args.out)
+    try:
+        init_model, init = load_checkpoint(args.init)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    backbone = init["backbone"]
+    loss_name, loss_fn = primary_loss(args.loss, backbone)
+    config = {"command": "meta-train", "backbone": backbone, "init": str(Path(args.init).resolve()),
+              "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
+              "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
+              "first_order": args.first_order, "params": args.params, "top_k": args.top_k, "loss": loss_name,
+              "bn": args.bn,
+              "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
+              "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
+              "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
+    ds = dataset(args, backbone, need_gt=True)
+    torch.manual_seed(args.seed)
+    model = init_model.to(device).train()
+    if args.bn == "frozen":
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+    opt = torch.optim.Adam(model.parameters(), lr=args.beta)
+    try:
+        trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
+                                 inner_steps=args.inner_steps, inner_lr=args.alpha, first_order=args.first_order,
+                                 adapter=adapter_for(backbone), params=args.params, model_views=args.views)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    start = 0
+    state = _resume(out, config)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"]["torch"])
+        trainer.step_count = start = int(state["step"])
+        print(f"resuming {out / 'last.pt'} at meta-iteration {start}/{args.iters}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", config)
+    rows: list[dict] = []
+    bar = Progress(args.iters, f"meta-train {backbone}", start=start, every=10)
+    t0 = time.perf_counter()
+    for step in range(start, args.iters):
+        batch = batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device)
+        logs = trainer.step(batch)
+        trainer.step_count = step + 1
+        rows.append({"step": step + 1, **{k: v for k, v in logs.items() if k != "step"},
+                     "elapsed": time.perf_counter() - t0})
+        bar.update(step + 1, primary=logs["primary_loss"], photo=logs.get("inner_loss_0", float("nan")))
+        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
+            save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(), step=step + 1,
+                            rng=_rng_state())
+            _log(out, rows, start)
+    save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
+    print(f"wrote {out / 'model.pt'}")
+    return 0

@@ -1,0 +1,146 @@
+"""The command line end to end on tiny data: synth, train (with kill and resume), meta-train, eval, errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from mvstta.cli import main
+from mvstta.models.registry import read_checkpoint
+
+
+def run(*argv):
+    return main([str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    assert run("synth", "--out", root / "train", "--presets", "train", "--scenes", "2", "--views", "4",
+               "--size", "32", "40", "--seed", "10") == 0
+    assert run("synth", "--out", root / "test", "--presets", "lighting", "--scenes", "1", "--views", "4",
+               "--size", "32", "40", "--seed", "20") == 0
+    return root
+
+
+TRAIN = ["--backbone", "tiny", "--batch-size", "2", "--views", "3", "--num-depth", "32"]
+
+
+def test_synth_refuses_to_overwrite(data, capsys):
+    assert run("synth", "--out", data / "train", "--presets", "train", "--scenes", "1", "--size", "32", "40",
+               "--seed", "10") == 2
+    assert "already exist" in capsys.readouterr().err
+
+
+def test_train_eval_and_outputs(data, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert run("train", "--data", data / "train", "--out", out, "--iters", "4", "--save-every", "2", *TRAIN) == 0
+    ck = read_checkpoint(out / "model.pt")
+    assert ck["backbone"] == "tiny" and ck["config"]["iters"] == 4
+    assert json.loads((out / "config.json").read_text())["backbone"] == "tiny"
+    assert len((out / "log.csv").read_text().splitlines()) == 5
+    ev = tmp_path / "eval"
+    assert run("eval", "--data", data / "test", "--checkpoint", out / "model.pt", "--out", ev, "--views", "3",
+               "--photo-views", "1", "--num-depth", "32", "--tta-steps", "2", "--tta-lr", "1.0") == 0
+    printed = capsys.readouterr().out
+    assert "tau_1.03" in printed
+    res = json.loads((ev / "metrics.json").read_text())
+    assert set(res["summary"]) >= {"rel", "tau_1.03", "tau_1.10", "seconds_per_sample"}
+    assert len(res["samples"]) == 4 and all(s["tta_steps"] == 2 for s in res["samples"])
+    mean_rel = sum(s["rel"] for s in res["samples"]) / 4
+    assert res["summary"]["rel"] == pytest.approx(mean_rel)
+    assert (ev / "metrics.csv").read_text().splitlines()[0].startswith("scene,ref_view,rel")
+    assert len(list((ev / "depth").glob("*.pfm"))) == 4 and len(list((ev / "vis").glob("*_error.png"))) == 4
+
+
+def test_meta_train_runs_and_changes_the_model(data, tmp_path):
+    base = tmp_path / "base"
+    assert run("train", "--data", data / "train", "--out", base, "--iters", "2", *TRAIN) == 0
+    meta = tmp_path / "meta"
+    assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", meta, "--iters", "2",
+               "--alpha", "1.0", "--beta", "1e-3", "--views", "3", "--photo-views", "1", "--num-depth", "32",
+               "--batch-size", "2") == 0
+    a, b = read_checkpoint(base / "model.pt")["model"], read_checkpoint(meta / "model.pt")["model"]
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    assert read_checkpoint(meta / "model.pt")["config"]["command"] == "meta-train"
+
+
+def test_killed_training_resumes_to_the_same_result(data, tmp_path):
+    args = ["train", "--data", data / "train", "--iters", "40", "--save-every", "2", *TRAIN]
+    straight = tmp_path / "straight"
+    assert run(*args, "--out", straight) == 0
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "mvstta.cli", *[str(a) for a in args], "--out", str(killed)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill it once a checkpoint before the end exists
+        if (killed / "last.pt").exists():
+            try:
+                if 2 <= read_checkpoint(killed / "last.pt")["step"] < 30:
+                    break
+            except Exception:
+                pass
+        if proc.poll() is not None:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "training finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "model.pt").exists()
+    resumed_from = read_checkpoint(killed / "last.pt")["step"]
+    assert 2 <= resumed_from < 40
+    assert run(*args, "--out", killed) == 0  # resumes from last.pt
+    a, b = read_checkpoint(straight / "model.pt")["model"], read_checkpoint(killed / "model.pt")["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = (killed / "log.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, 41))
+
+
+def test_resume_with_other_settings_is_refused(data, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert run("train", "--data", data / "train", "--out", out, "--iters", "2", *TRAIN) == 0
+    assert run("train", "--data", data / "train", "--out", out, "--iters", "2", *TRAIN[:-2], "--num-depth", "48") == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--data", "{test}", "--checkpoint", "{tmp}/missing.pt", "--out", "{tmp}/e"], "checkpoint not found"),
+    (["eval", "--data", "{tmp}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e"], "unknown MVS dataset layout"),
+    (["eval", "--data", "{test}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--views", "4", "--photo-views", "2"],
+     "were asked for"),
+    (["eval", "--data", "{test}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--backbone", "casmvsnet"],
+     "is a 'tiny' checkpoint, not 'casmvsnet'"),
+    (["train", "--data", "{test}", "--out", "{tmp}/t", "--backbone", "nope"], "unknown backbone"),
+    (["eval", "--data", "{test}", "--checkpoint", "{notckpt}", "--out", "{tmp}/e"], "not an mvstta checkpoint"),
+])
+def test_user_errors_are_one_clear_line(data, tmp_path, capsys, argv, message):
+    base = tmp_path / "b"
+    assert run("train", "--data", data / "train", "--out", base, "--iters", "1", *TRAIN) == 0
+    torch.save({"weights": torch.ones(1)}, tmp_path / "plain.pt")
+    (tmp_path / "junk").mkdir()
+    subs = {"{test}": str(data / "test"), "{tmp}": str(tmp_path / "junk"), "{ckpt}": str(base / "model.pt"),
+            "{notckpt}": str(tmp_path / "plain.pt")}
+    filled = []
+    for a in argv:
+        for k, v in subs.items():
+            a = a.replace(k, v)
+        filled.append(a)
+    capsys.readouterr()
+    assert main(filled + ["--num-depth", "32"] if filled[0] == "eval" and "--views" not in filled else filled) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("mvstta: error:"), err
+
+
+def test_help_for_every_command(capsys):
+    for cmd in ("synth", "train", "meta-train", "eval", "demo"):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert "--device" in out and "--seed" in out
