@@ -144,3 +144,17 @@ def test_help_for_every_command(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert "--device" in out and "--seed" in out
+
+
+def test_meta_training_continues_from_its_checkpoint_to_the_same_result(data, tmp_path):
+    base = tmp_path / "base"
+    assert run("train", "--data", data / "train", "--out", base, "--iters", "2", *TRAIN) == 0
+    common = ["meta-train", "--data", data / "train", "--init", base / "model.pt", "--alpha", "1.0", "--beta", "1e-3",
+              "--views", "3", "--photo-views", "1", "--num-depth", "32", "--save-every", "1"]
+    assert run(*common, "--out", tmp_path / "straight", "--iters", "4") == 0
+    assert run(*common, "--out", tmp_path / "parts", "--iters", "2") == 0  # stopped after 2 ...
+    assert run(*common, "--out", tmp_path / "parts", "--iters", "4") == 0  # ... and continued
+    a = read_checkpoint(tmp_path / "straight" / "model.pt")["model"]
+    b = read_checkpoint(tmp_path / "parts" / "model.pt")["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
