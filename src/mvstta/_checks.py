@@ -6,7 +6,7 @@ work is done.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -120,14 +120,3 @@ def check_depth_values(depth_values: Tensor, batch: int, name: str = "depth_valu
 def check_depth_map(depth: Tensor, name: str = "depth") -> None:
     check_rank(depth, name, 3, "(B, h, w)")
     check_finite(depth, name)
-
-
-def tensors_in(x: object) -> list[Tensor]:
-    """All tensors in a nested dict/list structure."""
-    if isinstance(x, Tensor):
-        return [x]
-    if isinstance(x, Mapping):
-        return [t for v in x.values() for t in tensors_in(v)]
-    if isinstance(x, (list, tuple)):
-        return [t for v in x for t in tensors_in(v)]
-    return []

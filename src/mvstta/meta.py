@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ._atomic import atomic_torch_save
 from ._functional import ParamSpec, all_finite, call_with, check_step_settings, select_parameter_names
 from .adapters.base import ModelAdapter, auto_adapter
 from .tta import photometric_objective
@@ -212,17 +212,7 @@ class MetaAuxTrainer:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the state atomically (a temporary file in the same folder, then renamed)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            torch.save(self.state_dict(), tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_torch_save(self.state_dict(), path)
 
     def load(self, path: str | os.PathLike) -> None:
         """Resume from a file written by :meth:`save` (loaded with ``weights_only=True``)."""

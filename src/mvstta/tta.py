@@ -174,7 +174,6 @@ class TTAWrapper(nn.Module):
         taken = 0
 
         if self.steps > 0:
-            grad_ctx = torch.inference_mode(False) if torch.is_inference_mode_enabled() else contextlib.nullcontext()
             with grad_ctx, torch.enable_grad(), adaptation_mode(self.model):
                 a_imgs, a_proj = _detach_inputs(imgs), _detach_inputs(proj_matrices)
                 a_dv, a_kwargs = _detach_inputs(depth_values), _detach_inputs(kwargs)

@@ -124,15 +124,13 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         summary["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     result = {"summary": summary, "samples": samples,
               "config": {k: v for k, v in vars(args).items() if k != "func"}}
-    if not getattr(args, "no_write", False):
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "metrics.json", result)
-        with open(out / "metrics.csv", "w", newline="") as f:
-            fields = sorted({k for s in samples for k in s}, key=lambda k: list(samples[0]).index(k)
-                            if k in samples[0] else 99)
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(samples)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "metrics.json", result)
+    with open(out / "metrics.csv", "w", newline="") as f:
+        fields = list(dict.fromkeys(k for s in samples for k in s))
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(samples)
     return result
 
 

@@ -31,6 +31,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from ..adapters.base import cascade_proj_matrices, compose_projection
+from ..losses.photometric import resize_images
 from .io import Camera, PathLike, _natural_key, read_cam, read_image, read_pair, read_pfm
 
 __all__ = [
@@ -296,7 +297,7 @@ class MVSDataset(Dataset):
         H, W = hw0
         if self.image_size is not None and tuple(self.image_size) != (H, W):
             h, w = self.image_size
-            images = _resize_images(images, (h, w))
+            images = resize_images(images, (h, w)).clamp(0.0, 1.0)
             K = np.stack([_scale_intrinsic(k, w / W, h / H) for k in K])
             if gt is not None:
                 gt, mask = _nearest_resize(gt, (h, w)), _nearest_resize(mask, (h, w))
@@ -347,12 +348,6 @@ class MVSDataset(Dataset):
         out["view_ids"] = torch.tensor(view_ids, dtype=torch.long)
         out.update(self._extra_keys(sample))
         return out
-
-
-def _resize_images(images: Tensor, size: tuple[int, int]) -> Tensor:
-    from ..losses.photometric import resize_images
-
-    return resize_images(images, size).clamp(0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------- layouts

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -11,6 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from .._atomic import atomic_torch_save
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
 from .tiny import TinyMVSNet
@@ -47,21 +47,6 @@ def layout_of(name: str) -> str:
     return BACKBONES[name][2]
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint is an ordinary file
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, config: Mapping[str, Any],
                     **state: Any) -> Path:
     """Write ``{"format", "backbone", "config", "model", **state}`` atomically (temporary file, then rename).
@@ -70,7 +55,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, co
     ``torch.load(weights_only=True)`` can read back.
     """
     path = Path(path)
-    _atomic_save({"format": FORMAT, "backbone": backbone, "config": dict(config), "model": model.state_dict(),
+    atomic_torch_save({"format": FORMAT, "backbone": backbone, "config": dict(config), "model": model.state_dict(),
                   **state}, path)
     return path
 
