@@ -122,10 +122,10 @@ def train(work: Path, backbone: str, iters: int, name: str, extra: tuple[str, ..
 
 
 def meta_train(work: Path, init: Path, name: str, alpha: float, params: str | None, iters: int,
-               extra: tuple[str, ...] = ()) -> Path:
+               extra: tuple[str, ...] = (), beta: str = "1e-4") -> Path:
     out = work / "runs" / name
     args = ["meta-train", "--data", work / "data" / "train", "--init", init, "--out", out, "--iters", iters,
-            "--batch-size", 2, "--inner-steps", 1, "--alpha", f"{alpha:g}", "--beta", "1e-4", *DATA,
+            "--batch-size", 2, "--inner-steps", 1, "--alpha", f"{alpha:g}", "--beta", beta, *DATA,
             "--save-every", 20, *extra]
     if params:
         args += ["--params", params]
@@ -165,42 +165,52 @@ def main() -> None:
     grid = [0.001, 0.003, 0.01, 0.03]
     last = r"^cost_regularization\.2\."
     tta_sel, tta_rows = select_lr(work, "cas_base", base, grid, [None, last])
-    meta = meta_train(work, base, "cas_meta", tta_sel["lr"], tta_sel["params"], 200)
-    full_sel, full_rows = select_lr(work, "cas_meta", meta, grid, [tta_sel["params"]])
+    # The outer learning rate beta is chosen on validation too (by the full framework's validation rel).
+    metas = {}
+    for beta, mtag in (("1e-4", "cas"), ("1e-5", "cas_b1e-5")):
+        run = "cas_meta" if beta == "1e-4" else f"cas_meta_b{beta}"
+        ck = meta_train(work, base, run, tta_sel["lr"], tta_sel["params"], 200, beta=beta)
+        sel, rows = select_lr(work, run, ck, grid, [tta_sel["params"]])
+        metas[beta] = {"ckpt": ck, "sel": {**sel, "beta": beta}, "rows": rows, "tag": mtag}
+    chosen = min(metas.values(), key=lambda m: m["sel"]["val_rel"])
+    meta, full_sel, mtag = chosen["ckpt"], chosen["sel"], chosen["tag"]
+    full_rows = [(f"{lr:g}" if lr is not None else None, p, r, b) for b, m in metas.items() for lr, p, r in m["rows"]]
     lr_t, par_t, lr_f, par_f = tta_sel["lr"], tta_sel["params"], full_sel["lr"], full_sel["params"]
 
-    def rows4(tag: str, b: Path, m: Path, lt: float, pt: str | None, lf: float, pf: str | None, extra=()):
+    def rows4(tag: str, b: Path, m: Path, lt: float, pt: str | None, lf: float, pf: str | None, extra=(),
+              mtag: str | None = None):
+        mtag = mtag or tag
         out = {}
         for p in PRESETS:
             out[p] = {
                 "baseline": evaluation(work, f"{tag}_base", b, "test", p, refs, extra=extra),
                 "TTA w/o meta": evaluation(work, f"{tag}_tta", b, "test", p, refs, steps=2, lr=lt, params=pt,
                                            extra=extra),
-                "meta w/o TTA": evaluation(work, f"{tag}_meta", m, "test", p, refs, extra=extra),
-                "full": evaluation(work, f"{tag}_full", m, "test", p, refs, steps=2, lr=lf, params=pf, extra=extra),
+                "meta w/o TTA": evaluation(work, f"{mtag}_meta", m, "test", p, refs, extra=extra),
+                "full": evaluation(work, f"{mtag}_full", m, "test", p, refs, steps=2, lr=lf, params=pf, extra=extra),
             }
         return out
 
-    table4 = rows4("cas", base, meta, lr_t, par_t, lr_f, par_f)
+    table4 = rows4("cas", base, meta, lr_t, par_t, lr_f, par_f, mtag=mtag)
     steps_curve = {"TTA w/o meta": [], "full": []}
     for k in range(6):
         for label, ck, lr, par in (("TTA w/o meta", base, lr_t, par_t), ("full", meta, lr_f, par_f)):
-            res = [evaluation(work, f"cas_{'tta' if ck == base else 'full'}_steps{k}", ck, "test", p, [0], steps=k,
-                              lr=lr, params=par) for p in SHIFTED]
+            res = [evaluation(work, f"cas_tta_steps{k}" if ck == base else f"{mtag}_full_steps{k}", ck, "test", p,
+                              [0], steps=k, lr=lr, params=par) for p in SHIFTED]
             steps_curve[label].append((summary(res, "rel"), summary(res, "tau_1.03")))
     topk = {}
     for k in (1, 2, 3, 4):
-        res = [evaluation(work, f"cas_full_top{k}", meta, "test", p, [0], steps=2, lr=lr_f, params=par_f, top_k=k)
-               for p in SHIFTED]
+        res = [evaluation(work, f"{mtag}_full_top{k}", meta, "test", p, [0], steps=2, lr=lr_f, params=par_f,
+                          top_k=k) for p in SHIFTED]
         topk[k] = (summary(res, "rel"), summary(res, "tau_1.03"))
     continual = {p: evaluation(work, "cas_continual", base, "test", p, refs, steps=2, lr=lr_t, params=par_t,
                                continual=True) for p in PRESETS}
     timing = {
         "baseline": evaluation(work, "time_base", base, "test", "lighting", refs, subprocess_run=True),
-        "MVS-TTA": evaluation(work, "time_full", meta, "test", "lighting", refs, steps=2, lr=lr_f, params=par_f,
-                              subprocess_run=True),
-        "MVS-TTA (all parameters)": evaluation(work, "time_full_all", meta, "test", "lighting", refs, steps=2,
-                                               lr=lr_f, subprocess_run=True),
+        "MVS-TTA": evaluation(work, f"time_full{mtag[3:]}", meta, "test", "lighting", refs, steps=2, lr=lr_f,
+                              params=par_f, subprocess_run=True),
+        "MVS-TTA (all parameters)": evaluation(work, f"time_full_all{mtag[3:]}", meta, "test", "lighting", refs,
+                                               steps=2, lr=lr_f, subprocess_run=True),
     }
 
     mvs = None
@@ -301,8 +311,8 @@ def write_page(work, table4, tta_sel, full_sel, tta_rows, full_rows, steps_curve
          f"* TTA without meta-training: the supervised model adapted with 2 steps; lr {tta_sel['lr']:g} and "
          f"parameters `{tta_sel['params'] or 'all'}` chosen on validation (mean rel over the shifted domains).",
          f"* Meta-training: 200 meta-iterations from the supervised model (Alg. 1, second order, 1 inner step, "
-         f"α = {tta_sel['lr']:g}, β = 1e-4 Adam, meta-batch 2); full framework: 2 steps at lr {full_sel['lr']:g} "
-         "(chosen on validation).", ""]
+         f"α = {tta_sel['lr']:g}, Adam with β ∈ {{1e-4, 1e-5}}, meta-batch 2, batch norm frozen); chosen on "
+         f"validation: β = {full_sel['beta']}, full framework with 2 steps at lr {full_sel['lr']:g}.", ""]
     L += ["## Table 4 at our scale: ablation per domain", "",
           "| domain | row | rel ↓ | Δrel | τ(1.03) ↑ | Δτ(1.03) | τ(1.10) ↑ |", "|---|---|---|---|---|---|---|"]
     for p, rows in table4.items():
@@ -360,9 +370,10 @@ def write_page(work, table4, tta_sel, full_sel, tta_rows, full_rows, steps_curve
             L.append(f"| {name} | {fmt(summary(rs, 'rel'))} | {dr} | {fmt(summary(rs, 'tau_1.03'))} | {dt} | "
                      f"{fmt(summary([mvs['table']['train'][name]], 'rel'))} |")
     L += ["", "## Validation choices", "", "| model | lr | parameters | mean val rel (shifted) |", "|---|---|---|---|"]
-    for tag, rows in (("supervised", tta_rows), ("meta-trained", full_rows)):
-        for lr, params, rel in rows:
-            L.append(f"| {tag} | {'no TTA' if lr is None else f'{lr:g}'} | {params or 'all'} | {rel:.3f} |")
+    for lr, params, rel in tta_rows:
+        L.append(f"| supervised | {'no TTA' if lr is None else f'{lr:g}'} | {params or 'all'} | {rel:.3f} |")
+    for lr, params, rel, beta in full_rows:
+        L.append(f"| meta-trained, β = {beta} | {lr or 'no TTA'} | {params or 'all'} | {rel:.3f} |")
     notes = ROOT / "benchmarks" / "results_discussion.md"
     if notes.is_file():  # hand-written reading of the tables above (no numbers of its own)
         L += ["", notes.read_text().strip(), ""]
