@@ -150,23 +150,22 @@ def read_cam(path: PathLike) -> Camera:
             got = lines[k][1].strip() if k < len(lines) else "end of file"
             raise MVSFormatError(p, f"expected the word {word!r}, got {got!r}", lines[k][0] if k < len(lines) else None)
 
+    def matrix(name: str, start: int, n: int, stop_word: str | None = None) -> list[list[float]]:
+        rows = []
+        for r in range(n):
+            k = start + r
+            if k >= len(lines):
+                raise MVSFormatError(p, f"{name} has {r} rows, expected {n} rows of {n} numbers")
+            if stop_word is not None and lines[k][1].strip().lower() == stop_word:
+                raise MVSFormatError(p, f"{name} has {r} rows, expected a {n}x{n} matrix ({n} rows of {n} numbers)",
+                                     lines[k][0])
+            rows.append(_numbers(p, lines[k][0], lines[k][1], n, f"{name} row {r + 1} of {n}"))
+        return rows
+
     expect_word(0, "extrinsic")
-    ext = []
-    for r in range(4):
-        k = 1 + r
-        if k >= len(lines):
-            raise MVSFormatError(p, f"extrinsic has {r} rows, expected 4 rows of 4 numbers")
-        if lines[k][1].strip().lower() == "intrinsic":
-            raise MVSFormatError(p, f"extrinsic has {r} rows, expected a 4x4 matrix (4 rows of 4 numbers)",
-                                 lines[k][0])
-        ext.append(_numbers(p, lines[k][0], lines[k][1], 4, f"extrinsic row {r + 1} of 4"))
+    ext = matrix("extrinsic", 1, 4, stop_word="intrinsic")
     expect_word(5, "intrinsic")
-    K = []
-    for r in range(3):
-        k = 6 + r
-        if k >= len(lines):
-            raise MVSFormatError(p, f"intrinsic has {r} rows, expected 3 rows of 3 numbers")
-        K.append(_numbers(p, lines[k][0], lines[k][1], 3, f"intrinsic row {r + 1} of 3"))
+    K = matrix("intrinsic", 6, 3)
     if len(lines) < 10:
         raise MVSFormatError(p, "missing the depth line 'depth_min depth_interval [num_depth [depth_max]]'")
     line_no, text = lines[9]
