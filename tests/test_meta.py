@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
-from mvstta.adapters import decompose_projection
 from mvstta.data.synthetic import textured_plane_scene
+from mvstta.geometry import decompose_projection
 from mvstta.models import TinyMVSNet
 
 from ._toys import ScaledDepthToy

@@ -13,11 +13,8 @@ from .adapters import (
     PhotoTarget,
     ProjectionAdapter,
     auto_adapter,
-    cascade_proj_matrices,
-    compose_projection,
-    decompose_projection,
 )
-from .geometry import inverse_warp, relative_pose
+from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
     ExpectationDepthLoss,

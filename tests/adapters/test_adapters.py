@@ -54,7 +54,7 @@ def test_auto_adapter_picks_layout():
 def test_cascade_select_views_and_targets():
     s = textured_plane_scene(views=4)
     a = CascadeAdapter()
-    assert a.num_views(s["proj_matrices"]) == 4
+    assert [tuple(P.shape[:2]) for P in a.select_views(s["proj_matrices"], 4).values()] == [(1, 4)] * 3
     sub = a.select_views(s["proj_matrices"], 2)
     assert all(v.shape[1] == 2 for v in sub.values())
     out = {"stage1": {"depth": s["depth"]["stage1"]}, "stage3": {"depth": s["depth"]["stage3"]},

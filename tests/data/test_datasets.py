@@ -20,7 +20,7 @@ from mvstta.data import (
     write_pair,
     write_pfm,
 )
-from mvstta.losses.photometric import resize_images
+from mvstta.geometry import resize_images
 
 H, W = 32, 40
 

@@ -1,16 +1,6 @@
-"""Adapters between mvstta and MVS model families."""
+"""Adapters between mvstta and MVS model families: how to call a model and where its depth and cameras are."""
 
-from .base import (
-    CascadeAdapter,
-    ModelAdapter,
-    PhotoTarget,
-    ProjectionAdapter,
-    auto_adapter,
-    cascade_proj_matrices,
-    compose_projection,
-    decompose_projection,
-)
+from .base import CascadeAdapter, ModelAdapter, PhotoTarget, ProjectionAdapter, auto_adapter
 from .expectation import ExpectationDepth
 
-__all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter",
-           "cascade_proj_matrices", "compose_projection", "decompose_projection"]
+__all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]

@@ -16,21 +16,12 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
-import torch
 from torch import Tensor
 
 from .. import _checks
+from ..geometry.cameras import decompose_projection, split_cascade, stage_keys
 
-__all__ = [
-    "CascadeAdapter",
-    "ModelAdapter",
-    "PhotoTarget",
-    "ProjectionAdapter",
-    "auto_adapter",
-    "cascade_proj_matrices",
-    "compose_projection",
-    "decompose_projection",
-]
+__all__ = ["CascadeAdapter", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]
 
 ModelFn = Callable[..., dict]
 
@@ -68,9 +59,6 @@ class ModelAdapter:
             raise ValueError(f"the model must return a dict of outputs, got {type(out).__name__}")
         return out
 
-    def num_views(self, proj_matrices: Any) -> int:
-        """Number of views the camera input describes."""
-        raise NotImplementedError
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         """The camera input restricted to its first ``n`` views."""
@@ -104,12 +92,7 @@ def _split_cascade(P: Tensor, name: str) -> tuple[Tensor, Tensor]:
     _checks.check_tensor(P, name)
     if P.dim() != 5 or tuple(P.shape[2:]) != (2, 4, 4):
         raise ValueError(f"{name} must have shape (B, V, 2, 4, 4) (extrinsic, intrinsic), got {tuple(P.shape)}")
-    return P[:, :, 1, :3, :3], P[:, :, 0]
-
-
-def _stage_sort_key(k: str) -> tuple[int, str]:
-    digits = "".join(c for c in k if c.isdigit())
-    return (int(digits) if digits else 0, k)
+    return split_cascade(P)
 
 
 class CascadeAdapter(ModelAdapter):
@@ -130,8 +113,8 @@ class CascadeAdapter(ModelAdapter):
     Example:
         >>> adapter = CascadeAdapter()
         >>> P = torch.eye(4).expand(1, 3, 2, 4, 4).clone()
-        >>> adapter.num_views({"stage1": P}), adapter.select_views({"stage1": P}, 2)["stage1"].shape
-        (3, torch.Size([1, 2, 2, 4, 4]))
+        >>> adapter.select_views({"stage1": P}, 2)["stage1"].shape
+        torch.Size([1, 2, 2, 4, 4])
     """
 
     def __init__(self, stages: Sequence[str] | None = None, stage_weights: Sequence[float] | None = None) -> None:
@@ -149,10 +132,12 @@ class CascadeAdapter(ModelAdapter):
                 "proj_matrices for the cascade layout must be a non-empty dict {'stage1': (B, V, 2, 4, 4), ...}, "
                 f"got {type(proj_matrices).__name__}"
             )
-        return {k: proj_matrices[k] for k in sorted(proj_matrices, key=_stage_sort_key)}
+        stages = stage_keys(proj_matrices)
+        if len(stages) != len(proj_matrices):
+            other = sorted(str(k) for k in proj_matrices if k not in stages)
+            raise ValueError(f"proj_matrices for the cascade layout must be keyed 'stage1', 'stage2', ...; got {other}")
+        return {k: proj_matrices[k] for k in stages}
 
-    def num_views(self, proj_matrices: Any) -> int:
-        return int(next(iter(self._as_dict(proj_matrices).values())).shape[1])
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         if isinstance(proj_matrices, Tensor):
@@ -194,86 +179,6 @@ class CascadeAdapter(ModelAdapter):
         return targets
 
 
-def compose_projection(intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
-    """The single-layout projection ``P = [[K @ E[:3, :4]], [0, 0, 0, 1]]`` (MVSNet).
-
-    Args:
-        intrinsics: ``(..., 3, 3)``.
-        extrinsics: ``(..., 4, 4)`` world-to-camera.
-
-    Returns:
-        ``(..., 4, 4)``.
-    """
-    P = extrinsics.clone()
-    P[..., :3, :4] = intrinsics @ extrinsics[..., :3, :4]
-    return P
-
-
-def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 3) -> dict[str, Tensor]:
-    """The cascade layout from full-resolution cameras.
-
-    Args:
-        intrinsics: ``(..., V, 3, 3)`` K at full resolution.
-        extrinsics: ``(..., V, 4, 4)`` world-to-camera.
-        stages: number of stages; the last is at full resolution, each earlier one at half the next (K's first
-            two rows halved), as CasMVSNet's stage 1 at 1/4 for three stages.
-
-    Returns:
-        ``{"stage1": (..., V, 2, 4, 4), ...}``: ``P[..., 0]`` the extrinsic, ``P[..., 1, :3, :3]`` the stage's K.
-
-    Example:
-        >>> P = cascade_proj_matrices(torch.eye(3).expand(1, 2, 3, 3), torch.eye(4).expand(1, 2, 4, 4))
-        >>> sorted(P), P["stage1"].shape, float(P["stage1"][0, 0, 1, 0, 0])
-        (['stage1', 'stage2', 'stage3'], torch.Size([1, 2, 2, 4, 4]), 0.25)
-    """
-    out = {}
-    for s in range(stages):
-        K = intrinsics.clone()
-        K[..., :2, :] *= 0.5 ** (stages - 1 - s)
-        P = torch.zeros(*extrinsics.shape[:-2], 2, 4, 4, dtype=extrinsics.dtype, device=extrinsics.device)
-        P[..., 0, :, :] = extrinsics
-        P[..., 1, :3, :3] = K
-        P[..., 1, 3, 3] = 1.0
-        out[f"stage{s + 1}"] = P
-    return out
-
-
-def decompose_projection(P: Tensor) -> tuple[Tensor, Tensor]:
-    """Split ``P = K @ [R | t]`` (4x4, last row ``[0, 0, 0, 1]``) into K and the world-to-camera extrinsic.
-
-    RQ decomposition of ``P[:3, :3]`` with K's diagonal made positive and ``K[2, 2] = 1``; inverse of
-    :func:`compose_projection`.
-
-    Args:
-        P: ``(..., 4, 4)``.
-
-    Returns:
-        ``(K (..., 3, 3), E (..., 4, 4))``.
-
-    Example:
-        >>> K = torch.tensor([[50.0, 0, 20], [0, 40.0, 15], [0, 0, 1]])
-        >>> E = torch.eye(4); E[:3, 3] = torch.tensor([0.1, -0.2, 2.0])
-        >>> K2, E2 = decompose_projection(compose_projection(K, E))
-        >>> torch.allclose(K2, K, atol=1e-4) and torch.allclose(E2, E, atol=1e-5)
-        True
-    """
-    A = P[..., :3, :3]
-    J = torch.flip(torch.eye(3, dtype=P.dtype, device=P.device), dims=(0,))
-    Q, U = torch.linalg.qr((J @ A).transpose(-1, -2))
-    K = J @ U.transpose(-1, -2) @ J
-    R = J @ Q.transpose(-1, -2)
-    D = torch.diag_embed(torch.sign(torch.diagonal(K, dim1=-2, dim2=-1)))
-    K = K @ D
-    R = D @ R
-    K = K / K[..., 2:3, 2:3]
-    t = torch.linalg.solve(K, P[..., :3, 3:4])
-    E = torch.zeros_like(P)
-    E[..., :3, :3] = R
-    E[..., :3, 3:4] = t
-    E[..., 3, 3] = 1.0
-    return K, E
-
-
 class ProjectionAdapter(ModelAdapter):
     """Adapter for the single projection layout (MVSNet, R-MVSNet-style models).
 
@@ -281,8 +186,8 @@ class ProjectionAdapter(ModelAdapter):
     the image in MVSNet); the final depth is ``out["depth"]``.
 
     Example:
-        >>> ProjectionAdapter().num_views(torch.eye(4).expand(2, 5, 4, 4))
-        5
+        >>> ProjectionAdapter().select_views(torch.eye(4).expand(2, 5, 4, 4), 3).shape
+        torch.Size([2, 3, 4, 4])
     """
 
     @staticmethod
@@ -294,8 +199,6 @@ class ProjectionAdapter(ModelAdapter):
             )
         return proj_matrices
 
-    def num_views(self, proj_matrices: Any) -> int:
-        return int(self._check(proj_matrices).shape[1])
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return proj_matrices[:, :n]

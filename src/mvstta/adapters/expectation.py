@@ -7,6 +7,7 @@ from typing import Any
 
 from torch import Tensor
 
+from ..geometry.cameras import stage_keys
 from ..losses.primary import expectation_depth
 from .base import ModelAdapter, ModelFn, PhotoTarget, auto_adapter
 
@@ -41,8 +42,7 @@ class ExpectationDepth(ModelAdapter):
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         out = dict(self._inner(proj_matrices).call(model, imgs, proj_matrices, depth_values, **kwargs))
         last_stage = None
-        for key in sorted((k for k in out if isinstance(k, str) and k.startswith("stage")),
-                          key=lambda k: (len(k), k)):
+        for key in stage_keys(out):
             level = out[key]
             if isinstance(level, Mapping) and "prob_volume" in level and "depth_values" in level:
                 level = dict(level)
@@ -62,9 +62,6 @@ class ExpectationDepth(ModelAdapter):
                 f"(keys {sorted(out)}); the model must return them at the top level or per stage"
             )
         return out
-
-    def num_views(self, proj_matrices: Any) -> int:
-        return self._inner(proj_matrices).num_views(proj_matrices)
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return self._inner(proj_matrices).select_views(proj_matrices, n)

@@ -30,8 +30,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from ..adapters.base import cascade_proj_matrices, compose_projection
-from ..losses.photometric import resize_images
+from ..geometry.cameras import proj_matrices_for, resize_images, stage_factors
 from .io import Camera, PathLike, _natural_key, read_cam, read_image, read_pair, read_pfm
 
 __all__ = [
@@ -77,13 +76,6 @@ def _scale_intrinsic(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     K = K.copy()
     K[0] *= sx
     K[1] *= sy
-    return K
-
-
-def _scale_intrinsic_batch(K: np.ndarray, s: float) -> np.ndarray:
-    """K ``(V, 3, 3)`` with its first two rows times ``s``."""
-    K = K.copy()
-    K[:, :2, :] *= s
     return K
 
 
@@ -325,12 +317,8 @@ class MVSDataset(Dataset):
                              f"by {req}, which {what} need(s); choose image_size or divisible_by accordingly")
 
         out: dict = {"imgs": images.contiguous().float()}
-        if self.layout == "cascade":
-            cams = cascade_proj_matrices(torch.from_numpy(K), torch.from_numpy(E), self.stages)
-            out["proj_matrices"] = {k: v.float() for k, v in cams.items()}
-        else:
-            K4 = _scale_intrinsic_batch(K, 0.25)
-            out["proj_matrices"] = compose_projection(torch.from_numpy(K4), torch.from_numpy(E)).float()
+        cams = proj_matrices_for(self.layout, torch.from_numpy(K), torch.from_numpy(E), self.stages)
+        out["proj_matrices"] = {k: v.float() for k, v in cams.items()} if self.layout == "cascade" else cams.float()
         steps = np.arange(self.num_depth, dtype=np.float64)
         out["depth_values"] = _f32(ref_cam.depth_min + steps * ref_cam.depth_interval * self.interval_scale)
         out["intrinsics"] = _f32(K)
@@ -338,9 +326,9 @@ class MVSDataset(Dataset):
         if gt is not None:
             mask = mask.astype(np.float32)
             if self.layout == "cascade":
-                steps_ = {f"stage{s + 1}": 2 ** (self.stages - 1 - s) for s in range(self.stages)}
-                out["depth"] = {k: _f32(gt[::f, ::f]) for k, f in steps_.items()}
-                out["mask"] = {k: _f32(mask[::f, ::f]) for k, f in steps_.items()}
+                factors = stage_factors(self.stages)
+                out["depth"] = {k: _f32(gt[::f, ::f]) for k, f in factors.items()}
+                out["mask"] = {k: _f32(mask[::f, ::f]) for k, f in factors.items()}
             else:
                 out["depth"], out["mask"] = _f32(gt[::4, ::4]), _f32(mask[::4, ::4])
         out["scene"] = sample.scene

@@ -6,14 +6,15 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import gaussian_blur2d, spatial_gradient
+from kornia.filters import spatial_gradient
 from kornia.metrics import ssim as kornia_ssim
 from torch import Tensor, nn
 
 from .. import _checks
+from ..geometry.cameras import resize_images
 from ..geometry.warp import _inverse_warp, relative_pose
 
-__all__ = ["PhotometricConsistencyLoss", "PhotometricMaps", "resize_images"]
+__all__ = ["PhotometricConsistencyLoss", "PhotometricMaps"]
 
 
 @dataclass
@@ -38,38 +39,6 @@ class PhotometricMaps:
     warped: Tensor
     reference: Tensor
     terms: dict[str, float]
-
-
-def resize_images(imgs: Tensor, size: tuple[int, int]) -> Tensor:
-    """Resize images consistently with the MVSNet convention for scaling intrinsics.
-
-    MVS code scales K's first two rows by ``w / W`` (and ``h / H``) for a lower resolution, which maps full-res
-    pixel ``x`` to ``x * w / W``. This function samples the image exactly there (bilinear, after a Gaussian
-    low-pass when downsampling), so the resized image and the scaled K describe the same camera.
-
-    Args:
-        imgs: ``(N, C, H, W)``.
-        size: ``(h, w)``.
-
-    Returns:
-        ``(N, C, h, w)``.
-    """
-    H, W = imgs.shape[-2:]
-    h, w = size
-    if (H, W) == (h, w):
-        return imgs
-    sy, sx = H / h, W / w
-    if sy > 1 or sx > 1:
-        sig = (max(0.5 * (sy - 1), 1e-3), max(0.5 * (sx - 1), 1e-3))
-        ks = (2 * int(round(2 * sig[0])) + 1, 2 * int(round(2 * sig[1])) + 1)
-        imgs = gaussian_blur2d(imgs, ks, sig, border_type="replicate")
-    ys = torch.arange(h, dtype=imgs.dtype, device=imgs.device) * sy
-    xs = torch.arange(w, dtype=imgs.dtype, device=imgs.device) * sx
-    gy = (2 * ys / (H - 1) - 1).clamp(-1, 1)
-    gx = (2 * xs / (W - 1) - 1).clamp(-1, 1)
-    grid = torch.stack(torch.meshgrid(gx, gy, indexing="xy"), dim=-1)  # (h, w, 2)
-    grid = grid[None].expand(imgs.shape[0], h, w, 2)
-    return F.grid_sample(imgs, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
 def _erode(mask: Tensor, radius: int) -> Tensor:
@@ -97,7 +66,8 @@ class PhotometricConsistencyLoss(nn.Module):
     ``reproj_weight * L_reproj + ssim_weight * L_SSIM + smooth_weight * L_smooth``, where the optional
     ``L_smooth`` is the edge-aware first-order smoothness of the mean-normalised depth.
 
-    Images are used raw, in [0, 1], at the depth map's resolution (resized inside with :func:`resize_images`).
+    Images are used raw, in [0, 1], at the depth map's resolution (resized inside with
+    :func:`~mvstta.geometry.resize_images`).
     Gradient and SSIM terms use the visibility mask eroded by their stencil's radius so that the zero padding
     outside a warped view never enters them.
 

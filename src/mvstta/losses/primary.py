@@ -8,12 +8,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..geometry.cameras import stage_keys
+
 __all__ = ["CascadeDepthLoss", "ExpectationDepthLoss", "HypothesisCrossEntropyLoss", "expectation_depth"]
-
-
-def _stage_keys(outputs: Mapping) -> list[str]:
-    keys = [k for k in outputs if isinstance(k, str) and k.startswith("stage") and k[5:].isdigit()]
-    return sorted(keys, key=lambda k: int(k[5:]))
 
 
 def _pairs(
@@ -26,7 +23,7 @@ def _pairs(
     if isinstance(gt, Mapping):
         if not isinstance(mask, Mapping):
             raise ValueError("batch['depth'] is per stage (a dict) but batch['mask'] is not")
-        stages = _stage_keys(gt)
+        stages = stage_keys(gt)
         missing = [s for s in stages if s not in outputs or s not in mask]
         if missing:
             raise ValueError(f"ground truth has stages {stages} but outputs/mask lack {missing}")

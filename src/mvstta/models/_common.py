@@ -42,13 +42,6 @@ def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_h
     return warped.reshape(B, C, D, h, w)
 
 
-def combined_projection(P: Tensor) -> Tensor:
-    """Cascade-layout cameras ``(B, 2, 4, 4)`` (extrinsic, intrinsic) -> ``K @ E`` ``(B, 4, 4)``."""
-    out = P[:, 0].clone()
-    out[:, :3, :4] = P[:, 1, :3, :3] @ P[:, 0, :3, :4]
-    return out
-
-
 def variance_volume(ref: Tensor, warped: list[Tensor], inplace: bool = False) -> Tensor:
     """Variance cost volume ``mean(V_i^2) - mean(V_i)^2`` over the reference and the warped sources.
 

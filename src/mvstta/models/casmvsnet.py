@@ -9,11 +9,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..geometry.cameras import compose_projection, split_cascade
 from ._common import (
     ConvBnReLU,
     CostRegNet,
     check_head,
-    combined_projection,
     homography_warp,
     photometric_confidence,
     regress_depth,
@@ -134,8 +134,8 @@ class CasMVSNet(nn.Module):
                 start = (centre - (D / 2) * interval).clamp_min(1e-6)
                 hyp = start + steps * interval * (D / (D - 1))  # D/2 intervals either side, as the public code
             projs = proj_matrices[key]
-            ref_proj = combined_projection(projs[:, 0])
-            warped = [homography_warp(f, combined_projection(projs[:, v]), ref_proj, hyp)
+            ref_proj = compose_projection(*split_cascade(projs[:, 0]))
+            warped = [homography_warp(f, compose_projection(*split_cascade(projs[:, v])), ref_proj, hyp)
                       for v, f in enumerate(feats[1:], start=1)]
             cost = variance_volume(feats[0], warped)
             prob = torch.softmax(self.cost_regularization[s](cost), dim=1)

@@ -17,13 +17,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._common import check_head, combined_projection, homography_warp, regress_depth, variance_volume
+from ..geometry.cameras import compose_projection, split_cascade
+from ._common import ConvBnReLU, check_head, homography_warp, regress_depth, variance_volume
 
 __all__ = ["TinyMVSNet"]
-
-
-def _conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
 class _Features(nn.Module):
@@ -31,9 +28,9 @@ class _Features(nn.Module):
 
     def __init__(self, base: int, out_channels: Sequence[int]) -> None:
         super().__init__()
-        self.conv0 = _conv_bn(3, base)
-        self.conv1 = _conv_bn(base, base * 2, 2)
-        self.conv2 = _conv_bn(base * 2, base * 2, 2)
+        self.conv0 = ConvBnReLU(3, base)
+        self.conv1 = ConvBnReLU(base, base * 2, stride=2)
+        self.conv2 = ConvBnReLU(base * 2, base * 2, stride=2)
         self.lat1 = nn.Conv2d(base * 2, base * 2, 1)
         self.lat0 = nn.Conv2d(base, base * 2, 1)
         self.out = nn.ModuleList(nn.Conv2d(base * 2, c, 3, padding=1) for c in out_channels)
@@ -132,7 +129,7 @@ class TinyMVSNet(nn.Module):
                 if not isinstance(proj_matrices, Mapping):
                     raise ValueError("TinyMVSNet(layout='cascade') needs proj_matrices as a dict of stages")
                 P = proj_matrices[f"stage{s + 1}"]
-                projs = torch.stack([combined_projection(P[:, v]) for v in range(V)], 1)
+                projs = torch.stack([compose_projection(*split_cascade(P[:, v])) for v in range(V)], 1)
             else:
                 projs = proj_matrices
             D = self.ndepths[s]

@@ -6,10 +6,9 @@
 * :func:`textured_plane_scene`: a one-plane scene in memory, in the batch-dict contract, for tests.
 """
 
-from ...adapters.base import cascade_proj_matrices
 from .plane import look_at, textured_plane_scene
 from .presets import PRESETS, DomainPreset, get_preset
 from .render import SyntheticScene, generate_dataset, render_scene, write_scene
 
-__all__ = ["PRESETS", "DomainPreset", "SyntheticScene", "cascade_proj_matrices", "generate_dataset", "get_preset",
+__all__ = ["PRESETS", "DomainPreset", "SyntheticScene", "generate_dataset", "get_preset",
            "look_at", "render_scene", "textured_plane_scene", "write_scene"]

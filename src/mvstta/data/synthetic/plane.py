@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor
 
-from ...adapters.base import cascade_proj_matrices, compose_projection
+from ...geometry.cameras import proj_matrices_for, stage_factors
 
 __all__ = ["look_at", "textured_plane_scene"]
 
@@ -126,15 +126,12 @@ def textured_plane_scene(
     margin = 0.25 * (hi - lo) + 0.1
     depth_values = torch.linspace(lo - margin, hi + margin, num_depth, dtype=f64).expand(batch, num_depth).clone()
     result: dict = {"imgs": imgs, "depth_values": depth_values, "intrinsics": Ks, "extrinsics": Es}
+    result["proj_matrices"] = proj_matrices_for(layout, Ks, Es, stages)
     if layout == "cascade":
-        result["proj_matrices"] = cascade_proj_matrices(Ks, Es, stages)
-        depth = {f"stage{s + 1}": gt_at(0.5 ** (stages - 1 - s)) for s in range(stages)}
+        depth = {k: gt_at(1.0 / f) for k, f in stage_factors(stages).items()}
         result["depth"] = depth
         result["mask"] = {k: (v > 0).to(f64) for k, v in depth.items()}
     else:
-        K4 = Ks.clone()
-        K4[..., :2, :] *= 0.25
-        result["proj_matrices"] = compose_projection(K4, Es)
         result["depth"] = gt_at(0.25)
         result["mask"] = (result["depth"] > 0).to(f64)
     return _to(result, dtype, device)
