@@ -10,6 +10,7 @@ import torch
 
 from mvstta import ModelAdapter, PhotometricConsistencyLoss, PhotoTarget, TTAWrapper
 from mvstta.data.synthetic import textured_plane_scene
+from mvstta.geometry import finest_stage
 from mvstta.models import TinyMVSNet
 
 
@@ -39,9 +40,6 @@ class GeoLikeAdapter(ModelAdapter):
         depth_range = torch.stack([depth_values[:, 0], depth_values[:, -1]], 1)
         return model(list(imgs.unbind(1)), proj_matrices, depth_range)
 
-    def num_views(self, proj_matrices):
-        return proj_matrices["extrinsics"].shape[1]
-
     def select_views(self, proj_matrices, n):
         return {"intrinsics": {k: v[:, :n] for k, v in proj_matrices["intrinsics"].items()},
                 "extrinsics": proj_matrices["extrinsics"][:, :n]}
@@ -51,7 +49,7 @@ class GeoLikeAdapter(ModelAdapter):
         return [(f"intrinsics[{k!r}]", K, E) for k, K in proj_matrices["intrinsics"].items()]
 
     def photo_targets(self, outputs, proj_matrices):
-        K_final = proj_matrices["intrinsics"]["stage3"]  # the final depth's resolution
+        K_final = proj_matrices["intrinsics"][finest_stage(proj_matrices["intrinsics"])]  # the final depth's K
         return [PhotoTarget(outputs["depth"], K_final, proj_matrices["extrinsics"])]
 
 

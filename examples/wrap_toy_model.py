@@ -45,7 +45,8 @@ def main() -> None:
     model.eval()
 
     # The two lines:
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=args.steps, lr=args.lr)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=args.steps, lr=args.lr,
+                     model_views=3)  # the model sees 3 views, the photometric loss all 4
 
     base_acc, tta_acc = DepthMetricAccumulator(), DepthMetricAccumulator()
     for s in range(args.test_scenes):
@@ -55,7 +56,6 @@ def main() -> None:
             base = model(scene["imgs"][:, :3], {k: v[:, :3] for k, v in scene["proj_matrices"].items()},
                          scene["depth_values"])
         base_acc.update(base["depth"], gt)
-        tta.model_views = 3  # the model sees 3 views, the photometric loss all 4
         with torch.no_grad():  # TTA still adapts inside no_grad
             out = tta(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
         tta_acc.update(out["depth"], gt)

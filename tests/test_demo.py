@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mvstta.models import load_checkpoint, shipped_checkpoint
-from mvstta.models.registry import read_checkpoint
+from mvstta.models.registry import read_checkpoint, tta_config
 
 
 @pytest.mark.parametrize("name", ["casmvsnet-cpu-baseline", "casmvsnet-cpu-meta"])
@@ -23,7 +23,8 @@ def test_shipped_checkpoints_load_safely_and_record_how_they_were_made(name):
     model, _ = load_checkpoint(name)
     assert not model.training
     if name.endswith("meta"):
-        assert set(ck["config"]["tta"]) >= {"steps", "lr", "top_k", "params"}
+        assert set(ck["tta"]) >= {"steps", "lr", "top_k", "params"}
+        assert tta_config(ck).model_views == ck["config"]["views"]
 
 
 def test_demo_runs_in_time_and_writes_a_figure(tmp_path):

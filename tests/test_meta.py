@@ -273,7 +273,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     for (n, x), (_, y) in zip(model_b.named_buffers(), straight_model.named_buffers()):
         assert torch.equal(x, y), n
     state = torch.load(path, weights_only=True)
-    assert state["config"]["inner_steps"] == 1
+    assert state["tta"]["steps"] == 1
 
 
 def test_bad_input():

@@ -6,6 +6,7 @@ Wrap any MVS model in two lines::
     tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-4)
 """
 
+from ._checks import input_checks, set_input_checks
 from .adapters import (
     CascadeAdapter,
     ExpectationDepth,
@@ -14,6 +15,7 @@ from .adapters import (
     ProjectionAdapter,
     auto_adapter,
 )
+from .config import TTAConfig
 from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
@@ -41,6 +43,7 @@ __all__ = [
     "PhotometricConsistencyLoss",
     "PhotometricMaps",
     "ProjectionAdapter",
+    "TTAConfig",
     "TTAWrapper",
     "__version__",
     "auto_adapter",
@@ -48,6 +51,8 @@ __all__ = [
     "compose_projection",
     "decompose_projection",
     "depth_metrics",
+    "input_checks",
     "inverse_warp",
     "relative_pose",
+    "set_input_checks",
 ]

@@ -1,15 +1,62 @@
-"""Input validation shared by the public functions (private).
+"""Input validation shared by the public functions, and the one switch that turns it off.
 
 Every check raises :class:`ValueError` naming the tensor, its shape and what was expected, before any
-work is done.
+work is done. Public entry points (the photometric loss, :func:`~mvstta.inverse_warp`, the adapters'
+``validate`` in the adaptation loop) check their inputs only while :func:`checks_enabled` is true; as
+kornia's ``KORNIA_CHECK`` switch, this lets a hot loop validate once and then skip the checks:
+
+* :func:`set_input_checks` turns them on or off for the whole process;
+* :func:`input_checks` turns them on or off inside a ``with`` block, for the current thread or task only
+  (the adaptation loop uses ``with input_checks(False)`` after validating its inputs once).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 
 import torch
 from torch import Tensor
+
+__all__ = ["checks_enabled", "input_checks", "set_input_checks"]
+
+_GLOBAL = True
+_SCOPED: ContextVar[bool | None] = ContextVar("mvstta_input_checks", default=None)
+
+
+def checks_enabled() -> bool:
+    """Whether public functions validate their inputs here and now (see :func:`input_checks`)."""
+    scoped = _SCOPED.get()
+    return _GLOBAL if scoped is None else scoped
+
+
+def set_input_checks(enabled: bool) -> None:
+    """Turn input validation on or off for the whole process (default on).
+
+    Example:
+        >>> from mvstta import set_input_checks
+        >>> set_input_checks(False); set_input_checks(True)
+    """
+    global _GLOBAL
+    _GLOBAL = bool(enabled)
+
+
+@contextmanager
+def input_checks(enabled: bool) -> Iterator[None]:
+    """Turn input validation on or off inside a ``with`` block (this thread or asyncio task only).
+
+    Example:
+        >>> from mvstta import input_checks, PhotometricConsistencyLoss
+        >>> loss_fn = PhotometricConsistencyLoss()
+        >>> with input_checks(False):  # inputs known to be well formed: skip the per-call checks
+        ...     pass
+    """
+    token = _SCOPED.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _SCOPED.reset(token)
 
 
 def _shape(t: Tensor) -> str:

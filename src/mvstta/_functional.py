@@ -1,18 +1,13 @@
-"""Functional-parameter helpers shared by TTAWrapper and MetaAuxTrainer (private)."""
+"""Which parameters adapt, and the module modes while they do (private; shared by adaptation, meta-training
+and the command line)."""
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
 
-import torch
-from torch import Tensor, nn
-from torch.func import functional_call
-
-from .adapters.base import ModelAdapter
+from torch import nn
 
 ParamSpec = str | Sequence[str] | None
 
@@ -78,44 +73,17 @@ def adaptation_mode(model: nn.Module) -> Iterator[None]:
     """
     flags = [(m, m.training) for m in model.modules()]
     try:
-        model.train()
-        for m in model.modules():
-            if isinstance(m, _FROZEN_MODE_TYPES):
-                m.eval()
+        set_adaptation_mode(model)
         yield
     finally:
         for m, flag in flags:
             m.training = flag
 
 
-def call_with(
-    model: nn.Module,
-    adapter: ModelAdapter,
-    tensors: dict[str, Tensor],
-    imgs: Tensor,
-    proj_matrices: Any,
-    depth_values: Tensor,
-    kwargs: dict[str, Any],
-) -> dict:
-    """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted."""
-
-    def model_fn(*args: Any, **kw: Any) -> Any:
-        return functional_call(model, tensors, args, kw, strict=False)
-
-    return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
-
-
-def check_step_settings(steps_name: str, steps: object, lr_name: str, lr: object, model_views: object) -> None:
-    """Constructor checks shared by TTAWrapper and MetaAuxTrainer."""
-    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
-        raise ValueError(f"{steps_name} must be an int >= 0, got {steps!r}")
-    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
-        raise ValueError(f"{lr_name} must be a finite float > 0, got {lr!r}")
-    if model_views is not None and (not isinstance(model_views, int) or model_views < 2):
-        raise ValueError(f"model_views must be an int >= 2 (reference + sources) or None, got {model_views!r}")
-
-
-def all_finite(tensors: Sequence[Tensor]) -> bool:
-    if not tensors:
-        return True
-    return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
+def set_adaptation_mode(model: nn.Module) -> nn.Module:
+    """The mode of :func:`adaptation_mode`, set and left in place (meta-training with frozen normalisation)."""
+    model.train()
+    for m in model.modules():
+        if isinstance(m, _FROZEN_MODE_TYPES):
+            m.eval()
+    return model

@@ -18,25 +18,18 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._atomic import atomic_torch_save
-from ._functional import ParamSpec, all_finite, call_with, check_step_settings, select_parameter_names
+from ._checkpoint import read_checkpoint, write_checkpoint
+from ._checks import input_checks
+from ._functional import ParamSpec, select_parameter_names
+from ._inner_loop import NONFINITE, OK, InnerLoop, prepare
+from ._nested import sample_of
 from .adapters.base import ModelAdapter, auto_adapter
-from .tta import photometric_objective
+from .config import TTAConfig
 
 __all__ = ["MetaAuxTrainer"]
 
 PrimaryLoss = Callable[[Mapping, Mapping], Tensor]
-
-
-def _sample(batch: Any, b: int, size: int) -> Any:
-    """Sample ``b`` of a batch (tensors with leading dim ``size`` sliced to ``b:b+1``, nested dicts too)."""
-    if isinstance(batch, Tensor):
-        return batch[b:b + 1] if batch.dim() > 0 and batch.shape[0] == size else batch
-    if isinstance(batch, Mapping):
-        return {k: _sample(v, b, size) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)) and len(batch) == size:
-        return batch[b:b + 1]
-    return batch
+_INNER_NAMES = {"steps": "inner_steps", "lr": "inner_lr"}
 
 
 class MetaAuxTrainer:
@@ -58,6 +51,10 @@ class MetaAuxTrainer:
         params: which parameters the inner loop adapts (as :class:`~mvstta.TTAWrapper`); all parameters in
             ``optimizer`` receive the outer gradient.
         model_views: ``N``, the views the model sees (inner and outer); the photometric loss sees all.
+
+    The inner-loop keywords make the trainer's :class:`~mvstta.TTAConfig` (``trainer.inner``), saved with its
+    state; :meth:`from_config` builds the trainer from one instead. The inner steps are those of
+    :class:`~mvstta.TTAWrapper` (one shared implementation), taken here with the graph back to ``theta``.
 
     ``step(batch)`` takes a dict with ``imgs`` ``(B, V, 3, H, W)``, ``proj_matrices``, ``depth_values`` and the
     ground truth ``primary_loss`` reads (``depth``/``mask``, per stage for cascade models), optionally
@@ -92,17 +89,38 @@ class MetaAuxTrainer:
         params: ParamSpec = None,
         model_views: int | None = None,
     ) -> None:
-        check_step_settings("inner_steps", inner_steps, "inner_lr", inner_lr, model_views)
+        top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
+        try:
+            inner = TTAConfig(steps=inner_steps, lr=inner_lr, params=params, model_views=model_views,
+                              top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k)
+        except ValueError as e:  # name the trainer's keywords, not the config's fields
+            field, _, rest = str(e).partition(" ")
+            raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
+        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter)
+
+    @classmethod
+    def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
+                    optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
+                    adapter: ModelAdapter | None = None) -> MetaAuxTrainer:
+        """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
+        ``model_views``; every sample starts from ``theta``)."""
+        if not isinstance(inner, TTAConfig):
+            raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
+        self = cls.__new__(cls)
+        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter)
+        return self
+
+    def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
+               optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
+               adapter: ModelAdapter | None) -> None:
         self.model = model
         self.photo_loss = photo_loss
         self.primary_loss = primary_loss
         self.optimizer = optimizer
-        self.inner_steps = inner_steps
-        self.inner_lr = float(inner_lr)
+        self.inner = inner
         self.first_order = bool(first_order)
         self.adapter = adapter
-        self.model_views = model_views
-        self.param_names = select_parameter_names(model, params)
+        self.param_names = select_parameter_names(model, inner.params)
         self.step_count = 0
 
     # ------------------------------------------------------------------ training
@@ -112,46 +130,30 @@ class MetaAuxTrainer:
         for key in ("imgs", "proj_matrices", "depth_values"):
             if key not in batch:
                 raise ValueError(f"batch lacks {key!r}; it has {sorted(batch)}")
-        imgs, proj, depth_values = batch["imgs"], batch["proj_matrices"], batch["depth_values"]
-        adapter = self.adapter if self.adapter is not None else auto_adapter(proj)
-        adapter.validate(imgs, proj, depth_values)
-        B, V = imgs.shape[:2]
-        n = self.model_views if self.model_views is not None else V
-        if n > V:
-            raise ValueError(f"model_views={n} but imgs {tuple(imgs.shape)} holds only {V} views")
-
+        adapter = self.adapter if self.adapter is not None else auto_adapter(batch["proj_matrices"])
+        prepare(adapter, batch["imgs"], batch["proj_matrices"], batch["depth_values"], None,
+                self.inner.model_views)  # validates the whole batch once
+        B, steps = batch["imgs"].shape[0], self.inner.steps
         named = dict(self.model.named_parameters())
-        inner_sums = [0.0] * self.inner_steps
-        inner_counts = [0] * self.inner_steps
-        primary_total = 0.0
-        skipped_inner = skipped_outer = 0
+        inner_sums, inner_counts = [0.0] * steps, [0] * steps
+        primary_total, skipped_inner, skipped_outer = 0.0, 0, 0
         for b in range(B):
-            sample = _sample(batch, b, B)
-            s_imgs, s_proj, s_dv = sample["imgs"], sample["proj_matrices"], sample["depth_values"]
-            m_imgs, m_proj = s_imgs[:, :n], adapter.select_views(s_proj, n)
-            kwargs = dict(sample.get("model_kwargs", {}))
+            sample = sample_of(batch, b, B)
+            with input_checks(False):
+                task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
+                               sample.get("model_kwargs"), self.inner.model_views)
+            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr)
             phi = {k: named[k] for k in self.param_names}
-            for k in range(self.inner_steps):
-                out = call_with(self.model, adapter, phi, m_imgs, m_proj, s_dv, kwargs)
-                loss = photometric_objective(self.photo_loss, adapter, out, s_imgs, s_proj)
-                if loss is None or not bool(torch.isfinite(loss)):
-                    skipped_inner += 1
+            for k in range(steps):
+                new, loss, status = loop.step(phi, create_graph=not self.first_order)
+                if not math.isnan(loss):
+                    inner_sums[k] += loss
+                    inner_counts[k] += 1
+                skipped_inner += status == NONFINITE
+                if status != OK:
                     break
-                inner_sums[k] += float(loss.detach())
-                inner_counts[k] += 1
-                if not loss.requires_grad:
-                    break
-                grads = torch.autograd.grad(loss, list(phi.values()), create_graph=not self.first_order,
-                                            allow_unused=True)
-                grads = [torch.zeros_like(p) if g is None else g for p, g in zip(phi.values(), grads)]
-                if not all_finite([g.detach() for g in grads]):
-                    skipped_inner += 1
-                    break
-                if self.first_order:
-                    grads = [g.detach() for g in grads]
-                phi = {name: p - self.inner_lr * g for (name, p), g in zip(phi.items(), grads)}
-            out = call_with(self.model, adapter, phi, m_imgs, m_proj, s_dv, kwargs)
-            primary = self.primary_loss(out, sample)
+                phi = new
+            primary = self.primary_loss(loop.outputs(phi), sample)
             if not bool(torch.isfinite(primary)):
                 skipped_outer += 1
                 continue
@@ -159,7 +161,7 @@ class MetaAuxTrainer:
             primary_total += float(primary.detach())
         self._sync_gradients()
         logs = {"primary_loss": primary_total if skipped_outer < B else math.nan}
-        for k in range(self.inner_steps):
+        for k in range(steps):
             logs[f"inner_loss_{k}"] = inner_sums[k] / inner_counts[k] if inner_counts[k] else math.nan
         logs.update(skipped_inner=float(skipped_inner), skipped_outer=float(skipped_outer),
                     seconds=time.perf_counter() - start)
@@ -193,14 +195,10 @@ class MetaAuxTrainer:
             offset += p.numel()
 
     # ------------------------------------------------------------------ state
-    def config(self) -> dict[str, Any]:
-        """The settings that define the meta-training (saved with the state)."""
-        return {"inner_steps": self.inner_steps, "inner_lr": self.inner_lr, "first_order": self.first_order,
-                "params": list(self.param_names), "model_views": self.model_views}
-
     def state_dict(self) -> dict[str, Any]:
-        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "step": self.step_count, "config": self.config()}
+        """Model, optimizer, step count and the inner loop's settings (``"tta"``, a TTAConfig dict)."""
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step_count,
+                "tta": self.inner.to_dict(), "first_order": self.first_order}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         for key in ("model", "optimizer", "step"):
@@ -210,14 +208,17 @@ class MetaAuxTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.step_count = int(state["step"])
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the state atomically (a temporary file in the same folder, then renamed)."""
-        return atomic_torch_save(self.state_dict(), path)
+    def save(self, path: str | os.PathLike, **extra: Any) -> Path:
+        """Write the state atomically in the checkpoint format (``extra``: further entries, e.g. ``backbone``,
+        ``config`` and ``rng`` from the command line)."""
+        return write_checkpoint(path, {**extra, **self.state_dict()})
 
-    def load(self, path: str | os.PathLike) -> None:
-        """Resume from a file written by :meth:`save` (loaded with ``weights_only=True``)."""
+    def load(self, path: str | os.PathLike) -> dict[str, Any]:
+        """Resume from a file written by :meth:`save` (loaded with ``weights_only=True``); returns the whole
+        checkpoint dict (for the ``extra`` entries)."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"no meta-training checkpoint at {path}")
-        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-
+        state = read_checkpoint(path)
+        self.load_state_dict(state)
+        return state

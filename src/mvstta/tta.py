@@ -2,73 +2,38 @@
 
 One file for one idea, in the manner of TENT: :class:`TTAWrapper` wraps the user's ``nn.Module`` without
 touching it. Every forward adapts a functional copy of the selected parameters with plain gradient descent
-on the photometric consistency loss and returns the model's own output computed with the adapted
-parameters.
+on the photometric consistency loss (the steps of :mod:`mvstta._inner_loop`) and returns the model's own
+output computed with the adapted parameters.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
 import warnings
-from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from ._functional import (
-    ParamSpec,
-    adaptation_mode,
-    all_finite,
-    call_with,
-    check_step_settings,
-    select_parameter_names,
-)
-from .adapters.base import ModelAdapter, auto_adapter
+from ._functional import ParamSpec, adaptation_mode, select_parameter_names
+from ._inner_loop import NO_GRADIENT, OK, InnerLoop, all_finite, photometric_objective, prepare
+from .adapters.base import ModelAdapter
+from .config import TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
 
-__all__ = ["TTAWrapper", "photometric_objective"]
+__all__ = ["TTAWrapper"]
 
 
-def photometric_objective(
-    photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any
-) -> Tensor | None:
-    """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
+def _config_field(name: str, doc: str) -> property:
+    """An attribute that reads and (validated) replaces one field of the wrapper's :class:`TTAConfig`."""
 
-    Args:
-        photo_loss: e.g. :class:`~mvstta.PhotometricConsistencyLoss`, called as
-            ``photo_loss(depth, imgs, intrinsics, extrinsics)``.
-        adapter: says which depth(s) to score and with which cameras.
-        outputs: the model's output dict.
-        imgs: ``(B, V, 3, H, W)`` all views (reference first), including those the model did not see.
-        proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
-    """
-    total = None
-    for target in adapter.photo_targets(outputs, proj_matrices):
-        if not bool(torch.isfinite(target.depth).all()):
-            return None
-        if isinstance(photo_loss, PhotometricConsistencyLoss) and type(photo_loss).forward is _BASE_FORWARD:
-            # inputs were validated once by the adapter: skip the per-call checks
-            value = photo_loss.compute(target.depth, imgs, target.intrinsics, target.extrinsics)
-        else:
-            value = photo_loss(target.depth, imgs, target.intrinsics, target.extrinsics)
-        value = target.weight * value
-        total = value if total is None else total + value
-    return total
+    def set_field(self: TTAWrapper, value: Any) -> None:
+        self.config = dataclasses.replace(self.config, **{name: value})
 
-
-_BASE_FORWARD = PhotometricConsistencyLoss.forward
-
-
-def _detach_inputs(x: Any) -> Any:
-    """Copies of inference-mode tensors that autograd may use."""
-    if isinstance(x, Tensor):
-        return x.clone() if x.is_inference() else x
-    if isinstance(x, Mapping):
-        return {k: _detach_inputs(v) for k, v in x.items()}
-    return x
+    return property(lambda self: getattr(self.config, name), set_field, doc=doc)
 
 
 class TTAWrapper(nn.Module):
@@ -105,6 +70,9 @@ class TTAWrapper(nn.Module):
         episodic: ``True`` (the paper): every sample starts from ``theta``. ``False``: adaptation carries over
             from sample to sample (continual, Tonioni et al.) until :meth:`reset`.
 
+    The keywords make the wrapper's :class:`~mvstta.TTAConfig` (``tta.config``, with ``top_k`` read from the
+    loss); :meth:`from_config` builds the wrapper from a saved one instead.
+
     Example:
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
@@ -128,20 +96,47 @@ class TTAWrapper(nn.Module):
         model_views: int | None = None,
         episodic: bool = True,
     ) -> None:
+        top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
+        config = TTAConfig(steps=steps, lr=lr, params=params, model_views=model_views, episodic=episodic,
+                           top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k)
+        self._setup(model, photo_loss, config, adapter)
+
+    @classmethod
+    def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
+                    adapter: ModelAdapter | None = None) -> TTAWrapper:
+        """The wrapper a :class:`~mvstta.TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
+        photometric loss defaults to ``PhotometricConsistencyLoss(top_k=config.top_k)``.
+
+        Example:
+            >>> from mvstta.models import TinyMVSNet
+            >>> tta = TTAWrapper.from_config(TinyMVSNet().eval(), TTAConfig(steps=1, lr=1e-3))
+            >>> tta.config.steps, tta.photo_loss.top_k
+            (1, 3)
+        """
+        if not isinstance(config, TTAConfig):
+            raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
+        self = cls.__new__(cls)
+        self._setup(model, photo_loss if photo_loss is not None else PhotometricConsistencyLoss(top_k=config.top_k),
+                    config, adapter)
+        return self
+
+    def _setup(self, model: nn.Module, photo_loss: nn.Module, config: TTAConfig, adapter: ModelAdapter | None
+               ) -> None:
         super().__init__()
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-        check_step_settings("steps", steps, "lr", lr, model_views)
         self.model = model
         self.photo_loss = photo_loss
-        self.steps = steps
-        self.lr = float(lr)
+        self.config = config
         self.adapter = adapter
-        self.model_views = model_views
-        self.episodic = bool(episodic)
-        self.param_names = select_parameter_names(model, params)
+        self.param_names = select_parameter_names(model, config.params)
         self._state: dict[str, Tensor] | None = None
         self._warned_no_grad = False
+
+    steps = _config_field("steps", "Adaptation steps per sample.")
+    lr = _config_field("lr", "Step size alpha.")
+    model_views = _config_field("model_views", "Views the model sees (the first N).")
+    episodic = _config_field("episodic", "Whether every sample starts from theta.")
 
     def reset(self) -> None:
         """Forget the carried-over adaptation (continual mode): the next sample starts from ``theta``."""
@@ -153,81 +148,61 @@ class TTAWrapper(nn.Module):
 
     def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         start = time.perf_counter()
-        adapter = self.adapter if self.adapter is not None else auto_adapter(proj_matrices)
-        adapter.validate(imgs, proj_matrices, depth_values)
-        V = imgs.shape[1]
-        n = self.model_views if self.model_views is not None else V
-        if n > V:
-            raise ValueError(f"model_views={n} but imgs {tuple(imgs.shape)} holds only {V} views")
-        model_imgs, model_proj = imgs[:, :n], adapter.select_views(proj_matrices, n)
-
-        grad_ctx = torch.inference_mode(False) if torch.is_inference_mode_enabled() else contextlib.nullcontext()
-        with grad_ctx:  # copies made here are ordinary tensors, usable by autograd
-            named = dict(self.model.named_parameters())
-            theta = {k: named[k].detach() for k in self.param_names}
-            fixed: dict[str, Tensor] = {k: p.detach() for k, p in named.items() if k not in theta}
-            fixed.update({k: b.clone() for k, b in self.model.named_buffers()})
-        phi = dict(self._state) if (not self.episodic and self._state is not None) else theta
-        history = [phi]
-        losses: list[float] = []
-        nonfinite = no_gradient = False
-        taken = 0
-
-        if self.steps > 0:
-            with grad_ctx, torch.enable_grad(), adaptation_mode(self.model):
-                a_imgs, a_proj = _detach_inputs(imgs), _detach_inputs(proj_matrices)
-                a_dv, a_kwargs = _detach_inputs(depth_values), _detach_inputs(kwargs)
-                a_model_imgs, a_model_proj = a_imgs[:, :n], adapter.select_views(a_proj, n)
-                for _ in range(self.steps):
-                    leaves = {k: v.detach().requires_grad_(True) for k, v in phi.items()}
-                    out = call_with(self.model, adapter, {**fixed, **leaves}, a_model_imgs, a_model_proj, a_dv,
-                                    a_kwargs)
-                    loss = photometric_objective(self.photo_loss, adapter, out, a_imgs, a_proj)
-                    if loss is None or not bool(torch.isfinite(loss)):
-                        losses.append(math.nan)
-                        nonfinite = True
-                        break
-                    losses.append(float(loss.detach()))
-                    if not loss.requires_grad:
-                        no_gradient = True
-                        self._warn_no_grad()
-                        break
-                    grads = torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
-                    grads = [torch.zeros_like(p) if g is None else g for p, g in zip(leaves.values(), grads)]
-                    if not all_finite(grads):
-                        nonfinite = True
-                        break
-                    phi = {k: (p - self.lr * g).detach() for (k, p), g in zip(leaves.items(), grads)}
-                    history.append(phi)
-                    taken += 1
-
-        if taken == 0 and phi is theta:
-            out = adapter.call(self.model, model_imgs, model_proj, depth_values, **kwargs)
+        task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views)
+        with _autograd_copies():
+            theta, fixed = self._theta_and_fixed()
+        phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
+        history, losses, report = [phi], [], {"nonfinite": False, "no_gradient": False}
+        if self.config.steps > 0:
+            with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model):
+                self._adapt(InnerLoop(self.model, self.photo_loss, task.for_autograd(), self.config.lr, fixed),
+                            history, losses, report)
+        if len(history) == 1 and history[0] is theta:  # nothing adapted: exactly the model's own output
+            out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
         else:
-            out = None
-            while history:
-                phi = history[-1]
-                out = call_with(self.model, adapter, {**fixed, **phi}, model_imgs, model_proj, depth_values, kwargs)
-                if len(history) == 1 or all_finite([t.depth for t in adapter.photo_targets(out, model_proj)]):
-                    break
-                history.pop()  # the prediction at these parameters is not finite: fall back one step
-                taken -= 1
-                nonfinite = True
+            out = self._predict(InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed), history,
+                                report)
         with torch.no_grad():
-            final = photometric_objective(self.photo_loss, adapter, out, imgs, proj_matrices)
+            final = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
         losses.append(math.nan if final is None else float(final))
-        if not self.episodic:
-            self._state = {k: v.detach() for k, v in phi.items()}
-        out = dict(out) if not isinstance(out, dict) else out
-        out["tta"] = {
-            "loss": losses,
-            "steps": taken,
-            "skipped": self.steps - taken,
-            "nonfinite": nonfinite,
-            "no_gradient": no_gradient,
-            "seconds": time.perf_counter() - start,
-        }
+        if not self.config.episodic:
+            self._state = {k: v.detach() for k, v in history[-1].items()}
+        out = dict(out)
+        out["tta"] = {"loss": losses, "steps": len(history) - 1, "skipped": self.config.steps - (len(history) - 1),
+                      **report, "seconds": time.perf_counter() - start}
         return out
+
+    def _theta_and_fixed(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Detached ``theta`` of the adapted parameters; detached copies of the other parameters and buffers."""
+        named = dict(self.model.named_parameters())
+        theta = {k: named[k].detach() for k in self.param_names}
+        fixed = {k: p.detach() for k, p in named.items() if k not in theta}
+        fixed.update({k: b.clone() for k, b in self.model.named_buffers()})
+        return theta, fixed
+
+    def _adapt(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float], report: dict) -> None:
+        """Take the steps from ``history[-1]``, appending each new iterate and the loss before it."""
+        for _ in range(self.config.steps):
+            leaves = {k: v.detach().requires_grad_(True) for k, v in history[-1].items()}
+            new, loss, status = loop.step(leaves, create_graph=False)
+            losses.append(loss)
+            if status != OK:
+                report["nonfinite" if status != NO_GRADIENT else "no_gradient"] = True
+                if status == NO_GRADIENT:
+                    self._warn_no_grad()
+                break
+            history.append({k: v.detach() for k, v in new.items()})
+
+    @staticmethod
+    def _predict(loop: InnerLoop, history: list[dict[str, Tensor]], report: dict) -> dict:
+        """The model's output (in its own mode) at the last iterate whose scored depth is finite."""
+        while True:
+            out = loop.outputs(history[-1])
+            t = loop.task
+            if len(history) == 1 or all_finite([p.depth for p in t.adapter.photo_targets(out, t.model_proj)]):
+                return out
+            history.pop()  # the prediction at these parameters is not finite: fall back one step
+            report["nonfinite"] = True
 
     def _warn_no_grad(self) -> None:
         if not self._warned_no_grad:
@@ -240,5 +215,11 @@ class TTAWrapper(nn.Module):
             )
 
     def extra_repr(self) -> str:
-        return (f"steps={self.steps}, lr={self.lr}, params={len(self.param_names)} tensors, "
-                f"model_views={self.model_views}, episodic={self.episodic}")
+        c = self.config
+        return (f"steps={c.steps}, lr={c.lr}, params={len(self.param_names)} tensors, "
+                f"model_views={c.model_views}, episodic={c.episodic}")
+
+
+def _autograd_copies() -> contextlib.AbstractContextManager:
+    """Leave inference mode if the caller is in it, so that copies made inside are ordinary tensors."""
+    return torch.inference_mode(False) if torch.is_inference_mode_enabled() else contextlib.nullcontext()

@@ -13,9 +13,9 @@ from mvstta import (
     decompose_projection,
 )
 from mvstta._functional import adaptation_mode
+from mvstta._inner_loop import photometric_objective
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
-from mvstta.tta import photometric_objective
 
 
 def _rotation(axis_angle):

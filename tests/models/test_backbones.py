@@ -14,10 +14,10 @@ from mvstta import (
     auto_adapter,
 )
 from mvstta._functional import adaptation_mode
+from mvstta._inner_loop import photometric_objective
 from mvstta.data import FolderDataset
 from mvstta.data.synthetic import render_scene, write_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet
-from mvstta.tta import photometric_objective
 
 from .._toys import assert_same_snapshot, snapshot
 

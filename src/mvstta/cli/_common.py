@@ -3,17 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
-from collections.abc import Mapping
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor, nn
 from torch.utils.data import default_collate
 
+from .._checkpoint import read_checkpoint
+from .._nested import map_nested
+from .._progress import Progress
+from ..adapters import ExpectationDepth, ModelAdapter, auto_adapter
 from ..data import open_dataset
-from ..models.registry import BACKBONES, layout_of
+from ..geometry import finest_stage
+from ..models.registry import BACKBONES, get_backbone
 
 
 class CLIError(Exception):
@@ -51,6 +59,28 @@ def check_backbone(name: str) -> str:
     return name
 
 
+def adapter_for(backbone: str) -> ModelAdapter | None:
+    """Argmax backbones adapt through expectation depth; the rest through their layout's adapter (``None``:
+    chosen from the cameras)."""
+    return ExpectationDepth() if get_backbone(backbone).head == "argmax" else None
+
+
+def predict(model: nn.Module, backbone: str, batch: dict, views: int) -> dict:
+    """The plain model's output (no adaptation, no gradient) on the first ``views`` views of ``batch``."""
+    proj = batch["proj_matrices"]
+    adapter = adapter_for(backbone) or auto_adapter(proj)
+    with torch.no_grad():
+        return adapter.call(model, batch["imgs"][:, :views], adapter.select_views(proj, views), batch["depth_values"])
+
+
+def ground_truth(batch: dict) -> tuple[Tensor, Tensor]:
+    """``(depth, mask)`` at the final depth's resolution (the finest stage of the cascade layout)."""
+    depth, mask = batch["depth"], batch["mask"]
+    if isinstance(depth, dict):
+        return depth[finest_stage(depth)], mask[finest_stage(mask)]
+    return depth, mask
+
+
 def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_views: int | None = None):
     """The dataset of ``args.data`` in the backbone's camera layout; errors as CLIError."""
     root = Path(args.data)
@@ -60,7 +90,7 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
         ds = open_dataset(root, num_views=args.views, extra_views=args.photo_views if extra_views is None else
                           extra_views, num_depth=args.num_depth, interval_scale=args.interval_scale,
                           image_size=tuple(args.image_size) if args.image_size else None,
-                          layout=layout_of(backbone), scenes=args.scenes)
+                          layout=get_backbone(backbone).layout, scenes=args.scenes)
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
     if need_gt and "depth" not in ds[0]:
@@ -82,11 +112,7 @@ def step_indices(n: int, step: int, batch_size: int, seed: int) -> list[int]:
 
 
 def to_device(x: Any, device: torch.device) -> Any:
-    if torch.is_tensor(x):
-        return x.to(device)
-    if isinstance(x, Mapping):
-        return {k: to_device(v, device) for k, v in x.items()}
-    return x
+    return map_nested(lambda t: t.to(device), x)
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -98,3 +124,61 @@ def write_json(path: Path, obj: Any) -> None:
 def fail(message: str) -> int:
     sys.stderr.write(f"mvstta: error: {message}\n")
     return 2
+
+
+# ------------------------------------------------------------------------------------------ training runs
+def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device")) -> dict | None:
+    """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside)."""
+    last = out / "last.pt"
+    if not last.is_file():
+        return None
+    try:
+        state = read_checkpoint(last)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    old = {k: v for k, v in state.get("config", {}).items() if k not in ignore}
+    new = {k: v for k, v in config.items() if k not in ignore}
+    if old != new:
+        diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
+        raise CLIError(f"{last} was made with other settings {diff} (saved, given); use another --out to start anew")
+    return state
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state()}
+
+
+def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any], start: int, desc: str,
+                  train_step: Callable[[dict], dict[str, float]], save_last: Callable[[int], None],
+                  shown: Callable[[dict[str, float]], dict[str, float]], every: int = 25) -> None:
+    """The resumable loop of ``train`` and ``meta-train``: iterations ``start .. args.iters`` over epoch-wise
+    permutations of ``ds`` fixed by ``args.seed``; ``train_step(batch) -> logs``; every ``args.save_every``
+    iterations (and at the end) ``save_last(iterations done)`` and ``out/log.csv`` (the logs of every
+    iteration, kept across resumes)."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", config)
+    device = device_of(args.device)
+    rows: list[dict] = []
+    bar = Progress(args.iters, desc, start=start, every=every)
+    t0 = time.perf_counter()
+    for step in range(start, args.iters):
+        logs = train_step(batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device))
+        rows.append({"step": step + 1, **{k: v for k, v in logs.items() if k != "step"},
+                     "elapsed": time.perf_counter() - t0})
+        bar.update(step + 1, **shown(logs))
+        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
+            save_last(step + 1)
+            _write_log(out, rows, start)
+
+
+def _write_log(out: Path, rows: list[dict], resumed_step: int) -> None:
+    path = out / "log.csv"
+    keep = []
+    if path.is_file() and resumed_step > 0:
+        with open(path, newline="") as f:
+            keep = [r for r in csv.DictReader(f) if int(r["step"]) <= resumed_step]
+    fields = list(rows[0]) if rows else (list(keep[0]) if keep else ["step"])
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(keep + rows)

@@ -30,15 +30,13 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
 def run_demo(args: argparse.Namespace) -> int:
     from torch.utils.data import default_collate
 
-    from ..adapters import auto_adapter
     from ..data import FolderDataset
     from ..data.io import write_image
     from ..data.synthetic import PRESETS, render_scene, write_scene
-    from ..losses import PhotometricConsistencyLoss
     from ..metrics import DepthMetricAccumulator
-    from ..models.registry import load_checkpoint
+    from ..models.registry import load_checkpoint, tta_config
     from ..tta import TTAWrapper
-    from ._common import CLIError, device_of, to_device, write_json
+    from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
     from ._figures import depth_rgb, error_rgb, labelled_grid
 
     if args.preset not in PRESETS:
@@ -50,12 +48,15 @@ def run_demo(args: argparse.Namespace) -> int:
         meta_model, meta_ckpt = load_checkpoint("casmvsnet-cpu-meta", map_location=device)
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(f"shipped checkpoint: {e}") from None
-    tta_cfg = meta_ckpt["config"].get("tta")
-    if not tta_cfg:
-        raise CLIError("the shipped meta checkpoint has no recommended TTA settings ('tta' in its config)")
+    try:
+        tta_cfg = tta_config(meta_ckpt)
+    except ValueError as e:
+        raise CLIError(f"shipped meta checkpoint: {e}") from None
+    if tta_cfg is None:
+        raise CLIError("the shipped meta checkpoint has no recommended TTA settings ('tta')")
     cfg = base_ckpt["config"]
     h, w = cfg["image_size"] or (96, 128)
-    views, photo = cfg["views"], tta_cfg.get("photo_views", 1)
+    views, photo = cfg["views"], tta_cfg.photo_views
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mvstta_demo_") as tmp:
@@ -65,19 +66,15 @@ def run_demo(args: argparse.Namespace) -> int:
         items = [ds[i] for i in range(len(ds))]
     print(f"scene: '{args.preset}' domain, {len(items)} reference views at {w}x{h} (WxH) "
           f"(rendered in {time.perf_counter() - t0:.1f}s)")
-    tta = TTAWrapper(meta_model, PhotometricConsistencyLoss(top_k=tta_cfg["top_k"]), steps=tta_cfg["steps"],
-                     lr=tta_cfg["lr"], params=tta_cfg.get("params"), model_views=views)
+    tta = TTAWrapper.from_config(meta_model, tta_cfg)
     accs = {"baseline": DepthMetricAccumulator(), "MVS-TTA": DepthMetricAccumulator()}
     seconds = {"baseline": 0.0, "MVS-TTA": 0.0}
     first = {}
     for i, item in enumerate(items):
         b = to_device(default_collate([item]), device)
-        gt, mask = b["depth"]["stage3"], b["mask"]["stage3"]
-        adapter = auto_adapter(b["proj_matrices"])
+        gt, mask = ground_truth(b)
         t = time.perf_counter()
-        with torch.no_grad():
-            base = base_model(b["imgs"][:, :views], adapter.select_views(b["proj_matrices"], views),
-                              b["depth_values"])["depth"]
+        base = predict(base_model, base_ckpt["backbone"], b, views)["depth"]
         seconds["baseline"] += time.perf_counter() - t
         t = time.perf_counter()
         full = tta(b["imgs"], b["proj_matrices"], b["depth_values"])["depth"]
@@ -95,8 +92,8 @@ def run_demo(args: argparse.Namespace) -> int:
         m = acc.compute()
         rows[name] = {**m, "seconds_per_sample": seconds[name] / len(items)}
         print(f"{name:10s}{m['rel']:8.3f}{m['tau_1.03']:10.2f}{m['tau_1.10']:10.2f}{rows[name]['seconds_per_sample']:10.3f}")
-    print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg['steps']} adaptation "
-          f"step(s), lr {tta_cfg['lr']:g}. One scene: see docs/results.md for the measured effect and its spread.")
+    print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg.steps} adaptation "
+          f"step(s), lr {tta_cfg.lr:g}. One scene: see docs/results.md for the measured effect and its spread.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,6 +104,6 @@ def run_demo(args: argparse.Namespace) -> int:
              ("baseline error (0-10%)", error_rgb(first["base"], g, v)),
              ("MVS-TTA error (0-10%)", error_rgb(first["full"], g, v))]
     write_image(out / "demo.png", labelled_grid(tiles, columns=3).astype(np.float64) / 255.0)
-    write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg})
+    write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg.to_dict()})
     print(f"wrote {out / 'demo.png'}")
     return 0

@@ -12,15 +12,24 @@ import numpy as np
 import torch
 
 from .._progress import Progress
-from ..adapters import auto_adapter
+from ..config import TTAConfig
 from ..data.io import write_image, write_pfm
-from ..losses import PhotometricConsistencyLoss
 from ..metrics import depth_metrics
 from ..models.registry import load_checkpoint
 from ..tta import TTAWrapper
-from ._common import CLIError, add_common, add_data_options, batch_of, dataset, device_of, write_json
+from ._common import (
+    CLIError,
+    adapter_for,
+    add_common,
+    add_data_options,
+    batch_of,
+    dataset,
+    device_of,
+    ground_truth,
+    predict,
+    write_json,
+)
 from ._figures import depth_rgb, error_rgb
-from .train import adapter_for
 
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
@@ -56,13 +65,13 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     torch.manual_seed(args.seed)
     n = args.views
     tta = None
-    if args.tta_steps > 0:
-        try:
-            tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=args.top_k), steps=args.tta_steps,
-                             lr=args.tta_lr, adapter=adapter_for(backbone), params=args.params, model_views=n,
-                             episodic=not args.continual)
-        except ValueError as e:
-            raise CLIError(str(e)) from None
+    try:
+        config = TTAConfig(steps=args.tta_steps, lr=args.tta_lr, params=args.params, model_views=n,
+                           episodic=not args.continual, top_k=args.top_k, photo_views=args.photo_views)
+        if config.steps > 0:
+            tta = TTAWrapper.from_config(model, config, adapter=adapter_for(backbone))
+    except ValueError as e:
+        raise CLIError(str(e)) from None
     out = Path(args.out)
     if not args.no_files:
         (out / "depth").mkdir(parents=True, exist_ok=True)
@@ -86,18 +95,14 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
         if tta is None:
-            adapter = adapter_for(backbone) or auto_adapter(proj)
-            with torch.no_grad():
-                pred = adapter.call(model, imgs[:, :n], adapter.select_views(proj, n), dv)
-            info = {}
+            pred, info = predict(model, backbone, batch, n), {}
         else:
             pred = tta(imgs, proj, dv)
             info = pred["tta"]
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         seconds = time.perf_counter() - t0
-        gt = batch["depth"]["stage3"] if isinstance(batch["depth"], dict) else batch["depth"]
-        mask = batch["mask"]["stage3"] if isinstance(batch["mask"], dict) else batch["mask"]
+        gt, mask = ground_truth(batch)
         depth = pred["depth"].detach()
         m = {k: float(v[0]) for k, v in depth_metrics(depth, gt, mask).items()}
         row = {"scene": batch["scene"][0], "ref_view": int(batch["ref_view"][0]), **m, "seconds": seconds}

@@ -3,28 +3,26 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import time
 from pathlib import Path
-from typing import Any
 
 import torch
 
-from .._progress import Progress
-from ..adapters import ExpectationDepth
+from .._functional import set_adaptation_mode
+from ..config import TTAConfig
 from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
 from ..meta import MetaAuxTrainer
-from ..models.registry import BACKBONES, build_model, load_checkpoint, read_checkpoint, save_checkpoint
+from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
 from ._common import (
     CLIError,
+    adapter_for,
     add_common,
     add_data_options,
-    batch_of,
     check_backbone,
     dataset,
     device_of,
-    step_indices,
-    write_json,
+    resume_state,
+    rng_state,
+    training_loop,
 )
 
 LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
@@ -33,13 +31,8 @@ LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
 
 def primary_loss(name: str, backbone: str):
     if name == "auto":
-        name = "cross-entropy" if BACKBONES[backbone][1].get("head") == "argmax" else "smooth-l1"
+        name = "cross-entropy" if get_backbone(backbone).head == "argmax" else "smooth-l1"
     return name, LOSSES[name]()
-
-
-def adapter_for(backbone: str):
-    """Argmax backbones adapt through expectation depth; the rest through their layout's adapter."""
-    return ExpectationDepth() if BACKBONES[backbone][1].get("head") == "argmax" else None
 
 
 def add_train_parser(sub: argparse._SubParsersAction) -> None:
@@ -82,37 +75,6 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_meta)
 
 
-def _resume(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device")) -> dict | None:
-    """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside)."""
-    last = out / "last.pt"
-    if not last.is_file():
-        return None
-    state = read_checkpoint(last)
-    old = {k: v for k, v in state["config"].items() if k not in ignore}
-    new = {k: v for k, v in config.items() if k not in ignore}
-    if old != new:
-        diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
-        raise CLIError(f"{last} was made with other settings {diff} (saved, given); use another --out to start anew")
-    return state
-
-
-def _log(out: Path, rows: list[dict], resumed_step: int) -> None:
-    path = out / "log.csv"
-    keep = []
-    if path.is_file() and resumed_step > 0:
-        with open(path, newline="") as f:
-            keep = [r for r in csv.DictReader(f) if int(r["step"]) <= resumed_step]
-    fields = list(rows[0]) if rows else (list(keep[0]) if keep else ["step"])
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(keep + rows)
-
-
-def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state()}
-
-
 def run_train(args: argparse.Namespace) -> int:
     backbone = check_backbone(args.backbone)
     device = device_of(args.device)
@@ -130,7 +92,7 @@ def run_train(args: argparse.Namespace) -> int:
     milestones = [int(0.6 * args.iters), int(0.8 * args.iters)]
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones, gamma=0.5)
     start = 0
-    state = _resume(out, config)
+    state = resume_state(out, config)
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -138,27 +100,23 @@ def run_train(args: argparse.Namespace) -> int:
         torch.set_rng_state(state["rng"]["torch"])
         start = int(state["step"])
         print(f"resuming {out / 'last.pt'} at iteration {start}/{args.iters}")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", config)
-    rows: list[dict] = []
-    bar = Progress(args.iters, f"train {backbone}", start=start)
-    t0 = time.perf_counter()
-    for step in range(start, args.iters):
-        batch = batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device)
+
+    def train_step(batch: dict) -> dict[str, float]:
         loss = loss_fn(model(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
         if not torch.isfinite(loss):
-            raise CLIError(f"non-finite training loss at iteration {step}; lower --lr")
+            raise CLIError(f"non-finite training loss at iteration {sched.last_epoch}; lower --lr")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
-        rows.append({"step": step + 1, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"],
-                     "seconds": time.perf_counter() - t0})
-        bar.update(step + 1, loss=float(loss.detach()))
-        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
-            save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(),
-                            scheduler=sched.state_dict(), step=step + 1, rng=_rng_state())
-            _log(out, rows, start)
+        return {"loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"]}
+
+    def save_last(done: int) -> None:
+        save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(),
+                        scheduler=sched.state_dict(), step=done, rng=rng_state())
+
+    training_loop(args, ds, out, config, start, f"train {backbone}", train_step, save_last,
+                  lambda logs: {"loss": logs["loss"]})
     save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
     print(f"wrote {out / 'model.pt'}")
     return 0
@@ -183,42 +141,33 @@ def run_meta(args: argparse.Namespace) -> int:
               "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
     ds = dataset(args, backbone, need_gt=True)
     torch.manual_seed(args.seed)
-    model = init_model.to(device).train()
-    if args.bn == "frozen":
-        for m in model.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                m.eval()
+    model = init_model.to(device)
+    if args.bn == "frozen":  # normalisation (and dropout) in eval mode: the rule of test-time adaptation
+        set_adaptation_mode(model)
+    else:
+        model.train()
     opt = torch.optim.Adam(model.parameters(), lr=args.beta)
     try:
-        trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
-                                 inner_steps=args.inner_steps, inner_lr=args.alpha, first_order=args.first_order,
-                                 adapter=adapter_for(backbone), params=args.params, model_views=args.views)
+        inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
+                          top_k=args.top_k, photo_views=args.photo_views)
+        trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
+                                             inner, first_order=args.first_order, adapter=adapter_for(backbone))
     except ValueError as e:
         raise CLIError(str(e)) from None
     start = 0
-    state = _resume(out, config)
+    state = resume_state(out, config)
     if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
+        trainer.load_state_dict(state)
         torch.set_rng_state(state["rng"]["torch"])
-        trainer.step_count = start = int(state["step"])
+        start = int(state.get("iteration", state["step"]))
         print(f"resuming {out / 'last.pt'} at meta-iteration {start}/{args.iters}")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", config)
-    rows: list[dict] = []
-    bar = Progress(args.iters, f"meta-train {backbone}", start=start, every=10)
-    t0 = time.perf_counter()
-    for step in range(start, args.iters):
-        batch = batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device)
-        logs = trainer.step(batch)
-        trainer.step_count = step + 1
-        rows.append({"step": step + 1, **{k: v for k, v in logs.items() if k != "step"},
-                     "elapsed": time.perf_counter() - t0})
-        bar.update(step + 1, primary=logs["primary_loss"], photo=logs.get("inner_loss_0", float("nan")))
-        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
-            save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(), step=step + 1,
-                            rng=_rng_state())
-            _log(out, rows, start)
-    save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
+
+    def save_last(done: int) -> None:
+        trainer.save(out / "last.pt", backbone=backbone, config=config, iteration=done, rng=rng_state())
+
+    training_loop(args, ds, out, config, start, f"meta-train {backbone}", trainer.step, save_last,
+                  lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
+                  every=10)
+    save_checkpoint(out / "model.pt", model, backbone, config, tta=inner, step=args.iters)
     print(f"wrote {out / 'model.pt'}")
     return 0

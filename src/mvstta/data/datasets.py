@@ -1,4 +1,9 @@
-"""``torch.utils.data.Dataset``\\ s for the MVSNet-family dataset layouts (design notes, section 4).
+"""``torch.utils.data.Dataset``\\ s for the MVSNet-family dataset trees (DTU, BlendedMVS, plain folders).
+
+Every tree holds, per scene, a ``pair.txt`` (each reference view's source views, best first) and, per view, an
+image and a cam file (world-to-camera extrinsic, intrinsic, depth range of the hypotheses), plus ground-truth
+depth maps (PFM) where it has them; :mod:`mvstta.data.io` reads these formats. The trees differ only in where
+the files are (one path template each, see the classes).
 
 Every dataset returns, per item, the batch dict the core consumes (``V = num_views + extra_views`` views,
 the reference first, then the source views of ``pair.txt`` in file order; ``S = stages``):
@@ -22,16 +27,15 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
-import torch
-from torch import Tensor
 from torch.utils.data import Dataset
 
-from ..geometry.cameras import proj_matrices_for, resize_images, stage_factors
-from .io import Camera, PathLike, _natural_key, read_cam, read_image, read_pair, read_pfm
+from . import _items
+from ._layouts import BLENDEDMVS, DTU_TEST, DTU_TRAIN, FOLDER, FileLayout, Sample, sorted_dirs
+from .io import PathLike, read_pair
 
 __all__ = [
     "BlendedMVSDataset",
@@ -44,49 +48,6 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class _Sample:
-    """One item: a scene, a reference view, its source views in pair order, and (DTU training) a light."""
-
-    scene: str
-    ref: int
-    sources: tuple[int, ...]
-    light: int | None = None
-
-
-# ----------------------------------------------------------------------------------------------- helpers
-def _nearest_indices(n_out: int, n_in: int) -> np.ndarray:
-    """Index ``round(i * n_in / n_out)`` (halves up), clipped to ``[0, n_in)``, for ``i < n_out``: ``(n_out,)``."""
-    i = np.arange(n_out, dtype=np.int64)
-    return np.clip((2 * i * n_in + n_out) // (2 * n_out), 0, n_in - 1)
-
-
-def _nearest_resize(arr: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Nearest-neighbour resize of ``(h0, w0)`` to ``(h, w)``, sampling source pixel ``(y h0 / h, x w0 / w)``."""
-    h, w = size
-    if arr.shape == (h, w):
-        return arr
-    iy = _nearest_indices(h, arr.shape[0])
-    ix = _nearest_indices(w, arr.shape[1])
-    return arr[iy[:, None], ix[None, :]]
-
-
-def _scale_intrinsic(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """K ``(3, 3)`` with its first row times ``sx`` and its second row times ``sy`` (MVSNet convention)."""
-    K = K.copy()
-    K[0] *= sx
-    K[1] *= sy
-    return K
-
-
-def _f32(x: np.ndarray) -> Tensor:
-    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-
-
-def _sorted_dirs(folder: Path, pattern: str = "*") -> list[Path]:
-    return sorted((p for p in folder.glob(pattern) if p.is_dir()), key=lambda p: _natural_key(p.name))
-
-
 def _check_int(name: str, value: object, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
@@ -97,8 +58,9 @@ def _check_int(name: str, value: object, low: int) -> int:
 class MVSDataset(Dataset):
     """Base of the MVS datasets: one item per (scene, reference view) of ``pair.txt``.
 
-    Subclasses say where the files are; this class reads, resizes, crops and builds cameras. Each item holds
-    ``V = num_views + extra_views`` views: the reference, then its source views in ``pair.txt`` order.
+    Subclasses say where the files are (a path-template description of their tree); this class reads,
+    resizes, crops and builds cameras. Each item holds ``V = num_views + extra_views`` views: the reference,
+    then its source views in ``pair.txt`` order.
 
     Args:
         root: the dataset folder.
@@ -123,6 +85,8 @@ class MVSDataset(Dataset):
 
     #: What the layout expects in ``root``, for error messages.
     expects: str = ""
+    #: Where the files are (set by each subclass).
+    _files: ClassVar[FileLayout | None] = None
 
     def __init__(
         self,
@@ -139,6 +103,10 @@ class MVSDataset(Dataset):
         scenes: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
+        if self._files is None:
+            raise NotImplementedError(f"{type(self).__name__} does not say where its files are (_files); use "
+                                      "FolderDataset, DTUTestDataset, DTUTrainDataset or BlendedMVSDataset")
+        files = self._files
         self.root = Path(root)
         self.num_views = _check_int("num_views", num_views, 2)
         self.extra_views = _check_int("extra_views", extra_views, 0)
@@ -162,72 +130,52 @@ class MVSDataset(Dataset):
         if isinstance(scenes, str):
             raise ValueError(f"scenes must be a list of scene names, got the string {scenes!r} (write [{scenes!r}])")
         if scenes is None:
-            self.scenes = self._discover_scenes()
+            self.scenes = files.discover(self.root)
         else:
             self.scenes = [str(s) for s in scenes]
             for s in self.scenes:
-                d = self._scene_dir(s)
+                d = files.scene_path(self.root, s)
                 if not d.is_dir():
                     raise FileNotFoundError(f"scene {s!r} not found: {d} is not a folder")
-        self._setup()
-        self._samples: list[_Sample] = []
-        need = self.num_views + self.extra_views - 1
+        self._has_depth = self._ground_truth_available()
+        self._samples: list[Sample] = []
+        lights = self.lights if files.per_light else (None,)
         for scene in self.scenes:
-            pair_path = self._pair_path(scene)
-            entries = []
-            for ref, src in read_pair(pair_path).items():
-                if len(src) < need:
-                    raise ValueError(
-                        f"{pair_path}: reference view {ref} has {len(src)} source view(s), but {need} were asked "
-                        f"for (num_views={self.num_views} + extra_views={self.extra_views} - 1 reference); "
-                        "lower num_views or extra_views")
-                entries.append((ref, tuple(v for v, _ in src[:need])))
-            self._samples.extend(self._scene_samples(scene, entries))
+            entries = self._pair_entries(scene)
+            name = files.scene_name(scene)
+            self._samples.extend(Sample(name, ref, sources, light) for light in lights for ref, sources in entries)
         if not self._samples:
             raise ValueError(f"no sample found in {self.root} (scenes: {self.scenes}); "
                              f"{type(self).__name__} expects {self.expects}")
 
-    # ---- what a layout says ---------------------------------------------------------------------------
-    def _discover_scenes(self) -> list[str]:
-        raise NotImplementedError
+    def _ground_truth_available(self) -> bool:
+        """Whether items carry ground truth; with optional depth folders, only when every scene has one."""
+        files = self._files
+        if files.depth is None:
+            return False
+        if not files.depth_optional:
+            return True
+        has = [files.has_depth_folder(self.root, s) for s in self.scenes]
+        if any(has) and not all(has):
+            missing = [s for s, h in zip(self.scenes, has) if not h]
+            folder = Path(files.depth).parent.name
+            warnings.warn(f"{self.root}: scenes {missing} have no {folder!r} folder; no ground truth is returned "
+                          "for any scene (so that every item has the same keys)", stacklevel=3)
+        return bool(has) and all(has)
 
-    def _scene_dir(self, scene: str) -> Path:
-        raise NotImplementedError
-
-    def _pair_path(self, scene: str) -> Path:
-        raise NotImplementedError
-
-    def _image_path(self, sample: _Sample, vid: int) -> Path:
-        raise NotImplementedError
-
-    def _cam_path(self, sample: _Sample, vid: int) -> Path:
-        raise NotImplementedError
-
-    def _depth_path(self, sample: _Sample) -> Path | None:
-        """Ground-truth depth of the reference view, or ``None`` where the layout has none."""
-        return None
-
-    def _mask_path(self, sample: _Sample) -> Path | None:
-        """Optional mask image of the reference view (used where the file exists)."""
-        return None
-
-    def _setup(self) -> None:
-        """Per-dataset preparation once the scenes are known."""
-
-    def _scene_samples(self, scene: str, entries: list[tuple[int, tuple[int, ...]]]) -> list[_Sample]:
-        """The items of one scene from its ``(ref, sources)`` pairs (in ``pair.txt`` order)."""
-        return [_Sample(scene, ref, sources) for ref, sources in entries]
-
-    def _intrinsic(self, cam: Camera, image_hw: tuple[int, int]) -> np.ndarray:
-        """K ``(3, 3)`` for the image as stored (``image_hw`` its size)."""
-        return cam.intrinsic
-
-    def _valid_range(self, cam: Camera) -> tuple[float, float] | None:
-        """Depth range outside which ground truth is masked out, or ``None``."""
-        return None
-
-    def _extra_keys(self, sample: _Sample) -> dict:
-        return {}
+    def _pair_entries(self, scene: str) -> list[tuple[int, tuple[int, ...]]]:
+        """``(ref, sources)`` of every ``pair.txt`` entry of ``scene``, in file order, ``V - 1`` sources each."""
+        need = self.num_views + self.extra_views - 1
+        pair_path = self._files.pair_path(self.root, scene)
+        entries = []
+        for ref, src in read_pair(pair_path).items():
+            if len(src) < need:
+                raise ValueError(
+                    f"{pair_path}: reference view {ref} has {len(src)} source view(s), but {need} were asked "
+                    f"for (num_views={self.num_views} + extra_views={self.extra_views} - 1 reference); "
+                    "lower num_views or extra_views")
+            entries.append((ref, tuple(v for v, _ in src[:need])))
+        return entries
 
     # ---- Dataset -----------------------------------------------------------------------------------------
     @property
@@ -246,110 +194,16 @@ class MVSDataset(Dataset):
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         sample = self._samples[index]
-        view_ids = (sample.ref, *sample.sources)
-
-        imgs, Ks, Es, ref_cam = [], [], [], None
-        ref_path, hw0 = None, None
-        for vid in view_ids:
-            path = self._image_path(sample, vid)
-            img = read_image(path)
-            if hw0 is None:
-                ref_path, hw0 = path, img.shape[:2]
-            elif img.shape[:2] != hw0:
-                raise ValueError(f"images of one sample differ in size: {ref_path} is {hw0[0]}x{hw0[1]} (HxW) "
-                                 f"but {path} is {img.shape[0]}x{img.shape[1]}")
-            cam = read_cam(self._cam_path(sample, vid))
-            ref_cam = cam if ref_cam is None else ref_cam
-            imgs.append(img)
-            Ks.append(self._intrinsic(cam, hw0))
-            Es.append(cam.extrinsic)
-        K = np.stack(Ks).astype(np.float64)
-        E = np.stack(Es).astype(np.float64)
-        images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()  # (V, 3, H0, W0)
-
-        # Ground truth, brought to the stored image size first.
-        gt = mask = None
-        depth_path = self._depth_path(sample)
-        if depth_path is not None:
-            gt = read_pfm(depth_path)
-            if gt.ndim == 3:
-                gt = gt[..., 0]
-            gt = _nearest_resize(gt, hw0)
-            mask = np.isfinite(gt) & (gt > 0)
-            gt = np.where(np.isfinite(gt), gt, 0.0)
-            mask_path = self._mask_path(sample)
-            if mask_path is not None and mask_path.is_file():
-                m = read_image(mask_path)[..., 0]
-                mask &= _nearest_resize(m, hw0) > 0.5
-            rng = self._valid_range(ref_cam)
-            if rng is not None:
-                mask &= (gt >= rng[0]) & (gt <= rng[1])
-
-        # Resize.
-        H, W = hw0
-        if self.image_size is not None and tuple(self.image_size) != (H, W):
-            h, w = self.image_size
-            images = resize_images(images, (h, w)).clamp(0.0, 1.0)
-            K = np.stack([_scale_intrinsic(k, w / W, h / H) for k in K])
-            if gt is not None:
-                gt, mask = _nearest_resize(gt, (h, w)), _nearest_resize(mask, (h, w))
-            H, W = h, w
-
-        # Centre-crop to multiples of divisible_by.
-        d = self.divisible_by
-        Hc, Wc = H // d * d, W // d * d
-        if Hc == 0 or Wc == 0:
-            raise ValueError(f"{ref_path}: image of {H}x{W} (HxW, after resizing) is smaller than "
-                             f"divisible_by={d}")
-        if (Hc, Wc) != (H, W):
-            top, left = (H - Hc) // 2, (W - Wc) // 2
-            images = images[:, :, top:top + Hc, left:left + Wc]
-            K = K.copy()
-            K[:, 0, 2] -= left
-            K[:, 1, 2] -= top
-            if gt is not None:
-                gt, mask = gt[top:top + Hc, left:left + Wc], mask[top:top + Hc, left:left + Wc]
-            H, W = Hc, Wc
-        req = 2 ** (self.stages - 1) if self.layout == "cascade" else 4
-        if H % req or W % req:
-            what = f"{self.stages} cascade stages" if self.layout == "cascade" else "the projection layout"
-            raise ValueError(f"{ref_path}: image of {H}x{W} (HxW, after resizing and cropping) is not divisible "
-                             f"by {req}, which {what} need(s); choose image_size or divisible_by accordingly")
-
-        out: dict = {"imgs": images.contiguous().float()}
-        cams = proj_matrices_for(self.layout, torch.from_numpy(K), torch.from_numpy(E), self.stages)
-        out["proj_matrices"] = {k: v.float() for k, v in cams.items()} if self.layout == "cascade" else cams.float()
-        steps = np.arange(self.num_depth, dtype=np.float64)
-        out["depth_values"] = _f32(ref_cam.depth_min + steps * ref_cam.depth_interval * self.interval_scale)
-        out["intrinsics"] = _f32(K)
-        out["extrinsics"] = _f32(E)
-        if gt is not None:
-            mask = mask.astype(np.float32)
-            if self.layout == "cascade":
-                factors = stage_factors(self.stages)
-                out["depth"] = {k: _f32(gt[::f, ::f]) for k, f in factors.items()}
-                out["mask"] = {k: _f32(mask[::f, ::f]) for k, f in factors.items()}
-            else:
-                out["depth"], out["mask"] = _f32(gt[::4, ::4]), _f32(mask[::4, ::4])
-        out["scene"] = sample.scene
-        out["ref_view"] = int(sample.ref)
-        out["view_ids"] = torch.tensor(view_ids, dtype=torch.long)
-        out.update(self._extra_keys(sample))
-        return out
+        item = _items.read_views(self._files, self.root, sample)
+        if self._has_depth:
+            item = _items.read_ground_truth(self._files, self.root, sample, item)
+        item = _items.crop(_items.resize(item, self.image_size), self.divisible_by)
+        _items.check_divisible(item, self.layout, self.stages)
+        return _items.pack(item, sample, layout=self.layout, stages=self.stages, num_depth=self.num_depth,
+                           interval_scale=self.interval_scale)
 
 
 # ----------------------------------------------------------------------------------------------- layouts
-def _folder_image(folder: Path, vid: int) -> Path:
-    """``folder/{vid:08}.jpg``, else ``.png``; FileNotFoundError naming both when neither exists."""
-    jpg = folder / f"{vid:08d}.jpg"
-    if jpg.is_file():
-        return jpg
-    png = jpg.with_suffix(".png")
-    if png.is_file():
-        return png
-    raise FileNotFoundError(f"missing image: {jpg} (nor {png.name})")
-
-
 class FolderDataset(MVSDataset):
     """A plain folder of scenes, the layout COLMAP-to-MVSNet converters write.
 
@@ -363,38 +217,8 @@ class FolderDataset(MVSDataset):
         **kwargs: the options of :class:`MVSDataset`.
     """
 
-    expects = "root/SCENE/images/{vid:08}.jpg|png, root/SCENE/cams/{vid:08}_cam.txt, root/SCENE/pair.txt"
-
-    def __init__(self, root: PathLike, **kwargs) -> None:
-        super().__init__(root, **kwargs)
-
-    def _discover_scenes(self) -> list[str]:
-        return [p.name for p in _sorted_dirs(self.root) if (p / "images").is_dir()]
-
-    def _scene_dir(self, scene: str) -> Path:
-        return self.root / scene
-
-    def _setup(self) -> None:
-        has = [(self._scene_dir(s) / "depths").is_dir() for s in self.scenes]
-        self._has_depth = bool(has) and all(has)
-        if any(has) and not all(has):
-            missing = [s for s, h in zip(self.scenes, has) if not h]
-            warnings.warn(f"{self.root}: scenes {missing} have no 'depths' folder; no ground truth is returned "
-                          "for any scene (so that every item has the same keys)", stacklevel=3)
-
-    def _pair_path(self, scene: str) -> Path:
-        return self._scene_dir(scene) / "pair.txt"
-
-    def _image_path(self, sample: _Sample, vid: int) -> Path:
-        return _folder_image(self._scene_dir(sample.scene) / "images", vid)
-
-    def _cam_path(self, sample: _Sample, vid: int) -> Path:
-        return self._scene_dir(sample.scene) / "cams" / f"{vid:08d}_cam.txt"
-
-    def _depth_path(self, sample: _Sample) -> Path | None:
-        if not self._has_depth:
-            return None
-        return self._scene_dir(sample.scene) / "depths" / f"{sample.ref:08d}.pfm"
+    _files = FOLDER
+    expects = FOLDER.expects
 
 
 class DTUTestDataset(FolderDataset):
@@ -407,10 +231,8 @@ class DTUTestDataset(FolderDataset):
         **kwargs: the options of :class:`MVSDataset`.
     """
 
-    expects = "root/scanN/images/{vid:08}.jpg, root/scanN/cams/{vid:08}_cam.txt, root/scanN/pair.txt"
-
-    def _discover_scenes(self) -> list[str]:
-        return [p.name for p in _sorted_dirs(self.root, "scan*")]
+    _files = DTU_TEST
+    expects = DTU_TEST.expects
 
 
 class DTUTrainDataset(MVSDataset):
@@ -430,9 +252,8 @@ class DTUTrainDataset(MVSDataset):
             ``Rectified/scan*_train``).
     """
 
-    expects = ("root/Cameras/train/{vid:08}_cam.txt, root/Cameras/pair.txt, "
-               "root/Rectified/scanN_train/rect_{vid+1:03}_{light}_r5000.png, "
-               "root/Depths/scanN_train/depth_map_{vid:04}.pfm")
+    _files = DTU_TRAIN
+    expects = DTU_TRAIN.expects
 
     def __init__(self, root: PathLike, lights: Iterable[int] = range(7), **kwargs) -> None:
         if isinstance(lights, (int, np.integer)):
@@ -441,40 +262,6 @@ class DTUTrainDataset(MVSDataset):
         if not self.lights:
             raise ValueError("lights must name at least one light index (DTU has 0..6)")
         super().__init__(root, **kwargs)
-
-    @staticmethod
-    def _scan(scene: str) -> str:
-        return scene[: -len("_train")] if scene.endswith("_train") else scene
-
-    def _discover_scenes(self) -> list[str]:
-        return [self._scan(p.name) for p in _sorted_dirs(self.root / "Rectified", "scan*_train")]
-
-    def _scene_dir(self, scene: str) -> Path:
-        return self.root / "Rectified" / f"{self._scan(scene)}_train"
-
-    def _pair_path(self, scene: str) -> Path:
-        return self.root / "Cameras" / "pair.txt"
-
-    def _scene_samples(self, scene: str, entries: list[tuple[int, tuple[int, ...]]]) -> list[_Sample]:
-        return [_Sample(self._scan(scene), ref, sources, light) for light in self.lights for ref, sources in entries]
-
-    def _image_path(self, sample: _Sample, vid: int) -> Path:
-        return self._scene_dir(sample.scene) / f"rect_{vid + 1:03d}_{sample.light}_r5000.png"
-
-    def _cam_path(self, sample: _Sample, vid: int) -> Path:
-        return self.root / "Cameras" / "train" / f"{vid:08d}_cam.txt"
-
-    def _depth_path(self, sample: _Sample) -> Path:
-        return self.root / "Depths" / f"{sample.scene}_train" / f"depth_map_{sample.ref:04d}.pfm"
-
-    def _mask_path(self, sample: _Sample) -> Path:
-        return self.root / "Depths" / f"{sample.scene}_train" / f"depth_visual_{sample.ref:04d}.png"
-
-    def _intrinsic(self, cam: Camera, image_hw: tuple[int, int]) -> np.ndarray:
-        return _scale_intrinsic(cam.intrinsic, 4.0, 4.0)
-
-    def _extra_keys(self, sample: _Sample) -> dict:
-        return {"light": int(sample.light)}
 
 
 class BlendedMVSDataset(MVSDataset):
@@ -490,32 +277,8 @@ class BlendedMVSDataset(MVSDataset):
         **kwargs: the options of :class:`MVSDataset`.
     """
 
-    expects = ("root/SCENE/blended_images/{vid:08}.jpg, root/SCENE/cams/{vid:08}_cam.txt, root/SCENE/cams/pair.txt, "
-               "root/SCENE/rendered_depth_maps/{vid:08}.pfm")
-
-    def __init__(self, root: PathLike, **kwargs) -> None:
-        super().__init__(root, **kwargs)
-
-    def _discover_scenes(self) -> list[str]:
-        return [p.name for p in _sorted_dirs(self.root) if (p / "blended_images").is_dir()]
-
-    def _scene_dir(self, scene: str) -> Path:
-        return self.root / scene
-
-    def _pair_path(self, scene: str) -> Path:
-        return self._scene_dir(scene) / "cams" / "pair.txt"
-
-    def _image_path(self, sample: _Sample, vid: int) -> Path:
-        return self._scene_dir(sample.scene) / "blended_images" / f"{vid:08d}.jpg"
-
-    def _cam_path(self, sample: _Sample, vid: int) -> Path:
-        return self._scene_dir(sample.scene) / "cams" / f"{vid:08d}_cam.txt"
-
-    def _depth_path(self, sample: _Sample) -> Path:
-        return self._scene_dir(sample.scene) / "rendered_depth_maps" / f"{sample.ref:08d}.pfm"
-
-    def _valid_range(self, cam: Camera) -> tuple[float, float] | None:
-        return None if cam.depth_max is None else (cam.depth_min, cam.depth_max)
+    _files = BLENDEDMVS
+    expects = BLENDEDMVS.expects
 
 
 # ----------------------------------------------------------------------------------------------- detection
@@ -545,7 +308,7 @@ def detect_layout(root: PathLike) -> str:
         raise FileNotFoundError(f"dataset root is not a folder: {root}")
     if (root / "Cameras").is_dir() and (root / "Rectified").is_dir():
         return "dtu_train"
-    subs = _sorted_dirs(root)
+    subs = sorted_dirs(root)
     if any((p / "blended_images").is_dir() for p in subs):
         return "blendedmvs"
     if any((p / "images").is_dir() for p in subs):

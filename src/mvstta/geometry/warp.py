@@ -100,6 +100,13 @@ def inverse_warp(
         >>> torch.allclose(warped, img, atol=1e-5), bool(valid.all())
         (True, True)
     """
+    if _checks.checks_enabled():
+        _check_warp_inputs(src_image, depth, intrinsics_ref, intrinsics_src, src_from_ref)
+    return _inverse_warp(src_image, depth, intrinsics_ref, intrinsics_src, src_from_ref, eps)
+
+
+def _check_warp_inputs(src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor,
+                       src_from_ref: Tensor) -> None:
     _checks.check_rank(src_image, "src_image", 4, "(B, C, Hs, Ws)")
     _checks.check_rank(depth, "depth", 4, "(B, 1, h, w)")
     if depth.shape[1] != 1:
@@ -115,7 +122,6 @@ def inverse_warp(
         _checks.check_dim_equal(src_image, "src_image", 0, t, n, 0, "batch size")
     if src_image.shape[-1] < 2 or src_image.shape[-2] < 2:
         raise ValueError(f"src_image must be at least 2x2 pixels, got {tuple(src_image.shape)}")
-    return _inverse_warp(src_image, depth, intrinsics_ref, intrinsics_src, src_from_ref, eps)
 
 
 def _inverse_warp(

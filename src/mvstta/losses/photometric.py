@@ -153,13 +153,15 @@ class PhotometricConsistencyLoss(nn.Module):
     def forward(
         self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor, return_maps: bool = False
     ) -> Tensor | tuple[Tensor, PhotometricMaps]:
-        self.check_inputs(depth, imgs, intrinsics, extrinsics)
+        if _checks.checks_enabled():
+            self.check_inputs(depth, imgs, intrinsics, extrinsics)
         return self.compute(depth, imgs, intrinsics, extrinsics, return_maps=return_maps)
 
     def compute(
         self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor, return_maps: bool = False
     ) -> Tensor | tuple[Tensor, PhotometricMaps]:
-        """The loss without input checks (callers that checked once, e.g. inside an adaptation loop)."""
+        """The loss without input checks (:meth:`forward` runs them first unless turned off, see
+        :func:`~mvstta.input_checks`). Subclasses that change the loss override this method."""
         B, V = imgs.shape[:2]
         h, w = depth.shape[-2:]
         M = V - 1

@@ -1,9 +1,25 @@
-"""Reference MVS backbones with the public call and output contract (design.md §1), and checkpoints."""
+"""Reference MVS backbones with the public call and output contract, and checkpoints.
+
+The backbones are called as the public MVS code calls its models, ``model(imgs, proj_matrices, depth_values)``
+with ``imgs`` ``(B, V, 3, H, W)`` in [0, 1], cameras in the cascade (CasMVSNet) or single (MVSNet) layout of
+:mod:`mvstta.geometry.cameras`, ``depth_values`` ``(B, D)``, and return a dict with the final ``depth``
+``(B, h, w)`` (cascade models also ``stageK`` dicts, each with ``depth``, ``prob_volume`` and ``depth_values``).
+"""
 
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
-from .registry import BACKBONES, build_model, load_checkpoint, save_checkpoint, shipped_checkpoint
+from .registry import (
+    BACKBONES,
+    Backbone,
+    build_model,
+    get_backbone,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+    shipped_checkpoint,
+    tta_config,
+)
 from .tiny import TinyMVSNet
 
-__all__ = ["BACKBONES", "CasMVSNet", "MVSNet", "TinyMVSNet", "build_model", "load_checkpoint", "save_checkpoint",
-           "shipped_checkpoint"]
+__all__ = ["BACKBONES", "Backbone", "CasMVSNet", "MVSNet", "TinyMVSNet", "build_model", "get_backbone",
+           "load_checkpoint", "read_checkpoint", "save_checkpoint", "shipped_checkpoint", "tta_config"]

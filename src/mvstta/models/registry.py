@@ -4,60 +4,92 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from .._atomic import atomic_torch_save
+from .._checkpoint import read_checkpoint, write_checkpoint
+from ..config import TTAConfig
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
 from .tiny import TinyMVSNet
 
-__all__ = ["BACKBONES", "build_model", "load_checkpoint", "save_checkpoint", "shipped_checkpoint"]
+__all__ = ["BACKBONES", "Backbone", "build_model", "get_backbone", "load_checkpoint", "read_checkpoint",
+           "save_checkpoint", "shipped_checkpoint", "tta_config"]
+
+
+@dataclass(frozen=True)
+class Backbone:
+    """A named backbone configuration.
+
+    Attributes:
+        cls: the model class.
+        kwargs: its constructor arguments.
+        layout: its camera layout, ``"cascade"`` or ``"projection"``.
+    """
+
+    cls: type[nn.Module]
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    layout: str = "cascade"
+
+    @property
+    def head(self) -> str:
+        """``"expectation"`` (soft-argmax depth) or ``"argmax"`` (winner-take-all: no depth gradient)."""
+        return self.kwargs.get("head", "expectation")
+
+    def build(self) -> nn.Module:
+        return self.cls(**self.kwargs)
+
 
 CPU_CASMVSNET = {"ndepths": (16, 8, 8), "interval_ratios": (8.0, 4.0, 2.0), "base_channels": 4,
                  "cr_base_channels": (4, 4, 4)}
 
-#: name -> (class, constructor arguments, camera layout)
-BACKBONES: dict[str, tuple[type[nn.Module], dict[str, Any], str]] = {
-    "casmvsnet": (CasMVSNet, {}, "cascade"),
-    "casmvsnet-cpu": (CasMVSNet, CPU_CASMVSNET, "cascade"),
-    "casmvsnet-argmax-cpu": (CasMVSNet, {**CPU_CASMVSNET, "head": "argmax"}, "cascade"),
-    "mvsnet": (MVSNet, {}, "projection"),
-    "mvsnet-cpu": (MVSNet, {"base_channels": 4, "cr_base_channels": 4}, "projection"),
-    "tiny": (TinyMVSNet, {}, "cascade"),
+BACKBONES: dict[str, Backbone] = {
+    "casmvsnet": Backbone(CasMVSNet),
+    "casmvsnet-cpu": Backbone(CasMVSNet, CPU_CASMVSNET),
+    "casmvsnet-argmax-cpu": Backbone(CasMVSNet, {**CPU_CASMVSNET, "head": "argmax"}),
+    "mvsnet": Backbone(MVSNet, layout="projection"),
+    "mvsnet-cpu": Backbone(MVSNet, {"base_channels": 4, "cr_base_channels": 4}, layout="projection"),
+    "tiny": Backbone(TinyMVSNet),
 }
 
-FORMAT = "mvstta-checkpoint-1"
 _SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def get_backbone(name: str) -> Backbone:
+    """The registered backbone ``name`` (see :data:`BACKBONES`)."""
+    if name not in BACKBONES:
+        raise ValueError(f"unknown backbone {name!r}; choose from {sorted(BACKBONES)}")
+    return BACKBONES[name]
 
 
 def build_model(name: str) -> nn.Module:
     """A freshly initialised backbone by name (see :data:`BACKBONES`)."""
-    if name not in BACKBONES:
-        raise ValueError(f"unknown backbone {name!r}; choose from {sorted(BACKBONES)}")
-    cls, kwargs, _ = BACKBONES[name]
-    return cls(**kwargs)
-
-
-def layout_of(name: str) -> str:
-    """Camera layout (``"cascade"`` or ``"projection"``) of a named backbone."""
-    return BACKBONES[name][2]
+    return get_backbone(name).build()
 
 
 def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, config: Mapping[str, Any],
-                    **state: Any) -> Path:
-    """Write ``{"format", "backbone", "config", "model", **state}`` atomically (temporary file, then rename).
+                    *, tta: TTAConfig | None = None, **state: Any) -> Path:
+    """Write ``{"format", "backbone", "config", "model", "tta", **state}`` atomically (temporary file, then
+    rename).
 
-    ``state`` may hold an optimizer/scheduler state dict, the step count, RNG states: anything
-    ``torch.load(weights_only=True)`` can read back.
+    Args:
+        tta: the adaptation the weights are made for, read back by :func:`tta_config`.
+        state: an optimizer/scheduler state dict, the step count, RNG states: anything
+            ``torch.load(weights_only=True)`` can read back.
     """
-    path = Path(path)
-    atomic_torch_save({"format": FORMAT, "backbone": backbone, "config": dict(config), "model": model.state_dict(),
-                  **state}, path)
-    return path
+    entries = {"backbone": backbone, "config": dict(config), "model": model.state_dict(), **state}
+    if tta is not None:
+        entries["tta"] = tta.to_dict()
+    return write_checkpoint(path, entries)
+
+
+def tta_config(ckpt: Mapping[str, Any]) -> TTAConfig | None:
+    """The :class:`~mvstta.TTAConfig` stored in a checkpoint dict, or ``None`` when it has none."""
+    return None if ckpt.get("tta") is None else TTAConfig.from_dict(ckpt["tta"])
 
 
 def shipped_checkpoint(name: str) -> Path:
@@ -67,21 +99,6 @@ def shipped_checkpoint(name: str) -> Path:
         have = sorted(p.stem for p in _SHIPPED.glob("*.pt"))
         raise FileNotFoundError(f"no shipped checkpoint {name!r} (looked for {path}); shipped: {have}")
     return path
-
-
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw checkpoint dict, loaded with ``weights_only=True``; errors name the file."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {p}")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{p} is not a readable checkpoint: {e}") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{p} is not an mvstta checkpoint (expected a dict with format={FORMAT!r}); "
-                         "to load a bare state dict, build the model and call load_state_dict")
-    return ckpt
 
 
 def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
@@ -99,6 +116,8 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
         path = _SHIPPED / f"{path}.pt"
     ckpt = read_checkpoint(path)
     name = ckpt.get("backbone")
+    if name not in BACKBONES:
+        raise ValueError(f"{path}: unknown backbone {name!r}; known: {sorted(BACKBONES)}")
     if backbone is not None and name != backbone:
         raise ValueError(f"{path} is a {name!r} checkpoint, not {backbone!r}")
     model = build_model(name)

@@ -1,8 +1,9 @@
-"""Analytic ray intersection with the scene primitives (private).
+"""Camera rays and their analytic intersection with the scene primitives (private).
 
 Rays are ``origins + t * dirs`` with ``origins`` ``(3,)`` (one camera) or ``(N, 3)`` (one per ray, e.g.
-shadow rays) and ``dirs`` ``(N, 3)``. Every function returns ``(t (N,), normal (N, 3))`` with ``t = inf``
-where the ray misses (or only hits behind ``eps``).
+shadow rays) and ``dirs`` ``(N, 3)``. :func:`intersect` returns ``(t (N,), normal (N, 3))`` with ``t = inf``
+where the ray misses (or only hits behind ``eps``); :func:`cast` the nearest hit among several primitives.
+:func:`camera_rays` makes the per-pixel rays of a camera, scaled so that ``t`` is the z-depth of the hit.
 """
 
 from __future__ import annotations
@@ -48,6 +49,44 @@ def _inf_where(ok: Tensor, t: Tensor) -> Tensor:
 
 def _safe(x: Tensor) -> Tensor:
     return torch.where(x.abs() > 1e-12, x, torch.full_like(x, 1e-12))
+
+
+def camera_rays(K: Tensor, E: Tensor, height: int, width: int, ss: int = 1) -> tuple[Tensor, Tensor]:
+    """Rays of a camera through ``ss x ss`` evenly spaced points of every pixel (its centre for ``ss = 1``).
+
+    Args:
+        K: ``(3, 3)`` intrinsics; E: ``(4, 4)`` world-to-camera extrinsic.
+        height, width: image size; ss: rays per pixel along each axis.
+
+    Returns:
+        the camera centre ``(3,)`` and world directions ``(height * ss, width * ss, 3)`` with camera-z
+        component 1 (so the ray parameter of a hit is its z-depth).
+
+    Example:
+        >>> K = torch.tensor([[50.0, 0.0, 9.5], [0.0, 50.0, 7.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> centre, dirs = camera_rays(K, torch.eye(4, dtype=torch.float64), 16, 20, ss=2)
+        >>> centre.tolist(), dirs.shape, dirs[..., 2].unique().tolist()
+        ([0.0, 0.0, 0.0], torch.Size([32, 40, 3]), [1.0])
+    """
+    offs = (torch.arange(ss, dtype=K.dtype) + 0.5) / ss - 0.5
+    ys = (torch.arange(height, dtype=K.dtype)[:, None] + offs[None]).reshape(-1)
+    xs = (torch.arange(width, dtype=K.dtype)[:, None] + offs[None]).reshape(-1)
+    y, x = torch.meshgrid(ys, xs, indexing="ij")
+    pix = torch.stack((x, y, torch.ones_like(x)), -1)
+    cam = pix @ torch.linalg.inv(K).T
+    R, t = E[:3, :3], E[:3, 3]
+    return -R.T @ t, cam @ R
+
+
+def cast(prims: list, origin: Tensor, dirs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Nearest hit of each ray among ``prims``: ``t (N,)`` (inf for none), ``normal (N, 3)`` and the index
+    ``(N,)`` of the primitive hit, -1 for none."""
+    ts, ns = zip(*(intersect(p, origin, dirs) for p in prims))
+    T = torch.stack(ts)  # (P, N)
+    t, idx = T.min(0)
+    n = torch.stack(ns)[idx, torch.arange(dirs.shape[0])]
+    idx = torch.where(torch.isfinite(t), idx, torch.full_like(idx, -1))
+    return t, n, idx
 
 
 def intersect(prim: object, origins: Tensor, dirs: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:

@@ -7,7 +7,9 @@ import math
 import torch
 from torch import Tensor
 
+from ..._nested import map_nested
 from ...geometry.cameras import proj_matrices_for, stage_factors
+from ._primitives import Plane, camera_rays, cast
 
 __all__ = ["look_at", "textured_plane_scene"]
 
@@ -29,19 +31,18 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
 
 def _render_plane(K: Tensor, E: Tensor, h: int, w: int, normal: Tensor, offset: float,
                   freqs: Tensor, phases: Tensor) -> tuple[Tensor, Tensor]:
-    """Ray-cast the plane ``normal . X = offset`` textured by sinusoids; returns ((3, h, w) image, (h, w) depth)."""
-    R, t = E[:3, :3], E[:3, 3]
-    C = -R.T @ t
-    y, x = torch.meshgrid(torch.arange(h, dtype=K.dtype), torch.arange(w, dtype=K.dtype), indexing="ij")
-    pix = torch.stack((x, y, torch.ones_like(x)), dim=-1)  # (h, w, 3)
-    rays_cam = pix @ torch.linalg.inv(K).T  # z = 1 in the camera frame
-    rays_world = rays_cam @ R  # R^T applied to each ray
-    s = (offset - normal @ C) / (rays_world @ normal)
-    X = C + s[..., None] * rays_world  # (h, w, 3) world points
-    # Texture: per channel a sum of sinusoids of the in-plane position.
+    """Ray-cast the plane ``normal . X = offset`` textured by sinusoids; returns ((3, h, w) image, (h, w) depth).
+
+    ``freqs`` ``(3, J, 2)`` and ``phases`` ``(3, J)``: per channel ``J`` sinusoids of the in-plane position
+    ``X[:2]``. Depth is 0 where the plane is not in front of the camera.
+    """
+    C, rays = camera_rays(K, E, h, w)  # rays (h, w, 3) with camera-z 1: the ray parameter is the z-depth
+    s, _, idx = cast([Plane(normal, offset)], C, rays.reshape(-1, 3))
+    s = torch.where(idx >= 0, s, torch.zeros_like(s)).reshape(h, w)
+    X = C + s[..., None] * rays  # (h, w, 3) world points
     arg = torch.einsum("hwk,cjk->chwj", X[..., :2], freqs) + phases[:, None, None, :]
     img = 0.5 + 0.5 * torch.sin(arg).mean(-1) * 0.9
-    return img.clamp(0, 1), s  # depth along z of the camera equals s (rays have z = 1)
+    return img.clamp(0, 1), s
 
 
 def textured_plane_scene(
@@ -134,12 +135,4 @@ def textured_plane_scene(
     else:
         result["depth"] = gt_at(0.25)
         result["mask"] = (result["depth"] > 0).to(f64)
-    return _to(result, dtype, device)
-
-
-def _to(x, dtype, device):
-    if isinstance(x, Tensor):
-        return x.to(dtype=dtype, device=device)
-    if isinstance(x, dict):
-        return {k: _to(v, dtype, device) for k, v in x.items()}
-    return x
+    return map_nested(lambda t: t.to(dtype=dtype, device=device), result)

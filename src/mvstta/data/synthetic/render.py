@@ -11,49 +11,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+from kornia.filters import gaussian_blur2d
 from torch import Tensor
 
 from ..._progress import Progress
 from ..io import Camera, write_cam, write_image, write_pair, write_pfm
-from ._primitives import Box, Cylinder, Plane, Sphere, intersect
-from .plane import look_at
+from ._primitives import camera_rays, cast, intersect
+from ._scenes import SceneObject, camera_rig, object_scene, outdoor_scene
 from .presets import DomainPreset, get_preset
 
 __all__ = ["SyntheticScene", "generate_dataset", "render_scene", "write_scene"]
 
 GENERATOR_VERSION = 1
 NUM_DEPTH = 192
-
-
-@dataclass
-class _Texture:
-    base: Tensor  # (3,) albedo
-    dirs: Tensor  # (K, 3) unit wave directions
-    freqs: Tensor  # (K,) cycles per scene unit
-    phases: Tensor  # (K, 3)
-    amps: Tensor  # (K,)
-    contrast: float
-    stripes: bool = False
-
-    def __call__(self, X: Tensor) -> Tensor:
-        """Albedo at world points ``X (N, 3)`` -> ``(N, 3)``: mostly luminance texture, a little chroma."""
-        arg = 2 * math.pi * (X @ self.dirs.T) * self.freqs  # (N, K)
-        if self.stripes:
-            pattern = torch.tanh(4.0 * torch.sin(arg[:, :1] + self.phases[0, 0])).expand(-1, 3)
-        else:
-            waves = torch.sin(arg[:, :, None] + self.phases[None])  # (N, K, 3)
-            w = self.amps[None, :, None] / self.amps.sum()
-            lum = (waves[..., :1] * w).sum(1)  # shared by the channels
-            chroma = (waves * w).sum(1)
-            pattern = 1.8 * (0.85 * lum + 0.35 * chroma)  # sums of waves rarely reach +-1: spread them
-        return (self.base * (1.0 + self.contrast * 0.6 * pattern)).clamp(0.0, 1.0)
-
-
-@dataclass
-class _Object:
-    prim: object
-    texture: _Texture
 
 
 @dataclass
@@ -81,130 +51,11 @@ class SyntheticScene:
     meta: dict = field(default_factory=dict)
 
 
-# --------------------------------------------------------------------------------------------- sampling
-def _texture(rng: np.random.Generator, preset: DomainPreset, unit: float, force: str | None = None) -> _Texture:
-    kind = force or preset.texture
-    stripes = False
-    contrast = preset.texture_contrast
-    if kind == "mixed":
-        stripes = rng.random() < 0.5
-        contrast = 1.0 if stripes else contrast
-    K = 12
-    dirs = rng.normal(size=(K, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    periods = np.exp(rng.uniform(np.log(unit / 10), np.log(unit), size=K))
-    if stripes:
-        periods[0] = unit / 5
-    amps = periods**0.5
-    base = rng.uniform(0.25, 0.85, size=3)
-    phases = rng.uniform(0, 2 * np.pi, size=(K, 3))
-
-    def t(x: np.ndarray) -> Tensor:
-        return torch.tensor(x, dtype=torch.float64)
-
-    return _Texture(t(base), t(dirs), t(1.0 / periods), t(phases), t(amps), float(contrast), stripes)
-
-
-def _object_scene(rng: np.random.Generator, preset: DomainPreset) -> tuple[list[_Object], float]:
-    """A few primitives on a table (millimetres)."""
-    t = lambda *v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
-    objs = [_Object(Plane(t(0.0, 0.0, 1.0), 0.0), _texture(rng, preset, 100.0))]
-    for _ in range(int(rng.integers(3, 6))):
-        r = rng.uniform(0, 110)
-        a = rng.uniform(0, 2 * np.pi)
-        x, y = r * np.cos(a), r * np.sin(a)
-        kind = rng.choice(["sphere", "box", "cylinder"])
-        size = rng.uniform(30, 80)
-        if kind == "sphere":
-            prim = Sphere(t(x, y, size), float(size))
-        elif kind == "box":
-            half = rng.uniform(0.5, 1.0, size=3) * size
-            prim = Box(t(x, y, half[2]), torch.tensor(half, dtype=torch.float64), float(rng.uniform(0, np.pi)))
-        else:
-            prim = Cylinder(t(x, y, 0.0), float(size * rng.uniform(0.4, 0.8)), float(size * rng.uniform(1.2, 2.5)))
-        objs.append(_Object(prim, _texture(rng, preset, 60.0)))
-    return objs, 100.0
-
-
-def _outdoor_scene(rng: np.random.Generator, preset: DomainPreset) -> tuple[list[_Object], float]:
-    """A city block: boxes and towers on a ground plane (metres)."""
-    t = lambda *v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
-    # A finite ground (beyond it: sky), so depth stays bounded as in real outdoor captures.
-    ground = Box(t(0.0, 0.0, -0.5), t(110.0, 110.0, 0.5), 0.0)
-    objs = [_Object(ground, _texture(rng, preset, 40.0))]
-    for _ in range(int(rng.integers(14, 22))):
-        x, y = rng.uniform(-40, 40, size=2)
-        if rng.random() < 0.75:
-            half = np.array([rng.uniform(2, 7), rng.uniform(2, 7), rng.uniform(2, 14)])
-            prim = Box(t(x, y, half[2]), torch.tensor(half, dtype=torch.float64), float(rng.uniform(0, np.pi)))
-        elif rng.random() < 0.5:
-            prim = Cylinder(t(x, y, 0.0), float(rng.uniform(1.5, 4)), float(rng.uniform(6, 30)))
-        else:
-            r = rng.uniform(2, 5)
-            prim = Sphere(t(x, y, r), float(r))
-        objs.append(_Object(prim, _texture(rng, preset, 20.0)))
-    return objs, 10.0
-
-
-def _cameras(rng: np.random.Generator, preset: DomainPreset, views: int, height: int, width: int
-             ) -> tuple[Tensor, Tensor]:
-    f64 = torch.float64
-    up = torch.tensor([0.0, 0.0, 1.0], dtype=f64)
-    Ks, Es = [], []
-    base_az = rng.uniform(0, 2 * np.pi)
-    for v in range(views):
-        if preset.rig == "cap":
-            rows = 2 if views > 4 else 1
-            row = v % rows
-            per_row = math.ceil(views / rows)
-            az = base_az + np.radians(-40 + 80 * ((v // rows) + 0.5 * row) / max(per_row - 0.5, 1))
-            el = np.radians(38 + 14 * row + rng.uniform(-2, 2))
-            dist = rng.uniform(560, 640)
-            eye = torch.tensor([dist * np.cos(el) * np.cos(az), dist * np.cos(el) * np.sin(az), dist * np.sin(el)],
-                               dtype=f64)
-            target = torch.tensor(rng.uniform(-15, 15, size=3) + [0, 0, 30], dtype=f64)
-            focal = 2.2 * width
-        else:
-            s = v / max(views - 1, 1)
-            az = base_az + np.radians(-35 + 70 * s)
-            radius = 80 + 6 * np.sin(3 * s + rng.uniform(0, 1))
-            eye = torch.tensor([radius * np.cos(az), radius * np.sin(az), 36 + 8 * np.sin(2 * np.pi * s)], dtype=f64)
-            target = torch.tensor([rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(0, 6)], dtype=f64)
-            focal = 1.2 * width
-        focal *= 1.0 + rng.uniform(-0.02, 0.02)
-        K = torch.tensor([[focal, 0.0, (width - 1) / 2 + rng.uniform(-2, 2)],
-                          [0.0, focal * (1.0 + rng.uniform(-0.01, 0.01)), (height - 1) / 2 + rng.uniform(-2, 2)],
-                          [0.0, 0.0, 1.0]], dtype=f64)
-        Ks.append(K)
-        Es.append(look_at(eye, target, up))
-    return torch.stack(Ks), torch.stack(Es)
-
-
 # --------------------------------------------------------------------------------------------- rendering
-def _rays(K: Tensor, E: Tensor, height: int, width: int, ss: int) -> tuple[Tensor, Tensor]:
-    """Camera centre (3,) and world ray directions (H*ss, W*ss, 3) with camera-z component 1."""
-    offs = (torch.arange(ss, dtype=K.dtype) + 0.5) / ss - 0.5
-    ys = (torch.arange(height, dtype=K.dtype)[:, None] + offs[None]).reshape(-1)
-    xs = (torch.arange(width, dtype=K.dtype)[:, None] + offs[None]).reshape(-1)
-    y, x = torch.meshgrid(ys, xs, indexing="ij")
-    pix = torch.stack((x, y, torch.ones_like(x)), -1)
-    cam = pix @ torch.linalg.inv(K).T
-    R, t = E[:3, :3], E[:3, 3]
-    return -R.T @ t, cam @ R
-
-
-def _cast(objs: list[_Object], origin: Tensor, dirs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Nearest hit of each ray: (t (N,), normal (N, 3), object index (N,), -1 for none)."""
-    ts, ns = zip(*(intersect(o.prim, origin, dirs) for o in objs))
-    T = torch.stack(ts)  # (P, N)
-    t, idx = T.min(0)
-    n = torch.stack(ns)[idx, torch.arange(dirs.shape[0])]
-    idx = torch.where(torch.isfinite(t), idx, torch.full_like(idx, -1))
-    return t, n, idx
-
-
-def _shade(objs, preset: DomainPreset, light: Tensor, origin: Tensor, dirs: Tensor, unit: float) -> Tensor:
-    t, n, idx = _cast(objs, origin, dirs)
+def _shade(objs: list[SceneObject], preset: DomainPreset, light: Tensor, origin: Tensor, dirs: Tensor,
+           unit: float) -> Tensor:
+    """Radiance ``(N, 3)`` along rays ``dirs (N, 3)`` from ``origin (3,)``: textured, lit, shadowed, sky."""
+    t, n, idx = cast([o.prim for o in objs], origin, dirs)
     hit = idx >= 0
     N = dirs.shape[0]
     X = origin + torch.where(hit, t, torch.zeros_like(t))[:, None] * dirs
@@ -238,23 +89,19 @@ def _shade(objs, preset: DomainPreset, light: Tensor, origin: Tensor, dirs: Tens
     return torch.where(hit[:, None], radiance, sky)
 
 
-def _depth_map(objs, K: Tensor, E: Tensor, height: int, width: int) -> Tensor:
-    origin, dirs = _rays(K, E, height, width, 1)
-    t, _, idx = _cast(objs, origin, dirs.reshape(-1, 3))
-    # Rays have camera-z = 1, so the ray parameter is the z-depth.
+def _depth_map(objs: list[SceneObject], K: Tensor, E: Tensor, height: int, width: int) -> Tensor:
+    """z-depth ``(height, width)`` at pixel centres, 0 where no surface (sky)."""
+    origin, dirs = camera_rays(K, E, height, width)
+    t, _, idx = cast([o.prim for o in objs], origin, dirs.reshape(-1, 3))
     return torch.where(idx >= 0, t, torch.zeros_like(t)).reshape(height, width)
 
 
 def _gaussian_blur(img: Tensor, sigma: float) -> Tensor:
-    """img (H, W, 3), separable Gaussian with replicate padding."""
-    r = max(1, int(math.ceil(3 * sigma)))
-    x = torch.arange(-r, r + 1, dtype=img.dtype)
-    k = torch.exp(-0.5 * (x / sigma) ** 2)
-    k = k / k.sum()
-    t = img.permute(2, 0, 1)[:, None]
-    t = F.conv2d(F.pad(t, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
-    t = F.conv2d(F.pad(t, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
-    return t[:, 0].permute(1, 2, 0)
+    """``img (H, W, 3)`` blurred by a Gaussian of ``sigma`` pixels (kernel radius ``ceil(3 sigma)``, replicate
+    border)."""
+    k = 2 * max(1, math.ceil(3 * sigma)) + 1
+    out = gaussian_blur2d(img.permute(2, 0, 1)[None], (k, k), (sigma, sigma), border_type="replicate")
+    return out[0].permute(1, 2, 0)
 
 
 def _view_selection(depths: Tensor, Ks: Tensor, Es: Tensor, rng: np.random.Generator, max_src: int = 10,
@@ -327,13 +174,13 @@ def render_scene(preset: str | DomainPreset = "train", seed: int = 0, views: int
     if height < 8 or width < 8:
         raise ValueError(f"height and width must be >= 8, got {height}x{width}")
     rng = np.random.default_rng([seed, GENERATOR_VERSION, sum(map(ord, p.name))])
-    objs, unit = _object_scene(rng, p) if p.scene == "object" else _outdoor_scene(rng, p)
-    Ks, Es = _cameras(rng, p, views, height, width)
+    objs, unit = object_scene(rng, p) if p.scene == "object" else outdoor_scene(rng, p)
+    Ks, Es = camera_rig(rng, p, views, height, width)
     light = torch.tensor(rng.normal(size=3) * [0.6, 0.6, 0.2] + [0, 0, 1.0], dtype=torch.float64)
     light = light / light.norm()
     images, depths = [], []
     for v in range(views):
-        origin, dirs = _rays(Ks[v], Es[v], height, width, supersample)
+        origin, dirs = camera_rays(Ks[v], Es[v], height, width, supersample)
         rad = _shade(objs, p, light, origin, dirs.reshape(-1, 3), unit)
         img = rad.reshape(height, supersample, width, supersample, 3).mean(dim=(1, 3))
         if p.exposure_jitter or p.color_jitter:

@@ -1,0 +1,174 @@
+"""The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
+
+* :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
+* :func:`photometric_objective`: the auxiliary loss of a model output over *all* views;
+* :class:`InnerLoop`: the model called with substituted parameters, and one adaptation step
+  ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``.
+
+:class:`~mvstta.TTAWrapper` (detached steps from a copy of ``theta``) and :class:`~mvstta.MetaAuxTrainer`
+(steps that keep the graph back to ``theta``) are siblings over these pieces, in the manner of functorch's
+MAML example with its one ``loss_for_task``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from ._checks import checks_enabled, input_checks
+from ._nested import map_nested
+from .adapters.base import ModelAdapter, auto_adapter
+
+#: Step outcomes: the step was taken; the loss or a gradient was non-finite; the loss does not depend on the
+#: adapted parameters. Only ``OK`` returns new parameters.
+OK, NONFINITE, NO_GRADIENT = "ok", "nonfinite", "no_gradient"
+
+
+@dataclass
+class Task:
+    """One batch's inputs, validated, with the views the model sees and the views the loss sees.
+
+    Attributes:
+        adapter: how to call the model and where its depth and cameras are.
+        imgs: ``(B, V, 3, H, W)`` every view (the photometric loss's).
+        proj_matrices: the cameras of every view, in the adapter's layout.
+        depth_values: the model's hypotheses.
+        kwargs: further keyword arguments of the model.
+        model_imgs: ``(B, N, 3, H, W)``, the first ``N`` views; ``model_proj``: their cameras.
+    """
+
+    adapter: ModelAdapter
+    imgs: Tensor
+    proj_matrices: Any
+    depth_values: Tensor
+    kwargs: dict[str, Any]
+    model_imgs: Tensor
+    model_proj: Any
+
+    def for_autograd(self) -> Task:
+        """A copy whose inference-mode tensors are cloned into ordinary ones that autograd may use."""
+        fix = lambda t: t.clone() if t.is_inference() else t  # noqa: E731
+        return Task(self.adapter, fix(self.imgs), map_nested(fix, self.proj_matrices), fix(self.depth_values),
+                    map_nested(fix, self.kwargs), fix(self.model_imgs), map_nested(fix, self.model_proj))
+
+
+def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, depth_values: Tensor,
+            kwargs: Mapping[str, Any] | None, model_views: int | None) -> Task:
+    """The input prologue of every adaptation: choose the adapter, validate the inputs once (unless
+    :func:`~mvstta.set_input_checks` turned checks off), select the model's first ``model_views`` views.
+
+    Raises:
+        ValueError: malformed inputs (naming the tensor), or ``model_views`` above the views given.
+    """
+    adapter = adapter if adapter is not None else auto_adapter(proj_matrices)
+    if checks_enabled():
+        adapter.validate(imgs, proj_matrices, depth_values)
+    V = imgs.shape[1]
+    n = model_views if model_views is not None else V
+    if n > V:
+        raise ValueError(f"model_views={n} but imgs {tuple(imgs.shape)} holds only {V} views")
+    return Task(adapter, imgs, proj_matrices, depth_values, dict(kwargs or {}), imgs[:, :n],
+                adapter.select_views(proj_matrices, n))
+
+
+def photometric_objective(
+    photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any
+) -> Tensor | None:
+    """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
+
+    The loss runs with input checks off (:func:`~mvstta.input_checks`): :func:`prepare` validated the images
+    and cameras once, and the depth's finiteness is checked here.
+
+    Args:
+        photo_loss: e.g. :class:`~mvstta.PhotometricConsistencyLoss`, called as
+            ``photo_loss(depth, imgs, intrinsics, extrinsics)``.
+        adapter: says which depth(s) to score and with which cameras.
+        outputs: the model's output dict.
+        imgs: ``(B, V, 3, H, W)`` all views (reference first), including those the model did not see.
+        proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
+    """
+    total = None
+    with input_checks(False):
+        for target in adapter.photo_targets(outputs, proj_matrices):
+            if not bool(torch.isfinite(target.depth).all()):
+                return None
+            value = target.weight * photo_loss(target.depth, imgs, target.intrinsics, target.extrinsics)
+            total = value if total is None else total + value
+    return total
+
+
+def all_finite(tensors: Sequence[Tensor]) -> bool:
+    if not tensors:
+        return True
+    return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
+
+
+def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
+              proj_matrices: Any, depth_values: Tensor, kwargs: Mapping[str, Any]) -> dict:
+    """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted."""
+
+    def model_fn(*args: Any, **kw: Any) -> Any:
+        return functional_call(model, dict(tensors), args, kw, strict=False)
+
+    return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
+
+
+class InnerLoop:
+    """The model on one task with substituted parameters, and one photometric gradient step.
+
+    Args:
+        model: the user's module (never written to: parameters are substituted with ``functional_call``).
+        photo_loss: the auxiliary loss.
+        task: from :func:`prepare`.
+        lr: the step size ``alpha``.
+        fixed: tensors substituted besides the adapted ones (e.g. detached copies of the other parameters and
+            buffers); missing names fall back to the module's own.
+    """
+
+    def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
+                 fixed: Mapping[str, Tensor] | None = None) -> None:
+        self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
+        self.fixed = dict(fixed or {})
+
+    def outputs(self, params: Mapping[str, Tensor]) -> dict:
+        """The model's output on the task's first ``N`` views with ``params`` substituted."""
+        t = self.task
+        return call_with(self.model, t.adapter, {**self.fixed, **params}, t.model_imgs, t.model_proj,
+                         t.depth_values, t.kwargs)
+
+    def loss(self, outputs: Mapping) -> Tensor | None:
+        """The photometric objective of ``outputs`` over every view of the task."""
+        return photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
+                                     self.task.proj_matrices)
+
+    def step(self, params: dict[str, Tensor], *, create_graph: bool
+             ) -> tuple[dict[str, Tensor] | None, float, str]:
+        """One step ``params - lr * grad L_photo(params)``.
+
+        Args:
+            params: the adapted tensors, each requiring grad (leaves, or functions of ``theta`` for meta-training).
+            create_graph: keep the graph of the gradient (second-order meta-gradients).
+
+        Returns:
+            ``(new params, loss before the step, status)``: ``new`` is ``None`` unless ``status`` is :data:`OK`;
+            the loss is NaN when it was non-finite. Unused parameters get a zero gradient.
+        """
+        loss = self.loss(self.outputs(params))
+        if loss is None or not bool(torch.isfinite(loss)):
+            return None, math.nan, NONFINITE
+        value = float(loss.detach())
+        if not loss.requires_grad:
+            return None, value, NO_GRADIENT
+        grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph, allow_unused=True)
+        grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params.values(), grads)]
+        if not all_finite([g.detach() for g in grads]):
+            return None, value, NONFINITE
+        if not create_graph:
+            grads = [g.detach() for g in grads]
+        return {name: p - self.lr * g for (name, p), g in zip(params.items(), grads)}, value, OK

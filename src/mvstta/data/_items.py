@@ -1,0 +1,189 @@
+"""Reading one dataset item (private): views and cameras, ground truth, resizing, cropping, the batch dict.
+
+Each step takes and returns an :class:`Item` (the views of one sample at their current size); :func:`pack`
+turns it into the batch dict described in :mod:`mvstta.data.datasets`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..geometry.cameras import proj_matrices_for, resize_images, scale_intrinsics, stage_factors
+from ._layouts import FileLayout, Sample
+from .io import Camera, read_cam, read_image, read_pfm
+
+__all__ = ["Item", "check_divisible", "crop", "pack", "read_ground_truth", "read_views", "resize"]
+
+
+@dataclass(frozen=True)
+class Item:
+    """The views of one sample, at their current size ``(H, W)``.
+
+    Attributes:
+        images: ``(V, 3, H, W)`` float32 in [0, 1], the reference first.
+        K: ``(V, 3, 3)`` float64 intrinsics at ``(H, W)``.
+        E: ``(V, 4, 4)`` float64 world-to-camera extrinsics.
+        ref_cam: the reference view's cam file (depth range).
+        ref_path: the reference image's file, for messages.
+        depth: ``(H, W)`` ground-truth depth (0 where not finite), or ``None``.
+        mask: ``(H, W)`` bool validity of ``depth``, or ``None``.
+    """
+
+    images: Tensor
+    K: Tensor
+    E: Tensor
+    ref_cam: Camera
+    ref_path: Path
+    depth: np.ndarray | None = None
+    mask: np.ndarray | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return tuple(self.images.shape[-2:])
+
+
+def _nearest_indices(n_out: int, n_in: int) -> np.ndarray:
+    """Index ``round(i * n_in / n_out)`` (halves up), clipped to ``[0, n_in)``, for ``i < n_out``: ``(n_out,)``."""
+    i = np.arange(n_out, dtype=np.int64)
+    return np.clip((2 * i * n_in + n_out) // (2 * n_out), 0, n_in - 1)
+
+
+def _nearest_resize(arr: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resize of ``(h0, w0)`` to ``(h, w)``, sampling source pixel ``(y h0 / h, x w0 / w)``."""
+    h, w = size
+    if arr.shape == (h, w):
+        return arr
+    iy = _nearest_indices(h, arr.shape[0])
+    ix = _nearest_indices(w, arr.shape[1])
+    return arr[iy[:, None], ix[None, :]]
+
+
+def _f32(x: np.ndarray) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+
+def read_views(files: FileLayout, root: Path, sample: Sample) -> Item:
+    """Images and cameras of the reference and source views, as stored (K times ``files.intrinsic_scale``).
+
+    Raises:
+        FileNotFoundError: an image or cam file is missing.
+        ValueError: the images differ in size.
+    """
+    imgs, Ks, Es, cams = [], [], [], []
+    for vid in (sample.ref, *sample.sources):
+        path = files.image_path(root, sample, vid)
+        img = read_image(path)
+        if not imgs:
+            ref_path, hw0 = path, img.shape[:2]
+        elif img.shape[:2] != hw0:
+            raise ValueError(f"images of one sample differ in size: {ref_path} is {hw0[0]}x{hw0[1]} (HxW) "
+                             f"but {path} is {img.shape[0]}x{img.shape[1]}")
+        cams.append(read_cam(files.path(root, files.cam, sample, vid)))
+        imgs.append(img)
+        Ks.append(cams[-1].intrinsic)
+        Es.append(cams[-1].extrinsic)
+    K = torch.from_numpy(np.stack(Ks).astype(np.float64))
+    s = files.intrinsic_scale
+    return Item(images=torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous(),
+                K=K if s == 1 else scale_intrinsics(K, s, s),
+                E=torch.from_numpy(np.stack(Es).astype(np.float64)), ref_cam=cams[0], ref_path=ref_path)
+
+
+def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item) -> Item:
+    """``item`` with the reference view's depth and mask, brought to the image size by nearest neighbour.
+
+    The mask is ``depth > 0`` and finite, and where the layout says so, inside the mask image and the
+    reference cam's ``[depth_min, depth_max]``.
+    """
+    hw = item.size
+    gt = read_pfm(files.path(root, files.depth, sample))
+    if gt.ndim == 3:
+        gt = gt[..., 0]
+    gt = _nearest_resize(gt, hw)
+    mask = np.isfinite(gt) & (gt > 0)
+    gt = np.where(np.isfinite(gt), gt, 0.0)
+    if files.mask is not None:
+        mask_path = files.path(root, files.mask, sample)
+        if mask_path.is_file():
+            mask &= _nearest_resize(read_image(mask_path)[..., 0], hw) > 0.5
+    cam = item.ref_cam
+    if files.cam_depth_range and cam.depth_max is not None:
+        mask &= (gt >= cam.depth_min) & (gt <= cam.depth_max)
+    return replace(item, depth=gt, mask=mask)
+
+
+def resize(item: Item, size: tuple[int, int] | None) -> Item:
+    """``item`` resized to ``size = (h, w)`` (bilinear images, K's rows scaled by ``w / W`` and ``h / H``,
+    nearest-neighbour ground truth); unchanged where ``size`` is ``None`` or the current size."""
+    H, W = item.size
+    if size is None or tuple(size) == (H, W):
+        return item
+    h, w = size
+    gt = {} if item.depth is None else {"depth": _nearest_resize(item.depth, (h, w)),
+                                        "mask": _nearest_resize(item.mask, (h, w))}
+    return replace(item, images=resize_images(item.images, (h, w)).clamp(0.0, 1.0),
+                   K=scale_intrinsics(item.K, w / W, h / H), **gt)
+
+
+def crop(item: Item, divisible_by: int) -> Item:
+    """``item`` centre-cropped to multiples of ``divisible_by`` (``cx``, ``cy`` shifted by the offset).
+
+    Raises:
+        ValueError: the image is smaller than ``divisible_by``.
+    """
+    H, W = item.size
+    d = divisible_by
+    Hc, Wc = H // d * d, W // d * d
+    if Hc == 0 or Wc == 0:
+        raise ValueError(f"{item.ref_path}: image of {H}x{W} (HxW, after resizing) is smaller than "
+                         f"divisible_by={d}")
+    if (Hc, Wc) == (H, W):
+        return item
+    top, left = (H - Hc) // 2, (W - Wc) // 2
+    K = item.K.clone()
+    K[:, 0, 2] -= left
+    K[:, 1, 2] -= top
+    rows, cols = slice(top, top + Hc), slice(left, left + Wc)
+    gt = {} if item.depth is None else {"depth": item.depth[rows, cols], "mask": item.mask[rows, cols]}
+    return replace(item, images=item.images[:, :, rows, cols], K=K, **gt)
+
+
+def check_divisible(item: Item, layout: str, stages: int) -> None:
+    """Raise ValueError where the size is not divisible by what the camera layout needs (``2 ** (stages - 1)``
+    for the cascade, 4 for the projection layout)."""
+    H, W = item.size
+    req = 2 ** (stages - 1) if layout == "cascade" else 4
+    if H % req or W % req:
+        what = f"{stages} cascade stages" if layout == "cascade" else "the projection layout"
+        raise ValueError(f"{item.ref_path}: image of {H}x{W} (HxW, after resizing and cropping) is not divisible "
+                         f"by {req}, which {what} need(s); choose image_size or divisible_by accordingly")
+
+
+def pack(item: Item, sample: Sample, *, layout: str, stages: int, num_depth: int, interval_scale: float) -> dict:
+    """The batch dict of ``item`` (keys and shapes in :mod:`mvstta.data.datasets`)."""
+    out: dict = {"imgs": item.images.contiguous().float()}
+    cams = proj_matrices_for(layout, item.K, item.E, stages)
+    out["proj_matrices"] = {k: v.float() for k, v in cams.items()} if layout == "cascade" else cams.float()
+    steps = np.arange(num_depth, dtype=np.float64)
+    out["depth_values"] = _f32(item.ref_cam.depth_min + steps * item.ref_cam.depth_interval * interval_scale)
+    out["intrinsics"] = item.K.float().contiguous()
+    out["extrinsics"] = item.E.float().contiguous()
+    if item.depth is not None:
+        gt, mask = item.depth, item.mask.astype(np.float32)
+        if layout == "cascade":
+            factors = stage_factors(stages)
+            out["depth"] = {k: _f32(gt[::f, ::f]) for k, f in factors.items()}
+            out["mask"] = {k: _f32(mask[::f, ::f]) for k, f in factors.items()}
+        else:
+            out["depth"], out["mask"] = _f32(gt[::4, ::4]), _f32(mask[::4, ::4])
+    out["scene"] = sample.scene
+    out["ref_view"] = int(sample.ref)
+    out["view_ids"] = torch.tensor((sample.ref, *sample.sources), dtype=torch.long)
+    if sample.light is not None:
+        out["light"] = int(sample.light)
+    return out

@@ -1,0 +1,115 @@
+"""The package's layout, measured from its own imports (the README's Layout section says the same in words)."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "mvstta"
+
+#: Each unit (a top-level module or folder of the package) may import units of lower layers only, besides its
+#: own modules. Listed from the bottom up.
+LAYERS = [
+    {"_checks", "_nested", "_progress", "_checkpoint", "config"},
+    {"geometry"},
+    {"data", "metrics"},
+    {"losses"},
+    {"adapters"},
+    {"_functional", "_inner_loop", "models"},
+    {"tta", "meta"},
+    {"cli"},
+]
+RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
+MAX_LINES = 400
+
+
+def _modules() -> dict[str, Path]:
+    return {".".join(p.relative_to(SRC.parent).with_suffix("").parts).removesuffix(".__init__"): p
+            for p in sorted(SRC.rglob("*.py"))}
+
+
+def _imports(name: str, path: Path, top_level_only: bool) -> set[str]:
+    """The mvstta modules ``name`` imports (``from . import x`` resolved to ``pkg.x`` where that is a module)."""
+    tree = ast.parse(path.read_text())
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    found = set()
+    modules = _modules()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("mvstta"))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if not target.startswith("mvstta"):
+                continue
+            found.add(target)
+            found.update(f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in modules)
+    # a module's ancestor packages are imported before it anyway: not a dependency of its own
+    return {m for m in found if m in modules and not name.startswith(m + ".")}
+
+
+def _unit(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else None
+
+
+def test_every_unit_has_a_layer():
+    units = {_unit(m) for m in _modules()} - {None, "checkpoints"}
+    assert units == set(RANK), f"units without a layer: {units - set(RANK)}; stale: {set(RANK) - units}"
+
+
+def test_no_module_imports_one_above_it_or_a_sibling_unit():
+    bad = []
+    for name, path in _modules().items():
+        unit = _unit(name)
+        if unit is None:  # the package's __init__ re-exports the public API
+            continue
+        for target in _imports(name, path, top_level_only=False):
+            other = _unit(target)
+            if other is not None and other != unit and RANK[other] >= RANK[unit]:
+                bad.append(f"{name} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
+def test_data_is_below_adapters_and_losses():
+    for name, path in _modules().items():
+        if _unit(name) == "data":
+            assert not {_unit(t) for t in _imports(name, path, False)} & {"adapters", "losses", "models"}, name
+
+
+def test_no_import_loops():
+    graph = {name: _imports(name, path, top_level_only=True) for name, path in _modules().items()}
+    state: dict[str, int] = {}
+
+    def visit(node, stack):
+        state[node] = 1
+        for nxt in graph.get(node, ()):
+            if nxt.startswith(node + "."):  # a package importing its own submodules is how packages work
+                continue
+            if state.get(nxt) == 1:
+                pytest.fail("import loop: " + " -> ".join([*stack, node, nxt]))
+            if nxt not in state:
+                visit(nxt, [*stack, node])
+        state[node] = 2
+
+    for node in graph:
+        if node not in state:
+            visit(node, [])
+
+
+@pytest.mark.parametrize("path", sorted(SRC.rglob("*.py")), ids=lambda p: str(p.relative_to(SRC)))
+def test_no_source_file_is_too_long(path):
+    assert len(path.read_text().splitlines()) <= MAX_LINES
+
+
+def test_one_inner_loop_and_a_short_forward():
+    tta, meta = (SRC / "tta.py").read_text(), (SRC / "meta.py").read_text()
+    for text in (tta, meta):
+        assert "autograd.grad" not in text and "functional_call" not in text  # both go through _inner_loop
+    cls = next(n for n in ast.parse(tta).body if isinstance(n, ast.ClassDef) and n.name == "TTAWrapper")
+    forward = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "forward")
+    assert forward.end_lineno - forward.lineno + 1 <= 40
