@@ -46,7 +46,7 @@ def test_train_eval_and_outputs(data, tmp_path, capsys):
     assert len((out / "log.csv").read_text().splitlines()) == 5
     ev = tmp_path / "eval"
     assert run("eval", "--data", data / "test", "--checkpoint", out / "model.pt", "--out", ev, "--views", "3",
-               "--photo-views", "1", "--num-depth", "32", "--tta-steps", "2", "--tta-lr", "1.0") == 0
+               "--photo-views", "1", "--num-depth", "32", "--tta-steps", "2", "--tta-lr", "1.0", "--no-guard") == 0
     printed = capsys.readouterr().out
     assert "tau_1.03" in printed
     res = json.loads((ev / "metrics.json").read_text())
@@ -68,6 +68,33 @@ def test_meta_train_runs_and_changes_the_model(data, tmp_path):
     a, b = read_checkpoint(base / "model.pt")["model"], read_checkpoint(meta / "model.pt")["model"]
     assert any(not torch.equal(a[k], b[k]) for k in a)
     assert read_checkpoint(meta / "model.pt")["config"]["command"] == "meta-train"
+
+
+def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(data, tmp_path, capsys):
+    base = tmp_path / "base"
+    assert run("train", "--data", data / "train", "--out", base, "--iters", "2", *TRAIN) == 0
+    meta = tmp_path / "meta"
+    assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", meta, "--iters", "2",
+               "--alpha", "0.01", "--views", "3", "--photo-views", "1", "--num-depth", "32", "--tta-steps", "3",
+               "--learn-step-sizes", "--step-size-lr", "0.1") == 0
+    stored = read_checkpoint(meta / "model.pt")["tta"]
+    assert stored["steps"] == 3 and stored["guard"] and len(stored["step_sizes"]) > 0
+    capsys.readouterr()
+    ev = tmp_path / "ev"
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
+               "--no-files") == 0
+    printed = capsys.readouterr().out
+    assert "steps=3 (checkpoint)" in printed and "learned step sizes" in printed
+    res = json.loads((ev / "metrics.json").read_text())
+    assert res["tta"]["settings"]["step_sizes"] == pytest.approx(stored["step_sizes"])
+    assert all(s["tta_steps"] + s["tta_rejected"] >= 1 for s in res["samples"])
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
+               "--no-files", "--tta-steps", "0") == 0
+    assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out
+    assert "tta_steps" not in json.loads((ev / "metrics.json").read_text())["samples"][0]
+    assert run("eval", "--data", data / "test", "--checkpoint", base / "model.pt", "--out", ev, "--num-depth", "32",
+               "--no-files") == 0  # a supervised checkpoint stores no adaptation: the plain model
+    assert "adaptation: none (steps=0, from default)" in capsys.readouterr().out
 
 
 def test_killed_training_resumes_to_the_same_result(data, tmp_path):

@@ -215,12 +215,12 @@ class _NaNOnCall(PhotometricConsistencyLoss):
 
 def test_nonfinite_loss_skips_and_keeps_last_finite_parameters():
     model, scene = _toy()
-    out = _run(TTAWrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3), scene)
-    one_step = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)
+    out = _run(TTAWrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False), scene)
+    one_step = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, guard=False), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 1 and out["tta"]["skipped"] == 2
     assert math.isnan(out["tta"]["loss"][1])
     torch.testing.assert_close(out["depth"], one_step["depth"])
-    first = _run(TTAWrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3), scene)
+    first = _run(TTAWrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3, guard=False), scene)
     assert first["tta"]["steps"] == 0 and torch.isfinite(first["depth"]).all()
     torch.testing.assert_close(first["depth"], model(scene["imgs"], scene["proj_matrices"],
                                                      scene["depth_values"])["depth"])
@@ -267,7 +267,8 @@ def test_argmax_model_warns_without_expectation_adapter():
     with pytest.warns(UserWarning, match="ExpectationDepth"):
         out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0), scene)
     assert out["tta"]["no_gradient"] and out["tta"]["steps"] == 0
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0, adapter=ExpectationDepth()), scene)
+    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0, adapter=ExpectationDepth(),
+                          guard=False), scene)
     assert out["tta"]["steps"] == 2 and not out["tta"]["no_gradient"]
     assert out["tta"]["loss"][-1] != out["tta"]["loss"][0]
 

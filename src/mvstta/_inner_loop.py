@@ -129,12 +129,18 @@ class InnerLoop:
         lr: the step size ``alpha``.
         fixed: tensors substituted besides the adapted ones (e.g. detached copies of the other parameters and
             buffers); missing names fall back to the module's own.
+        step_sizes: per-tensor step sizes (floats, or tensors that meta-training differentiates) in place of
+            ``lr`` for the names they hold.
+        rule: ``"sgd"`` (``p - a g``) or ``"relative"`` (``p - a |p| g / |g|``, norms per tensor).
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
-                 fixed: Mapping[str, Tensor] | None = None) -> None:
+                 fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
+                 rule: str = "sgd") -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
         self.fixed = dict(fixed or {})
+        self.step_sizes = dict(step_sizes or {})
+        self.rule = rule
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
@@ -147,9 +153,41 @@ class InnerLoop:
         return photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
                                      self.task.proj_matrices)
 
+    def gradient(self, params: dict[str, Tensor], *, create_graph: bool = False, need_grad: bool = True
+                 ) -> tuple[float, list[Tensor] | None, str]:
+        """``(loss, gradient, status)`` at ``params``: one forward, and one backward when ``need_grad``.
+
+        The loss is NaN when it was non-finite; the gradient (one tensor per entry of ``params``, zero where
+        unused) is ``None`` unless ``status`` is :data:`OK` and ``need_grad``.
+        """
+        loss = self.loss(self.outputs(params))
+        if loss is None or not bool(torch.isfinite(loss)):
+            return math.nan, None, NONFINITE
+        value = float(loss.detach())
+        if not need_grad:
+            return value, None, OK
+        if not loss.requires_grad:
+            return value, None, NO_GRADIENT
+        grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph, allow_unused=True)
+        grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params.values(), grads)]
+        if not all_finite([g.detach() for g in grads]):
+            return value, None, NONFINITE
+        return value, (grads if create_graph else [g.detach() for g in grads]), OK
+
+    def update(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float = 1.0
+               ) -> dict[str, Tensor]:
+        """``params`` moved against ``grads`` by the step rule, each step size times ``scale``."""
+        new = {}
+        for (name, p), g in zip(params.items(), grads):
+            if self.rule == "relative":
+                g_norm = g.norm()
+                g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(torch.finfo(g.dtype).tiny)), g)
+            new[name] = p - (scale * self.step_sizes.get(name, self.lr)) * g
+        return new
+
     def step(self, params: dict[str, Tensor], *, create_graph: bool
              ) -> tuple[dict[str, Tensor] | None, float, str]:
-        """One step ``params - lr * grad L_photo(params)``.
+        """One plain step ``update(params, grad L_photo(params))``.
 
         Args:
             params: the adapted tensors, each requiring grad (leaves, or functions of ``theta`` for meta-training).
@@ -159,16 +197,5 @@ class InnerLoop:
             ``(new params, loss before the step, status)``: ``new`` is ``None`` unless ``status`` is :data:`OK`;
             the loss is NaN when it was non-finite. Unused parameters get a zero gradient.
         """
-        loss = self.loss(self.outputs(params))
-        if loss is None or not bool(torch.isfinite(loss)):
-            return None, math.nan, NONFINITE
-        value = float(loss.detach())
-        if not loss.requires_grad:
-            return None, value, NO_GRADIENT
-        grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph, allow_unused=True)
-        grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params.values(), grads)]
-        if not all_finite([g.detach() for g in grads]):
-            return None, value, NONFINITE
-        if not create_graph:
-            grads = [g.detach() for g in grads]
-        return {name: p - self.lr * g for (name, p), g in zip(params.items(), grads)}, value, OK
+        value, grads, status = self.gradient(params, create_graph=create_graph)
+        return (self.update(params, grads) if status == OK else None), value, status

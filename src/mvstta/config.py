@@ -31,6 +31,16 @@ class TTAConfig:
         top_k: source views summed per pixel by the photometric loss built from this config.
         photo_views: source views beyond ``model_views`` that readers load for the loss only (the wrapper
             itself scores every view it is given).
+        guard: keep a step only if it does not raise the photometric loss; a rejected step is retried at
+            ``backtrack_factor`` times the step size, at most ``backtracks`` times, after which adaptation
+            stops. ``False``: the paper's plain steps. (Test-time only: meta-training's inner loop is plain.)
+        backtracks: retries of a rejected step (>= 1 with ``guard``).
+        backtrack_factor: step-size factor per retry, in (0, 1).
+        step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
+            per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
+            tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
+        step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
+            True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -49,12 +59,16 @@ class TTAConfig:
     episodic: bool = True
     top_k: int = 3
     photo_views: int = 0
+    guard: bool = True
+    backtracks: int = 3
+    backtrack_factor: float = 0.5
+    step_rule: str = "sgd"
+    step_sizes: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
             raise ValueError(f"steps must be an int >= 0, got {self.steps!r}")
-        if isinstance(self.lr, bool) or not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr)
-                                             and self.lr > 0):
+        if not (_is_number(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a finite float > 0, got {self.lr!r}")
         self.lr = float(self.lr)
         if self.params is not None and not isinstance(self.params, str):
@@ -70,6 +84,23 @@ class TTAConfig:
             raise ValueError(f"top_k must be a positive int, got {self.top_k!r}")
         if not _is_int(self.photo_views) or self.photo_views < 0:
             raise ValueError(f"photo_views must be an int >= 0, got {self.photo_views!r}")
+        if not isinstance(self.guard, bool):
+            raise ValueError(f"guard must be True or False, got {self.guard!r}")
+        if not _is_int(self.backtracks) or self.backtracks < (1 if self.guard else 0):
+            raise ValueError(f"backtracks must be an int >= {1 if self.guard else 0}"
+                             f"{' with guard=True' if self.guard else ''}, got {self.backtracks!r}")
+        if not (_is_number(self.backtrack_factor) and 0 < self.backtrack_factor < 1):
+            raise ValueError(f"backtrack_factor must be a float in (0, 1), got {self.backtrack_factor!r}")
+        self.backtrack_factor = float(self.backtrack_factor)
+        if self.step_rule not in ("sgd", "relative"):
+            raise ValueError(f"step_rule must be 'sgd' or 'relative', got {self.step_rule!r}")
+        if self.step_sizes is not None:
+            if not isinstance(self.step_sizes, Mapping) or not all(isinstance(k, str) for k in self.step_sizes):
+                raise ValueError(f"step_sizes must be a dict of parameter name -> step size, got {self.step_sizes!r}")
+            bad = {k: v for k, v in self.step_sizes.items() if not (_is_number(v) and v > 0)}
+            if bad:
+                raise ValueError(f"step_sizes must be finite and > 0; got {bad}")
+            self.step_sizes = {k: float(v) for k, v in self.step_sizes.items()}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""
@@ -93,3 +124,7 @@ class TTAConfig:
 
 def _is_int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)

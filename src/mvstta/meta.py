@@ -8,6 +8,7 @@ updates unless ``first_order``), summed over ``b``, and the user's optimizer ste
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -88,6 +89,8 @@ class MetaAuxTrainer:
         adapter: ModelAdapter | None = None,
         params: ParamSpec = None,
         model_views: int | None = None,
+        learn_step_sizes: bool = False,
+        step_size_lr: float | None = None,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         try:
@@ -96,23 +99,27 @@ class MetaAuxTrainer:
         except ValueError as e:  # name the trainer's keywords, not the config's fields
             field, _, rest = str(e).partition(" ")
             raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
-        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter)
+        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
+                    step_size_lr)
 
     @classmethod
     def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                     optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
-                    adapter: ModelAdapter | None = None) -> MetaAuxTrainer:
+                    adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
+                    step_size_lr: float | None = None) -> MetaAuxTrainer:
         """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``)."""
         if not isinstance(inner, TTAConfig):
             raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
         self = cls.__new__(cls)
-        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter)
+        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
+                    step_size_lr)
         return self
 
     def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
-               adapter: ModelAdapter | None) -> None:
+               adapter: ModelAdapter | None, learn_step_sizes: bool = False,
+               step_size_lr: float | None = None) -> None:
         self.model = model
         self.photo_loss = photo_loss
         self.primary_loss = primary_loss
@@ -122,6 +129,36 @@ class MetaAuxTrainer:
         self.adapter = adapter
         self.param_names = select_parameter_names(model, inner.params)
         self.step_count = 0
+        self.log_step_sizes: dict[str, nn.Parameter] = {}
+        if learn_step_sizes:
+            self._learn_step_sizes(step_size_lr)
+
+    def _learn_step_sizes(self, step_size_lr: float | None) -> None:
+        """Meta-SGD (Li et al. 2017): one inner step size per adapted tensor, ``exp(log_alpha)`` (positive),
+        initialised at ``inner_lr`` (or the config's ``step_sizes``) and trained by the outer optimizer."""
+        if step_size_lr is not None and not (isinstance(step_size_lr, (int, float)) and math.isfinite(step_size_lr)
+                                             and step_size_lr > 0):
+            raise ValueError(f"step_size_lr must be a finite float > 0 or None, got {step_size_lr!r}")
+        named = dict(self.model.named_parameters())
+        start = self.inner.step_sizes or {}
+        self.log_step_sizes = {
+            k: nn.Parameter(torch.tensor(math.log(start.get(k, self.inner.lr)), dtype=named[k].dtype,
+                                         device=named[k].device)) for k in self.param_names}
+        group = {"params": list(self.log_step_sizes.values())}
+        if step_size_lr is not None:
+            group["lr"] = float(step_size_lr)
+        self.optimizer.add_param_group(group)
+
+    def step_sizes(self) -> dict[str, float] | None:
+        """The learned per-tensor step sizes (``None`` without ``learn_step_sizes``)."""
+        if not self.log_step_sizes:
+            return None
+        return {k: float(v.detach().exp()) for k, v in self.log_step_sizes.items()}
+
+    def adapted_config(self) -> TTAConfig:
+        """The inner loop's :class:`~mvstta.TTAConfig` with the learned step sizes: what test-time adaptation
+        should use (saved in checkpoints as ``"tta"``)."""
+        return dataclasses.replace(self.inner, step_sizes=self.step_sizes() or self.inner.step_sizes)
 
     # ------------------------------------------------------------------ training
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
@@ -142,7 +179,9 @@ class MetaAuxTrainer:
             with input_checks(False):
                 task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                                sample.get("model_kwargs"), self.inner.model_views)
-            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr)
+            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr,
+                             step_sizes={k: v.exp() for k, v in self.log_step_sizes.items()} or self.inner.step_sizes,
+                             rule=self.inner.step_rule)
             phi = {k: named[k] for k in self.param_names}
             for k in range(steps):
                 new, loss, status = loop.step(phi, create_graph=not self.first_order)
@@ -196,16 +235,25 @@ class MetaAuxTrainer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        """Model, optimizer, step count and the inner loop's settings (``"tta"``, a TTAConfig dict)."""
+        """Model, optimizer, step count, learned step sizes and the adaptation they make (``"tta"``, a
+        TTAConfig dict)."""
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step_count,
-                "tta": self.inner.to_dict(), "first_order": self.first_order}
+                "tta": self.adapted_config().to_dict(), "first_order": self.first_order,
+                "log_step_sizes": {k: v.detach().clone() for k, v in self.log_step_sizes.items()}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         for key in ("model", "optimizer", "step"):
             if key not in state:
                 raise ValueError(f"meta-training state lacks {key!r}; it has {sorted(state)}")
+        saved = state.get("log_step_sizes") or {}
+        if set(saved) != set(self.log_step_sizes):
+            raise ValueError(f"meta-training state has learned step sizes for {len(saved)} tensors, this trainer "
+                             f"learns {len(self.log_step_sizes)} (learn_step_sizes and params must match)")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        with torch.no_grad():
+            for k, v in saved.items():
+                self.log_step_sizes[k].copy_(v)
         self.step_count = int(state["step"])
 
     def save(self, path: str | os.PathLike, **extra: Any) -> Path:

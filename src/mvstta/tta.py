@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import time
 import warnings
 from typing import Any
@@ -19,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from ._functional import ParamSpec, adaptation_mode, select_parameter_names
-from ._inner_loop import NO_GRADIENT, OK, InnerLoop, all_finite, photometric_objective, prepare
+from ._inner_loop import NO_GRADIENT, NONFINITE, OK, InnerLoop, all_finite, photometric_objective, prepare
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
@@ -70,18 +71,25 @@ class TTAWrapper(nn.Module):
         episodic: ``True`` (the paper): every sample starts from ``theta``. ``False``: adaptation carries over
             from sample to sample (continual, Tonioni et al.) until :meth:`reset`.
 
+        guard: keep only steps that do not raise the photometric loss, retrying rejected ones at smaller step
+            sizes (default); ``False``: the paper's plain steps. See :class:`~mvstta.TTAConfig`.
+        step_rule: ``"sgd"`` or ``"relative"`` (a per-tensor normalised step); step_sizes: per-tensor step
+            sizes in place of ``lr`` (see :class:`~mvstta.TTAConfig`).
+
     The keywords make the wrapper's :class:`~mvstta.TTAConfig` (``tta.config``, with ``top_k`` read from the
-    loss); :meth:`from_config` builds the wrapper from a saved one instead.
+    loss); :meth:`from_config` builds the wrapper from one, :meth:`from_checkpoint` from a checkpoint's.
 
     Example:
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> batch = textured_plane_scene(views=3, height=32, width=40)
-        >>> model = TinyMVSNet().eval()
+        >>> model = TinyMVSNet().eval()  # your model
         >>> tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=2, lr=1e-3)
         >>> out = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
-        >>> out["depth"].shape, out["tta"]["steps"]
+        >>> out["depth"].shape, out["tta"]["steps"] + out["tta"]["skipped"]
         (torch.Size([1, 32, 40]), 2)
+        >>> out["tta"]["loss"][-1] <= out["tta"]["loss"][0]  # guarded: never above the plain model's loss
+        True
     """
 
     def __init__(
@@ -95,10 +103,14 @@ class TTAWrapper(nn.Module):
         params: ParamSpec = None,
         model_views: int | None = None,
         episodic: bool = True,
+        guard: bool = True,
+        step_rule: str = "sgd",
+        step_sizes: dict[str, float] | None = None,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         config = TTAConfig(steps=steps, lr=lr, params=params, model_views=model_views, episodic=episodic,
-                           top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k)
+                           top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k, guard=guard,
+                           step_rule=step_rule, step_sizes=step_sizes)
         self._setup(model, photo_loss, config, adapter)
 
     @classmethod
@@ -120,6 +132,27 @@ class TTAWrapper(nn.Module):
                     config, adapter)
         return self
 
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu",
+                        **overrides: Any) -> TTAWrapper:
+        """The model of an mvstta checkpoint (a path, or a shipped name such as ``"casmvsnet-cpu-meta"``)
+        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change).
+
+        Example:
+            >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
+            >>> tta.config.steps, tta.config.guard
+            (2, True)
+        """
+        from .models.registry import get_backbone, load_checkpoint, tta_config
+
+        model, ckpt = load_checkpoint(checkpoint, map_location=map_location)
+        config = tta_config(ckpt)
+        if config is None:
+            raise ValueError(f"{checkpoint} holds no adaptation settings ('tta'); build the wrapper with "
+                             "TTAWrapper(model, PhotometricConsistencyLoss(), steps=..., lr=...)")
+        return cls.from_config(model, dataclasses.replace(config, **overrides),
+                               adapter=get_backbone(ckpt["backbone"]).adapter())
+
     def _setup(self, model: nn.Module, photo_loss: nn.Module, config: TTAConfig, adapter: ModelAdapter | None
                ) -> None:
         super().__init__()
@@ -130,8 +163,13 @@ class TTAWrapper(nn.Module):
         self.config = config
         self.adapter = adapter
         self.param_names = select_parameter_names(model, config.params)
+        unknown = sorted(set(config.step_sizes or {}) - set(self.param_names))
+        if unknown:
+            shown = ", ".join(self.param_names[:6]) + (", ..." if len(self.param_names) > 6 else "")
+            raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
+                             f"{type(model).__name__} (adapted: {shown})")
         self._state: dict[str, Tensor] | None = None
-        self._warned_no_grad = False
+        self._warned_no_grad = self._warned_rejected = False
 
     steps = _config_field("steps", "Adaptation steps per sample.")
     lr = _config_field("lr", "Step size alpha.")
@@ -152,11 +190,13 @@ class TTAWrapper(nn.Module):
         with _autograd_copies():
             theta, fixed = self._theta_and_fixed()
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
-        history, losses, report = [phi], [], {"nonfinite": False, "no_gradient": False}
+        history, losses = [phi], []
+        report = {"nonfinite": False, "no_gradient": False, "rejected": 0, "step_scales": []}
         if self.config.steps > 0:
             with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model):
-                self._adapt(InnerLoop(self.model, self.photo_loss, task.for_autograd(), self.config.lr, fixed),
-                            history, losses, report)
+                loop = InnerLoop(self.model, self.photo_loss, task.for_autograd(), self.config.lr, fixed,
+                                 self.config.step_sizes, self.config.step_rule)
+                (self._adapt_guarded if self.config.guard else self._adapt)(loop, history, losses, report)
         if len(history) == 1 and history[0] is theta:  # nothing adapted: exactly the model's own output
             out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
         else:
@@ -168,8 +208,9 @@ class TTAWrapper(nn.Module):
         if not self.config.episodic:
             self._state = {k: v.detach() for k, v in history[-1].items()}
         out = dict(out)
-        out["tta"] = {"loss": losses, "steps": len(history) - 1, "skipped": self.config.steps - (len(history) - 1),
-                      **report, "seconds": time.perf_counter() - start}
+        taken = len(history) - 1
+        out["tta"] = {"loss": losses, "steps": taken, "skipped": self.config.steps - taken, **report,
+                      "step_scales": report["step_scales"][:taken], "seconds": time.perf_counter() - start}
         return out
 
     def _theta_and_fixed(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
@@ -181,17 +222,52 @@ class TTAWrapper(nn.Module):
         return theta, fixed
 
     def _adapt(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float], report: dict) -> None:
-        """Take the steps from ``history[-1]``, appending each new iterate and the loss before it."""
+        """The paper's plain steps from ``history[-1]``, appending each new iterate and the loss before it."""
         for _ in range(self.config.steps):
-            leaves = {k: v.detach().requires_grad_(True) for k, v in history[-1].items()}
-            new, loss, status = loop.step(leaves, create_graph=False)
+            new, loss, status = loop.step(_leaves(history[-1]), create_graph=False)
             losses.append(loss)
-            if status != OK:
-                report["nonfinite" if status != NO_GRADIENT else "no_gradient"] = True
-                if status == NO_GRADIENT:
-                    self._warn_no_grad()
+            if not self._step_ok(status, report):
                 break
             history.append({k: v.detach() for k, v in new.items()})
+            report["step_scales"].append(1.0)
+
+    def _adapt_guarded(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float],
+                       report: dict) -> None:
+        """Steps that never raise the photometric loss: a candidate whose loss (computed anyway, for the next
+        step's gradient) is above the current one is rejected and retried at a smaller step size."""
+        c = self.config
+        value, grads, status = loop.gradient(_leaves(history[-1]))
+        if not self._step_ok(status, report):
+            losses.append(value)
+            return
+        for k in range(c.steps):
+            last = k == c.steps - 1  # the last candidate needs its loss, not its gradient
+            scale = 1.0
+            for _ in range(c.backtracks + 1):
+                cand = {n: t.detach() for n, t in loop.update(history[-1], grads, scale).items()}
+                with contextlib.nullcontext() if not last else torch.no_grad():
+                    c_value, c_grads, c_status = loop.gradient(_leaves(cand) if not last else cand, need_grad=not last)
+                if c_status == OK and c_value <= value:
+                    break
+                report["nonfinite"] |= c_status == NONFINITE
+                report["rejected"] += 1
+                if c_status == OK:  # the loss rose
+                    self._warn_rejected()
+                scale *= c.backtrack_factor
+            else:  # every retry was rejected: stay at the best iterate
+                break
+            losses.append(value)
+            history.append(cand)
+            report["step_scales"].append(scale)
+            value, grads = c_value, c_grads
+
+    def _step_ok(self, status: str, report: dict) -> bool:
+        if status == NO_GRADIENT:
+            report["no_gradient"] = True
+            self._warn_no_grad()
+        elif status != OK:
+            report["nonfinite"] = True
+        return status == OK
 
     @staticmethod
     def _predict(loop: InnerLoop, history: list[dict[str, Tensor]], report: dict) -> dict:
@@ -203,6 +279,14 @@ class TTAWrapper(nn.Module):
                 return out
             history.pop()  # the prediction at these parameters is not finite: fall back one step
             report["nonfinite"] = True
+
+    def _warn_rejected(self) -> None:
+        if not self._warned_rejected:
+            self._warned_rejected = True
+            warnings.warn(
+                "test-time adaptation rejected steps that raised the photometric loss (out['tta']['rejected']); "
+                "the prediction comes from the best iterate. Frequent rejections mean the step size (lr) is too "
+                "large for this model and data. (Warned once per wrapper.)", stacklevel=3)
 
     def _warn_no_grad(self) -> None:
         if not self._warned_no_grad:
@@ -218,6 +302,10 @@ class TTAWrapper(nn.Module):
         c = self.config
         return (f"steps={c.steps}, lr={c.lr}, params={len(self.param_names)} tensors, "
                 f"model_views={c.model_views}, episodic={c.episodic}")
+
+
+def _leaves(params: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {k: v.detach().requires_grad_(True) for k, v in params.items()}
 
 
 def _autograd_copies() -> contextlib.AbstractContextManager:

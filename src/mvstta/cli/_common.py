@@ -18,7 +18,7 @@ from torch.utils.data import default_collate
 from .._checkpoint import read_checkpoint
 from .._nested import map_nested
 from .._progress import Progress
-from ..adapters import ExpectationDepth, ModelAdapter, auto_adapter
+from ..adapters import auto_adapter
 from ..data import open_dataset
 from ..geometry import finest_stage
 from ..models.registry import BACKBONES, get_backbone
@@ -33,10 +33,12 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
 
 
-def add_data_options(p: argparse.ArgumentParser, views: int = 3, photo_views: int = 0) -> None:
-    p.add_argument("--views", type=int, default=views, help=f"N: views the model sees, reference included ({views})")
+def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_views: int | None = 0,
+                     default_help: str = "") -> None:
+    p.add_argument("--views", type=int, default=views,
+                   help=f"N: views the model sees, reference included ({default_help or views})")
     p.add_argument("--photo-views", type=int, default=photo_views,
-                   help=f"extra source views for the photometric loss only ({photo_views})")
+                   help=f"extra source views for the photometric loss only ({default_help or photo_views})")
     p.add_argument("--num-depth", type=int, default=192, help="depth hypotheses read from the cam files (192)")
     p.add_argument("--interval-scale", type=float, default=1.0, help="scale of the cam files' depth interval (1.0)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="resize images (K scaled to match)")
@@ -59,16 +61,10 @@ def check_backbone(name: str) -> str:
     return name
 
 
-def adapter_for(backbone: str) -> ModelAdapter | None:
-    """Argmax backbones adapt through expectation depth; the rest through their layout's adapter (``None``:
-    chosen from the cameras)."""
-    return ExpectationDepth() if get_backbone(backbone).head == "argmax" else None
-
-
 def predict(model: nn.Module, backbone: str, batch: dict, views: int) -> dict:
     """The plain model's output (no adaptation, no gradient) on the first ``views`` views of ``batch``."""
     proj = batch["proj_matrices"]
-    adapter = adapter_for(backbone) or auto_adapter(proj)
+    adapter = get_backbone(backbone).adapter() or auto_adapter(proj)
     with torch.no_grad():
         return adapter.call(model, batch["imgs"][:, :views], adapter.select_views(proj, views), batch["depth_values"])
 
@@ -81,13 +77,16 @@ def ground_truth(batch: dict) -> tuple[Tensor, Tensor]:
     return depth, mask
 
 
-def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_views: int | None = None):
-    """The dataset of ``args.data`` in the backbone's camera layout; errors as CLIError."""
+def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_views: int | None = None,
+            views: int | None = None):
+    """The dataset of ``args.data`` in the backbone's camera layout (``views``/``extra_views``: in place of
+    ``--views``/``--photo-views``); errors as CLIError."""
     root = Path(args.data)
     if not root.exists():
         raise CLIError(f"dataset folder not found: {root}")
     try:
-        ds = open_dataset(root, num_views=args.views, extra_views=args.photo_views if extra_views is None else
+        ds = open_dataset(root, num_views=args.views if views is None else views,
+                          extra_views=args.photo_views if extra_views is None else
                           extra_views, num_depth=args.num_depth, interval_scale=args.interval_scale,
                           image_size=tuple(args.image_size) if args.image_size else None,
                           layout=get_backbone(backbone).layout, scenes=args.scenes)

@@ -15,11 +15,10 @@ from .._progress import Progress
 from ..config import TTAConfig
 from ..data.io import write_image, write_pfm
 from ..metrics import depth_metrics
-from ..models.registry import load_checkpoint
+from ..models.registry import get_backbone, load_checkpoint, tta_config
 from ..tta import TTAWrapper
 from ._common import (
     CLIError,
-    adapter_for,
     add_common,
     add_data_options,
     batch_of,
@@ -31,26 +30,55 @@ from ._common import (
 )
 from ._figures import depth_rgb, error_rgb
 
+#: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
+_TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
+                "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule"}
+#: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
+_FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
+
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint, with or without test-time adaptation",
                        description="Depth metrics (rel, tau_1.03, tau_1.10) per sample and on average. Writes "
-                                   "OUT/metrics.json, OUT/metrics.csv, OUT/depth/*.pfm and OUT/vis/*.png.")
+                                   "OUT/metrics.json, OUT/metrics.csv, OUT/depth/*.pfm and OUT/vis/*.png. "
+                                   "Adapts with the settings stored in the checkpoint (its 'tta' entry); each "
+                                   "option below overrides one of them; --tta-steps 0 gives the plain model.")
     p.add_argument("--data", required=True, help="dataset folder (any layout the readers support)")
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, or a shipped name")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--backbone", help="refuse a checkpoint of another backbone")
-    p.add_argument("--tta-steps", type=int, default=0, help="adaptation steps (0: the plain model)")
-    p.add_argument("--tta-lr", type=float, default=1e-4, help="adaptation learning rate alpha")
-    p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
-    p.add_argument("--params", help="regex of the parameters that adapt (default: all)")
+    p.add_argument("--tta-steps", type=int, help="adaptation steps (checkpoint's; 0 without one: the plain model)")
+    p.add_argument("--tta-lr", type=float, help="adaptation step size alpha (checkpoint's)")
+    p.add_argument("--top-k", type=int, help="top-K source views of the photometric loss (checkpoint's)")
+    p.add_argument("--params", help="regex of the parameters that adapt (checkpoint's; all without one)")
+    p.add_argument("--guard", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep only steps that do not raise the photometric loss (checkpoint's; on without one)")
+    p.add_argument("--step-rule", choices=["sgd", "relative"], help="step rule (checkpoint's)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
     p.add_argument("--max-samples", type=int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
     p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
-    add_data_options(p, views=3, photo_views=1)
+    add_data_options(p, views=None, photo_views=None, default_help="checkpoint's; 3 and 1 without one")
     add_common(p)
     p.set_defaults(func=run_eval)
+
+
+def tta_settings(args: argparse.Namespace, ckpt: dict) -> tuple[TTAConfig, dict[str, str]]:
+    """The adaptation eval runs: the checkpoint's stored config with the given options applied, and where each
+    field came from (``"option"``, ``"checkpoint"`` or ``"default"``)."""
+    try:
+        stored = tta_config(ckpt)
+    except ValueError as e:
+        raise CLIError(f"{args.checkpoint}: {e}") from None
+    base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **_FALLBACK}
+    given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
+    if getattr(args, "continual", False):
+        given["episodic"] = False
+    sources = {k: "option" if k in given else ("checkpoint" if stored is not None else "default") for k in base}
+    try:
+        return TTAConfig.from_dict(base, **given), sources
+    except ValueError as e:
+        raise CLIError(str(e)) from None
 
 
 def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
@@ -61,17 +89,18 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
     backbone = ckpt["backbone"]
-    ds = dataset(args, backbone, need_gt=True)
+    config, sources = tta_settings(args, ckpt)
+    ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
     torch.manual_seed(args.seed)
-    n = args.views
+    n = config.model_views
     tta = None
-    try:
-        config = TTAConfig(steps=args.tta_steps, lr=args.tta_lr, params=args.params, model_views=n,
-                           episodic=not args.continual, top_k=args.top_k, photo_views=args.photo_views)
-        if config.steps > 0:
-            tta = TTAWrapper.from_config(model, config, adapter=adapter_for(backbone))
-    except ValueError as e:
-        raise CLIError(str(e)) from None
+    if config.steps > 0:
+        try:
+            tta = TTAWrapper.from_config(model, config, adapter=get_backbone(backbone).adapter())
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+    if not quiet:
+        print(describe_settings(config, sources))
     out = Path(args.out)
     if not args.no_files:
         (out / "depth").mkdir(parents=True, exist_ok=True)
@@ -108,7 +137,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         row = {"scene": batch["scene"][0], "ref_view": int(batch["ref_view"][0]), **m, "seconds": seconds}
         if info:
             row.update(tta_steps=info["steps"], tta_loss_first=info["loss"][0], tta_loss_last=info["loss"][-1],
-                       tta_nonfinite=info["nonfinite"])
+                       tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0))
         samples.append(row)
         if not args.no_files:
             _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
@@ -128,7 +157,8 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     if device.type == "cuda":
         summary["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     result = {"summary": summary, "samples": samples,
-              "config": {k: v for k, v in vars(args).items() if k != "func"}}
+              "config": {k: v for k, v in vars(args).items() if k != "func"},
+              "tta": {"settings": config.to_dict(), "sources": sources}}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "metrics.json", result)
     with open(out / "metrics.csv", "w", newline="") as f:
@@ -159,3 +189,14 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
     print(f"wrote {Path(args.out) / 'metrics.json'}")
     return 0
+
+
+def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
+    """One line for the user: which adaptation runs and where its settings came from."""
+    if config.steps == 0:
+        return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
+    shown = ("steps", "lr", "step_rule", "guard", "params", "top_k", "model_views", "photo_views", "episodic")
+    parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
+    if config.step_sizes:
+        parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
+    return "adaptation: " + ", ".join(parts)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -14,7 +15,6 @@ from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
 from ._common import (
     CLIError,
-    adapter_for,
     add_common,
     add_data_options,
     check_backbone,
@@ -64,6 +64,14 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--beta", type=float, default=1e-4, help="outer (meta) learning rate, Adam")
     p.add_argument("--first-order", action="store_true", help="drop second-order terms")
     p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
+    p.add_argument("--step-rule", default="sgd", choices=["sgd", "relative"],
+                   help="inner step rule: sgd (phi - alpha g) or relative (phi - alpha |phi| g/|g| per tensor)")
+    p.add_argument("--learn-step-sizes", action="store_true",
+                   help="learn one inner step size per adapted tensor (Meta-SGD), starting at --alpha")
+    p.add_argument("--step-size-lr", type=float, help="outer learning rate of the learned log step sizes "
+                                                        "(default: --beta)")
+    p.add_argument("--tta-steps", type=int, default=2,
+                   help="adaptation steps stored in the checkpoint for test time (default: 2)")
     p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
     p.add_argument("--loss", default="auto", choices=["auto", *LOSSES], help="primary loss (auto: by head)")
     p.add_argument("--bn", default="frozen", choices=["frozen", "train"],
@@ -135,7 +143,8 @@ def run_meta(args: argparse.Namespace) -> int:
               "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
               "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
               "first_order": args.first_order, "params": args.params, "top_k": args.top_k, "loss": loss_name,
-              "bn": args.bn,
+              "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
+              "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
               "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
@@ -149,9 +158,12 @@ def run_meta(args: argparse.Namespace) -> int:
     opt = torch.optim.Adam(model.parameters(), lr=args.beta)
     try:
         inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
-                          top_k=args.top_k, photo_views=args.photo_views)
+                          top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
-                                             inner, first_order=args.first_order, adapter=adapter_for(backbone))
+                                             inner, first_order=args.first_order,
+                                             adapter=get_backbone(backbone).adapter(),
+                                             learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr)
+        TTAConfig(steps=args.tta_steps)  # checked before the work starts
     except ValueError as e:
         raise CLIError(str(e)) from None
     start = 0
@@ -168,6 +180,7 @@ def run_meta(args: argparse.Namespace) -> int:
     training_loop(args, ds, out, config, start, f"meta-train {backbone}", trainer.step, save_last,
                   lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
                   every=10)
-    save_checkpoint(out / "model.pt", model, backbone, config, tta=inner, step=args.iters)
+    tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
+    save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)
     print(f"wrote {out / 'model.pt'}")
     return 0

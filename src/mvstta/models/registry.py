@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from .._checkpoint import read_checkpoint, write_checkpoint
+from ..adapters import ExpectationDepth, ModelAdapter
 from ..config import TTAConfig
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
@@ -42,6 +43,11 @@ class Backbone:
 
     def build(self) -> nn.Module:
         return self.cls(**self.kwargs)
+
+    def adapter(self) -> ModelAdapter | None:
+        """How adaptation calls it: argmax heads through :class:`~mvstta.ExpectationDepth` (their depth has no
+        gradient); ``None`` otherwise (the adapter is chosen from the camera layout)."""
+        return ExpectationDepth() if self.head == "argmax" else None
 
 
 CPU_CASMVSNET = {"ndepths": (16, 8, 8), "interval_ratios": (8.0, 4.0, 2.0), "base_channels": 4,

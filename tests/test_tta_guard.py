@@ -1,0 +1,141 @@
+"""Guarded adaptation, step rules, per-tensor step sizes and building the wrapper from a checkpoint."""
+
+import warnings
+
+import pytest
+import torch
+
+from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta._functional import adaptation_mode
+from mvstta.models import TinyMVSNet, save_checkpoint
+
+from ._toys import assert_same_snapshot, snapshot
+from .test_tta import _run, _toy
+
+
+def _photo(model, scene, loss_fn=None):
+    loss_fn = loss_fn or PhotometricConsistencyLoss()
+    with torch.no_grad(), adaptation_mode(model):
+        d = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+        return float(loss_fn(d, scene["imgs"], scene["intrinsics"], scene["extrinsics"]))
+
+
+def test_plain_steps_with_a_large_lr_raise_the_loss_and_guarded_ones_never_do():
+    model, scene = _toy(init=0.97)
+    before = _photo(model, scene)
+    plain = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3, guard=False), scene)["tta"]
+    assert plain["loss"][-1] > before  # the failure the guard exists for
+    with pytest.warns(UserWarning, match="rejected steps that raised the photometric loss"):
+        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)
+    info = out["tta"]
+    assert info["loss"][0] == pytest.approx(before)
+    assert info["loss"][-1] <= before + 1e-12 and info["rejected"] > 0
+    assert all(b <= a for a, b in zip(info["loss"], info["loss"][1:]))
+    assert len(info["step_scales"]) == info["steps"] and all(0 < s <= 1 for s in info["step_scales"])
+    assert any(s < 1 for s in info["step_scales"]) or info["steps"] < 3
+
+
+def test_guard_warns_once_per_wrapper_and_leaves_the_model_untouched():
+    model, scene = _toy(init=0.97)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.3)
+    before = snapshot(model)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            _run(tta, scene)
+    assert sum("rejected steps" in str(w.message) for w in caught) == 1
+    assert_same_snapshot(before, snapshot(model))
+
+
+def test_guard_takes_the_same_steps_as_plain_when_the_loss_falls():
+    model, scene = _toy()
+    plain = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=False), scene)
+    guarded = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
+    assert guarded["tta"]["rejected"] == 0 and guarded["tta"]["step_scales"] == [1.0, 1.0, 1.0]
+    torch.testing.assert_close(guarded["depth"], plain["depth"])
+    assert guarded["tta"]["loss"] == pytest.approx(plain["tta"]["loss"])
+
+
+def test_guard_costs_one_forward_without_rejections_and_one_per_rejection():
+    model, scene = _toy()
+    for guard, extra in ((False, 0), (True, 1)):
+        model.calls.clear()
+        _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=guard), scene)
+        assert len(model.calls) == 3 + 1 + extra  # steps, the prediction, the guard's check of the last step
+    model, scene = _toy(init=0.97)
+    model.calls.clear()
+    with pytest.warns(UserWarning):
+        info = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)["tta"]
+    # one forward at theta, one per candidate (accepted or rejected), one for the prediction
+    assert len(model.calls) == 1 + info["steps"] + info["rejected"] + 1
+
+
+class _Scaled(PhotometricConsistencyLoss):
+    def __init__(self, factor):
+        super().__init__()
+        self.factor = factor
+
+    def compute(self, *args, **kwargs):
+        return self.factor * super().compute(*args, **kwargs)
+
+
+def test_relative_step_rule_does_not_depend_on_the_loss_scale():
+    model, scene = _toy()
+    kw = dict(steps=2, guard=False)
+    rel = [_run(TTAWrapper(model, _Scaled(f), lr=1e-3, step_rule="relative", **kw), scene)["depth"] for f in (1, 100)]
+    torch.testing.assert_close(rel[0], rel[1])
+    sgd = [_run(TTAWrapper(model, _Scaled(f), lr=1e-5, **kw), scene)["depth"] for f in (1, 100)]
+    assert (sgd[0] - sgd[1]).abs().max() > 1e-4
+
+
+def test_relative_step_moves_each_tensor_by_lr_times_its_norm():
+    model, scene = _toy()
+    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=0.01, params=["scale"],
+                          step_rule="relative", guard=False), scene)
+    # one step on the scalar `scale`: |delta| = lr * |scale|, downhill (the toy starts below the truth, 0.9 < 1)
+    with torch.no_grad():
+        ratio = (out["depth"] / model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]).mean()
+    assert float(ratio) == pytest.approx((0.9 + 0.01 * 0.9) / 0.9, rel=1e-3)
+
+
+def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
+    model, scene = _toy()
+    a = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, params=["scale"], guard=False), scene)
+    b = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=5.0, params=["scale"], guard=False,
+                        step_sizes={"scale": 1e-3}), scene)
+    torch.testing.assert_close(a["depth"], b["depth"])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"backtracks": 0}, "backtracks must be an int >= 1 with guard=True"),
+    ({"backtracks": -1, "guard": False}, "backtracks must be an int >= 0"),
+    ({"backtrack_factor": 1.0}, "backtrack_factor"),
+    ({"backtrack_factor": -0.5}, "backtrack_factor"),
+    ({"step_rule": "adam"}, "step_rule"),
+    ({"step_sizes": {"scale": 0.0}}, "step_sizes must be finite and > 0"),
+    ({"step_sizes": {"scale": float("nan")}}, "step_sizes must be finite and > 0"),
+    ({"guard": "yes"}, "guard must be True or False"),
+])
+def test_bad_guard_and_step_settings_raise_when_built(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TTAConfig(**kwargs)
+
+
+def test_step_sizes_naming_unknown_parameters_raise_when_the_wrapper_is_built():
+    model, _ = _toy()
+    with pytest.raises(ValueError, match=r"step_sizes names \['nope'\]"):
+        TTAWrapper(model, PhotometricConsistencyLoss(), step_sizes={"nope": 1e-3})
+    with pytest.raises(ValueError, match=r"step_sizes names \['conv.weight'\]"):  # exists, but does not adapt
+        TTAWrapper(model, PhotometricConsistencyLoss(), params=["scale"], step_sizes={"conv.weight": 1e-3})
+
+
+def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
+    model, scene = _toy()
+    direct = TTAWrapper.from_config(model, TTAConfig(steps=3, lr=1e-3, params=["scale"], top_k=2))
+    assert direct.photo_loss.top_k == 2 and direct.param_names == ["scale"] and _run(direct, scene)["tta"]["steps"] == 3
+    save_checkpoint(tmp_path / "t.pt", TinyMVSNet(), "tiny", {}, tta=TTAConfig(steps=1, lr=1e-3, guard=False))
+    tta = TTAWrapper.from_checkpoint(tmp_path / "t.pt", steps=2)
+    assert tta.config.steps == 2 and tta.config.lr == 1e-3 and not tta.config.guard and not tta.model.training
+    save_checkpoint(tmp_path / "bare.pt", TinyMVSNet(), "tiny", {})
+    with pytest.raises(ValueError, match="holds no adaptation settings"):
+        TTAWrapper.from_checkpoint(tmp_path / "bare.pt")
