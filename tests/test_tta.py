@@ -44,7 +44,7 @@ def test_matches_an_independent_manual_update():
     model, scene = _toy()
     loss_fn = PhotometricConsistencyLoss()
     lr, steps = 1e-3, 2
-    out = _run(TTAWrapper(model, loss_fn, steps=steps, lr=lr), scene)
+    out = _run(TTAWrapper(model, loss_fn, steps=steps, lr=lr, guard=False), scene)  # the paper's plain steps
     manual = copy.deepcopy(model)
     for _ in range(steps):
         with adaptation_mode(manual):

@@ -48,6 +48,7 @@ def test_guard_warns_once_per_wrapper_and_leaves_the_model_untouched():
 
 
 def test_guard_takes_the_same_steps_as_plain_when_the_loss_falls():
+    torch.manual_seed(0)
     model, scene = _toy()
     plain = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=False), scene)
     guarded = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
@@ -139,3 +140,53 @@ def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
     save_checkpoint(tmp_path / "bare.pt", TinyMVSNet(), "tiny", {})
     with pytest.raises(ValueError, match="holds no adaptation settings"):
         TTAWrapper.from_checkpoint(tmp_path / "bare.pt")
+
+
+def test_photo_stages_score_every_stage_so_every_stage_adapts():
+    from mvstta import CascadeAdapter
+    from mvstta.data.synthetic import textured_plane_scene
+
+    torch.manual_seed(0)
+    model, scene = TinyMVSNet().eval(), textured_plane_scene(views=3, height=32, width=40)
+    changed = {}
+    for stages in (None, ["stage1", "stage2", "stage3"]):
+        tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=1e-2, guard=False, episodic=False,
+                                                      photo_stages=stages))
+        assert (stages is None) == (tta.adapter is None)
+        if stages:
+            assert isinstance(tta.adapter, CascadeAdapter) and tta.adapter.stages == stages
+        _run(tta, scene)
+        theta = dict(model.named_parameters())
+        changed[bool(stages)] = {k for k, v in tta.adapted_parameters().items() if not torch.equal(v, theta[k])}
+    assert changed[False] < changed[True]  # the earlier stages' regularisers adapt only with their own loss
+    with pytest.raises(ValueError, match="photo_stages"):
+        TTAConfig(photo_stages="stage3")
+    with pytest.raises(ValueError, match="custom adapter"):
+        TTAWrapper.from_config(model, TTAConfig(photo_stages=["stage3"]), adapter=CascadeAdapter())
+
+
+class _PullsDepthIn(PhotometricConsistencyLoss):
+    """A loss that falls as depth shrinks: it rewards pushing the scene out of the source views."""
+
+    def compute(self, depth, *args, return_maps=False, **kwargs):
+        out = super().compute(depth, *args, return_maps=return_maps, **kwargs)
+        return (0 * out[0] + depth.mean(), out[1]) if return_maps else 0 * out + depth.mean()
+
+
+def _coverage(depth, scene):
+    _, maps = PhotometricConsistencyLoss()(depth, scene["imgs"], scene["intrinsics"], scene["extrinsics"],
+                                           return_maps=True)
+    return float(maps.visibility.amax(1).mean())
+
+
+def test_coverage_guard_rejects_steps_that_push_depth_out_of_the_source_views():
+    model, scene = _toy()
+    with torch.no_grad():
+        start = _coverage(model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"], scene)
+    kw = dict(steps=3, lr=0.1, params=["scale"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        loss_only = _run(TTAWrapper.from_config(model, TTAConfig(**kw, max_coverage_drop=None), _PullsDepthIn()), scene)
+        guarded = _run(TTAWrapper.from_config(model, TTAConfig(**kw), _PullsDepthIn()), scene)
+    assert loss_only["tta"]["rejected"] == 0 and _coverage(loss_only["depth"], scene) < start - 0.1
+    assert guarded["tta"]["rejected"] > 0 and _coverage(guarded["depth"], scene) >= start - 3 * 0.01 - 1e-9

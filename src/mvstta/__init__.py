@@ -3,7 +3,7 @@
 Wrap any MVS model in two lines::
 
     from mvstta import TTAWrapper, PhotometricConsistencyLoss
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-4)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.01)
 """
 
 from ._checks import input_checks, set_input_checks

@@ -23,7 +23,9 @@ from torch.func import functional_call
 
 from ._checks import checks_enabled, input_checks
 from ._nested import map_nested
-from .adapters.base import ModelAdapter, auto_adapter
+from .adapters import CascadeAdapter, ExpectationDepth
+from .adapters.base import ModelAdapter, PhotoTarget, auto_adapter
+from .geometry.warp import pixel_coordinates_in_source, relative_pose
 
 #: Step outcomes: the step was taken; the loss or a gradient was non-finite; the loss does not depend on the
 #: adapted parameters. Only ``OK`` returns new parameters.
@@ -77,8 +79,22 @@ def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, dept
                 adapter.select_views(proj_matrices, n))
 
 
+def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
+    """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter`, inside
+    :class:`ExpectationDepth` where the backbone needs one."""
+    if stages is None:
+        return adapter
+    if adapter is None:
+        return CascadeAdapter(stages=stages)
+    if isinstance(adapter, ExpectationDepth) and adapter.inner is None:
+        return ExpectationDepth(CascadeAdapter(stages=stages))
+    raise ValueError(f"photo_stages={stages} builds its own CascadeAdapter; with a custom adapter "
+                     f"({type(adapter).__name__}) set the stages on it and leave photo_stages None")
+
+
 def photometric_objective(
-    photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any
+    photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any,
+    coverage: list[float] | None = None,
 ) -> Tensor | None:
     """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
 
@@ -92,15 +108,34 @@ def photometric_objective(
         outputs: the model's output dict.
         imgs: ``(B, V, 3, H, W)`` all views (reference first), including those the model did not see.
         proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
+        coverage: when given, receives per scored depth the share of its pixels that at least one source view
+            sees (:func:`covered_share`).
     """
     total = None
     with input_checks(False):
         for target in adapter.photo_targets(outputs, proj_matrices):
             if not bool(torch.isfinite(target.depth).all()):
                 return None
+            if coverage is not None:
+                coverage.append(covered_share(target))
             value = target.weight * photo_loss(target.depth, imgs, target.intrinsics, target.extrinsics)
             total = value if total is None else total + value
     return total
+
+
+def covered_share(target: PhotoTarget) -> float:
+    """The share of the reference pixels of ``target.depth`` ``(B, h, w)`` that land in front of and inside at
+    least one source view (``target.intrinsics`` are at ``(h, w)``): what the masked photometric loss scores."""
+    with torch.no_grad():
+        depth, K, E = target.depth.detach(), target.intrinsics, target.extrinsics
+        B, h, w = depth.shape
+        M = K.shape[1] - 1
+        d = depth[:, None, None].expand(B, M, 1, h, w).reshape(B * M, 1, h, w)
+        rel = relative_pose(E[:, :1].expand(B, M, 4, 4).reshape(-1, 4, 4), E[:, 1:].reshape(-1, 4, 4))
+        u, v, z = pixel_coordinates_in_source(d, K[:, :1].expand(B, M, 3, 3).reshape(-1, 3, 3),
+                                              K[:, 1:].reshape(-1, 3, 3), rel)
+        seen = (z > 1e-6) & (d[:, 0] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        return float(seen.view(B, M, h, w).any(1).to(depth.dtype).mean())
 
 
 def all_finite(tensors: Sequence[Tensor]) -> bool:
@@ -141,6 +176,8 @@ class InnerLoop:
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
+        self.track_coverage = False
+        self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
@@ -150,8 +187,11 @@ class InnerLoop:
 
     def loss(self, outputs: Mapping) -> Tensor | None:
         """The photometric objective of ``outputs`` over every view of the task."""
-        return photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
-                                     self.task.proj_matrices)
+        cov: list[float] | None = [] if self.track_coverage else None
+        loss = photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
+                                     self.task.proj_matrices, cov)
+        self.coverage = sum(cov) / len(cov) if cov else None
+        return loss
 
     def gradient(self, params: dict[str, Tensor], *, create_graph: bool = False, need_grad: bool = True
                  ) -> tuple[float, list[Tensor] | None, str]:

@@ -36,11 +36,18 @@ class TTAConfig:
             stops. ``False``: the paper's plain steps. (Test-time only: meta-training's inner loop is plain.)
         backtracks: retries of a rejected step (>= 1 with ``guard``).
         backtrack_factor: step-size factor per retry, in (0, 1).
+        max_coverage_drop: with ``guard``, a step is also rejected when the share of reference pixels that
+            some source view sees drops by more than this (absolute, per step): the masked photometric loss
+            can fall by pushing depth out of the other images, which the loss alone does not catch. ``None``:
+            the loss alone decides.
         step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
             per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
+        photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
+            cameras (``["stage1", "stage2", "stage3"]``: every stage's regulariser adapts, as
+            :class:`~mvstta.CascadeAdapter` ``(stages=...)``); ``None``: the final depth only.
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -53,7 +60,7 @@ class TTAConfig:
     """
 
     steps: int = 2
-    lr: float = 1e-4
+    lr: float = 0.01
     params: str | list[str] | None = None
     model_views: int | None = None
     episodic: bool = True
@@ -62,8 +69,10 @@ class TTAConfig:
     guard: bool = True
     backtracks: int = 3
     backtrack_factor: float = 0.5
+    max_coverage_drop: float | None = 0.01
     step_rule: str = "sgd"
     step_sizes: dict[str, float] | None = None
+    photo_stages: list[str] | None = None
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -92,6 +101,10 @@ class TTAConfig:
         if not (_is_number(self.backtrack_factor) and 0 < self.backtrack_factor < 1):
             raise ValueError(f"backtrack_factor must be a float in (0, 1), got {self.backtrack_factor!r}")
         self.backtrack_factor = float(self.backtrack_factor)
+        if self.max_coverage_drop is not None:
+            if not (_is_number(self.max_coverage_drop) and 0 <= self.max_coverage_drop <= 1):
+                raise ValueError(f"max_coverage_drop must be None or a float in [0, 1], got {self.max_coverage_drop!r}")
+            self.max_coverage_drop = float(self.max_coverage_drop)
         if self.step_rule not in ("sgd", "relative"):
             raise ValueError(f"step_rule must be 'sgd' or 'relative', got {self.step_rule!r}")
         if self.step_sizes is not None:
@@ -101,6 +114,12 @@ class TTAConfig:
             if bad:
                 raise ValueError(f"step_sizes must be finite and > 0; got {bad}")
             self.step_sizes = {k: float(v) for k, v in self.step_sizes.items()}
+        if self.photo_stages is not None:
+            if isinstance(self.photo_stages, str) or not self.photo_stages or not all(
+                    isinstance(s, str) and s.startswith("stage") and s[5:].isdigit() for s in self.photo_stages):
+                raise ValueError(f"photo_stages must be None or a non-empty list like ['stage1', 'stage2', 'stage3'], "
+                                 f"got {self.photo_stages!r}")
+            self.photo_stages = list(self.photo_stages)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
 from ._functional import ParamSpec, select_parameter_names
-from ._inner_loop import NONFINITE, OK, InnerLoop, prepare
+from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages
 from ._nested import sample_of
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig
@@ -126,7 +126,7 @@ class MetaAuxTrainer:
         self.optimizer = optimizer
         self.inner = inner
         self.first_order = bool(first_order)
-        self.adapter = adapter
+        self.adapter = with_photo_stages(adapter, inner.photo_stages)
         self.param_names = select_parameter_names(model, inner.params)
         self.step_count = 0
         self.log_step_sizes: dict[str, nn.Parameter] = {}

@@ -20,7 +20,16 @@ import torch
 from torch import Tensor, nn
 
 from ._functional import ParamSpec, adaptation_mode, select_parameter_names
-from ._inner_loop import NO_GRADIENT, NONFINITE, OK, InnerLoop, all_finite, photometric_objective, prepare
+from ._inner_loop import (
+    NO_GRADIENT,
+    NONFINITE,
+    OK,
+    InnerLoop,
+    all_finite,
+    photometric_objective,
+    prepare,
+    with_photo_stages,
+)
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
@@ -97,7 +106,7 @@ class TTAWrapper(nn.Module):
         model: nn.Module,
         photo_loss: nn.Module,
         steps: int = 2,
-        lr: float = 1e-4,
+        lr: float = 0.01,
         *,
         adapter: ModelAdapter | None = None,
         params: ParamSpec = None,
@@ -127,6 +136,7 @@ class TTAWrapper(nn.Module):
         """
         if not isinstance(config, TTAConfig):
             raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
+        adapter = with_photo_stages(adapter, config.photo_stages)
         self = cls.__new__(cls)
         self._setup(model, photo_loss if photo_loss is not None else PhotometricConsistencyLoss(top_k=config.top_k),
                     config, adapter)
@@ -236,7 +246,9 @@ class TTAWrapper(nn.Module):
         """Steps that never raise the photometric loss: a candidate whose loss (computed anyway, for the next
         step's gradient) is above the current one is rejected and retried at a smaller step size."""
         c = self.config
+        loop.track_coverage = c.max_coverage_drop is not None
         value, grads, status = loop.gradient(_leaves(history[-1]))
+        coverage = loop.coverage
         if not self._step_ok(status, report):
             losses.append(value)
             return
@@ -247,11 +259,12 @@ class TTAWrapper(nn.Module):
                 cand = {n: t.detach() for n, t in loop.update(history[-1], grads, scale).items()}
                 with contextlib.nullcontext() if not last else torch.no_grad():
                     c_value, c_grads, c_status = loop.gradient(_leaves(cand) if not last else cand, need_grad=not last)
-                if c_status == OK and c_value <= value:
+                if c_status == OK and c_value <= value and (
+                        coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop):
                     break
                 report["nonfinite"] |= c_status == NONFINITE
                 report["rejected"] += 1
-                if c_status == OK:  # the loss rose
+                if c_status == OK:  # the loss rose, or the covered area shrank
                     self._warn_rejected()
                 scale *= c.backtrack_factor
             else:  # every retry was rejected: stay at the best iterate
@@ -259,7 +272,7 @@ class TTAWrapper(nn.Module):
             losses.append(value)
             history.append(cand)
             report["step_scales"].append(scale)
-            value, grads = c_value, c_grads
+            value, grads, coverage = c_value, c_grads, loop.coverage
 
     def _step_ok(self, status: str, report: dict) -> bool:
         if status == NO_GRADIENT:
@@ -284,7 +297,8 @@ class TTAWrapper(nn.Module):
         if not self._warned_rejected:
             self._warned_rejected = True
             warnings.warn(
-                "test-time adaptation rejected steps that raised the photometric loss (out['tta']['rejected']); "
+                "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
+                "views see (out['tta']['rejected']); "
                 "the prediction comes from the best iterate. Frequent rejections mean the step size (lr) is too "
                 "large for this model and data. (Warned once per wrapper.)", stacklevel=3)
 

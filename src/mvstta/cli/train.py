@@ -70,6 +70,8 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
                    help="learn one inner step size per adapted tensor (Meta-SGD), starting at --alpha")
     p.add_argument("--step-size-lr", type=float, help="outer learning rate of the learned log step sizes "
                                                         "(default: --beta)")
+    p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
+                   help="cascade stages the photometric loss scores (default: the final depth only)")
     p.add_argument("--tta-steps", type=int, default=2,
                    help="adaptation steps stored in the checkpoint for test time (default: 2)")
     p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
@@ -145,6 +147,7 @@ def run_meta(args: argparse.Namespace) -> int:
               "first_order": args.first_order, "params": args.params, "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
               "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
+              "photo_stages": args.photo_stages,
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
               "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
@@ -158,7 +161,8 @@ def run_meta(args: argparse.Namespace) -> int:
     opt = torch.optim.Adam(model.parameters(), lr=args.beta)
     try:
         inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
-                          top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule)
+                          top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule,
+                          photo_stages=args.photo_stages)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order,
                                              adapter=get_backbone(backbone).adapter(),
