@@ -93,7 +93,7 @@ def run_demo(args: argparse.Namespace) -> int:
         rows[name] = {**m, "seconds_per_sample": seconds[name] / len(items)}
         print(f"{name:10s}{m['rel']:8.3f}{m['tau_1.03']:10.2f}{m['tau_1.10']:10.2f}{rows[name]['seconds_per_sample']:10.3f}")
     print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg.steps} adaptation "
-          f"step(s), lr {tta_cfg.lr:g}. One scene: see docs/results.md for the measured effect and its spread.")
+          f"step(s), lr {tta_cfg.lr:g}. One scene: see docs/adaptation.md for the measured effect and its spread.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
