@@ -37,6 +37,16 @@ from .losses.photometric import PhotometricConsistencyLoss
 __all__ = ["TTAWrapper"]
 
 
+_WARNINGS = {
+    "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
+                "views see (out['tta']['rejected']); the prediction comes from the best iterate. Frequent "
+                "rejections mean the step size (lr) is too large for this model and data. (Warned once per wrapper.)",
+    "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
+                   "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
+                   "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",
+}
+
+
 def _config_field(name: str, doc: str) -> property:
     """An attribute that reads and (validated) replaces one field of the wrapper's :class:`TTAConfig`."""
 
@@ -179,7 +189,7 @@ class TTAWrapper(nn.Module):
             raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
                              f"{type(model).__name__} (adapted: {shown})")
         self._state: dict[str, Tensor] | None = None
-        self._warned_no_grad = self._warned_rejected = False
+        self._warned: set[str] = set()
 
     steps = _config_field("steps", "Adaptation steps per sample.")
     lr = _config_field("lr", "Step size alpha.")
@@ -265,7 +275,7 @@ class TTAWrapper(nn.Module):
                 report["nonfinite"] |= c_status == NONFINITE
                 report["rejected"] += 1
                 if c_status == OK:  # the loss rose, or the covered area shrank
-                    self._warn_rejected()
+                    self._warn_once("rejected")
                 scale *= c.backtrack_factor
             else:  # every retry was rejected: stay at the best iterate
                 break
@@ -277,7 +287,7 @@ class TTAWrapper(nn.Module):
     def _step_ok(self, status: str, report: dict) -> bool:
         if status == NO_GRADIENT:
             report["no_gradient"] = True
-            self._warn_no_grad()
+            self._warn_once("no_gradient")
         elif status != OK:
             report["nonfinite"] = True
         return status == OK
@@ -293,24 +303,11 @@ class TTAWrapper(nn.Module):
             history.pop()  # the prediction at these parameters is not finite: fall back one step
             report["nonfinite"] = True
 
-    def _warn_rejected(self) -> None:
-        if not self._warned_rejected:
-            self._warned_rejected = True
-            warnings.warn(
-                "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
-                "views see (out['tta']['rejected']); "
-                "the prediction comes from the best iterate. Frequent rejections mean the step size (lr) is too "
-                "large for this model and data. (Warned once per wrapper.)", stacklevel=3)
-
-    def _warn_no_grad(self) -> None:
-        if not self._warned_no_grad:
-            self._warned_no_grad = True
-            warnings.warn(
-                "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
-                "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
-                "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",
-                stacklevel=3,
-            )
+    def _warn_once(self, key: str) -> None:
+        """Each warning of :data:`_WARNINGS` at most once per wrapper."""
+        if key not in self._warned:
+            self._warned.add(key)
+            warnings.warn(_WARNINGS[key], stacklevel=4)
 
     def extra_repr(self) -> str:
         c = self.config
