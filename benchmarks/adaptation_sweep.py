@@ -430,6 +430,9 @@ def write_page(work, args, table, val, test, learned, models, seconds, chosen, f
         L.append(f"| {label} | {fmt(pooled(res))} | {'' if label == 'baseline' else fmt(paired(res, b))} | "
                  f"{fmt(paired(res, mw)) if label == 'full' else ''} | {fmt(pooled(res, key='tau_1.03'))} | "
                  f"{'' if label == 'baseline' else fmt(paired(res, b, key='tau_1.03'))} |")
+    notes = ROOT / "benchmarks" / "adaptation_discussion.md"
+    if notes.is_file():  # hand-written reading of the tables above (no numbers of its own beyond rounding)
+        L += ["", notes.read_text().strip(), ""]
     L += ["", "Commands:", "", "```", *COMMANDS, "```", ""]
     (ROOT / "docs" / "adaptation.md").write_text("\n".join(L))
     print(f"wrote {ROOT / 'docs' / 'adaptation.md'}")
