@@ -25,7 +25,7 @@ from ._checks import checks_enabled, input_checks
 from ._nested import map_nested
 from .adapters import CascadeAdapter, ExpectationDepth
 from .adapters.base import ModelAdapter, PhotoTarget, auto_adapter
-from .geometry.warp import pixel_coordinates_in_source, relative_pose
+from .geometry.warp import pixel_coordinates_in_source, relative_pose, visible_in_source
 
 #: Step outcomes: the step was taken; the loss or a gradient was non-finite; the loss does not depend on the
 #: adapted parameters. Only ``OK`` returns new parameters.
@@ -134,7 +134,7 @@ def covered_share(target: PhotoTarget) -> float:
         rel = relative_pose(E[:, :1].expand(B, M, 4, 4).reshape(-1, 4, 4), E[:, 1:].reshape(-1, 4, 4))
         u, v, z = pixel_coordinates_in_source(d, K[:, :1].expand(B, M, 3, 3).reshape(-1, 3, 3),
                                               K[:, 1:].reshape(-1, 3, 3), rel)
-        seen = (z > 1e-6) & (d[:, 0] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        seen = visible_in_source(u, v, z, d, (h, w))  # the loss's visibility, sources resized to (h, w)
         return float(seen.view(B, M, h, w).any(1).to(depth.dtype).mean())
 
 

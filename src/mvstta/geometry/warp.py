@@ -124,6 +124,18 @@ def _check_warp_inputs(src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor,
         raise ValueError(f"src_image must be at least 2x2 pixels, got {tuple(src_image.shape)}")
 
 
+def visible_in_source(u: Tensor, v: Tensor, z: Tensor, depth: Tensor, size: tuple[int, int], eps: float = 1e-6,
+                      finite: Tensor | None = None) -> Tensor:
+    """Which reference pixels a source view sees: in front of its camera, inside its ``size = (Hs, Ws)`` image,
+    at a finite, positive reference depth. ``u, v, z`` ``(B, h, w)`` from :func:`pixel_coordinates_in_source`,
+    ``depth`` ``(B, 1, h, w)``; ``finite``: the finiteness of ``u``, ``v`` and depth where already computed.
+    Returns a bool ``(B, h, w)``."""
+    Hs, Ws = size
+    if finite is None:
+        finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])
+    return (z > eps) & (depth[:, 0] > 0) & finite & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+
+
 def _inverse_warp(
     src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor,
     eps: float = 1e-6,
@@ -132,7 +144,7 @@ def _inverse_warp(
     Hs, Ws = src_image.shape[-2:]
     u, v, z = pixel_coordinates_in_source(depth, intrinsics_ref, intrinsics_src, src_from_ref, eps)
     finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])
-    valid = (z > eps) & (depth[:, 0] > 0) & finite & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+    valid = visible_in_source(u, v, z, depth, (Hs, Ws), eps, finite)
     gx = 2.0 * u / (Ws - 1) - 1.0
     gy = 2.0 * v / (Hs - 1) - 1.0
     grid = torch.stack((gx, gy), dim=-1)
