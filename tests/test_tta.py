@@ -304,7 +304,7 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     scene = textured_plane_scene(views=4, dtype=torch.float64, seed=3)
     model = _NaNInEvalAboveScale(scene["depth"]["stage3"], init_scale=0.9).eval()
     loss_fn = PhotometricConsistencyLoss()
-    runs = [_run(TTAWrapper(model, loss_fn, steps=k, lr=1e-3), scene) for k in range(6)]
+    runs = [_run(TTAWrapper(model, loss_fn, steps=k, lr=1e-3, guard=False), scene) for k in range(6)]
     finite_steps = [k for k, r in enumerate(runs) if r["tta"]["steps"] == k]
     assert finite_steps and finite_steps[-1] < 5  # eval NaN hits before 5 steps
     last_ok = finite_steps[-1]
@@ -312,3 +312,7 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == last_ok
     assert torch.isfinite(out["depth"]).all()
     torch.testing.assert_close(out["depth"], runs[last_ok]["depth"])
+    # guarded: the last step's candidate is the prediction itself (own mode), so its NaN is a rejected step
+    guarded = _run(TTAWrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
+    assert guarded["tta"]["nonfinite"] and guarded["tta"]["rejected"] >= 1
+    assert torch.isfinite(guarded["depth"]).all() and math.isfinite(guarded["tta"]["loss"][-1])

@@ -57,18 +57,21 @@ def test_guard_takes_the_same_steps_as_plain_when_the_loss_falls():
     assert guarded["tta"]["loss"] == pytest.approx(plain["tta"]["loss"])
 
 
-def test_guard_costs_one_forward_without_rejections_and_one_per_rejection():
+def test_guard_costs_nothing_without_rejections_and_one_forward_per_rejection():
     model, scene = _toy()
-    for guard, extra in ((False, 0), (True, 1)):
+    for guard in (False, True):
         model.calls.clear()
         _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=guard), scene)
-        assert len(model.calls) == 3 + 1 + extra  # steps, the prediction, the guard's check of the last step
+        # plain: one forward per step and the prediction; guarded: the last step's candidate is the prediction
+        assert len(model.calls) == 3 + 1
     model, scene = _toy(init=0.97)
     model.calls.clear()
     with pytest.warns(UserWarning):
         info = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)["tta"]
-    # one forward at theta, one per candidate (accepted or rejected), one for the prediction
-    assert len(model.calls) == 1 + info["steps"] + info["rejected"] + 1
+    assert info["rejected"] > 0
+    # one forward at theta, one per candidate (accepted or rejected), and the prediction unless it was the
+    # last step's accepted candidate
+    assert len(model.calls) == 1 + info["steps"] + info["rejected"] + (info["steps"] < 3)
 
 
 class _Scaled(PhotometricConsistencyLoss):

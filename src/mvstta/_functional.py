@@ -63,21 +63,41 @@ def select_parameter_names(model: nn.Module, params: ParamSpec) -> list[str]:
     return names
 
 
+class Modes:
+    """The ``training`` flags of every module of a model as they were before :func:`adaptation_mode`."""
+
+    def __init__(self, model: nn.Module) -> None:
+        self.model = model
+        self.flags = [(m, m.training) for m in model.modules()]
+
+    def restore(self) -> None:
+        for m, flag in self.flags:
+            m.training = flag
+
+    @contextmanager
+    def own(self) -> Iterator[None]:
+        """Inside :func:`adaptation_mode`: the model in its own modes for a while (a prediction), then back."""
+        self.restore()
+        try:
+            yield
+        finally:
+            set_adaptation_mode(self.model)
+
+
 @contextmanager
-def adaptation_mode(model: nn.Module) -> Iterator[None]:
+def adaptation_mode(model: nn.Module) -> Iterator[Modes]:
     """Run ``model`` in training mode with normalisation and dropout layers in eval mode; restore every
-    module's ``training`` flag afterwards, also on error.
+    module's ``training`` flag afterwards, also on error. Yields the saved flags (:class:`Modes`).
 
     Training mode avoids the in-place eval-mode paths of public MVS code that break autograd; normalisation
     layers keep their running statistics (used, never updated), as at inference.
     """
-    flags = [(m, m.training) for m in model.modules()]
+    modes = Modes(model)
     try:
         set_adaptation_mode(model)
-        yield
+        yield modes
     finally:
-        for m, flag in flags:
-            m.training = flag
+        modes.restore()
 
 
 def set_adaptation_mode(model: nn.Module) -> nn.Module:

@@ -1,6 +1,7 @@
 """The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
 
 * :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
+  :func:`at_scale`: the same task at a reduced resolution;
 * :func:`photometric_objective`: the auxiliary loss of a model output over *all* views;
 * :class:`InnerLoop`: the model called with substituted parameters, and one adaptation step
   ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``.
@@ -24,8 +25,10 @@ from torch.func import functional_call
 from ._checks import checks_enabled, input_checks
 from ._nested import map_nested
 from .adapters import CascadeAdapter, ExpectationDepth
-from .adapters.base import ModelAdapter, PhotoTarget, auto_adapter
+from .adapters.base import ModelAdapter, ModelSplit, PhotoTarget, auto_adapter
+from .geometry.cameras import resize_images
 from .geometry.warp import pixel_coordinates_in_source, relative_pose, visible_in_source
+from .losses.photometric import PhotometricConsistencyLoss
 
 #: Step outcomes: the step was taken; the loss or a gradient was non-finite; the loss does not depend on the
 #: adapted parameters. Only ``OK`` returns new parameters.
@@ -79,6 +82,29 @@ def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, dept
                 adapter.select_views(proj_matrices, n))
 
 
+def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple[int, int]:
+    """``(h, w)`` of reduced-resolution adaptation: each side times ``scale``, rounded to a multiple of
+    ``multiple`` (at least one)."""
+    h, w = (max(multiple, int(round(n * scale / multiple)) * multiple) for n in size)
+    return h, w
+
+
+def at_scale(task: Task, scale: float) -> Task:
+    """The task with its images resized by about ``scale`` (:func:`adaptation_size` with the adapter's
+    ``size_multiple``) and its cameras rescaled by the exact ratios per axis (reduced-resolution adaptation).
+    ``scale == 1``, or a size that rounds back to the original, gives the task itself."""
+    H, W = task.imgs.shape[-2:]
+    h, w = adaptation_size((H, W), scale, int(task.adapter.size_multiple))
+    if scale >= 1 or (h, w) == (H, W):
+        return task
+    B, V, C = task.imgs.shape[:3]
+    imgs = resize_images(task.imgs.reshape(B * V, C, H, W), (h, w)).view(B, V, C, h, w)
+    proj = task.adapter.rescale(task.proj_matrices, w / W, h / H)
+    n = task.model_imgs.shape[1]
+    return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
+                task.adapter.select_views(proj, n))
+
+
 def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
     """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter`, inside
     :class:`ExpectationDepth` where the backbone needs one."""
@@ -94,7 +120,7 @@ def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) ->
 
 def photometric_objective(
     photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any,
-    coverage: list[float] | None = None,
+    coverage: list[float] | None = None, resized: dict[tuple[int, int], Tensor] | None = None,
 ) -> Tensor | None:
     """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
 
@@ -110,6 +136,9 @@ def photometric_objective(
         proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
         coverage: when given, receives per scored depth the share of its pixels that at least one source view
             sees (:func:`covered_share`).
+        resized: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`, whose first step is this
+            resize), the images resized to each scored depth's size, filled on first use: the images do not
+            change between the steps of one sample.
     """
     total = None
     with input_checks(False):
@@ -118,7 +147,14 @@ def photometric_objective(
                 return None
             if coverage is not None:
                 coverage.append(covered_share(target))
-            value = target.weight * photo_loss(target.depth, imgs, target.intrinsics, target.extrinsics)
+            views = imgs
+            if resized is not None:
+                size = tuple(target.depth.shape[-2:])
+                if size not in resized:
+                    B, V, C, H, W = imgs.shape
+                    resized[size] = resize_images(imgs.reshape(B * V, C, H, W), size).view(B, V, C, *size)
+                views = resized[size]
+            value = target.weight * photo_loss(target.depth, views, target.intrinsics, target.extrinsics)
             total = value if total is None else total + value
     return total
 
@@ -167,52 +203,73 @@ class InnerLoop:
         step_sizes: per-tensor step sizes (floats, or tensors that meta-training differentiates) in place of
             ``lr`` for the names they hold.
         rule: ``"sgd"`` (``p - a g``) or ``"relative"`` (``p - a |p| g / |g|``, norms per tensor).
+        split: what may be computed once for this task (:meth:`~mvstta.ModelAdapter.split`); its prefix runs
+            at the first call of :meth:`outputs`, with the module's own parameters and no graph.
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
-                 rule: str = "sgd") -> None:
+                 rule: str = "sgd", split: ModelSplit | None = None) -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
+        self.split = split
+        self._prefix: Any = None
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
         self.track_coverage = False
+        self._resized: dict[tuple[int, int], Tensor] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
+            else None
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
         t = self.task
+        kwargs = t.kwargs
+        if self.split is not None:
+            if self._prefix is None:
+                with torch.no_grad():
+                    self._prefix = self.split.prefix(t.model_imgs, t.model_proj, t.depth_values)
+            kwargs = {**kwargs, self.split.keyword: self._prefix}
         return call_with(self.model, t.adapter, {**self.fixed, **params}, t.model_imgs, t.model_proj,
-                         t.depth_values, t.kwargs)
+                         t.depth_values, kwargs)
 
     def loss(self, outputs: Mapping) -> Tensor | None:
         """The photometric objective of ``outputs`` over every view of the task."""
         cov: list[float] | None = [] if self.track_coverage else None
         loss = photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
-                                     self.task.proj_matrices, cov)
+                                     self.task.proj_matrices, cov, self._resized)
         self.coverage = sum(cov) / len(cov) if cov else None
         return loss
 
-    def gradient(self, params: dict[str, Tensor], *, create_graph: bool = False, need_grad: bool = True
-                 ) -> tuple[float, list[Tensor] | None, str]:
-        """``(loss, gradient, status)`` at ``params``: one forward, and one backward when ``need_grad``.
-
-        The loss is NaN when it was non-finite; the gradient (one tensor per entry of ``params``, zero where
-        unused) is ``None`` unless ``status`` is :data:`OK` and ``need_grad``.
-        """
+    def evaluate(self, params: dict[str, Tensor]) -> tuple[Tensor | None, float, str]:
+        """``(loss, its value, status)`` at ``params``: one forward; the loss is ``None`` (value NaN) and the
+        status :data:`NONFINITE` when it was non-finite. Keep the loss for :meth:`backward`."""
         loss = self.loss(self.outputs(params))
         if loss is None or not bool(torch.isfinite(loss)):
-            return math.nan, None, NONFINITE
-        value = float(loss.detach())
-        if not need_grad:
-            return value, None, OK
+            return None, math.nan, NONFINITE
+        return loss, float(loss.detach()), OK
+
+    def backward(self, loss: Tensor, params: dict[str, Tensor], *, create_graph: bool = False
+                 ) -> tuple[list[Tensor] | None, str]:
+        """``(gradient of loss, status)``: one tensor per entry of ``params`` (zero where unused), or ``None``
+        with :data:`NO_GRADIENT` / :data:`NONFINITE`."""
         if not loss.requires_grad:
-            return value, None, NO_GRADIENT
+            return None, NO_GRADIENT
         grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph, allow_unused=True)
         grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params.values(), grads)]
         if not all_finite([g.detach() for g in grads]):
-            return value, None, NONFINITE
-        return value, (grads if create_graph else [g.detach() for g in grads]), OK
+            return None, NONFINITE
+        return (grads if create_graph else [g.detach() for g in grads]), OK
+
+    def gradient(self, params: dict[str, Tensor], *, create_graph: bool = False
+                 ) -> tuple[float, list[Tensor] | None, str]:
+        """``(loss, gradient, status)`` at ``params``: :meth:`evaluate` then :meth:`backward`. The loss is NaN
+        when it was non-finite; the gradient is ``None`` unless ``status`` is :data:`OK`."""
+        loss, value, status = self.evaluate(params)
+        if status != OK:
+            return value, None, status
+        grads, status = self.backward(loss, params, create_graph=create_graph)
+        return value, grads, status
 
     def update(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float = 1.0
                ) -> dict[str, Tensor]:

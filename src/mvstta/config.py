@@ -48,6 +48,11 @@ class TTAConfig:
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
             cameras (``["stage1", "stage2", "stage3"]``: every stage's regulariser adapts, as
             :class:`~mvstta.CascadeAdapter` ``(stages=...)``); ``None``: the final depth only.
+        adapt_scale: the adaptation steps run on the images resized by about this factor (each side rounded to
+            a multiple of the adapter's ``size_multiple``, cameras scaled to match), the prediction at full
+            resolution with the adapted parameters: convolution weights do not depend on the image size, and a
+            step at half resolution costs about a quarter. The losses in ``out["tta"]`` are then those at the
+            adaptation resolution. ``1.0``: adapt at full resolution. (Test-time only.)
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -73,6 +78,7 @@ class TTAConfig:
     step_rule: str = "sgd"
     step_sizes: dict[str, float] | None = None
     photo_stages: list[str] | None = None
+    adapt_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -120,6 +126,10 @@ class TTAConfig:
                 raise ValueError(f"photo_stages must be None or a non-empty list like ['stage1', 'stage2', 'stage3'], "
                                  f"got {self.photo_stages!r}")
             self.photo_stages = list(self.photo_stages)
+
+        if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
+            raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
+        self.adapt_scale = float(self.adapt_scale)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""

@@ -19,13 +19,15 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._functional import ParamSpec, adaptation_mode, select_parameter_names
+from ._functional import Modes, ParamSpec, adaptation_mode, select_parameter_names
 from ._inner_loop import (
     NO_GRADIENT,
     NONFINITE,
     OK,
     InnerLoop,
+    Task,
     all_finite,
+    at_scale,
     photometric_objective,
     prepare,
     with_photo_stages,
@@ -212,19 +214,17 @@ class TTAWrapper(nn.Module):
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
         history, losses = [phi], []
         report = {"nonfinite": False, "no_gradient": False, "rejected": 0, "step_scales": []}
-        if self.config.steps > 0:
-            with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model):
-                loop = InnerLoop(self.model, self.photo_loss, task.for_autograd(), self.config.lr, fixed,
-                                 self.config.step_sizes, self.config.step_rule)
-                (self._adapt_guarded if self.config.guard else self._adapt)(loop, history, losses, report)
-        if len(history) == 1 and history[0] is theta:  # nothing adapted: exactly the model's own output
+        out, final = self._adapt_all(task, fixed, history, losses, report) if self.config.steps > 0 else (None, None)
+        if out is None and len(history) == 1 and history[0] is theta:  # nothing adapted: the model's own output
             out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
-        else:
+        elif out is None:
             out = self._predict(InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed), history,
                                 report)
-        with torch.no_grad():
-            final = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
-        losses.append(math.nan if final is None else float(final))
+        if final is None:
+            with torch.no_grad():
+                loss = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
+            final = math.nan if loss is None else float(loss)
+        losses.append(final)
         if not self.config.episodic:
             self._state = {k: v.detach() for k, v in history[-1].items()}
         out = dict(out)
@@ -232,6 +232,27 @@ class TTAWrapper(nn.Module):
         out["tta"] = {"loss": losses, "steps": taken, "skipped": self.config.steps - taken, **report,
                       "step_scales": report["step_scales"][:taken], "seconds": time.perf_counter() - start}
         return out
+
+    def _adapt_all(self, task: Task, fixed: dict[str, Tensor], history: list[dict[str, Tensor]],
+                   losses: list[float], report: dict) -> tuple[dict | None, float | None]:
+        """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
+        the last step, else ``None`` for what the caller must compute."""
+        c = self.config
+        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes:
+            small = at_scale(task, c.adapt_scale)
+            loop = InnerLoop(self.model, self.photo_loss, small.for_autograd(), c.lr, fixed, c.step_sizes,
+                             c.step_rule, task.adapter.split(self.model, self.param_names))
+            if c.guard:
+                out, final = self._adapt_guarded(loop, modes, history, losses, report)
+            else:
+                out, final = None, self._adapt(loop, history, losses, report)
+            if small is task:
+                return out, final
+            if final is None and len(history) > 1:  # the objective at the adaptation resolution
+                with torch.no_grad():
+                    loss = loop.loss(loop.outputs(history[-1]))
+                final = math.nan if loss is None else float(loss)
+            return None, final  # the prediction is at full resolution
 
     def _theta_and_fixed(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Detached ``theta`` of the adapted parameters; detached copies of the other parameters and buffers."""
@@ -242,7 +263,8 @@ class TTAWrapper(nn.Module):
         return theta, fixed
 
     def _adapt(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float], report: dict) -> None:
-        """The paper's plain steps from ``history[-1]``, appending each new iterate and the loss before it."""
+        """The paper's plain steps from ``history[-1]``, appending each new iterate and the loss before it (the
+        last iterate's loss is not known: ``None``)."""
         for _ in range(self.config.steps):
             new, loss, status = loop.step(_leaves(history[-1]), create_graph=False)
             losses.append(loss)
@@ -251,26 +273,39 @@ class TTAWrapper(nn.Module):
             history.append({k: v.detach() for k, v in new.items()})
             report["step_scales"].append(1.0)
 
-    def _adapt_guarded(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float],
-                       report: dict) -> None:
+    def _adapt_guarded(self, loop: InnerLoop, modes: Modes, history: list[dict[str, Tensor]],
+                       losses: list[float], report: dict) -> tuple[dict | None, float | None]:
         """Steps that never raise the photometric loss: a candidate whose loss (computed anyway, for the next
-        step's gradient) is above the current one is rejected and retried at a smaller step size."""
+        step's gradient) is above the current one is rejected and retried at a smaller step size.
+
+        The last step's candidate is evaluated in the model's own mode without a graph: when it is accepted
+        its output is the prediction. Returns ``(that output or None, the loss of the last iterate)``.
+        """
         c = self.config
         loop.track_coverage = c.max_coverage_drop is not None
         value, grads, status = loop.gradient(_leaves(history[-1]))
         coverage = loop.coverage
         if not self._step_ok(status, report):
             losses.append(value)
-            return
+            return None, None
+        out = None
         for k in range(c.steps):
             last = k == c.steps - 1  # the last candidate needs its loss, not its gradient
             scale = 1.0
             for _ in range(c.backtracks + 1):
                 cand = {n: t.detach() for n, t in loop.update(history[-1], grads, scale).items()}
-                with contextlib.nullcontext() if not last else torch.no_grad():
-                    c_value, c_grads, c_status = loop.gradient(_leaves(cand) if not last else cand, need_grad=not last)
-                if c_status == OK and c_value <= value and (
-                        coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop):
+                if last:
+                    c_out, c_value = _evaluate(loop, modes, cand)
+                    c_grads, c_status = None, (OK if math.isfinite(c_value) else NONFINITE)
+                else:
+                    cand = _leaves(cand)
+                    c_loss, c_value, c_status = loop.evaluate(cand)
+                accepted = c_status == OK and c_value <= value and (
+                    coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop)
+                if accepted and not last:  # the backward only for a candidate that is kept
+                    c_grads, c_status = loop.backward(c_loss, cand)
+                    accepted = c_status == OK
+                if accepted:
                     break
                 report["nonfinite"] |= c_status == NONFINITE
                 report["rejected"] += 1
@@ -280,9 +315,11 @@ class TTAWrapper(nn.Module):
             else:  # every retry was rejected: stay at the best iterate
                 break
             losses.append(value)
-            history.append(cand)
+            history.append({n: t.detach() for n, t in cand.items()})
             report["step_scales"].append(scale)
             value, grads, coverage = c_value, c_grads, loop.coverage
+            out = c_out if last else None
+        return out, value
 
     def _step_ok(self, status: str, report: dict) -> bool:
         if status == NO_GRADIENT:
@@ -313,6 +350,14 @@ class TTAWrapper(nn.Module):
         c = self.config
         return (f"steps={c.steps}, lr={c.lr}, params={len(self.param_names)} tensors, "
                 f"model_views={c.model_views}, episodic={c.episodic}")
+
+
+def _evaluate(loop: InnerLoop, modes: Modes, params: dict[str, Tensor]) -> tuple[dict, float]:
+    """``(output, loss)`` at ``params`` with the model in its own modes and no graph: a candidate prediction."""
+    with modes.own(), torch.no_grad():
+        out = loop.outputs(params)
+        loss = loop.loss(out)
+    return out, (math.nan if loss is None or not bool(torch.isfinite(loss)) else float(loss))
 
 
 def _leaves(params: dict[str, Tensor]) -> dict[str, Tensor]:

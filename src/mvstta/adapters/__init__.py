@@ -1,6 +1,7 @@
 """Adapters between mvstta and MVS model families: how to call a model and where its depth and cameras are."""
 
-from .base import CascadeAdapter, ModelAdapter, PhotoTarget, ProjectionAdapter, auto_adapter
+from .base import CascadeAdapter, ModelAdapter, ModelSplit, PhotoTarget, ProjectionAdapter, auto_adapter
 from .expectation import ExpectationDepth
 
-__all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]
+__all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "ModelSplit", "PhotoTarget", "ProjectionAdapter",
+           "auto_adapter"]

@@ -19,9 +19,9 @@ from typing import Any, NamedTuple
 from torch import Tensor
 
 from .. import _checks
-from ..geometry.cameras import decompose_projection, split_cascade, stage_keys
+from ..geometry.cameras import decompose_projection, scale_intrinsics, split_cascade, stage_keys
 
-__all__ = ["CascadeAdapter", "ModelAdapter", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]
+__all__ = ["CascadeAdapter", "ModelAdapter", "ModelSplit", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]
 
 ModelFn = Callable[..., dict]
 
@@ -42,12 +42,31 @@ class PhotoTarget(NamedTuple):
     weight: float = 1.0
 
 
+class ModelSplit(NamedTuple):
+    """What adaptation may compute once per sample: ``prefix(imgs, proj_matrices, depth_values)`` (the model's
+    first ``N`` views) runs once, without a graph, and every step then calls the model with
+    ``keyword=<its result>`` so that the model skips that part.
+
+    The prefix must use no adapted parameter and its result must not depend on one (e.g. a later stage that sees
+    an earlier stage's depth detached); the output with the prefix must equal the output without it.
+    """
+
+    prefix: Callable[[Tensor, Any, Tensor], Any]
+    keyword: str = "prefix"
+
+
 class ModelAdapter:
     """Base class and protocol of an adapter. Subclasses override what differs from the default contract.
 
     The default :meth:`call` is the MVSNet-family signature ``model(imgs, proj_matrices, depth_values, **kw)``
     with ``imgs`` ``(B, V, 3, H, W)`` and ``depth_values`` ``(B, D)``.
+
+    Attributes:
+        size_multiple: image heights and widths the model accepts are multiples of this (32 for the cascade and
+            MVSNet families); reduced-resolution adaptation (``TTAConfig.adapt_scale``) rounds to it.
     """
+
+    size_multiple: int = 32
 
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         """Run ``model`` (the user's module, or a functional stand-in with the same signature) on the inputs.
@@ -67,6 +86,21 @@ class ModelAdapter:
     def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
         """Depth map(s) in ``outputs`` to score, each with the cameras of *all* views at its resolution."""
         raise NotImplementedError
+
+    def split(self, model: Any, adapted: Sequence[str]) -> ModelSplit | None:
+        """What adaptation of the parameters named ``adapted`` may compute once per sample (a
+        :class:`ModelSplit`), or ``None``: every step runs the whole model. The default asks the model's own
+        ``adaptation_split(adapted)`` (the reference CasMVSNet and MVSNet have one); override it to offer a
+        split for a model you cannot change."""
+        offer = getattr(model, "adaptation_split", None)
+        return offer(list(adapted)) if callable(offer) else None
+
+    def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
+        """The camera input for images resized by ``sx`` horizontally and ``sy`` vertically (every K's first
+        row times ``sx``, second row times ``sy``: :func:`~mvstta.geometry.scale_intrinsics`); needed only for
+        reduced-resolution adaptation."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement rescale(); reduced-resolution "
+                                  "adaptation (adapt_scale < 1) needs it")
 
     def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
         """``(name, K (B, V, 3, 3), E (B, V, 4, 4))`` for every resolution the input carries (for validation)."""
@@ -144,6 +178,16 @@ class CascadeAdapter(ModelAdapter):
             return proj_matrices[:, :n]
         return {k: v[:, :n] for k, v in proj_matrices.items()}
 
+    def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
+        def one(P: Tensor) -> Tensor:
+            P = P.clone()
+            P[..., 1, :3, :3] = scale_intrinsics(P[..., 1, :3, :3], sx, sy)
+            return P
+
+        if isinstance(proj_matrices, Tensor):
+            return one(proj_matrices)
+        return {k: one(v) for k, v in proj_matrices.items()}
+
     def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
         out = []
         views = None
@@ -202,6 +246,12 @@ class ProjectionAdapter(ModelAdapter):
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return proj_matrices[:, :n]
+
+    def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
+        P = self._check(proj_matrices).clone()  # K @ [R | t]: K's rows scale with the projection's rows
+        P[..., 0, :] *= sx
+        P[..., 1, :] *= sy
+        return P
 
     def camera_sets(self, proj_matrices: Any) -> list[tuple[str, Tensor, Tensor]]:
         P = self._check(proj_matrices)

@@ -66,6 +66,16 @@ class ExpectationDepth(ModelAdapter):
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return self._inner(proj_matrices).select_views(proj_matrices, n)
 
+    def split(self, model: Any, adapted: Any) -> Any:
+        return self.inner.split(model, adapted) if self.inner is not None else super().split(model, adapted)
+
+    def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
+        return self._inner(proj_matrices).rescale(proj_matrices, sx, sy)
+
+    @property
+    def size_multiple(self) -> int:  # type: ignore[override]
+        return self.inner.size_multiple if self.inner is not None else ModelAdapter.size_multiple
+
     def camera_sets(self, proj_matrices: Any) -> list:
         return self._inner(proj_matrices).camera_sets(proj_matrices)
 

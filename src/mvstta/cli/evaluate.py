@@ -33,7 +33,7 @@ from ._figures import depth_rgb, error_rgb
 #: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
                 "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
-                "photo_stages": "photo_stages"}
+                "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale"}
 #: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
 _FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
 
@@ -58,6 +58,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
                    help="cascade stages the photometric loss scores, e.g. stage1 stage2 stage3 (checkpoint's; "
                         "the final depth only without one)")
+    p.add_argument("--tta-adapt-scale", type=float, metavar="S",
+                   help="adapt on images resized by about S in (0, 1], predict at full resolution (checkpoint's; "
+                        "1 without one)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
     p.add_argument("--max-samples", type=int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
@@ -199,8 +202,8 @@ def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
     """One line for the user: which adaptation runs and where its settings came from."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "guard", "params", "photo_stages", "top_k", "model_views", "photo_views",
-             "episodic")
+    shown = ("steps", "lr", "step_rule", "guard", "params", "photo_stages", "adapt_scale", "top_k", "model_views",
+             "photo_views", "episodic")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")

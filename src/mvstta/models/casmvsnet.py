@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..adapters.base import ModelSplit
 from ..geometry.cameras import compose_projection, split_cascade
 from ._common import (
     ConvBnReLU,
@@ -107,19 +108,50 @@ class CasMVSNet(nn.Module):
         self.cost_regularization = nn.ModuleList(
             CostRegNet(c, b) for c, b in zip(self.feature.out_channels, cr_base_channels))
 
-    def forward(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor) -> dict[str, Any]:
+    def forward(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
+                prefix: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """See the class docstring; ``prefix`` (from :meth:`compute_prefix` on the same inputs) skips the
+        features and the stages it holds."""
         B, V, _, H, W = imgs.shape
         if H % 32 or W % 32:
             raise ValueError(f"CasMVSNet needs H and W divisible by 32, got imgs {tuple(imgs.shape)}")
         missing = [k for k in ("stage1", "stage2", "stage3") if k not in proj_matrices]
         if missing:
             raise ValueError(f"CasMVSNet needs proj_matrices stages stage1..stage3; missing {missing}")
-        features = [self.feature(imgs[:, v]) for v in range(V)]
+        if prefix is None:
+            prefix = {"features": [self.feature(imgs[:, v]) for v in range(V)], "stages": {}}
+        outputs = self._stages(imgs, proj_matrices, depth_values, prefix, 3)
+        outputs.update(outputs["stage3"])
+        return outputs
+
+    def compute_prefix(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
+                       stages: int) -> dict[str, Any]:
+        """The features of every view and the outputs of the first ``stages`` stages, for ``forward(...,
+        prefix=)``."""
+        prefix = {"features": [self.feature(imgs[:, v]) for v in range(imgs.shape[1])], "stages": {}}
+        prefix["stages"] = self._stages(imgs, proj_matrices, depth_values, prefix, stages)
+        return prefix
+
+    def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
+        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features and
+        the stages before the first whose regulariser adapts, when no feature parameter adapts (later stages
+        see the earlier depth detached, so it does not change while only later parameters do)."""
+        regs = [n for n in adapted if n.startswith("cost_regularization.")]
+        if len(regs) != len(adapted):
+            return None  # a feature parameter, or one this split does not know, adapts
+        first = min(int(n.split(".")[1]) for n in regs)
+        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first))
+
+    def _stages(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
+                prefix: Mapping[str, Any], stop: int) -> dict[str, Any]:
+        """Stage outputs up to ``stop``, continuing after the ones in ``prefix["stages"]``."""
+        B = imgs.shape[0]
+        features = prefix["features"]
         depth_min, depth_max = depth_values[:, 0], depth_values[:, -1]
         depth_interval = (depth_max - depth_min) / depth_values.shape[1]
-        outputs: dict[str, Any] = {}
-        depth = None
-        for s in range(3):
+        outputs: dict[str, Any] = dict(prefix["stages"])
+        depth = outputs[f"stage{len(outputs)}"]["depth"] if outputs else None
+        for s in range(len(outputs), stop):
             key = f"stage{s + 1}"
             feats = [f[key] for f in features]
             h, w = feats[0].shape[-2:]
@@ -142,5 +174,4 @@ class CasMVSNet(nn.Module):
             depth = regress_depth(prob, hyp, self.head)
             outputs[key] = {"depth": depth, "photometric_confidence": photometric_confidence(prob),
                             "prob_volume": prob, "depth_values": hyp}
-        outputs.update(outputs["stage3"])
         return outputs

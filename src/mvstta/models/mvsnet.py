@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..adapters.base import ModelSplit
 from ._common import (
     ConvBnReLU,
     CostRegNet,
@@ -94,7 +96,10 @@ class MVSNet(nn.Module):
         if self.refine:
             self.refine_network = _RefineNet()
 
-    def forward(self, imgs: Tensor, proj_matrices: Tensor, depth_values: Tensor) -> dict[str, Any]:
+    def forward(self, imgs: Tensor, proj_matrices: Tensor, depth_values: Tensor,
+                prefix: list[Tensor] | None = None) -> dict[str, Any]:
+        """See the class docstring; ``prefix`` (from :meth:`compute_prefix` on the same images) are the
+        features of every view."""
         B, V, _, H, W = imgs.shape
         if H % 32 or W % 32:
             raise ValueError(f"MVSNet needs H and W divisible by 32, got imgs {tuple(imgs.shape)}")
@@ -102,7 +107,7 @@ class MVSNet(nn.Module):
             raise ValueError(f"MVSNet needs proj_matrices (B, V, 4, 4), got {tuple(proj_matrices.shape)}")
         if depth_values.shape[1] % 8:
             raise ValueError(f"MVSNet needs a number of depth hypotheses divisible by 8, got {depth_values.shape[1]}")
-        feats = [self.feature(imgs[:, v]) for v in range(V)]
+        feats = list(prefix) if prefix is not None else self.compute_prefix(imgs)
         h, w = feats[0].shape[-2:]
         hyp = depth_values[:, :, None, None].expand(B, depth_values.shape[1], h, w)
         warped = [homography_warp(f, proj_matrices[:, v], proj_matrices[:, 0], hyp) for v, f in enumerate(feats[1:], 1)]
@@ -114,3 +119,14 @@ class MVSNet(nn.Module):
             ref = F.interpolate(imgs[:, 0], size=(h, w), mode="bilinear", align_corners=False)
             out["refined_depth"] = self.refine_network(ref, depth)
         return out
+
+    def compute_prefix(self, imgs: Tensor, proj_matrices: Any = None, depth_values: Any = None) -> list[Tensor]:
+        """The features of every view, for ``forward(..., prefix=)``."""
+        return [self.feature(imgs[:, v]) for v in range(imgs.shape[1])]
+
+    def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
+        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features,
+        when no feature parameter adapts."""
+        if any(not n.startswith(("cost_regularization.", "refine_network.")) for n in adapted):
+            return None
+        return ModelSplit(self.compute_prefix)

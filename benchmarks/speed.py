@@ -1,0 +1,262 @@
+"""What does adaptation cost on top of inference, and what does a cheaper setting keep of its accuracy?
+Writes docs/speed.md.
+
+    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25]
+
+For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
+``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0)
+each sample runs the plain shipped meta-trained CasMVSNet-cpu and then the wrapper built from that checkpoint's
+settings with ``adapt_scale`` in SCALES, one after the other on the same sample, so that every time ratio is
+measured side by side in one run. The adaptation scale is chosen on the validation scenes: the cheapest scale
+whose gain in mean rel is at least 90 % of full-resolution adaptation's at every size. Per-sample results
+are cached in WORK, so an interrupted run continues.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from adaptation_sweep import SHIFTED, run_cli, scene_means  # noqa: E402
+from run_experiments import bootstrap, fmt  # noqa: E402
+
+from mvstta import CascadeAdapter, TTAWrapper  # noqa: E402
+from mvstta._inner_loop import adaptation_size  # noqa: E402
+from mvstta.cli._common import ground_truth, predict  # noqa: E402
+from mvstta.data import open_dataset  # noqa: E402
+from mvstta.metrics import depth_metrics  # noqa: E402
+
+CHECKPOINT = "casmvsnet-cpu-meta"
+SPLITS = {"val": (2000, 5), "test": (3000, 10)}
+
+
+def make_data(work: Path, size: tuple[int, int]) -> Path:
+    root = work / f"{size[0]}x{size[1]}" / "data"
+    for split, (seed, n) in SPLITS.items():
+        run_cli("synth", "--out", root / split, "--presets", *SHIFTED, "--scenes", n, "--views", 8,
+                "--size", *size, "--seed", seed, needed=not (root / split).is_dir())
+    return root
+
+
+#: the last regulariser only, scored on the final depth: the setting the prefix split can serve (features and
+#: stages 1-2 computed once per sample), with and without the split
+LAST = {"params": r"^cost_regularization\.2\.", "photo_stages": None}
+
+
+class _WholeModel(CascadeAdapter):
+    """The cascade adapter without the model's split: every step runs the whole model."""
+
+    def split(self, model, adapted):
+        return None
+
+
+def wrappers(scales: list[float]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
+    base = TTAWrapper.from_checkpoint(CHECKPOINT)
+    out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, adapt_scale=s))
+           for s in scales}
+    last = dataclasses.replace(base.config, **LAST)
+    out["last"] = TTAWrapper.from_config(base.model, last)
+    out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel())
+    return base, out
+
+
+def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[float]) -> list[dict]:
+    """Per sample: metrics and seconds of the plain model and of every adaptation scale (cached)."""
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    base, tta = wrappers(scales)
+    scenes = sorted(p.name for p in (root / split).iterdir() if p.name.startswith(preset + "_"))
+    ds = open_dataset(root / split, num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
+    rows = []
+    for i, (_, ref) in enumerate(ds.samples):
+        if ref != 0:
+            continue
+        batch = torch.utils.data.default_collate([ds[i]])
+        gt, mask = ground_truth(batch)
+        row = {"scene": batch["scene"][0]}
+        for name, w in {"plain": None, **tta}.items():
+            t0 = time.perf_counter()
+            if w is None:
+                out = predict(base.model, "casmvsnet", batch, 3)
+            else:
+                out = w(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+            seconds = time.perf_counter() - t0
+            m = depth_metrics(out["depth"].detach(), gt, mask)
+            row[name] = {"rel": float(m["rel"][0]), "tau_1.03": float(m["tau_1.03"][0]), "seconds": seconds,
+                         "rejected": out.get("tta", {}).get("rejected", 0)}
+        rows.append(row)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(rows))
+    print(f"  {cache.parents[2].name} {split} {preset}: " + ", ".join(
+        f"{k} {statistics.fmean(r[k]['rel'] for r in rows):.3f}" for k in rows[0] if k != "scene"), flush=True)
+    return rows
+
+
+def compile_check(root: Path, cache: Path, samples: int = 4) -> dict:
+    """``torch.compile`` of the model (inductor, static shapes) inside the wrapper: compile time (the first
+    call), then seconds per sample against the eager wrapper on the same samples (cached)."""
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    base = TTAWrapper.from_checkpoint(CHECKPOINT)
+    compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config)
+    scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
+    ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
+    batches = [torch.utils.data.default_collate([ds[i]]) for i, (_, ref) in enumerate(ds.samples) if ref == 0]
+    batches = batches[:samples + 1]
+    res = {}
+    for name, w in (("compiled", compiled), ("eager", base)):
+        t0 = time.perf_counter()
+        w(batches[0]["imgs"], batches[0]["proj_matrices"], batches[0]["depth_values"])
+        res[f"{name}_first_call"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for b in batches[1:]:
+            out = w(b["imgs"], b["proj_matrices"], b["depth_values"])
+        res[f"{name}_per_sample"] = (time.perf_counter() - t0) / (len(batches) - 1)
+        res[f"{name}_last_loss"] = out["tta"]["loss"][-1]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(res))
+    return res
+
+
+def flat(rows: dict[str, list[dict]], name: str, key: str = "rel") -> dict[str, list[dict]]:
+    return {p: [{"scene": r["scene"], key: r[name][key]} for r in rs] for p, rs in rows.items()}
+
+
+def gain(rows: dict[str, list[dict]], name: str) -> tuple[float, float, float]:
+    """Paired change of rel against the plain model, scene bootstrap over the shifted domains."""
+    vals = []
+    for p in SHIFTED:
+        a, b = scene_means(flat(rows, name)[p]), scene_means(flat(rows, "plain")[p])
+        vals += [a[s] - b[s] for s in a]
+    return bootstrap(vals)
+
+
+def mean_rel(rows: dict[str, list[dict]], name: str, preset: str | None = None) -> float:
+    presets = [preset] if preset else SHIFTED
+    return statistics.fmean(statistics.fmean(scene_means(flat(rows, name)[p]).values()) for p in presets)
+
+
+def time_ratio(rows: dict[str, list[dict]], name: str) -> float:
+    """Sum of the setting's seconds over the sum of the plain model's, on the same samples."""
+    every = [r for rs in rows.values() for r in rs]
+    return sum(r[name]["seconds"] for r in every) / sum(r["plain"]["seconds"] for r in every)
+
+
+def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], full_gain: float) -> list[str]:
+    lines = ["| adaptation | adapted at | rel | Δ rel vs plain | share of full-resolution gain | worst domain Δ "
+             "| time / plain | s / sample | rejected steps |", "|---|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        every = [r for rs in rows.values() for r in rs]
+        sec = statistics.fmean(r[n]["seconds"] for r in every)
+        if n == "plain":
+            lines.append(f"| none | | {mean_rel(rows, n):.3f} | | | | 1.00 | {sec:.3f} | |")
+            continue
+        g = gain(rows, n)
+        worst = max(mean_rel(rows, n, p) - mean_rel(rows, "plain", p) for p in SHIFTED)
+        label, at = ((f"adapt_scale {n}", "{}×{}".format(*adaptation_size(size, float(n), 32))) if n[0].isdigit()
+                     else (f"{n} (last regulariser, final depth)", f"{size[0]}×{size[1]}"))
+        share = g[0] / full_gain if full_gain < 0 else float("nan")
+        rej = statistics.fmean(r[n]["rejected"] for r in every)
+        lines.append(f"| {label} | {at} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
+                     f"| {worst:+.3f} | {time_ratio(rows, n):.2f} | {sec:.3f} | {rej:.2f} |")
+    return lines
+
+
+def choose(vals: list[dict[str, list[dict]]], names: list[str]) -> str:
+    """The cheapest scale (time ratio on the largest size) whose validation gain is at least 90 % of
+    full-resolution adaptation's at every size; full resolution when none is."""
+    ok = [n for n in names if all(gain(v, names[0])[0] < 0 and gain(v, n)[0] <= 0.9 * gain(v, names[0])[0]
+                                  for v in vals)]
+    return min(ok, key=lambda n: time_ratio(vals[-1], n)) if ok else names[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_speed"))
+    ap.add_argument("--sizes", nargs="+", default=["96x128", "192x256"], help="image sizes HxW")
+    ap.add_argument("--scales", nargs="+", type=float, default=[1.0, 0.7, 0.5, 0.25])
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "speed.md")
+    ap.add_argument("--compile", action="store_true", help="also measure torch.compile of the model (minutes)")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
+    torch.set_num_threads(2)
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    names = ["plain"] + [f"{s:g}" for s in args.scales] + ["last", "last, no split"]
+    results = {}
+    for size in sizes:
+        root = make_data(args.work, size)
+        for split in SPLITS:
+            results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
+                                                  / f"{p}.json", split, p, args.scales) for p in SHIFTED}
+    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)])
+    compiled = None
+    if args.compile:
+        size = sizes[0]
+        compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
+                                        args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
+    write_page(args, sizes, names, results, chosen, compiled)
+
+
+def write_page(args, sizes, names, results, chosen, compiled) -> None:
+    cfg = TTAWrapper.from_checkpoint(CHECKPOINT).config
+    minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs
+                  for n in names) / 60
+    lines = [
+        "# What adaptation costs",
+        "",
+        f"Generated by `python benchmarks/speed.py --sizes {' '.join(args.sizes)} --scales "
+        f"{' '.join(f'{s:g}' for s in args.scales)}{' --compile' if compiled else ''}` on "
+        f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
+        f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped "
+        f"meta-trained CasMVSNet-cpu with its own adaptation settings ({cfg.steps} guarded steps, lr {cfg.lr:g}, "
+        f"all parameters, per-stage photometric loss over {cfg.model_views} + {cfg.photo_views} views), "
+        "`adapt_scale` varied. Scenes: the four shifted procedural domains, 5 validation (seeds 2000+) and 10 "
+        "test scenes (seeds 3000+) per domain, reference view 0, rendered at each size. Every sample runs the "
+        "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "
+        "side (sum of seconds over the same samples). Intervals: 95 % bootstrap over scenes of the paired "
+        "change against the plain model. The scale is chosen on the validation scenes (the cheapest whose gain "
+        "is at least 90 % of full-resolution adaptation's at every size).",
+        "",
+    ]
+    for size in sizes:
+        for split in ("test", "val"):
+            rows = results[size, split]
+            full = gain(rows, names[1])[0]
+            lines += [f"## {size[0]}×{size[1]}, {'test' if split == 'test' else 'validation'} scenes", ""]
+            lines += table(rows, names, size, full) + [""]
+    lines += [f"Chosen on validation: `adapt_scale {chosen}`.", ""]
+    if compiled is not None:
+        (h, w), c = compiled
+        lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "
+                  f"shapes, inside the wrapper with the settings above; {h}×{w}, lighting test scenes): first call "
+                  f"{c['compiled_first_call']:.0f} s (eager {c['eager_first_call']:.2f} s), then "
+                  f"{c['compiled_per_sample']:.3f} s per sample against {c['eager_per_sample']:.3f} s eager "
+                  f"(×{c['compiled_per_sample'] / c['eager_per_sample']:.2f}).", ""]
+    discussion = ROOT / "benchmarks" / "speed_discussion.md"
+    if discussion.is_file():
+        lines += [discussion.read_text().strip(), ""]
+    lines += ["Commands run for the data:", "", "```", *sorted(set(run_commands())), "```", ""]
+    args.out.write_text("\n".join(lines))
+    print(f"wrote {args.out}; chosen adapt_scale {chosen}")
+
+
+def run_commands() -> list[str]:
+    from adaptation_sweep import COMMANDS
+
+    return COMMANDS
+
+
+if __name__ == "__main__":
+    main()

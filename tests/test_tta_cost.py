@@ -1,0 +1,214 @@
+"""What adaptation costs: reduced-resolution steps (``adapt_scale``) and no repeated passes."""
+
+import pytest
+import torch
+
+from mvstta import (
+    CascadeAdapter,
+    ExpectationDepth,
+    PhotometricConsistencyLoss,
+    ProjectionAdapter,
+    TTAConfig,
+    TTAWrapper,
+)
+from mvstta._inner_loop import at_scale, photometric_objective, prepare
+from mvstta.adapters import ModelAdapter
+from mvstta.data.synthetic import textured_plane_scene
+from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
+from mvstta.models import TinyMVSNet
+
+from ._toys import assert_same_snapshot, snapshot
+from .test_tta import _run, _toy
+
+
+def _adapter(layout, multiple=8):
+    adapter = CascadeAdapter() if layout == "cascade" else ProjectionAdapter()
+    adapter.size_multiple = multiple
+    return adapter
+
+
+@pytest.mark.parametrize("layout", ["cascade", "projection"])
+def test_half_resolution_task_warps_with_the_true_depth(layout):
+    """At half resolution pixel (x, y) is full-resolution pixel (2x, 2y) (the MVSNet convention for scaling K),
+    so the true depth there is the full-resolution truth at every second pixel; the rescaled cameras must make
+    it the photometric minimum."""
+    H, W = (64, 96) if layout == "cascade" else (128, 192)  # the single layout's depth is at 1/4
+    scene = textured_plane_scene(views=3, height=H, width=W, seed=3, layout=layout, dtype=torch.float64)
+    adapter = _adapter(layout)
+    task = prepare(adapter, scene["imgs"], scene["proj_matrices"], scene["depth_values"], None, None)
+    small = at_scale(task, 0.5)
+    assert small.imgs.shape[-2:] == (H // 2, W // 2) and small.model_imgs.shape == small.imgs.shape
+    gt = scene["depth"]["stage3"] if layout == "cascade" else scene["depth"]
+    gt_small = gt[..., ::2, ::2]
+    loss_fn = PhotometricConsistencyLoss()
+
+    def loss_at(factor):
+        return float(photometric_objective(loss_fn, adapter, {"depth": gt_small * factor}, small.imgs,
+                                           small.proj_matrices))
+
+    factors = [0.94, 0.96, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04, 1.06]
+    losses = [loss_at(f) for f in factors]
+    assert min(range(len(factors)), key=losses.__getitem__) == factors.index(1.0), losses
+    assert losses[factors.index(1.0)] < 0.8 * min(losses[0], losses[-1]), losses
+    if layout == "projection":  # the projection's rows scale as K's: the same as composing a scaled K
+        K, E = decompose_projection(scene["proj_matrices"])
+        torch.testing.assert_close(small.proj_matrices, compose_projection(scale_intrinsics(K, 0.5), E))
+
+
+def test_sizes_round_to_the_adapters_multiple_and_full_scale_is_the_task_itself():
+    scene = textured_plane_scene(views=3, height=96, width=128)
+    task = prepare(CascadeAdapter(), scene["imgs"], scene["proj_matrices"], scene["depth_values"], None, None)
+    assert at_scale(task, 1.0) is task
+    assert at_scale(task, 0.99) is task  # rounds back to (96, 128)
+    small = at_scale(task, 0.5)  # 48 -> 64 (multiple of 32), 64 -> 64: per-axis ratios 2/3 and 1/2
+    assert small.imgs.shape[-2:] == (64, 64)
+    K = small.proj_matrices["stage3"][0, 0, 1, :2, :2].diagonal()
+    K0 = scene["proj_matrices"]["stage3"][0, 0, 1, :2, :2].diagonal()
+    torch.testing.assert_close(K / K0, torch.tensor([64 / 128, 64 / 96]))
+    assert at_scale(task, 0.01).imgs.shape[-2:] == (32, 32)  # never below one multiple
+
+
+def _recorded(model):
+    shapes = []
+    model.register_forward_pre_hook(lambda m, args: shapes.append(tuple(args[0].shape[-2:])))
+    return shapes
+
+
+def test_reduced_resolution_adapts_small_predicts_full_and_lowers_the_full_resolution_loss():
+    torch.manual_seed(0)
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=1)
+    model = TinyMVSNet().eval()
+    before = snapshot(model)
+    shapes = _recorded(model)
+    loss_fn = PhotometricConsistencyLoss()
+    plain = _run(TTAWrapper(model, loss_fn, steps=0, adapter=_adapter("cascade")), scene)
+    shapes.clear()
+    cfg = TTAConfig(steps=3, lr=0.01, adapt_scale=0.5)
+    out = _run(TTAWrapper.from_config(model, cfg, loss_fn, adapter=_adapter("cascade")), scene)
+    info = out["tta"]
+    assert info["steps"] == 3 and info["loss"][-1] < info["loss"][0]
+    assert shapes[:-1] == [(32, 48)] * (len(shapes) - 1) and shapes[-1] == (64, 96)
+    assert out["depth"].shape == plain["depth"].shape == (1, 64, 96)
+
+    def full_loss(o):
+        return float(loss_fn(o["depth"].detach(), scene["imgs"], scene["intrinsics"], scene["extrinsics"]))
+
+    assert full_loss(out) < full_loss(plain)  # what was learnt at half resolution holds at full
+    assert_same_snapshot(before, snapshot(model))
+
+
+def test_full_scale_is_the_default_path_and_expectation_depth_keeps_the_multiple():
+    model, scene = _toy()
+    a = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3), scene)
+    b = _run(TTAWrapper.from_config(model, TTAConfig(steps=2, lr=1e-3, adapt_scale=1.0)), scene)
+    assert torch.equal(a["depth"], b["depth"]) and a["tta"]["loss"] == b["tta"]["loss"]
+    inner = CascadeAdapter()
+    inner.size_multiple = 4
+    assert ExpectationDepth(inner).size_multiple == 4 and ExpectationDepth().size_multiple == 32
+
+
+def test_bad_scales_and_adapters_without_rescale_are_named():
+    for bad in (0, -0.5, 1.5, float("nan"), "0.5"):
+        with pytest.raises(ValueError, match="adapt_scale"):
+            TTAConfig(adapt_scale=bad)
+
+    class NoRescale(ModelAdapter):
+        size_multiple = 4
+
+        def select_views(self, proj_matrices, n):
+            return CascadeAdapter().select_views(proj_matrices, n)
+
+        def camera_sets(self, proj_matrices):
+            return CascadeAdapter().camera_sets(proj_matrices)
+
+        def photo_targets(self, outputs, proj_matrices):
+            return CascadeAdapter().photo_targets(outputs, proj_matrices)
+
+    scene = textured_plane_scene(views=3, height=32, width=48)
+    tta = TTAWrapper.from_config(TinyMVSNet().eval(), TTAConfig(steps=1, adapt_scale=0.5), adapter=NoRescale())
+    with pytest.raises(NotImplementedError, match="NoRescale does not implement rescale"):
+        _run(tta, scene)
+
+
+def test_steps_cost_one_forward_each_and_the_last_candidate_is_the_prediction():
+    """No repeated passes: 2 guarded steps = forward at theta, forward at step 1 (its gradient too), and the
+    step-2 candidate, which is the prediction; its loss is the last reported loss (not computed again)."""
+    model, scene = _toy()
+    loss_fn = PhotometricConsistencyLoss()
+    calls = []
+    loss_fn.register_forward_pre_hook(lambda m, args: calls.append(1))
+    model.calls.clear()
+    out = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3), scene)
+    assert out["tta"]["rejected"] == 0 and len(model.calls) == 3 and len(calls) == 3
+    with torch.no_grad():
+        expected = float(loss_fn(out["depth"], scene["imgs"], scene["intrinsics"], scene["extrinsics"]))
+    assert out["tta"]["loss"][-1] == pytest.approx(expected, rel=1e-12)
+
+
+class _NoSplit(CascadeAdapter):
+    def split(self, model, adapted):
+        return None
+
+
+class _NoSplitProjection(ProjectionAdapter):
+    def split(self, model, adapted):
+        return None
+
+
+def _counting(module):
+    calls = []
+    module.register_forward_pre_hook(lambda m, args: calls.append(1))
+    return calls
+
+
+@pytest.mark.parametrize("backbone,params", [("casmvsnet-cpu", r"^cost_regularization\.2\."),
+                                             ("casmvsnet-cpu", r"^cost_regularization\.[12]\."),
+                                             ("mvsnet-cpu", "cost_regularization")])
+@pytest.mark.parametrize("guard", [True, False])
+def test_prefix_computed_once_gives_the_uncached_result(backbone, params, guard):
+    """With only later parameters adapting, the features (and, for the cascade, the earlier stages) are
+    computed once per sample; the prediction and the losses equal those of running the whole model every step."""
+    from mvstta.models import build_model, get_backbone
+
+    torch.manual_seed(0)
+    model = build_model(backbone).eval()
+    layout = get_backbone(backbone).layout
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout=layout, num_depth=48)
+    cfg = TTAConfig(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None)
+    feature_calls = _counting(model.feature)
+    cached = _run(TTAWrapper.from_config(model, cfg), scene)
+    with_split = len(feature_calls)
+    feature_calls.clear()
+    plain_adapter = _NoSplit() if layout == "cascade" else _NoSplitProjection()
+    full = _run(TTAWrapper.from_config(model, cfg, adapter=plain_adapter), scene)
+    assert cached["tta"]["steps"] == full["tta"]["steps"] > 0
+    torch.testing.assert_close(cached["depth"], full["depth"], rtol=1e-5, atol=1e-5)
+    assert cached["tta"]["loss"] == pytest.approx(full["tta"]["loss"], rel=1e-5)
+    # 4 views, features once for the prefix, and once more for the prediction unless it is the last step's
+    # accepted candidate; without the split, once per forward
+    info = full["tta"]
+    separate_prediction = not guard or info["steps"] < 2
+    assert with_split == 4 * (1 + separate_prediction)
+    forwards = 1 + info["steps"] + info["rejected"] + (info["steps"] < 2) if guard else info["steps"] + 1
+    assert len(feature_calls) == 4 * forwards
+    unadapted = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
+    assert (cached["depth"] - unadapted).abs().max() > 0
+
+
+def test_splits_are_offered_only_when_nothing_before_them_adapts():
+    from mvstta.models import build_model
+
+    cas, mvs = build_model("casmvsnet-cpu"), build_model("mvsnet-cpu")
+    assert CascadeAdapter().split(cas, [n for n, _ in cas.named_parameters()]) is None
+    mixed = ["feature.conv0.0.conv.weight", "cost_regularization.2.conv0.conv.weight"]
+    assert CascadeAdapter().split(cas, mixed) is None
+    assert ProjectionAdapter().split(mvs, [n for n, _ in mvs.named_parameters()]) is None
+    assert CascadeAdapter().split(TinyMVSNet(), ["anything"]) is None  # a model that offers none
+    scene = textured_plane_scene(views=3, height=64, width=96, num_depth=48)
+    with torch.no_grad():
+        whole = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+        for stages in (0, 1, 2):
+            pre = cas.compute_prefix(scene["imgs"], scene["proj_matrices"], scene["depth_values"], stages)
+            part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], prefix=pre)
+            assert torch.equal(part["depth"], whole["depth"]) and torch.equal(part["stage1"]["depth"],
+                                                                               whole["stage1"]["depth"])
