@@ -60,7 +60,7 @@ def evaluation(work: Path, name: str, ckpt: Path, split: str, preset: str, refs:
                extra: tuple[str, ...] = (), subprocess_run: bool = False) -> dict:
     out = work / "eval" / name / split / preset
     args = ["eval", "--data", work / "data" / split, "--checkpoint", ckpt, "--out", out, *DATA,
-            "--scenes", *scenes_of(work, split, preset), "--refs", *map(str, refs), "--no-files",
+            "--scenes", *scenes_of(work, split, preset), "--refs", *map(str, refs), "--no-files", "--resume",
             "--top-k", str(top_k), *extra]
     # every setting explicit: eval otherwise adapts with the checkpoint's stored settings; the paper's plain
     # steps (--no-guard) reproduce the tables of docs/results.md

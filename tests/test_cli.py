@@ -81,27 +81,27 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert stored["steps"] == 3 and stored["guard"] and len(stored["step_sizes"]) > 0
     capsys.readouterr()
     ev = tmp_path / "ev"
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
-               "--no-files") == 0
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files") == 0
     printed = capsys.readouterr().out
     assert "steps=3 (checkpoint)" in printed and "learned step sizes" in printed
     res = json.loads((ev / "metrics.json").read_text())
     assert res["tta"]["settings"]["step_sizes"] == pytest.approx(stored["step_sizes"])
     assert all(s["tta_steps"] + s["tta_rejected"] >= 1 for s in res["samples"])
     assert res["tta"]["settings"]["adapt_scale"] == 1.0
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
-               "--no-files", "--tta-adapt-scale", "0.5") == 0
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--tta-adapt-scale", "0.5") == 0
     assert "adapt_scale=0.5 (option)" in capsys.readouterr().out
     assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["adapt_scale"] == 0.5
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
-               "--no-files", "--tta-adapt-scale", "2") == 2  # out of (0, 1]: a one-line error
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--tta-adapt-scale", "2") == 2  # out of (0, 1]: a one-line error
     assert "adapt_scale must be a float in (0, 1]" in capsys.readouterr().err
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--num-depth", "32",
-               "--no-files", "--tta-steps", "0") == 0
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--tta-steps", "0") == 0
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out
     assert "tta_steps" not in json.loads((ev / "metrics.json").read_text())["samples"][0]
-    assert run("eval", "--data", data / "test", "--checkpoint", base / "model.pt", "--out", ev, "--num-depth", "32",
-               "--no-files") == 0  # a supervised checkpoint stores no adaptation: the plain model
+    assert run("eval", "--data", data / "test", "--checkpoint", base / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files") == 0  # a supervised checkpoint stores no adaptation: the plain model
     assert "adaptation: none (steps=0, from default)" in capsys.readouterr().out
 
 

@@ -212,3 +212,68 @@ def test_splits_are_offered_only_when_nothing_before_them_adapts():
             part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], prefix=pre)
             assert torch.equal(part["depth"], whole["depth"]) and torch.equal(part["stage1"]["depth"],
                                                                                whole["stage1"]["depth"])
+
+
+def test_concurrent_calls_equal_sequential_ones_and_leave_the_model_untouched():
+    """Adaptation swaps parameters and modes on the module; two threads (one wrapper, or two around one model)
+    must not see each other's."""
+    import threading
+
+    torch.manual_seed(0)
+    model = TinyMVSNet().eval()
+    before = snapshot(model)
+    scenes = [textured_plane_scene(views=3, height=32, width=40, seed=s) for s in range(4)]
+    wrappers = [TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.05) for _ in range(2)]
+    expected = [_run(wrappers[0], sc)["depth"] for sc in scenes]
+    results: dict = {}
+    start = threading.Barrier(4)
+
+    def work(k):
+        start.wait()
+        for rep in range(3):
+            for j, sc in enumerate(scenes):
+                results[(k, rep, j)] = _run(wrappers[k % 2], sc)["depth"]
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 4 * 3 * 4
+    for (k, rep, j), depth in results.items():
+        assert torch.equal(depth, expected[j]), (k, rep, j)
+    assert_same_snapshot(before, snapshot(model))
+
+
+def test_inputs_the_model_cannot_take_are_named_before_any_work():
+    model = TinyMVSNet().eval()
+    scene = textured_plane_scene(views=3, height=32, width=40)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=1)
+    with pytest.raises(ValueError, match="empty batch"):
+        tta(scene["imgs"][:0], {k: v[:0] for k, v in scene["proj_matrices"].items()}, scene["depth_values"][:0])
+    with pytest.raises(ValueError, match="imgs are torch.float32 but the model's parameter .* is torch.float64"):
+        TTAWrapper(TinyMVSNet().double().eval(), PhotometricConsistencyLoss(), steps=1)(
+            scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+
+    class Channel(torch.nn.Module):  # depth (B, 1, h, w)
+        def __init__(self):
+            super().__init__()
+            self.inner = TinyMVSNet()
+
+        def forward(self, *args):
+            out = self.inner(*args)
+            return {**out, "depth": out["depth"][:, None]}
+
+    with pytest.raises(ValueError, match=r"scored depth has shape \(1, 1, 32, 40\); expected \(B, h, w\)"):
+        _run(TTAWrapper(Channel().eval(), PhotometricConsistencyLoss(), steps=1), scene)
+
+
+def test_nonpositive_depth_is_flagged_and_warned():
+    model, scene = _toy()
+    with torch.no_grad():
+        model.prior[..., :4] *= -1  # some pixels behind the camera
+    with pytest.warns(UserWarning, match="depth <= 0"):
+        info = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"]
+    assert info["nonpositive_depth"] == pytest.approx(4 / model.prior.shape[-1], rel=1e-6)
+    assert _run(TTAWrapper(_toy()[0], PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"][
+        "nonpositive_depth"] == 0

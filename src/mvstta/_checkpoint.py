@@ -12,8 +12,10 @@ wrote it, always under the same keys:
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +42,26 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def weights_hash(state_dict: Mapping[str, Any]) -> str:
+    """SHA-256 of a state dict's names, dtypes, shapes and bytes (what ``"model_sha256"`` stores)."""
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        if not isinstance(t, torch.Tensor):
+            h.update(f"{name}={t!r};".encode())
+            continue
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
 def write_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
-    """Write ``state`` (which must hold ``"model"``) in the checkpoint format, atomically."""
+    """Write ``state`` (which must hold ``"model"``) in the checkpoint format, atomically, with the hash of the
+    weights (``"model_sha256"``) that :func:`read_checkpoint` verifies."""
     if "model" not in state:
         raise ValueError(f"a checkpoint needs 'model'; got {sorted(state)}")
-    return atomic_torch_save({"format": FORMAT, **state}, path)
+    return atomic_torch_save({"format": FORMAT, **state, "model_sha256": weights_hash(state["model"])}, path)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -57,11 +74,25 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint not found: {p}")
+    if p.stat().st_size == 0:
+        raise ValueError(f"{p} is not a readable checkpoint: the file is empty")
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"{p} is not a readable checkpoint: {e}") from None
+        text = str(e)
+        if "weights_only" in text or "Weights only load failed" in text:
+            why = "it holds Python objects besides tensors and plain containers, which are never unpickled"
+        else:
+            why = (text.strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"{p} is not a readable checkpoint ({why})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{p} is not an mvstta checkpoint (expected a dict with format={FORMAT!r}); "
                          "to load a bare state dict, build the model and call load_state_dict")
+    if not isinstance(ckpt.get("model"), Mapping):
+        raise ValueError(f"{p} is an mvstta checkpoint without its weights (no 'model' entry; it has "
+                         f"{sorted(k for k in ckpt if k != 'format')})")
+    stored = ckpt.get("model_sha256")
+    if stored is not None and stored != weights_hash(ckpt["model"]):
+        raise ValueError(f"{p} is corrupted: its weights do not match the hash stored with them (model_sha256); "
+                         "copy or download the file again")
     return ckpt

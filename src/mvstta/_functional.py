@@ -4,6 +4,8 @@ and the command line)."""
 from __future__ import annotations
 
 import re
+import threading
+import weakref
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
@@ -107,3 +109,16 @@ def set_adaptation_mode(model: nn.Module) -> nn.Module:
         if isinstance(m, _FROZEN_MODE_TYPES):
             m.eval()
     return model
+
+
+_LOCKS: weakref.WeakKeyDictionary[nn.Module, threading.RLock] = weakref.WeakKeyDictionary()
+_LOCKS_GUARD = threading.Lock()
+
+
+def model_lock(model: nn.Module) -> threading.RLock:
+    """The lock that serialises adaptation calls on ``model`` (shared by every wrapper around it)."""
+    with _LOCKS_GUARD:
+        lock = _LOCKS.get(model)
+        if lock is None:
+            lock = _LOCKS[model] = threading.RLock()
+        return lock

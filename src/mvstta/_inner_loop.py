@@ -64,7 +64,7 @@ class Task:
 
 
 def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, depth_values: Tensor,
-            kwargs: Mapping[str, Any] | None, model_views: int | None) -> Task:
+            kwargs: Mapping[str, Any] | None, model_views: int | None, model: nn.Module | None = None) -> Task:
     """The input prologue of every adaptation: choose the adapter, validate the inputs once (unless
     :func:`~mvstta.set_input_checks` turned checks off), select the model's first ``model_views`` views.
 
@@ -73,7 +73,11 @@ def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, dept
     """
     adapter = adapter if adapter is not None else auto_adapter(proj_matrices)
     if checks_enabled():
+        if isinstance(imgs, Tensor) and imgs.dim() == 5 and imgs.shape[0] == 0:
+            raise ValueError(f"imgs {tuple(imgs.shape)} is an empty batch (B = 0)")
         adapter.validate(imgs, proj_matrices, depth_values)
+        if model is not None:
+            _check_model_and_inputs(model, imgs)
     V = imgs.shape[1]
     n = model_views if model_views is not None else V
     if n > V:
@@ -87,6 +91,18 @@ def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple
     ``multiple`` (at least one)."""
     h, w = (max(multiple, int(round(n * scale / multiple)) * multiple) for n in size)
     return h, w
+
+
+def _check_model_and_inputs(model: nn.Module, imgs: Tensor) -> None:
+    """A model whose parameters differ from the images in dtype or device fails deep inside; say so first."""
+    for name, p in model.named_parameters():
+        if p.is_floating_point() and p.dtype != imgs.dtype:
+            raise ValueError(f"imgs are {imgs.dtype} but the model's parameter {name!r} is {p.dtype}; convert one "
+                             f"(model.to({imgs.dtype}) or imgs.to({p.dtype}), with the cameras and depth_values)")
+        if p.device != imgs.device:
+            raise ValueError(f"imgs are on {imgs.device} but the model's parameter {name!r} is on {p.device}; move "
+                             "the inputs (imgs, proj_matrices, depth_values) or the model")
+        break  # the first parameter stands for the model
 
 
 def at_scale(task: Task, scale: float) -> Task:
@@ -143,6 +159,9 @@ def photometric_objective(
     total = None
     with input_checks(False):
         for target in adapter.photo_targets(outputs, proj_matrices):
+            if target.depth.dim() != 3:
+                raise ValueError(f"the scored depth has shape {tuple(target.depth.shape)}; expected (B, h, w) "
+                                 "(a (B, 1, h, w) output needs an adapter that squeezes the channel)")
             if not bool(torch.isfinite(target.depth).all()):
                 return None
             if coverage is not None:

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._functional import Modes, ParamSpec, adaptation_mode, select_parameter_names
+from ._functional import Modes, ParamSpec, adaptation_mode, model_lock, select_parameter_names
 from ._inner_loop import (
     NO_GRADIENT,
     NONFINITE,
@@ -43,6 +43,9 @@ _WARNINGS = {
     "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
                 "views see (out['tta']['rejected']); the prediction comes from the best iterate. Frequent "
                 "rejections mean the step size (lr) is too large for this model and data. (Warned once per wrapper.)",
+    "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
+                         "share); the photometric loss does not score them, so a low loss says nothing there. "
+                         "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",
     "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
                    "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
                    "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",
@@ -207,8 +210,13 @@ class TTAWrapper(nn.Module):
         return None if self._state is None else {k: v.clone() for k, v in self._state.items()}
 
     def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
+        with model_lock(self.model):  # adaptation swaps parameters and modes on the module: one call at a time
+            return self._forward(imgs, proj_matrices, depth_values, **kwargs)
+
+    def _forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         start = time.perf_counter()
-        task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views)
+        task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views,
+                       model=self.model)
         with _autograd_copies():
             theta, fixed = self._theta_and_fixed()
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
@@ -225,6 +233,7 @@ class TTAWrapper(nn.Module):
                 loss = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
             final = math.nan if loss is None else float(loss)
         losses.append(final)
+        self._check_depth(out, task, report)
         if not self.config.episodic:
             self._state = {k: v.detach() for k, v in history[-1].items()}
         out = dict(out)
@@ -320,6 +329,16 @@ class TTAWrapper(nn.Module):
             value, grads, coverage = c_value, c_grads, loop.coverage
             out = c_out if last else None
         return out, value
+
+    def _check_depth(self, out: dict, task: Task, report: dict) -> None:
+        """``report["nonpositive_depth"]``: the share of scored depth pixels <= 0 (the photometric loss does not
+        see them: a model predicting negative depth would show a loss of 0); warned once."""
+        with torch.no_grad():
+            depths = [t.depth for t in task.adapter.photo_targets(out, task.model_proj)]
+            share = float(torch.stack([(d <= 0).float().mean() for d in depths]).mean()) if depths else 0.0
+        report["nonpositive_depth"] = share
+        if share > 0:
+            self._warn_once("nonpositive_depth")
 
     def _step_ok(self, status: str, report: dict) -> bool:
         if status == NO_GRADIENT:

@@ -13,6 +13,7 @@ from mvstta.data import (
     DTUTestDataset,
     DTUTrainDataset,
     FolderDataset,
+    MVSFormatError,
     detect_layout,
     open_dataset,
     write_cam,
@@ -432,8 +433,13 @@ def test_unknown_layout_lists_what_each_expects(tmp_path):
 def test_missing_file_names_the_path(tmp_path, victim):
     make_folder(tmp_path, scenes=("s",), n=5)
     (tmp_path / "s" / victim).unlink()
-    ds = FolderDataset(tmp_path, num_views=3, divisible_by=8)  # item 0: views 0, 4, 3
     stem = str(tmp_path / "s" / victim).rsplit(".", 1)[0]
+    if victim.startswith("images"):  # a view pair.txt lists without its image: refused when the dataset opens
+        with pytest.raises(MVSFormatError, match="view 4 .* has no image|view 4 .*missing image") as e:
+            FolderDataset(tmp_path, num_views=3, divisible_by=8)
+        assert stem in str(e.value) and "pair.txt" in str(e.value)
+        return
+    ds = FolderDataset(tmp_path, num_views=3, divisible_by=8)  # item 0: views 0, 4, 3
     with pytest.raises(FileNotFoundError, match="missing") as e:
         ds[0]
     assert stem in str(e.value)

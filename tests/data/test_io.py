@@ -150,11 +150,24 @@ def test_pair_round_trip_keeps_file_order(tmp_path):
 
 def test_pair_unknown_view_names_the_line(tmp_path):
     path = _write(tmp_path / "pair.txt", "2\n0\n1 1 5.0\n1\n1 7 5.0\n")
+    assert read_pair(path)[1] == [(7, 5.0)]  # without a bound, ids only need to be >= 0 (readers bound them)
     with pytest.raises(MVSFormatError, match=r"line 5: source view 7 of reference 1 does not exist") as e:
-        read_pair(path)
+        read_pair(path, num_views=3)
     assert str(path) in str(e.value)
     with pytest.raises(MVSFormatError, match=r"line 3: source view 1 of reference 0 does not exist"):
         read_pair(path, num_views=1)
+
+
+def test_pair_first_line_counts_entries_not_images(tmp_path):
+    """MVSNet practice: a pair file may list only some reference views of a scene with more images."""
+    path = _write(tmp_path / "pair.txt", "1\n5\n2 9 3.0 2 1.0\n")
+    assert read_pair(path, num_views=10) == {5: [(9, 3.0), (2, 1.0)]}
+    for text, what in (("2\n5\n2 9 3.0 2 1.0\n", "declares 2 entries but holds 1"),
+                       ("1\n5\n1 9 3.0\n6\n1 9 3.0\n", "declares 1 entries but holds 2"),
+                       ("2\n5\n1 9 3.0\n5\n1 8 3.0\n", "line 4: reference view 5 is listed twice"),
+                       ("1\n-1\n1 9 3.0\n", "line 2: reference view -1 does not exist")):
+        with pytest.raises(MVSFormatError, match=what):
+            read_pair(_write(tmp_path / "bad.txt", text))
 
 
 def test_pair_count_mismatch(tmp_path):
@@ -185,3 +198,32 @@ def test_image_missing_and_undecodable(tmp_path):
     _write(tmp_path / "junk.png", "not an image")
     with pytest.raises(MVSFormatError, match="cannot decode image"):
         read_image(tmp_path / "junk.png")
+
+
+@pytest.mark.parametrize("old,new,what", [
+    ("0 1 0 -0.25", "0 nan 0 -0.25", r"line 3: extrinsic row 2 holds a non-finite number"),
+    ("0 0 1 2\n", "0 0 1 inf\n", r"line 4: extrinsic row 3 holds a non-finite number"),
+    ("100 0 20", "inf 0 20", r"line 8: intrinsic row 1 holds a non-finite number"),
+    ("0 110 16", "0 nan 16", r"line 9: intrinsic row 2 holds a non-finite number"),
+    ("1 0 0 0.5\n0 1 0 -0.25", "0 0 0 0.5\n0 1 0 -0.25", r"line 2: extrinsic's rotation has determinant 0"),
+    ("1 0 0 0.5\n0 1 0 -0.25", "-1 0 0 0.5\n0 1 0 -0.25", r"rotation has determinant -1"),
+])
+def test_cam_rejects_non_finite_and_singular_cameras_naming_the_line(tmp_path, old, new, what):
+    """Accepted before, these gave rel = 100 or a wrong value with exit status 0."""
+    text = CAM_TEXT.format(depth="425 2.5 192 905")
+    assert old in text
+    path = _write(tmp_path / "c.txt", text.replace(old, new))
+    with pytest.raises(MVSFormatError, match=what) as e:
+        read_cam(path)
+    assert str(path) in str(e.value)
+
+
+@pytest.mark.parametrize("depth,what", [
+    ("425 2.5 nan", "non-finite"), ("425 2.5 0", "num_depth must be an integer >= 2, got '0'"),
+    ("425 2.5 -192", "num_depth must be an integer >= 2"), ("425 2.5 19.5", "num_depth must be an integer >= 2"),
+    ("425 2.5 192 nan", "non-finite"), ("425 2.5 192 inf", "non-finite"), ("425 inf", "non-finite"),
+])
+def test_cam_rejects_bad_depth_lines(tmp_path, depth, what):
+    path = _write(tmp_path / "c.txt", CAM_TEXT.format(depth=depth))
+    with pytest.raises(MVSFormatError, match=f"line 12: .*{what}"):
+        read_cam(path)

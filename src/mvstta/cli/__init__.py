@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import CLIError, fail
+from ._common import CLIError, fail, set_debug
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,12 +30,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    set_debug(getattr(args, "debug", False))
     try:
         return int(args.func(args) or 0)
     except CLIError as e:
         return fail(str(e))
     except KeyboardInterrupt:
-        return fail("interrupted; run the same command again to resume from the last checkpoint")
+        return fail("interrupted; run the same command again to resume (eval: with --resume)")
+    except (ValueError, OSError, RuntimeError) as e:  # a file or input the command could not use
+        from ._common import reraise
+
+        reraise(e)
+        return fail(f"{type(e).__name__}: {e} (--debug shows the traceback)")
 
 
 if __name__ == "__main__":

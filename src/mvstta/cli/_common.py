@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
+import os
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,6 +34,42 @@ class CLIError(Exception):
 def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1 (default: cpu)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--debug", action="store_true",
+                   help=f"show the traceback of an error instead of one line (or set {DEBUG_ENV}=1)")
+
+
+#: an environment variable that, set to 1, makes errors show their traceback (as --debug)
+DEBUG_ENV = "MVSTTA_DEBUG"
+_debug = False
+
+
+def set_debug(on: bool) -> None:
+    global _debug
+    _debug = bool(on) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def reraise(error: BaseException) -> None:
+    """Raise ``error`` again with --debug (its traceback shown); otherwise return, and the caller reports it."""
+    if _debug:
+        raise error
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"int >= {low}"
+    return parse
+
+
+positive_int = _int_at_least(1)
+non_negative_int = _int_at_least(0)
 
 
 def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_views: int | None = 0,
@@ -114,15 +153,35 @@ def to_device(x: Any, device: torch.device) -> Any:
     return map_nested(lambda t: t.to(device), x)
 
 
-def write_json(path: Path, obj: Any) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """``path`` holds either its old content or ``text``, never a part of it."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    with open(tmp, "w", newline="") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     tmp.replace(path)
 
 
-def fail(message: str) -> int:
+def write_json(path: Path, obj: Any) -> None:
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+#: temporary files of the atomic writes (checkpoints, JSON, CSV) that a killed run can leave behind
+_ORPHANS = ("*.pt.*.tmp", "*.json.tmp", "*.csv.tmp")
+
+
+def remove_orphans(out: Path) -> list[Path]:
+    """Delete the temporary files an interrupted run left in ``out`` (never a finished file)."""
+    gone = [p for pattern in _ORPHANS for p in out.glob(pattern) if p.is_file()]
+    for p in gone:
+        p.unlink()
+    return gone
+
+
+def fail(message: str, code: int = 2) -> int:
     sys.stderr.write(f"mvstta: error: {message}\n")
-    return 2
+    return code
 
 
 # ------------------------------------------------------------------------------------------ training runs
@@ -155,6 +214,7 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
     iterations (and at the end) ``save_last(iterations done)`` and ``out/log.csv`` (the logs of every
     iteration, kept across resumes)."""
     out.mkdir(parents=True, exist_ok=True)
+    remove_orphans(out)
     write_json(out / "config.json", config)
     device = device_of(args.device)
     rows: list[dict] = []
@@ -171,13 +231,33 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
 
 
 def _write_log(out: Path, rows: list[dict], resumed_step: int) -> None:
+    """``out/log.csv``: the rows of the run so far (those of an earlier run up to ``resumed_step`` kept),
+    written atomically."""
     path = out / "log.csv"
-    keep = []
-    if path.is_file() and resumed_step > 0:
-        with open(path, newline="") as f:
-            keep = [r for r in csv.DictReader(f) if int(r["step"]) <= resumed_step]
+    keep = _read_log(path, resumed_step) if path.is_file() and resumed_step > 0 else []
     fields = list(rows[0]) if rows else (list(keep[0]) if keep else ["step"])
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(keep + rows)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(keep + rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def _read_log(path: Path, upto: int) -> list[dict]:
+    """The rows of ``path`` with ``step <= upto``; rows that cannot be read (a log cut short by an older
+    version's non-atomic write) are dropped with a warning that says which steps the history lacks."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    keep = []
+    for r in rows:
+        try:
+            if int(r["step"]) <= upto and None not in r.values():
+                keep.append(r)
+        except (KeyError, TypeError, ValueError):
+            continue
+    have = {int(r["step"]) for r in keep}
+    missing = [k for k in range(1, upto + 1) if k not in have]
+    if missing:
+        warnings.warn(f"{path}: the training history lacks steps {missing[0]}..{missing[-1]} ({len(missing)} of "
+                      f"{upto}); the rest is kept", stacklevel=3)
+    return keep

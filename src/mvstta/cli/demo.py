@@ -38,9 +38,11 @@ def run_demo(args: argparse.Namespace) -> int:
     from ..tta import TTAWrapper
     from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
     from ._figures import depth_rgb, error_rgb, labelled_grid
+    from ._records import check_writable
 
     if args.preset not in PRESETS:
         raise CLIError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    check_writable(Path(args.out))
     device = device_of(args.device)
     torch.manual_seed(args.seed)
     try:

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
+import math
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -24,11 +27,17 @@ from ._common import (
     batch_of,
     dataset,
     device_of,
+    fail,
     ground_truth,
+    non_negative_int,
+    positive_int,
     predict,
+    reraise,
     write_json,
+    write_text_atomic,
 )
 from ._figures import depth_rgb, error_rgb
+from ._records import SampleRecord, check_writable
 
 #: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
@@ -48,7 +57,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, or a shipped name")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--backbone", help="refuse a checkpoint of another backbone")
-    p.add_argument("--tta-steps", type=int, help="adaptation steps (checkpoint's; 0 without one: the plain model)")
+    p.add_argument("--tta-steps", type=non_negative_int,
+                   help="adaptation steps (checkpoint's; 0 without one: the plain model)")
     p.add_argument("--tta-lr", type=float, help="adaptation step size alpha (checkpoint's)")
     p.add_argument("--top-k", type=int, help="top-K source views of the photometric loss (checkpoint's)")
     p.add_argument("--params", help="regex of the parameters that adapt (checkpoint's; all without one)")
@@ -62,9 +72,12 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="adapt on images resized by about S in (0, 1], predict at full resolution (checkpoint's; "
                         "1 without one)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
-    p.add_argument("--max-samples", type=int, help="evaluate only the first samples")
+    p.add_argument("--max-samples", type=positive_int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
     p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted eval in OUT (its samples.jsonl), skipping the samples it holds")
+    p.add_argument("--overwrite", action="store_true", help="start anew in an OUT that holds an earlier eval")
     add_data_options(p, views=None, photo_views=None, default_help="checkpoint's; 3 and 1 without one")
     add_common(p)
     p.set_defaults(func=run_eval)
@@ -91,6 +104,10 @@ def tta_settings(args: argparse.Namespace, ckpt: dict) -> tuple[TTAConfig, dict[
 def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict."""
     device = device_of(args.device)
+    out = Path(args.out)
+    check_writable(out)
+    if args.resume and args.overwrite:
+        raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
     try:
         model, ckpt = load_checkpoint(args.checkpoint, backbone=getattr(args, "backbone", None), map_location=device)
     except (FileNotFoundError, ValueError) as e:
@@ -99,7 +116,6 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     config, sources = tta_settings(args, ckpt)
     ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
     torch.manual_seed(args.seed)
-    n = config.model_views
     tta = None
     if config.steps > 0:
         try:
@@ -108,10 +124,6 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
             raise CLIError(str(e)) from None
     if not quiet:
         print(describe_settings(config, sources))
-    out = Path(args.out)
-    if not args.no_files:
-        (out / "depth").mkdir(parents=True, exist_ok=True)
-        (out / "vis").mkdir(parents=True, exist_ok=True)
     order = list(range(len(ds)))
     if getattr(args, "refs", None):
         order = [i for i, (_, ref) in enumerate(ds.samples) if ref in set(args.refs)]
@@ -119,42 +131,36 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
             raise CLIError(f"--refs {args.refs}: no scene of {args.data} has these reference views")
     if args.max_samples is not None:
         order = order[: args.max_samples]
-    total = len(order)
-    bar = Progress(total, "eval", enabled=not quiet, every=20)
-    samples = []
+    settings = {k: v for k, v in vars(args).items() if k not in _NOT_SETTINGS}
+    record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
+                          overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
+                          per_sample=("depth/*.pfm", "vis/*.png"))
+    if not args.no_files:
+        (out / "depth").mkdir(parents=True, exist_ok=True)
+        (out / "vis").mkdir(parents=True, exist_ok=True)
+    bar = Progress(len(order), "eval", enabled=not quiet, every=20)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     for step, i in enumerate(order):
-        batch = batch_of(ds, [i], device)
-        imgs, proj, dv = batch["imgs"], batch["proj_matrices"], batch["depth_values"]
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        t0 = time.perf_counter()
-        if tta is None:
-            pred, info = predict(model, backbone, batch, n), {}
-        else:
-            pred = tta(imgs, proj, dv)
-            info = pred["tta"]
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        seconds = time.perf_counter() - t0
-        gt, mask = ground_truth(batch)
-        depth = pred["depth"].detach()
-        m = {k: float(v[0]) for k, v in depth_metrics(depth, gt, mask).items()}
-        row = {"scene": batch["scene"][0], "ref_view": int(batch["ref_view"][0]), **m, "seconds": seconds}
-        if info:
-            row.update(tta_steps=info["steps"], tta_loss_first=info["loss"][0], tta_loss_last=info["loss"][-1],
-                       tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0))
-        samples.append(row)
-        if not args.no_files:
-            _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
-        bar.update(step + 1, rel=m["rel"])
+        scene, ref = ds.samples[i]
+        if (scene, ref) not in record.done:
+            row = _sample_or_error(args, ds, i, device, model, backbone, tta, config.model_views, out)
+            record.add(row)
+            if "error" in row and not quiet:
+                sys.stderr.write(f"mvstta: sample {scene} view {ref} skipped: {row['error']}\n")
+        bar.update(step + 1, rel=record.done[(scene, ref)].get("rel", math.nan))
+    rows = [record.done[ds.samples[i]] for i in order]
+    samples = [r for r in rows if "error" not in r]
+    errors = [r for r in rows if "error" in r]
     valid = [s for s in samples if s["rel"] == s["rel"]]
     if not valid:
-        raise CLIError(f"no sample of {args.data} has valid ground truth")
+        raise CLIError(f"no sample of {args.data} has valid ground truth" if not errors else
+                       f"every sample failed; the first: {errors[0]['scene']} view {errors[0]['ref_view']}: "
+                       f"{errors[0]['error']}")
     summary = {k: statistics.fmean(s[k] for s in valid) for k in ("rel", "tau_1.03", "tau_1.10")}
     summary["seconds_per_sample"] = statistics.fmean(s["seconds"] for s in samples)
     summary["samples"] = len(valid)
+    summary["failed"] = len(errors)
     try:
         import resource
 
@@ -163,17 +169,52 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         pass
     if device.type == "cuda":
         summary["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
-    result = {"summary": summary, "samples": samples,
+    result = {"summary": summary, "samples": samples, "errors": errors, "complete": True,
               "config": {k: v for k, v in vars(args).items() if k != "func"},
               "tta": {"settings": config.to_dict(), "sources": sources}}
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "metrics.json", result)
-    with open(out / "metrics.csv", "w", newline="") as f:
-        fields = list(dict.fromkeys(k for s in samples for k in s))
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(samples)
+    buf = io.StringIO()
+    fields = list(dict.fromkeys(k for s in samples for k in s))
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    w.writerows(samples)
+    write_text_atomic(out / "metrics.csv", buf.getvalue())
+    write_json(out / "metrics.json", result)  # last: its presence means a finished run
     return result
+
+
+#: eval options that do not change a sample's result (a resumed run may differ in them)
+_NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug")
+
+
+def _sample_or_error(args, ds, i, device, model, backbone, tta, n, out) -> dict:
+    """One sample's row, or ``{scene, ref_view, error}`` when it cannot be read or run."""
+    scene, ref = ds.samples[i]
+    try:
+        batch = batch_of(ds, [i], device)
+        t0 = time.perf_counter()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        if tta is None:
+            pred, info = predict(model, backbone, batch, n), {}
+        else:
+            pred = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+            info = pred["tta"]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds = time.perf_counter() - t0
+        gt, mask = ground_truth(batch)
+        depth = pred["depth"].detach()
+        m = {k: float(v[0]) for k, v in depth_metrics(depth, gt, mask).items()}
+    except (ValueError, OSError, RuntimeError) as e:  # MVSFormatError is a ValueError
+        reraise(e)
+        return {"scene": scene, "ref_view": int(ref), "error": f"{type(e).__name__}: {e}"}
+    row = {"scene": scene, "ref_view": int(ref), **m, "seconds": seconds}
+    if info:
+        row.update(tta_steps=info["steps"], tta_loss_first=info["loss"][0], tta_loss_last=info["loss"][-1],
+                   tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0))
+    if not args.no_files:
+        _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+    return row
 
 
 def _write_sample(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> None:
@@ -195,6 +236,9 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
     print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
     print(f"wrote {Path(args.out) / 'metrics.json'}")
+    if res["errors"]:
+        return fail(f"{len(res['errors'])} sample(s) failed and are left out of the summary (listed under "
+                    f"'errors' in {Path(args.out) / 'metrics.json'})", code=1)
     return 0
 
 

@@ -35,7 +35,7 @@ from torch.utils.data import Dataset
 
 from . import _items
 from ._layouts import BLENDEDMVS, DTU_TEST, DTU_TRAIN, FOLDER, FileLayout, Sample, sorted_dirs
-from .io import PathLike, read_pair
+from .io import MVSFormatError, PathLike, read_pair
 
 __all__ = [
     "BlendedMVSDataset",
@@ -175,6 +175,17 @@ class MVSDataset(Dataset):
                     f"for (num_views={self.num_views} + extra_views={self.extra_views} - 1 reference); "
                     "lower num_views or extra_views")
             entries.append((ref, tuple(v for v, _ in src[:need])))
+        if self._files.per_light:  # images per light (DTU training): a missing one is named when it is read
+            return entries
+        name = self._files.scene_name(scene)
+        for ref, sources in entries:  # every listed view needs its image
+            for v in (ref, *sources):
+                try:
+                    img = self._files.image_path(self.root, Sample(name, ref, sources), v)
+                except FileNotFoundError as e:
+                    raise MVSFormatError(pair_path, f"view {v} (entry of reference {ref}): {e}") from None
+                if not img.is_file():
+                    raise MVSFormatError(pair_path, f"view {v} (entry of reference {ref}) has no image: {img}")
         return entries
 
     # ---- Dataset -----------------------------------------------------------------------------------------

@@ -178,8 +178,20 @@ def read_cam(path: PathLike) -> Camera:
     except ValueError:
         raise MVSFormatError(p, f"expected numbers on the depth line, got {text.strip()!r}", line_no) from None
     E = np.array(ext, dtype=np.float64)
+    for name, M, first in (("extrinsic", E, 1), ("intrinsic", np.array(K, dtype=np.float64), 6)):
+        bad = np.argwhere(~np.isfinite(M))
+        if len(bad):
+            r = int(bad[0][0])
+            raise MVSFormatError(p, f"{name} row {r + 1} holds a non-finite number: {M[r].tolist()}",
+                                 lines[first + r][0])
+    if not np.isfinite(vals).all():
+        raise MVSFormatError(p, f"the depth line holds a non-finite number: {text.strip()!r}", line_no)
     if not np.allclose(E[3], [0, 0, 0, 1]):
         raise MVSFormatError(p, f"extrinsic's last row must be 0 0 0 1, got {E[3].tolist()}", lines[4][0])
+    det_r = float(np.linalg.det(E[:3, :3]))
+    if abs(det_r - 1.0) > 0.05:
+        raise MVSFormatError(p, f"extrinsic's rotation has determinant {det_r:.6g}, expected 1 (a rotation)",
+                             lines[1][0])
     Km = np.array(K, dtype=np.float64)
     if abs(np.linalg.det(Km)) < 1e-12:
         raise MVSFormatError(p, f"intrinsic is singular: {Km.tolist()}", lines[6][0])
@@ -187,6 +199,8 @@ def read_cam(path: PathLike) -> Camera:
         raise MVSFormatError(p, f"depth_min must be > 0, got {vals[0]}", line_no)
     if not vals[1] > 0:
         raise MVSFormatError(p, f"depth_interval must be > 0, got {vals[1]}", line_no)
+    if len(vals) > 2 and not (vals[2] >= 2 and float(vals[2]).is_integer()):
+        raise MVSFormatError(p, f"num_depth must be an integer >= 2, got {parts[2]!r}", line_no)
     num_depth = int(vals[2]) if len(vals) > 2 else None
     depth_max = vals[3] if len(vals) > 3 else None
     if depth_max is not None and depth_max <= vals[0]:
@@ -215,21 +229,24 @@ def read_pair(path: PathLike, num_views: int | None = None) -> dict[int, list[tu
 
     Args:
         path: the file.
-        num_views: when given, every view id must be in ``[0, num_views)``; otherwise the count on the first
-            line bounds them.
+        num_views: when given, every view id must be in ``[0, num_views)`` (e.g. the number of images).
+
+    The first line is the number of *entries* (reference views listed), which may be fewer than the images: a
+    pair file listing only some reference views is valid. A count that disagrees with the entries that
+    follow, either way, is an error.
     """
     p = _require_file(path, "pair file")
     lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
     if not lines:
-        raise MVSFormatError(p, "empty pair file; expected the number of views on the first line")
+        raise MVSFormatError(p, "empty pair file; expected the number of entries on the first line")
     try:
         n = int(lines[0][1].strip())
     except ValueError:
-        raise MVSFormatError(p, f"expected the number of views, got {lines[0][1].strip()!r}", lines[0][0]) from None
-    bound = num_views if num_views is not None else n
-    if len(lines) < 1 + 2 * n:
-        raise MVSFormatError(p, f"declares {n} views but holds {(len(lines) - 1) // 2} entries "
-                                "(each: a view id line, then 'count id score id score ...')")
+        raise MVSFormatError(p, f"expected the number of entries, got {lines[0][1].strip()!r}", lines[0][0]) from None
+    if n < 0 or len(lines) != 1 + 2 * n:
+        raise MVSFormatError(p, f"declares {n} entries but holds {(len(lines) - 1) / 2:g} "
+                                "(each: a reference view id line, then 'count id score id score ...')", lines[0][0])
+    bound = num_views
     out: dict[int, list[tuple[int, float]]] = {}
     for i in range(n):
         ln_ref, ref_text = lines[1 + 2 * i]
@@ -238,8 +255,10 @@ def read_pair(path: PathLike, num_views: int | None = None) -> dict[int, list[tu
             ref = int(ref_text.strip())
         except ValueError:
             raise MVSFormatError(p, f"expected a reference view id, got {ref_text.strip()!r}", ln_ref) from None
-        if not 0 <= ref < bound:
-            raise MVSFormatError(p, f"reference view {ref} does not exist (views 0..{bound - 1})", ln_ref)
+        if ref < 0 or (bound is not None and ref >= bound):
+            raise MVSFormatError(p, f"reference view {ref} does not exist ({_views_text(bound)})", ln_ref)
+        if ref in out:
+            raise MVSFormatError(p, f"reference view {ref} is listed twice", ln_ref)
         parts = src_text.split()
         try:
             count = int(parts[0])
@@ -251,11 +270,15 @@ def read_pair(path: PathLike, num_views: int | None = None) -> dict[int, list[tu
         if len(parts) != 1 + 2 * count or len(ids) != count or len(scores) != count:
             raise MVSFormatError(p, f"entry says {count} source views but lists {(len(parts) - 1) / 2:g}", ln_src)
         for v in ids:
-            if not 0 <= v < bound:
-                raise MVSFormatError(p, f"source view {v} of reference {ref} does not exist (views 0..{bound - 1})",
+            if v < 0 or (bound is not None and v >= bound):
+                raise MVSFormatError(p, f"source view {v} of reference {ref} does not exist ({_views_text(bound)})",
                                      ln_src)
         out[ref] = list(zip(ids, scores))
     return out
+
+
+def _views_text(bound: int | None) -> str:
+    return "view ids are >= 0" if bound is None else f"views 0..{bound - 1}"
 
 
 def write_pair(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:

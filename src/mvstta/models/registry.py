@@ -118,8 +118,14 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
     Returns:
         ``(model, checkpoint dict)``; the model is on ``map_location``, in eval mode.
     """
-    if not Path(path).exists() and (_SHIPPED / f"{path}.pt").is_file():
-        path = _SHIPPED / f"{path}.pt"
+    if not Path(path).exists():
+        name = str(path)[:-3] if str(path).endswith(".pt") else str(path)
+        if (_SHIPPED / f"{name}.pt").is_file() and Path(name).name == name:
+            path = _SHIPPED / f"{name}.pt"
+        else:
+            shipped = ", ".join(sorted(p.stem for p in _SHIPPED.glob("*.pt")))
+            raise FileNotFoundError(f"checkpoint not found: {path} (neither a file nor a shipped name; shipped: "
+                                    f"{shipped})")
     ckpt = read_checkpoint(path)
     name = ckpt.get("backbone")
     if name not in BACKBONES:

@@ -1,0 +1,97 @@
+"""Results that survive an interruption (private): an output folder checked before the work, an append-only
+per-sample record that a restarted command continues from, and summaries written atomically at the end."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from ._common import CLIError, remove_orphans
+
+RECORD = "samples.jsonl"
+
+
+def check_writable(out: Path, option: str = "--out") -> None:
+    """Create ``out`` and write a probe file into it, before any work; a clear error when it cannot."""
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{option} {out} is a file, not a folder")
+    probe = out / ".mvstta-write-check"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise CLIError(f"{option} {out} is not writable: {e.strerror or e}") from None
+
+
+class SampleRecord:
+    """``OUT/samples.jsonl``: a header line (the settings), then one JSON line per finished sample, each flushed
+    to disk as it is written, so that a killed run loses at most the sample in progress.
+
+    Args:
+        out: the output folder (checked writable).
+        header: the settings that must match for a run to continue this record.
+        resume: continue the record in ``out`` (its settings must equal ``header``).
+        overwrite: start anew, removing the record, the summaries and the per-sample files of an earlier run.
+        summaries: the files written at the end (removed at the start, so that a folder holding them is always
+            a finished run).
+        per_sample: globs of per-sample files under ``out`` that ``overwrite`` removes.
+    """
+
+    def __init__(self, out: Path, header: dict[str, Any], *, resume: bool, overwrite: bool,
+                 summaries: Iterable[str], per_sample: Iterable[str] = ()) -> None:
+        self.out, self.path = out, out / RECORD
+        self.summaries = [out / s for s in summaries]
+        self.done: dict[tuple[str, int], dict] = {}
+        remove_orphans(out)
+        earlier = self.path.exists() or any(p.exists() for p in self.summaries)
+        if earlier and not (resume or overwrite):
+            raise CLIError(f"{out} holds the results of an earlier run; use --resume to continue it, --overwrite "
+                           "to start anew, or another --out")
+        if resume and self.path.exists():
+            self._read(header)
+        else:
+            self.path.unlink(missing_ok=True)
+            for pattern in per_sample if overwrite else ():
+                for p in out.glob(pattern):
+                    p.unlink()
+            self._append({"header": header})
+        for p in self.summaries:  # only a finished run has them
+            p.unlink(missing_ok=True)
+
+    def _read(self, header: dict[str, Any]) -> None:
+        text = self.path.read_text()
+        lines = text.split("\n")
+        complete = lines[:-1]  # the part after the last newline is a line the kill cut short
+        good = 0
+        for k, line in enumerate(complete):
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                raise CLIError(f"{self.path}, line {k + 1}: not a JSON record; use --overwrite to start anew") from None
+            if k == 0:
+                if entry.get("header") != json.loads(json.dumps(header)):
+                    raise CLIError(f"{self.path} was made with other settings; use --overwrite to start anew or "
+                                   "another --out")
+            else:
+                self.done[(entry["scene"], int(entry["ref_view"]))] = entry
+            good += len(line.encode()) + 1
+        if not complete:
+            raise CLIError(f"{self.path} has no header line; use --overwrite to start anew")
+        if good < len(text.encode()):
+            with open(self.path, "r+b") as f:  # drop the cut-short line before appending
+                f.truncate(good)
+
+    def _append(self, entry: dict[str, Any]) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Record one finished (or failed) sample."""
+        self._append(row)
+        self.done[(row["scene"], int(row["ref_view"]))] = row

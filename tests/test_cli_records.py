@@ -1,0 +1,137 @@
+"""eval keeps what it computed: per-sample record, --resume, stale folders, bad samples, unusable --out."""
+
+import json
+
+import numpy as np
+import pytest
+
+import mvstta.cli.evaluate as evaluate_module
+from mvstta.cli import main
+from mvstta.data import write_pfm
+
+from .test_cli import TRAIN, data, run  # noqa: F401  (data: the module's fixture)
+
+
+@pytest.fixture(scope="module")
+def ckpt(data, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("ck") / "run"
+    assert run("train", "--data", data / "train", "--out", out, "--iters", "1", *TRAIN) == 0
+    return out / "model.pt"
+
+
+def _eval(data, ckpt, out, *extra):  # noqa: F811
+    return run("eval", "--data", data / "test", "--checkpoint", ckpt, "--out", out, "--num-depth", "32",
+               "--views", "3", "--photo-views", "0", *extra)
+
+
+def _summary(out):
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_an_interrupted_eval_resumes_to_the_uninterrupted_result(data, ckpt, tmp_path, monkeypatch, capsys):  # noqa: F811
+    clean = tmp_path / "clean"
+    assert _eval(data, ckpt, clean) == 0
+    expected = _summary(clean)
+    assert expected["complete"] and len(expected["samples"]) == 4
+
+    out = tmp_path / "killed"
+    real, calls = evaluate_module._sample_or_error, []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(evaluate_module, "_sample_or_error", interrupted)
+    assert _eval(data, ckpt, out) == 2
+    assert "--resume" in capsys.readouterr().err
+    monkeypatch.setattr(evaluate_module, "_sample_or_error", real)
+    assert not (out / "metrics.json").exists()  # a partial folder never looks finished
+    record = (out / "samples.jsonl").read_text().splitlines()
+    assert len(record) == 1 + 2 and "header" in json.loads(record[0])
+    with open(out / "samples.jsonl", "a") as f:
+        f.write('{"scene": "cut sh')  # a line the kill cut short
+    assert _eval(data, ckpt, out) == 2  # not without --resume
+    assert "earlier run" in capsys.readouterr().err
+    assert _eval(data, ckpt, out, "--resume") == 0
+    got = _summary(out)
+    assert [s["rel"] for s in got["samples"]] == [s["rel"] for s in expected["samples"]]
+    assert got["summary"]["rel"] == expected["summary"]["rel"]
+    assert len((out / "samples.jsonl").read_text().splitlines()) == 1 + 4
+    assert _eval(data, ckpt, out, "--resume", "--num-depth", "48") == 2  # other settings: refused
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_a_finished_folder_is_replaced_only_on_request(data, ckpt, tmp_path, capsys):  # noqa: F811
+    out = tmp_path / "e"
+    assert _eval(data, ckpt, out, "--max-samples", "2") == 0
+    stale = out / "depth" / "old_scene_00000000.pfm"
+    write_pfm(stale, np.ones((2, 2), np.float32))
+    assert _eval(data, ckpt, out) == 2
+    assert "--overwrite" in capsys.readouterr().err and _summary(out)["summary"]["samples"] == 2
+    assert _eval(data, ckpt, out, "--overwrite") == 0
+    assert not stale.exists() and _summary(out)["summary"]["samples"] == 4
+    assert _eval(data, ckpt, out, "--overwrite", "--resume") == 2
+
+
+def test_an_unreadable_sample_is_recorded_and_the_others_kept(data, ckpt, tmp_path, capsys):  # noqa: F811
+    clean = tmp_path / "clean"
+    assert _eval(data, ckpt, clean) == 0
+    copy = tmp_path / "data"
+    import shutil
+
+    shutil.copytree(data / "test", copy / "test")
+    scene = sorted(p for p in (copy / "test").iterdir() if p.is_dir())[0]
+    victim = sorted((scene / "depths").glob("*.pfm"))[-1]
+    victim.write_bytes(victim.read_bytes()[:40])  # truncated
+    code = run("eval", "--data", copy / "test", "--checkpoint", ckpt, "--out", tmp_path / "e", "--num-depth", "32",
+               "--views", "3", "--photo-views", "0")
+    err = capsys.readouterr().err
+    assert code == 1 and victim.name in err and "1 sample(s) failed" in err
+    res = _summary(tmp_path / "e")
+    assert len(res["samples"]) == 3 and len(res["errors"]) == 1 and victim.name in res["errors"][0]["error"]
+    kept = {(s["scene"], s["ref_view"]): s["rel"] for s in res["samples"]}
+    assert all(kept[(s["scene"], s["ref_view"])] == s["rel"] for s in _summary(clean)["samples"]
+               if (s["scene"], s["ref_view"]) in kept)
+
+
+def test_an_unusable_out_fails_before_any_work(data, ckpt, tmp_path, capsys, monkeypatch):  # noqa: F811
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    started = []
+    monkeypatch.setattr(evaluate_module, "load_checkpoint", lambda *a, **k: started.append(1))
+    for out, message in ((afile, "is a file, not a folder"), (afile / "sub", "is not writable")):
+        for extra in ((), ("--no-files",)):
+            assert _eval(data, ckpt, out, *extra) == 2
+            assert message in capsys.readouterr().err
+    assert started == []
+    assert main(["demo", "--out", str(afile)]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option,value", [("--max-samples", "-1"), ("--max-samples", "0"), ("--tta-steps", "-3"),
+                                          ("--max-samples", "two")])
+def test_invalid_counts_are_refused_by_the_parser(data, ckpt, tmp_path, capsys, option, value):  # noqa: F811
+    with pytest.raises(SystemExit) as e:
+        _eval(data, ckpt, tmp_path / "e", option, value)
+    assert e.value.code == 2 and option in capsys.readouterr().err
+
+
+def test_resume_cleans_orphans_and_keeps_a_cut_log_readable(data, tmp_path):  # noqa: F811
+    out = tmp_path / "t"
+    args = ["train", "--data", data / "train", "--out", out, "--save-every", "2", *TRAIN]
+    assert run(*args, "--iters", "4") == 0
+    orphans = [out / "last.pt.abc123.tmp", out / "config.json.tmp", out / "log.csv.tmp"]
+    for p in orphans:
+        p.write_bytes(b"half")
+    keep = out / "notes.tmp"  # not ours: left alone
+    keep.write_text("mine")
+    log = out / "log.csv"
+    text = log.read_text()
+    log.write_text(text[: text.rindex("\n", 0, len(text) - 1) + 5])  # the last row cut short
+    with pytest.warns(UserWarning, match=r"lacks steps 4\.\.4 \(1 of 4\)"):
+        assert run(*args, "--iters", "6") == 0
+    assert not any(p.exists() for p in orphans) and keep.exists()
+    steps = [int(r.split(",")[0]) for r in log.read_text().splitlines()[1:]]
+    assert steps == [1, 2, 3, 5, 6]  # the readable history kept, the lost row reported
