@@ -22,11 +22,15 @@ def shard(batch, rank):
 
 
 def run(rank, world_size, init_file, out_file):
+    torch.set_num_threads(1)  # two processes on a 2-core machine
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world_size)
     try:
         model, batch, trainer = make()
         trainer.compute_gradients(shard(batch, rank))
         if rank == 0:
             torch.save({n: p.grad.clone() for n, p in model.named_parameters()}, out_file)
+        # Neither rank tears its connections down while the other may still use them (a rank that left
+        # early made gloo abort the other with SIGABRT now and then).
+        dist.barrier()
     finally:
         dist.destroy_process_group()

@@ -6,12 +6,11 @@ from pathlib import Path
 
 import pytest
 
-tomllib = pytest.importorskip("tomllib")
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_pyproject_admits_the_pinned_cpu_torch():
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11; the wheel test below runs on 3.10 too
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     torch_req = next(d for d in meta["dependencies"] if d.startswith("torch"))
     from packaging.specifiers import SpecifierSet

@@ -316,3 +316,24 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     guarded = _run(TTAWrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
     assert guarded["tta"]["nonfinite"] and guarded["tta"]["rejected"] >= 1
     assert torch.isfinite(guarded["depth"]).all() and math.isfinite(guarded["tta"]["loss"][-1])
+
+
+class _ModeDependent(ScaledDepthToy):
+    """Depth 10 % larger in training mode: tells the model's own (eval) mode from the adaptation mode."""
+
+    def forward(self, imgs, proj_matrices, depth_values):
+        out = super().forward(imgs, proj_matrices, depth_values)
+        if self.training:
+            out = {k: v * 1.1 if torch.is_tensor(v) else {kk: vv * 1.1 for kk, vv in v.items()} for k, v in out.items()}
+        return out
+
+
+def test_steps_zero_runs_in_the_models_own_mode():
+    """A model whose training-mode output differs: steps=0 must give its eval-mode output (not the adaptation
+    mode's)."""
+    scene = textured_plane_scene(views=4, dtype=torch.float64, seed=3)
+    model = _ModeDependent(scene["depth"]["stage3"], init_scale=0.9).eval()
+    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)
+    with torch.no_grad():
+        own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    assert torch.equal(out["depth"], own)

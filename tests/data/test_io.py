@@ -227,3 +227,41 @@ def test_cam_rejects_bad_depth_lines(tmp_path, depth, what):
     path = _write(tmp_path / "c.txt", CAM_TEXT.format(depth=depth))
     with pytest.raises(MVSFormatError, match=f"line 12: .*{what}"):
         read_cam(path)
+
+
+def _pil(tmp_path, name, rgb, mode):
+    from PIL import Image
+
+    Image.fromarray(rgb).convert(mode).save(tmp_path / name)
+    return tmp_path / name
+
+
+@pytest.mark.parametrize("mode,name", [("1", "bw.png"), ("P", "pal.png"), ("LA", "la.png"), ("CMYK", "cmyk.jpg"),
+                                       ("L", "grey.png")])
+def test_images_in_other_modes_come_out_as_rgb_in_the_same_colours(tmp_path, mode, name):
+    """1-bit PNG came out near-black and CMYK JPEG in wrong colours; compare with PIL's own RGB conversion."""
+    from PIL import Image
+
+    rgb = (np.random.default_rng(0).random((8, 10, 3)) * 255).astype(np.uint8)
+    path = _pil(tmp_path, name, rgb, mode)
+    with Image.open(path) as im:
+        expected = np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
+    got = read_image(path)
+    assert got.shape == (8, 10, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    if mode == "1":
+        assert set(np.unique(got)) <= {0.0, 1.0} and got.max() == 1.0
+
+
+def test_float_images_are_read_in_range_or_refused(tmp_path):
+    from PIL import Image
+
+    grey = np.linspace(0, 1, 80, dtype=np.float32).reshape(8, 10)
+    Image.fromarray(grey).save(tmp_path / "f.tif")
+    np.testing.assert_allclose(read_image(tmp_path / "f.tif")[..., 1], grey, atol=1e-7)
+    Image.fromarray(grey * 255).save(tmp_path / "g.tif")
+    with pytest.raises(MVSFormatError, match=r"g\.tif.*float image must hold values in \[0, 1\], got \[0, 255\]"):
+        read_image(tmp_path / "g.tif")
+    Image.fromarray((grey * 1e6).astype(np.int32)).save(tmp_path / "i.tif")
+    with pytest.raises(MVSFormatError, match=r"i\.tif.*int32 images .* have no known scale"):
+        read_image(tmp_path / "i.tif")

@@ -110,3 +110,21 @@ def test_bad_input_names_the_tensor():
         inverse_warp(img.expand(2, 3, 7, 7), d, K, K, T)
     with pytest.raises(ValueError, match="src_from_ref"):
         inverse_warp(img, d, K, K, torch.eye(3, dtype=torch.float64)[None])
+
+
+def test_resize_samples_full_resolution_pixel_x_times_the_ratio():
+    """The MVSNet convention for scaling K (pixel x at full resolution is x * w / W): on a linear ramp, which
+    blurring and bilinear sampling keep exact away from the border, resized pixel (x, y) must hold the ramp
+    at (x * W / w, y * H / h), not at the half-pixel-shifted position."""
+    from mvstta.geometry import resize_images
+
+    H, W, h, w = 64, 80, 16, 20
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    ramp = (0.01 * xs + 0.003 * ys + 0.1)[None, None]
+    out = resize_images(ramp, (h, w))[0, 0]
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    expected = 0.01 * xx * (W / w) + 0.003 * yy * (H / h) + 0.1
+    inner = (slice(2, h - 2), slice(2, w - 2))
+    torch.testing.assert_close(out[inner], expected[inner], rtol=0, atol=1e-12)
+    shifted = 0.01 * ((xx + 0.5) * (W / w) - 0.5) + 0.003 * ((yy + 0.5) * (H / h) - 0.5) + 0.1
+    assert (out[inner] - shifted[inner]).abs().min() > 0.01  # the half-pixel convention is told apart

@@ -167,3 +167,20 @@ def test_bad_constructor_arguments():
         PhotometricConsistencyLoss(huber_delta=0)
     with pytest.raises(ValueError, match="ssim_window"):
         PhotometricConsistencyLoss(ssim_window=4)
+
+
+def test_top_k_chooses_per_pixel_not_per_image():
+    """Two source views identical to the reference (same camera: the warp is the identity), each corrupted in a
+    different half: only a per-pixel choice finds a clean view everywhere; a per-image choice keeps a corrupted
+    half whichever view it picks."""
+    imgs, depth, K, E = _scene(views=3)
+    h, w = depth.shape[-2:]
+    same = imgs[:, :1].expand_as(imgs).clone()
+    K, E = K[:, :1].expand_as(K).clone(), E[:, :1].expand_as(E).clone()
+    noise = torch.rand_like(same[:, 1])
+    same[:, 1, ..., : w // 2] = noise[..., : w // 2]  # source 1 wrong on the left
+    same[:, 2, ..., w // 2:] = noise[..., w // 2:]  # source 2 wrong on the right
+    k1 = PhotometricConsistencyLoss(top_k=1, ssim_weight=0.0, grad_weight=0.0)
+    one_view = [k1(depth, same[:, [0, v]], K[:, [0, v]], E[:, [0, v]]) for v in (1, 2)]
+    assert min(one_view) > 0.05  # each source alone sees a corrupted half
+    torch.testing.assert_close(k1(depth, same, K, E), torch.zeros((), dtype=depth.dtype), rtol=0, atol=1e-12)

@@ -47,6 +47,16 @@ def _require_file(path: PathLike, what: str) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------- PFM
+def _read_text(p: Path) -> str:
+    """The file as text; a file that is not UTF-8 (or ASCII) text is an MVSFormatError naming the offset."""
+    data = p.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise MVSFormatError(p, f"not a text file: byte {data[e.start]:#04x} at offset {e.start} is not UTF-8 "
+                                "text") from None
+
+
 def read_pfm(path: PathLike) -> np.ndarray:
     """Read a PFM image: ``(H, W)`` float32 for ``Pf`` (grey), ``(H, W, 3)`` for ``PF`` (colour).
 
@@ -143,7 +153,7 @@ def read_cam(path: PathLike) -> Camera:
     """Read a cam file: ``extrinsic`` + 4 rows of 4, ``intrinsic`` + 3 rows of 3, then
     ``depth_min depth_interval [num_depth [depth_max]]`` (blank lines between blocks are optional)."""
     p = _require_file(path, "cam file")
-    lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
+    lines = [(i + 1, ln) for i, ln in enumerate(_read_text(p).splitlines()) if ln.strip()]
 
     def expect_word(k: int, word: str) -> None:
         if k >= len(lines) or lines[k][1].strip().lower() != word:
@@ -236,7 +246,7 @@ def read_pair(path: PathLike, num_views: int | None = None) -> dict[int, list[tu
     follow, either way, is an error.
     """
     p = _require_file(path, "pair file")
-    lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
+    lines = [(i + 1, ln) for i, ln in enumerate(_read_text(p).splitlines()) if ln.strip()]
     if not lines:
         raise MVSFormatError(p, "empty pair file; expected the number of entries on the first line")
     try:
@@ -292,21 +302,54 @@ def write_pair(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) -> Non
 
 # ----------------------------------------------------------------------------------------------- images
 def read_image(path: PathLike) -> np.ndarray:
-    """Read an 8-bit image as ``(H, W, 3)`` float32 in [0, 1] (grey is repeated, alpha dropped)."""
+    """Read an image as ``(H, W, 3)`` float32 in [0, 1].
+
+    8- and 16-bit grey, RGB and RGBA (grey repeated, alpha dropped); palette, 1-bit, grey+alpha, CMYK and
+    YCbCr images converted to RGB; float images whose values lie in [0, 1]. Anything else (32-bit integer
+    images, float images outside [0, 1]) is refused by name rather than read with a wrong scale.
+    """
     import imageio.v3 as iio
 
     p = _require_file(path, "image")
+    mode = _pil_mode(p)
     try:
-        arr = np.asarray(iio.imread(p))
-    except Exception as e:  # imageio raises many types
+        if mode in ("1", "P", "PA", "LA", "La", "CMYK", "YCbCr", "LAB", "HSV"):
+            from PIL import Image
+
+            with Image.open(p) as im:
+                arr = np.asarray(im.convert("RGB"))
+        else:
+            arr = np.asarray(iio.imread(p))
+    except Exception as e:  # imageio and PIL raise many types
         raise MVSFormatError(p, f"cannot decode image: {e}") from None
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=2)
     if arr.ndim != 3 or arr.shape[2] not in (3, 4):
         raise MVSFormatError(p, f"expected an RGB image, got an array of shape {arr.shape}")
     arr = arr[..., :3]
-    scale = 65535.0 if arr.dtype == np.uint16 else 255.0
-    return arr.astype(np.float32) / scale
+    if arr.dtype == np.uint8:
+        return arr.astype(np.float32) / 255.0
+    if arr.dtype == np.uint16:
+        return arr.astype(np.float32) / 65535.0
+    if arr.dtype.kind == "f":
+        lo, hi = (float(arr.min()), float(arr.max())) if arr.size else (0.0, 0.0)
+        if not (np.isfinite(arr).all() and lo >= 0.0 and hi <= 1.0):
+            raise MVSFormatError(p, f"a float image must hold values in [0, 1], got [{lo:g}, {hi:g}]; convert it "
+                                    "to 8 or 16 bits")
+        return arr.astype(np.float32)
+    raise MVSFormatError(p, f"{arr.dtype} images (mode {mode or 'unknown'}) have no known scale; convert it to 8 "
+                            "or 16 bits per channel")
+
+
+def _pil_mode(p: Path) -> str | None:
+    """The PIL mode of an image file (``None`` where PIL cannot open it)."""
+    try:
+        from PIL import Image
+
+        with Image.open(p) as im:
+            return im.mode
+    except Exception:
+        return None
 
 
 def write_image(path: PathLike, image: np.ndarray) -> None:
