@@ -32,18 +32,18 @@ def _projection_batch(batch_size=2):
     return s
 
 
-def _trainer_grads(model, batch, *, first_order, inner_steps, inner_lr, model_views=None):
+def _trainer_grads(model, batch, *, first_order, inner_steps, inner_lr, model_views=None, params=None):
     trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
                              torch.optim.SGD(model.parameters(), lr=0.0), inner_steps=inner_steps,
-                             inner_lr=inner_lr, first_order=first_order, model_views=model_views)
+                             inner_lr=inner_lr, first_order=first_order, model_views=model_views, params=params)
     model.zero_grad(set_to_none=True)
     logs = trainer.compute_gradients(batch)
     grads = {n: (p.grad.clone() if p.grad is not None else torch.zeros_like(p)) for n, p in model.named_parameters()}
     return grads, logs
 
 
-def _higher_grads(model, batch, cams, *, first_order, inner_steps, inner_lr, model_views=None):
-    """Independent meta-gradient with `higher` (differentiable SGD)."""
+def _higher_grads(model, batch, cams, *, first_order, inner_steps, inner_lr, model_views=None, params=None):
+    """Independent meta-gradient with `higher` (differentiable SGD; ``params``: the names the inner SGD updates)."""
     loss_fn, primary = PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss()
     model = copy.deepcopy(model)
     model.zero_grad(set_to_none=True)
@@ -59,7 +59,8 @@ def _higher_grads(model, batch, cams, *, first_order, inner_steps, inner_lr, mod
         dv = batch["depth_values"][b:b + 1]
         K, E = cams(proj)
         sample = {"depth": _slice(batch["depth"], b), "mask": _slice(batch["mask"], b)}
-        inner_opt = torch.optim.SGD(model.parameters(), lr=inner_lr)
+        inner_opt = torch.optim.SGD([p for name, p in model.named_parameters() if params is None or name in params],
+                                    lr=inner_lr)
         with higher.innerloop_ctx(model, inner_opt, copy_initial_weights=False,
                                   track_higher_grads=not first_order) as (fmodel, diffopt):
             for _ in range(inner_steps):
@@ -233,6 +234,23 @@ def test_zero_inner_steps_is_plain_supervised_training():
     total.backward()
     for n, p in m.named_parameters():
         torch.testing.assert_close(ours[n], p.grad if p.grad is not None else torch.zeros_like(p))
+
+
+@pytest.mark.parametrize("first_order", [False, True], ids=["second_order", "first_order"])
+def test_meta_gradient_with_selected_inner_params_matches_higher(first_order):
+    """The inner loop adapts only ``params``; the reference's inner SGD updates only those tensors."""
+    torch.manual_seed(0)
+    s = _projection_batch()
+    model = TinyMVSNet(layout="projection", base_channels=2).double().train()
+    names = [n for n, _ in model.named_parameters()]
+    chosen = names[len(names) // 2:]
+    kw = dict(first_order=first_order, inner_steps=2, inner_lr=5.0)
+    ours, _ = _trainer_grads(model, s, **kw, params=chosen)
+    ref = _higher_grads(model, s, decompose_projection, **kw, params=chosen)
+    flat_ours = torch.cat([ours[n].flatten() for n in names])
+    torch.testing.assert_close(flat_ours, torch.cat([ref[n].flatten() for n in names]), rtol=1e-6, atol=1e-10)
+    every = _higher_grads(model, s, decompose_projection, **kw)  # the unrestricted inner loop differs
+    assert (torch.cat([every[n].flatten() for n in names]) - flat_ours).abs().max() > 1e-3 * flat_ours.abs().max()
 
 
 def test_inner_params_selection_limits_the_inner_loop():

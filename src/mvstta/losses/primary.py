@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -48,7 +49,15 @@ class _StagewiseDepthLoss(nn.Module):
 
     def __init__(self, stage_weights: Sequence[float] = (0.5, 1.0, 2.0)) -> None:
         super().__init__()
-        self.stage_weights = tuple(float(w) for w in stage_weights)
+        ok = isinstance(stage_weights, Sequence) and not isinstance(stage_weights, str) and len(stage_weights) > 0
+        try:
+            weights = tuple(float(w) for w in stage_weights) if ok else ()
+        except (TypeError, ValueError):
+            weights = ()
+        if not weights or not all(math.isfinite(w) and w >= 0 for w in weights):
+            raise ValueError(f"stage_weights must be a non-empty sequence of finite numbers >= 0 (first stage to "
+                             f"last), got {stage_weights!r}")
+        self.stage_weights = weights
 
     def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
         raise NotImplementedError
