@@ -1,3 +1,4 @@
+import contextlib
 import copy
 import math
 import re
@@ -6,7 +7,6 @@ import pytest
 import torch
 
 from mvstta import ExpectationDepth, PhotometricConsistencyLoss, TTAWrapper
-from mvstta._functional import adaptation_mode
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
@@ -20,6 +20,19 @@ def _toy(dtype=torch.float64, device="cpu", views=4, init=0.9):
         model.bn.running_mean.fill_(0.1)
         model.bn.running_var.fill_(2.0)
     return model, scene
+
+
+@contextlib.contextmanager
+def _by_hand_adaptation_mode(toy):
+    """The documented adaptation mode written out for the toy (independent of the library's helper): training
+    mode, with its batch norm and dropout in eval mode; eval mode afterwards."""
+    toy.train()
+    toy.bn.eval()
+    toy.drop.eval()
+    try:
+        yield
+    finally:
+        toy.eval()
 
 
 def _run(tta, scene):
@@ -47,7 +60,7 @@ def test_matches_an_independent_manual_update():
     out = _run(TTAWrapper(model, loss_fn, steps=steps, lr=lr, guard=False), scene)  # the paper's plain steps
     manual = copy.deepcopy(model)
     for _ in range(steps):
-        with adaptation_mode(manual):
+        with _by_hand_adaptation_mode(manual):
             d = manual(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
             loss = loss_fn(d, scene["imgs"], scene["intrinsics"], scene["extrinsics"])
         manual.zero_grad()
@@ -138,7 +151,7 @@ def test_params_selects_what_adapts():
     everything = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3), scene)
     manual = copy.deepcopy(model)  # reference: only `scale` moves
     for _ in range(2):
-        with adaptation_mode(manual):
+        with _by_hand_adaptation_mode(manual):
             d = manual(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
             loss = loss_fn(d, scene["imgs"], scene["intrinsics"], scene["extrinsics"])
         (g,) = torch.autograd.grad(loss, [manual.scale])
@@ -245,7 +258,9 @@ def test_nonfinite_gradient_skips_step():
     model, scene = _toy()
     out = _run(TTAWrapper(model, _InfGradLoss(), steps=2, lr=1e-3), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 0
-    assert torch.isfinite(out["depth"]).all()
+    with torch.no_grad():  # no step taken: exactly the plain model's output
+        plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    assert torch.equal(out["depth"], plain)
 
 
 def test_huge_step_that_makes_depth_nan_falls_back():
@@ -256,8 +271,11 @@ def test_huge_step_that_makes_depth_nan_falls_back():
             return super().compute(depth, *a, **k) + 1e300 * depth.mean() ** 2  # overflowing gradient
 
     out = _run(TTAWrapper(model, _Explode(), steps=2, lr=1.0), scene)
-    assert torch.isfinite(out["depth"]).all()
-    assert out["tta"]["nonfinite"]
+    assert out["tta"]["nonfinite"] and torch.isfinite(out["depth"]).all()
+    assert out["tta"]["steps"] == 0  # every step fell back: the plain model's output, not merely a finite one
+    with torch.no_grad():
+        plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    assert torch.equal(out["depth"], plain)
 
 
 def test_argmax_model_warns_without_expectation_adapter():
