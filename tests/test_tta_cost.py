@@ -255,6 +255,11 @@ def test_inputs_the_model_cannot_take_are_named_before_any_work():
         TTAWrapper(TinyMVSNet().double().eval(), PhotometricConsistencyLoss(), steps=1)(
             scene["imgs"], scene["proj_matrices"], scene["depth_values"])
 
+    on_meta = TinyMVSNet().to("meta").eval()  # another device, without a GPU
+    with pytest.raises(ValueError, match="imgs are on cpu but the model's parameter .* is on meta"):
+        TTAWrapper(on_meta, PhotometricConsistencyLoss(), steps=1)(scene["imgs"], scene["proj_matrices"],
+                                                                    scene["depth_values"])
+
     class Channel(torch.nn.Module):  # depth (B, 1, h, w)
         def __init__(self):
             super().__init__()
