@@ -33,6 +33,8 @@ def test_an_interrupted_eval_resumes_to_the_uninterrupted_result(data, ckpt, tmp
     assert _eval(data, ckpt, clean) == 0
     expected = _summary(clean)
     assert expected["complete"] and len(expected["samples"]) == 4
+    assert expected["data"] == {"layout": "FolderDataset", "interval_scale": 1.0, "num_depth": 32, "views": 3,
+                                "photo_views": 0}  # the values used, recorded
 
     out = tmp_path / "killed"
     real, calls = evaluate_module._sample_or_error, []

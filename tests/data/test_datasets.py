@@ -405,7 +405,15 @@ def test_detect_layout_and_open_dataset(tmp_path):
     dtu_test = tmp_path / "dtu_test"
     dtu_test.mkdir()
     make_folder(dtu_test, scenes=("scan1", "scan4"), n=3, ext="jpg", depth=False)
-    assert detect_layout(dtu_test) == "folder" and type(open_dataset(dtu_test, num_views=2)) is FolderDataset
+    ds = open_dataset(dtu_test, num_views=2)
+    assert detect_layout(dtu_test) == "dtu_test" and type(ds) is DTUTestDataset
+    # the public DTU protocol's interval scale unless one is given; 1.0 for other folders
+    assert ds.interval_scale == 1.06 and open_dataset(dtu_test, num_views=2, interval_scale=1.0).interval_scale == 1
+    dv = ds[0]["depth_values"].numpy()
+    np.testing.assert_allclose(np.diff(dv), 1.06 * 2.5, rtol=1e-4)  # the cam files' interval times 1.06
+    (dtu_test / "other").mkdir()
+    (dtu_test / "other" / "images").mkdir()
+    assert detect_layout(dtu_test) == "folder"  # not every scene is a DTU scan: a plain folder
     assert len(open_dataset(tmp_path / "dtu_train", lights=[1], num_views=2)) == 2 * 4
 
 

@@ -148,9 +148,10 @@ def test_every_preset_loads_through_the_dtu_reader(tmp_path, preset):
 
     s = render_scene(preset, seed=5, views=4, height=64, width=80)
     write_scene(s, tmp_path, f"scan{len(preset)}")
-    assert detect_layout(tmp_path) == "folder"
+    assert detect_layout(tmp_path) == "dtu_test"  # scene folders named scanN
     ds = DTUTestDataset(tmp_path, num_views=3, extra_views=1, num_depth=32, divisible_by=16)
-    assert isinstance(open_dataset(tmp_path, num_views=3), FolderDataset)
+    assert isinstance(open_dataset(tmp_path, num_views=3), DTUTestDataset)
+    assert ds.interval_scale == 1.06 and FolderDataset(tmp_path, num_views=3).interval_scale == 1.0
     item = ds[0]
     assert item["imgs"].shape == (4, 3, 64, 80)
     np.testing.assert_allclose(item["imgs"][0].permute(1, 2, 0).numpy(), s.images[0], atol=0.5 / 255 + 1e-6)

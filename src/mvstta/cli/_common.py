@@ -79,7 +79,9 @@ def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_vi
     p.add_argument("--photo-views", type=int, default=photo_views,
                    help=f"extra source views for the photometric loss only ({default_help or photo_views})")
     p.add_argument("--num-depth", type=int, default=192, help="depth hypotheses read from the cam files (192)")
-    p.add_argument("--interval-scale", type=float, default=1.0, help="scale of the cam files' depth interval (1.0)")
+    p.add_argument("--interval-scale", type=float, default=None,
+                   help="scale of the cam files' depth interval (the layout's: 1.06 for DTU, as the public code; "
+                        "1.0 otherwise)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="resize images (K scaled to match)")
     p.add_argument("--scenes", nargs="+", help="scene names to use (default: all in the folder)")
 

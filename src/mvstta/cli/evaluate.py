@@ -171,6 +171,8 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         summary["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     result = {"summary": summary, "samples": samples, "errors": errors, "complete": True,
               "config": {k: v for k, v in vars(args).items() if k != "func"},
+              "data": {"layout": type(ds).__name__, "interval_scale": ds.interval_scale, "num_depth": ds.num_depth,
+                       "views": config.model_views, "photo_views": config.photo_views},
               "tta": {"settings": config.to_dict(), "sources": sources}}
     buf = io.StringIO()
     fields = list(dict.fromkeys(k for s in samples for k in s))

@@ -96,6 +96,7 @@ def run_train(args: argparse.Namespace) -> int:
               "image_size": list(args.image_size) if args.image_size else None, "scenes": args.scenes,
               "seed": args.seed, "save_every": args.save_every}
     ds = dataset(args, backbone, need_gt=True, extra_views=0)
+    config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)
     model = build_model(backbone).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -152,6 +153,7 @@ def run_meta(args: argparse.Namespace) -> int:
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
               "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
     ds = dataset(args, backbone, need_gt=True)
+    config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)
     model = init_model.to(device)
     if args.bn == "frozen":  # normalisation (and dropout) in eval mode: the rule of test-time adaptation

@@ -25,6 +25,7 @@ torch's default collate batches these dicts (a leading ``B`` on every tensor).
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -67,7 +68,9 @@ class MVSDataset(Dataset):
         num_views: ``N``, the reference plus ``N - 1`` source views the model sees (>= 2).
         extra_views: further source views (the next ones in ``pair.txt``), only for the photometric loss.
         num_depth: ``D``, number of depth hypotheses.
-        interval_scale: factor on the cam file's depth interval.
+        interval_scale: factor on the cam file's depth interval; ``None``: the layout's default
+            (:attr:`default_interval_scale`: 1.06 for the DTU trees, as both public codebases train and test
+            with, 1.0 otherwise).
         image_size: ``(H, W)`` to resize every image to (K's first row scales by ``W / W0``, its second by
             ``H / H0``); ``None`` keeps the files' size.
         divisible_by: after resizing, centre-crop so that H and W are multiples of this (``cx``, ``cy`` shift
@@ -87,6 +90,8 @@ class MVSDataset(Dataset):
     expects: str = ""
     #: Where the files are (set by each subclass).
     _files: ClassVar[FileLayout | None] = None
+    #: ``interval_scale`` when none is given.
+    default_interval_scale: ClassVar[float] = 1.0
 
     def __init__(
         self,
@@ -95,7 +100,7 @@ class MVSDataset(Dataset):
         num_views: int = 5,
         extra_views: int = 0,
         num_depth: int = 192,
-        interval_scale: float = 1.0,
+        interval_scale: float | None = None,
         image_size: tuple[int, int] | None = None,
         divisible_by: int = 32,
         layout: str = "cascade",
@@ -111,6 +116,8 @@ class MVSDataset(Dataset):
         self.num_views = _check_int("num_views", num_views, 2)
         self.extra_views = _check_int("extra_views", extra_views, 0)
         self.num_depth = _check_int("num_depth", num_depth, 2)
+        if interval_scale is None:
+            interval_scale = self.default_interval_scale
         if not float(interval_scale) > 0:
             raise ValueError(f"interval_scale must be > 0, got {interval_scale!r}")
         self.interval_scale = float(interval_scale)
@@ -244,6 +251,7 @@ class DTUTestDataset(FolderDataset):
 
     _files = DTU_TEST
     expects = DTU_TEST.expects
+    default_interval_scale = 1.06
 
 
 class DTUTrainDataset(MVSDataset):
@@ -265,6 +273,7 @@ class DTUTrainDataset(MVSDataset):
 
     _files = DTU_TRAIN
     expects = DTU_TRAIN.expects
+    default_interval_scale = 1.06
 
     def __init__(self, root: PathLike, lights: Iterable[int] = range(7), **kwargs) -> None:
         if isinstance(lights, (int, np.integer)):
@@ -295,6 +304,7 @@ class BlendedMVSDataset(MVSDataset):
 # ----------------------------------------------------------------------------------------------- detection
 _LAYOUTS: dict[str, type[MVSDataset]] = {
     "dtu_train": DTUTrainDataset,
+    "dtu_test": DTUTestDataset,
     "blendedmvs": BlendedMVSDataset,
     "folder": FolderDataset,
 }
@@ -308,7 +318,8 @@ def detect_layout(root: PathLike) -> str:
 
     Returns:
         ``"dtu_train"`` (``root/Cameras`` and ``root/Rectified``), ``"blendedmvs"`` (a scene folder holding
-        ``blended_images``) or ``"folder"`` (a scene folder holding ``images``; the DTU test tree is one).
+        ``blended_images``), ``"dtu_test"`` (scene folders holding ``images``, every one named ``scanN``) or
+        ``"folder"`` (scene folders holding ``images``).
 
     Raises:
         FileNotFoundError: ``root`` is not a folder.
@@ -322,8 +333,9 @@ def detect_layout(root: PathLike) -> str:
     subs = sorted_dirs(root)
     if any((p / "blended_images").is_dir() for p in subs):
         return "blendedmvs"
-    if any((p / "images").is_dir() for p in subs):
-        return "folder"
+    scenes = [p for p in subs if (p / "images").is_dir()]
+    if scenes:
+        return "dtu_test" if all(re.fullmatch(r"scan\d+", p.name) for p in scenes) else "folder"
     found = sorted(p.name for p in root.iterdir())
     shown = ", ".join(found[:10]) + (", ..." if len(found) > 10 else "") if found else "nothing"
     hint = ""
