@@ -24,6 +24,10 @@ import torch
 FORMAT = "mvstta-checkpoint-1"
 
 
+class ForeignCheckpoint(ValueError):
+    """A readable torch file that is not in the mvstta format (e.g. a public codebase's checkpoint)."""
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` that never leaves a half-written file at ``path`` (an interrupted run keeps the old one)."""
     path = Path(path)
@@ -64,6 +68,30 @@ def write_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
     return atomic_torch_save({"format": FORMAT, **state, "model_sha256": weights_hash(state["model"])}, path)
 
 
+def load_weights_only(path: str | os.PathLike) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU (nothing is unpickled), with errors that name the file
+    and say what is wrong (never the advice to load with ``weights_only=False``).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: an empty or unreadable file, or one holding Python objects besides tensors and containers.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    if p.stat().st_size == 0:
+        raise ValueError(f"{p} is not a readable checkpoint: the file is empty")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:
+        text = str(e)
+        if "weights_only" in text or "Weights only load failed" in text:
+            why = "it holds Python objects besides tensors and plain containers, which are never unpickled"
+        else:
+            why = (text.strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"{p} is not a readable checkpoint ({why})") from None
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The checkpoint dict, loaded on the CPU with ``weights_only=True``; errors name the file.
 
@@ -72,21 +100,9 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         ValueError: not a readable torch file, or not in the mvstta format.
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {p}")
-    if p.stat().st_size == 0:
-        raise ValueError(f"{p} is not a readable checkpoint: the file is empty")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:
-        text = str(e)
-        if "weights_only" in text or "Weights only load failed" in text:
-            why = "it holds Python objects besides tensors and plain containers, which are never unpickled"
-        else:
-            why = (text.strip().splitlines() or [type(e).__name__])[0]
-        raise ValueError(f"{p} is not a readable checkpoint ({why})") from None
+    ckpt = load_weights_only(p)
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{p} is not an mvstta checkpoint (expected a dict with format={FORMAT!r}); "
+        raise ForeignCheckpoint(f"{p} is not an mvstta checkpoint (expected a dict with format={FORMAT!r}); "
                          "to load a bare state dict, build the model and call load_state_dict")
     if not isinstance(ckpt.get("model"), Mapping):
         raise ValueError(f"{p} is an mvstta checkpoint without its weights (no 'model' entry; it has "

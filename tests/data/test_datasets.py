@@ -110,6 +110,8 @@ def make_dtu_train(root, scans=("scan1", "scan3"), n=4, lights=(0, 2)):
             write_pfm(dep / f"depth_map_{v:04d}.pfm", gt)
             vis = np.ones((DTU_H // 4, DTU_W // 4, 3))
             vis[:4] = 0.0  # the top 4 rows are outside the mask
+            vis[4] = 11.0 / 255  # row 4 just above the public threshold (> 10 of 255): inside
+            vis[:4, 0] = 10.0 / 255  # at the threshold: outside
             write_image(dep / f"depth_visual_{v:04d}.png", vis)
             truth["depth"][scan, v] = gt
     return truth
@@ -376,7 +378,11 @@ def test_blendedmvs_mask_uses_depth_range(tmp_path):
     item = ds[0]
     assert item["imgs"].shape == (3, 3, H, W)
     assert np.abs(_np(item["imgs"][1]).transpose(1, 2, 0) - truth["img"][ds.scenes[0], 3]).max() < 0.05
-    np.testing.assert_allclose(_np(item["depth_values"]), [2.0, 2.05, 2.1, 2.15], rtol=1e-6)
+    # the planes span the cam's own [depth_min, depth_max) = [2, 6) whatever D is (the cam's interval, 0.05,
+    # would cover only 2.0 .. 2.15 with D = 4: the hypotheses would miss most of the scene)
+    np.testing.assert_allclose(_np(item["depth_values"]), [2.0, 3.0, 4.0, 5.0], rtol=1e-6)
+    d8 = BlendedMVSDataset(tmp_path, num_views=3, num_depth=8, divisible_by=8)[0]["depth_values"]
+    np.testing.assert_allclose(_np(d8), 2.0 + 0.5 * np.arange(8), rtol=1e-6)
     gt = truth["depth"][ds.scenes[0], 0]
     np.testing.assert_array_equal(_np(item["depth"]["stage3"]), gt)
     want = ((gt > 0) & (gt >= 2.0) & (gt <= 6.0)).astype(np.float32)
@@ -537,3 +543,32 @@ def test_bad_options(tmp_path, kwargs, match):
     make_folder(tmp_path, scenes=("s",), n=3, depth=False)
     with pytest.raises(ValueError, match=match):
         FolderDataset(tmp_path, **kwargs)
+
+
+def test_standard_splits_select_their_scans_and_refuse_absent_ones(tmp_path):
+    from mvstta.data.splits import BLENDEDMVS_VAL, DTU_SPLITS
+
+    assert [len(DTU_SPLITS[k]) for k in ("train", "val", "test")] == [79, 18, 22]
+    every = [s for v in DTU_SPLITS.values() for s in v]
+    assert len(set(every)) == len(every) == 119  # disjoint
+    root = tmp_path / "dtu"
+    root.mkdir()
+    make_folder(root, scenes=DTU_SPLITS["test"][:2] + DTU_SPLITS["val"], n=3, depth=False)
+    assert detect_layout(root) == "dtu_test"
+    with pytest.raises(ValueError, match=r"'test' split lists 20 scene\(s\) that are not in the dataset: \['scan9'"):
+        DTUTestDataset(root, num_views=2, split="test")
+    ds = DTUTestDataset(root, num_views=2, split="val", divisible_by=8)
+    assert ds.scenes == list(DTU_SPLITS["val"])  # the two test scans in the folder stay out
+    assert {scene for scene, _ in ds.samples} == set(DTU_SPLITS["val"])
+    with pytest.raises(ValueError, match="give scenes or split, not both"):
+        DTUTestDataset(root, num_views=2, split="val", scenes=["scan3"])
+    with pytest.raises(ValueError, match="FolderDataset has no standard splits"):
+        FolderDataset(root, num_views=2, split="train")
+    with pytest.raises(ValueError, match="split must be one of"):
+        DTUTestDataset(root, num_views=2, split="training")
+    blended = tmp_path / "blended"
+    blended.mkdir()
+    make_blended(blended, scenes=(BLENDEDMVS_VAL[0], "5aaaaaaaaaaaaaaaaaaaaaaa"))
+    assert BlendedMVSDataset(blended, num_views=2, split="train", divisible_by=8).scenes == ["5aaaaaaaaaaaaaaaaaaaaaaa"]
+    with pytest.raises(ValueError, match="'val' split lists 6 scene"):
+        BlendedMVSDataset(blended, num_views=2, split="val")

@@ -84,6 +84,8 @@ def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_vi
                         "1.0 otherwise)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="resize images (K scaled to match)")
     p.add_argument("--scenes", nargs="+", help="scene names to use (default: all in the folder)")
+    p.add_argument("--split", choices=["train", "val", "test"],
+                   help="the standard DTU / BlendedMVS split's scenes (each must be present), in place of --scenes")
 
 
 def device_of(name: str) -> torch.device:
@@ -130,7 +132,8 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
                           extra_views=args.photo_views if extra_views is None else
                           extra_views, num_depth=args.num_depth, interval_scale=args.interval_scale,
                           image_size=tuple(args.image_size) if args.image_size else None,
-                          layout=get_backbone(backbone).layout, scenes=args.scenes)
+                          layout=get_backbone(backbone).layout, scenes=args.scenes,
+                          split=getattr(args, "split", None))
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
     if need_gt and "depth" not in ds[0]:

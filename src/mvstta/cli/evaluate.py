@@ -14,10 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._checkpoint import ForeignCheckpoint
 from .._progress import Progress
 from ..config import TTAConfig
 from ..data.io import write_image, write_pfm
 from ..metrics import depth_metrics
+from ..models.public import load_public_checkpoint
 from ..models.registry import get_backbone, load_checkpoint, tta_config
 from ..tta import TTAWrapper
 from ._common import (
@@ -56,7 +58,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset folder (any layout the readers support)")
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, or a shipped name")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--backbone", help="refuse a checkpoint of another backbone")
+    p.add_argument("--backbone", help="refuse a checkpoint of another backbone; for a checkpoint of the public "
+                                      "CasMVSNet or MVSNet code, the backbone to load it into (casmvsnet, mvsnet)")
     p.add_argument("--tta-steps", type=non_negative_int,
                    help="adaptation steps (checkpoint's; 0 without one: the plain model)")
     p.add_argument("--tta-lr", type=float, help="adaptation step size alpha (checkpoint's)")
@@ -108,10 +111,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     check_writable(out)
     if args.resume and args.overwrite:
         raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
-    try:
-        model, ckpt = load_checkpoint(args.checkpoint, backbone=getattr(args, "backbone", None), map_location=device)
-    except (FileNotFoundError, ValueError) as e:
-        raise CLIError(str(e)) from None
+    model, ckpt = _load(args, device)
     backbone = ckpt["backbone"]
     config, sources = tta_settings(args, ckpt)
     ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
@@ -182,6 +182,23 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     write_text_atomic(out / "metrics.csv", buf.getvalue())
     write_json(out / "metrics.json", result)  # last: its presence means a finished run
     return result
+
+
+def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """An mvstta checkpoint; with ``--backbone``, also a checkpoint of the public CasMVSNet / MVSNet code."""
+    backbone = getattr(args, "backbone", None)
+    try:
+        return load_checkpoint(args.checkpoint, backbone=backbone, map_location=device)
+    except ForeignCheckpoint as e:
+        if backbone is None:
+            raise CLIError(f"{e}; for a checkpoint of the public CasMVSNet or MVSNet code give --backbone "
+                           "casmvsnet or mvsnet") from None
+        try:
+            return load_public_checkpoint(args.checkpoint, backbone, map_location=device)
+        except (FileNotFoundError, ValueError) as e2:
+            raise CLIError(str(e2)) from None
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
 
 
 #: eval options that do not change a sample's result (a resumed run may differ in them)

@@ -94,7 +94,7 @@ def run_train(args: argparse.Namespace) -> int:
               "batch_size": args.batch_size, "lr": args.lr, "loss": loss_name, "views": args.views,
               "num_depth": args.num_depth, "interval_scale": args.interval_scale,
               "image_size": list(args.image_size) if args.image_size else None, "scenes": args.scenes,
-              "seed": args.seed, "save_every": args.save_every}
+              "split": args.split, "seed": args.seed, "save_every": args.save_every}
     ds = dataset(args, backbone, need_gt=True, extra_views=0)
     config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)
@@ -151,7 +151,7 @@ def run_meta(args: argparse.Namespace) -> int:
               "photo_stages": args.photo_stages,
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
-              "scenes": args.scenes, "seed": args.seed, "save_every": args.save_every}
+              "scenes": args.scenes, "split": args.split, "seed": args.seed, "save_every": args.save_every}
     ds = dataset(args, backbone, need_gt=True)
     config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)

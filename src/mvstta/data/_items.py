@@ -110,7 +110,7 @@ def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item)
     if files.mask is not None:
         mask_path = files.path(root, files.mask, sample)
         if mask_path.is_file():
-            mask &= _nearest_resize(read_image(mask_path)[..., 0], hw) > 0.5
+            mask &= _nearest_resize(read_image(mask_path)[..., 0], hw) > MASK_THRESHOLD
     cam = item.ref_cam
     if files.cam_depth_range and cam.depth_max is not None:
         mask &= (gt >= cam.depth_min) & (gt <= cam.depth_max)
@@ -164,13 +164,29 @@ def check_divisible(item: Item, layout: str, stages: int) -> None:
                          f"by {req}, which {what} need(s); choose image_size or divisible_by accordingly")
 
 
-def pack(item: Item, sample: Sample, *, layout: str, stages: int, num_depth: int, interval_scale: float) -> dict:
+#: a mask image's pixel counts where it is above 10 (of 255), as the public MVSNet / CasMVSNet loaders
+#: threshold ``depth_visual`` images (anti-aliased edges count)
+MASK_THRESHOLD = 10.0 / 255.0
+
+
+def depth_hypotheses(cam: Camera, num_depth: int, interval_scale: float, span_cam_range: bool) -> np.ndarray:
+    """``num_depth`` hypotheses from the reference cam: ``depth_min + k * depth_interval * interval_scale``
+    (the MVSNet DTU protocol), or, with ``span_cam_range`` and a cam that gives ``depth_max`` (BlendedMVS),
+    ``depth_min + k * (depth_max - depth_min) / num_depth`` so that the planes span the cam's own range whatever
+    ``num_depth`` is (as the original MVSNet code trains on BlendedMVS; ``interval_scale`` unused)."""
+    steps = np.arange(num_depth, dtype=np.float64)
+    if span_cam_range and cam.depth_max is not None:
+        return cam.depth_min + steps * (cam.depth_max - cam.depth_min) / num_depth
+    return cam.depth_min + steps * cam.depth_interval * interval_scale
+
+
+def pack(item: Item, sample: Sample, *, layout: str, stages: int, num_depth: int, interval_scale: float,
+         span_cam_range: bool = False) -> dict:
     """The batch dict of ``item`` (keys and shapes in :mod:`mvstta.data.datasets`)."""
     out: dict = {"imgs": item.images.contiguous().float()}
     cams = proj_matrices_for(layout, item.K, item.E, stages)
     out["proj_matrices"] = {k: v.float() for k, v in cams.items()} if layout == "cascade" else cams.float()
-    steps = np.arange(num_depth, dtype=np.float64)
-    out["depth_values"] = _f32(item.ref_cam.depth_min + steps * item.ref_cam.depth_interval * interval_scale)
+    out["depth_values"] = _f32(depth_hypotheses(item.ref_cam, num_depth, interval_scale, span_cam_range))
     out["intrinsics"] = item.K.float().contiguous()
     out["extrinsics"] = item.E.float().contiguous()
     if item.depth is not None:

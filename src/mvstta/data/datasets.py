@@ -37,6 +37,7 @@ from torch.utils.data import Dataset
 from . import _items
 from ._layouts import BLENDEDMVS, DTU_TEST, DTU_TRAIN, FOLDER, FileLayout, Sample, sorted_dirs
 from .io import MVSFormatError, PathLike, read_pair
+from .splits import split_scenes
 
 __all__ = [
     "BlendedMVSDataset",
@@ -78,6 +79,8 @@ class MVSDataset(Dataset):
         layout: ``"cascade"`` (per-stage dicts) or ``"projection"`` (MVSNet ``K @ E`` at 1/4 resolution).
         stages: number of cascade stages (the last at full resolution).
         scenes: scene names to use, or ``None`` for every scene found in ``root`` (natural sort).
+        split: ``"train"``, ``"val"`` or ``"test"``: the standard split's scenes (:mod:`mvstta.data.splits`;
+            DTU and BlendedMVS), each of which must be present; in place of ``scenes``.
 
     Raises:
         FileNotFoundError: ``root`` or a listed scene is missing (at construction); an image, cam or depth
@@ -92,6 +95,8 @@ class MVSDataset(Dataset):
     _files: ClassVar[FileLayout | None] = None
     #: ``interval_scale`` when none is given.
     default_interval_scale: ClassVar[float] = 1.0
+    #: the dataset whose standard splits ``split=`` selects (:func:`mvstta.data.splits.split_scenes`), if any
+    split_of: ClassVar[str | None] = None
 
     def __init__(
         self,
@@ -106,6 +111,7 @@ class MVSDataset(Dataset):
         layout: str = "cascade",
         stages: int = 3,
         scenes: Sequence[str] | None = None,
+        split: str | None = None,
     ) -> None:
         super().__init__()
         if self._files is None:
@@ -136,7 +142,14 @@ class MVSDataset(Dataset):
             raise FileNotFoundError(f"dataset root is not a folder: {self.root}")
         if isinstance(scenes, str):
             raise ValueError(f"scenes must be a list of scene names, got the string {scenes!r} (write [{scenes!r}])")
-        if scenes is None:
+        if split is not None:
+            if scenes is not None:
+                raise ValueError(f"give scenes or split, not both (scenes={scenes!r}, split={split!r})")
+            if self.split_of is None:
+                raise ValueError(f"{type(self).__name__} has no standard splits; pass scenes= instead of "
+                                 f"split={split!r}")
+            self.scenes = split_scenes(self.split_of, split, files.discover(self.root))
+        elif scenes is None:
             self.scenes = files.discover(self.root)
         else:
             self.scenes = [str(s) for s in scenes]
@@ -218,7 +231,7 @@ class MVSDataset(Dataset):
         item = _items.crop(_items.resize(item, self.image_size), self.divisible_by)
         _items.check_divisible(item, self.layout, self.stages)
         return _items.pack(item, sample, layout=self.layout, stages=self.stages, num_depth=self.num_depth,
-                           interval_scale=self.interval_scale)
+                           interval_scale=self.interval_scale, span_cam_range=self._files.cam_depth_range)
 
 
 # ----------------------------------------------------------------------------------------------- layouts
@@ -252,6 +265,7 @@ class DTUTestDataset(FolderDataset):
     _files = DTU_TEST
     expects = DTU_TEST.expects
     default_interval_scale = 1.06
+    split_of = "dtu"
 
 
 class DTUTrainDataset(MVSDataset):
@@ -274,6 +288,7 @@ class DTUTrainDataset(MVSDataset):
     _files = DTU_TRAIN
     expects = DTU_TRAIN.expects
     default_interval_scale = 1.06
+    split_of = "dtu"
 
     def __init__(self, root: PathLike, lights: Iterable[int] = range(7), **kwargs) -> None:
         if isinstance(lights, (int, np.integer)):
@@ -289,7 +304,9 @@ class BlendedMVSDataset(MVSDataset):
     ``root/scene/cams/pair.txt``, ``root/scene/rendered_depth_maps/{vid:08}.pfm``.
 
     The ``*_masked.jpg`` images are not used. Cam files may end their depth line with ``num_depth depth_max``;
-    where ``depth_max`` is given, ``mask`` also requires ``depth_min <= gt <= depth_max`` (reference cam).
+    where ``depth_max`` is given, the ``num_depth`` hypotheses span ``[depth_min, depth_max)`` evenly (spacing
+    ``(depth_max - depth_min) / num_depth``, as the original MVSNet code on BlendedMVS; ``interval_scale`` is
+    not used) and ``mask`` also requires ``depth_min <= gt <= depth_max`` (reference cam).
     Scenes are the sub-folders holding a ``blended_images`` folder.
 
     Args:
@@ -299,6 +316,7 @@ class BlendedMVSDataset(MVSDataset):
 
     _files = BLENDEDMVS
     expects = BLENDEDMVS.expects
+    split_of = "blendedmvs"
 
 
 # ----------------------------------------------------------------------------------------------- detection

@@ -8,6 +8,7 @@ with ``imgs`` ``(B, V, 3, H, W)`` in [0, 1], cameras in the cascade (CasMVSNet) 
 
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
+from .public import from_public_state_dict, load_public_checkpoint
 from .registry import (
     BACKBONES,
     Backbone,
@@ -21,5 +22,6 @@ from .registry import (
 )
 from .tiny import TinyMVSNet
 
-__all__ = ["BACKBONES", "Backbone", "CasMVSNet", "MVSNet", "TinyMVSNet", "build_model", "get_backbone",
-           "load_checkpoint", "read_checkpoint", "save_checkpoint", "shipped_checkpoint", "tta_config"]
+__all__ = ["BACKBONES", "Backbone", "CasMVSNet", "MVSNet", "TinyMVSNet", "build_model", "from_public_state_dict",
+           "get_backbone", "load_checkpoint", "load_public_checkpoint", "read_checkpoint", "save_checkpoint",
+           "shipped_checkpoint", "tta_config"]
