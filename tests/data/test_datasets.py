@@ -572,3 +572,32 @@ def test_standard_splits_select_their_scans_and_refuse_absent_ones(tmp_path):
     assert BlendedMVSDataset(blended, num_views=2, split="train", divisible_by=8).scenes == ["5aaaaaaaaaaaaaaaaaaaaaaa"]
     with pytest.raises(ValueError, match="'val' split lists 6 scene"):
         BlendedMVSDataset(blended, num_views=2, split="val")
+
+
+def test_dtu_training_ground_truth_at_full_resolution_from_depths_raw(tmp_path):
+    """Depths_raw (1200x1600 in DTU) is read as the public CasMVSNet loader does: every second pixel, then the
+    centre crop of the image size; Depths/ (a quarter of the image size) is the fallback, with a note."""
+    make_dtu_train(tmp_path, scans=("scan1",), n=3, lights=(0,))
+    with pytest.warns(UserWarning, match="no full-resolution ground truth"):
+        blocky = DTUTrainDataset(tmp_path, lights=[0], num_views=2, divisible_by=16)[0]["depth"]["stage3"]
+    raw_h, raw_w = 2 * (DTU_H + 8), 2 * (DTU_W + 12)
+    yy, xx = np.meshgrid(np.arange(raw_h), np.arange(raw_w), indexing="ij")
+    raw = (500.0 + yy + 0.001 * xx).astype(np.float32)  # every pixel different
+    raw[0, 0] = np.nan
+    d = tmp_path / "Depths_raw" / "scan1"
+    d.mkdir(parents=True)
+    for v in range(3):
+        write_pfm(d / f"depth_map_{v:04d}.pfm", raw)
+    vis = np.ones((raw_h, raw_w, 3))
+    vis[: 2 * (4 + 10)] = 0.0  # after subsampling and the 4-row crop, the top 10 rows are outside
+    write_image(d / "depth_visual_0000.png", vis)
+    item = DTUTrainDataset(tmp_path, lights=[0], num_views=2, divisible_by=16)[0]
+    want = raw[::2, ::2][4:4 + DTU_H, 6:6 + DTU_W]
+    np.testing.assert_array_equal(_np(item["depth"]["stage3"]), want)
+    assert not np.array_equal(_np(item["depth"]["stage3"]), _np(blocky))
+    m = _np(item["mask"]["stage3"])
+    assert (m[:10] == 0).all() and (m[10:] == 1).all()
+    np.testing.assert_array_equal(_np(item["depth"]["stage1"]), want[::4, ::4])
+    write_pfm(d / "depth_map_0000.pfm", raw[: DTU_H, : DTU_W])
+    with pytest.raises(ValueError, match="full-resolution ground truth is smaller than the images"):
+        DTUTrainDataset(tmp_path, lights=[0], num_views=2, divisible_by=16)[0]

@@ -6,6 +6,7 @@ turns it into the batch dict described in :mod:`mvstta.data.datasets`.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -95,26 +96,57 @@ def read_views(files: FileLayout, root: Path, sample: Sample) -> Item:
 
 
 def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item) -> Item:
-    """``item`` with the reference view's depth and mask, brought to the image size by nearest neighbour.
+    """``item`` with the reference view's depth and mask at the image size: the full-resolution files where the
+    layout has them and they exist (subsampled and centre-cropped, :class:`FileLayout`), otherwise the depth
+    file brought to the image size by nearest neighbour (with a note, once per tree, where full-resolution
+    ground truth was expected).
 
     The mask is ``depth > 0`` and finite, and where the layout says so, inside the mask image and the
     reference cam's ``[depth_min, depth_max]``.
     """
     hw = item.size
-    gt = read_pfm(files.path(root, files.depth, sample))
-    if gt.ndim == 3:
-        gt = gt[..., 0]
-    gt = _nearest_resize(gt, hw)
+    raw = files.path(root, files.depth_raw, sample) if files.depth_raw else None
+    if raw is not None and raw.is_file():
+        gt = _raw(read_pfm(raw), files.raw_step, hw, raw)
+        mask_path, mask_fit = files.path(root, files.mask_raw, sample), lambda m, p: _raw(m, files.raw_step, hw, p)
+    else:
+        if raw is not None:
+            _note_once(root, f"{root}: no full-resolution ground truth ({raw} and the like are absent); using "
+                             f"{files.depth.split('/')[0]}/ brought to the image size by nearest neighbour")
+        gt = read_pfm(files.path(root, files.depth, sample))
+        gt = _nearest_resize(gt[..., 0] if gt.ndim == 3 else gt, hw)
+        mask_path = files.path(root, files.mask, sample) if files.mask else None
+        mask_fit = lambda m, p: _nearest_resize(m, hw)  # noqa: E731
     mask = np.isfinite(gt) & (gt > 0)
     gt = np.where(np.isfinite(gt), gt, 0.0)
-    if files.mask is not None:
-        mask_path = files.path(root, files.mask, sample)
-        if mask_path.is_file():
-            mask &= _nearest_resize(read_image(mask_path)[..., 0], hw) > MASK_THRESHOLD
+    if mask_path is not None and mask_path.is_file():
+        mask &= mask_fit(read_image(mask_path)[..., 0], mask_path) > MASK_THRESHOLD
     cam = item.ref_cam
     if files.cam_depth_range and cam.depth_max is not None:
         mask &= (gt >= cam.depth_min) & (gt <= cam.depth_max)
     return replace(item, depth=gt, mask=mask)
+
+
+def _raw(a: np.ndarray, step: int, hw: tuple[int, int], path: Path) -> np.ndarray:
+    """Every ``step``-th pixel of a full-resolution map, centre-cropped to ``hw``."""
+    if a.ndim == 3:
+        a = a[..., 0]
+    a = a[::step, ::step]
+    h, w = hw
+    if a.shape[0] < h or a.shape[1] < w:
+        raise ValueError(f"{path}: {a.shape[0] * step}x{a.shape[1] * step} full-resolution ground truth is "
+                         f"smaller than the images ({h}x{w}) after taking every {step}th pixel")
+    top, left = (a.shape[0] - h) // 2, (a.shape[1] - w) // 2
+    return a[top:top + h, left:left + w]
+
+
+_NOTED: set[str] = set()
+
+
+def _note_once(root: Path, message: str) -> None:
+    if str(root) not in _NOTED:
+        _NOTED.add(str(root))
+        warnings.warn(message, stacklevel=4)
 
 
 def resize(item: Item, size: tuple[int, int] | None) -> Item:

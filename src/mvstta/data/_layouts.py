@@ -44,6 +44,10 @@ class FileLayout:
         cam: the cam file of a view.
         depth: the ground-truth depth (PFM) of a reference view, or ``None``.
         mask: a mask image of a reference view, used where the file exists, or ``None``.
+        depth_raw, mask_raw: full-resolution ground truth and its mask (DTU's ``Depths_raw``), read in place of
+            ``depth`` / ``mask`` where the depth file exists: every ``raw_step``-th pixel, centre-cropped to the
+            image size (1200x1600 -> 600x800 -> 512x640, as the public CasMVSNet loader).
+        raw_step: the subsampling of ``depth_raw``.
         depth_optional: ground truth is returned only when every scene has the folder of ``depth``.
         intrinsic_scale: factor on the first two rows of the cam files' K (DTU training: 4, the cams are for
             the quarter-resolution depth maps).
@@ -68,6 +72,9 @@ class FileLayout:
     scene_marker: str | None = None
     depth: str | None = None
     mask: str | None = None
+    depth_raw: str | None = None
+    mask_raw: str | None = None
+    raw_step: int = 1
     depth_optional: bool = False
     intrinsic_scale: float = 1.0
     cam_depth_range: bool = False
@@ -136,6 +143,9 @@ DTU_TRAIN = FileLayout(
     cam="Cameras/train/{vid:08d}_cam.txt",
     depth="Depths/{scene}_train/depth_map_{vid:04d}.pfm",
     mask="Depths/{scene}_train/depth_visual_{vid:04d}.png",
+    depth_raw="Depths_raw/{scene}/depth_map_{vid:04d}.pfm",
+    mask_raw="Depths_raw/{scene}/depth_visual_{vid:04d}.png",
+    raw_step=2,
     intrinsic_scale=4.0,
     per_light=True,
     expects=("root/Cameras/train/{vid:08}_cam.txt, root/Cameras/pair.txt, "
