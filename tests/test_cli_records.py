@@ -137,3 +137,22 @@ def test_resume_cleans_orphans_and_keeps_a_cut_log_readable(data, tmp_path):  # 
     assert not any(p.exists() for p in orphans) and keep.exists()
     steps = [int(r.split(",")[0]) for r in log.read_text().splitlines()[1:]]
     assert steps == [1, 2, 3, 5, 6]  # the readable history kept, the lost row reported
+
+
+def test_dtu_trees_get_the_papers_views_and_the_public_interval_scale(tmp_path, capsys):  # noqa: F811
+    from mvstta.models import build_model, save_checkpoint
+
+    dtu = tmp_path / "dtu"
+    assert run("synth", "--out", dtu, "--presets", "lighting", "--scenes", "1", "--views", "8", "--size", "32", "40",
+               "--seed", "4") == 0
+    (dtu / "lighting_00004").rename(dtu / "scan1")  # a DTU test tree
+    plain = save_checkpoint(tmp_path / "plain.pt", build_model("tiny").eval(), "tiny", {})  # stores no settings
+    assert run("eval", "--data", dtu, "--checkpoint", plain, "--out", tmp_path / "e", "--num-depth", "32",
+               "--max-samples", "1", "--no-files") == 0
+    assert "the model sees 5 views" in capsys.readouterr().out
+    res = _summary(tmp_path / "e")
+    assert res["data"]["layout"] == "DTUTestDataset" and res["data"]["interval_scale"] == 1.06
+    assert res["data"]["views"] == 5 and res["data"]["photo_views"] == 2
+    assert run("eval", "--data", dtu, "--checkpoint", plain, "--out", tmp_path / "e2", "--num-depth", "32",
+               "--max-samples", "1", "--no-files", "--lights", "3") == 2
+    assert "--lights applies to the DTU training tree" in capsys.readouterr().err

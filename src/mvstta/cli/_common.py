@@ -22,7 +22,7 @@ from .._checkpoint import read_checkpoint
 from .._nested import map_nested
 from .._progress import Progress
 from ..adapters import auto_adapter
-from ..data import open_dataset
+from ..data import detect_layout, open_dataset
 from ..geometry import finest_stage
 from ..models.registry import BACKBONES, get_backbone
 
@@ -84,6 +84,8 @@ def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_vi
                         "1.0 otherwise)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="resize images (K scaled to match)")
     p.add_argument("--scenes", nargs="+", help="scene names to use (default: all in the folder)")
+    p.add_argument("--lights", type=int, nargs="+", metavar="L",
+                   help="DTU training tree: the light indices (default: all 7; the public DTU tests use 3)")
     p.add_argument("--split", choices=["train", "val", "test"],
                    help="the standard DTU / BlendedMVS split's scenes (each must be present), in place of --scenes")
 
@@ -127,8 +129,13 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
     root = Path(args.data)
     if not root.exists():
         raise CLIError(f"dataset folder not found: {root}")
+    extra = {}
+    if getattr(args, "lights", None):
+        if data_layout(root) != "dtu_train":
+            raise CLIError(f"--lights applies to the DTU training tree; {root} is a {data_layout(root)!r} tree")
+        extra["lights"] = args.lights
     try:
-        ds = open_dataset(root, num_views=args.views if views is None else views,
+        ds = open_dataset(root, **extra, num_views=args.views if views is None else views,
                           extra_views=args.photo_views if extra_views is None else
                           extra_views, num_depth=args.num_depth, interval_scale=args.interval_scale,
                           image_size=tuple(args.image_size) if args.image_size else None,
@@ -139,6 +146,14 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
     if need_gt and "depth" not in ds[0]:
         raise CLIError(f"{root}: this command needs ground-truth depth, and the dataset has none")
     return ds
+
+
+def data_layout(root: Path) -> str:
+    """:func:`~mvstta.data.detect_layout` with errors as CLIError."""
+    try:
+        return detect_layout(root)
+    except (ValueError, FileNotFoundError) as e:
+        raise CLIError(str(e)) from None
 
 
 def batch_of(ds, indices: list[int], device: torch.device) -> dict:

@@ -27,6 +27,7 @@ from ._common import (
     add_common,
     add_data_options,
     batch_of,
+    data_layout,
     dataset,
     device_of,
     fail,
@@ -47,6 +48,8 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale"}
 #: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
 _FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
+#: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
+_FALLBACK_DTU = {"steps": 0, "model_views": 5, "photo_views": 2}
 
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
@@ -81,19 +84,20 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the interrupted eval in OUT (its samples.jsonl), skipping the samples it holds")
     p.add_argument("--overwrite", action="store_true", help="start anew in an OUT that holds an earlier eval")
-    add_data_options(p, views=None, photo_views=None, default_help="checkpoint's; 3 and 1 without one")
+    add_data_options(p, views=None, photo_views=None, default_help="checkpoint's; without one 3 and 1, on DTU 5 and 2")
     add_common(p)
     p.set_defaults(func=run_eval)
 
 
-def tta_settings(args: argparse.Namespace, ckpt: dict) -> tuple[TTAConfig, dict[str, str]]:
+def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -> tuple[TTAConfig, dict[str, str]]:
     """The adaptation eval runs: the checkpoint's stored config with the given options applied, and where each
     field came from (``"option"``, ``"checkpoint"`` or ``"default"``)."""
     try:
         stored = tta_config(ckpt)
     except ValueError as e:
         raise CLIError(f"{args.checkpoint}: {e}") from None
-    base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **_FALLBACK}
+    fallback = _FALLBACK_DTU if layout.startswith("dtu") else _FALLBACK
+    base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **fallback}
     given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
     if getattr(args, "continual", False):
         given["episodic"] = False
@@ -113,7 +117,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
     model, ckpt = _load(args, device)
     backbone = ckpt["backbone"]
-    config, sources = tta_settings(args, ckpt)
+    config, sources = tta_settings(args, ckpt, data_layout(Path(args.data)) if Path(args.data).exists() else "folder")
     ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
     torch.manual_seed(args.seed)
     tta = None
