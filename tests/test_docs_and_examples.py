@@ -54,3 +54,43 @@ def test_wrap_toy_model_example_runs():
     assert any(line.startswith("baseline") for line in lines) and any(line.startswith("MVS-TTA") for line in lines)
     values = [float(x) for line in lines if line.startswith(("baseline", "MVS-TTA")) for x in line.split()[1:]]
     assert len(values) == 6 and all(v == v for v in values)
+
+
+_STAND_IN = '''"""A stand-in for the public cascade-stereo code: its class name, constructor and call contract."""
+from mvstta.models import CasMVSNet
+
+
+class CascadeMVSNet(CasMVSNet):
+    def __init__(self, refine=False, ndepths=(48, 32, 8), depth_interals_ratio=(4, 2, 1), share_cr=False,
+                 cr_base_chs=(8, 8, 8), grad_method="detach"):
+        assert not refine and grad_method == "detach" and not share_cr
+        super().__init__(ndepths=(16, 8, 8), interval_ratios=depth_interals_ratio, base_channels=4,
+                         cr_base_channels=(4, 4, 4))
+'''
+
+
+def test_public_casmvsnet_example_runs_against_a_stand_in_checkout(tmp_path):
+    import torch
+
+    models = tmp_path / "repo" / "CasMVSNet" / "models"
+    models.mkdir(parents=True)
+    (models / "__init__.py").write_text(_STAND_IN)
+    from mvstta.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "data"), "--presets", "lighting", "--scenes", "1", "--views", "5",
+                 "--size", "64", "96", "--seed", "7"]) == 0
+    sys.path.insert(0, str(tmp_path / "repo" / "CasMVSNet"))
+    try:  # a checkpoint as the public train.py saves it
+        from models import CascadeMVSNet
+
+        torch.save({"epoch": 1, "model": CascadeMVSNet().state_dict(), "optimizer": {}}, tmp_path / "pub.ckpt")
+    finally:
+        sys.path.remove(str(tmp_path / "repo" / "CasMVSNet"))
+        sys.modules.pop("models", None)
+    res = subprocess.run([sys.executable, str(ROOT / "examples" / "public_casmvsnet.py"), "--repo",
+                          str(tmp_path / "repo"), "--data", str(tmp_path / "data"), "--checkpoint",
+                          str(tmp_path / "pub.ckpt"), "--views", "3", "--photo-views", "1", "--num-depth", "32",
+                          "--samples", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = [line.split() for line in res.stdout.splitlines() if line.startswith(("public", "+ MVS-TTA"))]
+    assert len(rows) == 2 and all(float(x) == float(x) for r in rows for x in r[-3:])
