@@ -106,3 +106,23 @@ def test_eval_accepts_a_public_checkpoint_with_its_backbone(tmp_path, capsys):
     assert "give --backbone casmvsnet or mvsnet" in capsys.readouterr().err
     assert main(args + ["--backbone", "casmvsnet-cpu"]) == 0
     assert "adaptation: none" in capsys.readouterr().out
+
+
+def test_the_public_warp_convention_as_it_runs_under_modern_torch():
+    """The public warp normalises for align_corners=True and calls grid_sample with the default (False since
+    torch 1.3): pixel x then samples at x * w / (w - 1) - 0.5. On a ramp feature f(x) = x with the identity
+    homography, ours (True) gives x exactly, the public convention under modern torch that shifted position."""
+    from mvstta.models._common import homography_warp
+
+    h, w = 6, 11
+    ramp = torch.arange(w, dtype=torch.float64).expand(1, 1, h, w).clone()
+    P = torch.eye(4, dtype=torch.float64)[None]
+    depth = torch.full((1, 2), 3.0, dtype=torch.float64)
+    x = torch.arange(w, dtype=torch.float64)
+    ours = homography_warp(ramp, P, P, depth)[0, 0, 0, 2]
+    torch.testing.assert_close(ours, x)
+    public = homography_warp(ramp, P, P, depth, align_corners=False)[0, 0, 0, 2]
+    torch.testing.assert_close(public[1:-1], (x * w / (w - 1) - 0.5)[1:-1])
+    model = build_model("casmvsnet-cpu")
+    assert model.warp_align_corners and not build_model("mvsnet-cpu").__class__(warp_align_corners=False) \
+        .warp_align_corners

@@ -7,7 +7,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
-def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_hyp: Tensor) -> Tensor:
+def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_hyp: Tensor,
+                    align_corners: bool = True) -> Tensor:
     """Warp source features onto the reference's depth hypotheses (plane sweep).
 
     The sampling grid is computed without gradient, as in the public MVSNet/CasMVSNet code; gradients reach
@@ -17,6 +18,9 @@ def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_h
         src_fea: ``(B, C, h, w)``.
         src_proj, ref_proj: ``(B, 4, 4)`` combined projections ``K @ E`` at the features' resolution.
         depth_hyp: ``(B, D, h, w)`` per-pixel hypotheses, or ``(B, D)`` fronto-parallel planes.
+        align_corners: ``grid_sample``'s convention. The coordinates are normalised for ``True`` (pixel 0 at
+            -1, pixel ``w - 1`` at +1), as in the public code, whose torch (<= 1.2) sampled that way; ``False``
+            is what the public code does unchanged under torch >= 1.3 (half a pixel off its own normalisation).
 
     Returns:
         ``(B, C, D, h, w)``.
@@ -38,7 +42,7 @@ def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_h
         uv = pts[:, :2] / z
         grid = torch.stack((uv[:, 0] / ((w - 1) / 2) - 1, uv[:, 1] / ((h - 1) / 2) - 1), dim=-1)  # (B, D, h*w, 2)
     warped = F.grid_sample(src_fea, grid.reshape(B, D * h, w, 2), mode="bilinear", padding_mode="zeros",
-                           align_corners=True)
+                           align_corners=align_corners)
     return warped.reshape(B, C, D, h, w)
 
 

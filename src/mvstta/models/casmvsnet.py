@@ -74,6 +74,9 @@ class CasMVSNet(nn.Module):
         head: ``"expectation"`` (soft-argmax) or ``"argmax"`` (winner-take-all, like TransMVSNet/GeoMVSNet:
             no depth gradient; train it with :class:`~mvstta.ExpectationDepthLoss` or
             :class:`~mvstta.HypothesisCrossEntropyLoss`, adapt it through :class:`~mvstta.ExpectationDepth`).
+        warp_align_corners: the feature warp's ``grid_sample`` convention (``True``: the one the public
+            checkpoints were trained with; ``False``: the public code as it runs unchanged under torch >= 1.3;
+            see ``docs/public_models.md``).
 
     Call:
         ``model(imgs, proj_matrices, depth_values)``: ``imgs`` ``(B, V, 3, H, W)`` in [0, 1] (H, W divisible by
@@ -93,8 +96,10 @@ class CasMVSNet(nn.Module):
         base_channels: int = 8,
         cr_base_channels: Sequence[int] = (8, 8, 8),
         head: str = "expectation",
+        warp_align_corners: bool = True,
     ) -> None:
         super().__init__()
+        self.warp_align_corners = bool(warp_align_corners)
         if not (len(ndepths) == len(interval_ratios) == len(cr_base_channels) == 3):
             raise ValueError(f"CasMVSNet has 3 stages: got ndepths={ndepths}, interval_ratios={interval_ratios}, "
                              f"cr_base_channels={cr_base_channels}")
@@ -167,7 +172,8 @@ class CasMVSNet(nn.Module):
                 hyp = start + steps * interval * (D / (D - 1))  # D/2 intervals either side, as the public code
             projs = proj_matrices[key]
             ref_proj = compose_projection(*split_cascade(projs[:, 0]))
-            warped = [homography_warp(f, compose_projection(*split_cascade(projs[:, v])), ref_proj, hyp)
+            warped = [homography_warp(f, compose_projection(*split_cascade(projs[:, v])), ref_proj, hyp,
+                                      self.warp_align_corners)
                       for v, f in enumerate(feats[1:], start=1)]
             cost = variance_volume(feats[0], warped)
             prob = torch.softmax(self.cost_regularization[s](cost), dim=1)

@@ -74,6 +74,7 @@ class MVSNet(nn.Module):
         base_channels: feature width (8).
         cr_base_channels: regulariser width (8).
         head: ``"expectation"`` or ``"argmax"``.
+        warp_align_corners: the feature warp's ``grid_sample`` convention (as :class:`CasMVSNet`).
 
     Call:
         ``model(imgs, proj_matrices, depth_values)``: ``imgs`` ``(B, V, 3, H, W)`` (H, W divisible by 32),
@@ -87,8 +88,9 @@ class MVSNet(nn.Module):
     """
 
     def __init__(self, refine: bool = False, base_channels: int = 8, cr_base_channels: int = 8,
-                 head: str = "expectation") -> None:
+                 head: str = "expectation", warp_align_corners: bool = True) -> None:
         super().__init__()
+        self.warp_align_corners = bool(warp_align_corners)
         self.head = check_head(head)
         self.refine = bool(refine)
         self.feature = _MVSNetFeatures(base_channels)
@@ -110,7 +112,8 @@ class MVSNet(nn.Module):
         feats = list(prefix) if prefix is not None else self.compute_prefix(imgs)
         h, w = feats[0].shape[-2:]
         hyp = depth_values[:, :, None, None].expand(B, depth_values.shape[1], h, w)
-        warped = [homography_warp(f, proj_matrices[:, v], proj_matrices[:, 0], hyp) for v, f in enumerate(feats[1:], 1)]
+        warped = [homography_warp(f, proj_matrices[:, v], proj_matrices[:, 0], hyp, self.warp_align_corners)
+                  for v, f in enumerate(feats[1:], 1)]
         prob = F.softmax(self.cost_regularization(variance_volume(feats[0], warped)), dim=1)
         depth = regress_depth(prob, hyp, self.head)
         out = {"depth": depth, "photometric_confidence": photometric_confidence(prob), "prob_volume": prob,

@@ -92,7 +92,8 @@ def from_public_state_dict(model: nn.Module, public: Mapping[str, Any], where: s
 
 
 def load_public_checkpoint(path: str | os.PathLike, backbone: str = "casmvsnet",
-                           map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
+                           map_location: str | torch.device = "cpu", *, warp_align_corners: bool = True
+                           ) -> tuple[nn.Module, dict[str, Any]]:
     """A checkpoint of the public CasMVSNet or MVSNet training code in the reference backbone ``backbone``.
 
     Read with ``torch.load(weights_only=True)`` (nothing is unpickled). Accepts what the public ``train.py``
@@ -101,6 +102,8 @@ def load_public_checkpoint(path: str | os.PathLike, backbone: str = "casmvsnet",
     Args:
         path: the ``.ckpt`` / ``.pth`` file.
         backbone: a registered backbone of the CasMVSNet or MVSNet class (``"casmvsnet"``, ``"mvsnet"``, ...).
+        warp_align_corners: the feature warp's convention: ``True`` (default) as the public checkpoints were
+            trained (torch <= 1.2); ``False`` as the public code runs unchanged under torch >= 1.3.
 
     Returns:
         ``(model in eval mode, a checkpoint dict {"backbone", "config", "model"})`` as :func:`load_checkpoint`,
@@ -113,5 +116,7 @@ def load_public_checkpoint(path: str | os.PathLike, backbone: str = "casmvsnet",
     model = get_backbone(backbone).build()
     state = from_public_state_dict(model, obj, str(p))
     model.load_state_dict(state, strict=True)
-    ckpt = {"backbone": backbone, "config": {"public_checkpoint": str(p.resolve())}, "model": state}
+    model.warp_align_corners = bool(warp_align_corners)
+    ckpt = {"backbone": backbone, "config": {"public_checkpoint": str(p.resolve()),
+                                             "warp_align_corners": bool(warp_align_corners)}, "model": state}
     return model.to(map_location).eval(), ckpt
