@@ -156,3 +156,25 @@ def test_dtu_trees_get_the_papers_views_and_the_public_interval_scale(tmp_path, 
     assert run("eval", "--data", dtu, "--checkpoint", plain, "--out", tmp_path / "e2", "--num-depth", "32",
                "--max-samples", "1", "--no-files", "--lights", "3") == 2
     assert "--lights applies to the DTU training tree" in capsys.readouterr().err
+
+
+def test_eval_on_the_dtu_test_scans_of_a_training_tree(tmp_path, capsys):  # noqa: F811
+    """The paper's depth-map protocol: the 22 test scans of the DTU training tree (ground truth there), one
+    light, through mvstta eval."""
+    from mvstta.data.splits import DTU_SPLITS
+    from mvstta.models import build_model, save_checkpoint
+
+    from .data.test_datasets import make_dtu_train
+
+    root = tmp_path / "dtu_training"
+    make_dtu_train(root, scans=DTU_SPLITS["test"] + ("scan2",), n=8, lights=(3,))
+    plain = save_checkpoint(tmp_path / "plain.pt", build_model("tiny").eval(), "tiny", {})
+    with pytest.warns(UserWarning, match="no full-resolution ground truth"):
+        code = run("eval", "--data", root, "--checkpoint", plain, "--out", tmp_path / "e", "--split", "test",
+                   "--lights", "3", "--num-depth", "32", "--no-files")
+    assert code == 0, capsys.readouterr().err
+    res = _summary(tmp_path / "e")
+    assert {s["scene"] for s in res["samples"]} == set(DTU_SPLITS["test"])  # scan2 (training) stays out
+    assert {s["ref_view"] for s in res["samples"]} == set(range(8)) and len(res["samples"]) == 22 * 8
+    assert res["data"] == {"layout": "DTUTrainDataset", "interval_scale": 1.06, "num_depth": 32, "views": 5,
+                           "photo_views": 2}
