@@ -18,6 +18,7 @@ LAYERS = [
     {"_functional", "_inner_loop", "models"},
     {"tta", "meta"},
     {"cli"},
+    {"__main__"},  # python -m mvstta: the command line
 ]
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
 MAX_LINES = 400

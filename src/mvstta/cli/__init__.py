@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from ._common import CLIError, fail, set_debug
+from ._dist import process_group
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     set_debug(getattr(args, "debug", False))
     try:
-        return int(args.func(args) or 0)
+        with process_group(str(getattr(args, "device", "cpu"))):  # torchrun: one process of many
+            return int(args.func(args) or 0)
     except CLIError as e:
         return fail(str(e))
     except KeyboardInterrupt:

@@ -25,6 +25,7 @@ from ..adapters import auto_adapter
 from ..data import detect_layout, open_dataset
 from ..geometry import finest_stage
 from ..models.registry import BACKBONES, get_backbone
+from . import _dist
 
 
 class CLIError(Exception):
@@ -92,7 +93,7 @@ def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_vi
 
 def device_of(name: str) -> torch.device:
     try:
-        dev = torch.device(name)
+        dev = torch.device(_dist.local_device(name))
     except RuntimeError as e:
         raise CLIError(f"--device {name!r}: {e}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -232,20 +233,34 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
     """The resumable loop of ``train`` and ``meta-train``: iterations ``start .. args.iters`` over epoch-wise
     permutations of ``ds`` fixed by ``args.seed``; ``train_step(batch) -> logs``; every ``args.save_every``
     iterations (and at the end) ``save_last(iterations done)`` and ``out/log.csv`` (the logs of every
-    iteration, kept across resumes)."""
-    out.mkdir(parents=True, exist_ok=True)
-    remove_orphans(out)
-    write_json(out / "config.json", config)
+    iteration, kept across resumes).
+
+    Under torchrun, ``args.batch_size`` is the global batch: each of the ``n`` processes takes its consecutive
+    ``batch_size / n`` samples of the same global batch (so a run continues identically with another ``n``),
+    logs are reduced over ranks, and rank 0 alone writes files and progress."""
+    n, rank = _dist.world(), _dist.rank()
+    if args.batch_size % n:
+        raise CLIError(f"--batch-size {args.batch_size} (the global batch) must be divisible by the {n} processes")
+    per_rank = args.batch_size // n
+    main = _dist.is_main()
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        remove_orphans(out)
+        write_json(out / "config.json", config)
+        if n > 1:
+            print(f"{n} processes: global batch {args.batch_size} = {per_rank} per process x {n}")
     device = device_of(args.device)
     rows: list[dict] = []
-    bar = Progress(args.iters, desc, start=start, every=every)
+    bar = Progress(args.iters, desc, start=start, every=every, enabled=main)
     t0 = time.perf_counter()
     for step in range(start, args.iters):
-        logs = train_step(batch_of(ds, step_indices(len(ds), step, args.batch_size, args.seed), device))
+        every_index = step_indices(len(ds), step, args.batch_size, args.seed)  # the same global batch for any n
+        logs = _dist.reduce_logs(train_step(batch_of(ds, every_index[rank * per_rank:(rank + 1) * per_rank],
+                                                     device)))
         rows.append({"step": step + 1, **{k: v for k, v in logs.items() if k != "step"},
                      "elapsed": time.perf_counter() - t0})
         bar.update(step + 1, **shown(logs))
-        if (step + 1) % args.save_every == 0 or step + 1 == args.iters:
+        if main and ((step + 1) % args.save_every == 0 or step + 1 == args.iters):
             save_last(step + 1)
             _write_log(out, rows, start)
 

@@ -22,6 +22,7 @@ from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
 from ..models.registry import get_backbone, load_checkpoint, tta_config
 from ..tta import TTAWrapper
+from . import _dist
 from ._common import (
     CLIError,
     add_common,
@@ -112,7 +113,9 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict."""
     device = device_of(args.device)
     out = Path(args.out)
-    check_writable(out)
+    main = _dist.is_main()  # under torchrun, rank 0 writes the record and the summaries
+    if main:
+        check_writable(out)
     if args.resume and args.overwrite:
         raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
     model, ckpt = _load(args, device)
@@ -136,23 +139,35 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     if args.max_samples is not None:
         order = order[: args.max_samples]
     settings = {k: v for k, v in vars(args).items() if k not in _NOT_SETTINGS}
-    record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
-                          overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
-                          per_sample=("depth/*.pfm", "vis/*.png"))
+    record = None
+    if main:
+        record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
+                              overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
+                              per_sample=("depth/*.pfm", "vis/*.png"))
+    done = _dist.broadcast(set(record.done) if record else None)
     if not args.no_files:
         (out / "depth").mkdir(parents=True, exist_ok=True)
         (out / "vis").mkdir(parents=True, exist_ok=True)
-    bar = Progress(len(order), "eval", enabled=not quiet, every=20)
+    bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    for step, i in enumerate(order):
-        scene, ref = ds.samples[i]
-        if (scene, ref) not in record.done:
-            row = _sample_or_error(args, ds, i, device, model, backbone, tta, config.model_views, out)
+    todo = [i for i in order if ds.samples[i] not in done]
+    n, rank = _dist.world(), _dist.rank()
+    finished = len(order) - len(todo)
+    for start in range(0, len(todo), n):  # a round: one sample per rank, gathered by rank 0 as it finishes
+        mine = todo[start + rank] if start + rank < len(todo) else None
+        result = None if mine is None else _sample_or_error(args, ds, mine, device, model, backbone, tta,
+                                                            config.model_views, out)
+        for row in _dist.gather(result):
+            if row is None or record is None:
+                continue
             record.add(row)
+            finished += 1
             if "error" in row and not quiet:
-                sys.stderr.write(f"mvstta: sample {scene} view {ref} skipped: {row['error']}\n")
-        bar.update(step + 1, rel=record.done[(scene, ref)].get("rel", math.nan))
+                sys.stderr.write(f"mvstta: sample {row['scene']} view {row['ref_view']} skipped: {row['error']}\n")
+            bar.update(finished, rel=row.get("rel", math.nan))
+    if record is None:  # another rank: rank 0 writes the results
+        return {}
     rows = [record.done[ds.samples[i]] for i in order]
     samples = [r for r in rows if "error" not in r]
     errors = [r for r in rows if "error" in r]
@@ -255,6 +270,8 @@ def _write_sample(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid
 
 def run_eval(args: argparse.Namespace) -> int:
     res = evaluate(args)
+    if not res:  # not rank 0 under torchrun
+        return 0
     s = res["summary"]
     print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
     print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")

@@ -13,6 +13,7 @@ from ..config import TTAConfig
 from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
 from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
+from . import _dist
 from ._common import (
     CLIError,
     add_common,
@@ -110,10 +111,15 @@ def run_train(args: argparse.Namespace) -> int:
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"]["torch"])
         start = int(state["step"])
-        print(f"resuming {out / 'last.pt'} at iteration {start}/{args.iters}")
+        if _dist.is_main():
+            print(f"resuming {out / 'last.pt'} at iteration {start}/{args.iters}")
+
+    # Under torchrun: DistributedDataParallel averages the gradients of the per-process means, i.e. the mean
+    # over the global batch (batch norm statistics stay per process, as DDP without SyncBatchNorm).
+    net = torch.nn.parallel.DistributedDataParallel(model) if _dist.world() > 1 else model
 
     def train_step(batch: dict) -> dict[str, float]:
-        loss = loss_fn(model(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
+        loss = loss_fn(net(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
         if not torch.isfinite(loss):
             raise CLIError(f"non-finite training loss at iteration {sched.last_epoch}; lower --lr")
         opt.zero_grad(set_to_none=True)
@@ -128,8 +134,9 @@ def run_train(args: argparse.Namespace) -> int:
 
     training_loop(args, ds, out, config, start, f"train {backbone}", train_step, save_last,
                   lambda logs: {"loss": logs["loss"]})
-    save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
-    print(f"wrote {out / 'model.pt'}")
+    if _dist.is_main():
+        save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
+        print(f"wrote {out / 'model.pt'}")
     return 0
 
 
@@ -178,7 +185,8 @@ def run_meta(args: argparse.Namespace) -> int:
         trainer.load_state_dict(state)
         torch.set_rng_state(state["rng"]["torch"])
         start = int(state.get("iteration", state["step"]))
-        print(f"resuming {out / 'last.pt'} at meta-iteration {start}/{args.iters}")
+        if _dist.is_main():
+            print(f"resuming {out / 'last.pt'} at meta-iteration {start}/{args.iters}")
 
     def save_last(done: int) -> None:
         trainer.save(out / "last.pt", backbone=backbone, config=config, iteration=done, rng=rng_state())
@@ -187,6 +195,7 @@ def run_meta(args: argparse.Namespace) -> int:
                   lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
                   every=10)
     tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
-    save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)
-    print(f"wrote {out / 'model.pt'}")
+    if _dist.is_main():
+        save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)
+        print(f"wrote {out / 'model.pt'}")
     return 0

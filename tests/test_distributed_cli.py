@@ -1,0 +1,103 @@
+"""The commands under torchrun: 2 CPU processes (gloo) give what one process gives with the same global batch."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from mvstta.models.registry import read_checkpoint
+
+from .test_cli import run
+
+
+def torchrun(*argv, timeout=240, env=None):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvstta",
+           *map(str, argv)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dist")
+    assert run("synth", "--out", root / "train", "--presets", "train", "--scenes", "2", "--views", "4",
+               "--size", "32", "40", "--seed", "10") == 0
+    assert run("synth", "--out", root / "test", "--presets", "lighting", "--scenes", "2", "--views", "4",
+               "--size", "32", "40", "--seed", "20") == 0
+    assert run("train", "--data", root / "train", "--out", root / "base", "--backbone", "tiny", "--iters", "1",
+               "--batch-size", "2", "--views", "3", "--num-depth", "32") == 0
+    return root
+
+
+META = ["--iters", "4", "--batch-size", "2", "--views", "3", "--photo-views", "1", "--num-depth", "32",
+        "--alpha", "0.01", "--beta", "1e-3", "--save-every", "2"]
+
+
+def test_two_process_meta_training_equals_one_process_and_writes_one_checkpoint(setup):
+    one, two = setup / "meta1", setup / "meta2"
+    assert run("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", one,
+               *META) == 0
+    res = torchrun("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", two,
+                   *META)
+    assert res.returncode == 0, res.stderr
+    assert "global batch 2 = 1 per process x 2" in res.stdout
+    assert sorted(p.name for p in two.iterdir()) == ["config.json", "last.pt", "log.csv", "model.pt"]
+    a, b = read_checkpoint(one / "model.pt")["model"], read_checkpoint(two / "model.pt")["model"]
+    for k in a:  # the same sums of per-sample meta-gradients, added in another order
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-7)
+    assert (one / "log.csv").read_text().splitlines()[0] == (two / "log.csv").read_text().splitlines()[0]
+    primary = [[float(r.split(",")[1]) for r in (d / "log.csv").read_text().splitlines()[1:]] for d in (one, two)]
+    assert primary[0] == pytest.approx(primary[1], rel=1e-5)  # the global batch's loss, summed over ranks
+
+
+def test_two_process_eval_merges_into_the_single_process_result(setup):
+    ckpt = setup / "base" / "model.pt"
+    args = ["--data", setup / "test", "--checkpoint", ckpt, "--num-depth", "32", "--views", "3", "--photo-views",
+            "1", "--tta-steps", "1", "--tta-lr", "0.01"]
+    assert run("eval", *args, "--out", setup / "ev1") == 0
+    res = torchrun("eval", *args, "--out", setup / "ev2")
+    assert res.returncode == 0, res.stderr
+    a, b = (json.loads((setup / d / "metrics.json").read_text()) for d in ("ev1", "ev2"))
+    assert [(s["scene"], s["ref_view"]) for s in a["samples"]] == [(s["scene"], s["ref_view"]) for s in b["samples"]]
+    for x, y in zip(a["samples"], b["samples"]):
+        assert x["rel"] == pytest.approx(y["rel"], rel=1e-6) and x["tta_loss_last"] == pytest.approx(
+            y["tta_loss_last"], rel=1e-6)
+    assert a["summary"]["rel"] == pytest.approx(b["summary"]["rel"], rel=1e-6) and len(b["samples"]) == 8
+    assert len(list((setup / "ev2" / "depth").glob("*.pfm"))) == 8  # every rank wrote its depth maps
+
+
+def test_a_killed_rank_ends_the_run_and_a_restart_resumes(setup):
+    out = setup / "killed"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvstta",
+           "meta-train", "--data", str(setup / "train"), "--init", str(setup / "base" / "model.pt"), "--out", str(out),
+           "--iters", "400", "--batch-size", "2", "--views", "3",
+           "--photo-views", "1", "--num-depth", "32", "--alpha", "0.01", "--beta", "1e-3", "--save-every", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1", "MVSTTA_DIST_TIMEOUT": "20"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "last.pt").exists():
+        time.sleep(0.1)
+    assert (out / "last.pt").exists(), "no checkpoint before the deadline"
+    pattern = f"-m mvstta meta-train .*--out {out}"
+    workers = subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True, text=True).stdout.split()
+    workers = [int(p) for p in workers if int(p) != proc.pid]
+    assert workers, "no worker process found"
+    os.kill(max(workers), signal.SIGKILL)  # one rank dies
+    try:
+        _, err = proc.communicate(timeout=90)  # the others must not hang
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the run hung after one rank was killed")
+    assert proc.returncode != 0
+    assert "SIGKILL" in err or "failed" in err.lower() or "error" in err.lower()
+    done = read_checkpoint(out / "last.pt")["iteration"]
+    res = torchrun("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", out,
+                   "--iters", str(done + 2), "--batch-size", "2", "--views", "3", "--photo-views", "1",
+                   "--num-depth", "32", "--alpha", "0.01", "--beta", "1e-3", "--save-every", "2")
+    assert res.returncode == 0, res.stderr
+    assert f"at meta-iteration {done}/" in res.stdout and (out / "model.pt").exists()
