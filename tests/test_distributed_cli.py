@@ -12,7 +12,7 @@ import torch
 
 from mvstta.models.registry import read_checkpoint
 
-from .test_cli import run
+from .test_cli import TRAIN, data, run  # noqa: F401  (data: a fixture)
 
 
 def torchrun(*argv, timeout=240, env=None):
@@ -23,15 +23,9 @@ def torchrun(*argv, timeout=240, env=None):
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dist")
-    assert run("synth", "--out", root / "train", "--presets", "train", "--scenes", "2", "--views", "4",
-               "--size", "32", "40", "--seed", "10") == 0
-    assert run("synth", "--out", root / "test", "--presets", "lighting", "--scenes", "2", "--views", "4",
-               "--size", "32", "40", "--seed", "20") == 0
-    assert run("train", "--data", root / "train", "--out", root / "base", "--backbone", "tiny", "--iters", "1",
-               "--batch-size", "2", "--views", "3", "--num-depth", "32") == 0
-    return root
+def setup(data):  # noqa: F811  (test_cli's tiny procedural train and test scenes)
+    assert run("train", "--data", data / "train", "--out", data / "base", "--iters", "1", *TRAIN) == 0
+    return data
 
 
 META = ["--iters", "4", "--batch-size", "2", "--views", "3", "--photo-views", "1", "--num-depth", "32",
@@ -67,8 +61,8 @@ def test_two_process_eval_merges_into_the_single_process_result(setup):
     for x, y in zip(a["samples"], b["samples"]):
         assert x["rel"] == pytest.approx(y["rel"], rel=1e-6) and x["tta_loss_last"] == pytest.approx(
             y["tta_loss_last"], rel=1e-6)
-    assert a["summary"]["rel"] == pytest.approx(b["summary"]["rel"], rel=1e-6) and len(b["samples"]) == 8
-    assert len(list((setup / "ev2" / "depth").glob("*.pfm"))) == 8  # every rank wrote its depth maps
+    assert a["summary"]["rel"] == pytest.approx(b["summary"]["rel"], rel=1e-6) and len(b["samples"]) == 4
+    assert len(list((setup / "ev2" / "depth").glob("*.pfm"))) == 4  # every rank wrote its depth maps
 
 
 def test_a_killed_rank_ends_the_run_and_a_restart_resumes(setup):
