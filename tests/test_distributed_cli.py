@@ -90,8 +90,22 @@ def test_a_killed_rank_ends_the_run_and_a_restart_resumes(setup):
     assert proc.returncode != 0
     assert "SIGKILL" in err or "failed" in err.lower() or "error" in err.lower()
     done = read_checkpoint(out / "last.pt")["iteration"]
-    res = torchrun("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", out,
-                   "--iters", str(done + 2), "--batch-size", "2", "--views", "3", "--photo-views", "1",
-                   "--num-depth", "32", "--alpha", "0.01", "--beta", "1e-3", "--save-every", "2")
+    # the restart may use another number of processes: --batch-size is the global batch
+    assert run("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", out,
+               "--iters", str(done + 2), "--batch-size", "2", "--views", "3", "--photo-views", "1",
+               "--num-depth", "32", "--alpha", "0.01", "--beta", "1e-3", "--save-every", "2") == 0
+    assert read_checkpoint(out / "model.pt")["step"] == done + 2
+    steps = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
+    assert steps == list(range(1, done + 3))
+
+
+def test_two_process_supervised_training_runs_with_ddp_and_writes_once(setup):
+    out = setup / "ddp"
+    res = torchrun("train", "--data", setup / "train", "--out", out, "--iters", "3", "--save-every", "2", *TRAIN)
     assert res.returncode == 0, res.stderr
-    assert f"at meta-iteration {done}/" in res.stdout and (out / "model.pt").exists()
+    assert "global batch 2 = 1 per process x 2" in res.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "last.pt", "log.csv", "model.pt"]
+    assert [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]] == [1, 2, 3]
+    three = torchrun("train", "--data", setup / "train", "--out", setup / "ddp3", "--iters", "1", *TRAIN[:2],
+                     "--batch-size", "3", *TRAIN[4:])
+    assert three.returncode != 0 and "must be divisible by the 2 processes" in three.stderr
