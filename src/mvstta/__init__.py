@@ -10,6 +10,7 @@ from ._checks import input_checks, set_input_checks
 from .adapters import (
     CascadeAdapter,
     ExpectationDepth,
+    GeoMVSNetAdapter,
     ModelAdapter,
     ModelSplit,
     PhotoTarget,
@@ -36,6 +37,7 @@ __all__ = [
     "CascadeDepthLoss",
     "DepthMetricAccumulator",
     "ExpectationDepth",
+    "GeoMVSNetAdapter",
     "ExpectationDepthLoss",
     "HypothesisCrossEntropyLoss",
     "MetaAuxTrainer",

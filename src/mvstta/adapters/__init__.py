@@ -2,6 +2,7 @@
 
 from .base import CascadeAdapter, ModelAdapter, ModelSplit, PhotoTarget, ProjectionAdapter, auto_adapter
 from .expectation import ExpectationDepth
+from .geomvsnet import GeoMVSNetAdapter
 
-__all__ = ["CascadeAdapter", "ExpectationDepth", "ModelAdapter", "ModelSplit", "PhotoTarget", "ProjectionAdapter",
-           "auto_adapter"]
+__all__ = ["CascadeAdapter", "ExpectationDepth", "GeoMVSNetAdapter", "ModelAdapter", "ModelSplit", "PhotoTarget",
+           "ProjectionAdapter", "auto_adapter"]
