@@ -3,6 +3,7 @@
 from .base import CascadeAdapter, ModelAdapter, ModelSplit, PhotoTarget, ProjectionAdapter, auto_adapter
 from .expectation import ExpectationDepth
 from .geomvsnet import GeoMVSNetAdapter
+from .mvsformer import MVSFormerPPAdapter
 
-__all__ = ["CascadeAdapter", "ExpectationDepth", "GeoMVSNetAdapter", "ModelAdapter", "ModelSplit", "PhotoTarget",
-           "ProjectionAdapter", "auto_adapter"]
+__all__ = ["CascadeAdapter", "ExpectationDepth", "GeoMVSNetAdapter", "MVSFormerPPAdapter", "ModelAdapter", "ModelSplit",
+           "PhotoTarget", "ProjectionAdapter", "auto_adapter"]

@@ -66,9 +66,24 @@ class GeoMVSNetAdapter(CascadeAdapter):
         return out
 
 
+def four_stage_cameras(proj_matrices: Any) -> dict[str, Tensor]:
+    """``{"stage1": ..., "stage4": ...}`` cascade cameras at 1/8, 1/4, 1/2 and full resolution from the finest
+    stage of ``proj_matrices`` (any number of stages; its K is the full-resolution one): K's first two rows
+    divided by 8, 4, 2 and 1, as the public GeoMVSNet and MVSFormer++ loaders scale theirs."""
+    cams = CascadeAdapter._as_dict(proj_matrices)
+    P = cams[finest_stage(cams)]
+    K, _ = split_cascade(P)
+    out = {}
+    for name, factor in GEO_STAGES.items():
+        Pk = P.clone()
+        Pk[..., 1, :3, :3] = scale_intrinsics(K, 1.0 / factor)
+        out[name] = Pk
+    return out
+
+
 def geomvsnet_cameras(proj_matrices: Any) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """GeoMVSNet's ``(proj_matrices, intrinsics_matrices)`` from cascade cameras: the finest stage's K (full
-    resolution) divided by 8, 4, 2 and 1 for ``stage1`` … ``stage4``; the intrinsics are the reference view's.
+    """GeoMVSNet's ``(proj_matrices, intrinsics_matrices)`` from cascade cameras: :func:`four_stage_cameras`,
+    and the reference view's K of each stage.
 
     Example:
         >>> P = torch.zeros(1, 2, 2, 4, 4); P[:, :, 0] = torch.eye(4); P[:, :, 1, :3, :3] = torch.eye(3) * 8
@@ -76,13 +91,5 @@ def geomvsnet_cameras(proj_matrices: Any) -> tuple[dict[str, Tensor], dict[str, 
         >>> float(projs["stage1"][0, 0, 1, 0, 0]), float(K["stage3"][0, 0, 0])
         (1.0, 4.0)
     """
-    cams = CascadeAdapter._as_dict(proj_matrices)
-    P = cams[finest_stage(cams)]
-    K, _ = split_cascade(P)
-    projs, intrinsics = {}, {}
-    for name, factor in GEO_STAGES.items():
-        Pk = P.clone()
-        Pk[..., 1, :3, :3] = scale_intrinsics(K, 1.0 / factor)
-        projs[name] = Pk
-        intrinsics[name] = Pk[:, 0, 1, :3, :3]
-    return projs, intrinsics
+    projs = four_stage_cameras(proj_matrices)
+    return projs, {name: P[:, 0, 1, :3, :3] for name, P in projs.items()}

@@ -1,0 +1,60 @@
+"""The adapter of MVSFormer++ (Cao et al., ICLR 2024: ``DINOv2MVSNet``), so that its public model adapts
+unmodified."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .base import CascadeAdapter, ModelFn
+from .geomvsnet import four_stage_cameras
+
+__all__ = ["MVSFormerPPAdapter"]
+
+#: the ImageNet statistics MVSFormer++'s loaders normalise images with (its model does not normalise)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class MVSFormerPPAdapter(CascadeAdapter):
+    """Calls an MVSFormer++-style model from the library's standard inputs.
+
+    MVSFormer++ is called with the cascade contract, ``model(imgs, proj_matrices, depth_values, tmp=...)``,
+    but with four stages (``stage1`` … ``stage4`` at 1/8, 1/4, 1/2 and full resolution) and with images
+    normalised by the ImageNet mean and standard deviation, which its data loaders do (the model and its
+    DINOv2 ViT see normalised images). Each stage returns ``depth``, ``prob_volume`` and per-pixel
+    ``depth_values``; in training mode ``depth`` is argmax + gather (no gradient), in eval mode a
+    temperature-softmax expectation. Adaptation runs the model in training mode, so wrap this adapter in
+    :class:`~mvstta.ExpectationDepth`.
+
+    This adapter normalises the raw ``[0, 1]`` images for the model only (the photometric loss keeps the raw
+    colours), builds the four stages' cameras from the finest stage of the given cascade cameras, and checks
+    that H and W are divisible by 64 (its README's requirement). The photometric loss scores the final depth
+    with the finest stage's cameras.
+
+    Args:
+        tmp: the per-stage temperatures of its eval-mode expectation (``None``: the model's default).
+
+    Example:
+        >>> from mvstta import ExpectationDepth
+        >>> adapter = ExpectationDepth(MVSFormerPPAdapter())  # TTAWrapper(mvsformerpp, loss, adapter=adapter)
+    """
+
+    size_multiple = 64
+
+    def __init__(self, tmp: list[float] | None = None) -> None:
+        super().__init__()
+        self.tmp = tmp
+
+    def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
+        H, W = imgs.shape[-2:]
+        if H % 64 or W % 64:
+            raise ValueError(f"MVSFormer++ needs H and W divisible by 64, got imgs {tuple(imgs.shape)}; resize or "
+                             "crop the images (the readers' divisible_by=64)")
+        mean = torch.tensor(IMAGENET_MEAN, dtype=imgs.dtype, device=imgs.device).view(1, 1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=imgs.dtype, device=imgs.device).view(1, 1, 3, 1, 1)
+        if self.tmp is not None:
+            kwargs.setdefault("tmp", list(self.tmp))
+        return super().call(model, (imgs - mean) / std, four_stage_cameras(proj_matrices), depth_values, **kwargs)
