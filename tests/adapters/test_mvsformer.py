@@ -14,11 +14,9 @@ from mvstta import (
     TTAWrapper,
 )
 from mvstta.adapters.mvsformer import IMAGENET_MEAN, IMAGENET_STD
-from mvstta.data.synthetic import textured_plane_scene
 
 from .._toys import assert_same_snapshot, snapshot
-
-STAGES = {"stage1": 8, "stage2": 4, "stage3": 2, "stage4": 1}
+from .test_geomvsnet import STAGES, _run, _scene
 
 
 class MVSFormerStandIn(nn.Module):
@@ -54,14 +52,6 @@ class MVSFormerStandIn(nn.Module):
         out.update(out["stage4"])
         out["refined_depth"] = out["depth"]
         return out
-
-
-def _scene():
-    return textured_plane_scene(views=4, height=64, width=64, seed=3, dtype=torch.float64)
-
-
-def _run(tta, s):
-    return tta(s["imgs"], s["proj_matrices"], s["depth_values"])
 
 
 def test_the_model_sees_imagenet_normalised_images_and_four_stages_of_cameras():
