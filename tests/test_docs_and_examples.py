@@ -94,3 +94,37 @@ def test_public_casmvsnet_example_runs_against_a_stand_in_checkout(tmp_path):
     assert res.returncode == 0, res.stderr
     rows = [line.split() for line in res.stdout.splitlines() if line.startswith(("public", "+ MVS-TTA"))]
     assert len(rows) == 2 and all(float(x) == float(x) for r in rows for x in r[-3:])
+
+
+_GEO_STAND_IN = f'''"""A stand-in for the public GeoMVSNet code: its class and constructor over the tests'
+stand-in with the public call and output contract."""
+import sys
+
+sys.path.insert(0, {str(ROOT)!r})
+from tests.adapters.test_geomvsnet import GeoStandIn
+
+
+class GeoMVSNet(GeoStandIn):
+    def __init__(self, levels, hypo_plane_num_stages, depth_interal_ratio_stages, feat_base_channel,
+                 reg_base_channel, group_cor_dim_stages):
+        assert levels == 4
+        super().__init__(planes=hypo_plane_num_stages[0])
+'''
+
+
+def test_public_geomvsnet_example_runs_against_a_stand_in_checkout(tmp_path):
+    models = tmp_path / "repo" / "models"
+    models.mkdir(parents=True)
+    (models / "__init__.py").write_text("")
+    (models / "geomvsnet.py").write_text(_GEO_STAND_IN)
+    from mvstta.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "data"), "--presets", "lighting", "--scenes", "1", "--views", "5",
+                 "--size", "64", "128", "--seed", "7"]) == 0
+    res = subprocess.run([sys.executable, str(ROOT / "examples" / "public_geomvsnet.py"), "--repo",
+                          str(tmp_path / "repo"), "--data", str(tmp_path / "data"), "--views", "3",
+                          "--photo-views", "1", "--num-depth", "32", "--samples", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = [line.split() for line in res.stdout.splitlines() if line.startswith(("public", "+ MVS-TTA"))]
+    assert len(rows) == 2 and all(float(x) == float(x) for r in rows for x in r[-3:])
