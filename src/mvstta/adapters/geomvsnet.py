@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..geometry.cameras import finest_stage, scale_intrinsics, split_cascade
+from ..geometry.cameras import finest_stage, scale_intrinsics, split_cascade, stage_keys
 from .base import CascadeAdapter, ModelFn
 
 __all__ = ["GeoMVSNetAdapter"]
@@ -54,16 +54,17 @@ class GeoMVSNetAdapter(CascadeAdapter):
         out = model(list(imgs.unbind(1)), projs, intrinsics, depth_range, **kwargs)
         if not isinstance(out, Mapping):
             raise ValueError(f"the model must return a dict of outputs, got {type(out).__name__}")
-        out = dict(out)
-        for key in [k for k in out if k.startswith("stage")] + [None]:
-            level = out if key is None else out[key]
-            if isinstance(level, Mapping) and "depth_hypo" in level and "depth_values" not in level:
-                level = {**level, "depth_values": level["depth_hypo"]}
-                if key is None:
-                    out = level
-                else:
-                    out[key] = level
+        out = _with_depth_values(out)
+        for key in stage_keys(out):
+            out[key] = _with_depth_values(out[key])
         return out
+
+
+def _with_depth_values(level: Any) -> Any:
+    """A copy of an output level with ``depth_hypo`` also under ``depth_values`` (what ExpectationDepth reads)."""
+    if isinstance(level, Mapping) and "depth_hypo" in level and "depth_values" not in level:
+        return {**level, "depth_values": level["depth_hypo"]}
+    return dict(level) if isinstance(level, Mapping) else level
 
 
 def four_stage_cameras(proj_matrices: Any) -> dict[str, Tensor]:

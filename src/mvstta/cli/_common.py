@@ -132,8 +132,9 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
         raise CLIError(f"dataset folder not found: {root}")
     extra = {}
     if getattr(args, "lights", None):
-        if data_layout(root) != "dtu_train":
-            raise CLIError(f"--lights applies to the DTU training tree; {root} is a {data_layout(root)!r} tree")
+        layout = data_layout(root)
+        if layout != "dtu_train":
+            raise CLIError(f"--lights applies to the DTU training tree; {root} is a {layout!r} tree")
         extra["lights"] = args.lights
     try:
         ds = open_dataset(root, **extra, num_views=args.views if views is None else views,
