@@ -30,7 +30,7 @@ def views(P: dict, idx: list[int]) -> dict:
 def main(root: str) -> None:
     warnings.simplefilter("ignore", UserWarning)
     torch.set_num_threads(2)
-    tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
+    tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True)
     adapter, held_loss = tta.adapter, PhotometricConsistencyLoss(top_k=1)
     for preset in ["weak_texture", "lighting", "outdoor", "noisy"]:
         scenes = sorted(p for p in os.listdir(root) if p.startswith(preset + "_"))

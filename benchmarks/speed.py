@@ -63,7 +63,7 @@ class _WholeModel(CascadeAdapter):
 
 
 def wrappers(scales: list[float]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
-    base = TTAWrapper.from_checkpoint(CHECKPOINT)
+    base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
     out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, adapt_scale=s))
            for s in scales}
     last = dataclasses.replace(base.config, **LAST)
@@ -109,7 +109,7 @@ def compile_check(root: Path, cache: Path, samples: int = 4) -> dict:
     call), then seconds per sample against the eager wrapper on the same samples (cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    base = TTAWrapper.from_checkpoint(CHECKPOINT)
+    base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
     compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config)
     scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
     ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
@@ -210,7 +210,7 @@ def main() -> None:
 
 
 def write_page(args, sizes, names, results, chosen, compiled) -> None:
-    cfg = TTAWrapper.from_checkpoint(CHECKPOINT).config
+    cfg = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True).config
     minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs
                   for n in names) / 60
     lines = [

@@ -65,6 +65,19 @@ def test_two_process_eval_merges_into_the_single_process_result(setup):
     assert len(list((setup / "ev2" / "depth").glob("*.pfm"))) == 4  # every rank wrote its depth maps
 
 
+def test_two_process_per_scene_eval_equals_one_process(setup):
+    """--scene-samples deals whole scenes to the ranks: each scene's adaptation is the single process's."""
+    args = ["--data", setup / "train", "--checkpoint", setup / "base" / "model.pt", "--num-depth", "32", "--views",
+            "3", "--photo-views", "1", "--tta-steps", "2", "--tta-lr", "0.01", "--scene-samples", "2", "--no-files"]
+    assert run("eval", *args, "--out", setup / "sc1") == 0
+    res = torchrun("eval", *args, "--out", setup / "sc2")
+    assert res.returncode == 0, res.stderr
+    a, b = (json.loads((setup / d / "metrics.json").read_text())["samples"] for d in ("sc1", "sc2"))
+    assert [(s["scene"], s["ref_view"], s["tta_adapted"]) for s in a] == [
+        (s["scene"], s["ref_view"], s["tta_adapted"]) for s in b]
+    assert [s["rel"] for s in a] == pytest.approx([s["rel"] for s in b], rel=1e-6) and len(a) == 8
+
+
 def test_a_killed_rank_ends_the_run_and_a_restart_resumes(setup):
     out = setup / "killed"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvstta",

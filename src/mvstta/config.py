@@ -53,6 +53,11 @@ class TTAConfig:
             resolution with the adapted parameters: convolution weights do not depend on the image size, and a
             step at half resolution costs about a quarter. The losses in ``out["tta"]`` are then those at the
             adaptation resolution. ``1.0``: adapt at full resolution. (Test-time only.)
+        scene_samples: per-scene adaptation (needs ``episodic=False``): each call names its scene
+            (``tta(..., scene=id)``); only a scene's first ``scene_samples`` calls take steps, each continuing
+            from the parameters the previous one left; its later calls predict with those parameters at the
+            cost of plain inference (no step, no loss); a new scene starts again from ``theta``. ``None``:
+            every call adapts. (Test-time only.)
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -79,6 +84,7 @@ class TTAConfig:
     step_sizes: dict[str, float] | None = None
     photo_stages: list[str] | None = None
     adapt_scale: float = 1.0
+    scene_samples: int | None = None
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -130,6 +136,12 @@ class TTAConfig:
         if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
             raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
         self.adapt_scale = float(self.adapt_scale)
+        if self.scene_samples is not None:
+            if not _is_int(self.scene_samples) or self.scene_samples < 1:
+                raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")
+            if self.episodic:
+                raise ValueError(f"scene_samples={self.scene_samples} carries the adaptation of a scene's first "
+                                 "samples to the rest: it needs episodic=False")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""

@@ -14,15 +14,16 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Hashable
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from ._functional import Modes, ParamSpec, adaptation_mode, model_lock, select_parameter_names
+from ._functional import ParamSpec, adaptation_mode, model_lock, select_parameter_names
+from ._guard import guarded_steps, leaves
 from ._inner_loop import (
     NO_GRADIENT,
-    NONFINITE,
     OK,
     InnerLoop,
     Task,
@@ -74,6 +75,9 @@ class TTAWrapper(nn.Module):
       (adaptation stops there and the prediction uses the last finite parameters);
     * ``"nonfinite"``: whether that happened; ``"no_gradient"``: the loss did not depend on the adapted
       parameters (e.g. an argmax depth head: use :class:`~mvstta.ExpectationDepth`);
+    * ``"adapted"``: ``False`` for a call of per-scene adaptation (``scene_samples``) after the scene's
+      adapting samples: it predicted with the carried parameters, took no step and computed no loss (``"loss"``
+      is empty);
     * ``"seconds"``: wall time of the whole call.
 
     The wrapped model is never written to: its parameters, buffers, ``.grad``, ``requires_grad`` and every
@@ -99,6 +103,10 @@ class TTAWrapper(nn.Module):
             sizes (default); ``False``: the paper's plain steps. See :class:`~mvstta.TTAConfig`.
         step_rule: ``"sgd"`` or ``"relative"`` (a per-tensor normalised step); step_sizes: per-tensor step
             sizes in place of ``lr`` (see :class:`~mvstta.TTAConfig`).
+        scene_samples: per-scene adaptation (with ``episodic=False``): every call then names its scene,
+            ``tta(imgs, proj_matrices, depth_values, scene=...)``; the first ``scene_samples`` calls of a scene
+            adapt (each continuing from the last), later ones predict with the scene's adapted parameters at
+            the cost of plain inference; a call of a new scene starts again from ``theta``.
 
     The keywords make the wrapper's :class:`~mvstta.TTAConfig` (``tta.config``, with ``top_k`` read from the
     loss); :meth:`from_config` builds the wrapper from one, :meth:`from_checkpoint` from a checkpoint's.
@@ -130,11 +138,12 @@ class TTAWrapper(nn.Module):
         guard: bool = True,
         step_rule: str = "sgd",
         step_sizes: dict[str, float] | None = None,
+        scene_samples: int | None = None,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         config = TTAConfig(steps=steps, lr=lr, params=params, model_views=model_views, episodic=episodic,
                            top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k, guard=guard,
-                           step_rule=step_rule, step_sizes=step_sizes)
+                           step_rule=step_rule, step_sizes=step_sizes, scene_samples=scene_samples)
         self._setup(model, photo_loss, config, adapter)
 
     @classmethod
@@ -194,6 +203,8 @@ class TTAWrapper(nn.Module):
             raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
                              f"{type(model).__name__} (adapted: {shown})")
         self._state: dict[str, Tensor] | None = None
+        self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
+        self._scene: Hashable | None = None  # of the last call, with scene_samples
         self._warned: set[str] = set()
 
     steps = _config_field("steps", "Adaptation steps per sample.")
@@ -202,21 +213,39 @@ class TTAWrapper(nn.Module):
     episodic = _config_field("episodic", "Whether every sample starts from theta.")
 
     def reset(self) -> None:
-        """Forget the carried-over adaptation (continual mode): the next sample starts from ``theta``."""
+        """Forget the carried-over adaptation (continual and per-scene modes): the next sample starts from
+        ``theta`` (and, with ``scene_samples``, adapts again): call it at every new scene."""
         self._state = None
+        self._calls = 0
+        self._scene: Hashable | None = None
 
     def adapted_parameters(self) -> dict[str, Tensor] | None:
         """In continual mode, the current adapted parameters (copies); ``None`` before the first sample."""
         return None if self._state is None else {k: v.clone() for k, v in self._state.items()}
 
-    def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
+    def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, *, scene: Hashable | None = None,
+                **kwargs: Any) -> dict:
         with model_lock(self.model):  # adaptation swaps parameters and modes on the module: one call at a time
+            if self.config.scene_samples is not None:
+                self._enter_scene(scene)
             return self._forward(imgs, proj_matrices, depth_values, **kwargs)
+
+    def _enter_scene(self, scene: Hashable | None) -> None:
+        """Per-scene adaptation: a call of another scene than the last starts from ``theta`` and adapts again."""
+        if scene is None:
+            raise ValueError(f"scene_samples={self.config.scene_samples} adapts on each scene's first samples: "
+                             "call tta(imgs, proj_matrices, depth_values, scene=<the sample's scene id>)")
+        if scene != self._scene:
+            self.reset()
+            self._scene = scene
 
     def _forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         start = time.perf_counter()
         task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views,
                        model=self.model)
+        self._calls += 1
+        if self.config.scene_samples is not None and self._calls > self.config.scene_samples:
+            return self._carried(task, start)
         with _autograd_copies():
             theta, fixed = self._theta_and_fixed()
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
@@ -239,8 +268,22 @@ class TTAWrapper(nn.Module):
         out = dict(out)
         taken = len(history) - 1
         out["tta"] = {"loss": losses, "steps": taken, "skipped": self.config.steps - taken, **report,
-                      "step_scales": report["step_scales"][:taken], "seconds": time.perf_counter() - start}
+                      "step_scales": report["step_scales"][:taken], "adapted": True,
+                      "seconds": time.perf_counter() - start}
         return out
+
+    def _carried(self, task: Task, start: float) -> dict:
+        """A call of per-scene adaptation after the scene's adapting samples: the model's own output at the
+        carried parameters (``theta`` before any), at the cost of plain inference: no step and no loss."""
+        if self._state is None:
+            out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values, **task.kwargs)
+        else:
+            _, fixed = self._theta_and_fixed()
+            out = InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed).outputs(self._state)
+        report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "rejected": 0,
+                  "step_scales": [], "adapted": False}
+        self._check_depth(out, task, report)
+        return {**out, "tta": {**report, "seconds": time.perf_counter() - start}}
 
     def _adapt_all(self, task: Task, fixed: dict[str, Tensor], history: list[dict[str, Tensor]],
                    losses: list[float], report: dict) -> tuple[dict | None, float | None]:
@@ -252,7 +295,7 @@ class TTAWrapper(nn.Module):
             loop = InnerLoop(self.model, self.photo_loss, small.for_autograd(), c.lr, fixed, c.step_sizes,
                              c.step_rule, task.adapter.split(self.model, self.param_names))
             if c.guard:
-                out, final = self._adapt_guarded(loop, modes, history, losses, report)
+                out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
             else:
                 out, final = None, self._adapt(loop, history, losses, report)
             if small is task:
@@ -275,60 +318,12 @@ class TTAWrapper(nn.Module):
         """The paper's plain steps from ``history[-1]``, appending each new iterate and the loss before it (the
         last iterate's loss is not known: ``None``)."""
         for _ in range(self.config.steps):
-            new, loss, status = loop.step(_leaves(history[-1]), create_graph=False)
+            new, loss, status = loop.step(leaves(history[-1]), create_graph=False)
             losses.append(loss)
             if not self._step_ok(status, report):
                 break
             history.append({k: v.detach() for k, v in new.items()})
             report["step_scales"].append(1.0)
-
-    def _adapt_guarded(self, loop: InnerLoop, modes: Modes, history: list[dict[str, Tensor]],
-                       losses: list[float], report: dict) -> tuple[dict | None, float | None]:
-        """Steps that never raise the photometric loss: a candidate whose loss (computed anyway, for the next
-        step's gradient) is above the current one is rejected and retried at a smaller step size.
-
-        The last step's candidate is evaluated in the model's own mode without a graph: when it is accepted
-        its output is the prediction. Returns ``(that output or None, the loss of the last iterate)``.
-        """
-        c = self.config
-        loop.track_coverage = c.max_coverage_drop is not None
-        value, grads, status = loop.gradient(_leaves(history[-1]))
-        coverage = loop.coverage
-        if not self._step_ok(status, report):
-            losses.append(value)
-            return None, None
-        out = None
-        for k in range(c.steps):
-            last = k == c.steps - 1  # the last candidate needs its loss, not its gradient
-            scale = 1.0
-            for _ in range(c.backtracks + 1):
-                cand = {n: t.detach() for n, t in loop.update(history[-1], grads, scale).items()}
-                if last:
-                    c_out, c_value = _evaluate(loop, modes, cand)
-                    c_grads, c_status = None, (OK if math.isfinite(c_value) else NONFINITE)
-                else:
-                    cand = _leaves(cand)
-                    c_loss, c_value, c_status = loop.evaluate(cand)
-                accepted = c_status == OK and c_value <= value and (
-                    coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop)
-                if accepted and not last:  # the backward only for a candidate that is kept
-                    c_grads, c_status = loop.backward(c_loss, cand)
-                    accepted = c_status == OK
-                if accepted:
-                    break
-                report["nonfinite"] |= c_status == NONFINITE
-                report["rejected"] += 1
-                if c_status == OK:  # the loss rose, or the covered area shrank
-                    self._warn_once("rejected")
-                scale *= c.backtrack_factor
-            else:  # every retry was rejected: stay at the best iterate
-                break
-            losses.append(value)
-            history.append({n: t.detach() for n, t in cand.items()})
-            report["step_scales"].append(scale)
-            value, grads, coverage = c_value, c_grads, loop.coverage
-            out = c_out if last else None
-        return out, value
 
     def _check_depth(self, out: dict, task: Task, report: dict) -> None:
         """``report["nonpositive_depth"]``: the share of scored depth pixels <= 0 (the photometric loss does not
@@ -369,18 +364,6 @@ class TTAWrapper(nn.Module):
         c = self.config
         return (f"steps={c.steps}, lr={c.lr}, params={len(self.param_names)} tensors, "
                 f"model_views={c.model_views}, episodic={c.episodic}")
-
-
-def _evaluate(loop: InnerLoop, modes: Modes, params: dict[str, Tensor]) -> tuple[dict, float]:
-    """``(output, loss)`` at ``params`` with the model in its own modes and no graph: a candidate prediction."""
-    with modes.own(), torch.no_grad():
-        out = loop.outputs(params)
-        loss = loop.loss(out)
-    return out, (math.nan if loss is None or not bool(torch.isfinite(loss)) else float(loss))
-
-
-def _leaves(params: dict[str, Tensor]) -> dict[str, Tensor]:
-    return {k: v.detach().requires_grad_(True) for k, v in params.items()}
 
 
 def _autograd_copies() -> contextlib.AbstractContextManager:

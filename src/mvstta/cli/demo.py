@@ -79,7 +79,8 @@ def run_demo(args: argparse.Namespace) -> int:
         base = predict(base_model, base_ckpt["backbone"], b, views)["depth"]
         seconds["baseline"] += time.perf_counter() - t
         t = time.perf_counter()
-        full = tta(b["imgs"], b["proj_matrices"], b["depth_values"])["depth"]
+        per_scene = {"scene": "scene"} if tta_cfg.scene_samples is not None else {}  # one scene, many views
+        full = tta(b["imgs"], b["proj_matrices"], b["depth_values"], **per_scene)["depth"]
         seconds["MVS-TTA"] += time.perf_counter() - t
         accs["baseline"].update(base, gt, mask)
         accs["MVS-TTA"].update(full, gt, mask)
@@ -94,8 +95,11 @@ def run_demo(args: argparse.Namespace) -> int:
         m = acc.compute()
         rows[name] = {**m, "seconds_per_sample": seconds[name] / len(items)}
         print(f"{name:10s}{m['rel']:8.3f}{m['tau_1.03']:10.2f}{m['tau_1.10']:10.2f}{rows[name]['seconds_per_sample']:10.3f}")
+    where = (f" on each of the scene's first {tta_cfg.scene_samples} views, whose parameters the other views reuse"
+             if tta_cfg.scene_samples is not None else " per view")
     print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg.steps} adaptation "
-          f"step(s), lr {tta_cfg.lr:g}. One scene: see docs/adaptation.md for the measured effect and its spread.")
+          f"step(s){where}, lr {tta_cfg.lr:g}. One scene: see docs/adaptation.md and docs/scene_adaptation.md for "
+          "the measured effect and its spread.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -79,6 +79,10 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="adapt on images resized by about S in (0, 1], predict at full resolution (checkpoint's; "
                         "1 without one)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
+    p.add_argument("--scene-samples", type=non_negative_int, metavar="K",
+                   help="per-scene adaptation: adapt on each scene's first K samples (each continuing from the "
+                        "last) and predict its other samples with their parameters at the cost of plain "
+                        "inference; 0: every sample adapts (checkpoint's; 0 without one)")
     p.add_argument("--max-samples", type=positive_int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
     p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
@@ -102,6 +106,9 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
     if getattr(args, "continual", False):
         given["episodic"] = False
+    k = getattr(args, "scene_samples", None)
+    if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
+        given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
     sources = {k: "option" if k in given else ("checkpoint" if stored is not None else "default") for k in base}
     try:
         return TTAConfig.from_dict(base, **given), sources
@@ -151,13 +158,16 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    todo = [i for i in order if ds.samples[i] not in done]
     n, rank = _dist.world(), _dist.rank()
-    finished = len(order) - len(todo)
-    for start in range(0, len(todo), n):  # a round: one sample per rank, gathered by rank 0 as it finishes
-        mine = todo[start + rank] if start + rank < len(todo) else None
-        result = None if mine is None else _sample_or_error(args, ds, mine, device, model, backbone, tta,
-                                                            config.model_views, out)
+    work = _work_lists(ds, order, done, config.scene_samples, n)
+    finished = len(order) - sum(record for items in work for _, record in items)
+    mine = work[rank]
+    for j in range(max(map(len, work))):  # a round: one sample per rank, gathered by rank 0 as it finishes
+        result = None
+        if j < len(mine):
+            i, keep = mine[j]
+            result = _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=keep)
+            result = result if keep else None
         for row in _dist.gather(result):
             if row is None or record is None:
                 continue
@@ -224,9 +234,26 @@ def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Modu
 _NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug")
 
 
-def _sample_or_error(args, ds, i, device, model, backbone, tta, n, out) -> dict:
+def _work_lists(ds, order: list[int], done, scene_samples: int | None, n: int) -> list[list[tuple[int, bool]]]:
+    """Per rank, the ``(sample index, record it)`` pairs to run, in order. Samples are dealt out one by one;
+    with per-scene adaptation whole scenes are, and a scene partly done in an interrupted run runs its first
+    ``scene_samples`` samples again (not recorded again) so that its adaptation is the uninterrupted run's."""
+    if scene_samples is None:
+        todo = [(i, True) for i in order if ds.samples[i] not in done]
+        return [todo[r::n] for r in range(n)]
+    scenes: dict[str, list[int]] = {}
+    for i in order:
+        scenes.setdefault(ds.samples[i][0], []).append(i)
+    pending = lambda i: ds.samples[i] not in done  # noqa: E731
+    runs = [[(i, pending(i)) for j, i in enumerate(idx) if j < scene_samples or pending(i)]
+            for idx in scenes.values() if any(map(pending, idx))]
+    return [[item for run in runs[r::n] for item in run] for r in range(n)]
+
+
+def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=True) -> dict:
     """One sample's row, or ``{scene, ref_view, error}`` when it cannot be read or run."""
     scene, ref = ds.samples[i]
+    n = config.model_views
     try:
         batch = batch_of(ds, [i], device)
         t0 = time.perf_counter()
@@ -235,7 +262,8 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, n, out) -> dict:
         if tta is None:
             pred, info = predict(model, backbone, batch, n), {}
         else:
-            pred = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+            per_scene = {"scene": scene} if config.scene_samples is not None else {}
+            pred = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"], **per_scene)
             info = pred["tta"]
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -248,9 +276,11 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, n, out) -> dict:
         return {"scene": scene, "ref_view": int(ref), "error": f"{type(e).__name__}: {e}"}
     row = {"scene": scene, "ref_view": int(ref), **m, "seconds": seconds}
     if info:
-        row.update(tta_steps=info["steps"], tta_loss_first=info["loss"][0], tta_loss_last=info["loss"][-1],
-                   tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0))
-    if not args.no_files:
+        losses = info["loss"] or [math.nan]  # a sample predicted with a scene's carried parameters has none
+        row.update(tta_steps=info["steps"], tta_loss_first=losses[0], tta_loss_last=losses[-1],
+                   tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0),
+                   tta_adapted=info.get("adapted", True))
+    if write and not args.no_files:
         _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
     return row
 
@@ -287,7 +317,7 @@ def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
     shown = ("steps", "lr", "step_rule", "guard", "params", "photo_stages", "adapt_scale", "top_k", "model_views",
-             "photo_views", "episodic")
+             "photo_views", "episodic", "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")

@@ -1,0 +1,260 @@
+"""What adaptation costs as views, pixels and backbones change, with peak memory, and what a meta-iteration
+costs against a supervised one. Writes docs/cost_scaling.md.
+
+    python benchmarks/tta_cost.py [--work /tmp/tta_cost] [--reps 3]
+
+Every configuration runs in a fresh subprocess: it loads the model and 4 procedural samples (one per shifted
+domain), then times plain inference and test-time adaptation alternately, sample by sample, ``--reps`` times
+(median and min-max of seconds per sample; the ratio is of the medians). Peak memory: a further fresh
+subprocess per configuration and mode reads its resident set (VmRSS) once the model and samples are loaded and
+the peak (VmHWM) after running the mode on the 4 samples; the table gives the difference, so the process's
+baseline (Python, torch, the data) does not hide it. CasMVSNet-cpu is the shipped meta-trained checkpoint with
+its adaptation settings, every sample adapting (the cost of one adapting sample); MVSNet-cpu is an untrained
+model (no MVSNet checkpoint is shipped; its cost does not depend on the weights except through the guard's
+rejections) with 2 guarded steps at lr 0.001 on all parameters. Meta-iterations: CasMVSNet-cpu from the
+shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inner step, alpha 0.03, last
+regulariser) and the per-stage one (all parameters, every stage scored), second and first order, against a
+supervised iteration of the same batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
+MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2}
+#: (backbone, (h, w), model views N) of the timing table: views at 96x128, pixels at N = 3, and MVSNet-cpu
+CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("casmvsnet-cpu", (96, 128), 5),
+           ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]
+META_MODES = ["supervised", "second order, last regulariser", "first order, last regulariser",
+              "second order, per-stage", "first order, per-stage"]
+COMMANDS: list[str] = []
+
+
+def data_dir(work: Path, size: tuple[int, int]) -> Path:
+    root = work / "data" / f"{size[0]}x{size[1]}"
+    args = ["synth", "--out", str(root), "--presets", *SHIFTED, "--scenes", "1", "--views", "8", "--size",
+            str(size[0]), str(size[1]), "--seed", "3000"]
+    COMMANDS.append("mvstta " + " ".join(args).replace(str(work), "WORK"))
+    if not root.is_dir():
+        if subprocess.run([sys.executable, "-m", "mvstta.cli", *args]).returncode != 0:
+            raise SystemExit(f"failed: mvstta {' '.join(args)}")
+    return root
+
+
+# ------------------------------------------------------------------------------------------------ child side
+def _vm(key: str) -> float:
+    """VmRSS / VmHWM of this process in MiB (Linux)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _setup(job: dict):
+    from mvstta import TTAConfig, TTAWrapper
+    from mvstta.cli._common import to_device
+    from mvstta.data import open_dataset
+    from mvstta.models import build_model, load_checkpoint
+
+    if job["backbone"] == "casmvsnet-cpu":
+        model, _ = load_checkpoint("casmvsnet-cpu-meta")
+        cfg = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
+        cfg = TTAConfig.from_dict(cfg.to_dict(), model_views=job["views"])
+        tta = TTAWrapper.from_config(model, cfg)
+        data = {"num_depth": 192}
+    else:
+        torch.manual_seed(0)
+        model = build_model("mvsnet-cpu").eval()
+        cfg = TTAConfig(**MVSNET_TTA)
+        tta = TTAWrapper.from_config(model, cfg)
+        data = {"num_depth": 48, "interval_scale": 4.0, "layout": "projection"}
+    ds = open_dataset(job["data"], num_views=job["views"], extra_views=cfg.photo_views, **data)
+    idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]
+    batches = [to_device(torch.utils.data.default_collate([ds[i]]), torch.device("cpu")) for i in idx]
+    return model, tta, batches
+
+
+def _call(mode: str, model, tta, b: dict, views: int):
+    from mvstta.cli._common import predict
+
+    if mode == "plain":
+        return predict(model, "casmvsnet" if isinstance(b["proj_matrices"], dict) else "mvsnet", b, views)
+    return tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+
+
+def child_time(job: dict) -> dict:
+    model, tta, batches = _setup(job)
+    times: dict[str, list[float]] = {"plain": [], "tta": []}
+    rejected = []
+    _call("tta", model, tta, batches[0], job["views"])  # warm-up
+    for _ in range(job["reps"]):
+        for b in batches:
+            for mode in ("plain", "tta"):
+                t0 = time.perf_counter()
+                out = _call(mode, model, tta, b, job["views"])
+                times[mode].append(time.perf_counter() - t0)
+                if mode == "tta":
+                    rejected.append(out["tta"]["rejected"])
+    n = len(batches)  # seconds per sample of each repetition: the mean over the samples
+    per_rep = {m: [statistics.fmean(v[r * n:(r + 1) * n]) for r in range(job["reps"])] for m, v in times.items()}
+    return {"per_rep": per_rep, "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads()}
+
+
+def child_memory(job: dict) -> dict:
+    model, tta, batches = _setup(job)
+    base = _vm("VmRSS")
+    for b in batches:
+        _call(job["mode"], model, tta, b, job["views"])
+    return {"peak_over_baseline_mb": _vm("VmHWM") - base, "baseline_mb": base}
+
+
+def child_meta(job: dict) -> dict:
+    from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
+    from mvstta._functional import set_adaptation_mode
+    from mvstta.cli._common import to_device
+    from mvstta.data import open_dataset
+    from mvstta.losses import CascadeDepthLoss
+    from mvstta.models import load_checkpoint
+
+    model, _ = load_checkpoint("casmvsnet-cpu-baseline")
+    ds = open_dataset(job["data"], num_views=3, extra_views=2, num_depth=192)
+    idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]
+    batch = to_device(torch.utils.data.default_collate([ds[i] for i in idx[:2]]), torch.device("cpu"))
+    loss_fn = CascadeDepthLoss()
+    mode = job["mode"]
+    if mode == "supervised":
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-5)
+
+        def step() -> None:
+            loss = loss_fn(model(batch["imgs"][:, :3], {k: v[:, :3] for k, v in batch["proj_matrices"].items()},
+                                 batch["depth_values"]), batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    else:
+        set_adaptation_mode(model)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-5)
+        stages = "per-stage" in mode
+        inner = TTAConfig(steps=1, lr=0.003 if stages else 0.03, model_views=3, photo_views=2,
+                          params=None if stages else r"^cost_regularization\.2\.",
+                          photo_stages=["stage1", "stage2", "stage3"] if stages else None)
+        trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
+                                             first_order=mode.startswith("first"))
+
+        def step() -> None:
+            trainer.step(batch)
+    step()  # warm-up
+    secs = []
+    for _ in range(job["reps"]):
+        t0 = time.perf_counter()
+        step()
+        secs.append(time.perf_counter() - t0)
+    return {"seconds": secs, "threads": torch.get_num_threads()}
+
+
+# ----------------------------------------------------------------------------------------------- parent side
+def run_child(job: dict, cache: Path) -> dict:
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    res = subprocess.run([sys.executable, __file__, "--child", json.dumps(job)], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"child {job} failed:\n{res.stderr[-3000:]}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(out))
+    print(f"{job.get('kind')} {job.get('backbone', '')} {job.get('size', '')} {job.get('views', '')} "
+          f"{job.get('mode', '')}: {out}", flush=True)
+    return out
+
+
+def med(v: list[float]) -> str:
+    return f"{statistics.median(v):.3f} ({min(v):.3f}–{max(v):.3f})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/tta_cost"))
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "cost_scaling.md")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    warnings.simplefilter("ignore", UserWarning)
+    if args.child:
+        job = json.loads(args.child)
+        print(json.dumps({"time": child_time, "memory": child_memory, "meta": child_meta}[job["kind"]](job)))
+        return
+    rows = []
+    for backbone, size, views in CONFIGS:
+        d = str(data_dir(args.work, size))
+        key = f"{backbone}_{size[0]}x{size[1]}_N{views}"
+        job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps}
+        t = run_child({**job, "kind": "time"}, args.work / "runs" / f"time_{key}.json")
+        mem = {m: run_child({**job, "kind": "memory", "mode": m}, args.work / "runs" / f"mem_{key}_{m}.json")
+               for m in ("plain", "tta")}
+        rows.append((backbone, size, views, t, mem))
+    meta_data = str(data_dir(args.work, (96, 128)))
+    meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2},
+                         args.work / "runs" / f"meta_{m.replace(' ', '_').replace(',', '')}.json")
+            for m in META_MODES}
+    write_page(args, rows, meta)
+
+
+def write_page(args, rows, meta) -> None:
+    from mvstta import TTAWrapper
+
+    cfg = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
+    threads = {r[3]["threads"] for r in rows}
+    lines = [
+        "# How the cost of adaptation scales",
+        "",
+        f"Generated by `python benchmarks/tta_cost.py --reps {args.reps}` on {datetime.date.today()}, "
+        f"{platform.machine()}, 2 CPU cores, `torch.get_num_threads()` = {', '.join(map(str, sorted(threads)))}, "
+        f"torch {torch.__version__} (each configuration in its own process; cached ones are not rerun). "
+        + __doc__.split("\n\n")[2].replace("\n", " ").replace("``", "`"),
+        "",
+        f"CasMVSNet-cpu adapts every sample with the shipped steps: {cfg.steps} guarded steps, lr {cfg.lr:g}, all "
+        f"parameters, per-stage photometric loss, {cfg.photo_views} extra source views for the loss.",
+        "",
+        "## Seconds per sample",
+        "",
+        "| backbone | size | N views (+ loss views) | plain s / sample | TTA s / sample | TTA / plain | "
+        "rejected per sample | peak memory over baseline, plain → TTA (MiB) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for backbone, size, views, t, mem in rows:
+        p, a = t["per_rep"]["plain"], t["per_rep"]["tta"]
+        extra = cfg.photo_views if backbone == "casmvsnet-cpu" else MVSNET_TTA["photo_views"]
+        lines.append(f"| {backbone} | {size[0]}×{size[1]} | {views} (+{extra}) | {med(p)} | {med(a)} | "
+                     f"{statistics.median(a) / statistics.median(p):.1f}× | {t['rejected']:.1f} | "
+                     f"{mem['plain']['peak_over_baseline_mb']:.0f} → {mem['tta']['peak_over_baseline_mb']:.0f} |")
+    sup = statistics.median(meta["supervised"]["seconds"])
+    lines += ["", "## A meta-iteration against a supervised iteration (CasMVSNet-cpu, batch 2, 96×128)", "",
+              "| iteration | s / iteration | ratio to supervised |", "|---|---|---|"]
+    for m in META_MODES:
+        s = meta[m]["seconds"]
+        lines.append(f"| {m} | {med(s)} | {statistics.median(s) / sup:.1f}× |")
+    discussion = ROOT / "benchmarks" / "tta_cost_discussion.md"
+    if discussion.is_file():
+        lines += ["", discussion.read_text().strip()]
+    lines += ["", "Commands run for the data (WORK is `--work`):", "", "```", *sorted(set(COMMANDS)), "```", ""]
+    args.out.write_text("\n".join(lines))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
