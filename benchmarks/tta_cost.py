@@ -13,8 +13,9 @@ its adaptation settings, every sample adapting (the cost of one adapting sample)
 model (no MVSNet checkpoint is shipped; its cost does not depend on the weights except through the guard's
 rejections) with 2 guarded steps at lr 0.001 on all parameters. Meta-iterations: CasMVSNet-cpu from the
 shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inner step, alpha 0.03, last
-regulariser) and the per-stage one (all parameters, every stage scored), second and first order, against a
-supervised iteration of the same batch.
+regulariser) and the per-stage one (all parameters, every stage scored), second and first order, the samples
+one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), against a supervised iteration of the same
+batch.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2}
 CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("casmvsnet-cpu", (96, 128), 5),
            ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]
 META_MODES = ["supervised", "second order, last regulariser", "first order, last regulariser",
-              "second order, per-stage", "first order, per-stage"]
+              "second order, per-stage", "first order, per-stage", "second order, last regulariser, vectorized",
+              "first order, last regulariser, vectorized"]
 COMMANDS: list[str] = []
 
 
@@ -153,7 +155,7 @@ def child_meta(job: dict) -> dict:
                           params=None if stages else r"^cost_regularization\.2\.",
                           photo_stages=["stage1", "stage2", "stage3"] if stages else None)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
-                                             first_order=mode.startswith("first"))
+                                             first_order=mode.startswith("first"), vectorize="vectorized" in mode)
 
         def step() -> None:
             trainer.step(batch)

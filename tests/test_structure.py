@@ -16,7 +16,7 @@ LAYERS = [
     {"losses"},
     {"adapters"},
     {"_functional", "_inner_loop", "models"},
-    {"_guard"},
+    {"_guard", "_vectorized"},
     {"tta", "meta"},
     {"cli"},
     {"__main__"},  # python -m mvstta: the command line

@@ -137,6 +137,7 @@ def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) ->
 def photometric_objective(
     photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any,
     coverage: list[float] | None = None, resized: dict[tuple[int, int], Tensor] | None = None,
+    check_finite: bool = True,
 ) -> Tensor | None:
     """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
 
@@ -155,6 +156,8 @@ def photometric_objective(
         resized: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`, whose first step is this
             resize), the images resized to each scored depth's size, filled on first use: the images do not
             change between the steps of one sample.
+        check_finite: ``False`` skips the finiteness check (a data-dependent branch, which ``torch.func.vmap``
+            cannot take): a non-finite depth then gives a non-finite loss.
     """
     total = None
     with input_checks(False):
@@ -162,7 +165,7 @@ def photometric_objective(
             if target.depth.dim() != 3:
                 raise ValueError(f"the scored depth has shape {tuple(target.depth.shape)}; expected (B, h, w) "
                                  "(a (B, 1, h, w) output needs an adapter that squeezes the channel)")
-            if not bool(torch.isfinite(target.depth).all()):
+            if check_finite and not bool(torch.isfinite(target.depth).all()):
                 return None
             if coverage is not None:
                 coverage.append(covered_share(target))
@@ -236,6 +239,7 @@ class InnerLoop:
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
         self.track_coverage = False
+        self.check_finite = True  # False under vmap (see photometric_objective)
         self._resized: dict[tuple[int, int], Tensor] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
             else None
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
@@ -256,7 +260,7 @@ class InnerLoop:
         """The photometric objective of ``outputs`` over every view of the task."""
         cov: list[float] | None = [] if self.track_coverage else None
         loss = photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
-                                     self.task.proj_matrices, cov, self._resized)
+                                     self.task.proj_matrices, cov, self._resized, self.check_finite)
         self.coverage = sum(cov) / len(cov) if cov else None
         return loss
 

@@ -12,6 +12,7 @@ import dataclasses
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from ._checks import input_checks
 from ._functional import ParamSpec, select_parameter_names
 from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages
 from ._nested import sample_of
+from ._vectorized import meta_losses
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig
 
@@ -52,6 +54,11 @@ class MetaAuxTrainer:
         params: which parameters the inner loop adapts (as :class:`~mvstta.TTAWrapper`); all parameters in
             ``optimizer`` receive the outer gradient.
         model_views: ``N``, the views the model sees (inner and outer); the photometric loss sees all.
+        vectorize: run the inner loops of a meta-batch as one batched computation (``torch.func.vmap`` over
+            the samples: one forward per step with per-sample parameters) instead of one sample after another;
+            the same meta-gradient up to float rounding. Models, adapters or losses that ``vmap`` cannot run
+            (data-dependent Python branches, batch norm updating its statistics) fall back to the loop with
+            one warning.
 
     The inner-loop keywords make the trainer's :class:`~mvstta.TTAConfig` (``trainer.inner``), saved with its
     state; :meth:`from_config` builds the trainer from one instead. The inner steps are those of
@@ -91,6 +98,7 @@ class MetaAuxTrainer:
         model_views: int | None = None,
         learn_step_sizes: bool = False,
         step_size_lr: float | None = None,
+        vectorize: bool = False,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         try:
@@ -100,26 +108,26 @@ class MetaAuxTrainer:
             field, _, rest = str(e).partition(" ")
             raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr)
+                    step_size_lr, vectorize)
 
     @classmethod
     def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                     optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
                     adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
-                    step_size_lr: float | None = None) -> MetaAuxTrainer:
+                    step_size_lr: float | None = None, vectorize: bool = False) -> MetaAuxTrainer:
         """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``)."""
         if not isinstance(inner, TTAConfig):
             raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
         self = cls.__new__(cls)
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr)
+                    step_size_lr, vectorize)
         return self
 
     def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
                adapter: ModelAdapter | None, learn_step_sizes: bool = False,
-               step_size_lr: float | None = None) -> None:
+               step_size_lr: float | None = None, vectorize: bool = False) -> None:
         self.model = model
         self.photo_loss = photo_loss
         self.primary_loss = primary_loss
@@ -129,6 +137,7 @@ class MetaAuxTrainer:
         self.adapter = with_photo_stages(adapter, inner.photo_stages)
         self.param_names = select_parameter_names(model, inner.params)
         self.step_count = 0
+        self.vectorize = bool(vectorize)
         self.log_step_sizes: dict[str, nn.Parameter] = {}
         if learn_step_sizes:
             self._learn_step_sizes(step_size_lr)
@@ -174,13 +183,24 @@ class MetaAuxTrainer:
         named = dict(self.model.named_parameters())
         inner_sums, inner_counts = [0.0] * steps, [0] * steps
         primary_total, skipped_inner, skipped_outer = 0.0, 0, 0
-        for b in range(B):
+        vectorized = self._vectorized(adapter, batch) if self.vectorize else None
+        if vectorized is not None and not (bool(vectorized[2].all()) and bool(torch.isfinite(vectorized[0]).all())):
+            # a sample with a non-finite loss or gradient: its graph would carry NaN into theta's shared
+            # gradient (0 * NaN), so this meta-batch runs in the loop, which leaves that sample out exactly
+            vectorized = None
+        if vectorized is not None:
+            primary, values, _ = vectorized
+            for k in range(steps):
+                inner_sums[k], inner_counts[k] = float(values[:, k].sum()), B
+            total = primary.sum()
+            total.backward()
+            primary_total = float(total.detach())
+        for b in range(B if vectorized is None else 0):
             sample = sample_of(batch, b, B)
             with input_checks(False):
                 task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                                sample.get("model_kwargs"), self.inner.model_views)
-            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr,
-                             step_sizes={k: v.exp() for k, v in self.log_step_sizes.items()} or self.inner.step_sizes,
+            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
                              rule=self.inner.step_rule)
             phi = {k: named[k] for k in self.param_names}
             for k in range(steps):
@@ -206,6 +226,25 @@ class MetaAuxTrainer:
                     seconds=time.perf_counter() - start)
         self._last_all_skipped = skipped_outer == B
         return logs
+
+    def _vectorized(self, adapter: ModelAdapter, batch: Mapping) -> tuple[Tensor, Tensor, Tensor] | None:
+        """The meta-batch's losses from one vectorised computation (:mod:`mvstta._vectorized`), or ``None``
+        when ``torch.func.vmap`` cannot run this model, adapter or loss: then (with one warning) the trainer
+        runs its samples one after another from now on."""
+        try:
+            with input_checks(False):
+                return meta_losses(self.model, self.photo_loss, self.primary_loss, adapter, batch, self.inner,
+                                   self.param_names, self._step_sizes(), self.first_order)
+        except RuntimeError as e:  # vmap's refusals are RuntimeErrors; a real error recurs in the loop
+            self.vectorize = False  # (nothing was backpropagated: the forward failed)
+            first = str(e).strip().splitlines()[0][:300]
+            warnings.warn(f"MetaAuxTrainer(vectorize=True): torch.func.vmap cannot run this model or loss "
+                          f"({first}); the samples of each meta-batch run one after another instead",
+                          stacklevel=4)
+            return None
+
+    def _step_sizes(self) -> dict[str, Any] | None:
+        return {k: v.exp() for k, v in self.log_step_sizes.items()} or self.inner.step_sizes
 
     def step(self, batch: Mapping) -> dict[str, float]:
         """One meta-iteration of Alg. 1 on ``batch``: zero grads, meta-gradient, optimizer step."""

@@ -64,6 +64,9 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--alpha", type=float, default=1e-4, help="inner learning rate")
     p.add_argument("--beta", type=float, default=1e-4, help="outer (meta) learning rate, Adam")
     p.add_argument("--first-order", action="store_true", help="drop second-order terms")
+    p.add_argument("--vectorize", action="store_true",
+                   help="run a meta-batch's inner loops as one torch.func.vmap computation (same meta-gradient up "
+                        "to float rounding; falls back to one sample after another where vmap cannot run)")
     p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
     p.add_argument("--step-rule", default="sgd", choices=["sgd", "relative"],
                    help="inner step rule: sgd (phi - alpha g) or relative (phi - alpha |phi| g/|g| per tensor)")
@@ -152,7 +155,8 @@ def run_meta(args: argparse.Namespace) -> int:
     config = {"command": "meta-train", "backbone": backbone, "init": str(Path(args.init).resolve()),
               "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
               "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
-              "first_order": args.first_order, "params": args.params, "top_k": args.top_k, "loss": loss_name,
+              "first_order": args.first_order, "vectorize": args.vectorize, "params": args.params,
+              "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
               "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
               "photo_stages": args.photo_stages,
@@ -173,7 +177,7 @@ def run_meta(args: argparse.Namespace) -> int:
                           top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule,
                           photo_stages=args.photo_stages)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
-                                             inner, first_order=args.first_order,
+                                             inner, first_order=args.first_order, vectorize=args.vectorize,
                                              adapter=get_backbone(backbone).adapter(),
                                              learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr)
         TTAConfig(steps=args.tta_steps)  # checked before the work starts

@@ -44,6 +44,18 @@ def _check_pair(est: Tensor, gt: Tensor, mask: Tensor, where: str) -> None:
         )
 
 
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """The mean of ``values`` where the boolean ``mask`` is set (0, with the graph kept, where it is nowhere
+    set). Without indexing or a data-dependent branch, so that it runs under ``torch.func.vmap`` (vectorised
+    meta-training); values outside the mask, finite or not, do not enter the result or its gradient.
+
+    Example:
+        >>> masked_mean(torch.tensor([1.0, 2.0, float("nan")]), torch.tensor([True, True, False]))
+        tensor(1.5000)
+    """
+    return torch.where(mask, values, 0.0).sum() / mask.sum().clamp_min(1)
+
+
 class _StagewiseDepthLoss(nn.Module):
     """Sum over supervised stages of ``weight * term(stage outputs, gt, mask)``."""
 
@@ -93,8 +105,7 @@ class CascadeDepthLoss(_StagewiseDepthLoss):
     def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
         est = out["depth"]
         _check_pair(est, gt, mask, where)
-        m = mask > 0.5
-        return F.smooth_l1_loss(est[m], gt[m], reduction="mean") if bool(m.any()) else est.sum() * 0.0
+        return masked_mean(F.smooth_l1_loss(est, gt, reduction="none"), mask > 0.5)
 
 
 def expectation_depth(prob_volume: Tensor, depth_values: Tensor) -> Tensor:
@@ -138,8 +149,7 @@ class ExpectationDepthLoss(_StagewiseDepthLoss):
             raise ValueError(f"{where} outputs lack 'prob_volume'/'depth_values', got {sorted(out)}")
         est = expectation_depth(out["prob_volume"], out["depth_values"])
         _check_pair(est, gt, mask, where)
-        m = mask > 0.5
-        return (est[m] - gt[m]).abs().mean() if bool(m.any()) else est.sum() * 0.0
+        return masked_mean((est - gt).abs(), mask > 0.5)
 
 
 class HypothesisCrossEntropyLoss(_StagewiseDepthLoss):
@@ -172,9 +182,6 @@ class HypothesisCrossEntropyLoss(_StagewiseDepthLoss):
         _check_pair(prob[:, 0], gt, mask, where)
         target = (hyp - gt[:, None]).abs().argmin(1)  # (B, h, w)
         inside = (gt >= hyp[:, 0]) & (gt <= hyp[:, -1])
-        m = (mask > 0.5) & inside
-        if not bool(m.any()):
-            return prob.sum() * 0.0
         logp = torch.log(prob.clamp_min(1e-12))
         picked = torch.gather(logp, 1, target[:, None])[:, 0]
-        return -picked[m].mean()
+        return -masked_mean(picked, (mask > 0.5) & inside)

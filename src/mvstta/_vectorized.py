@@ -1,0 +1,84 @@
+"""Vectorised meta-iterations (private): the per-sample inner loops of a meta-batch as one batched computation.
+
+:class:`~mvstta.MetaAuxTrainer` (``vectorize=True``) runs the same functional steps as its per-sample loop,
+:class:`~mvstta._inner_loop.InnerLoop`'s ``outputs``, ``loss`` and ``update``, inside ``torch.func.vmap`` over
+the samples, so that the model runs once per step on the whole meta-batch with per-sample parameters. It needs
+a model, adapter and losses without data-dependent Python control flow or in-place updates of unbatched buffers
+(e.g. batch norm in training mode); where ``vmap`` refuses them the trainer falls back to the loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.func import grad, vmap
+
+from ._inner_loop import InnerLoop, Task
+from ._nested import map_nested
+from .adapters.base import ModelAdapter
+from .config import TTAConfig
+
+
+def batched_tensors(batch: Mapping, size: int) -> dict[str, Any]:
+    """The entries of ``batch`` that are tensors (or mappings of tensors) with leading dimension ``size``: what
+    ``vmap`` maps over. Other entries (scene names, scalars) are left out."""
+
+    def ok(x: Any) -> bool:
+        if isinstance(x, Mapping):
+            return bool(x) and all(ok(v) for v in x.values())
+        return isinstance(x, Tensor) and x.dim() > 0 and x.shape[0] == size
+
+    return {k: v for k, v in batch.items() if ok(v)}
+
+
+def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[[Mapping, Mapping], Tensor],
+                adapter: ModelAdapter, batch: Mapping, inner: TTAConfig, param_names: list[str],
+                step_sizes: Mapping[str, Any] | None, first_order: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Per sample of ``batch``: the primary loss after the inner steps ``(B,)``, the photometric loss before each
+    step ``(B, steps)`` and whether that step was taken ``(B, steps)`` (a non-finite loss or gradient leaves the
+    sample's parameters where they were, as the loop stops there; but its graph then holds NaN, which a
+    backward pass would carry into ``theta``'s gradient: the trainer reruns such a meta-batch in the loop).
+    Differentiable back to ``theta`` (the model's parameters), through the inner steps unless ``first_order``.
+    """
+    named = dict(model.named_parameters())
+    theta = {k: named[k] for k in param_names}
+    fixed = {k: v for k, v in named.items() if k not in theta}
+    fixed.update(dict(model.named_buffers()))
+    n = inner.model_views
+    B = batch["imgs"].shape[0]
+
+    def per_sample(theta: dict[str, Tensor], data: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
+        sample = map_nested(lambda t: t[None], data)  # the batch dimension vmap took away, of size 1
+        imgs, proj = sample["imgs"], sample["proj_matrices"]
+        m = n if n is not None else imgs.shape[1]
+        task = Task(adapter, imgs, proj, sample["depth_values"], dict(sample.get("model_kwargs", {})),
+                    imgs[:, :m], adapter.select_views(proj, m))
+        loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule)
+        loop.check_finite = False  # a data-dependent check: non-finite steps are masked below instead
+
+        def objective(params: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+            loss = loop.loss(loop.outputs(params))
+            return loss, loss.detach()
+
+        phi, values, taken = theta, [], []
+        for _ in range(inner.steps):
+            g, value = grad(objective, has_aux=True)(phi)
+            grads = [g[k].detach() if first_order else g[k] for k in phi]
+            ok = torch.isfinite(value) & torch.stack([torch.isfinite(x).all() for x in grads]).all()
+            if taken:
+                ok = ok & taken[-1]  # the loop stops at the first step it cannot take
+            new = loop.update(phi, grads)
+            phi = {k: torch.where(ok, new[k], phi[k]) for k in phi}
+            values.append(value)
+            taken.append(ok)
+        primary = primary_loss(loop.outputs(phi), sample)
+        empty = primary.new_zeros(0)
+        return (primary, torch.stack(values) if values else empty,
+                torch.stack(taken) if taken else empty.bool())
+
+    primary, values, taken = vmap(per_sample, in_dims=(None, 0), randomness="error")(
+        theta, batched_tensors(batch, B))
+    return primary, values, taken
