@@ -3,15 +3,16 @@ Writes docs/scene_adaptation.md.
 
     python benchmarks/scene_adaptation.py [--work /tmp/scene] [--ks 1 2 3 4] [--ship]
 
-The shipped meta-trained CasMVSNet-cpu with its own adaptation settings; ``per-sample`` is that setting as
-shipped (every sample adapts from theta, the paper), ``scene K`` the same steps on each scene's first K
+The shipped meta-trained CasMVSNet-cpu with its adaptation steps; ``per-sample``: every sample adapts from
+theta (the paper), ``scene K``: the same steps on each scene's first K
 samples only (``TTAConfig(scene_samples=K, episodic=False)``, ``mvstta eval --scene-samples K``; ``--ship``
-stores the chosen K in the shipped checkpoint). Scenes: the
-four shifted procedural domains at 96x128 with 16 views each (every view is a reference view once): 5
-validation scenes per domain (seeds 2000+) choose K (the cheapest whose gain is at least 90 % of per-sample
-adaptation's), 10 test scenes (seeds 3000+) report it, and 2 scenes per domain with 49 views (DTU's count;
-seeds 3100+) show the cost on a scene of that size. Every scene runs each mode one after the other, so the
-time ratios are measured side by side. Results are cached per scene in WORK, so an interrupted run continues.
+stores the chosen K in the shipped checkpoint). Scenes: the four shifted procedural domains at 96x128 with 16
+views each (every view is a reference view once): 5 validation scenes per domain (seeds 2000+) choose K (the
+cheapest whose gain is at least 90 % of per-sample adaptation's), 10 test scenes (seeds 3000+) report it, and
+2 scenes per domain with 49 views (DTU's count; seeds 3100+) show the cost on a scene of that size. Every
+scene runs each mode one after the other, so the time ratios are measured side by side. On the test scenes the
+shipped supervised model also runs, plain and with the same adaptation (the paper's Table 4 with every view a
+reference view). Results are cached per scene in WORK, so an interrupted run continues.
 """
 
 from __future__ import annotations
@@ -36,12 +37,14 @@ from mvstta import TTAWrapper  # noqa: E402
 from mvstta.cli._common import ground_truth, predict, to_device  # noqa: E402
 from mvstta.data import open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
+from mvstta.models import load_checkpoint  # noqa: E402
 
 CHECKPOINT = "casmvsnet-cpu-meta"
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
 #: split -> (seed, scenes per domain, views per scene)
 SPLITS = {"val": (2000, 5, 16), "test": (3000, 10, 16), "long": (3100, 2, 49)}
 COMMANDS: list[str] = []
+SUPERVISED = "supervised "  # mode prefix: the shipped supervised model instead of the meta-trained one
 
 
 def make_data(work: Path) -> None:
@@ -60,6 +63,7 @@ def run_scene(tta: TTAWrapper, batches: list[dict], mode: str, scene: str) -> li
     """Per-sample rel and seconds of one mode over one scene's samples (in the dataset's order)."""
     cfg = tta.config
     rows = []
+    mode = mode.removeprefix(SUPERVISED)
     for b in batches:
         t0 = time.perf_counter()
         if mode == "plain":
@@ -92,10 +96,7 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
         if missing:
             batches = [to_device(torch.utils.data.default_collate([ds[i]]), torch.device("cpu")) for i in idx]
             for m in missing:
-                k = int(m.split()[1]) if m.startswith("scene") else None
-                tta = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True) if k is None else \
-                    TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=k, episodic=False)
-                cached[m] = run_scene(tta, batches, m, scene)
+                cached[m] = run_scene(wrapper(m), batches, m, scene)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(cached))
             print(f"{split} {scene}: " + ", ".join(
@@ -103,6 +104,17 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
         for m in modes:
             results[m][scene] = cached[m]
     return results
+
+
+def wrapper(mode: str) -> TTAWrapper:
+    """The wrapper a mode runs: the shipped meta-trained model (or, with the ``supervised`` prefix, the shipped
+    supervised one) with the meta checkpoint's steps, per sample or per scene (``scene K``)."""
+    name = mode.removeprefix(SUPERVISED)
+    k = int(name.split()[1]) if name.startswith("scene") else None
+    tta = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=k, episodic=k is None)
+    if mode.startswith(SUPERVISED):
+        tta = TTAWrapper.from_config(load_checkpoint("casmvsnet-cpu-baseline")[0], tta.config)
+    return tta
 
 
 def scene_rel(rows: list[dict]) -> float:
@@ -162,6 +174,37 @@ def table(res: dict, modes: list[str]) -> list[str]:
     return lines
 
 
+def domain_means(res: dict, mode: str) -> dict[str, float]:
+    by: dict[str, list[float]] = {}
+    for s, rows in res[mode].items():
+        by.setdefault(domain_of(s), []).append(scene_rel(rows))
+    return {d: statistics.fmean(v) for d, v in by.items()}
+
+
+def table4(res: dict, k: str) -> list[str]:
+    """The paper's Table 4 on these scenes: baseline, meta-trained without adaptation, adaptation without meta-
+    training, the full framework; per sample and per scene (``k``: the chosen ``scene K`` mode)."""
+    base = SUPERVISED + "plain"
+    rows = [("supervised baseline", base), ("meta-trained, no adaptation", "plain"),
+            ("adaptation without meta-training, per sample", SUPERVISED + "per-sample"),
+            (f"adaptation without meta-training, {k}", SUPERVISED + k),
+            ("full framework, per sample", "per-sample"), (f"full framework, {k} (shipped)", k)]
+    doms = list(domain_means(res, base))
+    lines = ["| method | mean rel | " + " | ".join(doms) + " | Δ vs baseline | Δ vs baseline, % |",
+             "|---|---|" + "---|" * len(doms) + "---|---|"]
+    b = mean_rel(res, base)
+    for name, mode in rows:
+        dm = domain_means(res, mode)
+        delta = "" if mode == base else fmt(paired(res, mode, base), 3)
+        pct = "" if mode == base else f"{(mean_rel(res, mode) - b) / b:+.0%}"
+        lines.append(f"| {name} | {mean_rel(res, mode):.3f} | " + " | ".join(f"{dm[d]:.3f}" for d in doms)
+                     + f" | {delta} | {pct} |")
+    lines += ["", f"The adaptation steps themselves (full framework against the meta-trained model without "
+              f"adaptation, paired over scenes): per sample {fmt(paired(res, 'per-sample', 'plain'), 3)}, "
+              f"{k} {fmt(paired(res, k, 'plain'), 3)}."]
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/scene"))
@@ -177,7 +220,8 @@ def main() -> None:
     val = run_split(args.work, "val", val_modes)
     k = choose(val, args.ks)
     picked = [f"scene {k}"] if k is not None else [f"scene {max(args.ks)}"]
-    test = run_split(args.work, "test", ["plain", "per-sample", *picked])
+    table4 = [SUPERVISED + m for m in ("plain", "per-sample", *picked)]
+    test = run_split(args.work, "test", ["plain", "per-sample", *picked, *table4])
     long = run_split(args.work, "long", ["plain", "per-sample", *picked])
     timed = sum(r["seconds"] for res in (val, test, long) for scenes in res.values() for rows in scenes.values()
                 for r in rows)
@@ -234,6 +278,10 @@ def write_page(args, val, val_modes, test, long, picked, k, minutes) -> None:
         f"{SPLITS['test'][0]}+)",
         "",
         *table(test, ["plain", "per-sample", *picked]),
+        "",
+        "### Table 4 on the test scenes (every view a reference view; mean rel, %)",
+        "",
+        *table4(test, picked[0]),
         "",
         f"## Scenes of DTU's size: {SPLITS['long'][1]} scenes per domain, {SPLITS['long'][2]} views each "
         f"(seeds {SPLITS['long'][0]}+)",

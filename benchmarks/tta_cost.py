@@ -41,7 +41,8 @@ CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("c
            ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]
 META_MODES = ["supervised", "second order, last regulariser", "first order, last regulariser",
               "second order, per-stage", "first order, per-stage", "second order, last regulariser, vectorized",
-              "first order, last regulariser, vectorized"]
+              "first order, last regulariser, vectorized", "second order, per-stage, vectorized",
+              "first order, per-stage, vectorized"]
 COMMANDS: list[str] = []
 
 

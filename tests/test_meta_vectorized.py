@@ -41,10 +41,11 @@ def _grads(model, batch, vectorize, loss=None, **kw):
 
 
 @pytest.mark.parametrize("first_order", [False, True])
-def test_vectorized_meta_gradient_equals_the_loops(first_order):
+@pytest.mark.parametrize("params", [LAST, None], ids=["last-regulariser", "all"])
+def test_vectorized_meta_gradient_equals_the_loops(first_order, params):
     model, batch = _model(), _batch()
-    loop, loop_logs, _ = _grads(model, batch, False, first_order=first_order)
-    vec, vec_logs, trainer = _grads(model, batch, True, first_order=first_order)
+    loop, loop_logs, _ = _grads(model, batch, False, first_order=first_order, params=params)
+    vec, vec_logs, trainer = _grads(model, batch, True, first_order=first_order, params=params)
     assert trainer.vectorize  # it did run vectorised
     assert sorted(loop) == sorted(vec) and len(loop) > 10
     for k in loop:

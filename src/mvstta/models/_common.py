@@ -41,6 +41,10 @@ def homography_warp(src_fea: Tensor, src_proj: Tensor, ref_proj: Tensor, depth_h
         z = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))
         uv = pts[:, :2] / z
         grid = torch.stack((uv[:, 0] / ((w - 1) / 2) - 1, uv[:, 1] / ((h - 1) / 2) - 1), dim=-1)  # (B, D, h*w, 2)
+    # torch.cat of the one tensor: a copy whose layout grid_sample's vmap batching rule sizes correctly (under
+    # torch.func.vmap, a conv output with per-sample weights came out with twice the batch: vectorised meta-
+    # training with adapting features); outside vmap it is a copy of the features
+    src_fea = torch.cat([src_fea])
     warped = F.grid_sample(src_fea, grid.reshape(B, D * h, w, 2), mode="bilinear", padding_mode="zeros",
                            align_corners=align_corners)
     return warped.reshape(B, C, D, h, w)
