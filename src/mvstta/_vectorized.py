@@ -16,7 +16,8 @@ import torch
 from torch import Tensor, nn
 from torch.func import grad, vmap
 
-from ._inner_loop import InnerLoop, Task
+from ._checks import input_checks
+from ._inner_loop import InnerLoop, prepare
 from ._nested import map_nested
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
@@ -47,15 +48,13 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
     theta = {k: named[k] for k in param_names}
     fixed = {k: v for k, v in named.items() if k not in theta}
     fixed.update(dict(model.named_buffers()))
-    n = inner.model_views
     B = batch["imgs"].shape[0]
 
     def per_sample(theta: dict[str, Tensor], data: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
         sample = map_nested(lambda t: t[None], data)  # the batch dimension vmap took away, of size 1
-        imgs, proj = sample["imgs"], sample["proj_matrices"]
-        m = n if n is not None else imgs.shape[1]
-        task = Task(adapter, imgs, proj, sample["depth_values"], dict(sample.get("model_kwargs", {})),
-                    imgs[:, :m], adapter.select_views(proj, m))
+        with input_checks(False):  # the trainer validated the whole batch; checks would branch on data
+            task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
+                           sample.get("model_kwargs"), inner.model_views)
         loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule)
         loop.check_finite = False  # a data-dependent check: non-finite steps are masked below instead
 

@@ -232,9 +232,8 @@ class MetaAuxTrainer:
         when ``torch.func.vmap`` cannot run this model, adapter or loss: then (with one warning) the trainer
         runs its samples one after another from now on."""
         try:
-            with input_checks(False):
-                return meta_losses(self.model, self.photo_loss, self.primary_loss, adapter, batch, self.inner,
-                                   self.param_names, self._step_sizes(), self.first_order)
+            return meta_losses(self.model, self.photo_loss, self.primary_loss, adapter, batch, self.inner,
+                               self.param_names, self._step_sizes(), self.first_order)
         except RuntimeError as e:  # vmap's refusals are RuntimeErrors; a real error recurs in the loop
             self.vectorize = False  # (nothing was backpropagated: the forward failed)
             first = str(e).strip().splitlines()[0][:300]
