@@ -214,7 +214,7 @@ class TTAWrapper(nn.Module):
 
     def reset(self) -> None:
         """Forget the carried-over adaptation (continual and per-scene modes): the next sample starts from
-        ``theta`` (and, with ``scene_samples``, adapts again): call it at every new scene."""
+        ``theta`` (and, with ``scene_samples``, adapts again; a call naming a new scene does this itself)."""
         self._state = None
         self._calls = 0
         self._scene: Hashable | None = None
