@@ -44,6 +44,8 @@ REL_GRID = [1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1]
 LEARNED_GRID = [0.1, 0.3, 1.0, 3.0, 10.0]  # factors on the learned step sizes
 LAST = r"^cost_regularization\.2\."
 STAGES = ["stage1", "stage2", "stage3"]
+#: the guard's sufficient decrease (Armijo's c): 0.5 never steps past the minimum along a step on a quadratic loss
+ARMIJO = 0.5
 COMMANDS: list[str] = []
 
 
@@ -160,9 +162,11 @@ def meta_stages(work: Path) -> Path:
 
 
 def cfg(**kw) -> TTAConfig:
-    """2 steps, N = 3, 2 extra source views; the loss-only guard unless ``max_coverage_drop`` is given (the
-    families measured before the coverage guard existed keep their meaning)."""
-    return TTAConfig(**{"steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None, **kw})
+    """2 steps, N = 3, 2 extra source views; the loss-only guard unless ``max_coverage_drop`` is given and no
+    sufficient-decrease condition unless ``sufficient_decrease`` is (the families measured before these checks
+    existed keep their meaning)."""
+    return TTAConfig(**{"steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None,
+                        "sufficient_decrease": 0.0, **kw})
 
 
 def meta_stages_variants() -> dict[str, tuple]:
@@ -194,6 +198,10 @@ def mvsnet_variants() -> dict[str, tuple]:
             out[f"{m}/plain/{a:g}"] = (m, cfg(lr=a, guard=False), a, "plain", False)
             out[f"{m}/guarded/{a:g}"] = (m, cfg(lr=a), a, "guarded", False)
             out[f"{m}/guarded-cov/{a:g}"] = (m, cfg(lr=a, max_coverage_drop=0.01), a, "guarded-cov", False)
+            out[f"{m}/cov-armijo/{a:g}"] = (m, cfg(lr=a, max_coverage_drop=0.01, sufficient_decrease=ARMIJO), a,
+                                            "cov-armijo", False)
+            out[f"{m}/cov-armijo6/{a:g}"] = (m, cfg(lr=a, max_coverage_drop=0.01, sufficient_decrease=ARMIJO,
+                                                    backtracks=6), a, "cov-armijo6", False)
         for a in REL_GRID:
             out[f"{m}/relative/{a:g}"] = (m, cfg(lr=a, step_rule="relative"), a, "relative", False)
     return out
@@ -211,6 +219,11 @@ def variants(models: dict[str, Path | str], learned: dict[str, float]) -> dict[s
             out[f"{m}/stages/{a:g}"] = (m, cfg(lr=a, photo_stages=STAGES), a, "stages", False)
             out[f"{m}/stages-cov/{a:g}"] = (m, cfg(lr=a, photo_stages=STAGES, max_coverage_drop=0.01), a,
                                             "stages-cov", False)
+            out[f"{m}/stages-armijo/{a:g}"] = (m, cfg(lr=a, photo_stages=STAGES, max_coverage_drop=0.01,
+                                                      sufficient_decrease=ARMIJO), a, "stages-armijo", False)
+            out[f"{m}/stages-armijo6/{a:g}"] = (m, cfg(lr=a, photo_stages=STAGES, max_coverage_drop=0.01,
+                                                       sufficient_decrease=ARMIJO, backtracks=6), a,
+                                                "stages-armijo6", False)
         for a in REL_GRID:
             out[f"{m}/relative/{a:g}"] = (m, cfg(lr=a, params=LAST, step_rule="relative"), a, "relative", False)
     out["meta-sgd/none"] = ("meta-sgd", None, None, "none", False)
@@ -224,7 +237,8 @@ def variants(models: dict[str, Path | str], learned: dict[str, float]) -> dict[s
 #: The test scenes see a subset (compute time): every validation-chosen setting, and for the curves four
 #: decades of alpha at half-decade gaps left out; the families that lose on validation are shown there.
 TEST_ALPHAS = {0.001, 0.01, 0.1, 1.0, 10.0}
-TEST_FAMILIES = {"none", "plain", "guarded", "stages-cov", "learned", "guarded-cov"}
+TEST_FAMILIES = {"none", "plain", "guarded", "stages-cov", "learned", "guarded-cov", "stages-armijo", "cov-armijo",
+                 "stages-armijo6", "cov-armijo6"}
 
 
 def on_test(name: str, table: dict, chosen_on_val: set[str]) -> bool:
@@ -233,9 +247,11 @@ def on_test(name: str, table: dict, chosen_on_val: set[str]) -> bool:
         return True
     if fam == "learned":
         return x in (1.0, 3.0)
+    if fam.endswith("armijo6"):  # the step scale that should not matter: every decade
+        return x in TEST_ALPHAS
     if m == "meta-stages" or (m.startswith("mvs") and fam == "guarded"):
         return False
-    if fam in ("stages-cov", "guarded-cov") or m.startswith("mvs"):
+    if fam in ("stages-cov", "guarded-cov", "stages-armijo", "cov-armijo") or m.startswith("mvs"):
         return fam in TEST_FAMILIES and x in TEST_ALPHAS - {1.0}
     return fam in TEST_FAMILIES and x in TEST_ALPHAS
 
@@ -256,7 +272,11 @@ FAMILIES = {"plain": ("o-", "plain SGD, α"), "guarded": ("s-", "guarded SGD, α
             "relative": ("^-", "guarded relative step, α"), "learned": ("d-", "guarded, learned sizes × factor"),
             "stages": ("v-", "guarded, per-stage loss, all parameters, α"),
             "stages-cov": ("P-", "guarded + coverage, per-stage loss, all parameters, α"),
-            "guarded-cov": ("x-", "guarded + coverage SGD, α")}
+            "guarded-cov": ("x-", "guarded + coverage SGD, α"),
+            "stages-armijo": ("*-", "guarded + coverage + sufficient decrease, per-stage loss, all parameters, α"),
+            "cov-armijo": ("D-", "guarded + coverage + sufficient decrease SGD, α"),
+            "stages-armijo6": ("h-", "as stages-armijo, 6 backtracks, α"),
+            "cov-armijo6": ("H-", "as cov-armijo, 6 backtracks, α")}
 
 
 def curve(test: dict, table: dict, m: str, fam: str) -> list[tuple[float, float]]:
@@ -269,19 +289,29 @@ def plot(path: Path, test: dict, table: dict, model_keys: list[str]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(model_keys), figsize=(4.2 * len(model_keys), 3.6))
-    for ax, m in zip(axes, model_keys):
+    cols = 3
+    rows = -(-len(model_keys) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows + 1.2), squeeze=False)
+    handles: dict[str, object] = {}
+    for ax, m in zip(axes.flat, model_keys):
+        none = mean_over(test[f"{m}/none"])
+        lows = [none]
         for fam, (style, label) in FAMILIES.items():
             pts = curve(test, table, m, fam)
             if pts:
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], style, label=label)
-        ax.axhline(mean_over(test[f"{m}/none"]), color="k", ls="--", lw=1, label="no adaptation")
+                (line,) = ax.plot([p[0] for p in pts], [p[1] for p in pts], style, label=label, ms=4)
+                handles.setdefault(label, line)
+                lows += [p[1] for p in pts]
+        handles.setdefault("no adaptation", ax.axhline(none, color="k", ls="--", lw=1, label="no adaptation"))
+        ax.set_ylim(min(lows) - 0.1 * none, 1.25 * none)  # plain steps far above: off the top
         ax.set_xscale("log")
         ax.set_xlabel("α (or factor on the learned step sizes)", fontsize=8)
+        ax.set_ylabel("mean rel, shifted test domains (%)", fontsize=8)
         ax.set_title(TITLES[m] + ", 2 steps", fontsize=9)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("mean rel, shifted test domains (%)")
-    fig.tight_layout()
+    for ax in list(axes.flat)[len(model_keys):]:
+        ax.axis("off")
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 1.1 / (3.4 * rows + 1.2), 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
@@ -289,6 +319,11 @@ def plot(path: Path, test: dict, table: dict, model_keys: list[str]) -> None:
 def worst_domain(res: dict, none: dict) -> float:
     return max(statistics.fmean(scene_means(res[d]).values()) - statistics.fmean(scene_means(none[d]).values())
                for d in SHIFTED)
+
+
+def worse_domains(res: dict, none: dict) -> str:
+    """The shifted domains where adaptation is worse than none with the paired 95 % interval above zero."""
+    return ", ".join(d for d in SHIFTED if paired(res, none, [d])[1] > 0) or "none"
 
 
 def validation_grid(val: dict, table: dict, m: str) -> list[str]:
@@ -309,14 +344,15 @@ def validation_grid(val: dict, table: dict, m: str) -> list[str]:
 def sensitivity_section(test: dict, table: dict, m: str) -> list[str]:
     none = test[f"{m}/none"]
     L = [f"### {TITLES[m]}", "", f"No adaptation: rel {fmt(pooled(none))}.", "",
-         "| family | α | rel | Δ vs no adaptation | worst shifted domain Δ | rejected steps per sample |",
-         "|---|---|---|---|---|---|"]
+         "| family | α | rel | Δ vs no adaptation | worst shifted domain Δ | domains worse (interval > 0) | "
+         "rejected steps per sample |",
+         "|---|---|---|---|---|---|---|"]
     for fam in FAMILIES:
         for a, _ in curve(test, table, m, fam):
             k = next(k for k in test if k.startswith(f"{m}/{fam}/") and table[k][2] == a)
             rej = statistics.fmean(r["rejected"] for d in SHIFTED for r in test[k][d])
             L.append(f"| {fam} | {a:g} | {mean_over(test[k]):.3f} | {fmt(paired(test[k], none), 3)} | "
-                     f"{worst_domain(test[k], none):+.3f} | {rej:.2f} |")
+                     f"{worst_domain(test[k], none):+.3f} | {worse_domains(test[k], none)} | {rej:.2f} |")
     return L + [""]
 
 

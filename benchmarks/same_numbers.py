@@ -67,6 +67,11 @@ def compare(a: Path, b: Path) -> list[tuple[str, object, object]]:
     return rows
 
 
+def same(x, y) -> bool:
+    """Equal, with NaN equal to NaN (the loss of a sample that did not adapt)."""
+    return x == y or (isinstance(x, float) and isinstance(y, float) and x != x and y != y)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", required=True, help="the revision to compare with (e.g. a commit before the change)")
@@ -82,9 +87,9 @@ def main() -> int:
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
     rows = compare(work / "base", work / "this")
-    differ = [r for r in rows if r[1] != r[2]]
+    differ = [r for r in rows if not same(r[1], r[2])]
     for name, x, y in rows:
-        print(f"{'SAME ' if x == y else 'DIFF '} {name}: {x} | {y}")
+        print(f"{'SAME ' if same(x, y) else 'DIFF '} {name}: {x} | {y}")
     print(f"\n{len(rows) - len(differ)} of {len(rows)} equal (base {args.base} | this checkout); runs in {work}")
     if args.work is None:
         shutil.rmtree(work, ignore_errors=True)

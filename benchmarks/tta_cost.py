@@ -35,7 +35,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
-MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2}
+MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2, "sufficient_decrease": 0.0}  # as measured
 #: (backbone, (h, w), model views N) of the timing table: views at 96x128, pixels at N = 3, and MVSNet-cpu
 CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("casmvsnet-cpu", (96, 128), 5),
            ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]

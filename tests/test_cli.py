@@ -97,6 +97,13 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
                "--num-depth", "32", "--no-files", "--tta-adapt-scale", "2") == 2  # out of (0, 1]: a one-line error
     assert "adapt_scale must be a float in (0, 1]" in capsys.readouterr().err
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--sufficient-decrease", "0.5") == 0
+    assert "sufficient_decrease=0.5 (option)" in capsys.readouterr().out
+    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["sufficient_decrease"] == 0.5
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--sufficient-decrease", "1") == 2
+    assert "sufficient_decrease must be a float in [0, 1)" in capsys.readouterr().err
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--tta-steps", "0") == 0
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out
     assert "tta_steps" not in json.loads((ev / "metrics.json").read_text())["samples"][0]

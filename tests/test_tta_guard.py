@@ -119,10 +119,45 @@ def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
     ({"step_sizes": {"scale": 0.0}}, "step_sizes must be finite and > 0"),
     ({"step_sizes": {"scale": float("nan")}}, "step_sizes must be finite and > 0"),
     ({"guard": "yes"}, "guard must be True or False"),
+    ({"sufficient_decrease": -0.1}, "sufficient_decrease must be a float in \\[0, 1\\)"),
+    ({"sufficient_decrease": 1.0}, "sufficient_decrease must be a float in \\[0, 1\\)"),
+    ({"sufficient_decrease": float("nan")}, "sufficient_decrease"),
+    ({"sufficient_decrease": True}, "sufficient_decrease"),
 ])
 def test_bad_guard_and_step_settings_raise_when_built(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TTAConfig(**kwargs)
+
+
+class _MeanDepthLoss(torch.nn.Module):
+    """A stand-in loss exactly quadratic in the toy's ``scale``: ``(mean depth - target)^2``."""
+
+    def __init__(self, target):
+        super().__init__()
+        self.target = target
+
+    def forward(self, depth, imgs, intrinsics, extrinsics):
+        return (depth.mean() - self.target) ** 2
+
+
+@pytest.mark.parametrize("c, scale, ratio", [(0.0, 1.0, -0.6), (0.5, 0.5, 0.2), (0.3, 0.5, 0.2), (0.1, 1.0, -0.6)])
+def test_sufficient_decrease_backtracks_a_step_that_overshoots_the_minimum(c, scale, ratio):
+    # L(s) = (m (s + corr) - t)^2 has curvature h = 2 m^2 in s; an SGD step of lr = 1.6 / h moves the residual
+    # r = m (s + corr) - t to (1 - 1.6) r = -0.6 r: the loss falls (0.36 L), so the plain guard keeps it, but it
+    # falls by less than c lr g^2 = 3.2 c L for c > 0.2; at half the step the residual is 0.2 r, the loss 0.04 L
+    # <= L - 1.6 c L for c <= 0.6. Armijo with c = 0.5 keeps steps up to the minimum along the step.
+    model, scene = _toy()
+    with torch.no_grad():
+        d0 = float(model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"].mean())
+    m, t = float(model.prior.mean()), float(scene["depth"]["stage3"].mean())
+    tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=1.6 / (2 * m * m), params=["scale"],
+                                                  max_coverage_drop=None, sufficient_decrease=c), _MeanDepthLoss(t))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = _run(tta, scene)
+    assert out["tta"]["step_scales"] == [scale] and out["tta"]["rejected"] == (scale < 1)
+    assert float(out["depth"].mean()) == pytest.approx(t + ratio * (d0 - t), rel=1e-9)
+    assert out["tta"]["loss"] == pytest.approx([(d0 - t) ** 2, (ratio * (d0 - t)) ** 2], rel=1e-9)
 
 
 def test_step_sizes_naming_unknown_parameters_raise_when_the_wrapper_is_built():
@@ -143,6 +178,18 @@ def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
     save_checkpoint(tmp_path / "bare.pt", TinyMVSNet(), "tiny", {})
     with pytest.raises(ValueError, match="holds no adaptation settings"):
         TTAWrapper.from_checkpoint(tmp_path / "bare.pt")
+
+
+def test_sufficient_decrease_defaults_on_but_settings_saved_without_it_keep_their_behaviour():
+    from mvstta.models import tta_config
+
+    assert TTAConfig().sufficient_decrease == 0.5
+    new = TTAConfig(steps=2, lr=0.03).to_dict()
+    assert tta_config({"tta": new}).sufficient_decrease == 0.5
+    old = {k: v for k, v in new.items() if k != "sufficient_decrease"}  # as mvstta wrote it before the field
+    assert tta_config({"tta": old}) == TTAConfig(steps=2, lr=0.03, sufficient_decrease=0.0)
+    # the shipped meta checkpoint was validated with the plain guard and reads back with it
+    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.sufficient_decrease == 0.0
 
 
 def test_photo_stages_score_every_stage_so_every_stage_adapts():

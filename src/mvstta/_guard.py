@@ -22,7 +22,8 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
                   losses: list[float], report: dict, step_ok: Callable[[str, dict], bool],
                   warn: Callable[[str], None]) -> tuple[dict | None, float | None]:
     """Up to ``config.steps`` steps from ``history[-1]`` that never raise the photometric loss (nor shrink the
-    covered area by more than ``config.max_coverage_drop``); a candidate's loss is computed anyway, for the
+    covered area by more than ``config.max_coverage_drop``, nor lower it by less than ``config.sufficient_decrease``
+    times the decrease the gradient predicts); a candidate's loss is computed anyway, for the
     next step's gradient, and its backward pass only when it is kept.
 
     Appends each kept iterate to ``history`` and the loss before it to ``losses``; counts rejections and step
@@ -49,7 +50,8 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
             else:
                 cand = leaves(cand)
                 c_loss, c_value, c_status = loop.evaluate(cand)
-            accepted = c_status == OK and c_value <= value and (
+            needed = c.sufficient_decrease and c.sufficient_decrease * predicted_decrease(history[-1], cand, grads)
+            accepted = c_status == OK and c_value <= value - needed and (
                 coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop)
             if accepted and not last:  # the backward only for a candidate that is kept
                 c_grads, c_status = loop.backward(c_loss, cand)
@@ -58,7 +60,7 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
                 break
             report["nonfinite"] |= c_status == NONFINITE
             report["rejected"] += 1
-            if c_status == OK:  # the loss rose, or the covered area shrank
+            if c_status == OK:  # the loss rose (or fell too little), or the covered area shrank
                 warn("rejected")
             scale *= c.backtrack_factor
         else:  # every retry was rejected: stay at the best iterate
@@ -69,6 +71,13 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
         value, grads, coverage = c_value, c_grads, loop.coverage
         out = c_out if last else None
     return out, value
+
+
+def predicted_decrease(params: dict[str, Tensor], cand: dict[str, Tensor], grads: list[Tensor]) -> float:
+    """``<g, params - cand>``: the decrease of the loss its first-order model predicts for the step (``lr |g|^2``
+    for plain SGD, whatever the step rule or per-tensor step sizes)."""
+    with torch.no_grad():
+        return float(sum((g * (p - c)).sum() for p, c, g in zip(params.values(), cand.values(), grads)))
 
 
 def evaluate(loop: InnerLoop, modes: Modes, params: dict[str, Tensor]) -> tuple[dict, float]:

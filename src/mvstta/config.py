@@ -40,6 +40,12 @@ class TTAConfig:
             some source view sees drops by more than this (absolute, per step): the masked photometric loss
             can fall by pushing depth out of the other images, which the loss alone does not catch. ``None``:
             the loss alone decides.
+        sufficient_decrease: with ``guard``, a step must also lower the loss by at least this share of the
+            decrease its gradient predicts (Armijo's condition, ``L(phi') <= L(phi) - c <g, phi - phi'>``), so a
+            too large ``lr`` backtracks to a step the loss's first-order model supports instead of being kept
+            because it overshot only a little; ``0.5`` never steps past the minimum along the step on a quadratic
+            loss. ``0``: any step that does not raise the loss is kept (the behaviour of configs saved before
+            this field existed, which read back with ``0``: see :func:`~mvstta.models.tta_config`).
         step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
             per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
@@ -77,9 +83,10 @@ class TTAConfig:
     top_k: int = 3
     photo_views: int = 0
     guard: bool = True
-    backtracks: int = 3
+    backtracks: int = 6
     backtrack_factor: float = 0.5
     max_coverage_drop: float | None = 0.01
+    sufficient_decrease: float = 0.5
     step_rule: str = "sgd"
     step_sizes: dict[str, float] | None = None
     photo_stages: list[str] | None = None
@@ -117,6 +124,9 @@ class TTAConfig:
             if not (_is_number(self.max_coverage_drop) and 0 <= self.max_coverage_drop <= 1):
                 raise ValueError(f"max_coverage_drop must be None or a float in [0, 1], got {self.max_coverage_drop!r}")
             self.max_coverage_drop = float(self.max_coverage_drop)
+        if not (_is_number(self.sufficient_decrease) and 0 <= self.sufficient_decrease < 1):
+            raise ValueError(f"sufficient_decrease must be a float in [0, 1), got {self.sufficient_decrease!r}")
+        self.sufficient_decrease = float(self.sufficient_decrease)
         if self.step_rule not in ("sgd", "relative"):
             raise ValueError(f"step_rule must be 'sgd' or 'relative', got {self.step_rule!r}")
         if self.step_sizes is not None:

@@ -10,6 +10,7 @@ from mvstta import (
     HypothesisCrossEntropyLoss,
     MetaAuxTrainer,
     PhotometricConsistencyLoss,
+    TTAConfig,
     TTAWrapper,
     auto_adapter,
 )
@@ -88,7 +89,10 @@ def test_backbone_with_its_adapter(name, scene_root):
     assert g2 > 0
     lr = 1e-5 * loss0 / g2  # untrained models are rough: a step the first-order term dominates
     before = snapshot(model)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=lr, adapter=adapter, model_views=n)
+    # (no sufficient-decrease condition: an untrained cascade's loss is far from its first-order model even at
+    # this step, the later stages' hypotheses following the earlier depth, which the gradient does not see)
+    tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=lr, model_views=n, sufficient_decrease=0.0),
+                                 adapter=adapter)
     res = tta(imgs, proj, dv)
     assert res["tta"]["steps"] == 1
     assert res["tta"]["loss"][0] == pytest.approx(loss0, rel=1e-4)
