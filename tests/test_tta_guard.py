@@ -153,7 +153,7 @@ def test_sufficient_decrease_backtracks_a_step_that_overshoots_the_minimum(c, sc
     tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=1.6 / (2 * m * m), params=["scale"],
                                                   max_coverage_drop=None, sufficient_decrease=c), _MeanDepthLoss(t))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        warnings.simplefilter("error")  # the loss fell: backtracking for too little decrease is not warned about
         out = _run(tta, scene)
     assert out["tta"]["step_scales"] == [scale] and out["tta"]["rejected"] == (scale < 1)
     assert float(out["depth"].mean()) == pytest.approx(t + ratio * (d0 - t), rel=1e-9)

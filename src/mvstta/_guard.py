@@ -28,7 +28,8 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
 
     Appends each kept iterate to ``history`` and the loss before it to ``losses``; counts rejections and step
     scales in ``report``; ``step_ok(status, report)`` judges the first gradient, ``warn("rejected")`` is called
-    when a step was rejected because the loss rose. Returns ``(the last candidate's output, when kept, or
+    when a step was rejected because the loss rose or the covered area shrank (a step that lowered the loss too
+    little is routine backtracking). Returns ``(the last candidate's output, when kept, or
     None; the loss of the last iterate, or None when the first gradient failed)``.
     """
     c = config
@@ -51,8 +52,9 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
                 cand = leaves(cand)
                 c_loss, c_value, c_status = loop.evaluate(cand)
             needed = c.sufficient_decrease and c.sufficient_decrease * predicted_decrease(history[-1], cand, grads)
-            accepted = c_status == OK and c_value <= value - needed and (
+            harmful = c_value > value or not (
                 coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop)
+            accepted = c_status == OK and c_value <= value - needed and not harmful
             if accepted and not last:  # the backward only for a candidate that is kept
                 c_grads, c_status = loop.backward(c_loss, cand)
                 accepted = c_status == OK
@@ -60,7 +62,7 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, history: lis
                 break
             report["nonfinite"] |= c_status == NONFINITE
             report["rejected"] += 1
-            if c_status == OK:  # the loss rose (or fell too little), or the covered area shrank
+            if c_status == OK and harmful:  # the loss rose, or the covered area shrank (not: fell too little)
                 warn("rejected")
             scale *= c.backtrack_factor
         else:  # every retry was rejected: stay at the best iterate
