@@ -75,7 +75,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step-rule", choices=["sgd", "relative"], help="step rule (checkpoint's)")
     p.add_argument("--sufficient-decrease", type=float, metavar="C",
                    help="with the guard, keep a step only if it lowers the loss by at least C times the decrease "
-                        "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0 without one)")
+                        "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0.5 without one, 0 for a "
+                        "checkpoint saved before this option)")
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
                    help="cascade stages the photometric loss scores, e.g. stage1 stage2 stage3 (checkpoint's; "
                         "the final depth only without one)")
