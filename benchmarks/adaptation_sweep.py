@@ -42,6 +42,7 @@ SHIFTED = PRESETS[1:]
 SGD_GRID = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0]
 REL_GRID = [1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1]
 LEARNED_GRID = [0.1, 0.3, 1.0, 3.0, 10.0]  # factors on the learned step sizes
+DEFAULTS_GRID = [0.001, 0.01, 0.1, 1.0]  # the library's default family, with and without sufficient decrease
 LAST = r"^cost_regularization\.2\."
 STAGES = ["stage1", "stage2", "stage3"]
 #: the guard's sufficient decrease (Armijo's c): 0.5 never steps past the minimum along a step on a quadratic loss
@@ -226,6 +227,10 @@ def variants(models: dict[str, Path | str], learned: dict[str, float]) -> dict[s
                                                 "stages-armijo6", False)
         for a in REL_GRID:
             out[f"{m}/relative/{a:g}"] = (m, cfg(lr=a, params=LAST, step_rule="relative"), a, "relative", False)
+        for a in DEFAULTS_GRID:  # the library's defaults otherwise: every parameter, the final depth's loss
+            out[f"{m}/all-cov/{a:g}"] = (m, cfg(lr=a, max_coverage_drop=0.01), a, "all-cov", False)
+            out[f"{m}/all-armijo6/{a:g}"] = (m, cfg(lr=a, max_coverage_drop=0.01, sufficient_decrease=ARMIJO,
+                                                    backtracks=6), a, "all-armijo6", False)
     out["meta-sgd/none"] = ("meta-sgd", None, None, "none", False)
     for f in LEARNED_GRID:
         sizes = {k: v * f for k, v in learned.items()}
@@ -247,6 +252,8 @@ def on_test(name: str, table: dict, chosen_on_val: set[str]) -> bool:
         return True
     if fam == "learned":
         return x in (1.0, 3.0)
+    if fam.startswith("all-"):
+        return True
     if fam.endswith("armijo6"):  # the step scale that should not matter: every decade
         return x in TEST_ALPHAS
     if m == "meta-stages" or (m.startswith("mvs") and fam == "guarded"):
@@ -276,7 +283,9 @@ FAMILIES = {"plain": ("o-", "plain SGD, α"), "guarded": ("s-", "guarded SGD, α
             "stages-armijo": ("*-", "guarded + coverage + sufficient decrease, per-stage loss, all parameters, α"),
             "cov-armijo": ("D-", "guarded + coverage + sufficient decrease SGD, α"),
             "stages-armijo6": ("h-", "as stages-armijo, 6 backtracks, α"),
-            "cov-armijo6": ("H-", "as cov-armijo, 6 backtracks, α")}
+            "cov-armijo6": ("H-", "as cov-armijo, 6 backtracks, α"),
+            "all-cov": ("1-", "guarded + coverage, final depth, all parameters, α"),
+            "all-armijo6": ("2-", "as all-cov + sufficient decrease, 6 backtracks (the defaults), α")}
 
 
 def curve(test: dict, table: dict, m: str, fam: str) -> list[tuple[float, float]]:
