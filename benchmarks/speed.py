@@ -29,7 +29,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_sweep import SHIFTED, run_cli, scene_means  # noqa: E402
+from adaptation_page import SHIFTED, scene_means  # noqa: E402
+from adaptation_sweep import run_cli  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
 from mvstta import CascadeAdapter, TTAWrapper  # noqa: E402
