@@ -331,3 +331,24 @@ def test_data_parallel_gradients_sum_over_ranks(tmp_path):
     model.zero_grad(set_to_none=True)
     trainer.compute_gradients(_dist_worker.shard(batch, 0))
     assert any(not torch.allclose(dist_grads[n], grad(p)) for n, p in model.named_parameters())
+
+
+@pytest.mark.parametrize("first_order", [False, True], ids=["second_order", "first_order"])
+def test_casmvsnet_meta_gradient_of_the_last_regulariser_recipe_matches_higher(first_order):
+    """The shipped recipe's inner loop (the last regulariser adapts) on the reference CasMVSNet: the meta-gradient
+    of every parameter, the features' included, equals `higher`'s."""
+    from mvstta._functional import set_adaptation_mode
+    from mvstta.models import CasMVSNet
+
+    from .test_meta_vectorized import LAST, _batch
+
+    torch.manual_seed(0)
+    model = set_adaptation_mode(CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).double())
+    batch = _batch()
+    names = [n for n, _ in model.named_parameters() if n.startswith("cost_regularization.2.")]
+    kw = dict(first_order=first_order, inner_steps=2, inner_lr=0.03, model_views=3)
+    ours, _ = _trainer_grads(model, batch, **kw, params=LAST)
+    ref = _higher_grads(model, batch, _cascade_cams, **kw, params=names)
+    assert any(float(ours[n].abs().sum()) > 0 for n in ours if n.startswith("feature."))
+    for n in ours:
+        torch.testing.assert_close(ours[n], ref[n], rtol=1e-7, atol=1e-12)
