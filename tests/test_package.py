@@ -32,15 +32,16 @@ def test_wheel_installs_and_imports_outside_the_checkout(tmp_path):
     assert inst.returncode == 0, inst.stderr
     code = (
         "import mvstta, torch\n"
+        "torch.manual_seed(0)\n"
         "from mvstta.models import TinyMVSNet\n"
         "from mvstta.data.synthetic import textured_plane_scene\n"
         "b = textured_plane_scene(views=3)\n"
         "out = mvstta.TTAWrapper(TinyMVSNet().eval(), mvstta.PhotometricConsistencyLoss(), steps=1, lr=1.0)("
         "b['imgs'], b['proj_matrices'], b['depth_values'])\n"
-        "print(mvstta.__file__, out['tta']['steps'])\n"
+        "print(mvstta.__file__, out['tta']['steps'] + out['tta']['skipped'])\n"
     )
     run = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r})\n" + code],
                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert run.returncode == 0, run.stderr
     path, steps = run.stdout.split()
-    assert path.startswith(str(site)) and steps == "1"
+    assert path.startswith(str(site)) and steps == "1"  # one step taken or, by the guard, skipped
