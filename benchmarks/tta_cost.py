@@ -38,11 +38,19 @@ SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
 MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2, "sufficient_decrease": 0.0}  # as measured
 #: (backbone, (h, w), model views N) of the timing table: views at 96x128, pixels at N = 3, and MVSNet-cpu
 CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("casmvsnet-cpu", (96, 128), 5),
-           ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]
+           ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3),
+           ("casmvsnet-cpu", (96, 128), 3, "kornia filters"), ("casmvsnet-cpu", (224, 352), 3, "kornia filters")]
 META_MODES = ["supervised", "second order, last regulariser", "first order, last regulariser",
               "second order, per-stage", "first order, per-stage", "second order, last regulariser, vectorized",
               "first order, last regulariser, vectorized", "second order, per-stage, vectorized",
               "first order, per-stage, vectorized"]
+#: Each lever of the meta-iteration switched off alone and both together (the code before them), side by side
+#: with the shipped recipe's vectorised iteration: "no shared prefix" recomputes the features and stages 1-2 in
+#: every forward pass; "kornia filters" computes the photometric loss's SSIM window and image gradients with
+#: kornia's convolutions instead of sums of shifted slices.
+LEVERS_OFF = ["no shared prefix", "kornia filters", "no shared prefix, kornia filters"]
+META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
+               for off in LEVERS_OFF]
 COMMANDS: list[str] = []
 
 
@@ -64,6 +72,23 @@ def _vm(key: str) -> float:
         if line.startswith(key + ":"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def _levers_off(what: str) -> None:
+    """Switch off, in this child process, the levers named in ``what`` (see ``LEVERS_OFF``)."""
+    if "kornia filters" in what:
+        from kornia.filters import spatial_gradient
+        from kornia.metrics import ssim
+
+        import mvstta.losses.photometric as photometric
+
+        photometric.ssim_map = lambda a, b, window: ssim(a, b, window, max_val=1.0)
+        photometric.central_differences = lambda x: spatial_gradient(x, mode="diff")
+    if "no shared prefix" in what:
+        import mvstta._vectorized as vectorized
+        import mvstta.meta as meta
+
+        meta.shared_split = vectorized.shared_split = lambda *args: None
 
 
 def _setup(job: dict):
@@ -199,17 +224,19 @@ def main() -> None:
     warnings.simplefilter("ignore", UserWarning)
     if args.child:
         job = json.loads(args.child)
+        _levers_off(job.get("variant", "") + job.get("mode", ""))
         print(json.dumps({"time": child_time, "memory": child_memory, "meta": child_meta}[job["kind"]](job)))
         return
     rows = []
-    for backbone, size, views in CONFIGS:
+    for backbone, size, views, *variant in CONFIGS:
         d = str(data_dir(args.work, size))
-        key = f"{backbone}_{size[0]}x{size[1]}_N{views}"
-        job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps}
+        key = f"{backbone}_{size[0]}x{size[1]}_N{views}" + "".join(f"_{v.replace(' ', '_')}" for v in variant)
+        job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps,
+               "variant": ", ".join(variant)}
         t = run_child({**job, "kind": "time"}, args.work / "runs" / f"time_{key}.json")
         mem = {m: run_child({**job, "kind": "memory", "mode": m}, args.work / "runs" / f"mem_{key}_{m}.json")
                for m in ("plain", "tta")}
-        rows.append((backbone, size, views, t, mem))
+        rows.append((backbone + "".join(f", {v}" for v in variant), size, views, t, mem))
     meta_data = str(data_dir(args.work, (96, 128)))
     meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2},
                          args.work / "runs" / f"meta_{m.replace(' ', '_').replace(',', '')}.json")
@@ -241,7 +268,7 @@ def write_page(args, rows, meta) -> None:
     ]
     for backbone, size, views, t, mem in rows:
         p, a = t["per_rep"]["plain"], t["per_rep"]["tta"]
-        extra = cfg.photo_views if backbone == "casmvsnet-cpu" else MVSNET_TTA["photo_views"]
+        extra = cfg.photo_views if backbone.startswith("casmvsnet-cpu") else MVSNET_TTA["photo_views"]
         lines.append(f"| {backbone} | {size[0]}×{size[1]} | {views} (+{extra}) | {med(p)} | {med(a)} | "
                      f"{statistics.median(a) / statistics.median(p):.1f}× | {t['rejected']:.1f} | "
                      f"{mem['plain']['peak_over_baseline_mb']:.0f} → {mem['tta']['peak_over_baseline_mb']:.0f} |")

@@ -35,6 +35,20 @@ class ScaledDepthToy(nn.Module):
         return {self.stage: {"depth": depth}, "depth": depth}
 
 
+class ResampledPriorToy(ScaledDepthToy):
+    """:class:`ScaledDepthToy` whose output follows the input's resolution, as an MVS network's does: the prior
+    (the truth at full resolution) is taken at the images' size by nearest sampling, which at half size is every
+    second pixel (the convention of rescaled cameras), so ``scale = 1`` is the photometric minimum at any size."""
+
+    def forward(self, imgs: Tensor, proj_matrices, depth_values: Tensor) -> dict:
+        self.calls.append(tuple(imgs.shape))
+        size = tuple(imgs.shape[-2:])
+        prior = torch.nn.functional.interpolate(self.prior[:, None], size=size, mode="nearest")[:, 0]
+        feat = self.drop(self.bn(self.conv(imgs[:, 0])))
+        depth = prior * (self.scale + 0.05 * torch.tanh(feat.mean(dim=(1, 2, 3))))[:, None, None]
+        return {self.stage: {"depth": depth}, "depth": depth}
+
+
 def snapshot(model: nn.Module) -> dict:
     """Everything TTA must leave untouched, cloned."""
     return {

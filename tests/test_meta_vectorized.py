@@ -64,6 +64,39 @@ def test_learned_step_sizes_get_the_loops_gradient():
         torch.testing.assert_close(vec[k], loop[k], rtol=1e-9, atol=1e-12)
 
 
+def _count_feature_calls(model):
+    calls = []
+    model.feature.register_forward_pre_hook(lambda module, args: calls.append(tuple(args[0].shape)))
+    return calls
+
+
+@pytest.mark.parametrize("vectorize", [False, True])
+def test_what_the_adapted_parameters_cannot_change_runs_once_per_sample(vectorize):
+    """Only the last regulariser adapts: the features (and stages 1-2) are computed once per sample, with their
+    graph, and shared by the 2 inner steps and the outer loss (3 forward passes). The meta-gradient stays the
+    loop's and `higher`'s (the tests above and tests/test_meta.py)."""
+    model, batch = _model(), _batch()
+    calls = _count_feature_calls(model)
+    _, logs, trainer = _grads(model, batch, vectorize)
+    assert trainer.vectorize == vectorize and logs["skipped_inner"] == 0
+    per_view = 1 if vectorize else 2  # vmap runs the two samples as one call
+    assert len(calls) == 3 * per_view  # once per model view; unshared it would be 3 forward passes x 3 views
+    calls.clear()
+    _grads(model, batch, vectorize, params=None)  # every parameter adapts: nothing is constant
+    assert len(calls) == 3 * 3 * per_view
+
+
+def test_with_batch_norm_updating_its_statistics_every_forward_pass_runs_the_whole_model():
+    """Sharing would change how often the running statistics update: as many updates as forward passes."""
+    model, batch = _model(), _batch()
+    model.train()
+    bn = model.feature.conv0[0][1]
+    tracked = int(bn.num_batches_tracked)
+    calls = _count_feature_calls(model)
+    _grads(model, batch, False)
+    assert len(calls) == 2 * 3 * 3 and int(bn.num_batches_tracked) - tracked == 2 * 3 * 3
+
+
 class _NaNForDarkImages(PhotometricConsistencyLoss):
     """Non-finite for the darker sample (a branch-free, per-sample condition vmap can run)."""
 

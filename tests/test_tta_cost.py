@@ -17,7 +17,7 @@ from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
 from mvstta.models import TinyMVSNet
 
-from ._toys import assert_same_snapshot, snapshot
+from ._toys import ResampledPriorToy, assert_same_snapshot, snapshot
 from .test_tta import _run, _toy
 
 
@@ -75,15 +75,14 @@ def _recorded(model):
 
 
 def test_reduced_resolution_adapts_small_predicts_full_and_lowers_the_full_resolution_loss():
-    torch.manual_seed(0)
-    scene = textured_plane_scene(views=4, height=64, width=96, seed=1)
-    model = TinyMVSNet().eval()
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=1, dtype=torch.float64)
+    model = ResampledPriorToy(scene["depth"]["stage3"], init_scale=0.9).eval()
     before = snapshot(model)
     shapes = _recorded(model)
     loss_fn = PhotometricConsistencyLoss()
     plain = _run(TTAWrapper(model, loss_fn, steps=0, adapter=_adapter("cascade")), scene)
     shapes.clear()
-    cfg = TTAConfig(steps=3, lr=0.01, adapt_scale=0.5)
+    cfg = TTAConfig(steps=3, lr=1e-3, adapt_scale=0.5)
     out = _run(TTAWrapper.from_config(model, cfg, loss_fn, adapter=_adapter("cascade")), scene)
     info = out["tta"]
     assert info["steps"] == 3 and info["loss"][-1] < info["loss"][0]
@@ -93,7 +92,10 @@ def test_reduced_resolution_adapts_small_predicts_full_and_lowers_the_full_resol
     def full_loss(o):
         return float(loss_fn(o["depth"].detach(), scene["imgs"], scene["intrinsics"], scene["extrinsics"]))
 
-    assert full_loss(out) < full_loss(plain)  # what was learnt at half resolution holds at full
+    # what was learnt at half resolution holds at full: the depth moves toward the truth, the loss falls
+    gt = scene["depth"]["stage3"]
+    assert (out["depth"] - gt).abs().mean() < 0.8 * (plain["depth"] - gt).abs().mean()
+    assert full_loss(out) < 0.9 * full_loss(plain), (full_loss(out), full_loss(plain))
     assert_same_snapshot(before, snapshot(model))
 
 
@@ -132,13 +134,15 @@ def test_bad_scales_and_adapters_without_rescale_are_named():
 
 def test_steps_cost_one_forward_each_and_the_last_candidate_is_the_prediction():
     """No repeated passes: 2 guarded steps = forward at theta, forward at step 1 (its gradient too), and the
-    step-2 candidate, which is the prediction; its loss is the last reported loss (not computed again)."""
+    step-2 candidate, which is the prediction; its loss is the last reported loss (not computed again). (Plain
+    guarded steps, no sufficient-decrease condition: every step that lowers the loss is taken.)"""
+    torch.manual_seed(0)
     model, scene = _toy()
     loss_fn = PhotometricConsistencyLoss()
     calls = []
     loss_fn.register_forward_pre_hook(lambda m, args: calls.append(1))
     model.calls.clear()
-    out = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3), scene)
+    out = _run(TTAWrapper.from_config(model, TTAConfig(steps=2, lr=1e-3, sufficient_decrease=0.0), loss_fn), scene)
     assert out["tta"]["rejected"] == 0 and len(model.calls) == 3 and len(calls) == 3
     with torch.no_grad():
         expected = float(loss_fn(out["depth"], scene["imgs"], scene["intrinsics"], scene["extrinsics"]))

@@ -2,6 +2,8 @@
 
 * :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
   :func:`at_scale`: the same task at a reduced resolution;
+* :func:`with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
+  computed once, with its graph (meta-training's inner and outer forwards share it);
 * :func:`photometric_objective`: the auxiliary loss of a model output over *all* views;
 * :class:`InnerLoop`: the model called with substituted parameters, and one adaptation step
   ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``.
@@ -15,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -119,6 +121,16 @@ def at_scale(task: Task, scale: float) -> Task:
     n = task.model_imgs.shape[1]
     return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
                 task.adapter.select_views(proj, n))
+
+
+def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
+    """``task`` with ``split``'s prefix computed now, with the graph back to the module's own parameters, and
+    passed to every call of the model (the prefix uses no adapted parameter, so every forward pass of the inner
+    loop and the outer loss would recompute the same tensors); the task itself for ``split=None``."""
+    if split is None:
+        return task
+    prefix = split.prefix(task.model_imgs, task.model_proj, task.depth_values)
+    return replace(task, kwargs={**task.kwargs, split.keyword: prefix})
 
 
 def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:

@@ -9,7 +9,7 @@ a model, adapter and losses without data-dependent Python control flow or in-pla
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -17,9 +17,10 @@ from torch import Tensor, nn
 from torch.func import grad, vmap
 
 from ._checks import input_checks
-from ._inner_loop import InnerLoop, prepare
+from ._functional import _FROZEN_MODE_TYPES
+from ._inner_loop import InnerLoop, prepare, with_shared_prefix
 from ._nested import map_nested
-from .adapters.base import ModelAdapter
+from .adapters.base import ModelAdapter, ModelSplit
 from .config import TTAConfig
 
 
@@ -33,6 +34,16 @@ def batched_tensors(batch: Mapping, size: int) -> dict[str, Any]:
         return isinstance(x, Tensor) and x.dim() > 0 and x.shape[0] == size
 
     return {k: v for k, v in batch.items() if ok(v)}
+
+
+def shared_split(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str]) -> ModelSplit | None:
+    """The split (:meth:`~mvstta.ModelAdapter.split`) whose prefix meta-training may compute once per sample and
+    share between the inner and the outer forward passes, or ``None``. Not while a normalisation or dropout layer
+    is in training mode: each forward pass would update running statistics or draw a mask, and sharing would
+    change how many."""
+    if any(m.training for m in model.modules() if isinstance(m, _FROZEN_MODE_TYPES)):
+        return None
+    return adapter.split(model, list(adapted))
 
 
 def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[[Mapping, Mapping], Tensor],
@@ -49,12 +60,14 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
     fixed = {k: v for k, v in named.items() if k not in theta}
     fixed.update(dict(model.named_buffers()))
     B = batch["imgs"].shape[0]
+    split = shared_split(adapter, model, param_names)
 
     def per_sample(theta: dict[str, Tensor], data: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
         sample = map_nested(lambda t: t[None], data)  # the batch dimension vmap took away, of size 1
         with input_checks(False):  # the trainer validated the whole batch; checks would branch on data
             task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                            sample.get("model_kwargs"), inner.model_views)
+            task = with_shared_prefix(task, split)
         loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule)
         loop.check_finite = False  # a data-dependent check: non-finite steps are masked below instead
 

@@ -23,9 +23,9 @@ from torch import Tensor, nn
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
 from ._functional import ParamSpec, select_parameter_names
-from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages
+from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages, with_shared_prefix
 from ._nested import sample_of
-from ._vectorized import meta_losses
+from ._vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig
 
@@ -195,11 +195,13 @@ class MetaAuxTrainer:
             total = primary.sum()
             total.backward()
             primary_total = float(total.detach())
+        split = shared_split(adapter, self.model, self.param_names) if vectorized is None else None
         for b in range(B if vectorized is None else 0):
             sample = sample_of(batch, b, B)
             with input_checks(False):
                 task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                                sample.get("model_kwargs"), self.inner.model_views)
+                task = with_shared_prefix(task, split)
             loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
                              rule=self.inner.step_rule)
             phi = {k: named[k] for k in self.param_names}

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import spatial_gradient
 from kornia.metrics import ssim as kornia_ssim
 from torch import Tensor, nn
 
 from .. import _checks
 from ..geometry.cameras import resize_images
 from ..geometry.warp import _inverse_warp, relative_pose
+from ._stencils import central_differences, ssim_map
 
 __all__ = ["PhotometricConsistencyLoss", "PhotometricMaps"]
 
@@ -181,8 +181,7 @@ class PhotometricConsistencyLoss(nn.Module):
 
         pixel = F.huber_loss(warped, ref_rep, reduction="none", delta=self.huber_delta).mean(1, keepdim=True)
         valid_grad = _erode(valid, 1)
-        grad_diff = spatial_gradient(ref_rep, mode="diff") - spatial_gradient(warped, mode="diff")
-        grad = grad_diff.abs().mean(dim=(1, 2))[:, None]
+        grad = central_differences(ref_rep - warped).abs().mean(dim=(1, 2))[:, None]  # linear: one stencil
         reproj = (pixel * valid + self.grad_weight * grad * valid_grad).view(B, M, h, w)
         vis = valid.view(B, M, h, w)
 
@@ -199,8 +198,11 @@ class PhotometricConsistencyLoss(nn.Module):
         l_ssim = depth.new_zeros(())
         if self.ssim_weight > 0:
             valid_ssim = _erode(valid, self.ssim_window // 2)
-            ssim_map = kornia_ssim(ref_rep, warped, self.ssim_window, max_val=1.0)
-            dssim = ((1.0 - ssim_map) / 2.0).mean(1, keepdim=True) * valid_ssim  # (B*M, 1, h, w)
+            if self.ssim_window // 2 < min(h, w):
+                similarity = ssim_map(ref_rep, warped, self.ssim_window)
+            else:  # a window wider than the image: kornia reflects across it
+                similarity = kornia_ssim(ref_rep, warped, self.ssim_window, max_val=1.0)
+            dssim = ((1.0 - similarity) / 2.0).mean(1, keepdim=True) * valid_ssim  # (B*M, 1, h, w)
             dssim = dssim.view(B, M, h, w).mean(1)
             l_ssim = dssim.mean()
             per_pixel = per_pixel + self.ssim_weight * dssim
@@ -230,6 +232,6 @@ class PhotometricConsistencyLoss(nn.Module):
 def _edge_aware_smoothness(depth: Tensor, ref: Tensor) -> Tensor:
     """Edge-aware first-order smoothness of mean-normalised depth, per pixel ``(B, h, w)``."""
     d = depth / depth.mean(dim=(-2, -1), keepdim=True).clamp_min(1e-12)
-    dd = spatial_gradient(d[:, None], mode="diff")[:, 0].abs()  # (B, 2, h, w)
-    di = spatial_gradient(ref, mode="diff").abs().mean(1)  # (B, 2, h, w)
+    dd = central_differences(d[:, None])[:, 0].abs()  # (B, 2, h, w)
+    di = central_differences(ref).abs().mean(1)  # (B, 2, h, w)
     return (dd * torch.exp(-di)).sum(1)
