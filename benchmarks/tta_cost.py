@@ -14,8 +14,9 @@ model (no MVSNet checkpoint is shipped; its cost does not depend on the weights 
 rejections) with 2 guarded steps at lr 0.001 on all parameters. Meta-iterations: CasMVSNet-cpu from the
 shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inner step, alpha 0.03, last
 regulariser) and the per-stage one (all parameters, every stage scored), second and first order, the samples
-one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), against a supervised iteration of the same
-batch.
+one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its own process alternating with a
+supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`). The
+N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, alternating.
 """
 
 from __future__ import annotations
@@ -38,16 +39,16 @@ SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
 MVSNET_TTA = {"steps": 2, "lr": 0.001, "model_views": 3, "photo_views": 2, "sufficient_decrease": 0.0}  # as measured
 #: (backbone, (h, w), model views N) of the timing table: views at 96x128, pixels at N = 3, and MVSNet-cpu
 CONFIGS = [("casmvsnet-cpu", (96, 128), 2), ("casmvsnet-cpu", (96, 128), 3), ("casmvsnet-cpu", (96, 128), 5),
-           ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3),
-           ("casmvsnet-cpu", (96, 128), 3, "kornia filters"), ("casmvsnet-cpu", (224, 352), 3, "kornia filters")]
+           ("casmvsnet-cpu", (224, 352), 3), ("mvsnet-cpu", (96, 128), 3), ("mvsnet-cpu", (224, 352), 3)]
 META_MODES = ["supervised", "second order, last regulariser", "first order, last regulariser",
               "second order, per-stage", "first order, per-stage", "second order, last regulariser, vectorized",
               "first order, last regulariser, vectorized", "second order, per-stage, vectorized",
               "first order, per-stage, vectorized"]
-#: Each lever of the meta-iteration switched off alone and both together (the code before them), side by side
-#: with the shipped recipe's vectorised iteration: "no shared prefix" recomputes the features and stages 1-2 in
-#: every forward pass; "kornia filters" computes the photometric loss's SSIM window and image gradients with
-#: kornia's convolutions instead of sums of shifted slices.
+#: Each lever of the meta-iteration switched off alone and both together (the code before them), beside the
+#: shipped recipe's vectorised iteration: "no shared prefix" recomputes the features and stages 1-2 in every
+#: forward pass; "kornia filters" computes the photometric loss's SSIM window and image gradients with kornia's
+#: convolutions instead of sums of shifted slices (also timed for test-time adaptation, in the same processes
+#: as the N = 3 CasMVSNet-cpu rows).
 LEVERS_OFF = ["no shared prefix", "kornia filters", "no shared prefix, kornia filters"]
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]
@@ -74,16 +75,23 @@ def _vm(key: str) -> float:
     return float("nan")
 
 
+def _kornia_filters(on: bool) -> None:
+    """The photometric loss's SSIM window and image gradients from kornia's convolutions (``on``) or from the
+    library's stencils (the default), switched in this process."""
+    from kornia.filters import spatial_gradient
+    from kornia.metrics import ssim
+
+    import mvstta.losses._stencils as stencils
+    import mvstta.losses.photometric as photometric
+
+    photometric.ssim_map = (lambda a, b, window: ssim(a, b, window, max_val=1.0)) if on else stencils.ssim_map
+    photometric.central_differences = (lambda x: spatial_gradient(x, mode="diff")) if on else \
+        stencils.central_differences
+
+
 def _levers_off(what: str) -> None:
-    """Switch off, in this child process, the levers named in ``what`` (see ``LEVERS_OFF``)."""
-    if "kornia filters" in what:
-        from kornia.filters import spatial_gradient
-        from kornia.metrics import ssim
-
-        import mvstta.losses.photometric as photometric
-
-        photometric.ssim_map = lambda a, b, window: ssim(a, b, window, max_val=1.0)
-        photometric.central_differences = lambda x: spatial_gradient(x, mode="diff")
+    """Switch off, in this child process, the levers of the meta-iteration named in ``what`` (``LEVERS_OFF``)."""
+    _kornia_filters("kornia filters" in what)
     if "no shared prefix" in what:
         import mvstta._vectorized as vectorized
         import mvstta.meta as meta
@@ -125,17 +133,20 @@ def _call(mode: str, model, tta, b: dict, views: int):
 
 def child_time(job: dict) -> dict:
     model, tta, batches = _setup(job)
-    times: dict[str, list[float]] = {"plain": [], "tta": []}
+    modes = ("plain", "tta", "tta, kornia filters") if job.get("kornia") else ("plain", "tta")
+    times: dict[str, list[float]] = {m: [] for m in modes}
     rejected = []
     _call("tta", model, tta, batches[0], job["views"])  # warm-up
     for _ in range(job["reps"]):
         for b in batches:
-            for mode in ("plain", "tta"):
+            for mode in modes:
+                _kornia_filters("kornia" in mode)
                 t0 = time.perf_counter()
                 out = _call(mode, model, tta, b, job["views"])
                 times[mode].append(time.perf_counter() - t0)
                 if mode == "tta":
                     rejected.append(out["tta"]["rejected"])
+    _kornia_filters(False)
     n = len(batches)  # seconds per sample of each repetition: the mean over the samples
     per_rep = {m: [statistics.fmean(v[r * n:(r + 1) * n]) for r in range(job["reps"])] for m, v in times.items()}
     return {"per_rep": per_rep, "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads()}
@@ -157,24 +168,24 @@ def child_meta(job: dict) -> dict:
     from mvstta.losses import CascadeDepthLoss
     from mvstta.models import load_checkpoint
 
-    model, _ = load_checkpoint("casmvsnet-cpu-baseline")
     ds = open_dataset(job["data"], num_views=3, extra_views=2, num_depth=192)
     idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]
     batch = to_device(torch.utils.data.default_collate([ds[i] for i in idx[:2]]), torch.device("cpu"))
     loss_fn = CascadeDepthLoss()
     mode = job["mode"]
-    if mode == "supervised":
-        model.train()
-        opt = torch.optim.Adam(model.parameters(), lr=1e-5)
+    supervised_model = load_checkpoint("casmvsnet-cpu-baseline")[0].train()  # a copy of its own
+    supervised_opt = torch.optim.Adam(supervised_model.parameters(), lr=1e-5)
 
-        def step() -> None:
-            loss = loss_fn(model(batch["imgs"][:, :3], {k: v[:, :3] for k, v in batch["proj_matrices"].items()},
-                                 batch["depth_values"]), batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-    else:
-        set_adaptation_mode(model)
+    def supervised() -> None:
+        loss = loss_fn(supervised_model(batch["imgs"][:, :3], {k: v[:, :3] for k, v in batch["proj_matrices"].items()},
+                                        batch["depth_values"]), batch)
+        supervised_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        supervised_opt.step()
+
+    steps = {"supervised": supervised}
+    if mode != "supervised":
+        model = set_adaptation_mode(load_checkpoint("casmvsnet-cpu-baseline")[0])
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
         stages = "per-stage" in mode
         inner = TTAConfig(steps=1, lr=0.003 if stages else 0.03, model_views=3, photo_views=2,
@@ -182,16 +193,16 @@ def child_meta(job: dict) -> dict:
                           photo_stages=["stage1", "stage2", "stage3"] if stages else None)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
                                              first_order=mode.startswith("first"), vectorize="vectorized" in mode)
-
-        def step() -> None:
-            trainer.step(batch)
-    step()  # warm-up
-    secs = []
-    for _ in range(job["reps"]):
-        t0 = time.perf_counter()
-        step()
-        secs.append(time.perf_counter() - t0)
-    return {"seconds": secs, "threads": torch.get_num_threads()}
+        steps[mode] = lambda: trainer.step(batch)
+    secs: dict[str, list[float]] = {k: [] for k in steps}
+    for step in steps.values():
+        step()  # warm-up
+    for _ in range(job["reps"]):  # the supervised iteration and the mode alternately: side by side
+        for k, step in steps.items():
+            t0 = time.perf_counter()
+            step()
+            secs[k].append(time.perf_counter() - t0)
+    return {"seconds": secs[mode], "supervised": secs["supervised"], "threads": torch.get_num_threads()}
 
 
 # ----------------------------------------------------------------------------------------------- parent side
@@ -224,19 +235,19 @@ def main() -> None:
     warnings.simplefilter("ignore", UserWarning)
     if args.child:
         job = json.loads(args.child)
-        _levers_off(job.get("variant", "") + job.get("mode", ""))
+        _levers_off(job.get("mode", "") if job["kind"] == "meta" else "")
         print(json.dumps({"time": child_time, "memory": child_memory, "meta": child_meta}[job["kind"]](job)))
         return
     rows = []
-    for backbone, size, views, *variant in CONFIGS:
+    for backbone, size, views in CONFIGS:
         d = str(data_dir(args.work, size))
-        key = f"{backbone}_{size[0]}x{size[1]}_N{views}" + "".join(f"_{v.replace(' ', '_')}" for v in variant)
+        key = f"{backbone}_{size[0]}x{size[1]}_N{views}"
         job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps,
-               "variant": ", ".join(variant)}
+               "kornia": backbone == "casmvsnet-cpu" and views == 3}
         t = run_child({**job, "kind": "time"}, args.work / "runs" / f"time_{key}.json")
         mem = {m: run_child({**job, "kind": "memory", "mode": m}, args.work / "runs" / f"mem_{key}_{m}.json")
                for m in ("plain", "tta")}
-        rows.append((backbone + "".join(f", {v}" for v in variant), size, views, t, mem))
+        rows.append((backbone, size, views, t, mem))
     meta_data = str(data_dir(args.work, (96, 128)))
     meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2},
                          args.work / "runs" / f"meta_{m.replace(' ', '_').replace(',', '')}.json")
@@ -268,16 +279,26 @@ def write_page(args, rows, meta) -> None:
     ]
     for backbone, size, views, t, mem in rows:
         p, a = t["per_rep"]["plain"], t["per_rep"]["tta"]
-        extra = cfg.photo_views if backbone.startswith("casmvsnet-cpu") else MVSNET_TTA["photo_views"]
+        extra = cfg.photo_views if backbone == "casmvsnet-cpu" else MVSNET_TTA["photo_views"]
         lines.append(f"| {backbone} | {size[0]}×{size[1]} | {views} (+{extra}) | {med(p)} | {med(a)} | "
                      f"{statistics.median(a) / statistics.median(p):.1f}× | {t['rejected']:.1f} | "
                      f"{mem['plain']['peak_over_baseline_mb']:.0f} → {mem['tta']['peak_over_baseline_mb']:.0f} |")
-    sup = statistics.median(meta["supervised"]["seconds"])
+    lines += ["", "## The photometric loss's filters at test time (CasMVSNet-cpu, N = 3, in the same processes)", "",
+              "| size | TTA s / sample, stencils | TTA s / sample, kornia's convolutions | stencils / kornia |",
+              "|---|---|---|---|"]
+    for _, size, _, t, _ in rows:
+        if "tta, kornia filters" in t["per_rep"]:
+            a, k = t["per_rep"]["tta"], t["per_rep"]["tta, kornia filters"]
+            lines.append(f"| {size[0]}×{size[1]} | {med(a)} | {med(k)} | "
+                         f"{statistics.median(a) / statistics.median(k):.2f} |")
     lines += ["", "## A meta-iteration against a supervised iteration (CasMVSNet-cpu, batch 2, 96×128)", "",
-              "| iteration | s / iteration | ratio to supervised |", "|---|---|---|"]
+              "Each mode runs in its own process, alternating with a supervised iteration of the same batch (a model "
+              "of its own): the ratio is of the two medians in that process.", "",
+              "| iteration | s / iteration | supervised s / iteration, same process | ratio to supervised |",
+              "|---|---|---|---|"]
     for m in META_MODES:
-        s = meta[m]["seconds"]
-        lines.append(f"| {m} | {med(s)} | {statistics.median(s) / sup:.1f}× |")
+        s, sup = meta[m]["seconds"], meta[m]["supervised"]
+        lines.append(f"| {m} | {med(s)} | {med(sup)} | {statistics.median(s) / statistics.median(sup):.2f}× |")
     discussion = ROOT / "benchmarks" / "tta_cost_discussion.md"
     if discussion.is_file():
         lines += ["", discussion.read_text().strip()]
