@@ -105,9 +105,10 @@ def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[fl
     return rows
 
 
-def compile_check(root: Path, cache: Path, samples: int = 4) -> dict:
+def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
     """``torch.compile`` of the model (inductor, static shapes) inside the wrapper: compile time (the first
-    call), then seconds per sample against the eager wrapper on the same samples (cached)."""
+    call), then, sample by sample and alternating with the eager wrapper, seconds per sample over the lighting
+    test scenes' reference views, ``rounds`` times (median and min-max; cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
     base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
@@ -115,17 +116,24 @@ def compile_check(root: Path, cache: Path, samples: int = 4) -> dict:
     scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
     ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
     batches = [torch.utils.data.default_collate([ds[i]]) for i, (_, ref) in enumerate(ds.samples) if ref == 0]
-    batches = batches[:samples + 1]
-    res = {}
-    for name, w in (("compiled", compiled), ("eager", base)):
+    wrappers = {"compiled": compiled, "eager": base}
+    res: dict = {}
+    for name, w in wrappers.items():
         t0 = time.perf_counter()
         w(batches[0]["imgs"], batches[0]["proj_matrices"], batches[0]["depth_values"])
         res[f"{name}_first_call"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+    seconds: dict[str, list[float]] = {name: [] for name in wrappers}
+    for _ in range(rounds):
         for b in batches[1:]:
-            out = w(b["imgs"], b["proj_matrices"], b["depth_values"])
-        res[f"{name}_per_sample"] = (time.perf_counter() - t0) / (len(batches) - 1)
-        res[f"{name}_last_loss"] = out["tta"]["loss"][-1]
+            for name, w in wrappers.items():
+                t0 = time.perf_counter()
+                out = w(b["imgs"], b["proj_matrices"], b["depth_values"])
+                seconds[name].append(time.perf_counter() - t0)
+                res[f"{name}_last_loss"] = out["tta"]["loss"][-1]
+    for name, v in seconds.items():
+        res[f"{name}_per_sample"] = statistics.median(v)
+        res[f"{name}_min_max"] = [min(v), max(v)]
+    res["timed_calls"] = len(seconds["eager"])
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(res))
     return res
@@ -242,8 +250,10 @@ def write_page(args, sizes, names, results, chosen, compiled) -> None:
         (h, w), c = compiled
         lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "
                   f"shapes, inside the wrapper with the settings above; {h}×{w}, lighting test scenes): first call "
-                  f"{c['compiled_first_call']:.0f} s (eager {c['eager_first_call']:.2f} s), then "
-                  f"{c['compiled_per_sample']:.3f} s per sample against {c['eager_per_sample']:.3f} s eager "
+                  f"{c['compiled_first_call']:.0f} s (eager {c['eager_first_call']:.2f} s), then, alternating sample "
+                  f"by sample over {c['timed_calls']} calls each, a median of {c['compiled_per_sample']:.3f} s "
+                  f"({c['compiled_min_max'][0]:.3f}–{c['compiled_min_max'][1]:.3f}) per sample against "
+                  f"{c['eager_per_sample']:.3f} s ({c['eager_min_max'][0]:.3f}–{c['eager_min_max'][1]:.3f}) eager "
                   f"(×{c['compiled_per_sample'] / c['eager_per_sample']:.2f}).", ""]
     discussion = ROOT / "benchmarks" / "speed_discussion.md"
     if discussion.is_file():
