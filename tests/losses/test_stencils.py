@@ -62,3 +62,20 @@ def test_gradients_through_the_stencils_equal_kornias_to_second_order():
     ref_ = second(lambda a, b: kornia_ssim(a, b, 3, max_val=1.0), lambda t: spatial_gradient(t, mode="diff"))
     for o, r in zip(ours, ref_):
         torch.testing.assert_close(o, r, rtol=1e-9, atol=1e-12)
+
+
+def test_a_window_wider_than_the_image_falls_back_to_kornia():
+    """Reflected borders of 2 pixels need 3 pixels; on a 2-pixel-high depth the loss uses kornia's SSIM."""
+    from mvstta import PhotometricConsistencyLoss
+
+    torch.manual_seed(0)
+    imgs = torch.rand(1, 2, 3, 2, 3, dtype=torch.float64)
+    K = torch.tensor([[3.0, 0, 1.0], [0, 3.0, 0.5], [0, 0, 1]], dtype=torch.float64).expand(1, 2, 3, 3)
+    E = torch.eye(4, dtype=torch.float64).expand(1, 2, 4, 4)
+    only_ssim = PhotometricConsistencyLoss(top_k=1, reproj_weight=0.0, ssim_window=5)
+    loss, maps = only_ssim(torch.ones(1, 2, 3, dtype=torch.float64), imgs, K, E, return_maps=True)
+    # identity cameras: the source lands on the reference unchanged and every pixel is visible
+    assert bool((maps.visibility > 0).all())
+    expect = 6.0 * ((1 - kornia_ssim(imgs[:, 0], imgs[:, 1], 5, max_val=1.0)) / 2).mean(1)
+    torch.testing.assert_close(maps.per_pixel, expect)
+    torch.testing.assert_close(loss, expect.mean())
