@@ -3,7 +3,8 @@
 * :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
   :func:`at_scale`: the same task at a reduced resolution;
 * :func:`with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
-  computed once, with its graph (meta-training's inner and outer forwards share it);
+  computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
+  that the inner and the outer forwards share it);
 * :func:`photometric_objective`: the auxiliary loss of a model output over *all* views;
 * :class:`InnerLoop`: the model called with substituted parameters, and one adaptation step
   ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``.
@@ -124,9 +125,10 @@ def at_scale(task: Task, scale: float) -> Task:
 
 
 def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
-    """``task`` with ``split``'s prefix computed now, with the graph back to the module's own parameters, and
-    passed to every call of the model (the prefix uses no adapted parameter, so every forward pass of the inner
-    loop and the outer loss would recompute the same tensors); the task itself for ``split=None``."""
+    """``task`` with ``split``'s prefix computed now, with the module's own parameters, and passed to every call
+    of the model (the prefix uses no adapted parameter, so every forward pass of the steps, and of meta-training's
+    outer loss, would recompute the same tensors); the task itself for ``split=None``. Under ``torch.no_grad``
+    (test-time steps) the prefix has no graph; otherwise its graph reaches the module's parameters."""
     if split is None:
         return task
     prefix = split.prefix(task.model_imgs, task.model_proj, task.depth_values)
@@ -237,16 +239,15 @@ class InnerLoop:
         step_sizes: per-tensor step sizes (floats, or tensors that meta-training differentiates) in place of
             ``lr`` for the names they hold.
         rule: ``"sgd"`` (``p - a g``) or ``"relative"`` (``p - a |p| g / |g|``, norms per tensor).
-        split: what may be computed once for this task (:meth:`~mvstta.ModelAdapter.split`); its prefix runs
-            at the first call of :meth:`outputs`, with the module's own parameters and no graph.
+
+    What a split of the model lets the steps compute once travels in ``task.kwargs``
+    (:func:`with_shared_prefix`).
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
-                 rule: str = "sgd", split: ModelSplit | None = None) -> None:
+                 rule: str = "sgd") -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
-        self.split = split
-        self._prefix: Any = None
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
@@ -259,14 +260,8 @@ class InnerLoop:
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
         t = self.task
-        kwargs = t.kwargs
-        if self.split is not None:
-            if self._prefix is None:
-                with torch.no_grad():
-                    self._prefix = self.split.prefix(t.model_imgs, t.model_proj, t.depth_values)
-            kwargs = {**kwargs, self.split.keyword: self._prefix}
         return call_with(self.model, t.adapter, {**self.fixed, **params}, t.model_imgs, t.model_proj,
-                         t.depth_values, kwargs)
+                         t.depth_values, t.kwargs)
 
     def loss(self, outputs: Mapping) -> Tensor | None:
         """The photometric objective of ``outputs`` over every view of the task."""

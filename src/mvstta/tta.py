@@ -32,6 +32,7 @@ from ._inner_loop import (
     photometric_objective,
     prepare,
     with_photo_stages,
+    with_shared_prefix,
 )
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
@@ -293,8 +294,9 @@ class TTAWrapper(nn.Module):
         c = self.config
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes:
             small = at_scale(task, c.adapt_scale)
-            loop = InnerLoop(self.model, self.photo_loss, small.for_autograd(), c.lr, fixed, c.step_sizes,
-                             c.step_rule, task.adapter.split(self.model, self.param_names))
+            with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
+                adapting = with_shared_prefix(small.for_autograd(), task.adapter.split(self.model, self.param_names))
+            loop = InnerLoop(self.model, self.photo_loss, adapting, c.lr, fixed, c.step_sizes, c.step_rule)
             if c.guard:
                 out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
             else:
