@@ -1,0 +1,194 @@
+"""Is guarded adaptation worse than the plain model on any shifted domain, at any step size? The step-size sweep of
+``adaptation_sweep.py`` per domain, on every reference view of its test scenes; writes docs/adaptation_domains.md
+and docs/img/adaptation_domains.png.
+
+    python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised]
+        [--families stages-armijo6 stages-plain] [--alphas 0.001 0.01 0.1 1 10] [--refs 0 1 2 3 4 5 6 7]
+
+``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a
+domain's mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is
+a reference view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired
+change of each scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is
+reused); nothing here is chosen, so the validation scenes are not needed. Families: ``stages-armijo6`` - the
+per-stage photometric loss, all parameters, the library's guard (coverage check, sufficient decrease 0.5, 6
+backtracks); ``stages-plain`` - the same steps unguarded (the paper's plain SGD). Results are cached per
+model, setting and domain in WORK, so an interrupted run continues; the page lists what was measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from adaptation_page import SHIFTED, TITLES, mean_over, paired, scene_means  # noqa: E402
+from adaptation_sweep import ARMIJO, COMMANDS, STAGES, cfg, evaluate, make_data  # noqa: E402
+from run_experiments import fmt  # noqa: E402
+
+from mvstta import TTAConfig  # noqa: E402
+
+MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline"}
+FAMILIES = {
+    "stages-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)",
+                       dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)),
+    "stages-plain": ("o--", "plain SGD (no guard)", dict(guard=False)),
+}
+DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
+
+
+def config(family: str, alpha: float) -> TTAConfig:
+    """2 steps of the per-stage photometric loss over every parameter, N = 3, 2 extra source views."""
+    return cfg(lr=alpha, photo_stages=STAGES, **FAMILIES[family][2])
+
+
+def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
+    """The largest domain mean change over that reference view's samples alone (as adaptation.md scores)."""
+    def one(r: dict) -> dict:
+        return {d: [x for x in r[d] if x["ref_view"] == ref] for d in SHIFTED}
+
+    a, b = one(res), one(none)
+    d = max(SHIFTED, key=lambda d: paired(a, b, [d])[0])
+    return f"{paired(a, b, [d])[0]:+.3f} ({d})"
+
+
+def section(split: str, m: str, results: dict, families: list[str], alphas: list[float],
+            refs: tuple[int, ...]) -> list[str]:
+    none = results[(split, m, "none", None)]
+    n = sum(len(none[d]) for d in SHIFTED) // len(SHIFTED)
+    L = [f"### {TITLES[m]}", "", f"No adaptation: mean rel {mean_over(none):.3f} ({n} samples per domain: "
+         f"{len(scene_means(none[SHIFTED[0]]))} scenes × {len(refs)} reference views); per domain "
+         + ", ".join(f"{d} {statistics.fmean(scene_means(none[d]).values()):.3f}" for d in SHIFTED) + ".", "",
+         "| family | α | mean rel | Δ vs no adaptation | " + " | ".join(f"Δ {d}" for d in SHIFTED)
+         + f" | worst domain Δ (mean) | domains worse in mean | worst domain Δ, view {refs[0]} only | "
+         "rejected / kept steps per sample |",
+         "|---" * (8 + len(SHIFTED)) + "|"]
+    for fam in families:
+        for a in alphas:
+            res = results.get((split, m, fam, a))
+            if res is None:
+                L.append(f"| {fam} | {a:g} | not measured |" + " |" * (5 + len(SHIFTED)))
+                continue
+            deltas = {d: paired(res, none, [d]) for d in SHIFTED}
+            worse = [d for d in SHIFTED if deltas[d][0] > 0]
+            rej = statistics.fmean(r["rejected"] for d in SHIFTED for r in res[d])
+            kept = statistics.fmean(r["steps"] for d in SHIFTED for r in res[d])
+            L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | {fmt(paired(res, none), 3)} | "
+                     + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
+                     + f" | {max(v[0] for v in deltas.values()):+.3f} | {', '.join(worse) or 'none'} | "
+                     f"{worst_on_one_view(res, none, refs[0])} | {rej:.2f} / {kept:.2f} |")
+    return L + [""]
+
+
+def plot(path: Path, results: dict, models: list[str], families: list[str], alphas: list[float]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    fig, axes = plt.subplots(1, len(models), figsize=(5.2 * len(models), 4.0), squeeze=False)
+    for ax, m in zip(axes.flat, models):
+        none = results[("test", m, "none", None)]
+        for fam in families:
+            pts = [a for a in alphas if ("test", m, fam, a) in results]
+            for d in SHIFTED:
+                ys = [paired(results[("test", m, fam, a)], none, [d])[0] for a in pts]
+                ax.plot(pts, ys, FAMILIES[fam][0], color=DOMAIN_COLOURS[d], ms=4)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlim(min(alphas) / 2, max(alphas) * 2)
+        ax.set_yscale("symlog", linthresh=0.1)  # linear within ±0.1 rel, where "worse in mean" is decided
+        ax.margins(y=0.15)
+        ax.set_xlabel("α", fontsize=8)
+        ax.set_ylabel("Δ mean rel vs no adaptation (%, symlog)", fontsize=8)
+        ax.set_title(TITLES[m] + ", per-stage loss, 2 steps", fontsize=9)
+    handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
+    handles += [Line2D([], [], color="gray", ls=FAMILIES[f][0][1:], marker=FAMILIES[f][0][0], label=FAMILIES[f][1])
+                for f in families]
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_page(results: dict, models: list[str], families: list[str], alphas: list[float], refs: tuple[int, ...],
+               seconds: float, command: str, work: Path) -> None:
+    plot(ROOT / "docs" / "img" / "adaptation_domains.png", results, models, families, alphas)
+    day = datetime.date.today().isoformat()
+    L = ["# Adaptation per domain: every reference view of the test scenes", "",
+         f"Generated by `{command}` on {day}, {platform.machine()}, {os.cpu_count()} CPU cores, torch "
+         f"{torch.__version__} ({seconds / 60:.0f} min in this run; cached evaluations are reused). The data and "
+         "models of [adaptation.md](adaptation.md): the four shifted procedural domains, 10 test scenes per domain "
+         "(seeds 3000+), 96×128 images, N = 3 views for the model and 4 source views for the loss. 2 adaptation "
+         "steps of the per-stage photometric loss over every parameter (`photo_stages=['stage1', 'stage2', "
+         "'stage3']`, the shipped checkpoint's loss), guarded as the library's defaults (coverage check, "
+         "sufficient decrease 0.5, 6 backtracks) or plain. adaptation.md scores reference view 0 of each scene; "
+         f"here each of views {', '.join(map(str, refs))} is the reference once. Δ: change of mean rel (%) against "
+         "the same model without adaptation, with a 95 % bootstrap interval over scenes of the paired change of "
+         "each scene's mean; *worse in mean*: Δ above zero, whatever its interval.", "",
+         "![per domain](img/adaptation_domains.png)", ""]
+    for split, title in (("test", "Test scenes (seeds 3000+)"),
+                         ("val", "Validation scenes (seeds 2000+, 5 per domain)")):
+        shown = [m for m in models if (split, m, "none", None) in results]
+        if shown:
+            L += [f"## {title}", ""]
+        for m in shown:
+            L += section(split, m, results, families, alphas, refs)
+    notes = ROOT / "benchmarks" / "domain_sweep_discussion.md"  # the reading, written by hand after a run
+    if notes.is_file():
+        L += [notes.read_text().strip(), ""]
+    L += ["Commands run for the data (WORK is `--work`; the models are the shipped checkpoints):", "", "```",
+          *[c.replace(str(work), "WORK") for c in COMMANDS if " synth " in c], "```", ""]
+    (ROOT / "docs" / "adaptation_domains.md").write_text("\n".join(L))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", default="/tmp/mvstta_sweep", type=Path)
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
+    ap.add_argument("--alphas", nargs="+", type=float, default=[0.001, 0.01, 0.1, 1.0, 10.0])
+    ap.add_argument("--refs", nargs="+", type=int, default=list(range(8)))
+    ap.add_argument("--splits", nargs="+", default=["test"], choices=["test", "val"])
+    ap.add_argument("--page-only", action="store_true", help="write the page from what is cached, run nothing new")
+    args = ap.parse_args()
+    started = time.perf_counter()
+    torch.manual_seed(0)
+    make_data(args.work)
+    refs = tuple(args.refs)
+    tag = "refs" + "".join(map(str, refs))
+    results: dict = {}
+
+    def run(split: str, m: str, fam: str, a: float | None) -> None:
+        name = f"domains_{m}_{fam}_{a:g}_{tag}" if a is not None else f"domains_{m}_none_{tag}"
+        cache = args.work / "sweep" / name / split
+        if args.page_only and not all((cache / f"{d}.json").is_file() for d in SHIFTED):
+            return
+        conf = config(fam, a) if a is not None else None
+        results[(split, m, fam, a)] = {d: evaluate(args.work, name, MODELS[m], split, d, conf, refs)
+                                       for d in SHIFTED}
+
+    for split in args.splits:
+        for m in args.models:  # in the order given: the guarded family first, it is what the page is about
+            run(split, m, "none", None)
+            for fam in args.families:
+                for a in args.alphas:
+                    run(split, m, fam, a)
+    models = [m for m in args.models if ("test", m, "none", None) in results]
+    command = "python benchmarks/domain_sweep.py " + " ".join(
+        a for a in sys.argv[1:] if a != "--page-only")
+    write_page(results, models, args.families, args.alphas, refs, time.perf_counter() - started, command.strip(),
+               args.work)
+
+
+if __name__ == "__main__":
+    main()
