@@ -4,12 +4,14 @@ and docs/img/adaptation_domains.png.
 
     python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised]
         [--families stages-armijo6 stages-plain] [--alphas 0.001 0.01 0.1 1 10] [--refs 0 1 2 3 4 5 6 7]
+        [--splits test val] [--page-only]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a
 domain's mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is
 a reference view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired
 change of each scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is
-reused); nothing here is chosen, so the validation scenes are not needed. Families: ``stages-armijo6`` - the
+reused); nothing here is chosen (``--splits val`` scores the validation scenes the same way, to see whether
+they would have warned). Families: ``stages-armijo6`` - the
 per-stage photometric loss, all parameters, the library's guard (coverage check, sufficient decrease 0.5, 6
 backtracks); ``stages-plain`` - the same steps unguarded (the paper's plain SGD). Results are cached per
 model, setting and domain in WORK, so an interrupted run continues; the page lists what was measured.
