@@ -58,8 +58,9 @@ def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
         return {d: [x for x in r[d] if x["ref_view"] == ref] for d in SHIFTED}
 
     a, b = one(res), one(none)
-    d = max(SHIFTED, key=lambda d: paired(a, b, [d])[0])
-    return f"{paired(a, b, [d])[0]:+.3f} ({d})"
+    deltas = {d: paired(a, b, [d])[0] for d in SHIFTED}
+    d = max(deltas, key=deltas.get)
+    return f"{deltas[d]:+.3f} ({d})"
 
 
 def section(split: str, m: str, results: dict, families: list[str], alphas: list[float],
