@@ -156,16 +156,18 @@ def meta_stages_variants() -> dict[str, tuple]:
     return out
 
 
-def mvsnet_models(work: Path) -> dict[str, Path]:
+def mvsnet_models(work: Path, train: bool = True) -> dict[str, Path]:
     """MVSNet-cpu as in run_experiments.py: supervised 1000 iterations, meta-trained 100 (alpha 0.001, its
-    validation-chosen TTA lr there)."""
+    validation-chosen TTA lr there); trained when missing unless ``train`` is False (the commands are recorded
+    either way)."""
     base, meta = work / "runs" / "mvs_baseline", work / "runs" / "mvs_meta"
     data = ["--views", 3, "--num-depth", 48, "--interval-scale", 4]
     run_cli("train", "--data", work / "data" / "train", "--out", base, "--backbone", "mvsnet-cpu", "--iters", 1000,
-            "--batch-size", 2, "--lr", "1e-3", "--save-every", 100, *data, needed=not (base / "model.pt").is_file())
+            "--batch-size", 2, "--lr", "1e-3", "--save-every", 100, *data,
+            needed=train and not (base / "model.pt").is_file())
     run_cli("meta-train", "--data", work / "data" / "train", "--init", base / "model.pt", "--out", meta, "--iters", 100,
             "--batch-size", 2, "--inner-steps", 1, "--alpha", 0.001, "--beta", "1e-4", "--photo-views", 2, *data,
-            "--save-every", 20, needed=not (meta / "model.pt").is_file())
+            "--save-every", 20, needed=train and not (meta / "model.pt").is_file())
     return {"mvs-supervised": base / "model.pt", "mvs-meta": meta / "model.pt"}
 
 

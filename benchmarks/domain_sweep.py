@@ -2,19 +2,23 @@
 ``adaptation_sweep.py`` per domain, on every reference view of its test scenes; writes docs/adaptation_domains.md
 and docs/img/adaptation_domains.png.
 
-    python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised]
-        [--families stages-armijo6 stages-plain] [--alphas 0.001 0.01 0.1 1 10] [--refs 0 1 2 3 4 5 6 7]
-        [--splits test val] [--page-only]
+    python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised mvs-meta mvs-supervised]
+        [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain] [--alphas 0.001 0.01 0.1 1 10]
+        [--refs 0 1 2 3 4 5 6 7] [--splits test val] [--page-only]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a
 domain's mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is
 a reference view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired
 change of each scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is
-reused); nothing here is chosen (``--splits val`` scores the validation scenes the same way, to see whether
-they would have warned). Families: ``stages-armijo6`` - the
-per-stage photometric loss, all parameters, the library's guard (coverage check, sufficient decrease 0.5, 6
-backtracks); ``stages-plain`` - the same steps unguarded (the paper's plain SGD). Results are cached per
-model, setting and domain in WORK, so an interrupted run continues; the page lists what was measured.
+reused; the MVSNet-cpu models are trained there as it trains them when they are missing); nothing here is chosen
+(``--splits val`` scores the validation scenes the same way, to see whether they would have warned). Families,
+2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``) ``stages-armijo6`` - the per-stage
+photometric loss with the library's guard (coverage check, sufficient decrease 0.5, 6 backtracks) - and
+``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the guard the
+shipped meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for MVSNet-cpu
+(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. A
+family is run for the models it applies to. Results are cached per model, setting and domain in WORK, so an
+interrupted run continues; the page lists what was measured.
 """
 
 from __future__ import annotations
@@ -33,23 +37,47 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_page import SHIFTED, TITLES, mean_over, paired, scene_means  # noqa: E402
-from adaptation_sweep import ARMIJO, COMMANDS, STAGES, cfg, evaluate, make_data  # noqa: E402
+from adaptation_sweep import ARMIJO, COMMANDS, STAGES, cfg, evaluate, make_data, mvsnet_models  # noqa: E402
 from run_experiments import fmt  # noqa: E402
 
 from mvstta import TTAConfig  # noqa: E402
 
-MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline"}
+MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
+          "mvs-meta": None, "mvs-supervised": None}  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
+CASCADES = ("meta", "supervised")
+SHIPPED = ("stages-cov", 0.01)  # the shipped meta checkpoint's adaptation, per sample (shipped_is() checks it)
+GUARD6 = dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)
+# family: (plot style, legend, TTAConfig fields, whether it is for the cascade models or for MVSNet-cpu)
 FAMILIES = {
     "stages-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)",
-                       dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)),
-    "stages-plain": ("o--", "plain SGD (no guard)", dict(guard=False)),
+                       dict(photo_stages=STAGES, **GUARD6), True),
+    "stages-plain": ("o--", "plain SGD (no guard)", dict(photo_stages=STAGES, guard=False), True),
+    "stages-cov": ("^:", "the shipped meta checkpoint's guard (coverage, 3 backtracks, no sufficient decrease)",
+                   dict(photo_stages=STAGES, max_coverage_drop=0.01, backtracks=3), True),
+    "cov-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)", GUARD6, False),
+    "plain": ("o--", "plain SGD (no guard)", dict(guard=False), False),
 }
 DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
 
 
 def config(family: str, alpha: float) -> TTAConfig:
-    """2 steps of the per-stage photometric loss over every parameter, N = 3, 2 extra source views."""
-    return cfg(lr=alpha, photo_stages=STAGES, **FAMILIES[family][2])
+    """2 steps over every parameter, N = 3, 2 extra source views; the family's loss and guard."""
+    return cfg(lr=alpha, **FAMILIES[family][2])
+
+
+def shipped_is(family: str, alpha: float) -> bool:
+    """Whether the shipped meta checkpoint adapts, per sample, as ``config(family, alpha)`` does."""
+    import dataclasses
+
+    from mvstta.models import shipped_checkpoint, tta_config
+    from mvstta.models.registry import read_checkpoint
+
+    ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))
+    return dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
+
+
+def applies(family: str, model: str) -> bool:
+    return FAMILIES[family][3] == (model in CASCADES)
 
 
 def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
@@ -69,16 +97,19 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
     n = sum(len(none[d]) for d in SHIFTED) // len(SHIFTED)
     L = [f"### {TITLES[m]}", "", f"No adaptation: mean rel {mean_over(none):.3f} ({n} samples per domain: "
          f"{len(scene_means(none[SHIFTED[0]]))} scenes × {len(refs)} reference views); per domain "
-         + ", ".join(f"{d} {statistics.fmean(scene_means(none[d]).values()):.3f}" for d in SHIFTED) + ".", "",
+         + ", ".join(f"{d} {statistics.fmean(scene_means(none[d]).values()):.3f}" for d in SHIFTED)
+         + f"; view {refs[0]} only (as adaptation.md scores): "
+         f"{mean_over({d: [r for r in none[d] if r['ref_view'] == refs[0]] for d in SHIFTED}):.3f}.", "",
          "| family | α | mean rel | Δ vs no adaptation | " + " | ".join(f"Δ {d}" for d in SHIFTED)
          + f" | worst domain Δ (mean) | domains worse in mean | worst domain Δ, view {refs[0]} only | "
          "rejected / kept steps per sample |",
          "|---" * (8 + len(SHIFTED)) + "|"]
-    for fam in families:
+    missing = {}
+    for fam in [f for f in families if applies(f, m)]:
         for a in alphas:
             res = results.get((split, m, fam, a))
             if res is None:
-                L.append(f"| {fam} | {a:g} | not measured |" + " |" * (5 + len(SHIFTED)))
+                missing.setdefault(fam, []).append(f"{a:g}")
                 continue
             deltas = {d: paired(res, none, [d]) for d in SHIFTED}
             worse = [d for d in SHIFTED if deltas[d][0] > 0]
@@ -88,6 +119,71 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
                      + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
                      + f" | {max(v[0] for v in deltas.values()):+.3f} | {', '.join(worse) or 'none'} | "
                      f"{worst_on_one_view(res, none, refs[0])} | {rej:.2f} / {kept:.2f} |")
+    if missing:
+        L += ["", "Not measured: " + "; ".join(f"`{f}` at α = {', '.join(v)}" for f, v in missing.items()) + "."]
+    return L + [""]
+
+
+def selection(split: str, m: str, results: dict, family: str, alphas: list[float], pivot: float) -> list[str]:
+    """Per domain: the samples that keep a step at alpha = ``pivot`` (where nearly every candidate is rejected)
+    against the others, each group's mean change at every alpha: is a harm at ``pivot`` the step size's, or the
+    samples' whose steps are kept there?"""
+    none = results[(split, m, "none", None)]
+    at = results.get((split, m, family, pivot))
+    shown = [a for a in alphas if (split, m, family, a) in results and a <= pivot]
+    if at is None or len(shown) < 2:
+        return []
+
+    def key(r: dict) -> tuple:
+        return r["scene"], r["ref_view"]
+
+    L = [f"#### {TITLES[m]}: the samples that keep a step at α = {pivot:g}", "",
+         f"`{family}`. Mean change of rel (per sample) over the samples of a domain that keep at least one step "
+         f"at α = {pivot:g} (*kept*), and over its other samples (*rest*; at α = {pivot:g} they are the plain "
+         "model's), at each α.", "",
+         f"| domain | samples kept at α = {pivot:g} | " + " | ".join(f"kept, α = {a:g}" for a in shown) + " | "
+         + " | ".join(f"rest, α = {a:g}" for a in shown[:-1]) + " |",
+         "|---" * (1 + 2 * len(shown)) + "|"]
+    for d in SHIFTED:
+        base = {key(r): r["rel"] for r in none[d]}
+        kept = {key(r) for r in at[d] if r["steps"] > 0}
+        change = {a: {key(r): r["rel"] - base[key(r)] for r in results[(split, m, family, a)][d]} for a in shown}
+
+        def mean(a: float, group: set, change: dict = change) -> str:
+            return f"{statistics.fmean(change[a][k] for k in group):+.3f}" if group else ""
+
+        rest = set(base) - kept
+        L.append(f"| {d} | {len(kept)} of {len(base)} | " + " | ".join(mean(a, kept) for a in shown) + " | "
+                 + " | ".join(mean(a, rest) for a in shown[:-1]) + " |")
+    return L + [""]
+
+
+def against_shipped(split: str, m: str, results: dict, families: list[str], alphas: list[float],
+                    shipped: tuple[str, float]) -> list[str]:
+    """Every measured setting against the shipped checkpoint's (``shipped``: family, alpha) on the same samples:
+    would scoring every view of the validation scenes have chosen differently, and by how much?"""
+    ref = results.get((split, m, *shipped))
+    if ref is None:
+        return []
+    none = results[(split, m, "none", None)]
+    L = [f"#### {TITLES[m]}: each setting against the shipped one (`{shipped[0]}`, α = {shipped[1]:g})", "",
+         "Δ: paired change of mean rel over the shifted domains against the shipped setting (95 % bootstrap "
+         "interval over scenes); the worst domain against no adaptation; forwards of rejected candidates per "
+         "sample (each costs about one plain inference).", "",
+         "| family | α | mean rel | Δ vs shipped | worst domain Δ vs no adaptation | rejected / kept steps per "
+         "sample |",
+         "|---|---|---|---|---|---|"]
+    for fam in [f for f in families if applies(f, m)]:
+        for a in alphas:
+            res = results.get((split, m, fam, a))
+            if res is None:
+                continue
+            worst = max(paired(res, none, [d])[0] for d in SHIFTED)
+            rej = statistics.fmean(r["rejected"] for d in SHIFTED for r in res[d])
+            kept = statistics.fmean(r["steps"] for d in SHIFTED for r in res[d])
+            L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
+                     + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
+                     + f" | {worst:+.3f} | {rej:.2f} / {kept:.2f} |")
     return L + [""]
 
 
@@ -98,10 +194,12 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    fig, axes = plt.subplots(1, len(models), figsize=(5.2 * len(models), 4.0), squeeze=False)
+    cols = min(len(models), 2)
+    rows = -(-len(models) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows + 0.6), squeeze=False)
     for ax, m in zip(axes.flat, models):
         none = results[("test", m, "none", None)]
-        for fam in families:
+        for fam in [f for f in families if applies(f, m)]:
             pts = [a for a in alphas if ("test", m, fam, a) in results]
             for d in SHIFTED:
                 ys = [paired(results[("test", m, fam, a)], none, [d])[0] for a in pts]
@@ -113,28 +211,35 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
         ax.margins(y=0.15)
         ax.set_xlabel("α", fontsize=8)
         ax.set_ylabel("Δ mean rel vs no adaptation (%, symlog)", fontsize=8)
-        ax.set_title(TITLES[m] + ", per-stage loss, 2 steps", fontsize=9)
+        ax.set_title(TITLES[m] + (", per-stage loss" if m in CASCADES else "") + ", 2 steps", fontsize=9)
+    for ax in list(axes.flat)[len(models):]:
+        ax.set_visible(False)
     handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
-    handles += [Line2D([], [], color="gray", ls=FAMILIES[f][0][1:], marker=FAMILIES[f][0][0], label=FAMILIES[f][1])
-                for f in families]
+    styles = {FAMILIES[f][:2] for f in families if any(applies(f, m) for m in models)}
+    handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=label) for st, label in sorted(styles)]
     fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.14, 1, 1))
+    fig.tight_layout(rect=(0, 0.5 / (3.6 * rows + 0.6), 1, 1))  # half an inch for the legend
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
 def write_page(results: dict, models: list[str], families: list[str], alphas: list[float], refs: tuple[int, ...],
                seconds: float, command: str, work: Path) -> None:
-    plot(ROOT / "docs" / "img" / "adaptation_domains.png", results, models, families, alphas)
+    tested = [m for m in models if ("test", m, "none", None) in results]
+    if tested:
+        plot(ROOT / "docs" / "img" / "adaptation_domains.png", results, tested, families, alphas)
     day = datetime.date.today().isoformat()
     L = ["# Adaptation per domain: every reference view of the test scenes", "",
          f"Generated by `{command}` on {day}, {platform.machine()}, {os.cpu_count()} CPU cores, torch "
          f"{torch.__version__} ({seconds / 60:.0f} min in this run; cached evaluations are reused). The data and "
          "models of [adaptation.md](adaptation.md): the four shifted procedural domains, 10 test scenes per domain "
          "(seeds 3000+), 96×128 images, N = 3 views for the model and 4 source views for the loss. 2 adaptation "
-         "steps of the per-stage photometric loss over every parameter (`photo_stages=['stage1', 'stage2', "
-         "'stage3']`, the shipped checkpoint's loss), guarded as the library's defaults (coverage check, "
-         "sufficient decrease 0.5, 6 backtracks) or plain. adaptation.md scores reference view 0 of each scene; "
+         "steps over every parameter, guarded as the library's defaults (coverage check, sufficient decrease 0.5, "
+         "6 backtracks: `…armijo6`), as the shipped meta checkpoint (`stages-cov`: coverage check, 3 backtracks, "
+         "no sufficient-decrease condition) or plain; for CasMVSNet-cpu of the per-stage photometric loss "
+         "(`photo_stages=['stage1', 'stage2', 'stage3']`, the shipped checkpoint's loss: families `stages-…`), for "
+         "MVSNet-cpu (one stage) "
+         "of the final depth's. adaptation.md scores reference view 0 of each scene; "
          f"here each of views {', '.join(map(str, refs))} is the reference once. Δ: change of mean rel (%) against "
          "the same model without adaptation, with a 95 % bootstrap interval over scenes of the paired change of "
          "each scene's mean; *worse in mean*: Δ above zero, whatever its interval.", "",
@@ -146,11 +251,17 @@ def write_page(results: dict, models: list[str], families: list[str], alphas: li
             L += [f"## {title}", ""]
         for m in shown:
             L += section(split, m, results, families, alphas, refs)
+        if "meta" in shown and shipped_is(*SHIPPED):
+            L += against_shipped(split, "meta", results, families, alphas, SHIPPED)
+        if split == "test":
+            for m in shown:
+                guarded = [f for f in families if applies(f, m) and "armijo" in f]
+                L += selection(split, m, results, guarded[0], alphas, 1.0) if guarded else []
     notes = ROOT / "benchmarks" / "domain_sweep_discussion.md"  # the reading, written by hand after a run
     if notes.is_file():
         L += [notes.read_text().strip(), ""]
-    L += ["Commands run for the data (WORK is `--work`; the models are the shipped checkpoints):", "", "```",
-          *[c.replace(str(work), "WORK") for c in COMMANDS if " synth " in c], "```", ""]
+    L += ["Commands run for the data and the MVSNet-cpu models (WORK is `--work`; the CasMVSNet-cpu models are the "
+          "shipped checkpoints):", "", "```", *[c.replace(str(work), "WORK") for c in COMMANDS], "```", ""]
     (ROOT / "docs" / "adaptation_domains.md").write_text("\n".join(L))
 
 
@@ -171,22 +282,26 @@ def main() -> None:
     tag = "refs" + "".join(map(str, refs))
     results: dict = {}
 
+    ckpts = dict(MODELS)
+    if any(m not in CASCADES for m in args.models):  # trains them when missing (not with --page-only)
+        ckpts.update(mvsnet_models(args.work, train=not args.page_only))
+
     def run(split: str, m: str, fam: str, a: float | None) -> None:
         name = f"domains_{m}_{fam}_{a:g}_{tag}" if a is not None else f"domains_{m}_none_{tag}"
         cache = args.work / "sweep" / name / split
         if args.page_only and not all((cache / f"{d}.json").is_file() for d in SHIFTED):
             return
         conf = config(fam, a) if a is not None else None
-        results[(split, m, fam, a)] = {d: evaluate(args.work, name, MODELS[m], split, d, conf, refs)
+        results[(split, m, fam, a)] = {d: evaluate(args.work, name, ckpts[m], split, d, conf, refs)
                                        for d in SHIFTED}
 
     for split in args.splits:
         for m in args.models:  # in the order given: the guarded family first, it is what the page is about
             run(split, m, "none", None)
-            for fam in args.families:
+            for fam in [f for f in args.families if applies(f, m)]:
                 for a in args.alphas:
                     run(split, m, fam, a)
-    models = [m for m in args.models if ("test", m, "none", None) in results]
+    models = [m for m in args.models if any((s, m, "none", None) in results for s in ("test", "val"))]
     command = "python benchmarks/domain_sweep.py " + " ".join(
         a for a in sys.argv[1:] if a != "--page-only")
     write_page(results, models, args.families, args.alphas, refs, time.perf_counter() - started, command.strip(),

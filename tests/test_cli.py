@@ -103,6 +103,17 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--sufficient-decrease", "1") == 2
     assert "sufficient_decrease must be a float in [0, 1)" in capsys.readouterr().err
+    stored_backtracks = torch.load(meta / "model.pt", weights_only=True)["tta"]["backtracks"]
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files") == 0
+    assert f"backtracks={stored_backtracks} (checkpoint)" in capsys.readouterr().out
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--backtracks", "2") == 0
+    assert "backtracks=2 (option)" in capsys.readouterr().out
+    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["backtracks"] == 2
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--backtracks", "0") == 2  # the guard needs a retry
+    assert "backtracks must be an int >= 1 with guard=True" in capsys.readouterr().err
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--tta-steps", "0") == 0
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out
