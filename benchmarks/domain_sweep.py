@@ -24,6 +24,7 @@ interrupted run continues; the page lists what was measured.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -41,6 +42,8 @@ from adaptation_sweep import ARMIJO, COMMANDS, STAGES, cfg, evaluate, make_data,
 from run_experiments import fmt  # noqa: E402
 
 from mvstta import TTAConfig  # noqa: E402
+from mvstta.models import shipped_checkpoint, tta_config  # noqa: E402
+from mvstta.models.registry import read_checkpoint  # noqa: E402
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None}  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
@@ -67,17 +70,17 @@ def config(family: str, alpha: float) -> TTAConfig:
 
 def shipped_is(family: str, alpha: float) -> bool:
     """Whether the shipped meta checkpoint adapts, per sample, as ``config(family, alpha)`` does."""
-    import dataclasses
-
-    from mvstta.models import shipped_checkpoint, tta_config
-    from mvstta.models.registry import read_checkpoint
-
     ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))
     return dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
 
 
 def applies(family: str, model: str) -> bool:
     return FAMILIES[family][3] == (model in CASCADES)
+
+
+def steps_per_sample(res: dict) -> str:
+    """``rejected / kept`` candidates per sample over the shifted domains (a rejected one costs a forward)."""
+    return " / ".join(f"{statistics.fmean(r[k] for d in SHIFTED for r in res[d]):.2f}" for k in ("rejected", "steps"))
 
 
 def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
@@ -113,12 +116,10 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
                 continue
             deltas = {d: paired(res, none, [d]) for d in SHIFTED}
             worse = [d for d in SHIFTED if deltas[d][0] > 0]
-            rej = statistics.fmean(r["rejected"] for d in SHIFTED for r in res[d])
-            kept = statistics.fmean(r["steps"] for d in SHIFTED for r in res[d])
             L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | {fmt(paired(res, none), 3)} | "
                      + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
                      + f" | {max(v[0] for v in deltas.values()):+.3f} | {', '.join(worse) or 'none'} | "
-                     f"{worst_on_one_view(res, none, refs[0])} | {rej:.2f} / {kept:.2f} |")
+                     f"{worst_on_one_view(res, none, refs[0])} | {steps_per_sample(res)} |")
     if missing:
         L += ["", "Not measured: " + "; ".join(f"`{f}` at α = {', '.join(v)}" for f, v in missing.items()) + "."]
     return L + [""]
@@ -179,11 +180,9 @@ def against_shipped(split: str, m: str, results: dict, families: list[str], alph
             if res is None:
                 continue
             worst = max(paired(res, none, [d])[0] for d in SHIFTED)
-            rej = statistics.fmean(r["rejected"] for d in SHIFTED for r in res[d])
-            kept = statistics.fmean(r["steps"] for d in SHIFTED for r in res[d])
             L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
                      + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
-                     + f" | {worst:+.3f} | {rej:.2f} / {kept:.2f} |")
+                     + f" | {worst:+.3f} | {steps_per_sample(res)} |")
     return L + [""]
 
 
