@@ -103,7 +103,7 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--sufficient-decrease", "1") == 2
     assert "sufficient_decrease must be a float in [0, 1)" in capsys.readouterr().err
-    stored_backtracks = torch.load(meta / "model.pt", weights_only=True)["tta"]["backtracks"]
+    stored_backtracks = read_checkpoint(meta / "model.pt")["tta"]["backtracks"]
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files") == 0
     assert f"backtracks={stored_backtracks} (checkpoint)" in capsys.readouterr().out

@@ -78,8 +78,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                         "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0.5 without one, 0 for a "
                         "checkpoint saved before this option)")
     p.add_argument("--backtracks", type=non_negative_int, metavar="R",
-                   help="with the guard, retries of a rejected step, each at half the step size (checkpoint's; 6 "
-                        "without one)")
+                   help="with the guard, retries of a rejected step, each at the config's backtrack_factor (0.5) "
+                        "times the last step size (checkpoint's; 6 without one)")
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
                    help="cascade stages the photometric loss scores, e.g. stage1 stage2 stage3 (checkpoint's; "
                         "the final depth only without one)")
