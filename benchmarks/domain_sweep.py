@@ -83,13 +83,19 @@ def steps_per_sample(res: dict) -> str:
     return " / ".join(f"{statistics.fmean(r[k] for d in SHIFTED for r in res[d]):.2f}" for k in ("rejected", "steps"))
 
 
-def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
-    """The largest domain mean change over that reference view's samples alone (as adaptation.md scores)."""
-    def one(r: dict) -> dict:
-        return {d: [x for x in r[d] if x["ref_view"] == ref] for d in SHIFTED}
+def on_view(res: dict, ref: int) -> dict:
+    """Each domain's samples with that reference view alone (as adaptation.md scores)."""
+    return {d: [x for x in res[d] if x["ref_view"] == ref] for d in SHIFTED}
 
-    a, b = one(res), one(none)
-    deltas = {d: paired(a, b, [d])[0] for d in SHIFTED}
+
+def domain_deltas(res: dict, none: dict) -> dict[str, tuple[float, float, float]]:
+    """Per shifted domain, the paired change of mean rel against no adaptation with its interval."""
+    return {d: paired(res, none, [d]) for d in SHIFTED}
+
+
+def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
+    """The largest domain mean change over that reference view's samples alone."""
+    deltas = {d: v[0] for d, v in domain_deltas(on_view(res, ref), on_view(none, ref)).items()}
     d = max(deltas, key=deltas.get)
     return f"{deltas[d]:+.3f} ({d})"
 
@@ -102,7 +108,7 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
          f"{len(scene_means(none[SHIFTED[0]]))} scenes × {len(refs)} reference views); per domain "
          + ", ".join(f"{d} {statistics.fmean(scene_means(none[d]).values()):.3f}" for d in SHIFTED)
          + f"; view {refs[0]} only (as adaptation.md scores): "
-         f"{mean_over({d: [r for r in none[d] if r['ref_view'] == refs[0]] for d in SHIFTED}):.3f}.", "",
+         f"{mean_over(on_view(none, refs[0])):.3f}.", "",
          "| family | α | mean rel | Δ vs no adaptation | " + " | ".join(f"Δ {d}" for d in SHIFTED)
          + f" | worst domain Δ (mean) | domains worse in mean | worst domain Δ, view {refs[0]} only | "
          "rejected / kept steps per sample |",
@@ -114,7 +120,7 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
             if res is None:
                 missing.setdefault(fam, []).append(f"{a:g}")
                 continue
-            deltas = {d: paired(res, none, [d]) for d in SHIFTED}
+            deltas = domain_deltas(res, none)
             worse = [d for d in SHIFTED if deltas[d][0] > 0]
             L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | {fmt(paired(res, none), 3)} | "
                      + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
@@ -179,7 +185,7 @@ def against_shipped(split: str, m: str, results: dict, families: list[str], alph
             res = results.get((split, m, fam, a))
             if res is None:
                 continue
-            worst = max(paired(res, none, [d])[0] for d in SHIFTED)
+            worst = max(v[0] for v in domain_deltas(res, none).values())
             L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
                      + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
                      + f" | {worst:+.3f} | {steps_per_sample(res)} |")
