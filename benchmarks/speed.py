@@ -1,14 +1,16 @@
 """What does adaptation cost on top of inference, and what does a cheaper setting keep of its accuracy?
 Writes docs/speed.md.
 
-    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25]
+    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6]
 
 For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
 ``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0)
 each sample runs the plain shipped meta-trained CasMVSNet-cpu and then the wrapper built from that checkpoint's
-settings with ``adapt_scale`` in SCALES, one after the other on the same sample, so that every time ratio is
-measured side by side in one run. The adaptation scale is chosen on the validation scenes: the cheapest scale
-whose gain in mean rel is at least 90 % of full-resolution adaptation's at every size. Per-sample results
+settings with ``adapt_scale`` in SCALES, then the coarse-stage settings (only stage 1's regulariser adapts, on
+the photometric loss of stage 1's depth, for each step count in COARSE_STEPS; the steps stop after stage 1),
+one after the other on the same sample, so that every time ratio is measured side by side in one run. The
+setting is chosen on the validation scenes: the cheapest whose gain in mean rel is at least 90 % of
+full-resolution adaptation's at every size. Per-sample results
 are cached in WORK, so an interrupted run continues.
 """
 
@@ -56,6 +58,11 @@ def make_data(work: Path, size: tuple[int, int]) -> Path:
 LAST = {"params": r"^cost_regularization\.2\.", "photo_stages": None}
 
 
+#: stage 1's regulariser only, scored on stage 1's depth: the steps stop after stage 1 (and compute the features
+#: once), the prediction runs the whole model; the most steps also without stopping (every stage every step)
+COARSE = {"params": r"^cost_regularization\.0\.", "photo_stages": ["stage1"]}
+
+
 class _WholeModel(CascadeAdapter):
     """The cascade adapter without the model's split: every step runs the whole model."""
 
@@ -63,21 +70,36 @@ class _WholeModel(CascadeAdapter):
         return None
 
 
-def wrappers(scales: list[float]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
+class _NoStop(CascadeAdapter):
+    """The cascade adapter without stopping after the last scored stage: every step runs every stage."""
+
+    def truncation(self, model):
+        return None
+
+
+def wrappers(scales: list[float], coarse_steps: list[int]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
     base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
     out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, adapt_scale=s))
            for s in scales}
     last = dataclasses.replace(base.config, **LAST)
     out["last"] = TTAWrapper.from_config(base.model, last)
     out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel())
+    for k in coarse_steps:
+        out[f"coarse {k}"] = TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **COARSE, steps=k))
+    if coarse_steps:
+        k = max(coarse_steps)
+        out[f"coarse {k}, no stop"] = TTAWrapper.from_config(
+            base.model, dataclasses.replace(base.config, **{**COARSE, "photo_stages": None}, steps=k),
+            adapter=_NoStop(stages=COARSE["photo_stages"]))
     return base, out
 
 
-def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[float]) -> list[dict]:
+def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[float], coarse_steps: list[int]
+               ) -> list[dict]:
     """Per sample: metrics and seconds of the plain model and of every adaptation scale (cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    base, tta = wrappers(scales)
+    base, tta = wrappers(scales, coarse_steps)
     scenes = sorted(p.name for p in (root / split).iterdir() if p.name.startswith(preset + "_"))
     ds = open_dataset(root / split, num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
     rows = []
@@ -174,21 +196,32 @@ def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], 
             continue
         g = gain(rows, n)
         worst = max(mean_rel(rows, n, p) - mean_rel(rows, "plain", p) for p in SHIFTED)
-        label, at = ((f"adapt_scale {n}", "{}×{}".format(*adaptation_size(size, float(n), 32))) if n[0].isdigit()
-                     else (f"{n} (last regulariser, final depth)", f"{size[0]}×{size[1]}"))
+        name, at = ((label(n), "{}×{}".format(*adaptation_size(size, float(n), 32))) if n[0].isdigit()
+                    else (f"{n} (last regulariser, final depth)" if n.startswith("last") else
+                          f"{label(n)} (stage-1 regulariser, stage-1 depth)", f"{size[0]}×{size[1]}"))
         share = g[0] / full_gain if full_gain < 0 else float("nan")
         rej = statistics.fmean(r[n]["rejected"] for r in every)
-        lines.append(f"| {label} | {at} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
+        lines.append(f"| {name} | {at} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
                      f"| {worst:+.3f} | {time_ratio(rows, n):.2f} | {sec:.3f} | {rej:.2f} |")
     return lines
 
 
 def choose(vals: list[dict[str, list[dict]]], names: list[str]) -> str:
-    """The cheapest scale (time ratio on the largest size) whose validation gain is at least 90 % of
-    full-resolution adaptation's at every size; full resolution when none is."""
+    """The cheapest setting (time ratio on the largest size) whose validation gain is at least 90 % of
+    full-resolution adaptation's (``names[0]``) at every size; full resolution when none is."""
     ok = [n for n in names if all(gain(v, names[0])[0] < 0 and gain(v, n)[0] <= 0.9 * gain(v, names[0])[0]
                                   for v in vals)]
     return min(ok, key=lambda n: time_ratio(vals[-1], n)) if ok else names[0]
+
+
+def label(name: str) -> str:
+    """``adapt_scale 0.5``, ``coarse 6 steps``, ``coarse 6 steps, no stop``, ``last``."""
+    if name[0].isdigit():
+        return f"adapt_scale {name}"
+    if name.startswith("coarse"):
+        k, *rest = name.split(", ")
+        return ", ".join([f"{k} steps", *rest])
+    return name
 
 
 def main() -> None:
@@ -196,20 +229,25 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_speed"))
     ap.add_argument("--sizes", nargs="+", default=["96x128", "192x256"], help="image sizes HxW")
     ap.add_argument("--scales", nargs="+", type=float, default=[1.0, 0.7, 0.5, 0.25])
+    ap.add_argument("--coarse-steps", nargs="*", type=int, default=[2, 4, 6],
+                    help="step counts of the coarse-stage settings")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "speed.md")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile of the model (minutes)")
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
-    names = ["plain"] + [f"{s:g}" for s in args.scales] + ["last", "last, no split"]
+    coarse = [f"coarse {k}" for k in args.coarse_steps]
+    names = (["plain"] + [f"{s:g}" for s in args.scales] + ["last", "last, no split"] + coarse
+             + ([f"coarse {max(args.coarse_steps)}, no stop"] if coarse else []))
     results = {}
     for size in sizes:
         root = make_data(args.work, size)
         for split in SPLITS:
             results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
-                                                  / f"{p}.json", split, p, args.scales) for p in SHIFTED}
-    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)])
+                                                  / f"{p}.json", split, p, args.scales, args.coarse_steps)
+                                    for p in SHIFTED}
+    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)] + coarse)
     compiled = None
     if args.compile:
         size = sizes[0]
@@ -226,17 +264,24 @@ def write_page(args, sizes, names, results, chosen, compiled) -> None:
         "# What adaptation costs",
         "",
         f"Generated by `python benchmarks/speed.py --sizes {' '.join(args.sizes)} --scales "
-        f"{' '.join(f'{s:g}' for s in args.scales)}{' --compile' if compiled else ''}` on "
+        f"{' '.join(f'{s:g}' for s in args.scales)} --coarse-steps {' '.join(map(str, args.coarse_steps))}"
+        f"{' --compile' if compiled else ''}` on "
         f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
         f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped "
         f"meta-trained CasMVSNet-cpu with its own adaptation settings ({cfg.steps} guarded steps, lr {cfg.lr:g}, "
         f"all parameters, per-stage photometric loss over {cfg.model_views} + {cfg.photo_views} views), "
-        "`adapt_scale` varied. Scenes: the four shifted procedural domains, 5 validation (seeds 2000+) and 10 "
+        "`adapt_scale` varied; the same settings with only stage 1's regulariser adapting, scored on stage 1's "
+        "depth (`params='^cost_regularization\\.0\\.'`, `photo_stages=['stage1']`: *coarse*, with "
+        f"{', '.join(map(str, args.coarse_steps))} steps; the steps stop after stage 1, the prediction runs the "
+        "whole model; the most steps also without stopping, *no stop*); the v0.1 setting (last regulariser, "
+        "final depth), with and without computing the features and stages 1–2 once (*no split*). Scenes: the "
+        "four shifted procedural domains, 5 validation (seeds 2000+) and 10 "
         "test scenes (seeds 3000+) per domain, reference view 0, rendered at each size. Every sample runs the "
         "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "
         "side (sum of seconds over the same samples). Intervals: 95 % bootstrap over scenes of the paired "
-        "change against the plain model. The scale is chosen on the validation scenes (the cheapest whose gain "
-        "is at least 90 % of full-resolution adaptation's at every size).",
+        "change against the plain model. The setting is chosen on the validation scenes among the scales and "
+        "the coarse settings (the cheapest whose gain is at least 90 % of full-resolution adaptation's at every "
+        "size).",
         "",
     ]
     for size in sizes:
@@ -245,7 +290,7 @@ def write_page(args, sizes, names, results, chosen, compiled) -> None:
             full = gain(rows, names[1])[0]
             lines += [f"## {size[0]}×{size[1]}, {'test' if split == 'test' else 'validation'} scenes", ""]
             lines += table(rows, names, size, full) + [""]
-    lines += [f"Chosen on validation: `adapt_scale {chosen}`.", ""]
+    lines += [f"Chosen on validation: `{label(chosen)}`.", ""]
     if compiled is not None:
         (h, w), c = compiled
         lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "
@@ -260,7 +305,7 @@ def write_page(args, sizes, names, results, chosen, compiled) -> None:
         lines += [discussion.read_text().strip(), ""]
     lines += ["Commands run for the data:", "", "```", *sorted(set(run_commands())), "```", ""]
     args.out.write_text("\n".join(lines))
-    print(f"wrote {args.out}; chosen adapt_scale {chosen}")
+    print(f"wrote {args.out}; chosen {label(chosen)}")
 
 
 def run_commands() -> list[str]:

@@ -9,7 +9,9 @@ import mvstta.cli.evaluate as evaluate_module
 from .test_cli import data, run  # noqa: F401  (data: the module's fixture)
 from .test_cli_records import ckpt  # noqa: F401  (a one-iteration tiny checkpoint)
 
-ADAPT = ["--tta-steps", "2", "--tta-lr", "0.01", "--no-files"]
+# no sufficient-decrease condition: the one-iteration model's steps would backtrack to a few 1e-7 of loss, too
+# little to tell carried parameters from theta by rel
+ADAPT = ["--tta-steps", "2", "--tta-lr", "0.01", "--sufficient-decrease", "0", "--no-files"]
 
 
 def _eval(data, ckpt, out, *extra):  # noqa: F811

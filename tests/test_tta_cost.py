@@ -200,6 +200,60 @@ def test_prefix_computed_once_gives_the_uncached_result(backbone, params, guard)
     assert (cached["depth"] - unadapted).abs().max() > 0
 
 
+class _NoTruncation(CascadeAdapter):
+    def truncation(self, model):
+        return None
+
+
+@pytest.mark.parametrize("guard", [True, False])
+@pytest.mark.parametrize("params", [r"^cost_regularization\.0\.", None])
+def test_steps_scoring_early_stages_stop_there_and_give_the_whole_models_result(params, guard):
+    """A loss that scores only stage 1 lets the steps stop after stage 1: the later regularisers run once per
+    sample (the prediction), and the prediction and the losses equal those of running the whole model."""
+    from mvstta.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model("casmvsnet-cpu").eval()
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
+    cfg = TTAConfig(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None, sufficient_decrease=0.0)
+    later = _counting(model.cost_regularization[2])
+    early = _counting(model.cost_regularization[0])
+    stopped = _run(TTAWrapper.from_config(model, cfg, adapter=CascadeAdapter(stages=["stage1"])), scene)
+    assert len(later) == 1
+    info = stopped["tta"]
+    # theta, each candidate, and (guarded) the prediction, which the last candidate no longer is
+    assert info["steps"] > 0 and len(early) == info["steps"] + info["rejected"] + 1 + guard
+    later.clear()
+    whole = _run(TTAWrapper.from_config(model, cfg, adapter=_NoTruncation(stages=["stage1"])), scene)
+    assert len(later) == 1 + info["steps"] + info["rejected"]  # every forward pass runs every stage
+    assert whole["tta"]["steps"] == info["steps"] and whole["tta"]["rejected"] == info["rejected"]
+    torch.testing.assert_close(stopped["depth"], whole["depth"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(stopped["stage1"]["depth"], whole["stage1"]["depth"], rtol=1e-5, atol=1e-5)
+    assert stopped["tta"]["loss"] == pytest.approx(whole["tta"]["loss"], rel=1e-5)
+    unadapted = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
+    assert (stopped["depth"] - unadapted).abs().max() > 0
+
+
+def test_truncation_is_offered_only_for_early_stages_of_a_model_that_can_stop():
+    from mvstta.models import build_model
+
+    cas = build_model("casmvsnet-cpu")
+    assert CascadeAdapter(stages=["stage1"]).truncation(cas) == {"last_stage": 1}
+    assert CascadeAdapter(stages=["stage2", "stage1"]).truncation(cas) == {"last_stage": 2}
+    assert CascadeAdapter(stages=["stage1", "stage3"]).truncation(cas) is None
+    assert CascadeAdapter().truncation(cas) is None  # the final depth is scored
+    assert CascadeAdapter(stages=["stage1"]).truncation(TinyMVSNet()) is None  # a model that cannot stop
+    assert ExpectationDepth(CascadeAdapter(stages=["stage1"])).truncation(cas) == {"last_stage": 1}
+    assert ProjectionAdapter().truncation(build_model("mvsnet-cpu")) is None
+    scene = textured_plane_scene(views=3, height=64, width=96, num_depth=48)
+    with torch.no_grad():
+        whole = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+        part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], last_stage=1)
+    assert sorted(part) == ["stage1"] and torch.equal(part["stage1"]["depth"], whole["stage1"]["depth"])
+    with pytest.raises(ValueError, match="last_stage must be 1, 2 or 3, got 0"):
+        cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], last_stage=0)
+
+
 def test_splits_are_offered_only_when_nothing_before_them_adapts():
     from mvstta.models import build_model
 

@@ -296,11 +296,17 @@ class TTAWrapper(nn.Module):
             small = at_scale(task, c.adapt_scale)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
                 adapting = with_shared_prefix(small.for_autograd(), task.adapter.split(self.model, self.param_names))
-            loop = InnerLoop(self.model, self.photo_loss, adapting, c.lr, fixed, c.step_sizes, c.step_rule)
+            stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
+            stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
+            loop = InnerLoop(self.model, self.photo_loss, stepping, c.lr, fixed, c.step_sizes, c.step_rule)
             if c.guard:
                 out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
             else:
                 out, final = None, self._adapt(loop, history, losses, report)
+            if small is task and stop and len(history) > 1:  # a truncated candidate is no prediction: the whole
+                with modes.own(), torch.no_grad():  # model, with the prefix
+                    out = self._predict(InnerLoop(self.model, self.photo_loss, adapting, c.lr, fixed), history,
+                                        report)
             if small is task:
                 return out, final
             if final is None and len(history) > 1:  # the objective at the adaptation resolution

@@ -95,6 +95,13 @@ class ModelAdapter:
         offer = getattr(model, "adaptation_split", None)
         return offer(list(adapted)) if callable(offer) else None
 
+    def truncation(self, model: Any) -> Mapping[str, Any] | None:
+        """Keyword arguments with which ``model`` computes only what :meth:`photo_targets` reads, for the
+        adaptation steps (the prediction still runs the whole model), or ``None``: the steps run the whole
+        model. The default offers none; :class:`CascadeAdapter` asks the model's ``adaptation_stop(stages)``
+        when the loss scores only earlier stages."""
+        return None
+
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         """The camera input for images resized by ``sx`` horizontally and ``sy`` vertically (every K's first
         row times ``sx``, second row times ``sy``: :func:`~mvstta.geometry.scale_intrinsics`); needed only for
@@ -177,6 +184,12 @@ class CascadeAdapter(ModelAdapter):
         if isinstance(proj_matrices, Tensor):
             return proj_matrices[:, :n]
         return {k: v[:, :n] for k, v in proj_matrices.items()}
+
+    def truncation(self, model: Any) -> Mapping[str, Any] | None:
+        """With ``stages`` set, the model's own ``adaptation_stop(stages)`` (the reference CasMVSNet stops after
+        the last scored stage when that is not its last), else ``None``."""
+        offer = getattr(model, "adaptation_stop", None)
+        return offer(list(self.stages)) if self.stages is not None and callable(offer) else None
 
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         def one(P: Tensor) -> Tensor:

@@ -69,6 +69,9 @@ class ExpectationDepth(ModelAdapter):
     def split(self, model: Any, adapted: Any) -> Any:
         return self.inner.split(model, adapted) if self.inner is not None else super().split(model, adapted)
 
+    def truncation(self, model: Any) -> Any:
+        return self.inner.truncation(model) if self.inner is not None else None
+
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         return self._inner(proj_matrices).rescale(proj_matrices, sx, sy)
 

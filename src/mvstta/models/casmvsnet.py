@@ -114,9 +114,10 @@ class CasMVSNet(nn.Module):
             CostRegNet(c, b) for c, b in zip(self.feature.out_channels, cr_base_channels))
 
     def forward(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
-                prefix: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                prefix: Mapping[str, Any] | None = None, last_stage: int = 3) -> dict[str, Any]:
         """See the class docstring; ``prefix`` (from :meth:`compute_prefix` on the same inputs) skips the
-        features and the stages it holds."""
+        features and the stages it holds; ``last_stage`` < 3 stops after that stage (the outputs then hold
+        ``"stage1"`` .. ``f"stage{last_stage}"`` only, without the top-level final keys)."""
         B, V, _, H, W = imgs.shape
         if H % 32 or W % 32:
             raise ValueError(f"CasMVSNet needs H and W divisible by 32, got imgs {tuple(imgs.shape)}")
@@ -125,8 +126,11 @@ class CasMVSNet(nn.Module):
             raise ValueError(f"CasMVSNet needs proj_matrices stages stage1..stage3; missing {missing}")
         if prefix is None:
             prefix = {"features": [self.feature(imgs[:, v]) for v in range(V)], "stages": {}}
-        outputs = self._stages(imgs, proj_matrices, depth_values, prefix, 3)
-        outputs.update(outputs["stage3"])
+        if last_stage not in (1, 2, 3):
+            raise ValueError(f"last_stage must be 1, 2 or 3, got {last_stage!r}")
+        outputs = self._stages(imgs, proj_matrices, depth_values, prefix, last_stage)
+        if last_stage == 3:
+            outputs.update(outputs["stage3"])
         return outputs
 
     def compute_prefix(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
@@ -146,6 +150,16 @@ class CasMVSNet(nn.Module):
             return None  # a feature parameter, or one this split does not know, adapts
         first = min(int(n.split(".")[1]) for n in regs)
         return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first))
+
+    def adaptation_stop(self, scored: Sequence[str]) -> dict[str, int] | None:
+        """What adaptation steps whose loss scores only the stages named in ``scored`` may skip
+        (:meth:`~mvstta.ModelAdapter.truncation`): the stages after the last scored one (no scored depth
+        depends on them)."""
+        known = {f"stage{k}": k for k in (1, 2, 3)}
+        if not scored or any(s not in known for s in scored):
+            return None
+        last = max(known[s] for s in scored)
+        return {"last_stage": last} if last < 3 else None
 
     def _stages(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
                 prefix: Mapping[str, Any], stop: int) -> dict[str, Any]:
