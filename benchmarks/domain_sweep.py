@@ -4,7 +4,8 @@ and docs/img/adaptation_domains.png.
 
     python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised mvs-meta mvs-supervised]
         [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain] [--alphas 0.001 0.01 0.1 1 10]
-        [--refs 0 1 2 3 4 5 6 7] [--splits test val] [--page-only]
+        [--refs 0 1 2 3 4 5 6 7] [--splits test val] [--page-only] [--out docs/adaptation_domains.md]
+        [--discussion benchmarks/domain_sweep_discussion.md]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a
 domain's mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is
@@ -16,9 +17,12 @@ reused; the MVSNet-cpu models are trained there as it trains them when they are 
 photometric loss with the library's guard (coverage check, sufficient decrease 0.5, 6 backtracks) - and
 ``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the guard the
 shipped meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for MVSNet-cpu
-(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. A
-family is run for the models it applies to. Results are cached per model, setting and domain in WORK, so an
-interrupted run continues; the page lists what was measured.
+(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. And
+``coarse6-cov``, for CasMVSNet-cpu: 6 steps of stage 1's regulariser alone on the photometric loss of stage 1's
+depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1). A family is run
+for the models it applies to; ``--out`` and ``--discussion`` write a page of some families on its own. Results
+are cached per model, setting and domain in WORK, so an interrupted run continues; the page lists what was
+measured.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import os
 import platform
 import statistics
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -59,12 +64,16 @@ FAMILIES = {
                    dict(photo_stages=STAGES, max_coverage_drop=0.01, backtracks=3), True),
     "cov-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)", GUARD6, False),
     "plain": ("o--", "plain SGD (no guard)", dict(guard=False), False),
+    "coarse6-cov": ("D-.", "coarse: stage 1's regulariser on stage 1's depth, 6 steps, the shipped guard",
+                    dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=6,
+                         max_coverage_drop=0.01, backtracks=3), True),
 }
 DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
 
 
 def config(family: str, alpha: float) -> TTAConfig:
-    """2 steps over every parameter, N = 3, 2 extra source views; the family's loss and guard."""
+    """2 steps over every parameter (unless the family says otherwise), N = 3, 2 extra source views; the family's
+    loss and guard."""
     return cfg(lr=alpha, **FAMILIES[family][2])
 
 
@@ -201,7 +210,9 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
 
     cols = min(len(models), 2)
     rows = -(-len(models) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows + 0.6), squeeze=False)
+    legend = 0.5 if cols > 1 else 0.8  # inches for the legend (one panel: a family's legend in two lines)
+    height = 3.6 * rows + legend + 0.1
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, height), squeeze=False)
     for ax, m in zip(axes.flat, models):
         none = results[("test", m, "none", None)]
         for fam in [f for f in families if applies(f, m)]:
@@ -216,39 +227,42 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
         ax.margins(y=0.15)
         ax.set_xlabel("α", fontsize=8)
         ax.set_ylabel("Δ mean rel vs no adaptation (%, symlog)", fontsize=8)
-        ax.set_title(TITLES[m] + (", per-stage loss" if m in CASCADES else "") + ", 2 steps", fontsize=9)
+        ax.set_title(TITLES[m], fontsize=9)
     for ax in list(axes.flat)[len(models):]:
         ax.set_visible(False)
     handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
     styles = {FAMILIES[f][:2] for f in families if any(applies(f, m) for m in models)}
-    handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=label) for st, label in sorted(styles)]
-    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.5 / (3.6 * rows + 0.6), 1, 1))  # half an inch for the legend
+    wrap = 48 if cols == 1 else 200
+    handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=textwrap.fill(label, wrap))
+                for st, label in sorted(styles)]
+    fig.legend(handles=handles, loc="lower center", ncol=3 if cols > 1 else 2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, legend / height, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
 def write_page(results: dict, models: list[str], families: list[str], alphas: list[float], refs: tuple[int, ...],
-               seconds: float, command: str, work: Path) -> None:
+               seconds: float, command: str, work: Path, out: Path, discussion: Path) -> None:
     tested = [m for m in models if ("test", m, "none", None) in results]
     if tested:
-        plot(ROOT / "docs" / "img" / "adaptation_domains.png", results, tested, families, alphas)
+        plot(ROOT / "docs" / "img" / f"{out.stem}.png", results, tested, families, alphas)
     day = datetime.date.today().isoformat()
     L = ["# Adaptation per domain: every reference view of the test scenes", "",
          f"Generated by `{command}` on {day}, {platform.machine()}, {os.cpu_count()} CPU cores, torch "
          f"{torch.__version__} ({seconds / 60:.0f} min in this run; cached evaluations are reused). The data and "
          "models of [adaptation.md](adaptation.md): the four shifted procedural domains, 10 test scenes per domain "
-         "(seeds 3000+), 96×128 images, N = 3 views for the model and 4 source views for the loss. 2 adaptation "
-         "steps over every parameter, guarded as the library's defaults (coverage check, sufficient decrease 0.5, "
-         "6 backtracks: `…armijo6`), as the shipped meta checkpoint (`stages-cov`: coverage check, 3 backtracks, "
-         "no sufficient-decrease condition) or plain; for CasMVSNet-cpu of the per-stage photometric loss "
-         "(`photo_stages=['stage1', 'stage2', 'stage3']`, the shipped checkpoint's loss: families `stages-…`), for "
-         "MVSNet-cpu (one stage) "
-         "of the final depth's. adaptation.md scores reference view 0 of each scene; "
+         "(seeds 3000+), 96×128 images, N = 3 views for the model and 4 source views for the loss. Families: "
+         + "; ".join(f"`{f}`: {FAMILIES[f][1]}" for f in families) + ". Unless a family says otherwise, 2 "
+         "adaptation steps over every parameter, guarded as the library's defaults (coverage check, sufficient "
+         "decrease 0.5, 6 backtracks: `…armijo6`), as the shipped meta checkpoint (`…-cov`: coverage check, 3 "
+         "backtracks, no sufficient-decrease condition) or plain; for CasMVSNet-cpu of the per-stage photometric "
+         "loss (`photo_stages=['stage1', 'stage2', 'stage3']`, the shipped checkpoint's loss: families "
+         "`stages-…`), for MVSNet-cpu (one stage) of the final depth's. adaptation.md scores reference view 0 of "
+         "each scene; "
          f"here each of views {', '.join(map(str, refs))} is the reference once. Δ: change of mean rel (%) against "
          "the same model without adaptation, with a 95 % bootstrap interval over scenes of the paired change of "
          "each scene's mean; *worse in mean*: Δ above zero, whatever its interval.", "",
-         "![per domain](img/adaptation_domains.png)", ""]
+         f"![per domain](img/{out.stem}.png)", ""]
     for split, title in (("test", "Test scenes (seeds 3000+)"),
                          ("val", "Validation scenes (seeds 2000+, 5 per domain)")):
         shown = [m for m in models if (split, m, "none", None) in results]
@@ -262,12 +276,11 @@ def write_page(results: dict, models: list[str], families: list[str], alphas: li
             for m in shown:
                 guarded = [f for f in families if applies(f, m) and "armijo" in f]
                 L += selection(split, m, results, guarded[0], alphas, 1.0) if guarded else []
-    notes = ROOT / "benchmarks" / "domain_sweep_discussion.md"  # the reading, written by hand after a run
-    if notes.is_file():
-        L += [notes.read_text().strip(), ""]
+    if discussion.is_file():  # the reading, written by hand after a run
+        L += [discussion.read_text().strip(), ""]
     L += ["Commands run for the data and the MVSNet-cpu models (WORK is `--work`; the CasMVSNet-cpu models are the "
           "shipped checkpoints):", "", "```", *[c.replace(str(work), "WORK") for c in COMMANDS], "```", ""]
-    (ROOT / "docs" / "adaptation_domains.md").write_text("\n".join(L))
+    out.write_text("\n".join(L))
 
 
 def main() -> None:
@@ -279,6 +292,10 @@ def main() -> None:
     ap.add_argument("--refs", nargs="+", type=int, default=list(range(8)))
     ap.add_argument("--splits", nargs="+", default=["test"], choices=["test", "val"])
     ap.add_argument("--page-only", action="store_true", help="write the page from what is cached, run nothing new")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "adaptation_domains.md",
+                    help="the page (its plot: docs/img/<its name>.png)")
+    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "domain_sweep_discussion.md",
+                    help="the reading appended to the page")
     args = ap.parse_args()
     started = time.perf_counter()
     torch.manual_seed(0)
@@ -310,7 +327,7 @@ def main() -> None:
     command = "python benchmarks/domain_sweep.py " + " ".join(
         a for a in sys.argv[1:] if a != "--page-only")
     write_page(results, models, args.families, args.alphas, refs, time.perf_counter() - started, command.strip(),
-               args.work)
+               args.work, args.out, args.discussion)
 
 
 if __name__ == "__main__":
