@@ -7,7 +7,7 @@ For every image size (procedural scenes of the four shifted domains, rendered at
 ``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0)
 each sample runs the plain shipped meta-trained CasMVSNet-cpu and then the wrapper built from that checkpoint's
 settings with ``adapt_scale`` in SCALES, then the coarse-stage settings (only stage 1's regulariser adapts, on
-the photometric loss of stage 1's depth, for each step count in COARSE_STEPS; the steps stop after stage 1),
+the photometric loss of stage 1's depth, for each step count of ``--coarse-steps``; the steps stop after stage 1),
 one after the other on the same sample, so that every time ratio is measured side by side in one run. The
 setting is chosen on the validation scenes: the cheapest whose gain in mean rel is at least 90 % of
 full-resolution adaptation's at every size. Per-sample results
@@ -196,12 +196,12 @@ def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], 
             continue
         g = gain(rows, n)
         worst = max(mean_rel(rows, n, p) - mean_rel(rows, "plain", p) for p in SHIFTED)
-        name, at = ((label(n), "{}×{}".format(*adaptation_size(size, float(n), 32))) if n[0].isdigit()
-                    else (f"{n} (last regulariser, final depth)" if n.startswith("last") else
-                          f"{label(n)} (stage-1 regulariser, stage-1 depth)", f"{size[0]}×{size[1]}"))
+        h, w = adaptation_size(size, float(n), 32) if n[0].isdigit() else size
+        detail = {"last": " (last regulariser, final depth)", "coarse": " (stage-1 regulariser, stage-1 depth)"}
+        name = label(n) + next((v for k, v in detail.items() if n.startswith(k)), "")
         share = g[0] / full_gain if full_gain < 0 else float("nan")
         rej = statistics.fmean(r[n]["rejected"] for r in every)
-        lines.append(f"| {name} | {at} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
+        lines.append(f"| {name} | {h}×{w} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
                      f"| {worst:+.3f} | {time_ratio(rows, n):.2f} | {sec:.3f} | {rej:.2f} |")
     return lines
 
