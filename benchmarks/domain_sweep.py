@@ -3,26 +3,29 @@
 and docs/img/adaptation_domains.png.
 
     python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised mvs-meta mvs-supervised]
-        [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain] [--alphas 0.001 0.01 0.1 1 10]
-        [--refs 0 1 2 3 4 5 6 7] [--splits test val] [--page-only] [--out docs/adaptation_domains.md]
-        [--discussion benchmarks/domain_sweep_discussion.md]
+        [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain coarse6-cov ...]
+        [--alphas 0.001 0.01 0.1 1 10] [--pairs stages-cov:0.01] [--refs 0 1 2 3 4 5 6 7] [--splits test val]
+        [--page-only] [--ship] [--out docs/adaptation_domains.md] [--discussion benchmarks/domain_sweep_discussion.md]
 
-``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a
-domain's mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is
-a reference view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired
-change of each scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is
-reused; the MVSNet-cpu models are trained there as it trains them when they are missing); nothing here is chosen
-(``--splits val`` scores the validation scenes the same way, to see whether they would have warned). Families,
-2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``) ``stages-armijo6`` - the per-stage
-photometric loss with the library's guard (coverage check, sufficient decrease 0.5, 6 backtracks) - and
-``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the guard the
-shipped meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for MVSNet-cpu
-(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. And
-``coarse6-cov``, for CasMVSNet-cpu: 6 steps of stage 1's regulariser alone on the photometric loss of stage 1's
-depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1). A family is run
-for the models it applies to; ``--out`` and ``--discussion`` write a page of some families on its own. Results
-are cached per model, setting and domain in WORK, so an interrupted run continues; the page lists what was
-measured.
+``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a domain's
+mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is a reference
+view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired change of each
+scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is reused; the MVSNet-cpu
+models are trained there as it trains them when they are missing); ``--splits val`` scores the validation scenes the
+same way. Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``) ``stages-armijo6`` -
+the per-stage photometric loss with the library's guard (coverage check, sufficient decrease 0.5, 6 backtracks) -
+and ``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the guard the shipped
+meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for MVSNet-cpu
+(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. And for
+CasMVSNet-cpu ``coarseK-cov`` (K = 6, 3, 2): K steps of stage 1's regulariser alone on the photometric loss of stage
+1's depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1), and
+``coarse6-cov-capT`` (T = 0.003, 0.01, 0.03), the same 6 steps each at most T of its tensor's norm (``max_step``). A
+family is run for the models it applies to, at every ``--alphas`` (and at the alpha of each ``--pairs
+FAMILY:ALPHA``, a setting to compare against); ``--out`` and ``--discussion`` write a page of some families on its
+own. ``--ship`` stores the setting chosen on validation in the shipped meta checkpoint: among the families that make
+no shifted domain worse in mean at any of their measured alphas, the meta-trained model's setting with the lowest
+mean rel. Results are cached per model, setting and domain in WORK, so an interrupted run continues; the page lists
+what was measured.
 """
 
 from __future__ import annotations
@@ -53,7 +56,6 @@ from mvstta.models.registry import read_checkpoint  # noqa: E402
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None}  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
 CASCADES = ("meta", "supervised")
-SHIPPED = ("stages-cov", 0.01)  # the shipped meta checkpoint's adaptation, per sample (shipped_is() checks it)
 GUARD6 = dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)
 # family: (plot style, legend, TTAConfig fields, whether it is for the cascade models or for MVSNet-cpu)
 FAMILIES = {
@@ -64,9 +66,15 @@ FAMILIES = {
                    dict(photo_stages=STAGES, max_coverage_drop=0.01, backtracks=3), True),
     "cov-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)", GUARD6, False),
     "plain": ("o--", "plain SGD (no guard)", dict(guard=False), False),
-    "coarse6-cov": ("D-.", "coarse: stage 1's regulariser on stage 1's depth, 6 steps, the shipped guard",
-                    dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=6,
-                         max_coverage_drop=0.01, backtracks=3), True),
+    **{f"coarse{k}-cov": (mark, f"coarse: stage 1's regulariser on stage 1's depth, {k} steps, the shipped guard",
+                          dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=k,
+                               max_coverage_drop=0.01, backtracks=3), True)
+       for k, mark in ((6, "D-."), (3, "v-."), (2, "x-."))},
+    **{f"coarse6-cov-cap{t:g}": (mark, f"coarse, 6 steps, the shipped guard, each step at most {t:g} of its tensor's "
+                                 "norm (max_step)",
+                                 dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=6,
+                                      max_coverage_drop=0.01, backtracks=3, max_step=t), True)
+       for t, mark in ((0.01, "P-"), (0.003, "*-"), (0.03, "h-"))},
 }
 DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
 
@@ -81,6 +89,52 @@ def shipped_is(family: str, alpha: float) -> bool:
     """Whether the shipped meta checkpoint adapts, per sample, as ``config(family, alpha)`` does."""
     ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))
     return dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
+
+
+def shipped_among(cells: list[tuple[str, float]]) -> tuple[str, float] | None:
+    """The setting of ``cells`` the shipped meta checkpoint adapts with (per sample), if one is."""
+    return next((c for c in cells if applies(c[0], "meta") and shipped_is(*c)), None)
+
+
+def choose(results: dict, cells: list[tuple[str, float]]) -> tuple[str, float] | None:
+    """On the validation scenes: among the families that make no shifted domain worse in mean at any of their
+    measured alphas (a step size that transfers, not one lucky alpha), the meta-trained model's setting with the
+    lowest mean rel."""
+    none = results.get(("val", "meta", "none", None))
+    measured = {c: res for c in cells if (res := results.get(("val", "meta", *c))) is not None}
+    harmless = {c for c, res in measured.items() if max(v[0] for v in domain_deltas(res, none).values()) <= 0}
+    ok = [(mean_over(res), c) for c, res in measured.items()
+          if all(d in harmless for d in measured if d[0] == c[0])]
+    return min(ok)[1] if ok else None
+
+
+def ship(family: str, alpha: float) -> None:
+    """The shipped meta checkpoint adapting each sample as ``config(family, alpha)`` does, its weights unchanged.
+    Per sample (``scene_samples=None``): per-scene settings were chosen for another per-sample setting, and
+    ``scene_adaptation.py --ship`` chooses them again for this one."""
+    from mvstta.models import load_checkpoint
+    from mvstta.models.registry import save_checkpoint
+
+    src = shipped_checkpoint(MODELS["meta"])
+    ck = read_checkpoint(src)
+    model, _ = load_checkpoint(src)
+    new = config(family, alpha)  # episodic, scene_samples None
+    save_checkpoint(src, model.float(), ck["backbone"], dict(ck["config"]), tta=new, step=ck.get("step"))
+    print(f"shipped {family} at alpha {alpha:g} in {src}: {new}")
+
+
+def settings(families: list[str], alphas: list[float], pairs: list[tuple[str, float]]) -> list[tuple[str, float]]:
+    """The (family, alpha) settings of a run: every family at every alpha, then each extra pair."""
+    out = [(f, a) for f in families for a in alphas]
+    return out + [p for p in pairs if p not in out]
+
+
+def pair(text: str) -> tuple[str, float]:
+    """``FAMILY:ALPHA`` of ``--pairs``."""
+    fam, _, alpha = text.partition(":")
+    if fam not in FAMILIES or not alpha:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected FAMILY:ALPHA with FAMILY one of {', '.join(FAMILIES)}")
+    return fam, float(alpha)
 
 
 def applies(family: str, model: str) -> bool:
@@ -109,8 +163,7 @@ def worst_on_one_view(res: dict, none: dict, ref: int) -> str:
     return f"{deltas[d]:+.3f} ({d})"
 
 
-def section(split: str, m: str, results: dict, families: list[str], alphas: list[float],
-            refs: tuple[int, ...]) -> list[str]:
+def section(split: str, m: str, results: dict, cells: list[tuple[str, float]], refs: tuple[int, ...]) -> list[str]:
     none = results[(split, m, "none", None)]
     n = sum(len(none[d]) for d in SHIFTED) // len(SHIFTED)
     L = [f"### {TITLES[m]}", "", f"No adaptation: mean rel {mean_over(none):.3f} ({n} samples per domain: "
@@ -123,18 +176,17 @@ def section(split: str, m: str, results: dict, families: list[str], alphas: list
          "rejected / kept steps per sample |",
          "|---" * (8 + len(SHIFTED)) + "|"]
     missing = {}
-    for fam in [f for f in families if applies(f, m)]:
-        for a in alphas:
-            res = results.get((split, m, fam, a))
-            if res is None:
-                missing.setdefault(fam, []).append(f"{a:g}")
-                continue
-            deltas = domain_deltas(res, none)
-            worse = [d for d in SHIFTED if deltas[d][0] > 0]
-            L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | {fmt(paired(res, none), 3)} | "
-                     + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
-                     + f" | {max(v[0] for v in deltas.values()):+.3f} | {', '.join(worse) or 'none'} | "
-                     f"{worst_on_one_view(res, none, refs[0])} | {steps_per_sample(res)} |")
+    for fam, a in [c for c in cells if applies(c[0], m)]:
+        res = results.get((split, m, fam, a))
+        if res is None:
+            missing.setdefault(fam, []).append(f"{a:g}")
+            continue
+        deltas = domain_deltas(res, none)
+        worse = [d for d in SHIFTED if deltas[d][0] > 0]
+        L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | {fmt(paired(res, none), 3)} | "
+                 + " | ".join(fmt(deltas[d], 3) for d in SHIFTED)
+                 + f" | {max(v[0] for v in deltas.values()):+.3f} | {', '.join(worse) or 'none'} | "
+                 f"{worst_on_one_view(res, none, refs[0])} | {steps_per_sample(res)} |")
     if missing:
         L += ["", "Not measured: " + "; ".join(f"`{f}` at α = {', '.join(v)}" for f, v in missing.items()) + "."]
     return L + [""]
@@ -174,7 +226,7 @@ def selection(split: str, m: str, results: dict, family: str, alphas: list[float
     return L + [""]
 
 
-def against_shipped(split: str, m: str, results: dict, families: list[str], alphas: list[float],
+def against_shipped(split: str, m: str, results: dict, cells: list[tuple[str, float]],
                     shipped: tuple[str, float]) -> list[str]:
     """Every measured setting against the shipped checkpoint's (``shipped``: family, alpha) on the same samples:
     would scoring every view of the validation scenes have chosen differently, and by how much?"""
@@ -189,19 +241,18 @@ def against_shipped(split: str, m: str, results: dict, families: list[str], alph
          "| family | α | mean rel | Δ vs shipped | worst domain Δ vs no adaptation | rejected / kept steps per "
          "sample |",
          "|---|---|---|---|---|---|"]
-    for fam in [f for f in families if applies(f, m)]:
-        for a in alphas:
-            res = results.get((split, m, fam, a))
-            if res is None:
-                continue
-            worst = max(v[0] for v in domain_deltas(res, none).values())
-            L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
-                     + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
-                     + f" | {worst:+.3f} | {steps_per_sample(res)} |")
+    for fam, a in [c for c in cells if applies(c[0], m)]:
+        res = results.get((split, m, fam, a))
+        if res is None:
+            continue
+        worst = max(v[0] for v in domain_deltas(res, none).values())
+        L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
+                 + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
+                 + f" | {worst:+.3f} | {steps_per_sample(res)} |")
     return L + [""]
 
 
-def plot(path: Path, results: dict, models: list[str], families: list[str], alphas: list[float]) -> None:
+def plot(path: Path, results: dict, models: list[str], cells: list[tuple[str, float]]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,10 +264,12 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
     legend = 0.5 if cols > 1 else 0.8  # inches for the legend (one panel: a family's legend in two lines)
     height = 3.6 * rows + legend + 0.1
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, height), squeeze=False)
+    families = list(dict.fromkeys(f for f, _ in cells))
+    alphas = [a for _, a in cells]
     for ax, m in zip(axes.flat, models):
         none = results[("test", m, "none", None)]
         for fam in [f for f in families if applies(f, m)]:
-            pts = [a for a in alphas if ("test", m, fam, a) in results]
+            pts = sorted(a for f, a in cells if f == fam and ("test", m, fam, a) in results)
             for d in SHIFTED:
                 ys = [paired(results[("test", m, fam, a)], none, [d])[0] for a in pts]
                 ax.plot(pts, ys, FAMILIES[fam][0], color=DOMAIN_COLOURS[d], ms=4)
@@ -231,7 +284,8 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
     for ax in list(axes.flat)[len(models):]:
         ax.set_visible(False)
     handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
-    styles = {FAMILIES[f][:2] for f in families if any(applies(f, m) for m in models)}
+    styles = {FAMILIES[f][:2] for f in families  # the families with a point on some panel
+              if any(("test", m, f, a) in results for m in models for g, a in cells if g == f)}
     wrap = 48 if cols == 1 else 200
     handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=textwrap.fill(label, wrap))
                 for st, label in sorted(styles)]
@@ -241,11 +295,12 @@ def plot(path: Path, results: dict, models: list[str], families: list[str], alph
     plt.close(fig)
 
 
-def write_page(results: dict, models: list[str], families: list[str], alphas: list[float], refs: tuple[int, ...],
+def write_page(results: dict, models: list[str], cells: list[tuple[str, float]], refs: tuple[int, ...],
                seconds: float, command: str, work: Path, out: Path, discussion: Path) -> None:
+    families = list(dict.fromkeys(f for f, _ in cells))
     tested = [m for m in models if ("test", m, "none", None) in results]
     if tested:
-        plot(ROOT / "docs" / "img" / f"{out.stem}.png", results, tested, families, alphas)
+        plot(ROOT / "docs" / "img" / f"{out.stem}.png", results, tested, cells)
     day = datetime.date.today().isoformat()
     L = ["# Adaptation per domain: every reference view of the test scenes", "",
          f"Generated by `{command}` on {day}, {platform.machine()}, {os.cpu_count()} CPU cores, torch "
@@ -256,9 +311,9 @@ def write_page(results: dict, models: list[str], families: list[str], alphas: li
          "adaptation steps over every parameter, guarded as the library's defaults (coverage check, sufficient "
          "decrease 0.5, 6 backtracks: `…armijo6`), as the shipped meta checkpoint (`…-cov`: coverage check, 3 "
          "backtracks, no sufficient-decrease condition) or plain; for CasMVSNet-cpu of the per-stage photometric "
-         "loss (`photo_stages=['stage1', 'stage2', 'stage3']`, the shipped checkpoint's loss: families "
-         "`stages-…`), for MVSNet-cpu (one stage) of the final depth's. adaptation.md scores reference view 0 of "
-         "each scene; "
+         "loss (`photo_stages=['stage1', 'stage2', 'stage3']`, the shipped checkpoint's loss until the coarse "
+         "setting: families `stages-…`), for MVSNet-cpu (one stage) of the final depth's. adaptation.md scores "
+         "reference view 0 of each scene; "
          f"here each of views {', '.join(map(str, refs))} is the reference once. Δ: change of mean rel (%) against "
          "the same model without adaptation, with a 95 % bootstrap interval over scenes of the paired change of "
          "each scene's mean; *worse in mean*: Δ above zero, whatever its interval.", "",
@@ -269,13 +324,20 @@ def write_page(results: dict, models: list[str], families: list[str], alphas: li
         if shown:
             L += [f"## {title}", ""]
         for m in shown:
-            L += section(split, m, results, families, alphas, refs)
-        if "meta" in shown and shipped_is(*SHIPPED):
-            L += against_shipped(split, "meta", results, families, alphas, SHIPPED)
+            L += section(split, m, results, cells, refs)
+        shipped = shipped_among(cells)
+        if "meta" in shown and shipped is not None:
+            L += against_shipped(split, "meta", results, cells, shipped)
+        if split == "val" and "meta" in shown:
+            c = choose(results, cells)
+            L += ["Chosen on validation (`--ship`: among the families that make no shifted domain worse in mean at "
+                  "any of their measured α, the meta-trained model's setting with the lowest mean rel): "
+                  + (f"`{c[0]}` at α = {c[1]:g}." if c else "none."), ""]
         if split == "test":
             for m in shown:
                 guarded = [f for f in families if applies(f, m) and "armijo" in f]
-                L += selection(split, m, results, guarded[0], alphas, 1.0) if guarded else []
+                L += selection(split, m, results, guarded[0], [a for f, a in cells if f == guarded[0]], 1.0) \
+                    if guarded else []
     if discussion.is_file():  # the reading, written by hand after a run
         L += [discussion.read_text().strip(), ""]
     L += ["Commands run for the data and the MVSNet-cpu models (WORK is `--work`; the CasMVSNet-cpu models are the "
@@ -289,9 +351,13 @@ def main() -> None:
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     ap.add_argument("--alphas", nargs="+", type=float, default=[0.001, 0.01, 0.1, 1.0, 10.0])
+    ap.add_argument("--pairs", nargs="+", type=pair, default=[], metavar="FAMILY:ALPHA",
+                    help="settings to compare against, beyond every family at every alpha")
     ap.add_argument("--refs", nargs="+", type=int, default=list(range(8)))
     ap.add_argument("--splits", nargs="+", default=["test"], choices=["test", "val"])
     ap.add_argument("--page-only", action="store_true", help="write the page from what is cached, run nothing new")
+    ap.add_argument("--ship", action="store_true", help="store the setting chosen on validation in the shipped meta "
+                    "checkpoint (per sample: scene_adaptation.py --ship chooses per-scene settings for it)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "adaptation_domains.md",
                     help="the page (its plot: docs/img/<its name>.png)")
     ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "domain_sweep_discussion.md",
@@ -317,16 +383,18 @@ def main() -> None:
         results[(split, m, fam, a)] = {d: evaluate(args.work, name, ckpts[m], split, d, conf, refs)
                                        for d in SHIFTED}
 
+    cells = settings(args.families, args.alphas, args.pairs)
     for split in args.splits:
         for m in args.models:  # in the order given: the guarded family first, it is what the page is about
             run(split, m, "none", None)
-            for fam in [f for f in args.families if applies(f, m)]:
-                for a in args.alphas:
-                    run(split, m, fam, a)
+            for fam, a in [c for c in cells if applies(c[0], m)]:
+                run(split, m, fam, a)
     models = [m for m in args.models if any((s, m, "none", None) in results for s in ("test", "val"))]
+    if args.ship and (chosen := choose(results, cells)) is not None:
+        ship(*chosen)
     command = "python benchmarks/domain_sweep.py " + " ".join(
         a for a in sys.argv[1:] if a != "--page-only")
-    write_page(results, models, args.families, args.alphas, refs, time.perf_counter() - started, command.strip(),
+    write_page(results, models, cells, refs, time.perf_counter() - started, command.strip(),
                args.work, args.out, args.discussion)
 
 

@@ -1,17 +1,18 @@
 """What does adaptation cost on top of inference, and what does a cheaper setting keep of its accuracy?
 Writes docs/speed.md.
 
-    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6]
+    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6] [--ship]
 
 For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
-``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0)
-each sample runs the plain shipped meta-trained CasMVSNet-cpu and then the wrapper built from that checkpoint's
-settings with ``adapt_scale`` in SCALES, then the coarse-stage settings (only stage 1's regulariser adapts, on
-the photometric loss of stage 1's depth, for each step count of ``--coarse-steps``; the steps stop after stage 1),
-one after the other on the same sample, so that every time ratio is measured side by side in one run. The
-setting is chosen on the validation scenes: the cheapest whose gain in mean rel is at least 90 % of
-full-resolution adaptation's at every size. Per-sample results
-are cached in WORK, so an interrupted run continues.
+``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0) each
+sample runs the plain shipped meta-trained CasMVSNet-cpu and then full-resolution adaptation (FULL: 2 steps over
+every parameter on the per-stage loss at lr 0.01, the checkpoint's guard) with ``adapt_scale`` in SCALES, then the
+coarse-stage settings (only stage 1's regulariser adapts, on the photometric loss of stage 1's depth, for each step
+count of ``--coarse-steps``; the steps stop after stage 1), one after the other on the same sample, so that every
+time ratio is measured side by side in one run. The setting is chosen on the validation scenes: the cheapest whose
+gain in mean rel is at least 90 % of full-resolution adaptation's at every size; ``--ship`` stores it in the shipped
+meta checkpoint, per sample (its guard and views unchanged). Per-sample results are cached in WORK, so
+an interrupted run continues.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, scene_means  # noqa: E402
+from adaptation_page import SHIFTED, describe, scene_means  # noqa: E402
 from adaptation_sweep import run_cli  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
@@ -52,6 +53,11 @@ def make_data(work: Path, size: tuple[int, int]) -> Path:
                 "--size", *size, "--seed", seed, needed=not (root / split).is_dir())
     return root
 
+
+#: full-resolution adaptation, the reference whose gain the cheaper settings keep a fraction of: what the shipped
+#: meta checkpoint carried before this script's --ship (its guard is the checkpoint's)
+FULL = {"steps": 2, "lr": 0.01, "max_step": None, "params": None, "photo_stages": ["stage1", "stage2", "stage3"],
+        "adapt_scale": 1.0}
 
 #: the last regulariser only, scored on the final depth: the setting the prefix split can serve (features and
 #: stages 1-2 computed once per sample), with and without the split
@@ -77,15 +83,28 @@ class _NoStop(CascadeAdapter):
         return None
 
 
+def reference() -> TTAWrapper:
+    """The shipped meta checkpoint adapting every sample with FULL."""
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **FULL)
+
+
+def setting(name: str) -> dict:
+    """The TTAConfig fields that turn FULL into a setting the choice is among (``0.5``, ``coarse 6``)."""
+    if name.startswith("coarse"):
+        return {**COARSE, "steps": int(name.split()[1])}
+    return {"adapt_scale": float(name)}
+
+
 def wrappers(scales: list[float], coarse_steps: list[int]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
-    base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
-    out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, adapt_scale=s))
+    base = reference()
+    out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **setting(f"{s:g}")))
            for s in scales}
     last = dataclasses.replace(base.config, **LAST)
     out["last"] = TTAWrapper.from_config(base.model, last)
     out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel())
     for k in coarse_steps:
-        out[f"coarse {k}"] = TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **COARSE, steps=k))
+        out[f"coarse {k}"] = TTAWrapper.from_config(base.model, dataclasses.replace(base.config,
+                                                                                    **setting(f"coarse {k}")))
     if coarse_steps:
         k = max(coarse_steps)
         out[f"coarse {k}, no stop"] = TTAWrapper.from_config(
@@ -127,13 +146,49 @@ def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[fl
     return rows
 
 
+def run_shipped(root: Path, cache: Path, split: str, preset: str) -> list[dict]:
+    """Per sample: the plain model and the shipped meta checkpoint's own per-sample setting, one after the other
+    (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached)."""
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
+    scenes = sorted(p.name for p in (root / split).iterdir() if p.name.startswith(preset + "_"))
+    ds = open_dataset(root / split, num_views=3, extra_views=shipped.config.photo_views, num_depth=192,
+                      scenes=scenes)
+    rows = []
+    for i, (_, ref) in enumerate(ds.samples):
+        if ref != 0:
+            continue
+        batch = torch.utils.data.default_collate([ds[i]])
+        gt, mask = ground_truth(batch)
+        t0 = time.perf_counter()
+        predict(shipped.model, "casmvsnet", batch, 3)
+        plain = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = shipped(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+        seconds = time.perf_counter() - t0
+        m = depth_metrics(out["depth"].detach(), gt, mask)
+        rows.append({"scene": batch["scene"][0], "shipped": {
+            "rel": float(m["rel"][0]), "tau_1.03": float(m["tau_1.03"][0]), "seconds": seconds,
+            "plain_seconds": plain, "rejected": out["tta"]["rejected"], "config": shipped.config.to_dict()}})
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(rows))
+    print(f"  {cache.parents[2].name} {split} {preset} shipped: "
+          f"{statistics.fmean(r['shipped']['rel'] for r in rows):.3f}", flush=True)
+    return rows
+
+
+def shipped_config():
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True).config
+
+
 def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
     """``torch.compile`` of the model (inductor, static shapes) inside the wrapper: compile time (the first
     call), then, sample by sample and alternating with the eager wrapper, seconds per sample over the lighting
     test scenes' reference views, ``rounds`` times (median and min-max; cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    base = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
+    base = reference()
     compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config)
     scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
     ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
@@ -181,8 +236,9 @@ def mean_rel(rows: dict[str, list[dict]], name: str, preset: str | None = None) 
 
 def time_ratio(rows: dict[str, list[dict]], name: str) -> float:
     """Sum of the setting's seconds over the sum of the plain model's, on the same samples."""
-    every = [r for rs in rows.values() for r in rs]
-    return sum(r[name]["seconds"] for r in every) / sum(r["plain"]["seconds"] for r in every)
+    every = [r for rs in rows.values() for r in rs]  # a setting timed in a pass of its own has its own plain time
+    return sum(r[name]["seconds"] for r in every) / sum(r[name].get("plain_seconds", r["plain"]["seconds"])
+                                                        for r in every)
 
 
 def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], full_gain: float) -> list[str]:
@@ -197,7 +253,8 @@ def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], 
         g = gain(rows, n)
         worst = max(mean_rel(rows, n, p) - mean_rel(rows, "plain", p) for p in SHIFTED)
         h, w = adaptation_size(size, float(n), 32) if n[0].isdigit() else size
-        detail = {"last": " (last regulariser, final depth)", "coarse": " (stage-1 regulariser, stage-1 depth)"}
+        detail = {"last": " (last regulariser, final depth)", "coarse": " (stage-1 regulariser, stage-1 depth)",
+                  "shipped": " (the meta checkpoint's own setting, timed in a pass of its own)"}
         name = label(n) + next((v for k, v in detail.items() if n.startswith(k)), "")
         share = g[0] / full_gain if full_gain < 0 else float("nan")
         rej = statistics.fmean(r[n]["rejected"] for r in every)
@@ -233,13 +290,17 @@ def main() -> None:
                     help="step counts of the coarse-stage settings")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "speed.md")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile of the model (minutes)")
+    ap.add_argument("--ship", action="store_true", help="store the chosen setting in the shipped meta checkpoint")
+    ap.add_argument("--shipped", action="store_true",
+                    help="also time the shipped checkpoint's own setting against plain inference, in a pass of its own")
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     coarse = [f"coarse {k}" for k in args.coarse_steps]
     names = (["plain"] + [f"{s:g}" for s in args.scales] + ["last", "last, no split"] + coarse
-             + ([f"coarse {max(args.coarse_steps)}, no stop"] if coarse else []))
+             + ([f"coarse {max(args.coarse_steps)}, no stop"] if coarse else [])
+             + (["shipped"] if args.shipped else []))
     results = {}
     for size in sizes:
         root = make_data(args.work, size)
@@ -247,6 +308,13 @@ def main() -> None:
             results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
                                                   / f"{p}.json", split, p, args.scales, args.coarse_steps)
                                     for p in SHIFTED}
+            if args.shipped:
+                for p in SHIFTED:
+                    extra = run_shipped(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split / f"{p}.shipped.json",
+                                        split, p)
+                    assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
+                    for r, e in zip(results[size, split][p], extra):
+                        r["shipped"] = e["shipped"]
     chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)] + coarse)
     compiled = None
     if args.compile:
@@ -254,10 +322,27 @@ def main() -> None:
         compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
                                         args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
     write_page(args, sizes, names, results, chosen, compiled)
+    if args.ship:
+        ship(chosen)
+
+
+def ship(name: str) -> None:
+    """The shipped meta checkpoint adapting with FULL changed by the chosen setting, per sample (per-scene settings
+    were chosen for another setting: scene_adaptation.py --ship chooses them again); its weights, guard and views
+    unchanged."""
+    from mvstta.models import load_checkpoint, shipped_checkpoint, tta_config
+    from mvstta.models.registry import read_checkpoint, save_checkpoint
+
+    src = shipped_checkpoint(CHECKPOINT)
+    ck = read_checkpoint(src)
+    model, _ = load_checkpoint(src)
+    config = dataclasses.replace(tta_config(ck), **{**FULL, **setting(name)}, scene_samples=None, episodic=True)
+    save_checkpoint(src, model.float(), ck["backbone"], dict(ck["config"]), tta=config, step=ck.get("step"))
+    print(f"shipped {label(name)} in {src}: {config}")
 
 
 def write_page(args, sizes, names, results, chosen, compiled) -> None:
-    cfg = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True).config
+    cfg = reference().config
     minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs
                   for n in names) / 60
     lines = [
@@ -265,16 +350,19 @@ def write_page(args, sizes, names, results, chosen, compiled) -> None:
         "",
         f"Generated by `python benchmarks/speed.py --sizes {' '.join(args.sizes)} --scales "
         f"{' '.join(f'{s:g}' for s in args.scales)} --coarse-steps {' '.join(map(str, args.coarse_steps))}"
-        f"{' --compile' if compiled else ''}` on "
+        f"{' --compile' if compiled else ''}{' --shipped' if args.shipped else ''}` on "
         f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
         f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped "
-        f"meta-trained CasMVSNet-cpu with its own adaptation settings ({cfg.steps} guarded steps, lr {cfg.lr:g}, "
-        f"all parameters, per-stage photometric loss over {cfg.model_views} + {cfg.photo_views} views), "
+        f"meta-trained CasMVSNet-cpu; full-resolution adaptation: {describe(cfg)} (the checkpoint's guard; "
+        "what it carried until `--ship` stored the setting chosen here), "
         "`adapt_scale` varied; the same settings with only stage 1's regulariser adapting, scored on stage 1's "
         "depth (`params='^cost_regularization\\.0\\.'`, `photo_stages=['stage1']`: *coarse*, with "
         f"{', '.join(map(str, args.coarse_steps))} steps; the steps stop after stage 1, the prediction runs the "
         "whole model; the most steps also without stopping, *no stop*); the v0.1 setting (last regulariser, "
-        "final depth), with and without computing the features and stages 1–2 once (*no split*). Scenes: the "
+        "final depth), with and without computing the features and stages 1–2 once (*no split*)"
+        + (f"; *shipped*: the meta checkpoint's own per-sample setting now ({describe(shipped_config())}), timed "
+           "against plain inference in a pass of its own over the same samples" if args.shipped else "")
+        + ". Scenes: the "
         "four shifted procedural domains, 5 validation (seeds 2000+) and 10 "
         "test scenes (seeds 3000+) per domain, reference view 0, rendered at each size. Every sample runs the "
         "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "

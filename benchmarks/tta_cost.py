@@ -256,6 +256,8 @@ def main() -> None:
 
 
 def write_page(args, rows, meta) -> None:
+    from adaptation_page import describe
+
     from mvstta import TTAWrapper
 
     cfg = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
@@ -268,8 +270,8 @@ def write_page(args, rows, meta) -> None:
         f"torch {torch.__version__} (each configuration in its own process; cached ones are not rerun). "
         + __doc__.split("\n\n")[2].replace("\n", " ").replace("``", "`"),
         "",
-        f"CasMVSNet-cpu adapts every sample with the shipped steps: {cfg.steps} guarded steps, lr {cfg.lr:g}, all "
-        f"parameters, per-stage photometric loss, {cfg.photo_views} extra source views for the loss.",
+        f"CasMVSNet-cpu adapts every sample with the shipped steps: {describe(cfg)} (model + extra source views "
+        "for the loss).",
         "",
         "## Seconds per sample",
         "",

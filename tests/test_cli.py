@@ -89,20 +89,17 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert res["tta"]["settings"]["step_sizes"] == pytest.approx(stored["step_sizes"])
     assert all(s["tta_steps"] + s["tta_rejected"] >= 1 for s in res["samples"])
     assert res["tta"]["settings"]["adapt_scale"] == 1.0
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
-               "--num-depth", "32", "--no-files", "--tta-adapt-scale", "0.5") == 0
-    assert "adapt_scale=0.5 (option)" in capsys.readouterr().out
-    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["adapt_scale"] == 0.5
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
-               "--num-depth", "32", "--no-files", "--tta-adapt-scale", "2") == 2  # out of (0, 1]: a one-line error
-    assert "adapt_scale must be a float in (0, 1]" in capsys.readouterr().err
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
-               "--num-depth", "32", "--no-files", "--sufficient-decrease", "0.5") == 0
-    assert "sufficient_decrease=0.5 (option)" in capsys.readouterr().out
-    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["sufficient_decrease"] == 0.5
-    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
-               "--num-depth", "32", "--no-files", "--sufficient-decrease", "1") == 2
-    assert "sufficient_decrease must be a float in [0, 1)" in capsys.readouterr().err
+    for option, field, good, bad, refused in (
+            ("--tta-adapt-scale", "adapt_scale", 0.5, 2, "adapt_scale must be a float in (0, 1]"),
+            ("--sufficient-decrease", "sufficient_decrease", 0.5, 1, "sufficient_decrease must be a float in [0, 1)"),
+            ("--tta-max-step", "max_step", 0.01, -1, "max_step must be None or a finite float > 0")):
+        assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+                   "--num-depth", "32", "--no-files", option, str(good)) == 0
+        assert f"{field}={good} (option)" in capsys.readouterr().out
+        assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"][field] == good
+        assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+                   "--num-depth", "32", "--no-files", option, str(bad)) == 2  # out of range: a one-line error
+        assert refused in capsys.readouterr().err
     stored_backtracks = read_checkpoint(meta / "model.pt")["tta"]["backtracks"]
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files") == 0

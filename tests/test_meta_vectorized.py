@@ -54,6 +54,29 @@ def test_vectorized_meta_gradient_equals_the_loops(first_order, params):
         assert vec_logs[k] == pytest.approx(loop_logs[k], rel=1e-9), k
 
 
+def test_a_binding_max_step_gives_the_loops_meta_gradient_vectorised():
+    import dataclasses
+
+    model, batch = _model(), _batch()
+
+    def grads(vectorize, max_step):
+        base = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
+                              torch.optim.SGD(model.parameters(), lr=0.0), inner_steps=2, inner_lr=30.0,
+                              model_views=3).inner
+        trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
+                                             torch.optim.SGD(model.parameters(), lr=0.0),
+                                             dataclasses.replace(base, max_step=max_step), vectorize=vectorize)
+        model.zero_grad(set_to_none=True)
+        trainer.compute_gradients(batch)
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    loop, vec, uncapped = grads(False, 1e-3), grads(True, 1e-3), grads(False, None)
+    assert sorted(loop) == sorted(vec) and len(loop) > 10
+    for k in loop:
+        torch.testing.assert_close(vec[k], loop[k], rtol=1e-9, atol=1e-12)
+    assert max(float((loop[k] - uncapped[k]).abs().max()) for k in loop) > 1e-6  # the cap did bind
+
+
 def test_learned_step_sizes_get_the_loops_gradient():
     model, batch = _model(), _batch()
     loop, _, _ = _grads(model, batch, False, learn_step_sizes=True)

@@ -102,6 +102,37 @@ def test_relative_step_moves_each_tensor_by_lr_times_its_norm():
     assert float(ratio) == pytest.approx((0.9 + 0.01 * 0.9) / 0.9, rel=1e-3)
 
 
+def test_max_step_shortens_a_step_to_that_share_of_its_tensors_norm_before_backtracking():
+    from mvstta._inner_loop import InnerLoop
+
+    loop = InnerLoop(torch.nn.Identity(), PhotometricConsistencyLoss(), None, lr=10.0, max_step=0.1)
+    params = {"a": torch.tensor([3.0, 4.0]), "b": torch.tensor([1.0, 0.0]), "zero": torch.zeros(2)}
+    grads = [torch.tensor([1.0, 0.0]), torch.tensor([0.001, 0.0]), torch.tensor([1.0, 1.0])]
+    new = loop.update(params, grads)
+    torch.testing.assert_close(new["a"], torch.tensor([2.5, 4.0]))  # 10 * |g| = 10 > 0.1 * |a| = 0.5: length 0.5
+    torch.testing.assert_close(new["b"], torch.tensor([0.99, 0.0]))  # 10 * 0.001 = 0.01 < 0.1: the plain step
+    torch.testing.assert_close(new["zero"], torch.zeros(2))  # a zero tensor does not move
+    half = loop.update(params, grads, scale=0.5)  # the guard's backtracking shortens the shortened step
+    torch.testing.assert_close(half["a"], torch.tensor([2.75, 4.0]))
+
+
+def test_max_step_bounds_the_relative_change_whatever_the_lr():
+    model, scene = _toy()
+
+    def scale_after(lr, max_step):  # one step on the scalar `scale` (0.9, below the truth): its new value
+        out = _run(TTAWrapper.from_config(model, TTAConfig(steps=1, lr=lr, params=["scale"], guard=False,
+                                                           max_step=max_step)), scene)
+        with torch.no_grad():
+            base = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+        return 0.9 * float((out["depth"] / base).mean())
+
+    capped = scale_after(1e3, 0.01)
+    assert capped == pytest.approx(0.9 * 1.01, rel=1e-3)  # a large lr: 1 % of |scale| (uphill, to the truth)
+    assert scale_after(1e6, 0.01) == pytest.approx(capped, rel=1e-12)  # whatever the lr
+    small = scale_after(1e-4, None)
+    assert 0.9 < small < 0.9 * 1.01 and scale_after(1e-4, 0.01) == pytest.approx(small, rel=1e-9)  # not binding
+
+
 def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
     model, scene = _toy()
     a = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, params=["scale"], guard=False), scene)
@@ -123,6 +154,9 @@ def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
     ({"sufficient_decrease": 1.0}, "sufficient_decrease must be a float in \\[0, 1\\)"),
     ({"sufficient_decrease": float("nan")}, "sufficient_decrease"),
     ({"sufficient_decrease": True}, "sufficient_decrease"),
+    ({"max_step": 0.0}, "max_step must be None or a finite float > 0"),
+    ({"max_step": -0.01}, "max_step must be None or a finite float > 0"),
+    ({"max_step": float("inf")}, "max_step must be None or a finite float > 0"),
 ])
 def test_bad_guard_and_step_settings_raise_when_built(kwargs, match):
     with pytest.raises(ValueError, match=match):

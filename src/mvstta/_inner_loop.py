@@ -239,6 +239,8 @@ class InnerLoop:
         step_sizes: per-tensor step sizes (floats, or tensors that meta-training differentiates) in place of
             ``lr`` for the names they hold.
         rule: ``"sgd"`` (``p - a g``) or ``"relative"`` (``p - a |p| g / |g|``, norms per tensor).
+        max_step: each tensor's step is shortened to at most ``max_step * |p|`` before the guard's backtracking
+            scale (``None``: not shortened).
 
     What a split of the model lets the steps compute once travels in ``task.kwargs``
     (:func:`with_shared_prefix`).
@@ -246,8 +248,9 @@ class InnerLoop:
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
-                 rule: str = "sgd") -> None:
+                 rule: str = "sgd", max_step: float | None = None) -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
+        self.max_step = max_step
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
@@ -303,13 +306,18 @@ class InnerLoop:
 
     def update(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float = 1.0
                ) -> dict[str, Tensor]:
-        """``params`` moved against ``grads`` by the step rule, each step size times ``scale``."""
+        """``params`` moved against ``grads`` by the step rule (each step at most ``max_step`` of its tensor's
+        norm), times ``scale``."""
         new = {}
         for (name, p), g in zip(params.items(), grads):
+            tiny = torch.finfo(g.dtype).tiny
             if self.rule == "relative":
                 g_norm = g.norm()
-                g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(torch.finfo(g.dtype).tiny)), g)
-            new[name] = p - (scale * self.step_sizes.get(name, self.lr)) * g
+                g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(tiny)), g)
+            step = self.step_sizes.get(name, self.lr) * g
+            if self.max_step is not None:  # a trust region relative to the tensor: differentiable, no branch
+                step = step * (self.max_step * p.norm() / step.norm().clamp_min(tiny)).clamp(max=1.0)
+            new[name] = p - scale * step
         return new
 
     def step(self, params: dict[str, Tensor], *, create_graph: bool

@@ -49,6 +49,10 @@ class TTAConfig:
         step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
             per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
+        max_step: a trust region relative to each adapted tensor: a step longer than ``max_step * |phi|``
+            (norms per tensor) is shortened to that length, so that a too large ``lr`` takes steps of at most that
+            relative size instead of overshooting (the guard's backtracking then shortens it further).
+            ``None``: steps are not shortened. A tensor whose norm is zero does not move.
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
@@ -88,6 +92,7 @@ class TTAConfig:
     max_coverage_drop: float | None = 0.01
     sufficient_decrease: float = 0.5
     step_rule: str = "sgd"
+    max_step: float | None = None
     step_sizes: dict[str, float] | None = None
     photo_stages: list[str] | None = None
     adapt_scale: float = 1.0
@@ -129,6 +134,10 @@ class TTAConfig:
         self.sufficient_decrease = float(self.sufficient_decrease)
         if self.step_rule not in ("sgd", "relative"):
             raise ValueError(f"step_rule must be 'sgd' or 'relative', got {self.step_rule!r}")
+        if self.max_step is not None:
+            if not (_is_number(self.max_step) and self.max_step > 0):
+                raise ValueError(f"max_step must be None or a finite float > 0, got {self.max_step!r}")
+            self.max_step = float(self.max_step)
         if self.step_sizes is not None:
             if not isinstance(self.step_sizes, Mapping) or not all(isinstance(k, str) for k in self.step_sizes):
                 raise ValueError(f"step_sizes must be a dict of parameter name -> step size, got {self.step_sizes!r}")

@@ -203,7 +203,7 @@ class MetaAuxTrainer:
                                sample.get("model_kwargs"), self.inner.model_views)
                 task = with_shared_prefix(task, split)
             loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
-                             rule=self.inner.step_rule)
+                             rule=self.inner.step_rule, max_step=self.inner.max_step)
             phi = {k: named[k] for k in self.param_names}
             for k in range(steps):
                 new, loss, status = loop.step(phi, create_graph=not self.first_order)

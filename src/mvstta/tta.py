@@ -177,7 +177,7 @@ class TTAWrapper(nn.Module):
         Example:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
             >>> tta.config.steps, tta.config.guard
-            (2, True)
+            (6, True)
         """
         from .models.registry import get_backbone, load_checkpoint, tta_config
 
@@ -298,7 +298,8 @@ class TTAWrapper(nn.Module):
                 adapting = with_shared_prefix(small.for_autograd(), task.adapter.split(self.model, self.param_names))
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
-            loop = InnerLoop(self.model, self.photo_loss, stepping, c.lr, fixed, c.step_sizes, c.step_rule)
+            loop = InnerLoop(self.model, self.photo_loss, stepping, c.lr, fixed, c.step_sizes, c.step_rule,
+                             c.max_step)
             if c.guard:
                 out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
             else:

@@ -97,9 +97,12 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"{name:10s}{m['rel']:8.3f}{m['tau_1.03']:10.2f}{m['tau_1.10']:10.2f}{rows[name]['seconds_per_sample']:10.3f}")
     where = (f" on each of the scene's first {tta_cfg.scene_samples} views, whose parameters the other views reuse"
              if tta_cfg.scene_samples is not None else " per view")
+    what = "all parameters" if tta_cfg.params is None else f"the parameters matching {tta_cfg.params!r}"
     print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg.steps} adaptation "
-          f"step(s){where}, lr {tta_cfg.lr:g}. One scene: see docs/adaptation.md and docs/scene_adaptation.md for "
-          "the measured effect and its spread.")
+          f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
+          + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
+          + ". One scene: see docs/adaptation_domains_coarse.md and "
+          "docs/scene_adaptation.md for the measured effect and its spread.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -47,7 +47,8 @@ from ._records import SampleRecord, check_writable
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
                 "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
-                "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks"}
+                "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
+                "tta_max_step": "max_step"}
 #: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
 _FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
 #: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
@@ -73,6 +74,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--guard", action=argparse.BooleanOptionalAction, default=None,
                    help="keep only steps that do not raise the photometric loss (checkpoint's; on without one)")
     p.add_argument("--step-rule", choices=["sgd", "relative"], help="step rule (checkpoint's)")
+    p.add_argument("--tta-max-step", type=float, metavar="T",
+                   help="shorten each tensor's step to at most T times the tensor's norm (checkpoint's; "
+                        "not shortened without one)")
     p.add_argument("--sufficient-decrease", type=float, metavar="C",
                    help="with the guard, keep a step only if it lowers the loss by at least C times the decrease "
                         "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0.5 without one, 0 for a "
@@ -324,8 +328,9 @@ def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
     """One line for the user: which adaptation runs and where its settings came from."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "guard", "max_coverage_drop", "sufficient_decrease", "backtracks", "params",
-             "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic", "scene_samples")
+    shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
+             "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
+             "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
