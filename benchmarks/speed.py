@@ -113,20 +113,24 @@ def wrappers(scales: list[float], coarse_steps: list[int]) -> tuple[TTAWrapper, 
     return base, out
 
 
+def reference_views(root: Path, preset: str, photo_views: int):
+    """``(batch, gt, mask)`` of reference view 0 of each of the preset's scenes in ``root``."""
+    scenes = sorted(p.name for p in root.iterdir() if p.name.startswith(preset + "_"))
+    ds = open_dataset(root, num_views=3, extra_views=photo_views, num_depth=192, scenes=scenes)
+    for i, (_, ref) in enumerate(ds.samples):
+        if ref == 0:
+            batch = torch.utils.data.default_collate([ds[i]])
+            yield (batch, *ground_truth(batch))
+
+
 def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[float], coarse_steps: list[int]
                ) -> list[dict]:
     """Per sample: metrics and seconds of the plain model and of every adaptation scale (cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
     base, tta = wrappers(scales, coarse_steps)
-    scenes = sorted(p.name for p in (root / split).iterdir() if p.name.startswith(preset + "_"))
-    ds = open_dataset(root / split, num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
     rows = []
-    for i, (_, ref) in enumerate(ds.samples):
-        if ref != 0:
-            continue
-        batch = torch.utils.data.default_collate([ds[i]])
-        gt, mask = ground_truth(batch)
+    for batch, gt, mask in reference_views(root / split, preset, base.config.photo_views):
         row = {"scene": batch["scene"][0]}
         for name, w in {"plain": None, **tta}.items():
             t0 = time.perf_counter()
@@ -152,15 +156,8 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str) -> list[dict]:
     if cache.is_file():
         return json.loads(cache.read_text())
     shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
-    scenes = sorted(p.name for p in (root / split).iterdir() if p.name.startswith(preset + "_"))
-    ds = open_dataset(root / split, num_views=3, extra_views=shipped.config.photo_views, num_depth=192,
-                      scenes=scenes)
     rows = []
-    for i, (_, ref) in enumerate(ds.samples):
-        if ref != 0:
-            continue
-        batch = torch.utils.data.default_collate([ds[i]])
-        gt, mask = ground_truth(batch)
+    for batch, gt, mask in reference_views(root / split, preset, shipped.config.photo_views):
         t0 = time.perf_counter()
         predict(shipped.model, "casmvsnet", batch, 3)
         plain = time.perf_counter() - t0
