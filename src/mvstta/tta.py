@@ -44,8 +44,8 @@ __all__ = ["TTAWrapper"]
 _WARNINGS = {
     "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
                 "views see (out['tta']['rejected'] counts them with the steps backtracked for lowering it too "
-                "little); the prediction comes from the best iterate. Frequent rejections mean the step size (lr) "
-                "is too large for this model and data. (Warned once per wrapper.)",
+                "little); the prediction comes from the best iterate. Frequent rejections mean the steps (lr, or "
+                "max_step where it bounds them) are too large for this model and data. (Warned once per wrapper.)",
     "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
                          "share); the photometric loss does not score them, so a low loss says nothing there. "
                          "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",
