@@ -208,3 +208,16 @@ def test_meta_training_continues_from_its_checkpoint_to_the_same_result(data, tm
     b = read_checkpoint(tmp_path / "parts" / "model.pt")["model"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_eval_max_step_zero_removes_the_checkpoints_bound():
+    from mvstta import TTAConfig
+    from mvstta.cli import build_parser
+    from mvstta.cli.evaluate import tta_settings
+
+    ckpt = {"tta": TTAConfig(steps=2, max_step=0.01).to_dict()}
+    argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
+    stored, sources = tta_settings(build_parser().parse_args(argv), ckpt)
+    assert stored.max_step == 0.01 and sources["max_step"] == "checkpoint"
+    off, sources = tta_settings(build_parser().parse_args([*argv, "--tta-max-step", "0"]), ckpt)
+    assert off.max_step is None and sources["max_step"] == "option" and off.steps == 2

@@ -75,8 +75,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="keep only steps that do not raise the photometric loss (checkpoint's; on without one)")
     p.add_argument("--step-rule", choices=["sgd", "relative"], help="step rule (checkpoint's)")
     p.add_argument("--tta-max-step", type=float, metavar="T",
-                   help="shorten each tensor's step to at most T times the tensor's norm (checkpoint's; "
-                        "not shortened without one)")
+                   help="shorten each tensor's step to at most T times the tensor's norm; 0: not shortened "
+                        "(checkpoint's; not shortened without one)")
     p.add_argument("--sufficient-decrease", type=float, metavar="C",
                    help="with the guard, keep a step only if it lowers the loss by at least C times the decrease "
                         "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0.5 without one, 0 for a "
@@ -118,6 +118,8 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
     if getattr(args, "continual", False):
         given["episodic"] = False
+    if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
+        given["max_step"] = None
     k = getattr(args, "scene_samples", None)
     if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
         given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
