@@ -47,6 +47,8 @@ LEARNED_GRID = [0.1, 0.3, 1.0, 3.0, 10.0]  # factors on the learned step sizes
 DEFAULTS_GRID = [0.001, 0.01, 0.1, 1.0]  # the library's default family, with and without sufficient decrease
 LAST = r"^cost_regularization\.2\."
 STAGES = ["stage1", "stage2", "stage3"]
+#: coarse-stage adaptation (speed.py, domain_sweep.py): stage 1's regulariser only, scored on stage 1's depth
+COARSE = {"params": r"^cost_regularization\.0\.", "photo_stages": ["stage1"]}
 #: the guard's sufficient decrease (Armijo's c): 0.5 never steps past the minimum along a step on a quadratic loss
 ARMIJO = 0.5
 COMMANDS: list[str] = []

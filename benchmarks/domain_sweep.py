@@ -46,7 +46,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_page import SHIFTED, TITLES, mean_over, paired, scene_means  # noqa: E402
-from adaptation_sweep import ARMIJO, COMMANDS, STAGES, cfg, evaluate, make_data, mvsnet_models  # noqa: E402
+from adaptation_sweep import ARMIJO, COARSE, COMMANDS, STAGES, cfg, evaluate, make_data, mvsnet_models  # noqa: E402
 from run_experiments import fmt  # noqa: E402
 
 from mvstta import TTAConfig  # noqa: E402
@@ -57,23 +57,21 @@ MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None}  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
 CASCADES = ("meta", "supervised")
 GUARD6 = dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)
+COV = dict(max_coverage_drop=0.01, backtracks=3)  # the shipped meta checkpoint's guard
 # family: (plot style, legend, TTAConfig fields, whether it is for the cascade models or for MVSNet-cpu)
 FAMILIES = {
     "stages-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)",
                        dict(photo_stages=STAGES, **GUARD6), True),
     "stages-plain": ("o--", "plain SGD (no guard)", dict(photo_stages=STAGES, guard=False), True),
     "stages-cov": ("^:", "the shipped meta checkpoint's guard (coverage, 3 backtracks, no sufficient decrease)",
-                   dict(photo_stages=STAGES, max_coverage_drop=0.01, backtracks=3), True),
+                   dict(photo_stages=STAGES, **COV), True),
     "cov-armijo6": ("s-", "guarded (coverage + sufficient decrease, 6 backtracks)", GUARD6, False),
     "plain": ("o--", "plain SGD (no guard)", dict(guard=False), False),
     **{f"coarse{k}-cov": (mark, f"coarse: stage 1's regulariser on stage 1's depth, {k} steps, the shipped guard",
-                          dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=k,
-                               max_coverage_drop=0.01, backtracks=3), True)
+                          dict(**COARSE, steps=k, **COV), True)
        for k, mark in ((6, "D-."), (3, "v-."), (2, "x-."))},
     **{f"coarse6-cov-cap{t:g}": (mark, f"coarse, 6 steps, the shipped guard, each step at most {t:g} of its tensor's "
-                                 "norm (max_step)",
-                                 dict(params=r"^cost_regularization\.0\.", photo_stages=["stage1"], steps=6,
-                                      max_coverage_drop=0.01, backtracks=3, max_step=t), True)
+                                 "norm (max_step)", dict(**COARSE, steps=6, **COV, max_step=t), True)
        for t, mark in ((0.01, "P-"), (0.003, "*-"), (0.03, "h-"))},
 }
 DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
@@ -106,21 +104,6 @@ def choose(results: dict, cells: list[tuple[str, float]]) -> tuple[str, float] |
     ok = [(mean_over(res), c) for c, res in measured.items()
           if all(d in harmless for d in measured if d[0] == c[0])]
     return min(ok)[1] if ok else None
-
-
-def ship(family: str, alpha: float) -> None:
-    """The shipped meta checkpoint adapting each sample as ``config(family, alpha)`` does, its weights unchanged.
-    Per sample (``scene_samples=None``): per-scene settings were chosen for another per-sample setting, and
-    ``scene_adaptation.py --ship`` chooses them again for this one."""
-    from mvstta.models import load_checkpoint
-    from mvstta.models.registry import save_checkpoint
-
-    src = shipped_checkpoint(MODELS["meta"])
-    ck = read_checkpoint(src)
-    model, _ = load_checkpoint(src)
-    new = config(family, alpha)  # episodic, scene_samples None
-    save_checkpoint(src, model.float(), ck["backbone"], dict(ck["config"]), tta=new, step=ck.get("step"))
-    print(f"shipped {family} at alpha {alpha:g} in {src}: {new}")
 
 
 def settings(families: list[str], alphas: list[float], pairs: list[tuple[str, float]]) -> list[tuple[str, float]]:
@@ -391,7 +374,11 @@ def main() -> None:
                 run(split, m, fam, a)
     models = [m for m in args.models if any((s, m, "none", None) in results for s in ("test", "val"))]
     if args.ship and (chosen := choose(results, cells)) is not None:
-        ship(*chosen)
+        from adaptation_sweep import ship
+
+        # per sample (episodic, no scene_samples): per-scene settings were chosen for another setting, and
+        # scene_adaptation.py --ship chooses them again for this one
+        ship(MODELS["meta"], config(*chosen))
     command = "python benchmarks/domain_sweep.py " + " ".join(
         a for a in sys.argv[1:] if a != "--page-only")
     write_page(results, models, cells, refs, time.perf_counter() - started, command.strip(),

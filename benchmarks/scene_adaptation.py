@@ -237,15 +237,10 @@ def ship(k: int | None) -> None:
     every other setting unchanged."""
     import dataclasses
 
-    from mvstta.models import load_checkpoint, shipped_checkpoint, tta_config
-    from mvstta.models.registry import read_checkpoint, save_checkpoint
+    from adaptation_sweep import ship as store
 
-    src = shipped_checkpoint(CHECKPOINT)
-    ck = read_checkpoint(src)
-    model, _ = load_checkpoint(src)
-    config = dataclasses.replace(tta_config(ck), scene_samples=k, episodic=k is None)
-    save_checkpoint(src, model.float(), ck["backbone"], dict(ck["config"]), tta=config, step=ck.get("step"))
-    print(f"shipped scene_samples={k} in {src}")
+    config = TTAWrapper.from_checkpoint(CHECKPOINT).config
+    store(CHECKPOINT, dataclasses.replace(config, scene_samples=k, episodic=k is None))
 
 
 def write_page(args, val, val_modes, test, long, picked, k, minutes) -> None:

@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_page import SHIFTED, describe, scene_means  # noqa: E402
-from adaptation_sweep import run_cli  # noqa: E402
+from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
 from mvstta import CascadeAdapter, TTAWrapper  # noqa: E402
@@ -62,11 +62,6 @@ FULL = {"steps": 2, "lr": 0.01, "max_step": None, "params": None, "photo_stages"
 #: the last regulariser only, scored on the final depth: the setting the prefix split can serve (features and
 #: stages 1-2 computed once per sample), with and without the split
 LAST = {"params": r"^cost_regularization\.2\.", "photo_stages": None}
-
-
-#: stage 1's regulariser only, scored on stage 1's depth: the steps stop after stage 1 (and compute the features
-#: once), the prediction runs the whole model; the most steps also without stopping (every stage every step)
-COARSE = {"params": r"^cost_regularization\.0\.", "photo_stages": ["stage1"]}
 
 
 class _WholeModel(CascadeAdapter):
@@ -319,23 +314,9 @@ def main() -> None:
         compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
                                         args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
     write_page(args, sizes, names, results, chosen, compiled)
-    if args.ship:
-        ship(chosen)
-
-
-def ship(name: str) -> None:
-    """The shipped meta checkpoint adapting with FULL changed by the chosen setting, per sample (per-scene settings
-    were chosen for another setting: scene_adaptation.py --ship chooses them again); its weights, guard and views
-    unchanged."""
-    from mvstta.models import load_checkpoint, shipped_checkpoint, tta_config
-    from mvstta.models.registry import read_checkpoint, save_checkpoint
-
-    src = shipped_checkpoint(CHECKPOINT)
-    ck = read_checkpoint(src)
-    model, _ = load_checkpoint(src)
-    config = dataclasses.replace(tta_config(ck), **{**FULL, **setting(name)}, scene_samples=None, episodic=True)
-    save_checkpoint(src, model.float(), ck["backbone"], dict(ck["config"]), tta=config, step=ck.get("step"))
-    print(f"shipped {label(name)} in {src}: {config}")
+    if args.ship:  # per sample (per-scene settings were chosen for another setting: scene_adaptation.py --ship
+        # chooses them again); the checkpoint's guard and views unchanged
+        ship(CHECKPOINT, dataclasses.replace(shipped_config(), **{**FULL, **setting(chosen)}))
 
 
 def write_page(args, sizes, names, results, chosen, compiled) -> None:
