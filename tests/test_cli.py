@@ -64,10 +64,35 @@ def test_meta_train_runs_and_changes_the_model(data, tmp_path):
     meta = tmp_path / "meta"
     assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", meta, "--iters", "2",
                "--alpha", "1.0", "--beta", "1e-3", "--views", "3", "--photo-views", "1", "--num-depth", "32",
-               "--batch-size", "2") == 0
+               "--batch-size", "2", "--max-step", "0.01") == 0
     a, b = read_checkpoint(base / "model.pt")["model"], read_checkpoint(meta / "model.pt")["model"]
     assert any(not torch.equal(a[k], b[k]) for k in a)
-    assert read_checkpoint(meta / "model.pt")["config"]["command"] == "meta-train"
+    saved = read_checkpoint(meta / "model.pt")
+    assert saved["config"]["command"] == "meta-train" and saved["config"]["max_step"] == 0.01
+    assert saved["tta"]["max_step"] == 0.01  # the inner loop's bound is the one test time uses
+    assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", tmp_path / "bad",
+               "--iters", "1", "--max-step", "-1") == 2
+
+
+def test_meta_train_max_step_bounds_the_inner_steps(data, tmp_path):
+    """With the bound binding, every inner step is max_step * |phi| long whatever alpha: the losses of the first
+    meta-iteration (after the inner steps, before any outer update) agree for alphas 1000x apart, and without the
+    bound they do not."""
+    base = tmp_path / "base"
+    assert run("train", "--data", data / "train", "--out", base, "--iters", "2", *TRAIN) == 0
+    common = ["meta-train", "--data", data / "train", "--init", base / "model.pt", "--iters", "1", "--views", "3",
+              "--photo-views", "1", "--num-depth", "32", "--inner-steps", "2"]
+    logs = {}
+    for alpha, bound in (("1e3", "0.01"), ("1e6", "0.01"), ("1e3", None)):
+        out = tmp_path / f"m{alpha}{bound}"
+        assert run(*common, "--alpha", alpha, *(["--max-step", bound] if bound else []), "--out", out) == 0
+        head, row = (out / "log.csv").read_text().splitlines()[:2]
+        logs[alpha, bound] = {k: float(v) for k, v in zip(head.split(","), row.split(","))}
+    a, b, unbounded = logs["1e3", "0.01"], logs["1e6", "0.01"], logs["1e3", None]
+    for key in ("inner_loss_1", "primary_loss"):  # at phi_1, and at phi_2 (the outer loss)
+        assert a[key] == pytest.approx(b[key], rel=1e-6), key
+    # unbounded, alpha 1e3 moves phi far further (this barely trained model's losses change little: 3e-4 here)
+    assert unbounded["primary_loss"] != pytest.approx(a["primary_loss"], rel=1e-4)
 
 
 def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(data, tmp_path, capsys):

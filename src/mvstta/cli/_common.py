@@ -218,8 +218,8 @@ def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every
         raise CLIError(str(e)) from None
     old = {k: v for k, v in state.get("config", {}).items() if k not in ignore}
     new = {k: v for k, v in config.items() if k not in ignore}
-    if old != new:
-        diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
+    diff = {k: (old.get(k), new.get(k)) for k in set(old) | set(new) if old.get(k) != new.get(k)}
+    if diff:  # a setting absent from an older run's file counts as None, its default
         raise CLIError(f"{last} was made with other settings {diff} (saved, given); use another --out to start anew")
     return state
 

@@ -76,6 +76,9 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
                                                         "(default: --beta)")
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
                    help="cascade stages the photometric loss scores (default: the final depth only)")
+    p.add_argument("--max-step", type=float, metavar="T",
+                   help="shorten every inner step to at most T times its tensor's norm (TTAConfig.max_step; "
+                        "stored for test time; default: no bound)")
     p.add_argument("--tta-steps", type=int, default=2,
                    help="adaptation steps stored in the checkpoint for test time (default: 2)")
     p.add_argument("--top-k", type=int, default=3, help="top-K source views of the photometric loss")
@@ -159,7 +162,7 @@ def run_meta(args: argparse.Namespace) -> int:
               "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
               "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
-              "photo_stages": args.photo_stages,
+              "photo_stages": args.photo_stages, "max_step": args.max_step,
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
               "scenes": args.scenes, "split": args.split, "seed": args.seed, "save_every": args.save_every}
@@ -175,7 +178,7 @@ def run_meta(args: argparse.Namespace) -> int:
     try:
         inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
                           top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule,
-                          photo_stages=args.photo_stages)
+                          photo_stages=args.photo_stages, max_step=args.max_step)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
                                              adapter=get_backbone(backbone).adapter(),
