@@ -142,6 +142,20 @@ def meta_stages(work: Path) -> Path:
     return out / "model.pt"
 
 
+def meta_coarse(work: Path, beta: float, train: bool = True) -> Path:
+    """Meta-training aligned with the shipped coarse adaptation: the inner loop adapts stage 1's regulariser alone
+    on the photometric loss of stage 1's depth, 2 steps at alpha 1 with every step at most 1 % of its tensor's
+    norm (the shipped lr and bound; 2 of its 6 steps), second order; outer Adam at ``beta`` for 200
+    iterations, otherwise as shipped."""
+    out = work / "runs" / f"cas_meta_coarse_{beta:g}"
+    run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
+            "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", 2, "--alpha", 1, "--max-step", 0.01,
+            "--beta", f"{beta:g}", "--views", 3, "--photo-views", 2, "--num-depth", 192, "--params",
+            COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize", "--save-every", 20,
+            needed=train and not (out / "model.pt").is_file())
+    return out / "model.pt"
+
+
 def cfg(**kw) -> TTAConfig:
     """2 steps, N = 3, 2 extra source views; the loss-only guard unless ``max_coverage_drop`` is given and no
     sufficient-decrease condition unless ``sufficient_decrease`` is (the families measured before these checks

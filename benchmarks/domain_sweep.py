@@ -6,20 +6,24 @@ and docs/img/adaptation_domains.png.
         [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain coarse6-cov ...]
         [--alphas 0.001 0.01 0.1 1 10] [--pairs stages-cov:0.01] [--refs 0 1 2 3 4 5 6 7] [--splits test val]
         [--page-only] [--ship] [--out docs/adaptation_domains.md] [--discussion benchmarks/domain_sweep_discussion.md]
+        [--title TITLE]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a domain's
 mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is a reference
 view once (80 samples per domain; intervals are still bootstraps over the 10 scenes, of the paired change of each
 scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is reused; the MVSNet-cpu
-models are trained there as it trains them when they are missing); ``--splits val`` scores the validation scenes the
-same way. Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``) ``stages-armijo6`` -
-the per-stage photometric loss with the library's guard (coverage check, sufficient decrease 0.5, 6 backtracks) -
-and ``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the guard the shipped
-meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for MVSNet-cpu
-(``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth. And for
-CasMVSNet-cpu ``coarseK-cov`` (K = 6, 3, 2): K steps of stage 1's regulariser alone on the photometric loss of stage
-1's depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1), and
-``coarse6-cov-capT`` (T = 0.003, 0.01, 0.03), the same 6 steps each at most T of its tensor's norm (``max_step``). A
+models are trained there as it trains them when they are missing, and so are ``meta-coarse1e-05`` and
+``meta-coarse0.0001``, CasMVSNet-cpu meta-trained from the shipped supervised checkpoint with the inner loop of the
+coarse adaptation, outer learning rate 1e-5 or 1e-4: ``adaptation_sweep.meta_coarse``); ``--splits val`` scores the
+validation scenes the same way. Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``)
+``stages-armijo6`` - the per-stage photometric loss with the library's guard (coverage check, sufficient decrease
+0.5, 6 backtracks) - and ``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the
+guard the shipped meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for
+MVSNet-cpu (``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``plain``, the same on the final depth.
+And for CasMVSNet-cpu ``coarseK-cov`` (K = 6, 3, 2): K steps of stage 1's regulariser alone on the photometric loss
+of stage 1's depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1), and
+``coarse6-cov-capT`` (T = 0.003, 0.01, 0.03), the same 6 steps each at most T of its tensor's norm (``max_step``);
+for MVSNet-cpu ``cov-capT`` (T = 0.003, 0.01), its 2 steps with the shipped guard and the same bound. A
 family is run for the models it applies to, at every ``--alphas`` (and at the alpha of each ``--pairs
 FAMILY:ALPHA``, a setting to compare against); ``--out`` and ``--discussion`` write a page of some families on its
 own. ``--ship`` stores the setting chosen on validation in the shipped meta checkpoint: among the families that make
@@ -35,6 +39,7 @@ import dataclasses
 import datetime
 import os
 import platform
+import shlex
 import statistics
 import sys
 import textwrap
@@ -45,17 +50,22 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+import adaptation_sweep  # noqa: E402
 from adaptation_page import SHIFTED, TITLES, mean_over, paired, scene_means  # noqa: E402
 from adaptation_sweep import ARMIJO, COARSE, COMMANDS, STAGES, cfg, evaluate, make_data, mvsnet_models  # noqa: E402
 from run_experiments import fmt  # noqa: E402
+
+#: outer learning rates of the meta-training aligned with the coarse adaptation (adaptation_sweep.meta_coarse)
+COARSE_BETAS = (1e-5, 1e-4)
 
 from mvstta import TTAConfig  # noqa: E402
 from mvstta.models import shipped_checkpoint, tta_config  # noqa: E402
 from mvstta.models.registry import read_checkpoint  # noqa: E402
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
-          "mvs-meta": None, "mvs-supervised": None}  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
-CASCADES = ("meta", "supervised")
+          "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
+          **{f"meta-coarse{b:g}": None for b in COARSE_BETAS}}  # trained in WORK (adaptation_sweep.meta_coarse)
+CASCADES = ("meta", "supervised", *(f"meta-coarse{b:g}" for b in COARSE_BETAS))
 GUARD6 = dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)
 COV = dict(max_coverage_drop=0.01, backtracks=3)  # the shipped meta checkpoint's guard
 # family: (plot style, legend, TTAConfig fields, whether it is for the cascade models or for MVSNet-cpu)
@@ -73,6 +83,9 @@ FAMILIES = {
     **{f"coarse6-cov-cap{t:g}": (mark, f"coarse, 6 steps, the shipped guard, each step at most {t:g} of its tensor's "
                                  "norm (max_step)", dict(**COARSE, steps=6, **COV, max_step=t), True)
        for t, mark in ((0.01, "P-"), (0.003, "*-"), (0.03, "h-"))},
+    **{f"cov-cap{t:g}": (mark, f"the shipped guard, each step at most {t:g} of its tensor's norm (max_step)",
+                         dict(**COV, max_step=t), False)
+       for t, mark in ((0.01, "P-"), (0.003, "*-"))},
 }
 DOMAIN_COLOURS = {"weak_texture": "tab:blue", "lighting": "tab:orange", "outdoor": "tab:green", "noisy": "tab:red"}
 
@@ -210,28 +223,31 @@ def selection(split: str, m: str, results: dict, family: str, alphas: list[float
 
 
 def against_shipped(split: str, m: str, results: dict, cells: list[tuple[str, float]],
-                    shipped: tuple[str, float]) -> list[str]:
+                    shipped: tuple[str, float], others: list[str] = ()) -> list[str]:
     """Every measured setting against the shipped checkpoint's (``shipped``: family, alpha) on the same samples:
-    would scoring every view of the validation scenes have chosen differently, and by how much?"""
+    would scoring every view of the validation scenes have chosen differently, and by how much? ``others``: further
+    cascade models (meta-trained here) whose settings are compared with the same shipped model and setting."""
     ref = results.get((split, m, *shipped))
     if ref is None:
         return []
-    none = results[(split, m, "none", None)]
     L = [f"#### {TITLES[m]}: each setting against the shipped one (`{shipped[0]}`, α = {shipped[1]:g})", "",
          "Δ: paired change of mean rel over the shifted domains against the shipped setting (95 % bootstrap "
          "interval over scenes); the worst domain against no adaptation; forwards of rejected candidates per "
          "sample (each costs about one plain inference).", "",
-         "| family | α | mean rel | Δ vs shipped | worst domain Δ vs no adaptation | rejected / kept steps per "
-         "sample |",
-         "|---|---|---|---|---|---|"]
-    for fam, a in [c for c in cells if applies(c[0], m)]:
-        res = results.get((split, m, fam, a))
-        if res is None:
-            continue
-        worst = max(v[0] for v in domain_deltas(res, none).values())
-        L.append(f"| {fam} | {a:g} | {mean_over(res):.3f} | "
-                 + ("(shipped)" if (fam, a) == shipped else fmt(paired(res, ref), 3))
-                 + f" | {worst:+.3f} | {steps_per_sample(res)} |")
+         "| model | family | α | mean rel | Δ vs shipped | worst domain Δ vs no adaptation | rejected / kept steps "
+         "per sample |",
+         "|---|---|---|---|---|---|---|"]
+    for model in (m, *others):
+        none = results[(split, model, "none", None)]
+        L.append(f"| {model} | none | | {mean_over(none):.3f} | {fmt(paired(none, ref), 3)} | | |")
+        for fam, a in [c for c in cells if applies(c[0], model)]:
+            res = results.get((split, model, fam, a))
+            if res is None:
+                continue
+            worst = max(v[0] for v in domain_deltas(res, none).values())
+            L.append(f"| {model} | {fam} | {a:g} | {mean_over(res):.3f} | "
+                     + ("(shipped)" if (model, fam, a) == (m, *shipped) else fmt(paired(res, ref), 3))
+                     + f" | {worst:+.3f} | {steps_per_sample(res)} |")
     return L + [""]
 
 
@@ -279,13 +295,14 @@ def plot(path: Path, results: dict, models: list[str], cells: list[tuple[str, fl
 
 
 def write_page(results: dict, models: list[str], cells: list[tuple[str, float]], refs: tuple[int, ...],
-               seconds: float, command: str, work: Path, out: Path, discussion: Path) -> None:
+               seconds: float, command: str, work: Path, out: Path, discussion: Path,
+               title: str = "Adaptation per domain: every reference view of the test scenes") -> None:
     families = list(dict.fromkeys(f for f, _ in cells))
     tested = [m for m in models if ("test", m, "none", None) in results]
     if tested:
         plot(ROOT / "docs" / "img" / f"{out.stem}.png", results, tested, cells)
     day = datetime.date.today().isoformat()
-    L = ["# Adaptation per domain: every reference view of the test scenes", "",
+    L = [f"# {title}", "",
          f"Generated by `{command}` on {day}, {platform.machine()}, {os.cpu_count()} CPU cores, torch "
          f"{torch.__version__} ({seconds / 60:.0f} min in this run; cached evaluations are reused). The data and "
          "models of [adaptation.md](adaptation.md): the four shifted procedural domains, 10 test scenes per domain "
@@ -310,7 +327,8 @@ def write_page(results: dict, models: list[str], cells: list[tuple[str, float]],
             L += section(split, m, results, cells, refs)
         shipped = shipped_among(cells)
         if "meta" in shown and shipped is not None:
-            L += against_shipped(split, "meta", results, cells, shipped)
+            L += against_shipped(split, "meta", results, cells, shipped,
+                                 [m for m in shown if m.startswith("meta-coarse")])
         if split == "val" and "meta" in shown:
             c = choose(results, cells)
             L += ["Chosen on validation (`--ship`: among the families that make no shifted domain worse in mean at "
@@ -323,15 +341,17 @@ def write_page(results: dict, models: list[str], cells: list[tuple[str, float]],
                     if guarded else []
     if discussion.is_file():  # the reading, written by hand after a run
         L += [discussion.read_text().strip(), ""]
-    L += ["Commands run for the data and the MVSNet-cpu models (WORK is `--work`; the CasMVSNet-cpu models are the "
-          "shipped checkpoints):", "", "```", *[c.replace(str(work), "WORK") for c in COMMANDS], "```", ""]
+    L += ["Commands run for the data and the models trained here (WORK is `--work`; `meta` and `supervised` are the "
+          "shipped checkpoints):", "", "```",
+          *[c.replace(str(work), "WORK").replace(str(ROOT) + "/", "") for c in COMMANDS], "```", ""]
     out.write_text("\n".join(L))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="/tmp/mvstta_sweep", type=Path)
-    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--models", nargs="+", default=["meta", "supervised", "mvs-meta", "mvs-supervised"],
+                    choices=list(MODELS))
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     ap.add_argument("--alphas", nargs="+", type=float, default=[0.001, 0.01, 0.1, 1.0, 10.0])
     ap.add_argument("--pairs", nargs="+", type=pair, default=[], metavar="FAMILY:ALPHA",
@@ -345,6 +365,7 @@ def main() -> None:
                     help="the page (its plot: docs/img/<its name>.png)")
     ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "domain_sweep_discussion.md",
                     help="the reading appended to the page")
+    ap.add_argument("--title", default="Adaptation per domain: every reference view of the test scenes")
     args = ap.parse_args()
     started = time.perf_counter()
     torch.manual_seed(0)
@@ -356,6 +377,9 @@ def main() -> None:
     ckpts = dict(MODELS)
     if any(m not in CASCADES for m in args.models):  # trains them when missing (not with --page-only)
         ckpts.update(mvsnet_models(args.work, train=not args.page_only))
+    for b in COARSE_BETAS:
+        if f"meta-coarse{b:g}" in args.models:
+            ckpts[f"meta-coarse{b:g}"] = adaptation_sweep.meta_coarse(args.work, b, train=not args.page_only)
 
     def run(split: str, m: str, fam: str, a: float | None) -> None:
         name = f"domains_{m}_{fam}_{a:g}_{tag}" if a is not None else f"domains_{m}_none_{tag}"
@@ -379,10 +403,9 @@ def main() -> None:
         # per sample (episodic, no scene_samples): per-scene settings were chosen for another setting, and
         # scene_adaptation.py --ship chooses them again for this one
         ship(MODELS["meta"], config(*chosen))
-    command = "python benchmarks/domain_sweep.py " + " ".join(
-        a for a in sys.argv[1:] if a != "--page-only")
+    command = "python benchmarks/domain_sweep.py " + shlex.join(a for a in sys.argv[1:] if a != "--page-only")
     write_page(results, models, cells, refs, time.perf_counter() - started, command.strip(),
-               args.work, args.out, args.discussion)
+               args.work, args.out, args.discussion, args.title)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ cheapest whose gain is at least 90 % of per-sample adaptation's), 10 test scenes
 2 scenes per domain with 49 views (DTU's count; seeds 3100+) show the cost on a scene of that size. Every
 scene runs each mode one after the other, so the time ratios are measured side by side. On the test scenes the
 shipped supervised model also runs, plain and with the same adaptation (the paper's Table 4 with every view a
-reference view). Results are cached per scene in WORK, so an interrupted run continues.
+reference view). Results are cached per scene in WORK under a key of the checkpoint's adaptation setting (so a
+re-shipped setting never reuses another's rows), and an interrupted run continues.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def run_scene(tta: TTAWrapper, batches: list[dict], mode: str, scene: str) -> li
 
 
 def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, list[dict]]]:
-    """mode -> scene -> per-sample rows, cached per scene in WORK/runs/SPLIT/SCENE.json."""
+    """mode -> scene -> per-sample rows, cached per scene in WORK/runs/SETTING/SPLIT/SCENE.json."""
     shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
     ds = open_dataset(work / "data" / split, num_views=shipped.config.model_views,
                       extra_views=shipped.config.photo_views, num_depth=192)
@@ -91,7 +92,7 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
         by_scene.setdefault(scene, []).append(i)
     results: dict[str, dict[str, list[dict]]] = {m: {} for m in modes}
     for scene, idx in sorted(by_scene.items()):
-        path = work / "runs" / split / f"{scene}.json"
+        path = work / "runs" / setting_key(shipped.config) / split / f"{scene}.json"
         cached = json.loads(path.read_text()) if path.is_file() else {}
         missing = [m for m in modes if m not in cached]
         if missing:
@@ -105,6 +106,13 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
         for m in modes:
             results[m][scene] = cached[m]
     return results
+
+
+def setting_key(config) -> str:
+    """A short name of the checkpoint's per-sample adaptation setting, for the cache's folder."""
+    import hashlib
+
+    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
 def wrapper(mode: str) -> TTAWrapper:
@@ -182,14 +190,16 @@ def domain_means(res: dict, mode: str) -> dict[str, float]:
     return {d: statistics.fmean(v) for d, v in by.items()}
 
 
-def table4(res: dict, k: str) -> list[str]:
+def table4(res: dict, k: str, chosen: bool) -> list[str]:
     """The paper's Table 4 on these scenes: baseline, meta-trained without adaptation, adaptation without meta-
-    training, the full framework; per sample and per scene (``k``: the chosen ``scene K`` mode)."""
+    training, the full framework; per sample and per scene (``k``: the ``scene K`` mode measured; ``chosen``:
+    whether validation chose it, so that it is what ``--ship`` stores, or per-sample adaptation is)."""
     base = SUPERVISED + "plain"
     rows = [("supervised baseline", base), ("meta-trained, no adaptation", "plain"),
             ("adaptation without meta-training, per sample", SUPERVISED + "per-sample"),
             (f"adaptation without meta-training, {k}", SUPERVISED + k),
-            ("full framework, per sample", "per-sample"), (f"full framework, {k} (shipped)", k)]
+            ("full framework, per sample" + ("" if chosen else " (shipped)"), "per-sample"),
+            (f"full framework, {k}" + (" (shipped)" if chosen else ""), k)]
     doms = list(domain_means(res, base))
     lines = ["| method | mean rel | " + " | ".join(doms) + " | Δ vs baseline | Δ vs baseline, % |",
              "|---|---|" + "---|" * len(doms) + "---|---|"]
@@ -252,8 +262,8 @@ def write_page(args, val, val_modes, test, long, picked, k, minutes) -> None:
         f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
         f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped meta-trained "
         f"CasMVSNet-cpu with its adaptation settings ({describe(cfg)}). "
-        "*per-sample*: every sample adapts from the trained weights (the paper; the shipped setting before "
-        "`--ship` stored the K chosen here). "
+        "*per-sample*: every sample adapts from the trained weights (the paper; what the checkpoint does unless "
+        "`--ship` stores a K chosen here). "
         "*scene K*: the same steps on each scene's first K samples only, each continuing from the last; the "
         "scene's other samples are predicted with those parameters (`mvstta eval --scene-samples K`, "
         "`TTAConfig(scene_samples=K, episodic=False)`). Scenes: the four shifted procedural domains at 96×128; "
@@ -277,7 +287,7 @@ def write_page(args, val, val_modes, test, long, picked, k, minutes) -> None:
         "",
         "### Table 4 on the test scenes (every view a reference view; mean rel, %)",
         "",
-        *table4(test, picked[0]),
+        *table4(test, picked[0], k is not None),
         "",
         f"## Scenes of DTU's size: {SPLITS['long'][1]} scenes per domain, {SPLITS['long'][2]} views each "
         f"(seeds {SPLITS['long'][0]}+)",
