@@ -56,9 +56,7 @@ def pooled(results: dict, presets=SHIFTED, key: str = "rel") -> tuple[float, flo
 TITLES = {"supervised": "supervised CasMVSNet-cpu", "meta": "meta-trained CasMVSNet-cpu (shipped)",
           "meta-sgd": "Meta-SGD CasMVSNet-cpu", "meta-stages": "meta-trained with per-stage loss, CasMVSNet-cpu",
           "mvs-supervised": "supervised MVSNet-cpu",
-          "mvs-meta": "meta-trained MVSNet-cpu",
-          **{f"meta-coarse{b}": f"meta-trained for the coarse adaptation (β = {b}), CasMVSNet-cpu"
-             for b in ("1e-05", "0.0001")}}
+          "mvs-meta": "meta-trained MVSNet-cpu"}
 FAMILIES = {"plain": ("o-", "plain SGD, α"), "guarded": ("s-", "guarded SGD, α"),
             "relative": ("^-", "guarded relative step, α"), "learned": ("d-", "guarded, learned sizes × factor"),
             "stages": ("v-", "guarded, per-stage loss, all parameters, α"),

@@ -55,12 +55,14 @@ from adaptation_page import SHIFTED, TITLES, mean_over, paired, scene_means  # n
 from adaptation_sweep import ARMIJO, COARSE, COMMANDS, STAGES, cfg, evaluate, make_data, mvsnet_models  # noqa: E402
 from run_experiments import fmt  # noqa: E402
 
-#: outer learning rates of the meta-training aligned with the coarse adaptation (adaptation_sweep.meta_coarse)
-COARSE_BETAS = (1e-5, 1e-4)
-
 from mvstta import TTAConfig  # noqa: E402
 from mvstta.models import shipped_checkpoint, tta_config  # noqa: E402
 from mvstta.models.registry import read_checkpoint  # noqa: E402
+
+#: outer learning rates of the meta-training aligned with the coarse adaptation (adaptation_sweep.meta_coarse)
+COARSE_BETAS = (1e-5, 1e-4)
+TITLES.update({f"meta-coarse{b:g}": f"meta-trained for the coarse adaptation (β = {b:g}), CasMVSNet-cpu"
+               for b in COARSE_BETAS})
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)

@@ -91,8 +91,9 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
     for i, (scene, _) in enumerate(ds.samples):
         by_scene.setdefault(scene, []).append(i)
     results: dict[str, dict[str, list[dict]]] = {m: {} for m in modes}
+    cache = work / "runs" / setting_key(shipped.config) / split
     for scene, idx in sorted(by_scene.items()):
-        path = work / "runs" / setting_key(shipped.config) / split / f"{scene}.json"
+        path = cache / f"{scene}.json"
         cached = json.loads(path.read_text()) if path.is_file() else {}
         missing = [m for m in modes if m not in cached]
         if missing:
