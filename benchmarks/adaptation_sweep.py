@@ -65,9 +65,14 @@ def run_cli(*args: str, needed: bool = True) -> None:
         raise SystemExit(f"failed: {' '.join(cmd)}")
 
 
-def make_data(work: Path) -> None:
-    for split, seed, n, presets in (("train", 1000, 40, ["train"]), ("val", 2000, 5, PRESETS),
-                                     ("test", 3000, 10, PRESETS)):
+#: split -> (first seed, scenes per domain, domains); ``val2``: fresh validation scenes, rendered on request
+SPLITS = {"train": (1000, 40, ["train"]), "val": (2000, 5, PRESETS), "test": (3000, 10, PRESETS),
+          "val2": (4000, 10, SHIFTED)}
+
+
+def make_data(work: Path, splits: tuple[str, ...] = ("train", "val", "test")) -> None:
+    for split in splits:
+        seed, n, presets = SPLITS[split]
         run_cli("synth", "--out", work / "data" / split, "--presets", *presets, "--scenes", n, "--views", 8,
                 "--size", 96, 128, "--seed", seed, needed=not (work / "data" / split).is_dir())
 

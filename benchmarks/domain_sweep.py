@@ -4,9 +4,9 @@ and docs/img/adaptation_domains.png.
 
     python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised mvs-meta mvs-supervised]
         [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain coarse6-cov ...]
-        [--alphas 0.001 0.01 0.1 1 10] [--pairs stages-cov:0.01] [--refs 0 1 2 3 4 5 6 7] [--splits test val]
-        [--page-only] [--ship] [--out docs/adaptation_domains.md] [--discussion benchmarks/domain_sweep_discussion.md]
-        [--title TITLE]
+        [--alphas 0.001 0.01 0.1 1 10] [--pairs stages-cov:0.01] [--refs 0 1 2 3 4 5 6 7] [--splits test val val2]
+        [--page-only] [--ship] [--choose-on val|val2] [--rule mean|interval] [--out docs/adaptation_domains.md]
+        [--discussion benchmarks/domain_sweep_discussion.md] [--title TITLE]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a domain's
 mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is a reference
@@ -15,7 +15,8 @@ scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its wo
 models are trained there as it trains them when they are missing, and so are ``meta-coarse1e-05`` and
 ``meta-coarse0.0001``, CasMVSNet-cpu meta-trained from the shipped supervised checkpoint with the inner loop of the
 coarse adaptation, outer learning rate 1e-5 or 1e-4: ``adaptation_sweep.meta_coarse``); ``--splits val`` scores the
-validation scenes the same way. Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``)
+validation scenes the same way, ``--splits val2`` 10 fresh validation scenes per domain (seeds 4000+, rendered
+when first asked for). Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``)
 ``stages-armijo6`` - the per-stage photometric loss with the library's guard (coverage check, sufficient decrease
 0.5, 6 backtracks) - and ``stages-plain``, the same steps unguarded (the paper's plain SGD), and ``stages-cov``, the
 guard the shipped meta checkpoint carries (coverage check, 3 backtracks, no sufficient-decrease condition); for
@@ -26,10 +27,12 @@ of stage 1's depth, with the shipped guard (the cheap setting of speed.py: the s
 for MVSNet-cpu ``cov-capT`` (T = 0.003, 0.01), its 2 steps with the shipped guard and the same bound. A
 family is run for the models it applies to, at every ``--alphas`` (and at the alpha of each ``--pairs
 FAMILY:ALPHA``, a setting to compare against); ``--out`` and ``--discussion`` write a page of some families on its
-own. ``--ship`` stores the setting chosen on validation in the shipped meta checkpoint: among the families that make
-no shifted domain worse in mean at any of their measured alphas, the meta-trained model's setting with the lowest
-mean rel. Results are cached per model, setting and domain in WORK, so an interrupted run continues; the page lists
-what was measured.
+own. ``--ship`` stores the setting chosen on the validation scenes of ``--choose-on`` in the shipped meta checkpoint,
+by ``--rule`` (``choose``): ``mean``, among the families that make no shifted domain worse in mean at any of their
+measured alphas, the meta-trained model's setting with the lowest mean rel; ``interval``, the same among the
+families that also keep every domain's interval at or below zero at every alpha of ``--alphas`` (if there is one).
+Results are cached per model, setting and domain in WORK, so an interrupted run continues; the page lists what was
+measured.
 """
 
 from __future__ import annotations
@@ -109,16 +112,35 @@ def shipped_among(cells: list[tuple[str, float]]) -> tuple[str, float] | None:
     return next((c for c in cells if applies(c[0], "meta") and shipped_is(*c)), None)
 
 
-def choose(results: dict, cells: list[tuple[str, float]]) -> tuple[str, float] | None:
-    """On the validation scenes: among the families that make no shifted domain worse in mean at any of their
-    measured alphas (a step size that transfers, not one lucky alpha), the meta-trained model's setting with the
-    lowest mean rel."""
-    none = results.get(("val", "meta", "none", None))
-    measured = {c: res for c in cells if (res := results.get(("val", "meta", *c))) is not None}
-    harmless = {c for c, res in measured.items() if max(v[0] for v in domain_deltas(res, none).values()) <= 0}
-    ok = [(mean_over(res), c) for c, res in measured.items()
-          if all(d in harmless for d in measured if d[0] == c[0])]
-    return min(ok)[1] if ok else None
+def choose(results: dict, cells: list[tuple[str, float]], split: str = "val", rule: str = "mean",
+           alphas: list[float] = ()) -> tuple[str, float] | None:
+    """The meta-trained model's setting chosen on ``split``'s scenes. Candidates: the families that make no shifted
+    domain worse in mean at any of their measured alphas (a step size that transfers, not one lucky alpha).
+    ``rule="mean"``: the candidate setting with the lowest mean rel. ``rule="interval"``: the same among the
+    candidate families measured at every alpha of ``alphas`` whose every domain's 95 % interval lies at or below
+    zero at every one of them (the worst domain helped beyond the scene-to-scene spread, whatever the step size),
+    falling back to ``"mean"`` over all candidates when no family is such."""
+    none = results.get((split, "meta", "none", None))
+    measured = {c: res for c in cells if (res := results.get((split, "meta", *c))) is not None}
+    deltas = {c: domain_deltas(res, none) for c, res in measured.items()}
+    harmless = {c for c, d in deltas.items() if max(v[0] for v in d.values()) <= 0}
+    ok = [c for c in measured if all(d in harmless for d in measured if d[0] == c[0])]
+    if rule == "interval":
+        clear = [c for c in ok if all((c[0], a) in measured and max(v[2] for v in deltas[(c[0], a)].values()) <= 0
+                                      for a in alphas)]
+        ok = clear or ok
+    return min(ok, key=lambda c: mean_over(measured[c])) if ok else None
+
+
+RULES = {"mean": "among the families that make no shifted domain worse in mean at any of their measured α, the "
+                 "meta-trained model's setting with the lowest mean rel",
+         "interval": "among the families measured at every α of `--alphas` that make no shifted domain worse in "
+                     "mean at any α and keep every domain's 95 % interval at or below zero at every α, the "
+                     "meta-trained model's setting with the lowest mean rel; if no family is such, the same among "
+                     "the families that make no domain worse in mean"}
+
+SPLIT_TITLES = {"test": "Test scenes (seeds 3000+)", "val": "Validation scenes (seeds 2000+, 5 per domain)",
+                "val2": "Fresh validation scenes (seeds 4000+, 10 per domain)"}
 
 
 def settings(families: list[str], alphas: list[float], pairs: list[tuple[str, float]]) -> list[tuple[str, float]]:
@@ -298,7 +320,8 @@ def plot(path: Path, results: dict, models: list[str], cells: list[tuple[str, fl
 
 def write_page(results: dict, models: list[str], cells: list[tuple[str, float]], refs: tuple[int, ...],
                seconds: float, command: str, work: Path, out: Path, discussion: Path,
-               title: str = "Adaptation per domain: every reference view of the test scenes") -> None:
+               title: str = "Adaptation per domain: every reference view of the test scenes",
+               choose_on: str = "val", rule: str = "mean", alphas: list[float] = ()) -> None:
     families = list(dict.fromkeys(f for f, _ in cells))
     tested = [m for m in models if ("test", m, "none", None) in results]
     if tested:
@@ -320,8 +343,7 @@ def write_page(results: dict, models: list[str], cells: list[tuple[str, float]],
          "the same model without adaptation, with a 95 % bootstrap interval over scenes of the paired change of "
          "each scene's mean; *worse in mean*: Δ above zero, whatever its interval.", "",
          f"![per domain](img/{out.stem}.png)", ""]
-    for split, title in (("test", "Test scenes (seeds 3000+)"),
-                         ("val", "Validation scenes (seeds 2000+, 5 per domain)")):
+    for split, title in SPLIT_TITLES.items():
         shown = [m for m in models if (split, m, "none", None) in results]
         if shown:
             L += [f"## {title}", ""]
@@ -331,10 +353,9 @@ def write_page(results: dict, models: list[str], cells: list[tuple[str, float]],
         if "meta" in shown and shipped is not None:
             L += against_shipped(split, "meta", results, cells, shipped,
                                  [m for m in shown if m.startswith("meta-coarse")])
-        if split == "val" and "meta" in shown:
-            c = choose(results, cells)
-            L += ["Chosen on validation (`--ship`: among the families that make no shifted domain worse in mean at "
-                  "any of their measured α, the meta-trained model's setting with the lowest mean rel): "
+        if split == choose_on and "meta" in shown:
+            c = choose(results, cells, split, rule, alphas)
+            L += [f"Chosen on these scenes (`--ship`, `--rule {rule}`: {RULES[rule]}): "
                   + (f"`{c[0]}` at α = {c[1]:g}." if c else "none."), ""]
         if split == "test":
             for m in shown:
@@ -359,7 +380,10 @@ def main() -> None:
     ap.add_argument("--pairs", nargs="+", type=pair, default=[], metavar="FAMILY:ALPHA",
                     help="settings to compare against, beyond every family at every alpha")
     ap.add_argument("--refs", nargs="+", type=int, default=list(range(8)))
-    ap.add_argument("--splits", nargs="+", default=["test"], choices=["test", "val"])
+    ap.add_argument("--splits", nargs="+", default=["test"], choices=list(SPLIT_TITLES))
+    ap.add_argument("--choose-on", default="val", choices=["val", "val2"],
+                    help="the validation scenes the setting is chosen on (val2: fresh ones, seeds 4000+)")
+    ap.add_argument("--rule", default="mean", choices=list(RULES), help="how the setting is chosen (see choose)")
     ap.add_argument("--page-only", action="store_true", help="write the page from what is cached, run nothing new")
     ap.add_argument("--ship", action="store_true", help="store the setting chosen on validation in the shipped meta "
                     "checkpoint (per sample: scene_adaptation.py --ship chooses per-scene settings for it)")
@@ -371,7 +395,7 @@ def main() -> None:
     args = ap.parse_args()
     started = time.perf_counter()
     torch.manual_seed(0)
-    make_data(args.work)
+    make_data(args.work, ("train", "val", "test", *(s for s in args.splits if s == "val2")))
     refs = tuple(args.refs)
     tag = "refs" + "".join(map(str, refs))
     results: dict = {}
@@ -398,8 +422,8 @@ def main() -> None:
             run(split, m, "none", None)
             for fam, a in [c for c in cells if applies(c[0], m)]:
                 run(split, m, fam, a)
-    models = [m for m in args.models if any((s, m, "none", None) in results for s in ("test", "val"))]
-    if args.ship and (chosen := choose(results, cells)) is not None:
+    models = [m for m in args.models if any((s, m, "none", None) in results for s in SPLIT_TITLES)]
+    if args.ship and (chosen := choose(results, cells, args.choose_on, args.rule, args.alphas)) is not None:
         from adaptation_sweep import ship
 
         # per sample (episodic, no scene_samples): per-scene settings were chosen for another setting, and
@@ -407,7 +431,7 @@ def main() -> None:
         ship(MODELS["meta"], config(*chosen))
     command = "python benchmarks/domain_sweep.py " + shlex.join(a for a in sys.argv[1:] if a != "--page-only")
     write_page(results, models, cells, refs, time.perf_counter() - started, command.strip(),
-               args.work, args.out, args.discussion, args.title)
+               args.work, args.out, args.discussion, args.title, args.choose_on, args.rule, args.alphas)
 
 
 if __name__ == "__main__":
