@@ -77,13 +77,22 @@ def make_data(work: Path, splits: tuple[str, ...] = ("train", "val", "test")) ->
                 "--size", 96, 128, "--seed", seed, needed=not (work / "data" / split).is_dir())
 
 
-def meta_sgd(work: Path) -> Path:
-    out = work / "runs" / "cas_meta_sgd"
+def meta_run(work: Path, name: str, inner_steps: int, alpha: float, beta: float, extra: tuple = (),
+             before_beta: tuple = (), needed: bool = True) -> Path:
+    """``mvstta meta-train`` from the shipped supervised CasMVSNet-cpu on the training scenes into WORK/runs/NAME,
+    200 iterations of batch 2 as the shipped meta checkpoint was trained; ``extra`` and ``before_beta``: the run's
+    own options. Trained when its model is missing (and ``needed``)."""
+    out = work / "runs" / name
     run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
-                "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", 1, "--alpha", 0.03, "--beta", "1e-5",
-                "--views", 3, "--photo-views", 2, "--num-depth", 192, "--params", LAST, "--learn-step-sizes",
-                "--step-size-lr", "0.01", "--save-every", 20, needed=not (out / "model.pt").is_file())
+            "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", inner_steps, "--alpha", alpha,
+            *before_beta, "--beta", beta, "--views", 3, "--photo-views", 2, "--num-depth", 192, *extra,
+            "--save-every", 20, needed=needed and not (out / "model.pt").is_file())
     return out / "model.pt"
+
+
+def meta_sgd(work: Path) -> Path:
+    return meta_run(work, "cas_meta_sgd", 1, 0.03, "1e-5",
+                    ("--params", LAST, "--learn-step-sizes", "--step-size-lr", "0.01"))
 
 
 _DATASETS: dict = {}
@@ -139,12 +148,7 @@ def evaluate(work: Path, name: str, ckpt: Path | str, split: str, preset: str, c
 def meta_stages(work: Path) -> Path:
     """Meta-training aligned with the per-stage adaptation: the inner loop scores every stage and adapts every
     parameter (alpha 0.003: the supervised model's validation-chosen per-stage step size), otherwise as shipped."""
-    out = work / "runs" / "cas_meta_stages"
-    run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
-            "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", 1, "--alpha", 0.003, "--beta", "1e-5",
-            "--views", 3, "--photo-views", 2, "--num-depth", 192, "--photo-stages", *STAGES, "--save-every", 20,
-            needed=not (out / "model.pt").is_file())
-    return out / "model.pt"
+    return meta_run(work, "cas_meta_stages", 1, 0.003, "1e-5", ("--photo-stages", *STAGES))
 
 
 def meta_coarse(work: Path, beta: float, train: bool = True) -> Path:
@@ -152,13 +156,9 @@ def meta_coarse(work: Path, beta: float, train: bool = True) -> Path:
     on the photometric loss of stage 1's depth, 2 steps at alpha 1 with every step at most 1 % of its tensor's
     norm (the shipped lr and bound; 2 of its 6 steps), second order; outer Adam at ``beta`` for 200
     iterations, otherwise as shipped."""
-    out = work / "runs" / f"cas_meta_coarse_{beta:g}"
-    run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
-            "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", 2, "--alpha", 1, "--max-step", 0.01,
-            "--beta", f"{beta:g}", "--views", 3, "--photo-views", 2, "--num-depth", 192, "--params",
-            COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize", "--save-every", 20,
-            needed=train and not (out / "model.pt").is_file())
-    return out / "model.pt"
+    return meta_run(work, f"cas_meta_coarse_{beta:g}", 2, 1, f"{beta:g}",
+                    ("--params", COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize"),
+                    before_beta=("--max-step", 0.01), needed=train)
 
 
 def cfg(**kw) -> TTAConfig:
