@@ -29,6 +29,15 @@ def describe(cfg) -> str:
             f"{cfg.model_views} + {cfg.photo_views} views")
 
 
+def setting_key(config) -> str:
+    """A short name of an adaptation setting (a ``TTAConfig``), for a cache's folder or file: rows measured with
+    one setting are never read back for another."""
+    import hashlib
+    import json
+
+    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
 def scene_means(rows: list[dict], key: str = "rel") -> dict[str, float]:
     by: dict[str, list[float]] = {}
     for r in rows:

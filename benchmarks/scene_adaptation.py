@@ -32,7 +32,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import describe  # noqa: E402
+from adaptation_page import describe, setting_key  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
 from mvstta import TTAWrapper  # noqa: E402
@@ -107,13 +107,6 @@ def run_split(work: Path, split: str, modes: list[str]) -> dict[str, dict[str, l
         for m in modes:
             results[m][scene] = cached[m]
     return results
-
-
-def setting_key(config) -> str:
-    """A short name of the checkpoint's per-sample adaptation setting, for the cache's folder."""
-    import hashlib
-
-    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
 def wrapper(mode: str) -> TTAWrapper:

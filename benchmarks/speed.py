@@ -32,7 +32,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, describe, scene_means  # noqa: E402
+from adaptation_page import SHIFTED, describe, scene_means, setting_key  # noqa: E402
 from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
@@ -302,8 +302,9 @@ def main() -> None:
                                     for p in SHIFTED}
             if args.shipped:
                 for p in SHIFTED:
-                    extra = run_shipped(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split / f"{p}.shipped.json",
-                                        split, p)
+                    # keyed by the setting: a re-shipped checkpoint is timed again, never read from another's rows
+                    name = f"{p}.shipped-{setting_key(shipped_config())}.json"
+                    extra = run_shipped(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split / name, split, p)
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):
                         r["shipped"] = e["shipped"]
