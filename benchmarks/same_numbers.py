@@ -12,6 +12,7 @@ comparison and exits 1 if any differs (timings aside). For restructuring changes
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -72,20 +73,26 @@ def same(x, y) -> bool:
     return x == y or (isinstance(x, float) and isinstance(y, float) and x != x and y != y)
 
 
+@contextlib.contextmanager
+def revision_tree(rev: str, tree: Path):
+    """``rev`` checked out at ``tree`` (a detached git worktree of this repository), removed afterwards."""
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree), rev], check=True,
+                   capture_output=True)
+    try:
+        yield tree
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", required=True, help="the revision to compare with (e.g. a commit before the change)")
     ap.add_argument("--work", type=Path, default=None, help="folder for the runs (default: a temporary one)")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="mvstta_same_"))
-    tree = work / "base_tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree), args.base], check=True,
-                   capture_output=True)
-    try:
+    with revision_tree(args.base, work / "base_tree") as tree:
         run_all(tree / "src", work / "base")
         run_all(ROOT / "src", work / "this")
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
     rows = compare(work / "base", work / "this")
     differ = [r for r in rows if not same(r[1], r[2])]
     for name, x, y in rows:

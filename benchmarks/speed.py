@@ -294,6 +294,8 @@ def main() -> None:
              + ([f"coarse {max(args.coarse_steps)}, no stop"] if coarse else [])
              + (["shipped"] if args.shipped else []))
     results = {}
+    # the shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from another's
+    shipped_key = setting_key(shipped_config()) if args.shipped else None
     for size in sizes:
         root = make_data(args.work, size)
         for split in SPLITS:
@@ -302,8 +304,7 @@ def main() -> None:
                                     for p in SHIFTED}
             if args.shipped:
                 for p in SHIFTED:
-                    # keyed by the setting: a re-shipped checkpoint is timed again, never read from another's rows
-                    name = f"{p}.shipped-{setting_key(shipped_config())}.json"
+                    name = f"{p}.shipped-{shipped_key}.json"
                     extra = run_shipped(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split / name, split, p)
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):

@@ -21,6 +21,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from same_numbers import revision_tree  # noqa: E402
+
 #: config.json key -> ``mvstta train`` option (the options a supervised run records)
 OPTIONS = {"backbone": "--backbone", "data": "--data", "iters": "--iters", "batch_size": "--batch-size",
            "lr": "--lr", "loss": "--loss", "views": "--views", "num_depth": "--num-depth",
@@ -63,18 +66,13 @@ def main() -> None:
     reference = losses(args.run / "log.csv", args.steps)
     print(f"run {args.run}: {len(reference)} logged losses compared; {os.cpu_count()} CPU cores")
     with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "base"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(tree), args.base], check=True)
-        try:
+        with revision_tree(args.base, Path(tmp) / "base") as tree:
             for name, src in (("this checkout", ROOT / "src"), (f"revision {args.base}", tree / "src")):
                 got = rerun(config, src, Path(tmp) / name.replace(" ", "_"), args.steps)
                 same = sum(a == b for a, b in zip(got, reference))
                 first = next((i + 1 for i, (a, b) in enumerate(zip(got, reference)) if a != b), None)
                 print(f"{name}: {same} of {len(reference)} losses equal to the run's"
                       + (f"; first difference at iteration {first}" if first else ""))
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
-
 
 if __name__ == "__main__":
     main()
