@@ -1,7 +1,8 @@
 """What does adaptation cost on top of inference, and what does a cheaper setting keep of its accuracy?
 Writes docs/speed.md.
 
-    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6] [--ship]
+    python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6]
+        [--shipped [--variants steps=4 adapt_scale=0.7 ...]] [--compile] [--ship]
 
 For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
 ``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0) each
@@ -9,7 +10,9 @@ sample runs the plain shipped meta-trained CasMVSNet-cpu and then full-resolutio
 every parameter on the per-stage loss at lr 0.01, the checkpoint's guard) with ``adapt_scale`` in SCALES, then the
 coarse-stage settings (only stage 1's regulariser adapts, on the photometric loss of stage 1's depth, for each step
 count of ``--coarse-steps``; the steps stop after stage 1), one after the other on the same sample, so that every
-time ratio is measured side by side in one run. The setting is chosen on the validation scenes: the cheapest whose
+time ratio is measured side by side in one run. ``--shipped`` times the shipped checkpoint's own setting against
+plain inference in a pass of its own, ``--variants`` that setting with some fields changed (each a pass of its own,
+and a candidate of the choice). The setting is chosen on the validation scenes: the cheapest whose
 gain in mean rel is at least 90 % of full-resolution adaptation's at every size; ``--ship`` stores it in the shipped
 meta checkpoint, per sample (its guard and views unchanged). Per-sample results are cached in WORK, so
 an interrupted run continues.
@@ -19,9 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import platform
 import statistics
 import sys
 import time
@@ -32,12 +33,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, describe, scene_means, setting_key  # noqa: E402
+from adaptation_page import SHIFTED, setting_key  # noqa: E402
 from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
-from run_experiments import bootstrap, fmt  # noqa: E402
+from speed_page import gain, overrides, time_ratio, write_page  # noqa: E402
 
 from mvstta import CascadeAdapter, TTAWrapper  # noqa: E402
-from mvstta._inner_loop import adaptation_size  # noqa: E402
 from mvstta.cli._common import ground_truth, predict  # noqa: E402
 from mvstta.data import open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
@@ -145,12 +145,13 @@ def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[fl
     return rows
 
 
-def run_shipped(root: Path, cache: Path, split: str, preset: str) -> list[dict]:
-    """Per sample: the plain model and the shipped meta checkpoint's own per-sample setting, one after the other
-    (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached)."""
+def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "shipped") -> list[dict]:
+    """Per sample: the plain model and the shipped meta checkpoint's own per-sample setting (``name``
+    ``"shipped"``) or a variant of it (``"shipped, steps=4"``: :func:`~speed_page.overrides`), one after the
+    other (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached)."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True)
+    shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
     rows = []
     for batch, gt, mask in reference_views(root / split, preset, shipped.config.photo_views):
         t0 = time.perf_counter()
@@ -160,18 +161,19 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str) -> list[dict]:
         out = shipped(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
         seconds = time.perf_counter() - t0
         m = depth_metrics(out["depth"].detach(), gt, mask)
-        rows.append({"scene": batch["scene"][0], "shipped": {
+        rows.append({"scene": batch["scene"][0], name: {
             "rel": float(m["rel"][0]), "tau_1.03": float(m["tau_1.03"][0]), "seconds": seconds,
             "plain_seconds": plain, "rejected": out["tta"]["rejected"], "config": shipped.config.to_dict()}})
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(rows))
-    print(f"  {cache.parents[2].name} {split} {preset} shipped: "
-          f"{statistics.fmean(r['shipped']['rel'] for r in rows):.3f}", flush=True)
+    print(f"  {cache.parents[2].name} {split} {preset} {name}: "
+          f"{statistics.fmean(r[name]['rel'] for r in rows):.3f}", flush=True)
     return rows
 
 
-def shipped_config():
-    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True).config
+def shipped_config(name: str = "shipped"):
+    """The shipped checkpoint's per-sample setting, or its variant ``name``."""
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name)).config
 
 
 def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
@@ -208,69 +210,12 @@ def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
     return res
 
 
-def flat(rows: dict[str, list[dict]], name: str, key: str = "rel") -> dict[str, list[dict]]:
-    return {p: [{"scene": r["scene"], key: r[name][key]} for r in rs] for p, rs in rows.items()}
-
-
-def gain(rows: dict[str, list[dict]], name: str) -> tuple[float, float, float]:
-    """Paired change of rel against the plain model, scene bootstrap over the shifted domains."""
-    vals = []
-    for p in SHIFTED:
-        a, b = scene_means(flat(rows, name)[p]), scene_means(flat(rows, "plain")[p])
-        vals += [a[s] - b[s] for s in a]
-    return bootstrap(vals)
-
-
-def mean_rel(rows: dict[str, list[dict]], name: str, preset: str | None = None) -> float:
-    presets = [preset] if preset else SHIFTED
-    return statistics.fmean(statistics.fmean(scene_means(flat(rows, name)[p]).values()) for p in presets)
-
-
-def time_ratio(rows: dict[str, list[dict]], name: str) -> float:
-    """Sum of the setting's seconds over the sum of the plain model's, on the same samples."""
-    every = [r for rs in rows.values() for r in rs]  # a setting timed in a pass of its own has its own plain time
-    return sum(r[name]["seconds"] for r in every) / sum(r[name].get("plain_seconds", r["plain"]["seconds"])
-                                                        for r in every)
-
-
-def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], full_gain: float) -> list[str]:
-    lines = ["| adaptation | adapted at | rel | Δ rel vs plain | share of full-resolution gain | worst domain Δ "
-             "| time / plain | s / sample | rejected steps |", "|---|---|---|---|---|---|---|---|---|"]
-    for n in names:
-        every = [r for rs in rows.values() for r in rs]
-        sec = statistics.fmean(r[n]["seconds"] for r in every)
-        if n == "plain":
-            lines.append(f"| none | | {mean_rel(rows, n):.3f} | | | | 1.00 | {sec:.3f} | |")
-            continue
-        g = gain(rows, n)
-        worst = max(mean_rel(rows, n, p) - mean_rel(rows, "plain", p) for p in SHIFTED)
-        h, w = adaptation_size(size, float(n), 32) if n[0].isdigit() else size
-        detail = {"last": " (last regulariser, final depth)", "coarse": " (stage-1 regulariser, stage-1 depth)",
-                  "shipped": " (the meta checkpoint's own setting, timed in a pass of its own)"}
-        name = label(n) + next((v for k, v in detail.items() if n.startswith(k)), "")
-        share = g[0] / full_gain if full_gain < 0 else float("nan")
-        rej = statistics.fmean(r[n]["rejected"] for r in every)
-        lines.append(f"| {name} | {h}×{w} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
-                     f"| {worst:+.3f} | {time_ratio(rows, n):.2f} | {sec:.3f} | {rej:.2f} |")
-    return lines
-
-
 def choose(vals: list[dict[str, list[dict]]], names: list[str]) -> str:
     """The cheapest setting (time ratio on the largest size) whose validation gain is at least 90 % of
     full-resolution adaptation's (``names[0]``) at every size; full resolution when none is."""
     ok = [n for n in names if all(gain(v, names[0])[0] < 0 and gain(v, n)[0] <= 0.9 * gain(v, names[0])[0]
                                   for v in vals)]
     return min(ok, key=lambda n: time_ratio(vals[-1], n)) if ok else names[0]
-
-
-def label(name: str) -> str:
-    """``adapt_scale 0.5``, ``coarse 6 steps``, ``coarse 6 steps, no stop``, ``last``."""
-    if name[0].isdigit():
-        return f"adapt_scale {name}"
-    if name.startswith("coarse"):
-        k, *rest = name.split(", ")
-        return ", ".join([f"{k} steps", *rest])
-    return name
 
 
 def main() -> None:
@@ -285,6 +230,9 @@ def main() -> None:
     ap.add_argument("--ship", action="store_true", help="store the chosen setting in the shipped meta checkpoint")
     ap.add_argument("--shipped", action="store_true",
                     help="also time the shipped checkpoint's own setting against plain inference, in a pass of its own")
+    ap.add_argument("--variants", nargs="*", default=[], metavar="FIELD=VALUE[,FIELD=VALUE]",
+                    help="with --shipped: also the shipped setting with these TTAConfig fields changed, each in a "
+                         "pass of its own and among the settings the choice is among (e.g. steps=4 adapt_scale=0.7)")
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
@@ -293,93 +241,40 @@ def main() -> None:
     names = (["plain"] + [f"{s:g}" for s in args.scales] + ["last", "last, no split"] + coarse
              + ([f"coarse {max(args.coarse_steps)}, no stop"] if coarse else [])
              + (["shipped"] if args.shipped else []))
+    variants = ["shipped, " + v.replace(",", ", ") for v in args.variants] if args.shipped else []
+    names += variants
     results = {}
-    # the shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from another's
-    shipped_key = setting_key(shipped_config()) if args.shipped else None
     for size in sizes:
         root = make_data(args.work, size)
         for split in SPLITS:
             results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
                                                   / f"{p}.json", split, p, args.scales, args.coarse_steps)
                                     for p in SHIFTED}
-            if args.shipped:
+            # a shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from
+            # another's
+            for n in (["shipped"] if args.shipped else []) + variants:
                 for p in SHIFTED:
-                    name = f"{p}.shipped-{shipped_key}.json"
-                    extra = run_shipped(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split / name, split, p)
+                    cache = args.work / f"{size[0]}x{size[1]}" / "runs" / split / f"{p}.shipped-{key(n)}.json"
+                    extra = run_shipped(root, cache, split, p, n)
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):
-                        r["shipped"] = e["shipped"]
-    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)] + coarse)
+                        r[n] = e[n]
+    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)] + coarse + variants)
     compiled = None
     if args.compile:
         size = sizes[0]
         compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
                                         args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
-    write_page(args, sizes, names, results, chosen, compiled)
+    write_page(args, sizes, names, results, chosen, compiled, reference().config, shipped_config())
     if args.ship:  # per sample (per-scene settings were chosen for another setting: scene_adaptation.py --ship
         # chooses them again); the checkpoint's guard and views unchanged
-        ship(CHECKPOINT, dataclasses.replace(shipped_config(), **{**FULL, **setting(chosen)}))
+        ship(CHECKPOINT, shipped_config(chosen) if chosen.startswith("shipped") else
+             dataclasses.replace(shipped_config(), **{**FULL, **setting(chosen)}))
 
 
-def write_page(args, sizes, names, results, chosen, compiled) -> None:
-    cfg = reference().config
-    minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs
-                  for n in names) / 60
-    lines = [
-        "# What adaptation costs",
-        "",
-        f"Generated by `python benchmarks/speed.py --sizes {' '.join(args.sizes)} --scales "
-        f"{' '.join(f'{s:g}' for s in args.scales)} --coarse-steps {' '.join(map(str, args.coarse_steps))}"
-        f"{' --compile' if compiled else ''}{' --shipped' if args.shipped else ''}` on "
-        f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
-        f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped "
-        f"meta-trained CasMVSNet-cpu; full-resolution adaptation: {describe(cfg)} (the checkpoint's guard; "
-        "what it carried until `--ship` stored the setting chosen here), "
-        "`adapt_scale` varied; the same settings with only stage 1's regulariser adapting, scored on stage 1's "
-        "depth (`params='^cost_regularization\\.0\\.'`, `photo_stages=['stage1']`: *coarse*, with "
-        f"{', '.join(map(str, args.coarse_steps))} steps; the steps stop after stage 1, the prediction runs the "
-        "whole model; the most steps also without stopping, *no stop*); the v0.1 setting (last regulariser, "
-        "final depth), with and without computing the features and stages 1–2 once (*no split*)"
-        + (f"; *shipped*: the meta checkpoint's own per-sample setting now ({describe(shipped_config())}), timed "
-           "against plain inference in a pass of its own over the same samples" if args.shipped else "")
-        + ". Scenes: the "
-        "four shifted procedural domains, 5 validation (seeds 2000+) and 10 "
-        "test scenes (seeds 3000+) per domain, reference view 0, rendered at each size. Every sample runs the "
-        "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "
-        "side (sum of seconds over the same samples). Intervals: 95 % bootstrap over scenes of the paired "
-        "change against the plain model. The setting is chosen on the validation scenes among the scales and "
-        "the coarse settings (the cheapest whose gain is at least 90 % of full-resolution adaptation's at every "
-        "size).",
-        "",
-    ]
-    for size in sizes:
-        for split in ("test", "val"):
-            rows = results[size, split]
-            full = gain(rows, names[1])[0]
-            lines += [f"## {size[0]}×{size[1]}, {'test' if split == 'test' else 'validation'} scenes", ""]
-            lines += table(rows, names, size, full) + [""]
-    lines += [f"Chosen on validation: `{label(chosen)}`.", ""]
-    if compiled is not None:
-        (h, w), c = compiled
-        lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "
-                  f"shapes, inside the wrapper with the settings above; {h}×{w}, lighting test scenes): first call "
-                  f"{c['compiled_first_call']:.0f} s (eager {c['eager_first_call']:.2f} s), then, alternating sample "
-                  f"by sample over {c['timed_calls']} calls each, a median of {c['compiled_per_sample']:.3f} s "
-                  f"({c['compiled_min_max'][0]:.3f}–{c['compiled_min_max'][1]:.3f}) per sample against "
-                  f"{c['eager_per_sample']:.3f} s ({c['eager_min_max'][0]:.3f}–{c['eager_min_max'][1]:.3f}) eager "
-                  f"(×{c['compiled_per_sample'] / c['eager_per_sample']:.2f}).", ""]
-    discussion = ROOT / "benchmarks" / "speed_discussion.md"
-    if discussion.is_file():
-        lines += [discussion.read_text().strip(), ""]
-    lines += ["Commands run for the data:", "", "```", *sorted(set(run_commands())), "```", ""]
-    args.out.write_text("\n".join(lines))
-    print(f"wrote {args.out}; chosen {label(chosen)}")
-
-
-def run_commands() -> list[str]:
-    from adaptation_sweep import COMMANDS
-
-    return COMMANDS
+def key(name: str) -> str:
+    """The cache key of the shipped setting or its variant ``name``."""
+    return setting_key(shipped_config(name))
 
 
 if __name__ == "__main__":

@@ -221,8 +221,10 @@ def test_steps_scoring_early_stages_stop_there_and_give_the_whole_models_result(
     stopped = _run(TTAWrapper.from_config(model, cfg, adapter=CascadeAdapter(stages=["stage1"])), scene)
     assert len(later) == 1
     info = stopped["tta"]
-    # theta, each candidate, and (guarded) the prediction, which the last candidate no longer is
-    assert info["steps"] > 0 and len(early) == info["steps"] + info["rejected"] + 1 + guard
+    # theta, each candidate, and (guarded) the prediction, which the last candidate no longer is; with the split
+    # (only stage 1's regulariser adapts) the prediction continues after the kept last candidate's stage 1
+    resumed = guard and params is not None and info["steps"] == cfg.steps
+    assert info["steps"] > 0 and len(early) == info["steps"] + info["rejected"] + 1 + (guard and not resumed)
     later.clear()
     whole = _run(TTAWrapper.from_config(model, cfg, adapter=_NoTruncation(stages=["stage1"])), scene)
     assert len(later) == 1 + info["steps"] + info["rejected"]  # every forward pass runs every stage
@@ -232,6 +234,45 @@ def test_steps_scoring_early_stages_stop_there_and_give_the_whole_models_result(
     assert stopped["tta"]["loss"] == pytest.approx(whole["tta"]["loss"], rel=1e-5)
     unadapted = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
     assert (stopped["depth"] - unadapted).abs().max() > 0
+
+
+@pytest.mark.parametrize("head", ["expectation", "argmax"])
+def test_the_prediction_continuing_after_the_kept_candidates_stage_equals_the_whole_model(head):
+    """Coarse adaptation (stage 1's regulariser on stage 1's depth): the prefix holds the features and stage 1's
+    cost volume, the prediction reuses the last kept candidate's stage 1 and runs stages 2-3 only; outputs and
+    losses equal those of the whole model at the same parameters. With an argmax head the later stages must
+    centre on the model's own (argmax) stage-1 depth, not on ExpectationDepth's."""
+    from mvstta.models import CasMVSNet
+
+    torch.manual_seed(0)
+    model = CasMVSNet(ndepths=(16, 8, 8), interval_ratios=(8, 4, 2), base_channels=4, head=head).eval()
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
+    cfg = TTAConfig(steps=2, lr=0.05, params=r"^cost_regularization\.0\.", photo_stages=None,
+                    sufficient_decrease=0.0)
+    wrap = (lambda a: ExpectationDepth(a)) if head == "argmax" else (lambda a: a)
+    warps = []
+    import mvstta.models.casmvsnet as cas_module
+
+    original = cas_module.homography_warp
+    cas_module.homography_warp = lambda *a, **k: warps.append(1) or original(*a, **k)
+    try:
+        fast = _run(TTAWrapper.from_config(model, cfg, adapter=wrap(CascadeAdapter(stages=["stage1"]))), scene)
+        n_fast = len(warps)
+        warps.clear()
+        slow = _run(TTAWrapper.from_config(model, cfg, adapter=wrap(_NoSplit(stages=["stage1"]))), scene)
+    finally:
+        cas_module.homography_warp = original
+    assert fast["tta"]["steps"] == slow["tta"]["steps"] == 2 and fast["tta"]["rejected"] == slow["tta"]["rejected"]
+    # 3 source views warped: stage 1 once (the prefix), stages 2 and 3 once (the prediction)
+    assert n_fast == 3 * 3 and len(warps) == 3 * (1 + 2 + fast["tta"]["rejected"] + 3)
+    for key in ("depth", "photometric_confidence"):
+        torch.testing.assert_close(fast[key], slow[key], rtol=1e-5, atol=1e-5)
+    for stage in ("stage1", "stage2"):
+        torch.testing.assert_close(fast[stage]["depth"], slow[stage]["depth"], rtol=1e-5, atol=1e-5)
+    assert fast["tta"]["loss"] == pytest.approx(slow["tta"]["loss"], rel=1e-5)
+    with torch.no_grad():
+        own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+    assert (fast["stage1"]["depth"] - own["stage1"]["depth"]).abs().max() > 0  # the steps changed stage 1
 
 
 def test_truncation_is_offered_only_for_early_stages_of_a_model_that_can_stop():
@@ -267,10 +308,13 @@ def test_splits_are_offered_only_when_nothing_before_them_adapts():
     with torch.no_grad():
         whole = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
         for stages in (0, 1, 2):
-            pre = cas.compute_prefix(scene["imgs"], scene["proj_matrices"], scene["depth_values"], stages)
-            part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], prefix=pre)
-            assert torch.equal(part["depth"], whole["depth"]) and torch.equal(part["stage1"]["depth"],
-                                                                               whole["stage1"]["depth"])
+            for cost in (False, True):  # with the next stage's cost volume or without
+                pre = cas.compute_prefix(scene["imgs"], scene["proj_matrices"], scene["depth_values"], stages,
+                                         cost=cost)
+                assert sorted(pre.get("cost", {})) == ([f"stage{stages + 1}"] if cost else [])
+                part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], prefix=pre)
+                assert torch.equal(part["depth"], whole["depth"]) and torch.equal(part["stage1"]["depth"],
+                                                                                   whole["stage1"]["depth"])
 
 
 def test_concurrent_calls_equal_sequential_ones_and_leave_the_model_untouched():

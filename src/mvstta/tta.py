@@ -294,8 +294,9 @@ class TTAWrapper(nn.Module):
         c = self.config
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes:
             small = at_scale(task, c.adapt_scale)
+            split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
-                adapting = with_shared_prefix(small.for_autograd(), task.adapter.split(self.model, self.param_names))
+                adapting = with_shared_prefix(small.for_autograd(), split)
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
             loop = InnerLoop(self.model, self.photo_loss, stepping, c.lr, fixed, c.step_sizes, c.step_rule,
@@ -305,9 +306,15 @@ class TTAWrapper(nn.Module):
             else:
                 out, final = None, self._adapt(loop, history, losses, report)
             if small is task and stop and len(history) > 1:  # a truncated candidate is no prediction: the whole
-                with modes.own(), torch.no_grad():  # model, with the prefix
+                resumed = None  # model, with the prefix, or continuing after the kept candidate's stages
+                if out is not None and split is not None:
+                    prefix = task.adapter.resume(self.model, adapting.kwargs[split.keyword], out)
+                    if prefix is not None:
+                        resumed = InnerLoop(self.model, self.photo_loss, dataclasses.replace(
+                            adapting, kwargs={**adapting.kwargs, split.keyword: prefix}), c.lr, fixed)
+                with modes.own(), torch.no_grad():
                     out = self._predict(InnerLoop(self.model, self.photo_loss, adapting, c.lr, fixed), history,
-                                        report)
+                                        report, resumed)
             if small is task:
                 return out, final
             if final is None and len(history) > 1:  # the objective at the adaptation resolution
@@ -354,10 +361,13 @@ class TTAWrapper(nn.Module):
         return status == OK
 
     @staticmethod
-    def _predict(loop: InnerLoop, history: list[dict[str, Tensor]], report: dict) -> dict:
-        """The model's output (in its own mode) at the last iterate whose scored depth is finite."""
+    def _predict(loop: InnerLoop, history: list[dict[str, Tensor]], report: dict,
+                 resumed: InnerLoop | None = None) -> dict:
+        """The model's output (in its own mode) at the last iterate whose scored depth is finite; ``resumed``,
+        when given, computes it at ``history[-1]`` (continuing after what the kept candidate computed)."""
         while True:
-            out = loop.outputs(history[-1])
+            out = (resumed or loop).outputs(history[-1])
+            resumed = None
             t = loop.task
             if len(history) == 1 or all_finite([p.depth for p in t.adapter.photo_targets(out, t.model_proj)]):
                 return out

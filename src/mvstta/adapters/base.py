@@ -102,6 +102,15 @@ class ModelAdapter:
         when the loss scores only earlier stages."""
         return None
 
+    def resume(self, model: Any, prefix: Any, outputs: Mapping) -> Any | None:
+        """A prefix (of :meth:`split`) with which ``model`` continues after ``outputs``, a forward pass that
+        :meth:`truncation` stopped, computed in the model's own mode at the parameters of the prediction: the
+        prediction then does not compute those stages again. ``None``: the prediction runs the model after
+        ``prefix``. The default asks the model's own ``adaptation_resume(prefix, outputs)`` (the reference
+        CasMVSNet has one)."""
+        offer = getattr(model, "adaptation_resume", None)
+        return offer(prefix, outputs) if callable(offer) else None
+
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         """The camera input for images resized by ``sx`` horizontally and ``sy`` vertically (every K's first
         row times ``sx``, second row times ``sy``: :func:`~mvstta.geometry.scale_intrinsics`); needed only for

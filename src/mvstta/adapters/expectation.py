@@ -72,6 +72,15 @@ class ExpectationDepth(ModelAdapter):
     def truncation(self, model: Any) -> Any:
         return self.inner.truncation(model) if self.inner is not None else None
 
+    def resume(self, model: Any, prefix: Any, outputs: Mapping) -> Any:
+        """The inner adapter's resume with the model's own depths put back (``depth_argmax``): the model's
+        later stages centre their hypotheses on those, not on the expectation."""
+        if self.inner is None:
+            return None
+        raw = {k: ({**{n: t for n, t in v.items() if n != "depth_argmax"}, "depth": v["depth_argmax"]}
+                   if isinstance(v, Mapping) and "depth_argmax" in v else v) for k, v in outputs.items()}
+        return self.inner.resume(model, prefix, raw)
+
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         return self._inner(proj_matrices).rescale(proj_matrices, sx, sy)
 

@@ -134,11 +134,16 @@ class CasMVSNet(nn.Module):
         return outputs
 
     def compute_prefix(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
-                       stages: int) -> dict[str, Any]:
+                       stages: int, cost: bool = False) -> dict[str, Any]:
         """The features of every view and the outputs of the first ``stages`` stages, for ``forward(...,
-        prefix=)``."""
-        prefix = {"features": [self.feature(imgs[:, v]) for v in range(imgs.shape[1])], "stages": {}}
+        prefix=)``; with ``cost``, also the next stage's hypotheses and cost volume (``prefix["cost"]``: they
+        depend only on the features and the earlier stages, not on that stage's regulariser)."""
+        prefix: dict[str, Any] = {"features": [self.feature(imgs[:, v]) for v in range(imgs.shape[1])],
+                                  "stages": {}}
         prefix["stages"] = self._stages(imgs, proj_matrices, depth_values, prefix, stages)
+        if cost and stages < 3:
+            key = f"stage{stages + 1}"
+            prefix["cost"] = {key: self._cost_volume(imgs, proj_matrices, depth_values, prefix, stages)}
         return prefix
 
     def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
@@ -149,7 +154,14 @@ class CasMVSNet(nn.Module):
         if len(regs) != len(adapted):
             return None  # a feature parameter, or one this split does not know, adapts
         first = min(int(n.split(".")[1]) for n in regs)
-        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first))
+        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first, cost=True))
+
+    def adaptation_resume(self, prefix: Mapping[str, Any], outputs: Mapping[str, Any]) -> dict[str, Any]:
+        """The prefix that continues after the stages in ``outputs`` (a forward pass stopped by
+        :meth:`adaptation_stop`, with the parameters the prediction uses): the prediction then runs only the
+        later stages (:meth:`~mvstta.ModelAdapter.resume`)."""
+        done = {k: v for k, v in outputs.items() if k in ("stage1", "stage2")}
+        return {"features": prefix["features"], "stages": done}
 
     def adaptation_stop(self, scored: Sequence[str]) -> dict[str, int] | None:
         """What adaptation steps whose loss scores only the stages named in ``scored`` may skip
@@ -163,35 +175,44 @@ class CasMVSNet(nn.Module):
 
     def _stages(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
                 prefix: Mapping[str, Any], stop: int) -> dict[str, Any]:
-        """Stage outputs up to ``stop``, continuing after the ones in ``prefix["stages"]``."""
-        B = imgs.shape[0]
-        features = prefix["features"]
-        depth_min, depth_max = depth_values[:, 0], depth_values[:, -1]
-        depth_interval = (depth_max - depth_min) / depth_values.shape[1]
+        """Stage outputs up to ``stop``, continuing after the ones in ``prefix["stages"]`` (with the cost volume
+        in ``prefix["cost"]`` where it holds the stage's)."""
         outputs: dict[str, Any] = dict(prefix["stages"])
-        depth = outputs[f"stage{len(outputs)}"]["depth"] if outputs else None
         for s in range(len(outputs), stop):
             key = f"stage{s + 1}"
-            feats = [f[key] for f in features]
-            h, w = feats[0].shape[-2:]
-            D = self.ndepths[s]
-            steps = torch.arange(D, dtype=imgs.dtype, device=imgs.device).view(1, D, 1, 1)
-            if depth is None:
-                step = ((depth_max - depth_min) / (D - 1)).view(B, 1, 1, 1)
-                hyp = (depth_min.view(B, 1, 1, 1) + steps * step).expand(B, D, h, w)
-            else:
-                centre = F.interpolate(depth.detach()[:, None], size=(h, w), mode="bilinear", align_corners=False)
-                interval = (self.interval_ratios[s] * depth_interval).view(B, 1, 1, 1)
-                start = (centre - (D / 2) * interval).clamp_min(1e-6)
-                hyp = start + steps * interval * (D / (D - 1))  # D/2 intervals either side, as the public code
-            projs = proj_matrices[key]
-            ref_proj = compose_projection(*split_cascade(projs[:, 0]))
-            warped = [homography_warp(f, compose_projection(*split_cascade(projs[:, v])), ref_proj, hyp,
-                                      self.warp_align_corners)
-                      for v, f in enumerate(feats[1:], start=1)]
-            cost = variance_volume(feats[0], warped)
+            cached = prefix.get("cost", {}).get(key)
+            hyp, cost = cached if cached is not None else self._cost_volume(imgs, proj_matrices, depth_values,
+                                                                              {**prefix, "stages": outputs}, s)
             prob = torch.softmax(self.cost_regularization[s](cost), dim=1)
             depth = regress_depth(prob, hyp, self.head)
             outputs[key] = {"depth": depth, "photometric_confidence": photometric_confidence(prob),
                             "prob_volume": prob, "depth_values": hyp}
         return outputs
+
+    def _cost_volume(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
+                     prefix: Mapping[str, Any], s: int) -> tuple[Tensor, Tensor]:
+        """``(hypotheses (B, D, h, w), variance cost volume (B, C, D, h, w))`` of stage ``s + 1`` (0-based
+        ``s``), after the stages in ``prefix["stages"]`` (stage ``s``'s depth, detached, centres them)."""
+        B = imgs.shape[0]
+        depth_min, depth_max = depth_values[:, 0], depth_values[:, -1]
+        key = f"stage{s + 1}"
+        feats = [f[key] for f in prefix["features"]]
+        h, w = feats[0].shape[-2:]
+        D = self.ndepths[s]
+        steps = torch.arange(D, dtype=imgs.dtype, device=imgs.device).view(1, D, 1, 1)
+        if s == 0:
+            step = ((depth_max - depth_min) / (D - 1)).view(B, 1, 1, 1)
+            hyp = (depth_min.view(B, 1, 1, 1) + steps * step).expand(B, D, h, w)
+        else:
+            depth = prefix["stages"][f"stage{s}"]["depth"]
+            centre = F.interpolate(depth.detach()[:, None], size=(h, w), mode="bilinear", align_corners=False)
+            depth_interval = (depth_max - depth_min) / depth_values.shape[1]
+            interval = (self.interval_ratios[s] * depth_interval).view(B, 1, 1, 1)
+            start = (centre - (D / 2) * interval).clamp_min(1e-6)
+            hyp = start + steps * interval * (D / (D - 1))  # D/2 intervals either side, as the public code
+        projs = proj_matrices[key]
+        ref_proj = compose_projection(*split_cascade(projs[:, 0]))
+        warped = [homography_warp(f, compose_projection(*split_cascade(projs[:, v])), ref_proj, hyp,
+                                  self.warp_align_corners)
+                  for v, f in enumerate(feats[1:], start=1)]
+        return hyp, variance_volume(feats[0], warped)
