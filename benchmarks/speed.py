@@ -259,7 +259,8 @@ def main() -> None:
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):
                         r[n] = e[n]
-    chosen = choose([results[size, "val"] for size in sizes], names[1:1 + len(args.scales)] + coarse + variants)
+    candidates = names[1:1 + len(args.scales)] + coarse + (["shipped"] if args.variants else []) + variants
+    chosen = choose([results[size, "val"] for size in sizes], candidates)
     compiled = None
     if args.compile:
         size = sizes[0]

@@ -19,10 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 def overrides(name: str) -> dict:
     """The TTAConfig fields a variant of the shipped setting changes: ``"shipped, steps=4, adapt_scale=0.7"`` ->
     ``{"steps": 4, "adapt_scale": 0.7}`` (``"shipped"``: none)."""
-    out = {}
+    out: dict = {}
     for part in name.split(", ")[1:]:
-        key, value = part.split("=")
-        out[key] = int(value) if value.isdigit() else float(value)
+        key, value = part.split("=", 1)
+        try:
+            out[key] = int(value) if value.isdigit() else float(value)
+        except ValueError:  # e.g. params=^cost_regularization\.0\.prob\.
+            out[key] = value
     return out
 
 
@@ -73,7 +76,7 @@ def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], 
         detail = {"last": " (last regulariser, final depth)", "coarse": " (stage-1 regulariser, stage-1 depth)",
                   "shipped": " (the meta checkpoint's own setting, timed in a pass of its own)"
                   if n == "shipped" else " (the shipped setting but for these fields, in a pass of its own)"}
-        name = label(n) + next((v for k, v in detail.items() if n.startswith(k)), "")
+        name = (label(n) + next((v for k, v in detail.items() if n.startswith(k)), "")).replace("|", "\\|")
         share = g[0] / full_gain if full_gain < 0 else float("nan")
         rej = statistics.fmean(r[n]["rejected"] for r in every)
         lines.append(f"| {name} | {h}×{w} | {mean_rel(rows, n):.3f} | {fmt(g, 3)} | {share:.0%} "
@@ -124,7 +127,7 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
         "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "
         "side (sum of seconds over the same samples). Intervals: 95 % bootstrap over scenes of the paired "
         "change against the plain model. The setting is chosen on the validation scenes among the scales"
-        + (", the coarse settings and the shipped variants" if args.shipped and args.variants
+        + (", the coarse settings, the shipped setting and its variants" if args.shipped and args.variants
            else " and the coarse settings")
         + " (the cheapest whose gain is at least 90 % of full-resolution adaptation's at every size).",
         "",

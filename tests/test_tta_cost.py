@@ -275,6 +275,45 @@ def test_the_prediction_continuing_after_the_kept_candidates_stage_equals_the_wh
     assert (fast["stage1"]["depth"] - own["stage1"]["depth"]).abs().max() > 0  # the steps changed stage 1
 
 
+def test_the_regulariser_resumes_after_any_layer_with_the_same_logits():
+    from mvstta.models._common import CostRegNet
+
+    torch.manual_seed(0)
+    reg = CostRegNet(8, 4).eval()
+    x = torch.rand(1, 8, 16, 8, 16)
+    with torch.no_grad():
+        whole = reg(x)
+        for k in range(len(CostRegNet.LAYERS) + 1):
+            state = reg.state(x, k)
+            assert sorted(state) == sorted(CostRegNet.LAYERS[:k])
+            assert torch.equal(reg(x, state), whole), k
+
+
+@pytest.mark.parametrize("layers", ["prob", "conv11|prob", "conv7|conv9|conv11|prob"])
+def test_adapting_the_regularisers_last_layers_computes_its_first_ones_once(layers):
+    """Only the last layers of stage 1's regulariser adapt: its earlier layers run once per sample (in the
+    prefix), and outputs and losses equal those of the whole model at every step."""
+    from mvstta.models import load_checkpoint
+
+    model, _ = load_checkpoint("casmvsnet-cpu-meta")  # trained: its stage-1 depth varies over the image
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
+    cfg = TTAConfig(steps=2, lr=0.5, params=rf"^cost_regularization\.0\.({layers})\.", photo_stages=None,
+                    sufficient_decrease=0.0)
+    first = _counting(model.cost_regularization[0].conv0)
+    fast = _run(TTAWrapper.from_config(model, cfg, adapter=CascadeAdapter(stages=["stage1"])), scene)
+    assert len(first) == 1  # the prefix; the steps and the prediction (stages 2-3) resume after it
+    first.clear()
+    slow = _run(TTAWrapper.from_config(model, cfg, adapter=_NoSplit(stages=["stage1"])), scene)
+    assert len(first) == 1 + slow["tta"]["steps"] + slow["tta"]["rejected"] + 1
+    assert fast["tta"]["steps"] == slow["tta"]["steps"] == 2
+    torch.testing.assert_close(fast["depth"], slow["depth"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(fast["stage1"]["depth"], slow["stage1"]["depth"], rtol=1e-5, atol=1e-5)
+    assert fast["tta"]["loss"] == pytest.approx(slow["tta"]["loss"], rel=1e-5)
+    with torch.no_grad():
+        own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+    assert (fast["stage1"]["depth"] - own["stage1"]["depth"]).abs().max() > 0  # the steps changed stage 1
+
+
 def test_truncation_is_offered_only_for_early_stages_of_a_model_that_can_stop():
     from mvstta.models import build_model
 

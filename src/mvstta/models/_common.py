@@ -130,8 +130,13 @@ class DeconvBnReLU3D(nn.Sequential):
 class CostRegNet(nn.Module):
     """The MVSNet/CasMVSNet 3D U-Net cost regulariser: ``(B, C, D, h, w)`` -> ``(B, D, h, w)`` logits.
 
-    D, h and w must be divisible by 8 (three stride-2 levels).
+    D, h and w must be divisible by 8 (three stride-2 levels). Its layers run in the order of :attr:`LAYERS`
+    (the decoder's adds the encoder output of :attr:`SKIPS`); ``forward(x, state)`` resumes after the layers
+    whose outputs ``state`` (from :meth:`state`) holds: what adaptation of later layers computes once.
     """
+
+    LAYERS = ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6", "conv7", "conv9", "conv11", "prob")
+    SKIPS = {"conv7": "conv4", "conv9": "conv2", "conv11": "conv0"}
 
     def __init__(self, in_channels: int, base: int = 8, prob_bias: bool = False) -> None:
         super().__init__()
@@ -147,12 +152,19 @@ class CostRegNet(nn.Module):
         self.conv11 = DeconvBnReLU3D(base * 2, base)
         self.prob = nn.Conv3d(base, 1, 3, stride=1, padding=1, bias=prob_bias)
 
-    def forward(self, x: Tensor) -> Tensor:
-        conv0 = self.conv0(x)
-        conv2 = self.conv2(self.conv1(conv0))
-        conv4 = self.conv4(self.conv3(conv2))
-        x = self.conv6(self.conv5(conv4))
-        x = conv4 + self.conv7(x)
-        x = conv2 + self.conv9(x)
-        x = conv0 + self.conv11(x)
-        return self.prob(x).squeeze(1)
+    def forward(self, x: Tensor, state: dict[str, Tensor] | None = None) -> Tensor:
+        out = dict(state or {})
+        for name in self.LAYERS:
+            if name not in out:
+                y = getattr(self, name)(x)
+                out[name] = y if name not in self.SKIPS else out[self.SKIPS[name]] + y
+            x = out[name]
+        return x.squeeze(1)
+
+    def state(self, x: Tensor, layers: int) -> dict[str, Tensor]:
+        """The outputs of the first ``layers`` of :attr:`LAYERS` on ``x``, for ``forward(x, state)``."""
+        out: dict[str, Tensor] = {}
+        for name in self.LAYERS[:layers]:
+            y = getattr(self, name)(x)
+            out[name] = x = y if name not in self.SKIPS else out[self.SKIPS[name]] + y
+        return out

@@ -134,27 +134,33 @@ class CasMVSNet(nn.Module):
         return outputs
 
     def compute_prefix(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
-                       stages: int, cost: bool = False) -> dict[str, Any]:
+                       stages: int, cost: bool = False, layers: int = 0) -> dict[str, Any]:
         """The features of every view and the outputs of the first ``stages`` stages, for ``forward(...,
         prefix=)``; with ``cost``, also the next stage's hypotheses and cost volume (``prefix["cost"]``: they
-        depend only on the features and the earlier stages, not on that stage's regulariser)."""
+        depend only on the features and the earlier stages, not on that stage's regulariser) and the outputs of
+        its regulariser's first ``layers`` layers (``CostRegNet.LAYERS``; ``prefix["regulariser"]``)."""
         prefix: dict[str, Any] = {"features": [self.feature(imgs[:, v]) for v in range(imgs.shape[1])],
                                   "stages": {}}
         prefix["stages"] = self._stages(imgs, proj_matrices, depth_values, prefix, stages)
         if cost and stages < 3:
             key = f"stage{stages + 1}"
             prefix["cost"] = {key: self._cost_volume(imgs, proj_matrices, depth_values, prefix, stages)}
+            if layers:
+                prefix["regulariser"] = {key: self.cost_regularization[stages].state(prefix["cost"][key][1], layers)}
         return prefix
 
     def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
-        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features and
-        the stages before the first whose regulariser adapts, when no feature parameter adapts (later stages
-        see the earlier depth detached, so it does not change while only later parameters do)."""
-        regs = [n for n in adapted if n.startswith("cost_regularization.")]
-        if len(regs) != len(adapted):
+        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features, the
+        stages before the first whose regulariser adapts, that stage's cost volume and its regulariser's layers
+        before the first that adapts, when no feature parameter adapts (later stages see the earlier depth
+        detached, so it does not change while only later parameters do)."""
+        regs = [n.split(".") for n in adapted if n.startswith("cost_regularization.")]
+        if len(regs) != len(adapted) or any(len(r) < 4 or r[2] not in CostRegNet.LAYERS for r in regs):
             return None  # a feature parameter, or one this split does not know, adapts
-        first = min(int(n.split(".")[1]) for n in regs)
-        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first, cost=True))
+        first = min(int(r[1]) for r in regs)
+        layers = min(CostRegNet.LAYERS.index(r[2]) for r in regs if int(r[1]) == first)
+        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, first, cost=True,
+                                                                     layers=layers))
 
     def adaptation_resume(self, prefix: Mapping[str, Any], outputs: Mapping[str, Any]) -> dict[str, Any]:
         """The prefix that continues after the stages in ``outputs`` (a forward pass stopped by
@@ -183,7 +189,8 @@ class CasMVSNet(nn.Module):
             cached = prefix.get("cost", {}).get(key)
             hyp, cost = cached if cached is not None else self._cost_volume(imgs, proj_matrices, depth_values,
                                                                               {**prefix, "stages": outputs}, s)
-            prob = torch.softmax(self.cost_regularization[s](cost), dim=1)
+            state = prefix.get("regulariser", {}).get(key)
+            prob = torch.softmax(self.cost_regularization[s](cost, state), dim=1)
             depth = regress_depth(prob, hyp, self.head)
             outputs[key] = {"depth": depth, "photometric_confidence": photometric_confidence(prob),
                             "prob_volume": prob, "depth_values": hyp}

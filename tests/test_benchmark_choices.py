@@ -1,0 +1,76 @@
+"""The rules by which the benchmarks choose the shipped settings, on hand-worked results.
+
+``benchmarks/domain_families.py`` (step size and bound, ``domain_sweep.py --ship``) and ``benchmarks/speed.py``
+(the cheapest setting that keeps the gain, ``speed.py --ship``) decide what the shipped checkpoint carries; a rule
+that picked the wrong row would ship it silently.
+"""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+DOMAINS = ["weak_texture", "lighting", "outdoor", "noisy"]
+SCENES = 6
+
+
+def _rows(deltas_by_domain, base=10.0):
+    """``{domain: [{"scene", "rel"}]}`` with rel = base + the scene's delta."""
+    return {d: [{"scene": f"{d}_{i}", "rel": base + v} for i, v in enumerate(deltas)]
+            for d, deltas in deltas_by_domain.items()}
+
+
+def _same(delta):
+    return {d: [delta] * SCENES for d in DOMAINS}
+
+
+def test_domain_sweep_interval_rule_wants_every_domain_clear_at_every_alpha():
+    dom = pytest.importorskip("domain_families")
+    spread = [-5.0, 0.5, 0.5, 0.5, 0.5, 0.5]  # mean -0.33: not worse in mean, but the interval reaches above 0
+    risky = {**_same(-3.0), "noisy": spread}
+    results = {("val", "meta", "none", None): _rows(_same(0.0))}
+    cells = []
+    for fam, alpha, deltas in [
+        ("clear", 0.1, _same(-1.0)), ("clear", 1.0, _same(-1.5)),       # every domain clearly helped
+        ("risky", 0.1, risky), ("risky", 1.0, risky),                   # lower mean, one domain uncertain
+        ("harmful", 0.1, _same(-4.0)), ("harmful", 1.0, {**_same(-4.0), "outdoor": [0.2] * SCENES}),
+        ("partial", 0.1, _same(-2.0)),                                  # clear, but not measured at alpha 1
+    ]:
+        results["val", "meta", fam, alpha] = _rows(deltas)
+        cells.append((fam, alpha))
+    # the harmful family makes a domain worse at one alpha: out at every alpha, under both rules
+    assert dom.choose(results, cells, "val", "mean") == ("risky", 0.1)
+    assert dom.choose(results, cells, "val", "interval", [0.1, 1.0]) == ("clear", 1.0)
+    # no family clear at every alpha: the interval rule falls back to the mean rule
+    without = [c for c in cells if c[0] != "clear"]
+    assert dom.choose(results, without, "val", "interval", [0.1, 1.0]) == ("risky", 0.1)
+
+
+def test_speed_rule_takes_the_cheapest_setting_keeping_90_percent_of_the_full_gain_at_every_size():
+    speed = pytest.importorskip("speed")
+
+    def size(gains, seconds):
+        """Rows of one size: every setting's per-scene change and its seconds (plain takes 1 s)."""
+        rows = {}
+        for d in DOMAINS:
+            rows[d] = []
+            for i in range(SCENES):
+                row = {"scene": f"{d}_{i}", "plain": {"rel": 10.0, "seconds": 1.0}}
+                for name, g in gains.items():
+                    row[name] = {"rel": 10.0 + g, "seconds": seconds[name]}
+                rows[d].append(row)
+        return rows
+
+    names = ["1", "0.5", "coarse 2", "coarse 6"]
+    small = size({"1": -1.0, "0.5": -0.95, "coarse 2": -0.95, "coarse 6": -1.1},
+                 {"1": 10.0, "0.5": 3.0, "coarse 2": 2.0, "coarse 6": 3.5})
+    large = size({"1": -2.0, "0.5": -1.5, "coarse 2": -1.9, "coarse 6": -2.2},
+                 {"1": 12.0, "0.5": 3.2, "coarse 2": 2.0, "coarse 6": 3.3})
+    # 0.5 keeps 95 % at the small size but 75 % at the large one; coarse 2 keeps 95 % at both and is cheapest
+    assert speed.choose([small, large], names) == "coarse 2"
+    assert speed.choose([small, large], ["1", "0.5", "coarse 6"]) == "coarse 6"
+    # nothing keeps 90 %: full resolution
+    assert speed.choose([small, large], ["1", "0.5"]) == "1"
+    assert speed.time_ratio(large, "coarse 2") == pytest.approx(2.0)
