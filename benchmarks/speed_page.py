@@ -138,7 +138,8 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
             full = gain(rows, names[1])[0]
             lines += [f"## {size[0]}×{size[1]}, {'test' if split == 'test' else 'validation'} scenes", ""]
             lines += table(rows, names, size, full) + [""]
-    lines += [f"Chosen on validation: `{label(chosen)}`.", ""]
+    lines += [f"Chosen on validation: `{label(chosen)}`" + ("." if args.ship else " (stored in the shipped checkpoint "
+              "only by `--ship`, which this run did not use).") , ""]
     if compiled is not None:
         (h, w), c = compiled
         lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "

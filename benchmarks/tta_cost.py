@@ -16,7 +16,8 @@ shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inne
 regulariser) and the per-stage one (all parameters, every stage scored), second and first order, the samples
 one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its own process alternating with a
 supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`). The
-N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, alternating.
+N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters and with the cascade's
+prefix levers off (`_prefix_levers`), alternating.
 """
 
 from __future__ import annotations
@@ -89,6 +90,20 @@ def _kornia_filters(on: bool) -> None:
         stencils.central_differences
 
 
+def _prefix_levers(on: bool, saved: list = []) -> None:  # noqa: B006 (the originals, kept across calls)
+    """The cascade's split with the first adapted stage's cost volume and regulariser layers, and the prediction
+    continuing after the kept last candidate's stages (``on``: the default), or with the features and earlier
+    stages only and the prediction running from stage 1 again (the code before them), switched in this process."""
+    from mvstta.models.casmvsnet import CasMVSNet
+
+    if not saved:
+        saved += [CasMVSNet.compute_prefix, CasMVSNet.adaptation_resume]
+    compute, resume = saved
+    CasMVSNet.compute_prefix = compute if on else (
+        lambda self, imgs, proj, dv, stages, cost=False, layers=0: compute(self, imgs, proj, dv, stages))
+    CasMVSNet.adaptation_resume = resume if on else None
+
+
 def _levers_off(what: str) -> None:
     """Switch off, in this child process, the levers of the meta-iteration named in ``what`` (``LEVERS_OFF``)."""
     _kornia_filters("kornia filters" in what)
@@ -133,7 +148,7 @@ def _call(mode: str, model, tta, b: dict, views: int):
 
 def child_time(job: dict) -> dict:
     model, tta, batches = _setup(job)
-    modes = ("plain", "tta", "tta, kornia filters") if job.get("kornia") else ("plain", "tta")
+    modes = ("plain", "tta", "tta, kornia filters", "tta, prefix levers off") if job.get("kornia") else ("plain", "tta")
     times: dict[str, list[float]] = {m: [] for m in modes}
     rejected = []
     _call("tta", model, tta, batches[0], job["views"])  # warm-up
@@ -141,12 +156,14 @@ def child_time(job: dict) -> dict:
         for b in batches:
             for mode in modes:
                 _kornia_filters("kornia" in mode)
+                _prefix_levers("prefix levers off" not in mode)
                 t0 = time.perf_counter()
                 out = _call(mode, model, tta, b, job["views"])
                 times[mode].append(time.perf_counter() - t0)
                 if mode == "tta":
                     rejected.append(out["tta"]["rejected"])
     _kornia_filters(False)
+    _prefix_levers(True)
     n = len(batches)  # seconds per sample of each repetition: the mean over the samples
     per_rep = {m: [statistics.fmean(v[r * n:(r + 1) * n]) for r in range(job["reps"])] for m, v in times.items()}
     return {"per_rep": per_rep, "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads()}
@@ -291,6 +308,16 @@ def write_page(args, rows, meta) -> None:
     for _, size, _, t, _ in rows:
         if "tta, kornia filters" in t["per_rep"]:
             a, k = t["per_rep"]["tta"], t["per_rep"]["tta, kornia filters"]
+            lines.append(f"| {size[0]}×{size[1]} | {med(a)} | {med(k)} | "
+                         f"{statistics.median(a) / statistics.median(k):.2f} |")
+    lines += ["", "## The cascade's prefix at test time (CasMVSNet-cpu, N = 3, in the same processes)", "",
+              "*Levers off*: the split computes only the features and earlier stages (not the first adapted stage's "
+              "cost volume and regulariser layers), and the prediction after truncated steps runs from stage 1 "
+              "again instead of continuing after the kept last candidate's stages: the code before 2026-12-18.", "",
+              "| size | TTA s / sample | TTA s / sample, levers off | TTA / levers off |", "|---|---|---|---|"]
+    for _, size, _, t, _ in rows:
+        if "tta, prefix levers off" in t["per_rep"]:
+            a, k = t["per_rep"]["tta"], t["per_rep"]["tta, prefix levers off"]
             lines.append(f"| {size[0]}×{size[1]} | {med(a)} | {med(k)} | "
                          f"{statistics.median(a) / statistics.median(k):.2f} |")
     lines += ["", "## A meta-iteration against a supervised iteration (CasMVSNet-cpu, batch 2, 96×128)", "",
