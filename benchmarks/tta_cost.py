@@ -90,15 +90,18 @@ def _kornia_filters(on: bool) -> None:
         stencils.central_differences
 
 
-def _prefix_levers(on: bool, saved: list = []) -> None:  # noqa: B006 (the originals, kept across calls)
+_ORIGINALS: list = []  # CasMVSNet's compute_prefix and adaptation_resume, before _prefix_levers replaced them
+
+
+def _prefix_levers(on: bool) -> None:
     """The cascade's split with the first adapted stage's cost volume and regulariser layers, and the prediction
     continuing after the kept last candidate's stages (``on``: the default), or with the features and earlier
     stages only and the prediction running from stage 1 again (the code before them), switched in this process."""
     from mvstta.models.casmvsnet import CasMVSNet
 
-    if not saved:
-        saved += [CasMVSNet.compute_prefix, CasMVSNet.adaptation_resume]
-    compute, resume = saved
+    if not _ORIGINALS:
+        _ORIGINALS.extend([CasMVSNet.compute_prefix, CasMVSNet.adaptation_resume])
+    compute, resume = _ORIGINALS
     CasMVSNet.compute_prefix = compute if on else (
         lambda self, imgs, proj, dv, stages, cost=False, layers=0: compute(self, imgs, proj, dv, stages))
     CasMVSNet.adaptation_resume = resume if on else None

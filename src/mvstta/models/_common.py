@@ -153,18 +153,17 @@ class CostRegNet(nn.Module):
         self.prob = nn.Conv3d(base, 1, 3, stride=1, padding=1, bias=prob_bias)
 
     def forward(self, x: Tensor, state: dict[str, Tensor] | None = None) -> Tensor:
-        out = dict(state or {})
-        for name in self.LAYERS:
+        return self._run(x, dict(state or {}), self.LAYERS)["prob"].squeeze(1)
+
+    def state(self, x: Tensor, layers: int) -> dict[str, Tensor]:
+        """The outputs of the first ``layers`` of :attr:`LAYERS` on ``x``, for ``forward(x, state)``."""
+        return self._run(x, {}, self.LAYERS[:layers])
+
+    def _run(self, x: Tensor, out: dict[str, Tensor], names: tuple[str, ...]) -> dict[str, Tensor]:
+        """``out`` with the outputs of the layers ``names`` (in order) that it does not hold yet."""
+        for name in names:
             if name not in out:
                 y = getattr(self, name)(x)
                 out[name] = y if name not in self.SKIPS else out[self.SKIPS[name]] + y
             x = out[name]
-        return x.squeeze(1)
-
-    def state(self, x: Tensor, layers: int) -> dict[str, Tensor]:
-        """The outputs of the first ``layers`` of :attr:`LAYERS` on ``x``, for ``forward(x, state)``."""
-        out: dict[str, Tensor] = {}
-        for name in self.LAYERS[:layers]:
-            y = getattr(self, name)(x)
-            out[name] = x = y if name not in self.SKIPS else out[self.SKIPS[name]] + y
         return out
