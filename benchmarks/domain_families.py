@@ -26,6 +26,9 @@ MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
           **{f"meta-coarse{b:g}": None for b in COARSE_BETAS}}  # trained in WORK (adaptation_sweep.meta_coarse)
 CASCADES = ("meta", "supervised", *(f"meta-coarse{b:g}" for b in COARSE_BETAS))
+#: the later layers of stage 1's regulariser (CostRegNet.LAYERS): the decoder, and the bottleneck with it
+LATER = {"dec": r"^cost_regularization\.0\.(conv7|conv9|conv11|prob)\.",
+         "bneck": r"^cost_regularization\.0\.(conv5|conv6|conv7|conv9|conv11|prob)\."}
 GUARD6 = dict(max_coverage_drop=0.01, sufficient_decrease=ARMIJO, backtracks=6)
 COV = dict(max_coverage_drop=0.01, backtracks=3)  # the shipped meta checkpoint's guard
 # family: (plot style, legend, TTAConfig fields, whether it is for the cascade models or for MVSNet-cpu)
@@ -46,6 +49,10 @@ FAMILIES = {
     **{f"cov-cap{t:g}": (mark, f"the shipped guard, each step at most {t:g} of its tensor's norm (max_step)",
                          dict(**COV, max_step=t), False)
        for t, mark in ((0.01, "P-"), (0.003, "*-"))},
+    **{f"coarse{k}-{part}-cap0.03": (mark, f"coarse, stage 1's {words} only, {k} steps, max_step 0.03",
+                                     {**COARSE, **COV, "params": LATER[part], "steps": k, "max_step": 0.03}, True)
+       for k, part, words, mark in ((6, "dec", "decoder", "<-"), (8, "dec", "decoder", ">-"),
+                                    (6, "bneck", "bottleneck and decoder", "d-"))},
 }
 def config(family: str, alpha: float) -> TTAConfig:
     """2 steps over every parameter (unless the family says otherwise), N = 3, 2 extra source views; the family's

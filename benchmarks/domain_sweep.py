@@ -24,7 +24,10 @@ MVSNet-cpu (``mvs-meta``, ``mvs-supervised``, one stage) ``cov-armijo6`` and ``p
 And for CasMVSNet-cpu ``coarseK-cov`` (K = 6, 3, 2): K steps of stage 1's regulariser alone on the photometric loss
 of stage 1's depth, with the shipped guard (the cheap setting of speed.py: the steps stop after stage 1), and
 ``coarse6-cov-capT`` (T = 0.003, 0.01, 0.03), the same 6 steps each at most T of its tensor's norm (``max_step``);
-for MVSNet-cpu ``cov-capT`` (T = 0.003, 0.01), its 2 steps with the shipped guard and the same bound. A
+for MVSNet-cpu ``cov-capT`` (T = 0.003, 0.01), its 2 steps with the shipped guard and the same bound; and
+``coarseK-dec-cap0.03`` (K = 6, 8) / ``coarse6-bneck-cap0.03``, the coarse steps adapting only the decoder (or the
+bottleneck and decoder) of stage 1's regulariser, each step at most 0.03 of its tensor's norm (speed.py's cheapest
+settings: the regulariser's earlier layers run once per sample). A
 family is run for the models it applies to, at every ``--alphas`` (and at the alpha of each ``--pairs
 FAMILY:ALPHA``, a setting to compare against); ``--out`` and ``--discussion`` write a page of some families on its
 own. ``--ship`` stores the setting chosen on the validation scenes of ``--choose-on`` in the shipped meta checkpoint,
