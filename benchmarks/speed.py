@@ -243,6 +243,8 @@ def main() -> None:
              + (["shipped"] if args.shipped else []))
     variants = ["shipped, " + v.replace(",", ", ") for v in args.variants] if args.shipped else []
     names += variants
+    # a shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from another's
+    keys = {n: key(n) for n in (["shipped"] if args.shipped else []) + variants}
     results = {}
     for size in sizes:
         root = make_data(args.work, size)
@@ -250,11 +252,9 @@ def main() -> None:
             results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
                                                   / f"{p}.json", split, p, args.scales, args.coarse_steps)
                                     for p in SHIFTED}
-            # a shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from
-            # another's
-            for n in (["shipped"] if args.shipped else []) + variants:
+            for n, k in keys.items():
                 for p in SHIFTED:
-                    cache = args.work / f"{size[0]}x{size[1]}" / "runs" / split / f"{p}.shipped-{key(n)}.json"
+                    cache = args.work / f"{size[0]}x{size[1]}" / "runs" / split / f"{p}.shipped-{k}.json"
                     extra = run_shipped(root, cache, split, p, n)
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):
