@@ -265,10 +265,11 @@ def child_meta(job: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------- parent side
-def run_child(job: dict, cache: Path) -> dict:
+def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
+    """``script --child JOB`` in a fresh process (its last line of output, JSON), or what ``cache`` holds."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    res = subprocess.run([sys.executable, __file__, "--child", json.dumps(job)], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, script, "--child", json.dumps(job)], capture_output=True, text=True)
     if res.returncode != 0:
         raise SystemExit(f"child {job} failed:\n{res.stderr[-3000:]}")
     out = json.loads(res.stdout.strip().splitlines()[-1])
@@ -283,15 +284,20 @@ def med(v: list[float]) -> str:
     return f"{statistics.median(v):.3f} ({min(v):.3f}–{max(v):.3f})"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def cost_args(doc: str, reps: int, page: str) -> argparse.Namespace:
+    """A cost benchmark's command line, parsed; this process then runs on 2 threads, UserWarnings silenced."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/tta_cost"))
-    ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "cost_scaling.md")
+    ap.add_argument("--reps", type=int, default=reps)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / page)
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    args = ap.parse_args()
     torch.set_num_threads(2)
     warnings.simplefilter("ignore", UserWarning)
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = cost_args(__doc__, 3, "cost_scaling.md")
     if args.child:
         job = json.loads(args.child)
         _levers_off(job.get("mode", "") if job["kind"] == "meta" else "")
