@@ -1,5 +1,5 @@
-"""The conv-backend benchmark's switch (benchmarks/conv_backend.py): oneDNN for 3-D convolutions computes the same
-convolution, differentiably, and only where it is switched on."""
+"""The conv-backend benchmark's backends (benchmarks/_one_dnn.py): each computes the same convolution with the same
+first and second derivatives as PyTorch's own path, on the ops it names, and only where it is switched on."""
 
 import pytest
 import torch
@@ -10,12 +10,12 @@ from ._toys import benchmark_module
 
 
 @pytest.fixture
-def backend():
-    module = benchmark_module("conv_backend")
-    module.one_dnn_conv3d(False)
+def one_dnn():
+    module = benchmark_module("_one_dnn")
+    module.use_backend("default")
     original = nn.Conv3d._conv_forward
     yield module
-    module.one_dnn_conv3d(False)
+    module.use_backend("default")
     assert nn.Conv3d._conv_forward is original
 
 
@@ -25,40 +25,57 @@ def _ops(fn) -> set[str]:
     return {e.key for e in prof.key_averages()}
 
 
-def test_one_dnn_is_the_same_convolution_with_the_same_gradients(backend):
+def _derivatives(conv: nn.Conv3d, x: torch.Tensor) -> list[torch.Tensor]:
+    y = conv(x)
+    gx, gw, gb = torch.autograd.grad((y.square() * torch.linspace(0, 1, y.numel()).view_as(y)).sum(),
+                                     [x, conv.weight, conv.bias], create_graph=True)
+    (ggw,) = torch.autograd.grad(gx.square().sum() + gw.square().sum(), [conv.weight])  # as meta-training needs
+    return [t.detach() for t in (y, gx, gw, gb, ggw)]
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_every_backend_is_the_same_convolution_with_the_same_derivatives(one_dnn, stride):
     torch.manual_seed(0)
-    conv = nn.Conv3d(8, 16, 3, stride=2, padding=1)
-    x = torch.randn(1, 8, 16, 12, 16, requires_grad=True)
-    results = []
-    for on in (False, True):
-        backend.one_dnn_conv3d(on)
-        y = conv(x)
-        gx, gw = torch.autograd.grad(y.square().sum(), [x, conv.weight], create_graph=True)
-        (ggw,) = torch.autograd.grad(gx.square().sum(), [conv.weight])  # second order, as meta-training needs
-        results.append([t.detach() for t in (y, gx, gw, ggw)])
-    for default, one_dnn in zip(*results):
-        assert torch.allclose(one_dnn, default, rtol=1e-4, atol=1e-4 * float(default.abs().max()))
+    conv = nn.Conv3d(8, 4, 3, stride=stride, padding=1)
+    x = torch.randn(1, 8, 8, 12, 16, requires_grad=True)
+    results = {}
+    for name in one_dnn.BACKENDS:
+        one_dnn.use_backend(name)
+        results[name] = _derivatives(conv, x)
+    for name in one_dnn.BACKENDS[1:]:
+        for default, other in zip(results["default"], results[name]):
+            assert torch.allclose(other, default, rtol=1e-4, atol=1e-5 * float(default.abs().max()))
 
 
-def test_dispatch_where_switched_on_and_nowhere_else(backend):
-    conv = nn.Conv3d(8, 8, 3, padding=1, bias=False)
-    x = torch.randn(1, 8, 16, 12, 16)  # batch x channels x D x H = 1,536 < 20,480: PyTorch's unfold path
+def test_each_backend_runs_on_the_ops_it_names(one_dnn):
+    conv = nn.Conv3d(8, 8, 3, padding=1)
+    x = torch.randn(1, 8, 16, 12, 16, requires_grad=True)  # batch x channels x D x H = 1,536 < 20,480
+
+    def forward_backward():
+        conv(x).sum().backward()
+
+    ops = {}
+    for name in one_dnn.BACKENDS:
+        one_dnn.use_backend(name)
+        ops[name] = _ops(forward_backward)
+    assert {"aten::slow_conv3d_forward", "aten::convolution_backward"} <= ops["default"]
+    assert "aten::mkldnn_convolution" not in ops["default"]
+    assert "aten::mkldnn_convolution" in ops["oneDNN forward"] and "aten::slow_conv3d_forward" not in ops[
+        "oneDNN forward"]
+    assert "aten::convolution_backward" in ops["oneDNN forward"]  # its backward stays PyTorch's
+    both = ops["oneDNN forward and backward"]
+    assert "aten::mkldnn_convolution" in both
+    assert not both & {"aten::slow_conv3d_forward", "aten::convolution_backward"}
+
+
+def test_what_is_not_eligible_keeps_pytorch_dispatch(one_dnn):
+    one_dnn.use_backend("oneDNN forward and backward")
+    x = torch.randn(1, 4, 6, 8, 8)
     with torch.no_grad():
-        assert "aten::slow_conv3d_forward" in _ops(lambda: conv(x))
-        backend.one_dnn_conv3d(True)
-        on = _ops(lambda: conv(x))
-        assert "aten::mkldnn_convolution" in on and "aten::slow_conv3d_forward" not in on
-        circular = nn.Conv3d(8, 8, 3, padding=1, padding_mode="circular")
-        assert "aten::mkldnn_convolution" not in _ops(lambda: circular(x))  # not "zeros": PyTorch's own path
-        double = conv.double()
+        circular = nn.Conv3d(4, 4, 3, padding=1, padding_mode="circular")
+        assert "aten::mkldnn_convolution" not in _ops(lambda: circular(x))
+        double = nn.Conv3d(4, 4, 3, padding=1).double()
         assert "aten::mkldnn_convolution" not in _ops(lambda: double(x.double()))
-
-
-def test_vmap_keeps_pytorch_dispatch(backend):
-    conv = nn.Conv3d(4, 4, 3, padding=1)
-    xs = torch.randn(3, 1, 4, 6, 6, 6)
-    backend.one_dnn_conv3d(True)
-    with torch.no_grad():
-        batched = torch.func.vmap(conv)(xs)
-        looped = torch.stack([conv(x) for x in xs])
-    assert torch.allclose(batched, looped, atol=1e-5)
+        conv = nn.Conv3d(4, 4, 3, padding=1)
+        xs = torch.randn(3, 1, 4, 6, 6, 6)
+        assert torch.allclose(torch.func.vmap(conv)(xs), torch.stack([conv(v) for v in xs]), atol=1e-5)
