@@ -29,9 +29,9 @@ SETTINGS = {"shipped": {}, "shipped, steps=3, max_step=0.006": {"steps": 3, "max
             "shipped, steps=2, max_step=0.009": {"steps": 2, "max_step": 0.009}}
 
 
-def _instrument(seconds: dict[str, float], calls: dict[str, int]) -> list:
-    """Wrap the wrapper's pieces so that each outermost call adds its seconds to ``seconds[key]``; returns what
-    to restore."""
+def _instrument(seconds: dict[str, float], calls: dict[str, int], clock=time.perf_counter) -> list:
+    """Wrap the wrapper's pieces so that each outermost call adds its seconds (read from ``clock``) to
+    ``seconds[key]``; returns what to restore."""
     import mvstta._inner_loop as inner
     import mvstta.tta as tta
 
@@ -42,11 +42,11 @@ def _instrument(seconds: dict[str, float], calls: dict[str, int]) -> list:
             if active:  # inside another timed piece: counted there
                 return fn(*args, **kwargs)
             active.append(key)
-            t0 = time.perf_counter()
+            t0 = clock()
             try:
                 return fn(*args, **kwargs)
             finally:
-                seconds[key] += time.perf_counter() - t0
+                seconds[key] += clock() - t0
                 calls[key] += 1
                 active.pop()
         return run
@@ -66,9 +66,10 @@ def _instrument(seconds: dict[str, float], calls: dict[str, int]) -> list:
     return originals
 
 
-def child_parts(job: dict, setup, call) -> dict:
+def child_parts(job: dict, setup, call, clock=time.perf_counter) -> dict:
     """Milliseconds per sample of each piece of :data:`PARTS`, the whole adapting call and plain inference, for
-    the shipped setting with ``job["fields"]`` changed (``setup``/``call``: ``tta_cost._setup`` / ``_call``)."""
+    the shipped setting with ``job["fields"]`` changed (``setup``/``call``: ``tta_cost._setup`` / ``_call``;
+    ``clock``: seconds once the device is idle)."""
     from mvstta import TTAConfig, TTAWrapper
 
     model, tta, batches = setup(job)
@@ -77,17 +78,17 @@ def child_parts(job: dict, setup, call) -> dict:
         call("tta", model, tta, b, job["views"])
     seconds: dict[str, float] = defaultdict(float)
     calls: dict[str, int] = defaultdict(int)
-    originals = _instrument(seconds, calls)
+    originals = _instrument(seconds, calls, clock)
     whole, plain, rejected = [], [], []
     try:
         for _ in range(job["reps"]):
             for b in batches:
-                t0 = time.perf_counter()
+                t0 = clock()
                 call("plain", model, tta, b, job["views"])
-                plain.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
+                plain.append(clock() - t0)
+                t0 = clock()
                 out = call("tta", model, tta, b, job["views"])
-                whole.append(time.perf_counter() - t0)
+                whole.append(clock() - t0)
                 rejected.append(out["tta"]["rejected"])
     finally:
         for owner, name, fn in originals:

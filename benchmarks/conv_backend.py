@@ -112,6 +112,8 @@ def child_time(job: dict) -> dict:
 # ----------------------------------------------------------------------------------------------- parent side
 def main() -> None:
     args = tta_cost.cost_args(__doc__, 5, "conv_backend.md")
+    if args.device != "cpu":
+        raise SystemExit("conv_backend.py compares the CPU's convolution backends: it runs on the CPU only")
     if args.child:
         print(json.dumps(child_time(json.loads(args.child))))
         return

@@ -252,3 +252,33 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
     assert all(seconds[k] > 0 for k in calls)
     assert before == (inner.InnerLoop.outputs, inner.photometric_objective, tta_module.with_shared_prefix,
                       tta_module.TTAWrapper.__dict__["_predict"])
+
+
+def test_the_cost_benchmarks_cuda_page_is_written_from_its_cached_results_without_a_gpu(tmp_path, monkeypatch):
+    """benchmarks/tta_cost.py --device cuda: a GPU run's results (one JSON per child, keeping the card's name) must
+    write its page on a machine without a GPU, marked with the card and the command; the page of ``--device cuda``
+    is cost_scaling_cuda.md."""
+    import json
+    import sys
+
+    tc = benchmark_module("tta_cost")
+    parts = benchmark_module("_cost_parts")
+    pieces = {k: 1.0 for k, _, _ in parts.PARTS}
+    for h, w in tc.PARTS_SIZES:
+        (tmp_path / "data" / f"{h}x{w}").mkdir(parents=True)  # the data exist: nothing to render
+        for setting in parts.SETTINGS:
+            key = f"parts_{h}x{w}_{setting.replace(' ', '').replace(',', '_')}"
+            cached = tmp_path / "runs_cuda" / f"{key}.json"
+            cached.parent.mkdir(exist_ok=True)
+            cached.write_text(json.dumps({"ms": pieces, "calls": pieces, "tta_ms": 25.0, "plain_ms": 10.0,
+                                          "rejected": 0.5, "threads": 2, "card": "NVIDIA H100 80GB HBM3"}))
+    page = tmp_path / "page.md"
+    monkeypatch.setattr(sys, "argv", ["tta_cost.py", "--device", "cuda", "--work", str(tmp_path), "--sections",
+                                      "parts", "--out", str(page)])
+    tc.main()
+    text = page.read_text()
+    assert text.startswith("# How the cost of adaptation scales (NVIDIA H100 80GB HBM3)")
+    assert "`python benchmarks/tta_cost.py --reps 3 --device cuda --sections parts`" in text
+    assert text.count("| 25.0 (2.50×) |") == len(tc.PARTS_SIZES) * len(parts.SETTINGS)
+    monkeypatch.setattr(sys, "argv", ["tta_cost.py", "--device", "cuda"])
+    assert tc.cost_args(tc.__doc__, 3, "cost_scaling.md", ("time", "parts", "meta")).out.name == "cost_scaling_cuda.md"

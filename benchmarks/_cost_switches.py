@@ -1,0 +1,64 @@
+"""Switches of ``tta_cost.py``'s child processes: each lever of the library switched off (the code before it) or
+back on, in this process only, so that a lever is timed beside the default in the same process."""
+
+from __future__ import annotations
+
+
+def _kornia_filters(on: bool) -> None:
+    """The photometric loss's SSIM window and image gradients from kornia's convolutions (``on``) or from the
+    library's stencils (the default), switched in this process."""
+    from kornia.filters import spatial_gradient
+    from kornia.metrics import ssim
+
+    import mvstta.losses._stencils as stencils
+    import mvstta.losses.photometric as photometric
+
+    photometric.ssim_map = (lambda a, b, window: ssim(a, b, window, max_val=1.0)) if on else stencils.ssim_map
+    photometric.central_differences = (lambda x: spatial_gradient(x, mode="diff")) if on else \
+        stencils.central_differences
+
+
+_ORIGINALS: list = []  # CasMVSNet's compute_prefix and adaptation_resume, before _prefix_levers replaced them
+
+
+def _prefix_levers(on: bool) -> None:
+    """The cascade's split with the first adapted stage's cost volume and regulariser layers, and the prediction
+    continuing after the kept last candidate's stages (``on``: the default), or with the features and earlier
+    stages only and the prediction running from stage 1 again (the code before them), switched in this process."""
+    from mvstta.models.casmvsnet import CasMVSNet
+
+    if not _ORIGINALS:
+        _ORIGINALS.extend([CasMVSNet.compute_prefix, CasMVSNet.adaptation_resume])
+    compute, resume = _ORIGINALS
+    CasMVSNet.compute_prefix = compute if on else (
+        lambda self, imgs, proj, dv, stages, cost=False, layers=0: compute(self, imgs, proj, dv, stages))
+    CasMVSNet.adaptation_resume = resume if on else None
+
+
+_SCORED: list = []  # mvstta._inner_loop.scored, before _coverage_warp replaced it
+
+
+def _coverage_warp(on: bool) -> None:
+    """The guard's covered share from a warp of its own at every evaluation (``on``: the code before
+    2026-12-18) or read from the photometric loss's visibility mask (the default), switched in this process."""
+    import mvstta._inner_loop as inner
+
+    if not _SCORED:
+        _SCORED.append(inner.scored)
+
+    def separate(photo_loss, target, views, coverage):
+        if coverage is not None:
+            coverage.append(inner.covered_share(target))
+        return _SCORED[0](photo_loss, target, views, None)
+
+    inner.scored = separate if on else _SCORED[0]
+
+
+def _levers_off(what: str) -> None:
+    """Switch off, in this child process, the levers of the meta-iteration named in ``what`` (``LEVERS_OFF``)."""
+    _kornia_filters("kornia filters" in what)
+    if "no shared prefix" in what:
+        import mvstta._vectorized as vectorized
+        import mvstta.meta as meta
+
+        meta.shared_split = vectorized.shared_split = lambda *args: None
