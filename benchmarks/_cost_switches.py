@@ -62,3 +62,21 @@ def _levers_off(what: str) -> None:
         import mvstta.meta as meta
 
         meta.shared_split = vectorized.shared_split = lambda *args: None
+
+
+_SMALL: list = []  # mvstta._inner_loop._plain and Modes.adapt, before _small_op_levers replaced them
+
+
+def _small_op_levers(on: bool) -> None:
+    """The test-time inner loop's small operations on every tensor at once (``on``: the default): the update of
+    all adapted tensors as ``torch._foreach`` operations, the finiteness check as one reduction per tensor, the
+    adaptation mode set again from the flags it set first; or tensor by tensor and module by module (the code
+    before 2026-12-18), switched in this process. Either gives the same numbers to the last bit."""
+    import mvstta._functional as functional
+    import mvstta._inner_loop as inner
+
+    if not _SMALL:
+        _SMALL.extend([inner._plain, functional.Modes.adapt])
+    plain, adapt = _SMALL
+    inner._plain = plain if on else (lambda tensors: False)
+    functional.Modes.adapt = adapt if on else (lambda self: functional.set_adaptation_mode(self.model))

@@ -17,8 +17,8 @@ regulariser) and the per-stage one (all parameters, every stage scored), second 
 one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its own process alternating with a
 supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`). The
 N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, with the cascade's
-prefix levers off (`_prefix_levers`) and with the guard's covered share from a warp of its own (`_coverage_warp`),
-alternating. Where the time goes: for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and two
+prefix levers off (`_prefix_levers`), with the guard's covered share from a warp of its own (`_coverage_warp`) and
+with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes: for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and two
 cheaper variants of it (`_cost_parts.SETTINGS`), each piece of the adapting call timed inside it, in a process per
 row (`_cost_parts.py`).
 
@@ -45,7 +45,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cost_parts  # noqa: E402
 from _cost_parts import SETTINGS, child_parts, parts_table  # noqa: E402
-from _cost_switches import _coverage_warp, _kornia_filters, _levers_off, _prefix_levers  # noqa: E402
+from _cost_switches import _coverage_warp, _kornia_filters, _levers_off, _prefix_levers, _small_op_levers  # noqa: E402, E501
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
@@ -72,7 +72,10 @@ TEST_LEVERS = {
     "stage's cost volume and regulariser layers), and the prediction after truncated steps runs from stage 1 again "
     "instead of continuing after the kept last candidate's stages: the code before 2026-12-18 (f6ecd20)",
     "tta, coverage warp": "the guard's covered share computed by a warp of its own at every evaluation instead of "
-    "read from the photometric loss's visibility mask (the same mask): the code before 2026-12-18 (this lever)",
+    "read from the photometric loss's visibility mask (the same mask): the code before 2026-12-18 (c8ba004)",
+    "tta, small-op levers off": "the update, the finiteness check of the gradients and the adaptation mode tensor "
+    "by tensor and module by module instead of on every tensor at once (the same numbers to the last bit): the "
+    "code before 2026-12-18 (`_small_op_levers`)",
 }
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]
@@ -159,6 +162,7 @@ def child_time(job: dict) -> dict:
                 _kornia_filters("kornia" in mode)
                 _prefix_levers("prefix levers off" not in mode)
                 _coverage_warp("coverage warp" in mode)
+                _small_op_levers("small-op levers off" not in mode)
                 t0 = _now(_device(job))
                 out = _call(mode, model, tta, b, job["views"])
                 times[mode].append(_now(_device(job)) - t0)
@@ -167,6 +171,7 @@ def child_time(job: dict) -> dict:
     _kornia_filters(False)
     _prefix_levers(True)
     _coverage_warp(False)
+    _small_op_levers(True)
     n = len(batches)  # seconds per sample of each repetition: the mean over the samples
     per_rep = {m: [statistics.fmean(v[r * n:(r + 1) * n]) for r in range(job["reps"])] for m, v in times.items()}
     return {"per_rep": per_rep, "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads(),

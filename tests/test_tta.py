@@ -119,6 +119,8 @@ def test_steps_zero_returns_exactly_the_model_output():
     for stage in ("stage1", "stage2", "stage3"):
         assert torch.equal(out[stage]["depth"], expected[stage]["depth"])
     assert out["tta"]["steps"] == 0 and len(out["tta"]["loss"]) == 1
+    assert not out["depth"].requires_grad and out["depth"].grad_fn is None  # no graph: like every other output
+    assert expected["depth"].requires_grad  # the bare model's call builds one
 
 
 def test_first_loss_is_the_loss_of_the_unadapted_prediction():

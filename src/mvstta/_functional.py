@@ -71,10 +71,21 @@ class Modes:
     def __init__(self, model: nn.Module) -> None:
         self.model = model
         self.flags = [(m, m.training) for m in model.modules()]
+        self._adapting: list[tuple[nn.Module, bool]] | None = None  # the flags set_adaptation_mode set
 
     def restore(self) -> None:
         for m, flag in self.flags:
             m.training = flag
+
+    def adapt(self) -> None:
+        """:func:`set_adaptation_mode`; from the second time on, the flags it set the first time (the same
+        modules: an adapting call holds the model's lock)."""
+        if self._adapting is None:
+            set_adaptation_mode(self.model)
+            self._adapting = [(m, m.training) for m, _ in self.flags]
+        else:
+            for m, flag in self._adapting:
+                m.training = flag
 
     @contextmanager
     def own(self) -> Iterator[None]:
@@ -83,7 +94,7 @@ class Modes:
         try:
             yield
         finally:
-            set_adaptation_mode(self.model)
+            self.adapt()
 
 
 @contextmanager
@@ -96,7 +107,7 @@ def adaptation_mode(model: nn.Module) -> Iterator[Modes]:
     """
     modes = Modes(model)
     try:
-        set_adaptation_mode(model)
+        modes.adapt()
         yield modes
     finally:
         modes.restore()

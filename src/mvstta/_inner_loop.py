@@ -223,9 +223,20 @@ def covered_share(target: PhotoTarget) -> float:
 
 
 def all_finite(tensors: Sequence[Tensor]) -> bool:
+    """Whether every element of every tensor is finite (one reduction per tensor: the largest magnitude, which is
+    NaN or infinite exactly when some element is)."""
     if not tensors:
         return True
-    return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
+    if not _plain(tensors) or any(t.is_complex() or not t.is_floating_point() or t.numel() == 0 for t in tensors):
+        return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
+    return bool(torch.isfinite(torch.stack(torch._foreach_norm(list(tensors), math.inf))).all())
+
+
+def _plain(tensors: Sequence[Tensor]) -> bool:
+    """Tensors of one dtype on one device, none ``vmap``-batched nor needing a graph: what ``torch._foreach`` ops
+    take at once (they have no batching rule, and their results are stacked)."""
+    return len({(t.dtype, t.device) for t in tensors}) == 1 and not any(
+        t.requires_grad or torch._C._functorch.is_batchedtensor(t) for t in tensors)
 
 
 def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
@@ -320,6 +331,8 @@ class InnerLoop:
                ) -> dict[str, Tensor]:
         """``params`` moved against ``grads`` by the step rule (each step at most ``max_step`` of its tensor's
         norm), times ``scale``."""
+        if self.rule == "sgd" and not self.step_sizes and _plain([*params.values(), *grads]):
+            return self._update_foreach(params, grads, scale)
         new = {}
         for (name, p), g in zip(params.items(), grads):
             tiny = torch.finfo(g.dtype).tiny
@@ -331,6 +344,18 @@ class InnerLoop:
                 step = step * (self.max_step * p.norm() / step.norm().clamp_min(tiny)).clamp(max=1.0)
             new[name] = p - scale * step
         return new
+
+    def _update_foreach(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float
+                        ) -> dict[str, Tensor]:
+        """:meth:`update`'s plain steps as the same operations on every tensor at once (equal to the last bit):
+        for test-time steps, where nothing needs a graph."""
+        p, step = list(params.values()), torch._foreach_mul(list(grads), self.lr)
+        if self.max_step is not None:
+            tiny = torch.finfo(step[0].dtype).tiny
+            norms = torch.stack(torch._foreach_norm(p)), torch.stack(torch._foreach_norm(step))
+            step = torch._foreach_mul(step, (self.max_step * norms[0] / norms[1].clamp_min(tiny)).clamp(max=1.0)
+                                      .tolist())
+        return dict(zip(params, torch._foreach_sub(p, torch._foreach_mul(step, scale))))
 
     def step(self, params: dict[str, Tensor], *, create_graph: bool
              ) -> tuple[dict[str, Tensor] | None, float, str]:

@@ -91,7 +91,8 @@ class TTAWrapper(nn.Module):
     Args:
         model: the MVS model, called as ``model(imgs, proj_matrices, depth_values, **kwargs)`` (see adapters).
         photo_loss: the auxiliary loss, e.g. :class:`~mvstta.PhotometricConsistencyLoss`.
-        steps: number of adaptation steps (0 returns exactly the model's output).
+        steps: number of adaptation steps (0 returns exactly the model's output; like every output of the
+            wrapper it is computed without a graph).
         lr: adaptation learning rate ``alpha``.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
         params: which parameters adapt: ``None`` (all with ``requires_grad``), a regex, or names / module
@@ -255,7 +256,8 @@ class TTAWrapper(nn.Module):
         report = {"nonfinite": False, "no_gradient": False, "rejected": 0, "step_scales": []}
         out, final = self._adapt_all(task, fixed, history, losses, report) if self.config.steps > 0 else (None, None)
         if out is None and len(history) == 1 and history[0] is theta:  # nothing adapted: the model's own output
-            out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
+            with torch.no_grad():  # without a graph, as every prediction of the wrapper
+                out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
         elif out is None:
             out = self._predict(InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed), history,
                                 report)
@@ -278,7 +280,9 @@ class TTAWrapper(nn.Module):
         """A call of per-scene adaptation after the scene's adapting samples: the model's own output at the
         carried parameters (``theta`` before any), at the cost of plain inference: no step and no loss."""
         if self._state is None:
-            out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values, **task.kwargs)
+            with torch.no_grad():
+                out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values,
+                                        **task.kwargs)
         else:
             _, fixed = self._theta_and_fixed()
             out = InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed).outputs(self._state)
