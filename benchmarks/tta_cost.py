@@ -18,7 +18,8 @@ one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its
 supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`). The
 N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, with the cascade's
 prefix levers off (`_prefix_levers`), with the guard's covered share from a warp of its own (`_coverage_warp`) and
-with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes: for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and two
+with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes:
+for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and two
 cheaper variants of it (`_cost_parts.SETTINGS`), each piece of the adapting call timed inside it, in a process per
 row (`_cost_parts.py`).
 
