@@ -16,7 +16,8 @@ for the loss). One process per size; every sample runs each mode with each backe
 backend order reversed on every other sample), `--reps` times: median and min-max of the seconds per sample over
 the repetitions, ratios of the medians. The same process then profiles one pass over the samples of plain
 inference and of the 3-step variant with each backend (`torch.profiler`, self CPU time per op) and compares each
-backend's outputs with the default's on the first repetition.
+backend's outputs with the default's on the first repetition; a further process per size times the pieces of an
+adapting call of the 3-step variant in each backend (`_cost_parts.py`'s instrumentation).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cost_parts  # noqa: E402
 import tta_cost  # noqa: E402
 from _cost_parts import SETTINGS  # noqa: E402
 from _one_dnn import BACKENDS, use_backend  # noqa: E402
@@ -109,13 +111,57 @@ def child_time(job: dict) -> dict:
     return {"per_rep": per_rep, "same": same, "profiles": profiles, "samples": n, "threads": torch.get_num_threads()}
 
 
+def child_parts(job: dict) -> dict:
+    """The pieces of an adapting call of the 3-step variant in each backend (a process of its own)."""
+    model, tta, batches = tta_cost._setup(job)
+    wrapper = _wrappers(model, tta)[PROFILED[1]]
+    adapt = lambda b: tta_cost._call("tta", model, wrapper, b, job["views"])  # noqa: E731
+    plain = lambda b: tta_cost._call("plain", model, None, b, job["views"])  # noqa: E731
+    for backend in BACKENDS:  # warm-up
+        use_backend(backend)
+        for b in batches:
+            adapt(b)
+            plain(b)
+    parts = {backend: _parts(backend, adapt, plain, batches) for backend in BACKENDS}
+    use_backend("default")
+    return parts
+
+
+def _parts(backend: str, adapt, plain, batches: list, reps: int = 2) -> dict:
+    """`_cost_parts`'s pieces of an adapting call (ms per sample) with ``backend``, ``reps`` passes over the
+    samples, and plain inference timed alternately."""
+    from collections import defaultdict
+
+    use_backend(backend)
+    seconds: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    whole, alone = [], []
+    originals = _cost_parts._instrument(seconds, calls)
+    try:
+        for _ in range(reps):
+            for b in batches:
+                t0 = time.perf_counter()
+                plain(b)
+                alone.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                adapt(b)
+                whole.append(time.perf_counter() - t0)
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+    k = len(whole)
+    return {"ms": {key: 1e3 * v / k for key, v in seconds.items()}, "calls": {key: v / k for key, v in calls.items()},
+            "tta_ms": 1e3 * statistics.fmean(whole), "plain_ms": 1e3 * statistics.fmean(alone)}
+
+
 # ----------------------------------------------------------------------------------------------- parent side
 def main() -> None:
     args = tta_cost.cost_args(__doc__, 5, "conv_backend.md")
     if args.device != "cpu":
         raise SystemExit("conv_backend.py compares the CPU's convolution backends: it runs on the CPU only")
     if args.child:
-        print(json.dumps(child_time(json.loads(args.child))))
+        job = json.loads(args.child)
+        print(json.dumps((child_parts if job.get("kind") == "parts" else child_time)(job)))
         return
     results = {}
     for size in SIZES:
@@ -123,6 +169,9 @@ def main() -> None:
                "reps": args.reps}
         results[size] = tta_cost.run_child(job, args.work / "runs" / f"conv_backend_{size[0]}x{size[1]}.json",
                                            script=__file__)
+        results[size]["parts"] = tta_cost.run_child(
+            {**job, "kind": "parts"}, args.work / "runs" / f"conv_backend_parts_{size[0]}x{size[1]}.json",
+            script=__file__)
     write_page(args, results)
 
 
@@ -152,6 +201,14 @@ def write_page(args, results: dict) -> None:
         for key, ops in r["profiles"].items():
             mode, backend = key.split(" | ")
             lines.append(f"| {mode} | {backend} | " + ", ".join(f"`{k}` {s:.0%}" for k, s in ops) + " |")
+        if "parts" in r:
+            lines += ["", f"The pieces of an adapting call of `{PROFILED[1]}` in each backend (`_cost_parts.py`'s "
+                      "instrumentation, in a process of its own, two passes over the samples, plain inference "
+                      "alternating; columns as in [cost_scaling.md](cost_scaling.md)'s parts table, the *setting* "
+                      "column naming the backend; cells: ms per sample, share of plain inference in that backend, "
+                      "calls per sample):", "",
+                      *_cost_parts.parts_table({(f"{h}×{w}", k): v for k, v in r["parts"].items()})[len(
+                          _cost_parts.PARTS) + 2:]]
         lines.append("")
     discussion = ROOT / "benchmarks" / "conv_backend_discussion.md"
     if discussion.is_file():
