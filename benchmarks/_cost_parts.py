@@ -11,6 +11,8 @@ from __future__ import annotations
 import statistics
 import time
 from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import torch
 
@@ -66,37 +68,56 @@ def _instrument(seconds: dict[str, float], calls: dict[str, int], clock=time.per
     return originals
 
 
-def child_parts(job: dict, setup, call, clock=time.perf_counter) -> dict:
-    """Milliseconds per sample of each piece of :data:`PARTS`, the whole adapting call and plain inference, for
-    the shipped setting with ``job["fields"]`` changed (``setup``/``call``: ``tta_cost._setup`` / ``_call``;
-    ``clock``: seconds once the device is idle)."""
-    from mvstta import TTAConfig, TTAWrapper
-
-    model, tta, batches = setup(job)
-    tta = TTAWrapper.from_config(model, TTAConfig.from_dict({**tta.config.to_dict(), **job["fields"]}))
-    for b in batches:  # warm-up
-        call("tta", model, tta, b, job["views"])
-    seconds: dict[str, float] = defaultdict(float)
-    calls: dict[str, int] = defaultdict(int)
+@contextmanager
+def instrumented(seconds: dict[str, float], calls: dict[str, int], clock=time.perf_counter) -> Iterator[None]:
+    """The wrapper's pieces timed (:func:`_instrument`) inside the block, the library its own again after it."""
     originals = _instrument(seconds, calls, clock)
-    whole, plain, rejected = [], [], []
     try:
-        for _ in range(job["reps"]):
-            for b in batches:
-                t0 = clock()
-                call("plain", model, tta, b, job["views"])
-                plain.append(clock() - t0)
-                t0 = clock()
-                out = call("tta", model, tta, b, job["views"])
-                whole.append(clock() - t0)
-                rejected.append(out["tta"]["rejected"])
+        yield
     finally:
         for owner, name, fn in originals:
             setattr(owner, name, fn)
+
+
+def variant(model, tta, fields: dict):
+    """A wrapper around ``model`` with ``tta``'s settings but for ``fields``."""
+    from mvstta import TTAConfig, TTAWrapper
+
+    return TTAWrapper.from_config(model, TTAConfig.from_dict({**tta.config.to_dict(), **fields}))
+
+
+def time_parts(adapt: Callable, plain: Callable, batches: list, reps: int, clock=time.perf_counter) -> dict:
+    """Milliseconds per sample of each piece of :data:`PARTS` inside ``adapt(b)`` (an adapting call), of the whole
+    call and of ``plain(b)`` timed alternately, ``reps`` passes over ``batches``; the rejected candidates."""
+    seconds: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    whole, alone, rejected = [], [], []
+    with instrumented(seconds, calls, clock):
+        for _ in range(reps):
+            for b in batches:
+                t0 = clock()
+                plain(b)
+                alone.append(clock() - t0)
+                t0 = clock()
+                out = adapt(b)
+                whole.append(clock() - t0)
+                rejected.append(out["tta"]["rejected"])
     n = len(whole)
     return {"ms": {k: 1e3 * v / n for k, v in seconds.items()}, "calls": {k: v / n for k, v in calls.items()},
-            "tta_ms": 1e3 * statistics.fmean(whole), "plain_ms": 1e3 * statistics.fmean(plain),
-            "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads()}
+            "tta_ms": 1e3 * statistics.fmean(whole), "plain_ms": 1e3 * statistics.fmean(alone),
+            "rejected": statistics.fmean(rejected)}
+
+
+def child_parts(job: dict, setup, call, clock=time.perf_counter) -> dict:
+    """:func:`time_parts` of the shipped setting with ``job["fields"]`` changed (``setup``/``call``:
+    ``tta_cost._setup`` / ``_call``; ``clock``: seconds once the device is idle)."""
+    model, tta, batches = setup(job)
+    tta = variant(model, tta, job["fields"])
+    for b in batches:  # warm-up
+        call("tta", model, tta, b, job["views"])
+    return {**time_parts(lambda b: call("tta", model, tta, b, job["views"]),
+                         lambda b: call("plain", model, tta, b, job["views"]), batches, job["reps"], clock),
+            "threads": torch.get_num_threads()}
 
 
 def parts_table(results: dict[tuple[str, str], dict]) -> list[str]:

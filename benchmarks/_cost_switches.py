@@ -80,3 +80,13 @@ def _small_op_levers(on: bool) -> None:
     plain, adapt = _SMALL
     inner._plain = plain if on else (lambda tensors: False)
     functional.Modes.adapt = adapt if on else (lambda self: functional.set_adaptation_mode(self.model))
+
+
+def _test_levers(mode: str) -> None:
+    """Every test-time lever as ``mode`` (a mode of ``tta_cost.py``'s N = 3 rows) names it: ``"tta"`` leaves them
+    all as the library has them, ``"tta, kornia filters"`` switches kornia's filters on, ``"tta, ... off"`` or
+    ``"tta, coverage warp"`` the lever named off."""
+    _kornia_filters("kornia" in mode)
+    _prefix_levers("prefix levers off" not in mode)
+    _coverage_warp("coverage warp" in mode)
+    _small_op_levers("small-op levers off" not in mode)

@@ -44,13 +44,6 @@ PROFILED = ["plain", "shipped, steps=3, max_step=0.006"]
 
 
 # ------------------------------------------------------------------------------------------------ child side
-def _wrappers(model, tta) -> dict:
-    from mvstta import TTAConfig, TTAWrapper
-
-    return {name: TTAWrapper.from_config(model, TTAConfig.from_dict({**tta.config.to_dict(), **fields}))
-            for name, fields in SETTINGS.items()}
-
-
 def _profile(run) -> list[tuple[str, float]]:
     """(op, share of self CPU time) of one ``run()``, the largest first."""
     from torch.profiler import profile
@@ -64,7 +57,7 @@ def _profile(run) -> list[tuple[str, float]]:
 
 def child_time(job: dict) -> dict:
     model, tta, batches = tta_cost._setup(job)
-    wrappers = _wrappers(model, tta)
+    wrappers = {name: _cost_parts.variant(model, tta, fields) for name, fields in SETTINGS.items()}
 
     def call(mode: str, b: dict) -> dict:
         return tta_cost._call("plain" if mode == "plain" else "tta", model, wrappers.get(mode), b, job["views"])
@@ -114,7 +107,7 @@ def child_time(job: dict) -> dict:
 def child_parts(job: dict) -> dict:
     """The pieces of an adapting call of the 3-step variant in each backend (a process of its own)."""
     model, tta, batches = tta_cost._setup(job)
-    wrapper = _wrappers(model, tta)[PROFILED[1]]
+    wrapper = _cost_parts.variant(model, tta, SETTINGS[PROFILED[1]])
     adapt = lambda b: tta_cost._call("tta", model, wrapper, b, job["views"])  # noqa: E731
     plain = lambda b: tta_cost._call("plain", model, None, b, job["views"])  # noqa: E731
     for backend in BACKENDS:  # warm-up
@@ -122,36 +115,12 @@ def child_parts(job: dict) -> dict:
         for b in batches:
             adapt(b)
             plain(b)
-    parts = {backend: _parts(backend, adapt, plain, batches) for backend in BACKENDS}
+    parts = {}
+    for backend in BACKENDS:  # two passes over the samples each
+        use_backend(backend)
+        parts[backend] = _cost_parts.time_parts(adapt, plain, batches, 2)
     use_backend("default")
     return parts
-
-
-def _parts(backend: str, adapt, plain, batches: list, reps: int = 2) -> dict:
-    """`_cost_parts`'s pieces of an adapting call (ms per sample) with ``backend``, ``reps`` passes over the
-    samples, and plain inference timed alternately."""
-    from collections import defaultdict
-
-    use_backend(backend)
-    seconds: dict[str, float] = defaultdict(float)
-    calls: dict[str, int] = defaultdict(int)
-    whole, alone = [], []
-    originals = _cost_parts._instrument(seconds, calls)
-    try:
-        for _ in range(reps):
-            for b in batches:
-                t0 = time.perf_counter()
-                plain(b)
-                alone.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                adapt(b)
-                whole.append(time.perf_counter() - t0)
-    finally:
-        for owner, name, fn in originals:
-            setattr(owner, name, fn)
-    k = len(whole)
-    return {"ms": {key: 1e3 * v / k for key, v in seconds.items()}, "calls": {key: v / k for key, v in calls.items()},
-            "tta_ms": 1e3 * statistics.fmean(whole), "plain_ms": 1e3 * statistics.fmean(alone)}
 
 
 # ----------------------------------------------------------------------------------------------- parent side

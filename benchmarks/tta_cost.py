@@ -46,7 +46,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cost_parts  # noqa: E402
 from _cost_parts import SETTINGS, child_parts, parts_table  # noqa: E402
-from _cost_switches import _coverage_warp, _kornia_filters, _levers_off, _prefix_levers, _small_op_levers  # noqa: E402, E501
+from _cost_switches import _levers_off, _test_levers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
@@ -66,8 +66,7 @@ META_MODES = ["supervised", "second order, last regulariser", "first order, last
 #: as the N = 3 CasMVSNet-cpu rows).
 LEVERS_OFF = ["no shared prefix", "kornia filters", "no shared prefix, kornia filters"]
 #: test-time levers switched off in the N = 3 CasMVSNet-cpu processes, alternating with the default (the table's
-#: words for each): the cascade's prefix levers (``_prefix_levers``) and the covered share read from the loss's
-#: visibility (``_coverage_warp``)
+#: words for each; ``_cost_switches._test_levers`` switches them by these names)
 TEST_LEVERS = {
     "tta, prefix levers off": "the split computes only the features and earlier stages (not the first adapted "
     "stage's cost volume and regulariser layers), and the prediction after truncated steps runs from stage 1 again "
@@ -160,19 +159,13 @@ def child_time(job: dict) -> dict:
     for _ in range(job["reps"]):
         for b in batches:
             for mode in modes:
-                _kornia_filters("kornia" in mode)
-                _prefix_levers("prefix levers off" not in mode)
-                _coverage_warp("coverage warp" in mode)
-                _small_op_levers("small-op levers off" not in mode)
+                _test_levers(mode)
                 t0 = _now(_device(job))
                 out = _call(mode, model, tta, b, job["views"])
                 times[mode].append(_now(_device(job)) - t0)
                 if mode == "tta":
                     rejected.append(out["tta"]["rejected"])
-    _kornia_filters(False)
-    _prefix_levers(True)
-    _coverage_warp(False)
-    _small_op_levers(True)
+    _test_levers("tta")
     n = len(batches)  # seconds per sample of each repetition: the mean over the samples
     per_rep = {m: [statistics.fmean(v[r * n:(r + 1) * n]) for r in range(job["reps"])] for m, v in times.items()}
     return {"per_rep": per_rep, "rejected": statistics.fmean(rejected), "threads": torch.get_num_threads(),
@@ -181,17 +174,14 @@ def child_time(job: dict) -> dict:
 
 def child_memory(job: dict) -> dict:
     model, tta, batches = _setup(job)
-    if _device(job).type == "cuda":  # the GPU's allocations, not the process's resident set
-        torch.cuda.reset_peak_memory_stats(_device(job))
-        base = torch.cuda.memory_allocated(_device(job)) / 2**20
-        for b in batches:
-            _call(job["mode"], model, tta, b, job["views"])
-        return {"peak_over_baseline_mb": torch.cuda.max_memory_allocated(_device(job)) / 2**20 - base,
-                "baseline_mb": base}
-    base = _vm("VmRSS")
+    cuda = _device(job) if _device(job).type == "cuda" else None  # then the GPU's allocations, not the resident set
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(cuda)
+    base = torch.cuda.memory_allocated(cuda) / 2**20 if cuda else _vm("VmRSS")
     for b in batches:
         _call(job["mode"], model, tta, b, job["views"])
-    return {"peak_over_baseline_mb": _vm("VmHWM") - base, "baseline_mb": base}
+    peak = torch.cuda.max_memory_allocated(cuda) / 2**20 if cuda else _vm("VmHWM")
+    return {"peak_over_baseline_mb": peak - base, "baseline_mb": base}
 
 
 def child_meta(job: dict) -> dict:
@@ -256,6 +246,11 @@ def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
     return out
 
 
+def parts_cache(size: tuple[int, int], setting: str) -> str:
+    """The cache file's name of a parts child."""
+    return f"parts_{size[0]}x{size[1]}_{setting.replace(' ', '').replace(',', '_')}.json"
+
+
 def med(v: list[float]) -> str:
     return f"{statistics.median(v):.3f} ({min(v):.3f}–{max(v):.3f})"
 
@@ -303,10 +298,9 @@ def main() -> None:
     parts = {}
     for size in PARTS_SIZES if "parts" in args.sections else []:
         for setting, fields in SETTINGS.items():
-            key = f"parts_{size[0]}x{size[1]}_{setting.replace(' ', '').replace(',', '_')}"
             job = {"kind": "parts", "backbone": "casmvsnet-cpu", "views": 3, "data": str(data_dir(args.work, size)),
                    "reps": args.reps, "fields": fields, "device": args.device}
-            parts[(f"{size[0]}×{size[1]}", setting)] = run_child(job, runs / f"{key}.json")
+            parts[(f"{size[0]}×{size[1]}", setting)] = run_child(job, runs / parts_cache(size, setting))
     meta_data = str(data_dir(args.work, (96, 128)))
     meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2, "device": args.device},
                          runs / f"meta_{m.replace(' ', '_').replace(',', '')}.json")

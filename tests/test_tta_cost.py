@@ -235,14 +235,9 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
               tta_module.TTAWrapper.__dict__["_predict"])
     model, scene = _toy(init=0.97)
     seconds, calls = defaultdict(float), defaultdict(int)
-    originals = parts._instrument(seconds, calls)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.003), scene)
-    finally:
-        for owner, name, fn in originals:
-            setattr(owner, name, fn)
+    with parts.instrumented(seconds, calls), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.003), scene)
     info = out["tta"]
     assert info["steps"] == 3 and info["rejected"] > 0  # every step kept after backtracking: the counts below
     assert calls["forward"] == calls["loss"] == 1 + 3 + info["rejected"]
@@ -267,8 +262,7 @@ def test_the_cost_benchmarks_cuda_page_is_written_from_its_cached_results_withou
     for h, w in tc.PARTS_SIZES:
         (tmp_path / "data" / f"{h}x{w}").mkdir(parents=True)  # the data exist: nothing to render
         for setting in parts.SETTINGS:
-            key = f"parts_{h}x{w}_{setting.replace(' ', '').replace(',', '_')}"
-            cached = tmp_path / "runs_cuda" / f"{key}.json"
+            cached = tmp_path / "runs_cuda" / tc.parts_cache((h, w), setting)
             cached.parent.mkdir(exist_ok=True)
             cached.write_text(json.dumps({"ms": pieces, "calls": pieces, "tta_ms": 25.0, "plain_ms": 10.0,
                                           "rejected": 0.5, "threads": 2, "card": "NVIDIA H100 80GB HBM3"}))

@@ -313,7 +313,7 @@ def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(mo
     both must adapt identically (the lever changes the cost, not the result), and the switch must take effect."""
     import mvstta._inner_loop as inner
 
-    tta_cost = benchmark_module("tta_cost")
+    switches = benchmark_module("_cost_switches")
     calls = []
     real = inner.covered_share
     monkeypatch.setattr(inner, "covered_share", lambda t: calls.append(1) or real(t))
@@ -321,13 +321,13 @@ def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(mo
     outs = []
     try:
         for separate in (False, True):
-            tta_cost._coverage_warp(separate)
+            switches._coverage_warp(separate)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 outs.append(_run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene))
             outs[-1]["calls"] = len(calls)
     finally:
-        tta_cost._coverage_warp(False)
+        switches._coverage_warp(False)
     assert outs[0]["calls"] == 0 < outs[1]["calls"]
     assert outs[0]["tta"]["rejected"] == outs[1]["tta"]["rejected"] > 0
     assert outs[0]["tta"]["loss"] == outs[1]["tta"]["loss"]
