@@ -151,13 +151,16 @@ def meta_stages(work: Path) -> Path:
     return meta_run(work, "cas_meta_stages", 1, 0.003, "1e-5", ("--photo-stages", *STAGES))
 
 
-def meta_coarse(work: Path, beta: float, train: bool = True) -> Path:
+def meta_coarse(work: Path, beta: float, train: bool = True, primary_at_start: float | None = None) -> Path:
     """Meta-training aligned with the shipped coarse adaptation: the inner loop adapts stage 1's regulariser alone
     on the photometric loss of stage 1's depth, 2 steps at alpha 1 with every step at most 1 % of its tensor's
     norm (the shipped lr and bound; 2 of its 6 steps), second order; outer Adam at ``beta`` for 200
-    iterations, otherwise as shipped."""
-    return meta_run(work, f"cas_meta_coarse_{beta:g}", 2, 1, f"{beta:g}",
-                    ("--params", COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize"),
+    iterations, otherwise as shipped. ``primary_at_start``: the weight of the primary loss before the steps
+    added to the outer loss (``mvstta meta-train --primary-at-start``; ``None``: the paper's outer loss)."""
+    start = () if primary_at_start is None else ("--primary-at-start", f"{primary_at_start:g}")
+    name = f"cas_meta_coarse_{beta:g}" + ("" if primary_at_start is None else f"_start{primary_at_start:g}")
+    return meta_run(work, name, 2, 1, f"{beta:g}",
+                    ("--params", COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize", *start),
                     before_beta=("--max-step", 0.01), needed=train)
 
 

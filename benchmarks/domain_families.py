@@ -19,13 +19,18 @@ from mvstta.models.registry import read_checkpoint  # noqa: E402
 
 #: outer learning rates of the meta-training aligned with the coarse adaptation (adaptation_sweep.meta_coarse)
 COARSE_BETAS = (1e-5, 1e-4)
+#: those models by name: (beta, the weight of the primary loss before the steps in the outer loss, or None)
+COARSE_MODELS = {**{f"meta-coarse{b:g}": (b, None) for b in COARSE_BETAS},
+                 **{f"meta-coarse-start{b:g}": (b, 1.0) for b in COARSE_BETAS}}
 TITLES.update({f"meta-coarse{b:g}": f"meta-trained for the coarse adaptation (β = {b:g}), CasMVSNet-cpu"
                for b in COARSE_BETAS})
+TITLES.update({f"meta-coarse-start{b:g}": f"meta-trained for the coarse adaptation, the primary loss before the "
+               f"steps kept (β = {b:g}, w = 1), CasMVSNet-cpu" for b in COARSE_BETAS})
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)
-          **{f"meta-coarse{b:g}": None for b in COARSE_BETAS}}  # trained in WORK (adaptation_sweep.meta_coarse)
-CASCADES = ("meta", "supervised", *(f"meta-coarse{b:g}" for b in COARSE_BETAS))
+          **dict.fromkeys(COARSE_MODELS)}  # trained in WORK (adaptation_sweep.meta_coarse)
+CASCADES = ("meta", "supervised", *COARSE_MODELS)
 #: the later layers of stage 1's regulariser (CostRegNet.LAYERS): the decoder, and the bottleneck with it
 LATER = {"dec": r"^cost_regularization\.0\.(conv7|conv9|conv11|prob)\.",
          "bneck": r"^cost_regularization\.0\.(conv5|conv6|conv7|conv9|conv11|prob)\."}

@@ -14,7 +14,9 @@ view once (80 samples per domain; intervals are still bootstraps over the 10 sce
 scene's mean). Same data, models and settings as ``adaptation_sweep.py`` (its work folder is reused; the MVSNet-cpu
 models are trained there as it trains them when they are missing, and so are ``meta-coarse1e-05`` and
 ``meta-coarse0.0001``, CasMVSNet-cpu meta-trained from the shipped supervised checkpoint with the inner loop of the
-coarse adaptation, outer learning rate 1e-5 or 1e-4: ``adaptation_sweep.meta_coarse``); ``--splits val`` scores the
+coarse adaptation, outer learning rate 1e-5 or 1e-4: ``adaptation_sweep.meta_coarse``, and
+``meta-coarse-start1e-05`` / ``meta-coarse-start0.0001``, the same with the primary loss before the steps added
+to the outer loss, ``--primary-at-start 1``); ``--splits val`` scores the
 validation scenes the same way, ``--splits val2`` 10 fresh validation scenes per domain (seeds 4000+, rendered
 when first asked for). Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``)
 ``stages-armijo6`` - the per-stage photometric loss with the library's guard (coverage check, sufficient decrease
@@ -56,7 +58,7 @@ from adaptation_page import SHIFTED  # noqa: E402
 from adaptation_sweep import evaluate, make_data, mvsnet_models  # noqa: E402
 from domain_families import (  # noqa: E402
     CASCADES,
-    COARSE_BETAS,
+    COARSE_MODELS,
     FAMILIES,
     MODELS,
     RULES,
@@ -103,9 +105,9 @@ def main() -> None:
     ckpts = dict(MODELS)
     if any(m not in CASCADES for m in args.models):  # trains them when missing (not with --page-only)
         ckpts.update(mvsnet_models(args.work, train=not args.page_only))
-    for b in COARSE_BETAS:
-        if f"meta-coarse{b:g}" in args.models:
-            ckpts[f"meta-coarse{b:g}"] = adaptation_sweep.meta_coarse(args.work, b, train=not args.page_only)
+    for m, (b, w) in COARSE_MODELS.items():
+        if m in args.models:
+            ckpts[m] = adaptation_sweep.meta_coarse(args.work, b, train=not args.page_only, primary_at_start=w)
 
     def run(split: str, m: str, fam: str, a: float | None) -> None:
         name = f"domains_{m}_{fam}_{a:g}_{tag}" if a is not None else f"domains_{m}_none_{tag}"

@@ -48,9 +48,11 @@ def shared_split(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str]
 
 def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[[Mapping, Mapping], Tensor],
                 adapter: ModelAdapter, batch: Mapping, inner: TTAConfig, param_names: list[str],
-                step_sizes: Mapping[str, Any] | None, first_order: bool) -> tuple[Tensor, Tensor, Tensor]:
+                step_sizes: Mapping[str, Any] | None, first_order: bool, at_start: bool = False
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per sample of ``batch``: the primary loss after the inner steps ``(B,)``, the photometric loss before each
-    step ``(B, steps)`` and whether that step was taken ``(B, steps)`` (a non-finite loss or gradient leaves the
+    step ``(B, steps)``, whether that step was taken ``(B, steps)`` and, with ``at_start``, the primary loss at
+    ``theta`` ``(B,)`` (zeros without it) (a non-finite loss or gradient leaves the
     sample's parameters where they were, as the loop stops there; but its graph then holds NaN, which a
     backward pass would carry into ``theta``'s gradient: the trainer reruns such a meta-batch in the loop).
     Differentiable back to ``theta`` (the model's parameters), through the inner steps unless ``first_order``.
@@ -62,7 +64,7 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
     B = batch["imgs"].shape[0]
     split = shared_split(adapter, model, param_names)
 
-    def per_sample(theta: dict[str, Tensor], data: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
+    def per_sample(theta: dict[str, Tensor], data: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         sample = map_nested(lambda t: t[None], data)  # the batch dimension vmap took away, of size 1
         with input_checks(False):  # the trainer validated the whole batch; checks would branch on data
             task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
@@ -87,10 +89,9 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
             values.append(value)
             taken.append(ok)
         primary = primary_loss(loop.outputs(phi), sample)
+        start = primary_loss(loop.outputs(theta), sample) if at_start else primary.new_zeros(())
         empty = primary.new_zeros(0)
         return (primary, torch.stack(values) if values else empty,
-                torch.stack(taken) if taken else empty.bool())
+                torch.stack(taken) if taken else empty.bool(), start)
 
-    primary, values, taken = vmap(per_sample, in_dims=(None, 0), randomness="error")(
-        theta, batched_tensors(batch, B))
-    return primary, values, taken
+    return vmap(per_sample, in_dims=(None, 0), randomness="error")(theta, batched_tensors(batch, B))

@@ -3,7 +3,9 @@
 For each sample ``b`` of a batch, the selected parameters take ``inner_steps`` gradient steps on the
 photometric loss over all views, ``phi_b = theta - alpha * grad L_photo(theta)``; the primary (supervised)
 loss of the model at ``phi_b`` on the first ``N`` views is backpropagated to ``theta`` (through the inner
-updates unless ``first_order``), summed over ``b``, and the user's optimizer steps ``theta``.
+updates unless ``first_order``), summed over ``b``, and the user's optimizer steps ``theta``. With
+``primary_at_start = w > 0`` the outer loss of a sample is ``L_pri(phi_b) + w * L_pri(theta)``: the model is
+also kept good before its steps (the paper's Eq. 12 is ``w = 0``).
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ class MetaAuxTrainer:
             the same meta-gradient up to float rounding. Models, adapters or losses that ``vmap`` cannot run
             (data-dependent Python branches, batch norm updating its statistics) fall back to the loop with
             one warning.
+        primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner
+            steps) added to each sample's outer loss; ``0`` (default) is the paper's outer loss alone. It costs
+            one more forward and backward pass per sample.
 
     The inner-loop keywords make the trainer's :class:`~mvstta.TTAConfig` (``trainer.inner``), saved with its
     state; :meth:`from_config` builds the trainer from one instead. The inner steps are those of
@@ -67,7 +72,8 @@ class MetaAuxTrainer:
     ``step(batch)`` takes a dict with ``imgs`` ``(B, V, 3, H, W)``, ``proj_matrices``, ``depth_values`` and the
     ground truth ``primary_loss`` reads (``depth``/``mask``, per stage for cascade models), optionally
     ``model_kwargs`` (extra keyword arguments of the model), and returns floats:
-    ``primary_loss`` (summed over samples), ``inner_loss_k`` (photometric loss before inner step ``k``,
+    ``primary_loss`` (after the inner steps, summed over samples), ``primary_loss_start`` (at ``theta``, summed;
+    only with ``primary_at_start``), ``inner_loss_k`` (photometric loss before inner step ``k``,
     mean over samples), ``skipped_inner``/``skipped_outer`` (non-finite inner or outer losses), ``seconds``.
 
     Data-parallel training: when ``torch.distributed`` is initialised, gradients are summed over ranks after
@@ -99,6 +105,7 @@ class MetaAuxTrainer:
         learn_step_sizes: bool = False,
         step_size_lr: float | None = None,
         vectorize: bool = False,
+        primary_at_start: float = 0.0,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         try:
@@ -108,26 +115,32 @@ class MetaAuxTrainer:
             field, _, rest = str(e).partition(" ")
             raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize)
+                    step_size_lr, vectorize, primary_at_start)
 
     @classmethod
     def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                     optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
                     adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
-                    step_size_lr: float | None = None, vectorize: bool = False) -> MetaAuxTrainer:
+                    step_size_lr: float | None = None, vectorize: bool = False,
+                    primary_at_start: float = 0.0) -> MetaAuxTrainer:
         """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``)."""
         if not isinstance(inner, TTAConfig):
             raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
         self = cls.__new__(cls)
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize)
+                    step_size_lr, vectorize, primary_at_start)
         return self
 
     def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
                adapter: ModelAdapter | None, learn_step_sizes: bool = False,
-               step_size_lr: float | None = None, vectorize: bool = False) -> None:
+               step_size_lr: float | None = None, vectorize: bool = False,
+               primary_at_start: float = 0.0) -> None:
+        if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
+                                                      and math.isfinite(primary_at_start) and primary_at_start >= 0):
+            raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
+        self.primary_at_start = float(primary_at_start)
         self.model = model
         self.photo_loss = photo_loss
         self.primary_loss = primary_loss
@@ -182,19 +195,20 @@ class MetaAuxTrainer:
         B, steps = batch["imgs"].shape[0], self.inner.steps
         named = dict(self.model.named_parameters())
         inner_sums, inner_counts = [0.0] * steps, [0] * steps
-        primary_total, skipped_inner, skipped_outer = 0.0, 0, 0
+        primary_total, start_total, skipped_inner, skipped_outer = 0.0, 0.0, 0, 0
+        w = self.primary_at_start
         vectorized = self._vectorized(adapter, batch) if self.vectorize else None
-        if vectorized is not None and not (bool(vectorized[2].all()) and bool(torch.isfinite(vectorized[0]).all())):
+        if vectorized is not None and not (bool(vectorized[2].all()) and bool(torch.isfinite(vectorized[0]).all())
+                                           and bool(torch.isfinite(vectorized[3]).all())):
             # a sample with a non-finite loss or gradient: its graph would carry NaN into theta's shared
             # gradient (0 * NaN), so this meta-batch runs in the loop, which leaves that sample out exactly
             vectorized = None
         if vectorized is not None:
-            primary, values, _ = vectorized
+            primary, values, _, at_theta = vectorized
             for k in range(steps):
                 inner_sums[k], inner_counts[k] = float(values[:, k].sum()), B
-            total = primary.sum()
-            total.backward()
-            primary_total = float(total.detach())
+            (primary.sum() + w * at_theta.sum() if w else primary.sum()).backward()
+            primary_total, start_total = float(primary.detach().sum()), float(at_theta.detach().sum())
         split = shared_split(adapter, self.model, self.param_names) if vectorized is None else None
         for b in range(B if vectorized is None else 0):
             sample = sample_of(batch, b, B)
@@ -215,13 +229,18 @@ class MetaAuxTrainer:
                     break
                 phi = new
             primary = self.primary_loss(loop.outputs(phi), sample)
-            if not bool(torch.isfinite(primary)):
+            at_theta = self.primary_loss(loop.outputs({k: named[k] for k in self.param_names}), sample) if w else None
+            outer = primary + w * at_theta if w else primary
+            if not bool(torch.isfinite(outer)):
                 skipped_outer += 1
                 continue
-            primary.backward()
+            outer.backward()
             primary_total += float(primary.detach())
+            start_total += float(at_theta.detach()) if w else 0.0
         self._sync_gradients()
         logs = {"primary_loss": primary_total if skipped_outer < B else math.nan}
+        if w:
+            logs["primary_loss_start"] = start_total if skipped_outer < B else math.nan
         for k in range(steps):
             logs[f"inner_loss_{k}"] = inner_sums[k] / inner_counts[k] if inner_counts[k] else math.nan
         logs.update(skipped_inner=float(skipped_inner), skipped_outer=float(skipped_outer),
@@ -229,13 +248,13 @@ class MetaAuxTrainer:
         self._last_all_skipped = skipped_outer == B
         return logs
 
-    def _vectorized(self, adapter: ModelAdapter, batch: Mapping) -> tuple[Tensor, Tensor, Tensor] | None:
+    def _vectorized(self, adapter: ModelAdapter, batch: Mapping) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
         """The meta-batch's losses from one vectorised computation (:mod:`mvstta._vectorized`), or ``None``
         when ``torch.func.vmap`` cannot run this model, adapter or loss: then (with one warning) the trainer
         runs its samples one after another from now on."""
         try:
             return meta_losses(self.model, self.photo_loss, self.primary_loss, adapter, batch, self.inner,
-                               self.param_names, self._step_sizes(), self.first_order)
+                               self.param_names, self._step_sizes(), self.first_order, bool(self.primary_at_start))
         except RuntimeError as e:  # vmap's refusals are RuntimeErrors; a real error recurs in the loop
             self.vectorize = False  # (nothing was backpropagated: the forward failed)
             first = str(e).strip().splitlines()[0][:300]
@@ -279,6 +298,7 @@ class MetaAuxTrainer:
         TTAConfig dict)."""
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step_count,
                 "tta": self.adapted_config().to_dict(), "first_order": self.first_order,
+                "primary_at_start": self.primary_at_start,
                 "log_step_sizes": {k: v.detach().clone() for k, v in self.log_step_sizes.items()}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:

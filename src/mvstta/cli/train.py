@@ -68,6 +68,9 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
                    help="run a meta-batch's inner loops as one torch.func.vmap computation (same meta-gradient up "
                         "to float rounding; falls back to one sample after another where vmap cannot run)")
     p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
+    p.add_argument("--primary-at-start", type=float, metavar="W",
+                   help="add W times the primary loss of the model before its inner steps to each sample's outer "
+                        "loss (default: the paper's outer loss alone)")
     p.add_argument("--step-rule", default="sgd", choices=["sgd", "relative"],
                    help="inner step rule: sgd (phi - alpha g) or relative (phi - alpha |phi| g/|g| per tensor)")
     p.add_argument("--learn-step-sizes", action="store_true",
@@ -159,7 +162,7 @@ def run_meta(args: argparse.Namespace) -> int:
               "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
               "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
               "first_order": args.first_order, "vectorize": args.vectorize, "params": args.params,
-              "top_k": args.top_k, "loss": loss_name,
+              "primary_at_start": args.primary_at_start, "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
               "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
               "photo_stages": args.photo_stages, "max_step": args.max_step,
@@ -182,7 +185,8 @@ def run_meta(args: argparse.Namespace) -> int:
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
                                              adapter=get_backbone(backbone).adapter(),
-                                             learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr)
+                                             learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr,
+                                             primary_at_start=args.primary_at_start or 0.0)
         TTAConfig(steps=args.tta_steps)  # checked before the work starts
     except ValueError as e:
         raise CLIError(str(e)) from None
