@@ -78,12 +78,12 @@ def make_data(work: Path, splits: tuple[str, ...] = ("train", "val", "test")) ->
 
 
 def meta_run(work: Path, name: str, inner_steps: int, alpha: float, beta: float, extra: tuple = (),
-             before_beta: tuple = (), needed: bool = True) -> Path:
-    """``mvstta meta-train`` from the shipped supervised CasMVSNet-cpu on the training scenes into WORK/runs/NAME,
-    200 iterations of batch 2 as the shipped meta checkpoint was trained; ``extra`` and ``before_beta``: the run's
-    own options. Trained when its model is missing (and ``needed``)."""
+             before_beta: tuple = (), needed: bool = True, init: str = "casmvsnet-cpu-baseline") -> Path:
+    """``mvstta meta-train`` from the shipped supervised CasMVSNet-cpu (or the shipped checkpoint ``init``) on the
+    training scenes into WORK/runs/NAME, 200 iterations of batch 2 as the shipped meta checkpoint was trained;
+    ``extra`` and ``before_beta``: the run's own options. Trained when its model is missing (and ``needed``)."""
     out = work / "runs" / name
-    run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
+    run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint(init),
             "--out", out, "--iters", 200, "--batch-size", 2, "--inner-steps", inner_steps, "--alpha", alpha,
             *before_beta, "--beta", beta, "--views", 3, "--photo-views", 2, "--num-depth", 192, *extra,
             "--save-every", 20, needed=needed and not (out / "model.pt").is_file())
@@ -151,17 +151,20 @@ def meta_stages(work: Path) -> Path:
     return meta_run(work, "cas_meta_stages", 1, 0.003, "1e-5", ("--photo-stages", *STAGES))
 
 
-def meta_coarse(work: Path, beta: float, train: bool = True, primary_at_start: float | None = None) -> Path:
+def meta_coarse(work: Path, beta: float, train: bool = True, primary_at_start: float | None = None,
+                init: str = "casmvsnet-cpu-baseline") -> Path:
     """Meta-training aligned with the shipped coarse adaptation: the inner loop adapts stage 1's regulariser alone
     on the photometric loss of stage 1's depth, 2 steps at alpha 1 with every step at most 1 % of its tensor's
     norm (the shipped lr and bound; 2 of its 6 steps), second order; outer Adam at ``beta`` for 200
     iterations, otherwise as shipped. ``primary_at_start``: the weight of the primary loss before the steps
-    added to the outer loss (``mvstta meta-train --primary-at-start``; ``None``: the paper's outer loss)."""
+    added to the outer loss (``mvstta meta-train --primary-at-start``; ``None``: the paper's outer loss);
+    ``init``: the shipped checkpoint it starts from."""
     start = () if primary_at_start is None else ("--primary-at-start", f"{primary_at_start:g}")
-    name = f"cas_meta_coarse_{beta:g}" + ("" if primary_at_start is None else f"_start{primary_at_start:g}")
+    name = (f"cas_meta_coarse_{beta:g}" + ("" if primary_at_start is None else f"_start{primary_at_start:g}")
+            + ("" if init == "casmvsnet-cpu-baseline" else f"_from_{init}"))
     return meta_run(work, name, 2, 1, f"{beta:g}",
                     ("--params", COARSE["params"], "--photo-stages", *COARSE["photo_stages"], "--vectorize", *start),
-                    before_beta=("--max-step", 0.01), needed=train)
+                    before_beta=("--max-step", 0.01), needed=train, init=init)
 
 
 def cfg(**kw) -> TTAConfig:

@@ -19,13 +19,18 @@ from mvstta.models.registry import read_checkpoint  # noqa: E402
 
 #: outer learning rates of the meta-training aligned with the coarse adaptation (adaptation_sweep.meta_coarse)
 COARSE_BETAS = (1e-5, 1e-4)
-#: those models by name: (beta, the weight of the primary loss before the steps in the outer loss, or None)
-COARSE_MODELS = {**{f"meta-coarse{b:g}": (b, None) for b in COARSE_BETAS},
-                 **{f"meta-coarse-start{b:g}": (b, 1.0) for b in COARSE_BETAS}}
+#: those models by name: (beta, the weight of the primary loss before the steps in the outer loss or None, the
+#: shipped checkpoint they start from)
+COARSE_MODELS = {**{f"meta-coarse{b:g}": (b, None, "casmvsnet-cpu-baseline") for b in COARSE_BETAS},
+                 **{f"meta-coarse-start{b:g}": (b, 1.0, "casmvsnet-cpu-baseline") for b in COARSE_BETAS},
+                 "meta-coarse-start-from-meta1e-05": (1e-5, 1.0, "casmvsnet-cpu-meta")}
 TITLES.update({f"meta-coarse{b:g}": f"meta-trained for the coarse adaptation (β = {b:g}), CasMVSNet-cpu"
                for b in COARSE_BETAS})
 TITLES.update({f"meta-coarse-start{b:g}": f"meta-trained for the coarse adaptation, the primary loss before the "
                f"steps kept (β = {b:g}, w = 1), CasMVSNet-cpu" for b in COARSE_BETAS})
+TITLES["meta-coarse-start-from-meta1e-05"] = ("the shipped meta checkpoint meta-trained further for the coarse "
+                                              "adaptation, the primary loss before the steps kept (β = 1e-05, "
+                                              "w = 1), CasMVSNet-cpu")
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)

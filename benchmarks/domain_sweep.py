@@ -16,7 +16,8 @@ models are trained there as it trains them when they are missing, and so are ``m
 ``meta-coarse0.0001``, CasMVSNet-cpu meta-trained from the shipped supervised checkpoint with the inner loop of the
 coarse adaptation, outer learning rate 1e-5 or 1e-4: ``adaptation_sweep.meta_coarse``, and
 ``meta-coarse-start1e-05`` / ``meta-coarse-start0.0001``, the same with the primary loss before the steps added
-to the outer loss, ``--primary-at-start 1``); ``--splits val`` scores the
+to the outer loss, ``--primary-at-start 1``, and ``meta-coarse-start-from-meta1e-05``, that recipe at 1e-5 from
+the shipped meta checkpoint); ``--splits val`` scores the
 validation scenes the same way, ``--splits val2`` 10 fresh validation scenes per domain (seeds 4000+, rendered
 when first asked for). Families, 2 steps over every parameter: for CasMVSNet-cpu (``meta``, ``supervised``)
 ``stages-armijo6`` - the per-stage photometric loss with the library's guard (coverage check, sufficient decrease
@@ -105,9 +106,10 @@ def main() -> None:
     ckpts = dict(MODELS)
     if any(m not in CASCADES for m in args.models):  # trains them when missing (not with --page-only)
         ckpts.update(mvsnet_models(args.work, train=not args.page_only))
-    for m, (b, w) in COARSE_MODELS.items():
+    for m, (b, w, init) in COARSE_MODELS.items():
         if m in args.models:
-            ckpts[m] = adaptation_sweep.meta_coarse(args.work, b, train=not args.page_only, primary_at_start=w)
+            ckpts[m] = adaptation_sweep.meta_coarse(args.work, b, train=not args.page_only, primary_at_start=w,
+                                                    init=init)
 
     def run(split: str, m: str, fam: str, a: float | None) -> None:
         name = f"domains_{m}_{fam}_{a:g}_{tag}" if a is not None else f"domains_{m}_none_{tag}"
