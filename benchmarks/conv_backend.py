@@ -9,7 +9,8 @@ path) instead of oneDNN (`aten::mkldnn_convolution`): its heuristic takes oneDNN
 are wider than 3 or when batch × channels × the first two spatial sizes exceed 20,480. This script times the
 shipped meta-trained CasMVSNet-cpu, plain and adapting with the settings of `_cost_parts.SETTINGS` (the shipped one
 and two cheaper variants of it), with every `nn.Conv3d` dispatched by each backend of `_one_dnn.BACKENDS`
-(*default*: PyTorch's dispatch; *oneDNN forward*: forward passes on oneDNN; *oneDNN forward and backward*: the
+(*default*: PyTorch's dispatch; *oneDNN backward*: PyTorch's forward passes, the stride-1 convolutions'
+backward passes on oneDNN; *oneDNN forward*: forward passes on oneDNN; *oneDNN forward and backward*: the
 stride-1 convolutions' backward passes too; the transposed convolutions stay on PyTorch's path in all three), at
 96x128 and 224x352 on the 4 procedural samples of cost_scaling.md (one per shifted domain, N = 3 model views + 2
 for the loss). One process per size; every sample runs each mode with each backend, one after the other (the

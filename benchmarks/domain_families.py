@@ -26,11 +26,9 @@ COARSE_MODELS = {**{f"meta-coarse{b:g}": (b, None, "casmvsnet-cpu-baseline") for
                  "meta-coarse-start-from-meta1e-05": (1e-5, 1.0, "casmvsnet-cpu-meta")}
 TITLES.update({f"meta-coarse{b:g}": f"meta-trained for the coarse adaptation (β = {b:g}), CasMVSNet-cpu"
                for b in COARSE_BETAS})
-TITLES.update({f"meta-coarse-start{b:g}": f"meta-trained for the coarse adaptation, the primary loss before the "
-               f"steps kept (β = {b:g}, w = 1), CasMVSNet-cpu" for b in COARSE_BETAS})
-TITLES["meta-coarse-start-from-meta1e-05"] = ("the shipped meta checkpoint meta-trained further for the coarse "
-                                              "adaptation, the primary loss before the steps kept (β = 1e-05, "
-                                              "w = 1), CasMVSNet-cpu")
+TITLES.update({f"meta-coarse-start{b:g}": f"meta-trained for 2 coarse steps, L_pri(θ) kept (β = {b:g})"
+               for b in COARSE_BETAS})
+TITLES["meta-coarse-start-from-meta1e-05"] = "from the shipped meta model: 2 coarse steps, L_pri(θ) kept (β = 1e-05)"
 
 MODELS = {"meta": "casmvsnet-cpu-meta", "supervised": "casmvsnet-cpu-baseline",
           "mvs-meta": None, "mvs-supervised": None,  # MVSNet-cpu: trained in WORK (adaptation_sweep.mvsnet_models)

@@ -63,6 +63,9 @@ def test_each_backend_runs_on_the_ops_it_names(one_dnn):
     assert "aten::mkldnn_convolution" in ops["oneDNN forward"] and "aten::slow_conv3d_forward" not in ops[
         "oneDNN forward"]
     assert "aten::convolution_backward" in ops["oneDNN forward"]  # its backward stays PyTorch's
+    backward = ops["oneDNN backward"]  # PyTorch's forward, oneDNN's backward
+    assert "aten::slow_conv3d_forward" in backward and "aten::mkldnn_convolution" in backward
+    assert "aten::convolution_backward" not in backward
     both = ops["oneDNN forward and backward"]
     assert "aten::mkldnn_convolution" in both
     assert not both & {"aten::slow_conv3d_forward", "aten::convolution_backward"}
@@ -79,3 +82,18 @@ def test_what_is_not_eligible_keeps_pytorch_dispatch(one_dnn):
         conv = nn.Conv3d(4, 4, 3, padding=1)
         xs = torch.randn(3, 1, 4, 6, 6, 6)
         assert torch.allclose(torch.func.vmap(conv)(xs), torch.stack([conv(v) for v in xs]), atol=1e-5)
+
+
+def test_onednn_backward_leaves_every_forward_pass_equal_to_the_bit(one_dnn):
+    """Plain inference (no graph) and the forward pass of an adapting step are PyTorch's own."""
+    torch.manual_seed(1)
+    conv = nn.Conv3d(8, 4, 3, padding=1)
+    x = torch.randn(1, 8, 8, 12, 16, requires_grad=True)
+    outs = {}
+    for name in ("default", "oneDNN backward"):
+        one_dnn.use_backend(name)
+        with torch.no_grad():
+            outs[name, "no graph"] = conv(x)
+        outs[name, "graph"] = conv(x).detach()
+    for mode in ("no graph", "graph"):
+        assert torch.equal(outs["oneDNN backward", mode], outs["default", mode])
