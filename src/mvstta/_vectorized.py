@@ -51,10 +51,10 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
                 step_sizes: Mapping[str, Any] | None, first_order: bool, at_start: bool = False
                 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per sample of ``batch``: the primary loss after the inner steps ``(B,)``, the photometric loss before each
-    step ``(B, steps)``, whether that step was taken ``(B, steps)`` and, with ``at_start``, the primary loss at
-    ``theta`` ``(B,)`` (zeros without it) (a non-finite loss or gradient leaves the
-    sample's parameters where they were, as the loop stops there; but its graph then holds NaN, which a
-    backward pass would carry into ``theta``'s gradient: the trainer reruns such a meta-batch in the loop).
+    step ``(B, steps)``, whether that step was taken ``(B, steps)``, and the primary loss at ``theta`` ``(B,)``
+    with ``at_start`` (zeros without it). A non-finite loss or gradient leaves the sample's parameters where
+    they were, as the loop stops there; but its graph then holds NaN, which a backward pass would carry into
+    ``theta``'s gradient: the trainer reruns such a meta-batch in the loop.
     Differentiable back to ``theta`` (the model's parameters), through the inner steps unless ``first_order``.
     """
     named = dict(model.named_parameters())

@@ -194,6 +194,7 @@ class MetaAuxTrainer:
                 self.inner.model_views)  # validates the whole batch once
         B, steps = batch["imgs"].shape[0], self.inner.steps
         named = dict(self.model.named_parameters())
+        theta = {k: named[k] for k in self.param_names}
         inner_sums, inner_counts = [0.0] * steps, [0] * steps
         primary_total, start_total, skipped_inner, skipped_outer = 0.0, 0.0, 0, 0
         w = self.primary_at_start
@@ -218,7 +219,7 @@ class MetaAuxTrainer:
                 task = with_shared_prefix(task, split)
             loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
                              rule=self.inner.step_rule, max_step=self.inner.max_step)
-            phi = {k: named[k] for k in self.param_names}
+            phi = theta
             for k in range(steps):
                 new, loss, status = loop.step(phi, create_graph=not self.first_order)
                 if not math.isnan(loss):
@@ -229,7 +230,7 @@ class MetaAuxTrainer:
                     break
                 phi = new
             primary = self.primary_loss(loop.outputs(phi), sample)
-            at_theta = self.primary_loss(loop.outputs({k: named[k] for k in self.param_names}), sample) if w else None
+            at_theta = self.primary_loss(loop.outputs(theta), sample) if w else None
             outer = primary + w * at_theta if w else primary
             if not bool(torch.isfinite(outer)):
                 skipped_outer += 1
