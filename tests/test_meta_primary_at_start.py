@@ -9,7 +9,7 @@ import torch
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
 
-from .test_meta_vectorized import LAST, _batch, _model
+from .test_meta_vectorized import LAST, _batch, _model, cli_base
 
 
 def _grads(model, batch, vectorize, w, **kw):
@@ -64,12 +64,7 @@ def test_bad_weight_is_refused_by_name(w):
 def test_meta_train_option_is_recorded_saved_and_changes_the_run(tmp_path):
     from mvstta.cli import main
 
-    data = tmp_path / "train"
-    assert main(["synth", "--out", str(data), "--presets", "train", "--scenes", "1", "--views", "4", "--size", "32",
-                 "64", "--seed", "10"]) == 0
-    base = tmp_path / "base"
-    common = ["--data", str(data), "--views", "3", "--num-depth", "16", "--batch-size", "2"]
-    assert main(["train", *common, "--out", str(base), "--iters", "1", "--backbone", "casmvsnet-cpu"]) == 0
+    common, base = cli_base(tmp_path)
     runs = {}
     for flag in ([], ["--primary-at-start", "1"]):
         out = tmp_path / ("start" if flag else "paper")

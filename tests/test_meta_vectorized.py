@@ -153,9 +153,9 @@ def test_what_vmap_cannot_run_falls_back_to_the_loop_with_one_warning():
         torch.testing.assert_close(vec[k], loop[k], rtol=1e-9, atol=1e-12)
 
 
-def test_meta_train_vectorize_option_is_recorded_and_trains(tmp_path):
-    import json
-
+def cli_base(tmp_path):
+    """A one-scene training set and a CasMVSNet-cpu trained on it for one iteration, for ``mvstta meta-train``
+    tests: ``(the options every command shares, the trained model.pt)``."""
     from mvstta.cli import main
 
     data = tmp_path / "train"
@@ -164,6 +164,15 @@ def test_meta_train_vectorize_option_is_recorded_and_trains(tmp_path):
     base = tmp_path / "base"
     common = ["--data", str(data), "--views", "3", "--num-depth", "16", "--batch-size", "2"]
     assert main(["train", *common, "--out", str(base), "--iters", "1", "--backbone", "casmvsnet-cpu"]) == 0
+    return common, base
+
+
+def test_meta_train_vectorize_option_is_recorded_and_trains(tmp_path):
+    import json
+
+    from mvstta.cli import main
+
+    common, base = cli_base(tmp_path)
     runs = {}
     for flag in ([], ["--vectorize"]):
         out = tmp_path / ("vec" if flag else "loop")
