@@ -68,6 +68,10 @@ class TTAConfig:
             from the parameters the previous one left; its later calls predict with those parameters at the
             cost of plain inference (no step, no loss); a new scene starts again from ``theta``. ``None``:
             every call adapts. (Test-time only.)
+        onednn_backward: on the CPU, the adaptation steps' backward passes through one-sample, stride-1
+            ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward
+            pass stays PyTorch's own (plain inference and the prediction's convolutions equal to the bit), the
+            gradients equal to float rounding. ``False``: PyTorch's backward. (Test-time only.)
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -97,6 +101,7 @@ class TTAConfig:
     photo_stages: list[str] | None = None
     adapt_scale: float = 1.0
     scene_samples: int | None = None
+    onednn_backward: bool = False
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -155,6 +160,8 @@ class TTAConfig:
         if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
             raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
         self.adapt_scale = float(self.adapt_scale)
+        if not isinstance(self.onednn_backward, bool):
+            raise ValueError(f"onednn_backward must be True or False, got {self.onednn_backward!r}")
         if self.scene_samples is not None:
             if not _is_int(self.scene_samples) or self.scene_samples < 1:
                 raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")

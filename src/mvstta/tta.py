@@ -34,6 +34,7 @@ from ._inner_loop import (
     with_photo_stages,
     with_shared_prefix,
 )
+from ._onednn_backward import onednn_backward
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
@@ -296,7 +297,8 @@ class TTAWrapper(nn.Module):
         """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
         the last step, else ``None`` for what the caller must compute."""
         c = self.config
-        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes:
+        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes, \
+                onednn_backward(self.model, c.onednn_backward):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph

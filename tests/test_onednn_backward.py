@@ -1,0 +1,109 @@
+"""TTAConfig(onednn_backward=True): inside an adapting call, the eligible nn.Conv3d layers keep PyTorch's forward
+pass to the bit and differentiate through oneDNN convolutions, with the gradients of PyTorch's own path; outside
+it (and after an error) every layer is as it was."""
+
+import pytest
+import torch
+from torch import nn
+from torch.profiler import profile
+
+from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta._onednn_backward import onednn_backward
+from mvstta.adapters import CascadeAdapter
+from mvstta.data.synthetic import textured_plane_scene
+from mvstta.models import CasMVSNet
+
+
+def _ops(fn) -> set[str]:
+    return set(_counts(fn))
+
+
+def _counts(fn) -> dict[str, int]:
+    with profile() as prof:
+        fn()
+    return {e.key: e.count for e in prof.key_averages()}
+
+
+def _run(conv, x):
+    y = conv(x)
+    gx, gw, gb = torch.autograd.grad((y.square() * torch.linspace(0, 1, y.numel()).view_as(y)).sum(),
+                                     [x, conv.weight, conv.bias])
+    return y.detach(), gx, gw, gb
+
+
+def test_forward_equal_to_the_bit_gradients_equal_to_rounding_backward_on_onednn():
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv3d(8, 4, 3, padding=1), nn.ReLU(), nn.Conv3d(4, 4, 3, padding=1))
+    conv = model[0]
+    x = torch.randn(1, 8, 8, 12, 16, requires_grad=True)  # 1 x 8 x 8 x 12 < 20,480: PyTorch's slow path
+    default = _run(conv, x)
+    with onednn_backward(model):
+        assert all("_conv_forward" in vars(m) for m in (model[0], model[2]))
+        ours = _run(conv, x)
+        with torch.no_grad():
+            assert torch.equal(conv(x), default[0])  # plain inference: the same convolution
+        ops = _ops(lambda: conv(x).sum().backward())
+    assert torch.equal(ours[0], default[0])
+    for a, b in zip(ours[1:], default[1:]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
+    assert "aten::slow_conv3d_forward" in ops and "aten::mkldnn_convolution" in ops
+    assert "aten::convolution_backward" not in ops
+    assert not any("_conv_forward" in vars(m) for m in model.modules())
+    assert "aten::convolution_backward" in _ops(lambda: conv(x).sum().backward())  # as before, outside
+
+
+def test_ineligible_layers_keep_pytorchs_backward_and_an_error_restores_every_layer():
+    strided = nn.Conv3d(4, 4, 3, stride=2, padding=1)
+    x = torch.randn(1, 4, 8, 8, 8, requires_grad=True)
+    with onednn_backward(strided):
+        assert "aten::convolution_backward" in _ops(lambda: strided(x).sum().backward())
+        double = nn.Conv3d(4, 4, 3, padding=1).double()
+        with onednn_backward(double):
+            assert "aten::convolution_backward" in _ops(lambda: double(x.double()).sum().backward())
+    with pytest.raises(RuntimeError, match="inside"), onednn_backward(strided):
+        raise RuntimeError("inside")
+    assert "_conv_forward" not in vars(strided)
+    with onednn_backward(strided, enabled=False):
+        assert "_conv_forward" not in vars(strided)
+
+
+def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
+    torch.manual_seed(0)
+    model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
+    s = textured_plane_scene(views=4, height=32, width=64, seed=3)
+    args = (s["imgs"] * 0.8, s["proj_matrices"], s["depth_values"])
+    outs, counts = {}, {}
+    for flag in (False, True):
+        config = TTAConfig(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
+        tta = TTAWrapper.from_config(model, config, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
+        counts[flag] = _counts(lambda t=tta, f=flag: outs.__setitem__(f, t(*args)))
+        assert not any("_conv_forward" in vars(m) for m in model.modules())
+    # each stride-1 3-D layer's backward pass became a kernel-gradient convolution (one more aten::conv3d), as
+    # many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
+    moved = counts[False]["aten::convolution_backward"] - counts[True]["aten::convolution_backward"]
+    assert moved > 0 and counts[True]["aten::conv3d"] - counts[False]["aten::conv3d"] == moved
+    assert counts[True]["aten::slow_conv3d_forward"] == counts[False]["aten::slow_conv3d_forward"]
+    plain, fast = outs[False], outs[True]
+    assert fast["tta"]["steps"] == plain["tta"]["steps"] >= 1
+    assert fast["tta"]["rejected"] == plain["tta"]["rejected"]
+    assert fast["tta"]["loss"] == pytest.approx(plain["tta"]["loss"], rel=1e-4)
+    torch.testing.assert_close(fast["depth"], plain["depth"], rtol=1e-4, atol=1e-3)
+
+
+def test_config_field_is_checked_and_read_back():
+    assert TTAConfig.from_dict(TTAConfig(onednn_backward=True).to_dict()).onednn_backward is True
+    assert TTAConfig().onednn_backward is False
+    with pytest.raises(ValueError, match="onednn_backward must be True or False, got 1"):
+        TTAConfig(onednn_backward=1)
+
+
+def test_eval_option_overrides_the_checkpoints_setting():
+    from mvstta.cli import build_parser
+    from mvstta.cli.evaluate import describe_settings, tta_settings
+
+    ckpt = {"tta": TTAConfig(steps=2).to_dict()}
+    argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
+    stored, sources = tta_settings(build_parser().parse_args(argv), ckpt)
+    assert stored.onednn_backward is False and sources["onednn_backward"] == "checkpoint"
+    on, sources = tta_settings(build_parser().parse_args([*argv, "--onednn-backward"]), ckpt)
+    assert on.onednn_backward is True and "onednn_backward=True (option)" in describe_settings(on, sources)
