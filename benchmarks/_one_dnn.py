@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from mvstta._onednn_backward import BackwardOnly, one_sample, stride1, stride1_conv3d
+from mvstta._onednn_backward import conv_forward, one_sample, stride1, stride1_conv3d
 
 BACKENDS = ["default", "oneDNN backward", "oneDNN forward", "oneDNN forward and backward"]
 _DEFAULT: list = []  # nn.Conv3d._conv_forward before use_backend replaced it
@@ -37,9 +37,7 @@ def _forward_and_backward(self: nn.Conv3d, input: Tensor, weight: Tensor, bias: 
 
 
 def _backward_only(self: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    if stride1(self, input, weight):
-        return BackwardOnly.apply(input.contiguous(), weight.contiguous(), bias, tuple(self.padding))
-    return _DEFAULT[0](self, input, weight, bias)
+    return conv_forward(self, input, weight, bias, _DEFAULT[0])  # the library's, falling back to PyTorch's
 
 
 def use_backend(name: str) -> None:

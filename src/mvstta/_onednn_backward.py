@@ -15,7 +15,7 @@ group, not ``vmap``-batched; every other convolution keeps PyTorch's dispatch.
 from __future__ import annotations
 
 import types
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
@@ -76,10 +76,13 @@ def stride1(conv: nn.Conv3d, x: Tensor, w: Tensor) -> bool:
             and conv.groups == 1 and all(p <= k - 1 for p, k in zip(conv.padding, w.shape[2:])))
 
 
-def _conv_forward(self: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    if stride1(self, input, weight):
-        return BackwardOnly.apply(input.contiguous(), weight.contiguous(), bias, tuple(self.padding))
-    return nn.Conv3d._conv_forward(self, input, weight, bias)
+def conv_forward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None,
+                 otherwise: Callable | None = None) -> Tensor:
+    """``nn.Conv3d._conv_forward`` with its backward pass on oneDNN where eligible; elsewhere ``otherwise``
+    (default: ``nn.Conv3d``'s own)."""
+    if stride1(conv, input, weight):
+        return BackwardOnly.apply(input.contiguous(), weight.contiguous(), bias, tuple(conv.padding))
+    return (otherwise or nn.Conv3d._conv_forward)(conv, input, weight, bias)
 
 
 @contextmanager
@@ -89,7 +92,7 @@ def onednn_backward(model: nn.Module, enabled: bool = True) -> Iterator[None]:
     patched = [m for m in model.modules() if enabled and isinstance(m, nn.Conv3d)
                and type(m)._conv_forward is nn.Conv3d._conv_forward and "_conv_forward" not in vars(m)]
     for m in patched:
-        m._conv_forward = types.MethodType(_conv_forward, m)
+        m._conv_forward = types.MethodType(conv_forward, m)
     try:
         yield
     finally:
