@@ -108,6 +108,14 @@ def time_parts(adapt: Callable, plain: Callable, batches: list, reps: int, clock
             "rejected": statistics.fmean(rejected)}
 
 
+def mean_parts(runs: list[dict]) -> dict:
+    """The per-sample means of several :func:`time_parts` results of one sample each (a piece missing from a run
+    took no time there)."""
+    keys = {k: sorted({p for r in runs for p in r[k]}) for k in ("ms", "calls")}
+    return {**{k: {p: statistics.fmean(r[k].get(p, 0.0) for r in runs) for p in ps} for k, ps in keys.items()},
+            **{k: statistics.fmean(r[k] for r in runs) for k in ("tta_ms", "plain_ms", "rejected")}}
+
+
 def child_parts(job: dict, setup, call, clock=time.perf_counter) -> dict:
     """:func:`time_parts` of the shipped setting with ``job["fields"]`` changed (``setup``/``call``:
     ``tta_cost._setup`` / ``_call``; ``clock``: seconds once the device is idle)."""

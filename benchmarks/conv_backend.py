@@ -18,7 +18,8 @@ backend order reversed on every other sample), `--reps` times: median and min-ma
 the repetitions, ratios of the medians. The same process then profiles one pass over the samples of plain
 inference and of the 3-step variant with each backend (`torch.profiler`, self CPU time per op) and compares each
 backend's outputs with the default's on the first repetition; a further process per size times the pieces of an
-adapting call of the 3-step variant in each backend (`_cost_parts.py`'s instrumentation).
+adapting call of the 3-step variant in each backend (`_cost_parts.py`'s instrumentation; `--reps` passes over
+the samples, each sample run by every backend in turn, the order reversed every other time).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ from _one_dnn import BACKENDS, use_backend  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [(96, 128), (224, 352)]
 PROFILED = ["plain", "shipped, steps=3, max_step=0.006"]
+#: the backend is this script's choice: the library's own option (``TTAConfig.onednn_backward``) stays off
+PYTORCH_DISPATCH = {"onednn_backward": False}
 
 
 # ------------------------------------------------------------------------------------------------ child side
@@ -58,7 +61,8 @@ def _profile(run) -> list[tuple[str, float]]:
 
 def child_time(job: dict) -> dict:
     model, tta, batches = tta_cost._setup(job)
-    wrappers = {name: _cost_parts.variant(model, tta, fields) for name, fields in SETTINGS.items()}
+    wrappers = {name: _cost_parts.variant(model, tta, {**fields, **PYTORCH_DISPATCH})
+                for name, fields in SETTINGS.items()}
 
     def call(mode: str, b: dict) -> dict:
         return tta_cost._call("plain" if mode == "plain" else "tta", model, wrappers.get(mode), b, job["views"])
@@ -108,7 +112,7 @@ def child_time(job: dict) -> dict:
 def child_parts(job: dict) -> dict:
     """The pieces of an adapting call of the 3-step variant in each backend (a process of its own)."""
     model, tta, batches = tta_cost._setup(job)
-    wrapper = _cost_parts.variant(model, tta, SETTINGS[PROFILED[1]])
+    wrapper = _cost_parts.variant(model, tta, {**SETTINGS[PROFILED[1]], **PYTORCH_DISPATCH})
     adapt = lambda b: tta_cost._call("tta", model, wrapper, b, job["views"])  # noqa: E731
     plain = lambda b: tta_cost._call("plain", model, None, b, job["views"])  # noqa: E731
     for backend in BACKENDS:  # warm-up
@@ -116,12 +120,14 @@ def child_parts(job: dict) -> dict:
         for b in batches:
             adapt(b)
             plain(b)
-    parts = {}
-    for backend in BACKENDS:  # two passes over the samples each
-        use_backend(backend)
-        parts[backend] = _cost_parts.time_parts(adapt, plain, batches, 2)
+    runs: dict[str, list[dict]] = {backend: [] for backend in BACKENDS}
+    for rep in range(job["reps"]):  # sample by sample, every backend in turn (the order reversed every other time)
+        for i, b in enumerate(batches):
+            for backend in BACKENDS[::-1] if (rep * len(batches) + i) % 2 else BACKENDS:
+                use_backend(backend)
+                runs[backend].append(_cost_parts.time_parts(adapt, plain, [b], 1))
     use_backend("default")
-    return parts
+    return {backend: _cost_parts.mean_parts(r) for backend, r in runs.items()}
 
 
 # ----------------------------------------------------------------------------------------------- parent side
@@ -173,10 +179,10 @@ def write_page(args, results: dict) -> None:
             lines.append(f"| {mode} | {backend} | " + ", ".join(f"`{k}` {s:.0%}" for k, s in ops) + " |")
         if "parts" in r:
             lines += ["", f"The pieces of an adapting call of `{PROFILED[1]}` in each backend (`_cost_parts.py`'s "
-                      "instrumentation, in a process of its own, two passes over the samples, plain inference "
-                      "alternating; columns as in [cost_scaling.md](cost_scaling.md)'s parts table, the *setting* "
-                      "column naming the backend; cells: ms per sample, share of plain inference in that backend, "
-                      "calls per sample):", "",
+                      "instrumentation, in a process of its own, each sample run by every backend in turn, plain "
+                      "inference alternating; columns as in [cost_scaling.md](cost_scaling.md)'s parts table, the "
+                      "*setting* column naming the backend; cells: ms per sample, share of plain inference in that "
+                      "backend, calls per sample):", "",
                       *_cost_parts.parts_table({(f"{h}×{w}", k): v for k, v in r["parts"].items()})[len(
                           _cost_parts.PARTS) + 2:]]
         lines.append("")

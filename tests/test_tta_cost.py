@@ -249,6 +249,21 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
                       tta_module.TTAWrapper.__dict__["_predict"])
 
 
+def test_the_cost_benchmarks_pieces_of_single_samples_average_to_the_pieces_per_sample():
+    """conv_backend.py times every sample in each backend in turn (one time_parts result per sample); their mean
+    must be the per-sample mean of the pieces, a piece missing from a sample counting as no time there."""
+    parts = benchmark_module("_cost_parts")
+    one = {"ms": {"forward": 10.0, "backward": 4.0}, "calls": {"forward": 3, "backward": 2}, "tta_ms": 20.0,
+           "plain_ms": 5.0, "rejected": 0}
+    two = {"ms": {"forward": 14.0, "backward": 6.0, "predict": 8.0}, "calls": {"forward": 4, "backward": 2,
+                                                                              "predict": 1},
+           "tta_ms": 36.0, "plain_ms": 7.0, "rejected": 1}
+    assert parts.mean_parts([one, two]) == {
+        "ms": {"backward": 5.0, "forward": 12.0, "predict": 4.0}, "calls": {"backward": 2, "forward": 3.5,
+                                                                           "predict": 0.5},
+        "tta_ms": 28.0, "plain_ms": 6.0, "rejected": 0.5}
+
+
 def test_the_cost_benchmarks_cuda_page_is_written_from_its_cached_results_without_a_gpu(tmp_path, monkeypatch):
     """benchmarks/tta_cost.py --device cuda: a GPU run's results (one JSON per child, keeping the card's name) must
     write its page on a machine without a GPU, marked with the card and the command; the page of ``--device cuda``
