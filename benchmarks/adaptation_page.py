@@ -19,14 +19,15 @@ SHIFTED = PRESETS[1:]
 
 def describe(cfg) -> str:
     """A TTAConfig's adaptation in words, for a page: ``2 guarded steps, lr 0.01, all parameters, per-stage
-    photometric loss over 3 + 2 views``."""
+    photometric loss over 3 + 2 views`` (and whether the backward passes run on oneDNN)."""
     params = "all parameters" if cfg.params is None else f"parameters `{cfg.params}`"
     stages = cfg.photo_stages or []
     loss = ("per-stage photometric loss" if len(stages) > 1 else f"photometric loss of {stages[0]}'s depth"
             if stages else "photometric loss of the final depth")
     bound = f", each step at most {cfg.max_step:g} of its tensor's norm" if cfg.max_step is not None else ""
+    backward = ", the 3-D convolutions' backward passes on oneDNN" if cfg.onednn_backward else ""
     return (f"{cfg.steps} {'guarded' if cfg.guard else 'plain'} steps, lr {cfg.lr:g}{bound}, {params}, {loss} over "
-            f"{cfg.model_views} + {cfg.photo_views} views")
+            f"{cfg.model_views} + {cfg.photo_views} views{backward}")
 
 
 def setting_key(config) -> str:

@@ -58,6 +58,11 @@ FAMILIES = {
                                    "tensor's norm: the shipped bound's travel (6 x 0.003) in fewer steps",
                                    dict(**COARSE, steps=k, **COV, max_step=t), True)
        for k, t, mark in ((2, 0.009, "X-"), (3, 0.006, "p-"))},
+    **{f"coarse{k}-cov-cap{t:g}-onednn": (mark, f"coarse, {k} steps, the shipped guard, each step at most {t:g} of "
+                                          "its tensor's norm, the backward passes of the 3-D convolutions on oneDNN "
+                                          "(onednn_backward)",
+                                          dict(**COARSE, steps=k, **COV, max_step=t, onednn_backward=True), True)
+       for k, t, mark in ((6, 0.003, "*:"), (3, 0.006, "p:"))},
     **{f"cov-cap{t:g}": (mark, f"the shipped guard, each step at most {t:g} of its tensor's norm (max_step)",
                          dict(**COV, max_step=t), False)
        for t, mark in ((0.01, "P-"), (0.003, "*-"))},

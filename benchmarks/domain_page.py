@@ -141,10 +141,19 @@ def plot(path: Path, results: dict, models: list[str], cells: list[tuple[str, fl
 
     cols = min(len(models), 2)
     rows = -(-len(models) // cols)
-    legend = 0.5 if cols > 1 else 0.8  # inches for the legend (one panel: a family's legend in two lines)
+    families = list(dict.fromkeys(f for f, _ in cells))
+    handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
+    styles = {FAMILIES[f][:2] for f in families  # the families with a point on some panel
+              if any(("test", m, f, a) in results for m in models for g, a in cells if g == f)}
+    wrap = 48 if cols == 1 else 200
+    handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=textwrap.fill(label, wrap))
+                for st, label in sorted(styles)]
+    # inches for the legend: one row of single lines under several panels; under one panel the families' wrapped
+    # labels stacked in the second column (about 0.12 inch a line at 7 points, with a gap between entries)
+    legend = 0.5 if cols > 1 else 0.2 + 0.12 * max(
+        len(DOMAIN_COLOURS), sum(h.get_label().count("\n") + 1.4 for h in handles[len(DOMAIN_COLOURS):]))
     height = 3.6 * rows + legend + 0.1
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, height), squeeze=False)
-    families = list(dict.fromkeys(f for f, _ in cells))
     alphas = [a for _, a in cells]
     for ax, m in zip(axes.flat, models):
         none = results[("test", m, "none", None)]
@@ -163,12 +172,6 @@ def plot(path: Path, results: dict, models: list[str], cells: list[tuple[str, fl
         ax.set_title(TITLES[m], fontsize=9)
     for ax in list(axes.flat)[len(models):]:
         ax.set_visible(False)
-    handles = [Line2D([], [], color=c, label=d) for d, c in DOMAIN_COLOURS.items()]
-    styles = {FAMILIES[f][:2] for f in families  # the families with a point on some panel
-              if any(("test", m, f, a) in results for m in models for g, a in cells if g == f)}
-    wrap = 48 if cols == 1 else 200
-    handles += [Line2D([], [], color="gray", ls=st[1:], marker=st[0], label=textwrap.fill(label, wrap))
-                for st, label in sorted(styles)]
     fig.legend(handles=handles, loc="lower center", ncol=3 if cols > 1 else 2, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, legend / height, 1, 1))
     fig.savefig(path, dpi=100)

@@ -2,7 +2,8 @@
 Writes docs/speed.md.
 
     python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6]
-        [--shipped [--variants steps=4 adapt_scale=0.7 ...]] [--compile] [--ship]
+        [--shipped [--variants steps=4 adapt_scale=0.7 onednn_backward=True ...]] [--compile] [--ship]
+        [--out docs/speed.md] [--discussion benchmarks/speed_discussion.md] [--title TITLE]
 
 For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
 ``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0) each
@@ -15,7 +16,8 @@ plain inference in a pass of its own, ``--variants`` that setting with some fiel
 and a candidate of the choice). The setting is chosen on the validation scenes: the cheapest whose
 gain in mean rel is at least 90 % of full-resolution adaptation's at every size; ``--ship`` stores it in the shipped
 meta checkpoint, per sample (its guard and views unchanged). Per-sample results are cached in WORK, so
-an interrupted run continues.
+an interrupted run continues. ``--out``, ``--discussion`` and ``--title`` write a page of some settings on its own
+(with ``--coarse-steps`` given no values, no coarse rows).
 """
 
 from __future__ import annotations
@@ -55,9 +57,9 @@ def make_data(work: Path, size: tuple[int, int]) -> Path:
 
 
 #: full-resolution adaptation, the reference whose gain the cheaper settings keep a fraction of: what the shipped
-#: meta checkpoint carried before this script's --ship (its guard is the checkpoint's)
+#: meta checkpoint carried before this script's --ship (its guard is the checkpoint's), on PyTorch's dispatch
 FULL = {"steps": 2, "lr": 0.01, "max_step": None, "params": None, "photo_stages": ["stage1", "stage2", "stage3"],
-        "adapt_scale": 1.0}
+        "adapt_scale": 1.0, "onednn_backward": False}
 
 #: the last regulariser only, scored on the final depth: the setting the prefix split can serve (features and
 #: stages 1-2 computed once per sample), with and without the split
@@ -226,6 +228,9 @@ def main() -> None:
     ap.add_argument("--coarse-steps", nargs="*", type=int, default=[2, 4, 6],
                     help="step counts of the coarse-stage settings")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "speed.md")
+    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "speed_discussion.md",
+                    help="the reading appended to the page")
+    ap.add_argument("--title", default="What adaptation costs")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile of the model (minutes)")
     ap.add_argument("--ship", action="store_true", help="store the chosen setting in the shipped meta checkpoint")
     ap.add_argument("--shipped", action="store_true",

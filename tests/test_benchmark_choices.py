@@ -71,3 +71,30 @@ def test_speed_rule_takes_the_cheapest_setting_keeping_90_percent_of_the_full_ga
     # nothing keeps 90 %: full resolution
     assert speed.choose([small, large], ["1", "0.5"]) == "1"
     assert speed.time_ratio(large, "coarse 2") == pytest.approx(2.0)
+
+
+def test_speed_variant_names_give_the_fields_they_change_with_their_types():
+    page = benchmark_module("speed_page")
+    assert page.overrides("shipped") == {}
+    assert page.overrides("shipped, steps=3, max_step=0.006, onednn_backward=True") == {
+        "steps": 3, "max_step": 0.006, "onednn_backward": True}
+    assert page.overrides("shipped, onednn_backward=False") == {"onednn_backward": False}
+    assert page.overrides(r"shipped, params=^cost_regularization\.0\.prob\.") == {
+        "params": r"^cost_regularization\.0\.prob\."}
+    # the parsed variant is a valid TTAConfig: a boolean field given as text would be refused
+    from mvstta import TTAConfig
+
+    assert TTAConfig(**page.overrides("shipped, onednn_backward=True")).onednn_backward is True
+
+
+def test_a_settings_words_say_where_its_backward_passes_run():
+    from mvstta import TTAConfig
+
+    page = benchmark_module("adaptation_page")
+    cfg = TTAConfig(steps=3, lr=1.0, max_step=0.006, params=r"^cost_regularization\.0\.", photo_stages=["stage1"],
+                    model_views=3, photo_views=2)
+    words = ("3 guarded steps, lr 1, each step at most 0.006 of its tensor's norm, parameters "
+             r"`^cost_regularization\.0\.`, photometric loss of stage1's depth over 3 + 2 views")
+    assert page.describe(cfg) == words
+    assert page.describe(TTAConfig(**{**cfg.to_dict(), "onednn_backward": True})) == (
+        words + ", the 3-D convolutions' backward passes on oneDNN")
