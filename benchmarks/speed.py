@@ -250,12 +250,14 @@ def main() -> None:
     names += variants
     # a shipped pass is cached under its setting: a re-shipped checkpoint is timed again, never read from another's
     keys = {n: key(n) for n in (["shipped"] if args.shipped else []) + variants}
+    # the main pass is cached under its scales and coarse step counts: a run with other rows never reads it
+    main_key = f"scales{'-'.join(f'{s:g}' for s in args.scales)}_coarse{'-'.join(map(str, args.coarse_steps))}"
     results = {}
     for size in sizes:
         root = make_data(args.work, size)
         for split in SPLITS:
             results[size, split] = {p: run_preset(root, args.work / f"{size[0]}x{size[1]}" / "runs" / split
-                                                  / f"{p}.json", split, p, args.scales, args.coarse_steps)
+                                                  / f"{p}.{main_key}.json", split, p, args.scales, args.coarse_steps)
                                     for p in SHIFTED}
             for n, k in keys.items():
                 for p in SHIFTED:

@@ -114,8 +114,8 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
         f"{datetime.date.today()}, {platform.machine()}, 2 CPU cores (`torch.set_num_threads(2)`), torch "
         f"{torch.__version__}, {minutes:.0f} min of timed calls. Model: the shipped "
         f"meta-trained CasMVSNet-cpu; full-resolution adaptation: {describe(cfg)} (the checkpoint's guard; "
-        "what it carried until `--ship` stored the setting chosen here), "
-        "`adapt_scale` varied; "
+        "what it carried until `--ship` stored the setting chosen here)"
+        + (", `adapt_scale` varied; " if len(args.scales) > 1 else "; ")
         + ("the same settings with only stage 1's regulariser adapting, scored on stage 1's "
            "depth (`params='^cost_regularization\\.0\\.'`, `photo_stages=['stage1']`: *coarse*, with "
            f"{', '.join(map(str, args.coarse_steps))} steps; the steps stop after stage 1, the prediction runs the "
@@ -131,9 +131,9 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
         "test scenes (seeds 3000+) per domain, reference view 0, rendered at each size. Every sample runs the "
         "plain model and then each setting, one after the other, so *time / plain* is a ratio measured side by "
         "side (sum of seconds over the same samples). Intervals: 95 % bootstrap over scenes of the paired "
-        "change against the plain model. The setting is chosen on the validation scenes among the scales"
-        + (", the coarse settings, the shipped setting and its variants" if args.shipped and args.variants
-           else " and the coarse settings")
+        "change against the plain model. The setting is chosen on the validation scenes among "
+        + ", ".join(["the scales"] + (["the coarse settings"] if args.coarse_steps else [])
+                    + (["the shipped setting and its variants"] if args.shipped and args.variants else []))
         + " (the cheapest whose gain is at least 90 % of full-resolution adaptation's at every size).",
         "",
     ]
