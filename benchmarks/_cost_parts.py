@@ -26,8 +26,10 @@ PARTS = [
     ("update", "updates", "the parameter updates, one per candidate"),
     ("predict", "prediction", "the prediction: stages 2 and 3 after the kept last candidate's stage 1"),
 ]
-#: the settings the table times: the shipped setting, and the shipped setting with these fields changed
-SETTINGS = {"shipped": {}, "shipped, steps=3, max_step=0.006": {"steps": 3, "max_step": 0.006},
+#: the settings the table times: the shipped setting, and the shipped setting with these fields changed (without
+#: its oneDNN backward passes; the previous shipped setting's 6 steps of 0.003; a cheaper 2 steps of 0.009)
+SETTINGS = {"shipped": {}, "shipped, onednn_backward=False": {"onednn_backward": False},
+            "shipped, steps=6, max_step=0.003": {"steps": 6, "max_step": 0.003},
             "shipped, steps=2, max_step=0.009": {"steps": 2, "max_step": 0.009}}
 
 

@@ -8,7 +8,8 @@ channels to its unfold-based convolution (`aten::slow_conv3d_forward`, and `aten
 path) instead of oneDNN (`aten::mkldnn_convolution`): its heuristic takes oneDNN for one sample only when kernels
 are wider than 3 or when batch × channels × the first two spatial sizes exceed 20,480. This script times the
 shipped meta-trained CasMVSNet-cpu, plain and adapting with the settings of `_cost_parts.SETTINGS` (the shipped one
-and two cheaper variants of it), with every `nn.Conv3d` dispatched by each backend of `_one_dnn.BACKENDS`
+and variants of it; those that differ only in `onednn_backward`, which this script pins off, once), with every
+`nn.Conv3d` dispatched by each backend of `_one_dnn.BACKENDS`
 (*default*: PyTorch's dispatch; *oneDNN backward*: PyTorch's forward passes, the stride-1 convolutions'
 backward passes on oneDNN; *oneDNN forward*: forward passes on oneDNN; *oneDNN forward and backward*: the
 stride-1 convolutions' backward passes too; the transposed convolutions stay on PyTorch's path in all three), at
@@ -16,9 +17,9 @@ stride-1 convolutions' backward passes too; the transposed convolutions stay on 
 for the loss). One process per size; every sample runs each mode with each backend, one after the other (the
 backend order reversed on every other sample), `--reps` times: median and min-max of the seconds per sample over
 the repetitions, ratios of the medians. The same process then profiles one pass over the samples of plain
-inference and of the 3-step variant with each backend (`torch.profiler`, self CPU time per op) and compares each
+inference and of the shipped setting with each backend (`torch.profiler`, self CPU time per op) and compares each
 backend's outputs with the default's on the first repetition; a further process per size times the pieces of an
-adapting call of the 3-step variant in each backend (`_cost_parts.py`'s instrumentation; `--reps` passes over
+adapting call of the shipped setting in each backend (`_cost_parts.py`'s instrumentation; `--reps` passes over
 the samples, each sample run by every backend in turn, the order reversed every other time).
 """
 
@@ -42,9 +43,14 @@ from _one_dnn import BACKENDS, use_backend  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [(96, 128), (224, 352)]
-PROFILED = ["plain", "shipped, steps=3, max_step=0.006"]
+PROFILED = ["plain", "shipped"]
 #: the backend is this script's choice: the library's own option (``TTAConfig.onednn_backward``) stays off
 PYTORCH_DISPATCH = {"onednn_backward": False}
+#: ``_cost_parts.SETTINGS`` as this script runs them (the option pinned off), each distinct setting once
+RUN: dict[str, dict] = {}
+for _name, _fields in SETTINGS.items():
+    if {**_fields, **PYTORCH_DISPATCH} not in RUN.values():
+        RUN[_name] = {**_fields, **PYTORCH_DISPATCH}
 
 
 # ------------------------------------------------------------------------------------------------ child side
@@ -61,8 +67,7 @@ def _profile(run) -> list[tuple[str, float]]:
 
 def child_time(job: dict) -> dict:
     model, tta, batches = tta_cost._setup(job)
-    wrappers = {name: _cost_parts.variant(model, tta, {**fields, **PYTORCH_DISPATCH})
-                for name, fields in SETTINGS.items()}
+    wrappers = {name: _cost_parts.variant(model, tta, fields) for name, fields in RUN.items()}
 
     def call(mode: str, b: dict) -> dict:
         return tta_cost._call("plain" if mode == "plain" else "tta", model, wrappers.get(mode), b, job["views"])
@@ -110,9 +115,9 @@ def child_time(job: dict) -> dict:
 
 
 def child_parts(job: dict) -> dict:
-    """The pieces of an adapting call of the 3-step variant in each backend (a process of its own)."""
+    """The pieces of an adapting call of the shipped setting in each backend (a process of its own)."""
     model, tta, batches = tta_cost._setup(job)
-    wrapper = _cost_parts.variant(model, tta, {**SETTINGS[PROFILED[1]], **PYTORCH_DISPATCH})
+    wrapper = _cost_parts.variant(model, tta, RUN[PROFILED[1]])
     adapt = lambda b: tta_cost._call("tta", model, wrapper, b, job["views"])  # noqa: E731
     plain = lambda b: tta_cost._call("plain", model, None, b, job["views"])  # noqa: E731
     for backend in BACKENDS:  # warm-up
@@ -143,11 +148,10 @@ def main() -> None:
     for size in SIZES:
         job = {"backbone": "casmvsnet-cpu", "views": 3, "data": str(tta_cost.data_dir(args.work, size)),
                "reps": args.reps}
-        results[size] = tta_cost.run_child(job, args.work / "runs" / f"conv_backend_{size[0]}x{size[1]}.json",
-                                           script=__file__)
+        key = f"{size[0]}x{size[1]}_{tta_cost.shipped_key()}"  # rows of one shipped setting, never another's
+        results[size] = tta_cost.run_child(job, args.work / "runs" / f"conv_backend_{key}.json", script=__file__)
         results[size]["parts"] = tta_cost.run_child(
-            {**job, "kind": "parts"}, args.work / "runs" / f"conv_backend_parts_{size[0]}x{size[1]}.json",
-            script=__file__)
+            {**job, "kind": "parts"}, args.work / "runs" / f"conv_backend_parts_{key}.json", script=__file__)
     write_page(args, results)
 
 

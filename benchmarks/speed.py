@@ -150,10 +150,11 @@ def run_preset(root: Path, cache: Path, split: str, preset: str, scales: list[fl
 def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "shipped") -> list[dict]:
     """Per sample: the plain model and the shipped meta checkpoint's own per-sample setting (``name``
     ``"shipped"``) or a variant of it (``"shipped, steps=4"``: :func:`~speed_page.overrides`), one after the
-    other (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached)."""
-    if cache.is_file():
-        return json.loads(cache.read_text())
+    other (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached
+    under the setting, so a pass run under another name of the same setting is read back under ``name``)."""
     shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
+    if cache.is_file():
+        return renamed(json.loads(cache.read_text()), name, shipped.config.to_dict())
     rows = []
     for batch, gt, mask in reference_views(root / split, preset, shipped.config.photo_views):
         t0 = time.perf_counter()
@@ -171,6 +172,19 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
     print(f"  {cache.parents[2].name} {split} {preset} {name}: "
           f"{statistics.fmean(r[name]['rel'] for r in rows):.3f}", flush=True)
     return rows
+
+
+def renamed(rows: list[dict], name: str, config: dict) -> list[dict]:
+    """A shipped pass's cached rows (``{"scene": ..., NAME: result}``) under ``name``; the result must have been
+    measured with ``config``."""
+    out = []
+    for r in rows:
+        (result,) = [v for k, v in r.items() if k != "scene"]
+        if result["config"] != config:
+            raise ValueError(f"cached shipped pass of scene {r['scene']} was measured with {result['config']}, "
+                             f"not {config}")
+        out.append({"scene": r["scene"], name: result})
+    return out
 
 
 def shipped_config(name: str = "shipped"):

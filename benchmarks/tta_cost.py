@@ -19,9 +19,10 @@ supervised iteration of the same batch; the shipped recipe vectorised also with 
 N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, with the cascade's
 prefix levers off (`_prefix_levers`), with the guard's covered share from a warp of its own (`_coverage_warp`) and
 with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes:
-for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and two
-cheaper variants of it (`_cost_parts.SETTINGS`), each piece of the adapting call timed inside it, in a process per
-row (`_cost_parts.py`).
+for CasMVSNet-cpu (N = 3) at 96x128 and 224x352, the shipped setting and variants of it
+(`_cost_parts.SETTINGS`), each piece of the adapting call timed inside it, in a process per row (`_cost_parts.py`).
+The processes that run the shipped checkpoint's setting are cached under that setting (`setting_key`): a
+re-shipped checkpoint is measured again.
 
 ``--device cuda`` runs the same measurements on a GPU (every timing waits for the device; memory is the GPU's
 allocations) and writes docs/cost_scaling_cuda.md; ``benchmarks/gpu_rows.sh`` is that run prepared for a lent
@@ -246,9 +247,19 @@ def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
     return out
 
 
+def shipped_key() -> str:
+    """The shipped meta checkpoint's per-sample setting as a cache key: rows measured with one shipped setting are
+    never read back for another."""
+    from adaptation_page import setting_key
+
+    from mvstta import TTAWrapper
+
+    return setting_key(TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config)
+
+
 def parts_cache(size: tuple[int, int], setting: str) -> str:
-    """The cache file's name of a parts child."""
-    return f"parts_{size[0]}x{size[1]}_{setting.replace(' ', '').replace(',', '_')}.json"
+    """The cache file's name of a parts child (of the shipped setting now, ``setting`` naming a variant of it)."""
+    return f"parts_{size[0]}x{size[1]}_{shipped_key()}_{setting.replace(' ', '').replace(',', '_')}.json"
 
 
 def med(v: list[float]) -> str:
@@ -288,7 +299,7 @@ def main() -> None:
     rows = []
     for backbone, size, views in CONFIGS if "time" in args.sections else []:
         d = str(data_dir(args.work, size))
-        key = f"{backbone}_{size[0]}x{size[1]}_N{views}"
+        key = f"{backbone}_{size[0]}x{size[1]}_N{views}" + (f"_{shipped_key()}" if backbone == "casmvsnet-cpu" else "")
         job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps,
                "kornia": backbone == "casmvsnet-cpu" and views == 3, "device": args.device}
         t = run_child({**job, "kind": "time"}, runs / f"time_{key}.json")

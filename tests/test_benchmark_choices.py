@@ -98,3 +98,12 @@ def test_a_settings_words_say_where_its_backward_passes_run():
     assert page.describe(cfg) == words
     assert page.describe(TTAConfig(**{**cfg.to_dict(), "onednn_backward": True})) == (
         words + ", the 3-D convolutions' backward passes on oneDNN")
+
+
+def test_a_cached_shipped_pass_is_read_back_under_the_name_asked_for_and_only_for_its_own_setting():
+    speed = benchmark_module("speed")
+    cfg = {"steps": 3, "max_step": 0.006}
+    rows = [{"scene": "noisy_0", "shipped, steps=3": {"rel": 1.0, "config": cfg}}]
+    assert speed.renamed(rows, "shipped", cfg) == [{"scene": "noisy_0", "shipped": {"rel": 1.0, "config": cfg}}]
+    with pytest.raises(ValueError, match="noisy_0.*measured with"):
+        speed.renamed(rows, "shipped", {**cfg, "steps": 6})

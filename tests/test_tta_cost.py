@@ -291,3 +291,16 @@ def test_the_cost_benchmarks_cuda_page_is_written_from_its_cached_results_withou
     assert text.count("| 25.0 (2.50×) |") == len(tc.PARTS_SIZES) * len(parts.SETTINGS)
     monkeypatch.setattr(sys, "argv", ["tta_cost.py", "--device", "cuda"])
     assert tc.cost_args(tc.__doc__, 3, "cost_scaling.md", ("time", "parts", "meta")).out.name == "cost_scaling_cuda.md"
+
+
+def test_the_cost_benchmarks_cache_the_shipped_settings_rows_under_that_setting(monkeypatch):
+    """A re-shipped checkpoint is measured again: the parts cache's name changes with the shipped setting."""
+    from mvstta import TTAConfig, TTAWrapper
+
+    tc = benchmark_module("tta_cost")
+    names = []
+    for steps in (6, 3):
+        monkeypatch.setattr(TTAWrapper, "from_checkpoint",
+                            classmethod(lambda cls, *a, s=steps, **k: type("W", (), {"config": TTAConfig(steps=s)})))
+        names.append(tc.parts_cache((96, 128), "shipped"))
+    assert names[0] != names[1] and all(n.startswith("parts_96x128_") and n.endswith("_shipped.json") for n in names)

@@ -179,7 +179,7 @@ class TTAWrapper(nn.Module):
         Example:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
             >>> tta.config.steps, tta.config.guard
-            (6, True)
+            (3, True)
         """
         from .models.registry import get_backbone, load_checkpoint, tta_config
 
