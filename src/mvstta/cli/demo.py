@@ -101,8 +101,9 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"\nbaseline: supervised CasMVSNet (CPU size); MVS-TTA: meta-trained, {tta_cfg.steps} adaptation "
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
-          + ". One scene: see docs/adaptation_domains_fresh.md and "
-          "docs/scene_adaptation.md for the measured effect and its spread.")
+          + (", backward passes on oneDNN" if tta_cfg.onednn_backward else "")
+          + ". One scene: see docs/adaptation_domains_onednn.md and "
+          "docs/scene_adaptation.md for the measured effect and its spread, docs/speed.md for the cost.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
