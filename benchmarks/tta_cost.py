@@ -127,7 +127,7 @@ def _setup(job: dict):
 
     if job["backbone"] == "casmvsnet-cpu":
         model, _ = load_checkpoint("casmvsnet-cpu-meta", map_location=_device(job))
-        cfg = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
+        cfg = shipped_config()
         cfg = TTAConfig.from_dict(cfg.to_dict(), model_views=job["views"])
         tta = TTAWrapper.from_config(model, cfg)
         data = {"num_depth": 192}
@@ -247,19 +247,26 @@ def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
     return out
 
 
-def shipped_key() -> str:
-    """The shipped meta checkpoint's per-sample setting as a cache key: rows measured with one shipped setting are
-    never read back for another."""
-    from adaptation_page import setting_key
-
+def shipped_config():
+    """The shipped meta checkpoint's per-sample setting (a ``TTAConfig``): what the CasMVSNet-cpu rows adapt with."""
     from mvstta import TTAWrapper
 
-    return setting_key(TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config)
+    return TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
 
 
-def parts_cache(size: tuple[int, int], setting: str) -> str:
-    """The cache file's name of a parts child (of the shipped setting now, ``setting`` naming a variant of it)."""
-    return f"parts_{size[0]}x{size[1]}_{shipped_key()}_{setting.replace(' ', '').replace(',', '_')}.json"
+def shipped_key() -> str:
+    """:func:`shipped_config` as a cache key: rows measured with one shipped setting are never read back for
+    another."""
+    from adaptation_page import setting_key
+
+    return setting_key(shipped_config())
+
+
+def parts_cache(size: tuple[int, int], setting: str, key: str | None = None) -> str:
+    """The cache file's name of a parts child (of the shipped setting now, whose :func:`shipped_key` is ``key``,
+    computed when not given; ``setting`` names a variant of it)."""
+    key = shipped_key() if key is None else key
+    return f"parts_{size[0]}x{size[1]}_{key}_{setting.replace(' ', '').replace(',', '_')}.json"
 
 
 def med(v: list[float]) -> str:
@@ -296,10 +303,11 @@ def main() -> None:
         print(json.dumps(children[job["kind"]](job)))
         return
     runs = args.work / ("runs" if args.device == "cpu" else f"runs_{args.device}")
+    shipped = shipped_key()
     rows = []
     for backbone, size, views in CONFIGS if "time" in args.sections else []:
         d = str(data_dir(args.work, size))
-        key = f"{backbone}_{size[0]}x{size[1]}_N{views}" + (f"_{shipped_key()}" if backbone == "casmvsnet-cpu" else "")
+        key = f"{backbone}_{size[0]}x{size[1]}_N{views}" + (f"_{shipped}" if backbone == "casmvsnet-cpu" else "")
         job = {"backbone": backbone, "size": list(size), "views": views, "data": d, "reps": args.reps,
                "kornia": backbone == "casmvsnet-cpu" and views == 3, "device": args.device}
         t = run_child({**job, "kind": "time"}, runs / f"time_{key}.json")
@@ -311,7 +319,7 @@ def main() -> None:
         for setting, fields in SETTINGS.items():
             job = {"kind": "parts", "backbone": "casmvsnet-cpu", "views": 3, "data": str(data_dir(args.work, size)),
                    "reps": args.reps, "fields": fields, "device": args.device}
-            parts[(f"{size[0]}×{size[1]}", setting)] = run_child(job, runs / parts_cache(size, setting))
+            parts[(f"{size[0]}×{size[1]}", setting)] = run_child(job, runs / parts_cache(size, setting, shipped))
     meta_data = str(data_dir(args.work, (96, 128)))
     meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2, "device": args.device},
                          runs / f"meta_{m.replace(' ', '_').replace(',', '')}.json")
@@ -322,9 +330,7 @@ def main() -> None:
 def write_page(args, rows, meta, parts) -> None:
     from adaptation_page import describe
 
-    from mvstta import TTAWrapper
-
-    cfg = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
+    cfg = shipped_config()
     threads = {r["threads"] for r in [r[3] for r in rows] + list(parts.values())}
     results = [r[3] for r in rows] + list(parts.values()) + list(meta.values())
     card = next((r["card"] for r in results if r.get("card")), None)
