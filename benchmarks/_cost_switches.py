@@ -3,6 +3,8 @@ back on, in this process only, so that a lever is timed beside the default in th
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 
 def _kornia_filters(on: bool) -> None:
     """The photometric loss's SSIM window and image gradients from kornia's convolutions (``on``) or from the
@@ -13,7 +15,8 @@ def _kornia_filters(on: bool) -> None:
     import mvstta.losses._stencils as stencils
     import mvstta.losses.photometric as photometric
 
-    photometric.ssim_map = (lambda a, b, window: ssim(a, b, window, max_val=1.0)) if on else stencils.ssim_map
+    photometric.ssim_map = (lambda a, b, window, first=None: ssim(a, b, window, max_val=1.0)) if on else \
+        stencils.ssim_map
     photometric.central_differences = (lambda x: spatial_gradient(x, mode="diff")) if on else \
         stencils.central_differences
 
@@ -46,10 +49,10 @@ def _coverage_warp(on: bool) -> None:
     if not _SCORED:
         _SCORED.append(inner.scored)
 
-    def separate(photo_loss, target, views, coverage):
+    def separate(photo_loss, target, views, coverage, static=None):
         if coverage is not None:
             coverage.append(inner.covered_share(target))
-        return _SCORED[0](photo_loss, target, views, None)
+        return _SCORED[0](photo_loss, target, views, None, static)
 
     inner.scored = separate if on else _SCORED[0]
 
@@ -82,6 +85,40 @@ def _small_op_levers(on: bool) -> None:
     functional.Modes.adapt = adapt if on else (lambda self: functional.set_adaptation_mode(self.model))
 
 
+_ONCE: list = []  # mvstta.tta.substituted, InnerLoop.outputs, _inner_loop._keeps_parts before _once_levers
+_PER_PASS: list[dict] = []  # the tensors that do not adapt, for every forward pass (the lever off)
+
+
+@contextmanager
+def _per_pass(model, tensors):
+    """In place of ``substituted``: nothing substituted for the call; every forward pass substitutes ``tensors``."""
+    _PER_PASS.append(dict(tensors))
+    try:
+        yield True
+    finally:
+        _PER_PASS.pop()
+
+
+def _once_levers(on: bool) -> None:
+    """The tensors that do not adapt substituted once per adapting call and the photometric loss's parts that the
+    depth cannot change computed once per sample (``on``: the default), or both at every forward pass and every
+    evaluation (the code before 2026-12-18), switched in this process. Either gives the same numbers to the last
+    bit."""
+    import mvstta._inner_loop as inner
+    import mvstta.tta as tta
+
+    if not _ONCE:
+        _ONCE.extend([tta.substituted, inner.InnerLoop.outputs, inner._keeps_parts])
+    substituted, outputs, keeps = _ONCE
+
+    def every_pass(self, params):
+        return outputs(self, {**_PER_PASS[-1], **params} if _PER_PASS else params)
+
+    tta.substituted = substituted if on else _per_pass
+    inner.InnerLoop.outputs = outputs if on else every_pass
+    inner._keeps_parts = keeps if on else (lambda photo_loss, target: False)
+
+
 def _test_levers(mode: str) -> None:
     """Every test-time lever as ``mode`` (a mode of ``tta_cost.py``'s N = 3 rows) names it: ``"tta"`` leaves them
     all as the library has them, ``"tta, kornia filters"`` switches kornia's filters on, ``"tta, ... off"`` or
@@ -90,3 +127,4 @@ def _test_levers(mode: str) -> None:
     _prefix_levers("prefix levers off" not in mode)
     _coverage_warp("coverage warp" in mode)
     _small_op_levers("small-op levers off" not in mode)
+    _once_levers("once-per-sample levers off" not in mode)

@@ -252,6 +252,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="*", default=[], metavar="FIELD=VALUE[,FIELD=VALUE]",
                     help="with --shipped: also the shipped setting with these TTAConfig fields changed, each in a "
                          "pass of its own and among the settings the choice is among (e.g. steps=4 adapt_scale=0.7)")
+    ap.add_argument("--repeat-shipped", type=int, default=0, metavar="R",
+                    help="with --shipped: time the shipped setting's pass R more times (how much a ratio moves from "
+                         "pass to pass)")
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
@@ -280,6 +283,9 @@ def main() -> None:
                     assert [r["scene"] for r in extra] == [r["scene"] for r in results[size, split][p]]
                     for r, e in zip(results[size, split][p], extra):
                         r[n] = e[n]
+    repeats = {(size, split): [shipped_ratio(args.work / f"{size[0]}x{size[1]}", size, split, r)
+                               for r in range(1, args.repeat_shipped + 1)]
+               for size in sizes for split in SPLITS} if args.shipped and args.repeat_shipped else {}
     candidates = names[1:1 + len(args.scales)] + coarse + (["shipped"] if args.variants else []) + variants
     chosen = choose([results[size, "val"] for size in sizes], candidates)
     compiled = None
@@ -287,11 +293,20 @@ def main() -> None:
         size = sizes[0]
         compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
                                         args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
-    write_page(args, sizes, names, results, chosen, compiled, reference().config, shipped_config())
+    write_page(args, sizes, names, results, chosen, compiled, reference().config, shipped_config(), repeats)
     if args.ship:  # per sample (per-scene settings were chosen for another setting: scene_adaptation.py --ship
         # chooses them again); the checkpoint's guard and views unchanged
         ship(CHECKPOINT, shipped_config(chosen) if chosen.startswith("shipped") else
              dataclasses.replace(shipped_config(), **{**FULL, **setting(chosen)}))
+
+
+def shipped_ratio(work: Path, size: tuple[int, int], split: str, rep: int) -> float:
+    """*time / plain* of a further pass ``rep`` of the shipped setting over every shifted domain of ``split``
+    (cached under its repetition)."""
+    rows = [r["shipped"] for p in SHIFTED
+            for r in run_shipped(work / "data", work / "runs" / split / f"{p}.shipped-{key('shipped')}.rep{rep}.json",
+                                 split, p)]
+    return sum(r["seconds"] for r in rows) / sum(r["plain_seconds"] for r in rows)
 
 
 def key(name: str) -> str:

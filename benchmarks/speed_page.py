@@ -103,8 +103,9 @@ def label(name: str) -> str:
 
 
 
-def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) -> None:
-    """docs/speed.md (``args.out``); ``cfg``: full-resolution adaptation's setting; ``shipped_cfg``: the shipped."""
+def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg, repeats=None) -> None:
+    """docs/speed.md (``args.out``); ``cfg``: full-resolution adaptation's setting; ``shipped_cfg``: the shipped;
+    ``repeats``: per (size, split) the shipped setting's *time / plain* in further passes."""
     minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs
                   for n in names) / 60
     lines = [
@@ -145,6 +146,8 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
             lines += table(rows, names, size, full) + [""]
     lines += [f"Chosen on validation: `{label(chosen)}`" + ("." if args.ship else " (stored in the shipped checkpoint "
               "only by `--ship`, which this run did not use).") , ""]
+    if repeats:
+        lines += repeat_table(results, repeats) + [""]
     if compiled is not None:
         (h, w), c = compiled
         lines += [f"**`torch.compile`** (`benchmarks/speed.py --compile`: the model compiled with inductor, static "
@@ -159,6 +162,23 @@ def write_page(args, sizes, names, results, chosen, compiled, cfg, shipped_cfg) 
     lines += ["Commands run for the data:", "", "```", *sorted(set(run_commands())), "```", ""]
     args.out.write_text("\n".join(lines))
     print(f"wrote {args.out}; chosen {label(chosen)}")
+
+
+def repeat_table(results, repeats) -> list[str]:
+    """Markdown lines: the shipped setting's *time / plain* in its pass above and in each further pass."""
+    n = len(next(iter(repeats.values())))
+    lines = [f"**The shipped setting's ratio from pass to pass** (`--repeat-shipped {n}`: its pass timed {n} more "
+             "times, one after another, each against plain inference on the same samples; the ratio's sum of "
+             "seconds over every shifted domain):", "",
+             "| size | scenes | time / plain, pass above | further passes | median (min–max) of all |",
+             "|---|---|---|---|---|"]
+    for (size, split), more in repeats.items():
+        first = time_ratio(results[size, split], "shipped")
+        every = sorted([first, *more])
+        lines.append(f"| {size[0]}×{size[1]} | {'test' if split == 'test' else 'validation'} | {first:.2f} | "
+                     + ", ".join(f"{r:.2f}" for r in more)
+                     + f" | {statistics.median(every):.2f} ({every[0]:.2f}–{every[-1]:.2f}) |")
+    return lines
 
 
 def run_commands() -> list[str]:

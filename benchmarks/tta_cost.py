@@ -77,6 +77,11 @@ TEST_LEVERS = {
     "tta, small-op levers off": "the update, the finiteness check of the gradients and the adaptation mode tensor "
     "by tensor and module by module instead of on every tensor at once (the same numbers to the last bit): the "
     "code before 2026-12-18 (`_small_op_levers`)",
+    "tta, once-per-sample levers off": "the tensors that do not adapt substituted at every forward pass instead of "
+    "once per adapting call, and the photometric loss's parts that the depth cannot change (the views at its "
+    "resolution folded per source view, the cameras, the pixel rays, the reference's SSIM moments) computed at every "
+    "evaluation instead of once per sample (the same numbers to the last bit): the code before 2026-12-18 "
+    "(`_once_levers`)",
 }
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]

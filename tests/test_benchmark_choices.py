@@ -107,3 +107,15 @@ def test_a_cached_shipped_pass_is_read_back_under_the_name_asked_for_and_only_fo
     assert speed.renamed(rows, "shipped", cfg) == [{"scene": "noisy_0", "shipped": {"rel": 1.0, "config": cfg}}]
     with pytest.raises(ValueError, match="noisy_0.*measured with"):
         speed.renamed(rows, "shipped", {**cfg, "steps": 6})
+
+
+def test_the_shipped_ratio_from_pass_to_pass_by_hand():
+    """The pass above: 3 s against 2 s of plain inference over two domains (1.50); two further passes 1.2 and 1.9:
+    median 1.50 of the three, range 1.20-1.90."""
+    page = benchmark_module("speed_page")
+    results = {((96, 128), "test"): {
+        "a": [{"plain": {"seconds": 9.0}, "shipped": {"seconds": 1.0, "plain_seconds": 0.5}}],
+        "b": [{"plain": {"seconds": 9.0}, "shipped": {"seconds": 2.0, "plain_seconds": 1.5}}]}}
+    lines = page.repeat_table(results, {((96, 128), "test"): [1.2, 1.9]})
+    assert "`--repeat-shipped 2`" in lines[0]
+    assert lines[-1] == "| 96×128 | test | 1.50 | 1.20, 1.90 | 1.50 (1.20–1.90) |"

@@ -1,15 +1,21 @@
-"""Which parameters adapt, and the module modes while they do (private; shared by adaptation, meta-training
-and the command line)."""
+"""Which parameters adapt, how they are substituted in the module, and the module modes while they do (private;
+shared by adaptation, meta-training and the command line)."""
 
 from __future__ import annotations
 
 import re
 import threading
 import weakref
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any
 
-from torch import nn
+from torch import Tensor, nn
+from torch.func import functional_call
+from torch.nn.utils.stateless import _reparametrize_module
+
+if TYPE_CHECKING:
+    from .adapters.base import ModelAdapter
 
 ParamSpec = str | Sequence[str] | None
 
@@ -63,6 +69,33 @@ def select_parameter_names(model: nn.Module, params: ParamSpec) -> list[str]:
                              f"(names: {hint})")
         names.extend(h for h in hits if h not in names)
     return names
+
+
+def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
+              proj_matrices: Any, depth_values: Tensor, kwargs: Mapping[str, Any], tie_weights: bool = True) -> dict:
+    """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted (``tie_weights``:
+    also under the other names of tied tensors, as :func:`~torch.func.functional_call`)."""
+
+    def model_fn(*args: Any, **kw: Any) -> Any:
+        return functional_call(model, dict(tensors), args, kw, strict=False, tie_weights=tie_weights)
+
+    return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
+
+
+@contextmanager
+def substituted(model: nn.Module, tensors: Mapping[str, Tensor]) -> Iterator[bool]:
+    """Inside: ``tensors`` (parameters and buffers, by name; tied names follow) in place of the module's own, as
+    :func:`~torch.func.functional_call` substitutes them for one call; afterwards (also after an exception) the
+    module's own again. Yields whether the module ties tensors (one under several names): only then must each
+    call inside look for the other names of what it substitutes (``InnerLoop(tie_weights=)``).
+
+    An adapting call substitutes the tensors that do not adapt once, instead of at every forward pass: for a
+    model of some hundred tensors each pass saves a millisecond or two."""
+    named = [*model.named_parameters(remove_duplicate=False), *model.named_buffers(remove_duplicate=False)]
+    tied = len({id(t) for _, t in named}) < len(named)
+    with _reparametrize_module(model, dict(tensors), tie_weights=tied, strict=False):
+        yield tied
+
 
 
 class Modes:

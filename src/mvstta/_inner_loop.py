@@ -23,9 +23,9 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.func import functional_call
 
 from ._checks import checks_enabled, input_checks
+from ._functional import call_with
 from ._nested import map_nested
 from .adapters import CascadeAdapter, ExpectationDepth
 from .adapters.base import ModelAdapter, ModelSplit, PhotoTarget, auto_adapter
@@ -150,8 +150,7 @@ def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) ->
 
 def photometric_objective(
     photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any,
-    coverage: list[float] | None = None, resized: dict[tuple[int, int], Tensor] | None = None,
-    check_finite: bool = True,
+    coverage: list[float] | None = None, cache: dict[tuple, Any] | None = None, check_finite: bool = True,
 ) -> Tensor | None:
     """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
 
@@ -167,44 +166,71 @@ def photometric_objective(
         proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
         coverage: when given, receives per scored depth the share of its pixels that at least one source view
             sees (:func:`scored`).
-        resized: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`, whose first step is this
-            resize), the images resized to each scored depth's size, filled on first use: the images do not
-            change between the steps of one sample.
+        cache: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`), what the loss of each scored
+            depth uses that the depth's values cannot change, filled on first use, for the steps of one sample:
+            the images resized to its size (the loss's first step), and for the library's own ``compute`` the
+            rest of its parts (``PhotometricConsistencyLoss._static``; the same numbers). Not where a graph would
+            need them: images (or, for the loss's parts, cameras) that require grad.
         check_finite: ``False`` skips the finiteness check (a data-dependent branch, which ``torch.func.vmap``
             cannot take): a non-finite depth then gives a non-finite loss.
     """
     total = None
     with input_checks(False):
-        for target in adapter.photo_targets(outputs, proj_matrices):
+        for i, target in enumerate(adapter.photo_targets(outputs, proj_matrices)):
             if target.depth.dim() != 3:
                 raise ValueError(f"the scored depth has shape {tuple(target.depth.shape)}; expected (B, h, w) "
                                  "(a (B, 1, h, w) output needs an adapter that squeezes the channel)")
             if check_finite and not bool(torch.isfinite(target.depth).all()):
                 return None
-            views = imgs
-            if resized is not None:
+            views, static = imgs, None
+            if cache is not None and not imgs.requires_grad:
                 size = tuple(target.depth.shape[-2:])
-                if size not in resized:
+                if size not in cache:
                     B, V, C, H, W = imgs.shape
-                    resized[size] = resize_images(imgs.reshape(B * V, C, H, W), size).view(B, V, C, *size)
-                views = resized[size]
-            value = target.weight * scored(photo_loss, target, views, coverage)
+                    cache[size] = resize_images(imgs.reshape(B * V, C, H, W), size).view(B, V, C, *size)
+                views = cache[size]
+                if _keeps_parts(photo_loss, target):
+                    if (i, size) not in cache:
+                        cache[i, size] = photo_loss._static(target.depth, views, target.intrinsics, target.extrinsics)
+                    static = cache[i, size]
+            value = target.weight * scored(photo_loss, target, views, coverage, static)
             total = value if total is None else total + value
     return total
 
 
-def scored(photo_loss: nn.Module, target: PhotoTarget, views: Tensor, coverage: list[float] | None) -> Tensor:
-    """``photo_loss`` of one scored depth over ``views`` (at its resolution); appends its :func:`covered_share` to
-    ``coverage`` when given, read from the loss's own visibility mask for a
-    :class:`~mvstta.PhotometricConsistencyLoss` whose ``compute`` is the library's (the same mask, without warping
-    again; a subclass that changes ``compute`` may not return the maps)."""
-    if coverage is not None and getattr(type(photo_loss), "compute", None) is PhotometricConsistencyLoss.compute:
-        value, maps = photo_loss(target.depth, views, target.intrinsics, target.extrinsics, return_maps=True)
-        coverage.append(float(maps.visibility.amax(1).mean()))
+def scored(photo_loss: nn.Module, target: PhotoTarget, views: Tensor, coverage: list[float] | None,
+           static: Any = None) -> Tensor:
+    """``photo_loss`` of one scored depth over ``views`` (at its resolution), with ``static``, its parts that the
+    depth cannot change, where computed before (the library's own loss only); appends its :func:`covered_share`
+    to ``coverage`` when given, read from the loss's own visibility mask for a
+    :class:`~mvstta.PhotometricConsistencyLoss` called and computed as the library's (the same mask, without
+    warping again; a subclass that changes ``forward`` or ``compute`` may not return it)."""
+    if _own_compute(photo_loss) and (coverage is not None or static is not None):
+        if static is None:
+            static = photo_loss._static(target.depth, views, target.intrinsics, target.extrinsics)
+        value, visibility, _ = photo_loss._evaluate(target.depth, static)
+        if coverage is not None:
+            coverage.append(float(visibility.amax(1).mean()))
         return value
     if coverage is not None:
         coverage.append(covered_share(target))
     return photo_loss(target.depth, views, target.intrinsics, target.extrinsics)
+
+
+def _keeps_parts(photo_loss: nn.Module, target: PhotoTarget) -> bool:
+    """Whether the parts of ``photo_loss`` for ``target`` may serve the sample's later evaluations: the library's
+    own loss, and cameras without a graph."""
+    return _own_compute(photo_loss) and not (target.intrinsics.requires_grad or target.extrinsics.requires_grad)
+
+
+def _own_compute(photo_loss: nn.Module) -> bool:
+    """Whether ``photo_loss`` is a :class:`~mvstta.PhotometricConsistencyLoss` called and computed as the
+    library's (no ``forward`` or ``compute`` of a subclass, no forward hooks): what may be evaluated from its
+    parts without calling the module."""
+    kind = type(photo_loss)
+    return (getattr(kind, "compute", None) is PhotometricConsistencyLoss.compute
+            and getattr(kind, "forward", None) is PhotometricConsistencyLoss.forward
+            and not (photo_loss._forward_hooks or photo_loss._forward_pre_hooks))
 
 
 def covered_share(target: PhotoTarget) -> float:
@@ -239,16 +265,6 @@ def _plain(tensors: Sequence[Tensor]) -> bool:
         t.requires_grad or torch._C._functorch.is_batchedtensor(t) for t in tensors)
 
 
-def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
-              proj_matrices: Any, depth_values: Tensor, kwargs: Mapping[str, Any]) -> dict:
-    """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted."""
-
-    def model_fn(*args: Any, **kw: Any) -> Any:
-        return functional_call(model, dict(tensors), args, kw, strict=False)
-
-    return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
-
-
 class InnerLoop:
     """The model on one task with substituted parameters, and one photometric gradient step.
 
@@ -264,6 +280,8 @@ class InnerLoop:
         rule: ``"sgd"`` (``p - a g``) or ``"relative"`` (``p - a |p| g / |g|``, norms per tensor).
         max_step: each tensor's step is shortened to at most ``max_step * |p|`` before the guard's backtracking
             scale (``None``: not shortened).
+        tie_weights: substitute a tied tensor under all its names (``False`` only for a model known to tie
+            none: :func:`substituted`).
 
     What a split of the model lets the steps compute once travels in ``task.kwargs``
     (:func:`with_shared_prefix`).
@@ -271,15 +289,16 @@ class InnerLoop:
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
-                 rule: str = "sgd", max_step: float | None = None) -> None:
+                 rule: str = "sgd", max_step: float | None = None, tie_weights: bool = True) -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
+        self.tie_weights = tie_weights
         self.max_step = max_step
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
         self.track_coverage = False
         self.check_finite = True  # False under vmap (see photometric_objective)
-        self._resized: dict[tuple[int, int], Tensor] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
+        self._cache: dict[tuple, Any] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
             else None
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
@@ -287,13 +306,13 @@ class InnerLoop:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
         t = self.task
         return call_with(self.model, t.adapter, {**self.fixed, **params}, t.model_imgs, t.model_proj,
-                         t.depth_values, t.kwargs)
+                         t.depth_values, t.kwargs, self.tie_weights)
 
     def loss(self, outputs: Mapping) -> Tensor | None:
         """The photometric objective of ``outputs`` over every view of the task."""
         cov: list[float] | None = [] if self.track_coverage else None
         loss = photometric_objective(self.photo_loss, self.task.adapter, outputs, self.task.imgs,
-                                     self.task.proj_matrices, cov, self._resized, self.check_finite)
+                                     self.task.proj_matrices, cov, self._cache, self.check_finite)
         self.coverage = sum(cov) / len(cov) if cov else None
         return loss
 

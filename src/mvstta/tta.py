@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._functional import ParamSpec, adaptation_mode, model_lock, select_parameter_names
+from ._functional import ParamSpec, adaptation_mode, model_lock, select_parameter_names, substituted
 from ._guard import guarded_steps, leaves
 from ._inner_loop import (
     NO_GRADIENT,
@@ -255,13 +255,13 @@ class TTAWrapper(nn.Module):
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
         history, losses = [phi], []
         report = {"nonfinite": False, "no_gradient": False, "rejected": 0, "step_scales": []}
-        out, final = self._adapt_all(task, fixed, history, losses, report) if self.config.steps > 0 else (None, None)
-        if out is None and len(history) == 1 and history[0] is theta:  # nothing adapted: the model's own output
-            with torch.no_grad():  # without a graph, as every prediction of the wrapper
-                out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
-        elif out is None:
-            out = self._predict(InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed), history,
-                                report)
+        with substituted(self.model, fixed) as tied:  # the tensors that do not adapt: once for the whole call
+            out, final = self._adapt_all(task, tied, history, losses, report) if self.config.steps else (None, None)
+            if out is None and len(history) == 1 and history[0] is theta:  # nothing adapted: the model's own output
+                with torch.no_grad():  # without a graph, as every prediction of the wrapper
+                    out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
+            elif out is None:
+                out = self._predict(self._loop(task, tied), history, report)
         if final is None:
             with torch.no_grad():
                 loss = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
@@ -277,22 +277,26 @@ class TTAWrapper(nn.Module):
                       "seconds": time.perf_counter() - start}
         return out
 
+    def _loop(self, task: Task, tied: bool, **kwargs: Any) -> InnerLoop:
+        """The inner loop on ``task`` inside :func:`substituted` (``tied``: what it yielded)."""
+        return InnerLoop(self.model, self.photo_loss, task, self.config.lr, tie_weights=tied, **kwargs)
+
     def _carried(self, task: Task, start: float) -> dict:
         """A call of per-scene adaptation after the scene's adapting samples: the model's own output at the
         carried parameters (``theta`` before any), at the cost of plain inference: no step and no loss."""
         if self._state is None:
             with torch.no_grad():
-                out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values,
-                                        **task.kwargs)
+                out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values, **task.kwargs)
         else:
             _, fixed = self._theta_and_fixed()
-            out = InnerLoop(self.model, self.photo_loss, task, self.config.lr, fixed).outputs(self._state)
+            with substituted(self.model, fixed) as tied:
+                out = self._loop(task, tied).outputs(self._state)
         report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "rejected": 0,
                   "step_scales": [], "adapted": False}
         self._check_depth(out, task, report)
         return {**out, "tta": {**report, "seconds": time.perf_counter() - start}}
 
-    def _adapt_all(self, task: Task, fixed: dict[str, Tensor], history: list[dict[str, Tensor]],
+    def _adapt_all(self, task: Task, tied: bool, history: list[dict[str, Tensor]],
                    losses: list[float], report: dict) -> tuple[dict | None, float | None]:
         """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
         the last step, else ``None`` for what the caller must compute."""
@@ -305,8 +309,7 @@ class TTAWrapper(nn.Module):
                 adapting = with_shared_prefix(small.for_autograd(), split)
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
-            loop = InnerLoop(self.model, self.photo_loss, stepping, c.lr, fixed, c.step_sizes, c.step_rule,
-                             c.max_step)
+            loop = self._loop(stepping, tied, step_sizes=c.step_sizes, rule=c.step_rule, max_step=c.max_step)
             if c.guard:
                 out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
             else:
@@ -316,11 +319,10 @@ class TTAWrapper(nn.Module):
                 if out is not None and split is not None:
                     prefix = task.adapter.resume(self.model, adapting.kwargs[split.keyword], out)
                     if prefix is not None:
-                        resumed = InnerLoop(self.model, self.photo_loss, dataclasses.replace(
-                            adapting, kwargs={**adapting.kwargs, split.keyword: prefix}), c.lr, fixed)
+                        resumed = self._loop(dataclasses.replace(
+                            adapting, kwargs={**adapting.kwargs, split.keyword: prefix}), tied)
                 with modes.own(), torch.no_grad():
-                    out = self._predict(InnerLoop(self.model, self.photo_loss, adapting, c.lr, fixed), history,
-                                        report, resumed)
+                    out = self._predict(self._loop(adapting, tied), history, report, resumed)
             if small is task:
                 return out, final
             if final is None and len(history) > 1:  # the objective at the adaptation resolution

@@ -128,3 +128,19 @@ def test_resize_samples_full_resolution_pixel_x_times_the_ratio():
     torch.testing.assert_close(out[inner], expected[inner], rtol=0, atol=1e-12)
     shifted = 0.01 * ((xx + 0.5) * (W / w) - 0.5) + 0.003 * ((yy + 0.5) * (H / h) - 0.5) + 0.1
     assert (out[inner] - shifted[inner]).abs().min() > 0.01  # the half-pixel convention is told apart
+
+
+def test_pixel_coordinates_with_the_rays_given_are_the_same_to_the_bit():
+    from kornia.geometry.depth import unproject_meshgrid
+
+    from mvstta.geometry import pixel_coordinates_in_source
+
+    torch.manual_seed(2)
+    K = torch.tensor([[[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]]]).expand(2, 3, 3)
+    depth = 1 + torch.rand(2, 1, 12, 16)
+    pose = torch.eye(4).expand(2, 4, 4).clone()
+    pose[:, 0, 3] = 0.1
+    rays = unproject_meshgrid(12, 16, K, False, depth.device, depth.dtype)
+    for a, b in zip(pixel_coordinates_in_source(depth, K, K, pose, rays=rays),
+                    pixel_coordinates_in_source(depth, K, K, pose)):
+        assert torch.equal(a, b)

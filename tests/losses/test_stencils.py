@@ -79,3 +79,11 @@ def test_a_window_wider_than_the_image_falls_back_to_kornia():
     expect = 6.0 * ((1 - kornia_ssim(imgs[:, 0], imgs[:, 1], 5, max_val=1.0)) / 2).mean(1)
     torch.testing.assert_close(maps.per_pixel, expect)
     torch.testing.assert_close(loss, expect.mean())
+
+
+def test_ssim_map_with_the_first_images_moments_given_is_the_same_to_the_bit():
+    from mvstta.losses._stencils import first_moments
+
+    torch.manual_seed(1)
+    a, b = torch.rand(2, 3, 9, 12), torch.rand(2, 3, 9, 12)
+    assert torch.equal(ssim_map(a, b, 5, first=first_moments(a, 5)), ssim_map(a, b, 5))

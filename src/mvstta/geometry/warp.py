@@ -32,7 +32,8 @@ def relative_pose(extrinsics_ref: Tensor, extrinsics_src: Tensor) -> Tensor:
 
 
 def pixel_coordinates_in_source(
-    depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor, eps: float = 1e-6
+    depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor, eps: float = 1e-6,
+    rays: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Where each reference pixel lands in the source image.
 
@@ -45,6 +46,8 @@ def pixel_coordinates_in_source(
         intrinsics_src: ``(B, 3, 3)`` at the source image's resolution.
         src_from_ref: ``(B, 4, 4)``, see :func:`relative_pose`.
         eps: points with source-camera depth at or below ``eps`` are behind the camera.
+        rays: ``(B, h, w, 3)`` the reference pixels' rays ``K_ref^-1 (u, v, 1)``
+            (:func:`kornia.geometry.depth.unproject_meshgrid`), when computed once for several depth maps.
 
     Returns:
         ``(u, v, z)``, each ``(B, h, w)``: source pixel coordinates and the point's depth in the source camera.
@@ -52,7 +55,7 @@ def pixel_coordinates_in_source(
         masking them never produces NaN gradients.
     """
     B, _, h, w = depth.shape
-    points_ref = depth_to_3d_v2(depth[:, 0], intrinsics_ref)  # (B, h, w, 3)
+    points_ref = depth_to_3d_v2(depth[:, 0], intrinsics_ref, xyz_grid=rays)  # (B, h, w, 3)
     points_src = transform_points(src_from_ref, points_ref.reshape(B, h * w, 3))  # (B, h*w, 3)
     cam = points_src @ intrinsics_src.transpose(-1, -2)
     z = points_src[..., 2]
@@ -138,11 +141,12 @@ def visible_in_source(u: Tensor, v: Tensor, z: Tensor, depth: Tensor, size: tupl
 
 def _inverse_warp(
     src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor,
-    eps: float = 1e-6,
+    eps: float = 1e-6, rays: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """:func:`inverse_warp` without the input checks (for the loss, which checks once)."""
+    """:func:`inverse_warp` without the input checks (for the loss, which checks once); ``rays`` as
+    :func:`pixel_coordinates_in_source`'s."""
     Hs, Ws = src_image.shape[-2:]
-    u, v, z = pixel_coordinates_in_source(depth, intrinsics_ref, intrinsics_src, src_from_ref, eps)
+    u, v, z = pixel_coordinates_in_source(depth, intrinsics_ref, intrinsics_src, src_from_ref, eps, rays)
     finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])
     valid = visible_in_source(u, v, z, depth, (Hs, Ws), eps, finite)
     gx = 2.0 * u / (Ws - 1) - 1.0

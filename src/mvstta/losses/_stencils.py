@@ -47,14 +47,24 @@ def local_mean(x: Tensor, taps: list[float]) -> Tensor:
     return _filter_axis(_filter_axis(p, taps, -2, h), taps, -1, w)
 
 
-def ssim_map(img1: Tensor, img2: Tensor, window: int, max_val: float = 1.0, eps: float = 1e-12) -> Tensor:
+def first_moments(img1: Tensor, window: int) -> tuple[Tensor, Tensor]:
+    """SSIM's local moments of the first image alone, ``(mean, mean of squares)``, each ``(N, C, h, w)``: what
+    :func:`ssim_map` of one image against several others can compute once (``first=``)."""
+    taps = gaussian_window(window)
+    return local_mean(img1, taps), local_mean(img1 * img1, taps)
+
+
+def ssim_map(img1: Tensor, img2: Tensor, window: int, max_val: float = 1.0, eps: float = 1e-12,
+             first: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Per-pixel SSIM ``(N, C, h, w)`` with a Gaussian window (sigma 1.5) of ``window`` taps, reflected borders
-    (as :func:`kornia.metrics.ssim` with ``padding="same"``)."""
+    (as :func:`kornia.metrics.ssim` with ``padding="same"``). ``first``: :func:`first_moments` of ``img1``, when
+    already computed (the same numbers)."""
     taps = gaussian_window(window)
     c1, c2 = (0.01 * max_val) ** 2, (0.03 * max_val) ** 2
-    mu1, mu2 = local_mean(img1, taps), local_mean(img2, taps)
+    mu1, mean11 = first if first is not None else first_moments(img1, window)
+    mu2 = local_mean(img2, taps)
     mu1_sq, mu2_sq, mu12 = mu1 * mu1, mu2 * mu2, mu1 * mu2
-    s1 = local_mean(img1 * img1, taps) - mu1_sq
+    s1 = mean11 - mu1_sq
     s2 = local_mean(img2 * img2, taps) - mu2_sq
     s12 = local_mean(img1 * img2, taps) - mu12
     num = (2.0 * mu12 + c1) * (2.0 * s12 + c2)

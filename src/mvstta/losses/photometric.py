@@ -6,13 +6,14 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from kornia.geometry.depth import unproject_meshgrid
 from kornia.metrics import ssim as kornia_ssim
 from torch import Tensor, nn
 
 from .. import _checks
 from ..geometry.cameras import resize_images
 from ..geometry.warp import _inverse_warp, relative_pose
-from ._stencils import central_differences, ssim_map
+from ._stencils import central_differences, first_moments, ssim_map
 
 __all__ = ["PhotometricConsistencyLoss", "PhotometricMaps"]
 
@@ -162,58 +163,76 @@ class PhotometricConsistencyLoss(nn.Module):
     ) -> Tensor | tuple[Tensor, PhotometricMaps]:
         """The loss without input checks (:meth:`forward` runs them first unless turned off, see
         :func:`~mvstta.input_checks`). Subclasses that change the loss override this method."""
+        loss, _, maps = self._evaluate(depth, self._static(depth, imgs, intrinsics, extrinsics), return_maps)
+        return (loss, maps) if return_maps else loss
+
+    def _static(self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> _Static:
+        """What the loss of a ``(B, h, w)`` depth of this dtype and device uses that the depth's values cannot
+        change: computed once where several depths are scored against the same views (the adaptation steps)."""
         B, V = imgs.shape[:2]
         h, w = depth.shape[-2:]
         M = V - 1
         small = resize_images(imgs.flatten(0, 1), (h, w)).view(B, V, 3, h, w)
         ref = small[:, 0]
-        d = depth[:, None]
-
-        # Warp every source view at once: fold the views into the batch.
+        # Every source view at once: the views folded into the batch.
         ref_rep = ref[:, None].expand(B, M, 3, h, w).reshape(B * M, 3, h, w)
         K_ref = intrinsics[:, :1].expand(B, M, 3, 3).reshape(B * M, 3, 3)
         K_src = intrinsics[:, 1:].reshape(B * M, 3, 3)
         E_ref = extrinsics[:, :1].expand(B, M, 4, 4).reshape(B * M, 4, 4)
         E_src = extrinsics[:, 1:].reshape(B * M, 4, 4)
-        d_rep = d[:, None].expand(B, M, 1, h, w).reshape(B * M, 1, h, w)
-        warped, valid = _inverse_warp(small[:, 1:].reshape(B * M, 3, h, w), d_rep, K_ref, K_src,
-                                      relative_pose(E_ref, E_src))
+        rays = unproject_meshgrid(h, w, K_ref, False, depth.device, torch.promote_types(depth.dtype, K_ref.dtype))
+        moments = None
+        if self.ssim_weight > 0 and self.ssim_window // 2 < min(h, w):
+            moments = first_moments(ref_rep, self.ssim_window)
+        return _Static(ref, ref_rep, small[:, 1:].reshape(B * M, 3, h, w), K_ref, K_src,
+                       relative_pose(E_ref, E_src), rays, moments)
 
-        pixel = F.huber_loss(warped, ref_rep, reduction="none", delta=self.huber_delta).mean(1, keepdim=True)
+    def _evaluate(self, depth: Tensor, static: _Static, return_maps: bool = False
+                  ) -> tuple[Tensor, Tensor, PhotometricMaps | None]:
+        """``(loss, visibility (B, M, h, w), maps or None)`` of ``depth`` ``(B, h, w)`` with :meth:`_static`'s
+        parts."""
+        B, h, w = depth.shape
+        st = static
+        M = st.ref_rep.shape[0] // B
+        d = depth[:, None]
+        d_rep = d[:, None].expand(B, M, 1, h, w).reshape(B * M, 1, h, w)
+        warped, valid = _inverse_warp(st.src, d_rep, st.K_ref, st.K_src, st.rel, rays=st.rays)
+
+        pixel = F.huber_loss(warped, st.ref_rep, reduction="none", delta=self.huber_delta).mean(1, keepdim=True)
         valid_grad = _erode(valid, 1)
-        grad = central_differences(ref_rep - warped).abs().mean(dim=(1, 2))[:, None]  # linear: one stencil
+        grad = central_differences(st.ref_rep - warped).abs().mean(dim=(1, 2))[:, None]  # linear: one stencil
         reproj = (pixel * valid + self.grad_weight * grad * valid_grad).view(B, M, h, w)
         vis = valid.view(B, M, h, w)
 
         # Top-K lowest reprojection errors among visible views, per pixel.
         k = min(self.top_k, M)
-        big = torch.finfo(reproj.dtype).max
-        masked = torch.where(vis > 0, reproj, torch.full_like(reproj, big))
+        masked = torch.where(vis > 0, reproj, torch.finfo(reproj.dtype).max)
         vals, idx = torch.topk(masked, k, dim=1, largest=False, sorted=False)
         chosen = torch.gather(vis, 1, idx) > 0
-        per_pixel_reproj = torch.where(chosen, vals, torch.zeros_like(vals)).sum(1)  # (B, h, w)
+        per_pixel_reproj = torch.where(chosen, vals, 0.0).sum(1)  # (B, h, w)
         l_reproj = per_pixel_reproj.mean()
 
         per_pixel = self.reproj_weight * per_pixel_reproj
         l_ssim = depth.new_zeros(())
         if self.ssim_weight > 0:
-            valid_ssim = _erode(valid, self.ssim_window // 2)
-            if self.ssim_window // 2 < min(h, w):
-                similarity = ssim_map(ref_rep, warped, self.ssim_window)
+            radius = self.ssim_window // 2
+            valid_ssim = valid_grad if radius == 1 else _erode(valid, radius)
+            if st.moments is not None:
+                similarity = ssim_map(st.ref_rep, warped, self.ssim_window, first=st.moments)
             else:  # a window wider than the image: kornia reflects across it
-                similarity = kornia_ssim(ref_rep, warped, self.ssim_window, max_val=1.0)
+                similarity = kornia_ssim(st.ref_rep, warped, self.ssim_window, max_val=1.0)
             dssim = ((1.0 - similarity) / 2.0).mean(1, keepdim=True) * valid_ssim  # (B*M, 1, h, w)
             dssim = dssim.view(B, M, h, w).mean(1)
             l_ssim = dssim.mean()
             per_pixel = per_pixel + self.ssim_weight * dssim
         l_smooth = depth.new_zeros(())
         if self.smooth_weight > 0:
-            smooth_map = _edge_aware_smoothness(depth, ref)
+            smooth_map = _edge_aware_smoothness(depth, st.ref)
             l_smooth = smooth_map.mean()
             per_pixel = per_pixel + self.smooth_weight * smooth_map
         loss = self.reproj_weight * l_reproj + self.ssim_weight * l_ssim + self.smooth_weight * l_smooth
         if not return_maps:
-            return loss
+            return loss, vis, None
         selected = torch.zeros_like(vis).scatter(1, idx, chosen.to(vis.dtype))
         maps = PhotometricMaps(
             per_pixel=per_pixel.detach(),
@@ -221,12 +240,30 @@ class PhotometricConsistencyLoss(nn.Module):
             visibility=vis.detach(),
             selected=selected.detach(),
             warped=warped.detach().view(B, M, 3, h, w),
-            reference=ref.detach(),
+            reference=st.ref.detach(),
             terms={"reprojection": float(self.reproj_weight * l_reproj.detach()),
                    "ssim": float(self.ssim_weight * l_ssim.detach()),
                    "smoothness": float(self.smooth_weight * l_smooth.detach())},
         )
-        return loss, maps
+        return loss, vis, maps
+
+
+@dataclass
+class _Static:
+    """The parts of the loss of one depth map that its values cannot change (private; made by
+    ``PhotometricConsistencyLoss._static``): the reference ``(B, 3, h, w)`` and, with the ``M`` source views folded
+    into the batch, the reference repeated and the source views ``(B*M, 3, h, w)``, the cameras ``(B*M, 3, 3)``
+    and ``src_from_ref`` ``(B*M, 4, 4)``, the pixel rays ``(B*M, h, w, 3)`` and the reference's SSIM moments
+    (``None`` without the stencils' SSIM)."""
+
+    ref: Tensor
+    ref_rep: Tensor
+    src: Tensor
+    K_ref: Tensor
+    K_src: Tensor
+    rel: Tensor
+    rays: Tensor
+    moments: tuple[Tensor, Tensor] | None
 
 
 def _edge_aware_smoothness(depth: Tensor, ref: Tensor) -> Tensor:
