@@ -131,7 +131,7 @@ def test_resize_samples_full_resolution_pixel_x_times_the_ratio():
 
 
 def test_pixel_coordinates_with_the_rays_given_are_the_same_to_the_bit():
-    from kornia.geometry.depth import unproject_meshgrid
+    from kornia.geometry.depth import depth_to_3d_v2
 
     from mvstta.geometry import pixel_coordinates_in_source
 
@@ -140,7 +140,7 @@ def test_pixel_coordinates_with_the_rays_given_are_the_same_to_the_bit():
     depth = 1 + torch.rand(2, 1, 12, 16)
     pose = torch.eye(4).expand(2, 4, 4).clone()
     pose[:, 0, 3] = 0.1
-    rays = unproject_meshgrid(12, 16, K, False, depth.device, depth.dtype)
+    rays = depth_to_3d_v2(torch.ones(2, 12, 16), K)
     for a, b in zip(pixel_coordinates_in_source(depth, K, K, pose, rays=rays),
                     pixel_coordinates_in_source(depth, K, K, pose)):
         assert torch.equal(a, b)

@@ -46,8 +46,8 @@ def pixel_coordinates_in_source(
         intrinsics_src: ``(B, 3, 3)`` at the source image's resolution.
         src_from_ref: ``(B, 4, 4)``, see :func:`relative_pose`.
         eps: points with source-camera depth at or below ``eps`` are behind the camera.
-        rays: ``(B, h, w, 3)`` the reference pixels' rays ``K_ref^-1 (u, v, 1)``
-            (:func:`kornia.geometry.depth.unproject_meshgrid`), when computed once for several depth maps.
+        rays: ``(B, h, w, 3)`` the reference pixels' rays ``K_ref^-1 (u, v, 1)`` (their points at depth 1,
+            :func:`kornia.geometry.depth.depth_to_3d_v2` of ones), when computed once for several depth maps.
 
     Returns:
         ``(u, v, z)``, each ``(B, h, w)``: source pixel coordinates and the point's depth in the source camera.
@@ -55,7 +55,10 @@ def pixel_coordinates_in_source(
         masking them never produces NaN gradients.
     """
     B, _, h, w = depth.shape
-    points_ref = depth_to_3d_v2(depth[:, 0], intrinsics_ref, xyz_grid=rays)  # (B, h, w, 3)
+    if rays is None:
+        points_ref = depth_to_3d_v2(depth[:, 0], intrinsics_ref)  # (B, h, w, 3)
+    else:  # what depth_to_3d_v2 computes from its rays
+        points_ref = rays * depth[:, 0, :, :, None]
     points_src = transform_points(src_from_ref, points_ref.reshape(B, h * w, 3))  # (B, h*w, 3)
     cam = points_src @ intrinsics_src.transpose(-1, -2)
     z = points_src[..., 2]

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.depth import unproject_meshgrid
+from kornia.geometry.depth import depth_to_3d_v2
 from kornia.metrics import ssim as kornia_ssim
 from torch import Tensor, nn
 
@@ -180,7 +180,7 @@ class PhotometricConsistencyLoss(nn.Module):
         K_src = intrinsics[:, 1:].reshape(B * M, 3, 3)
         E_ref = extrinsics[:, :1].expand(B, M, 4, 4).reshape(B * M, 4, 4)
         E_src = extrinsics[:, 1:].reshape(B * M, 4, 4)
-        rays = unproject_meshgrid(h, w, K_ref, False, depth.device, torch.promote_types(depth.dtype, K_ref.dtype))
+        rays = depth_to_3d_v2(depth.new_ones(B * M, h, w), K_ref)  # the pixels' rays: their points at depth 1
         moments = None
         if self.ssim_weight > 0 and self.ssim_window // 2 < min(h, w):
             moments = first_moments(ref_rep, self.ssim_window)
