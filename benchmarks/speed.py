@@ -303,10 +303,9 @@ def main() -> None:
 def shipped_ratio(work: Path, size: tuple[int, int], split: str, rep: int) -> float:
     """*time / plain* of a further pass ``rep`` of the shipped setting over every shifted domain of ``split``
     (cached under its repetition)."""
-    rows = [r["shipped"] for p in SHIFTED
-            for r in run_shipped(work / "data", work / "runs" / split / f"{p}.shipped-{key('shipped')}.rep{rep}.json",
-                                 split, p)]
-    return sum(r["seconds"] for r in rows) / sum(r["plain_seconds"] for r in rows)
+    k = key("shipped")
+    return time_ratio({p: run_shipped(work / "data", work / "runs" / split / f"{p}.shipped-{k}.rep{rep}.json", split, p)
+                       for p in SHIFTED}, "shipped")
 
 
 def key(name: str) -> str:

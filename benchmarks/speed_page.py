@@ -63,8 +63,8 @@ def mean_rel(rows: dict[str, list[dict]], name: str, preset: str | None = None) 
 def time_ratio(rows: dict[str, list[dict]], name: str) -> float:
     """Sum of the setting's seconds over the sum of the plain model's, on the same samples."""
     every = [r for rs in rows.values() for r in rs]  # a setting timed in a pass of its own has its own plain time
-    return sum(r[name]["seconds"] for r in every) / sum(r[name].get("plain_seconds", r["plain"]["seconds"])
-                                                        for r in every)
+    return sum(r[name]["seconds"] for r in every) / sum(
+        r[name]["plain_seconds"] if "plain_seconds" in r[name] else r["plain"]["seconds"] for r in every)
 
 
 def table(rows: dict[str, list[dict]], names: list[str], size: tuple[int, int], full_gain: float) -> list[str]:
