@@ -15,7 +15,9 @@ rejections) with 2 guarded steps at lr 0.001 on all parameters. Meta-iterations:
 shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inner step, alpha 0.03, last
 regulariser) and the per-stage one (all parameters, every stage scored), second and first order, the samples
 one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its own process alternating with a
-supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`). The
+supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`); and
+each again with the model's stride-1 3-D convolutions forward and backward on oneDNN (`MetaAuxTrainer(onednn=True)`),
+alternating also with a supervised iteration whose 3-D convolutions run on oneDNN too. The
 N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, with the cascade's
 prefix levers off (`_prefix_levers`), with the guard's covered share from a warp of its own (`_coverage_warp`) and
 with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes:
@@ -85,6 +87,9 @@ TEST_LEVERS = {
 }
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]
+#: every meta-iteration again with the 3-D convolutions forward and backward on oneDNN
+#: (``MetaAuxTrainer(onednn=True)``), alternating also with a supervised iteration on oneDNN's convolutions
+META_MODES += [f"{m}, onednn" for m in META_MODES[1:9]]
 COMMANDS: list[str] = []
 
 
@@ -193,6 +198,7 @@ def child_memory(job: dict) -> dict:
 def child_meta(job: dict) -> dict:
     from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
     from mvstta._functional import set_adaptation_mode
+    from mvstta._onednn_backward import onednn_backward
     from mvstta.cli._common import to_device
     from mvstta.data import open_dataset
     from mvstta.losses import CascadeDepthLoss
@@ -206,14 +212,23 @@ def child_meta(job: dict) -> dict:
     supervised_model = load_checkpoint("casmvsnet-cpu-baseline", map_location=_device(job))[0].train()  # its own
     supervised_opt = torch.optim.Adam(supervised_model.parameters(), lr=1e-5)
 
-    def supervised() -> None:
-        loss = loss_fn(supervised_model(batch["imgs"][:, :3], {k: v[:, :3] for k, v in batch["proj_matrices"].items()},
-                                        batch["depth_values"]), batch)
-        supervised_opt.zero_grad(set_to_none=True)
+    def supervised(model=supervised_model, opt=supervised_opt) -> None:
+        loss = loss_fn(model(batch["imgs"][:, :3], {k: v[:, :3] for k, v in batch["proj_matrices"].items()},
+                             batch["depth_values"]), batch)
+        opt.zero_grad(set_to_none=True)
         loss.backward()
-        supervised_opt.step()
+        opt.step()
 
     steps = {"supervised": supervised}
+    if "onednn" in mode:  # the same supervised iteration on oneDNN's 3-D convolutions (a model of its own)
+        onednn_model = load_checkpoint("casmvsnet-cpu-baseline", map_location=_device(job))[0].train()
+        onednn_opt = torch.optim.Adam(onednn_model.parameters(), lr=1e-5)
+
+        def supervised_onednn() -> None:
+            with onednn_backward(onednn_model, forward=True):
+                supervised(onednn_model, onednn_opt)
+
+        steps["supervised, onednn"] = supervised_onednn
     if mode != "supervised":
         model = set_adaptation_mode(load_checkpoint("casmvsnet-cpu-baseline", map_location=_device(job))[0])
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
@@ -222,7 +237,8 @@ def child_meta(job: dict) -> dict:
                           params=None if stages else r"^cost_regularization\.2\.",
                           photo_stages=["stage1", "stage2", "stage3"] if stages else None)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
-                                             first_order=mode.startswith("first"), vectorize="vectorized" in mode)
+                                             first_order=mode.startswith("first"), vectorize="vectorized" in mode,
+                                             onednn="onednn" in mode)
         steps[mode] = lambda: trainer.step(batch)
     secs: dict[str, list[float]] = {k: [] for k in steps}
     for step in steps.values():
@@ -233,7 +249,7 @@ def child_meta(job: dict) -> dict:
             step()
             secs[k].append(_now(_device(job)) - t0)
     return {"seconds": secs[mode], "supervised": secs["supervised"], "threads": torch.get_num_threads(),
-            "card": _card(job)}
+            "card": _card(job), **({"supervised_onednn": secs["supervised, onednn"]} if "onednn" in mode else {})}
 
 
 # ----------------------------------------------------------------------------------------------- parent side
@@ -389,12 +405,18 @@ def write_page(args, rows, meta, parts) -> None:
               + " Cells: ms per sample (share of plain inference; calls per sample).", "", *parts_table(parts)]
     lines += ["", "## A meta-iteration against a supervised iteration (CasMVSNet-cpu, batch 2, 96×128)", "",
               "Each mode runs in its own process, alternating with a supervised iteration of the same batch (a model "
-              "of its own): the ratio is of the two medians in that process.", "",
-              "| iteration | s / iteration | supervised s / iteration, same process | ratio to supervised |",
-              "|---|---|---|---|"]
+              "of its own): the ratio is of the two medians in that process. *onednn*: the model's stride-1 3-D "
+              "convolutions forward and backward on oneDNN (`MetaAuxTrainer(onednn=True)`); those processes also "
+              "time, alternating, the supervised iteration with its 3-D convolutions on oneDNN too (the last two "
+              "columns).", "",
+              "| iteration | s / iteration | supervised s / iteration, same process | ratio to supervised | "
+              "supervised on oneDNN s / iteration, same process | ratio to it |",
+              "|---|---|---|---|---|---|"]
     for m in [m for m in META_MODES if m in meta]:
-        s, sup = meta[m]["seconds"], meta[m]["supervised"]
-        lines.append(f"| {m} | {med(s)} | {med(sup)} | {statistics.median(s) / statistics.median(sup):.2f}× |")
+        s, sup, one = meta[m]["seconds"], meta[m]["supervised"], meta[m].get("supervised_onednn")
+        also = f"{med(one)} | {statistics.median(s) / statistics.median(one):.2f}×" if one else "— | —"
+        lines.append(f"| {m} | {med(s)} | {med(sup)} | {statistics.median(s) / statistics.median(sup):.2f}× | "
+                     f"{also} |")
     discussion = ROOT / "benchmarks" / f"tta_cost{flag.replace(' --device ', '_')}_discussion.md"
     if discussion.is_file():
         lines += ["", discussion.read_text().strip()]

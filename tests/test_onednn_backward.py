@@ -78,10 +78,11 @@ def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_roundin
         tta = TTAWrapper.from_config(model, config, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
         counts[flag] = _counts(lambda t=tta, f=flag: outs.__setitem__(f, t(*args)))
         assert not any("_conv_forward" in vars(m) for m in model.modules())
-    # each stride-1 3-D layer's backward pass became a kernel-gradient convolution (one more aten::conv3d), as
-    # many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
+    # each stride-1 3-D layer's backward pass became two oneDNN convolutions (the input's and the kernel's
+    # gradients), as many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
     moved = counts[False]["aten::convolution_backward"] - counts[True]["aten::convolution_backward"]
-    assert moved > 0 and counts[True]["aten::conv3d"] - counts[False]["aten::conv3d"] == moved
+    onednn = counts[True]["aten::mkldnn_convolution"] - counts[False].get("aten::mkldnn_convolution", 0)
+    assert moved > 0 and onednn == 2 * moved and counts[True]["aten::conv3d"] == counts[False]["aten::conv3d"]
     assert counts[True]["aten::slow_conv3d_forward"] == counts[False]["aten::slow_conv3d_forward"]
     plain, fast = outs[False], outs[True]
     assert fast["tta"]["steps"] == plain["tta"]["steps"] >= 1

@@ -27,6 +27,7 @@ from ._checks import input_checks
 from ._functional import ParamSpec, select_parameter_names
 from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages, with_shared_prefix
 from ._nested import sample_of
+from ._onednn_backward import onednn_backward
 from ._vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig
@@ -61,6 +62,11 @@ class MetaAuxTrainer:
             the same meta-gradient up to float rounding. Models, adapters or losses that ``vmap`` cannot run
             (data-dependent Python branches, batch norm updating its statistics) fall back to the loop with
             one warning.
+        onednn: on the CPU, the model's stride-1 ``nn.Conv3d`` layers run forward and backward as oneDNN
+            convolutions (inside ``vmap`` sample by sample where the kernels differ per sample, as one batch where
+            they are shared) instead of as PyTorch dispatches them: slow kernels for 3-D convolutions with few
+            channels, and a grouped convolution for ``vmap``'s per-sample kernels. The same meta-gradient up to
+            float rounding; other devices, dtypes and convolutions keep PyTorch's dispatch.
         primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner
             steps) added to each sample's outer loss; ``0`` (default) is the paper's outer loss alone. It costs
             one more forward and backward pass per sample.
@@ -106,6 +112,7 @@ class MetaAuxTrainer:
         step_size_lr: float | None = None,
         vectorize: bool = False,
         primary_at_start: float = 0.0,
+        onednn: bool = False,
     ) -> None:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         try:
@@ -115,28 +122,28 @@ class MetaAuxTrainer:
             field, _, rest = str(e).partition(" ")
             raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize, primary_at_start)
+                    step_size_lr, vectorize, primary_at_start, onednn)
 
     @classmethod
     def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                     optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
                     adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
                     step_size_lr: float | None = None, vectorize: bool = False,
-                    primary_at_start: float = 0.0) -> MetaAuxTrainer:
+                    primary_at_start: float = 0.0, onednn: bool = False) -> MetaAuxTrainer:
         """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``)."""
         if not isinstance(inner, TTAConfig):
             raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
         self = cls.__new__(cls)
         self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize, primary_at_start)
+                    step_size_lr, vectorize, primary_at_start, onednn)
         return self
 
     def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
                optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
                adapter: ModelAdapter | None, learn_step_sizes: bool = False,
                step_size_lr: float | None = None, vectorize: bool = False,
-               primary_at_start: float = 0.0) -> None:
+               primary_at_start: float = 0.0, onednn: bool = False) -> None:
         if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
                                                       and math.isfinite(primary_at_start) and primary_at_start >= 0):
             raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
@@ -151,6 +158,9 @@ class MetaAuxTrainer:
         self.param_names = select_parameter_names(model, inner.params)
         self.step_count = 0
         self.vectorize = bool(vectorize)
+        if not isinstance(onednn, bool):
+            raise ValueError(f"onednn must be True or False, got {onednn!r}")
+        self.onednn = onednn
         self.log_step_sizes: dict[str, nn.Parameter] = {}
         if learn_step_sizes:
             self._learn_step_sizes(step_size_lr)
@@ -186,6 +196,13 @@ class MetaAuxTrainer:
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
         """Accumulate the meta-gradient of ``batch`` into the parameters' ``.grad`` (no optimizer step)."""
         start = time.perf_counter()
+        with onednn_backward(self.model, self.onednn, forward=True):
+            logs = self._meta_gradients(batch)
+        self._sync_gradients()
+        logs["seconds"] = time.perf_counter() - start
+        return logs
+
+    def _meta_gradients(self, batch: Mapping) -> dict[str, float]:
         for key in ("imgs", "proj_matrices", "depth_values"):
             if key not in batch:
                 raise ValueError(f"batch lacks {key!r}; it has {sorted(batch)}")
@@ -238,14 +255,12 @@ class MetaAuxTrainer:
             outer.backward()
             primary_total += float(primary.detach())
             start_total += float(at_theta.detach()) if w else 0.0
-        self._sync_gradients()
         logs = {"primary_loss": primary_total if skipped_outer < B else math.nan}
         if w:
             logs["primary_loss_start"] = start_total if skipped_outer < B else math.nan
         for k in range(steps):
             logs[f"inner_loss_{k}"] = inner_sums[k] / inner_counts[k] if inner_counts[k] else math.nan
-        logs.update(skipped_inner=float(skipped_inner), skipped_outer=float(skipped_outer),
-                    seconds=time.perf_counter() - start)
+        logs.update(skipped_inner=float(skipped_inner), skipped_outer=float(skipped_outer))
         self._last_all_skipped = skipped_outer == B
         return logs
 

@@ -207,8 +207,9 @@ def fail(message: str, code: int = 2) -> int:
 
 
 # ------------------------------------------------------------------------------------------ training runs
-def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device")) -> dict | None:
-    """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside)."""
+def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device", "onednn")) -> dict | None:
+    """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside: how long, where
+    and on which kernels it runs)."""
     last = out / "last.pt"
     if not last.is_file():
         return None

@@ -67,6 +67,9 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vectorize", action="store_true",
                    help="run a meta-batch's inner loops as one torch.func.vmap computation (same meta-gradient up "
                         "to float rounding; falls back to one sample after another where vmap cannot run)")
+    p.add_argument("--onednn", action="store_true",
+                   help="on the CPU, run the stride-1 3-D convolutions forward and backward as oneDNN convolutions "
+                        "(same meta-gradient up to float rounding; faster for cost volumes with few channels)")
     p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
     p.add_argument("--primary-at-start", type=float, metavar="W",
                    help="add W times the primary loss of the model before its inner steps to each sample's outer "
@@ -161,7 +164,8 @@ def run_meta(args: argparse.Namespace) -> int:
     config = {"command": "meta-train", "backbone": backbone, "init": str(Path(args.init).resolve()),
               "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
               "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
-              "first_order": args.first_order, "vectorize": args.vectorize, "params": args.params,
+              "first_order": args.first_order, "vectorize": args.vectorize, "onednn": args.onednn,
+              "params": args.params,
               "primary_at_start": args.primary_at_start, "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
               "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
@@ -184,6 +188,7 @@ def run_meta(args: argparse.Namespace) -> int:
                           photo_stages=args.photo_stages, max_step=args.max_step)
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
+                                             onednn=args.onednn,
                                              adapter=get_backbone(backbone).adapter(),
                                              learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr,
                                              primary_at_start=args.primary_at_start or 0.0)
