@@ -26,17 +26,24 @@ def describe(cfg) -> str:
             if stages else "photometric loss of the final depth")
     bound = f", each step at most {cfg.max_step:g} of its tensor's norm" if cfg.max_step is not None else ""
     backward = ", the 3-D convolutions' backward passes on oneDNN" if cfg.onednn_backward else ""
+    backward += ", the steps' forward passes on oneDNN" if getattr(cfg, "onednn_forward", False) else ""
     return (f"{cfg.steps} {'guarded' if cfg.guard else 'plain'} steps, lr {cfg.lr:g}{bound}, {params}, {loss} over "
             f"{cfg.model_views} + {cfg.photo_views} views{backward}")
 
 
 def setting_key(config) -> str:
     """A short name of an adaptation setting (a ``TTAConfig``), for a cache's folder or file: rows measured with
-    one setting are never read back for another."""
+    one setting are never read back for another. Fields added since at their defaults (``LATER_FIELDS``) are left
+    out, so that a setting measured before they existed keeps its key."""
     import hashlib
     import json
 
-    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:10]
+    fields = {k: v for k, v in config.to_dict().items() if k not in LATER_FIELDS or LATER_FIELDS[k] != v}
+    return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+#: TTAConfig fields added after settings were measured and cached, with their defaults
+LATER_FIELDS = {"onednn_forward": False}
 
 
 def scene_means(rows: list[dict], key: str = "rel") -> dict[str, float]:

@@ -63,6 +63,11 @@ FAMILIES = {
                                           "(onednn_backward)",
                                           dict(**COARSE, steps=k, **COV, max_step=t, onednn_backward=True), True)
        for k, t, mark in ((6, 0.003, "*:"), (3, 0.006, "p:"))},
+    "coarse3-cov-cap0.006-onednn-fwd": ("p--", "the shipped setting (coarse, 3 steps of at most 0.006 of each "
+                                        "tensor's norm, backward passes on oneDNN) with the steps' forward passes "
+                                        "on oneDNN too (onednn_forward)",
+                                        dict(**COARSE, steps=3, **COV, max_step=0.006, onednn_backward=True,
+                                             onednn_forward=True), True),
     **{f"cov-cap{t:g}": (mark, f"the shipped guard, each step at most {t:g} of its tensor's norm (max_step)",
                          dict(**COV, max_step=t), False)
        for t, mark in ((0.01, "P-"), (0.003, "*-"))},

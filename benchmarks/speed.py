@@ -35,7 +35,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, setting_key  # noqa: E402
+from adaptation_page import LATER_FIELDS, SHIFTED, setting_key  # noqa: E402
 from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from speed_page import gain, overrides, time_ratio, write_page  # noqa: E402
 
@@ -176,11 +176,11 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
 
 def renamed(rows: list[dict], name: str, config: dict) -> list[dict]:
     """A shipped pass's cached rows (``{"scene": ..., NAME: result}``) under ``name``; the result must have been
-    measured with ``config``."""
+    measured with ``config`` (a field it predates counts as that field's default)."""
     out = []
     for r in rows:
         (result,) = [v for k, v in r.items() if k != "scene"]
-        if result["config"] != config:
+        if {**LATER_FIELDS, **result["config"]} != {**LATER_FIELDS, **config}:
             raise ValueError(f"cached shipped pass of scene {r['scene']} was measured with {result['config']}, "
                              f"not {config}")
         out.append({"scene": r["scene"], name: result})

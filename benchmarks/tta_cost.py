@@ -225,7 +225,7 @@ def child_meta(job: dict) -> dict:
         onednn_opt = torch.optim.Adam(onednn_model.parameters(), lr=1e-5)
 
         def supervised_onednn() -> None:
-            with onednn_backward(onednn_model, forward=True):
+            with onednn_backward(onednn_model, forward="onednn"):
                 supervised(onednn_model, onednn_opt)
 
         steps["supervised, onednn"] = supervised_onednn

@@ -107,7 +107,7 @@ def test_onednn_flag_is_checked_and_an_error_restores_every_layer():
         MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
                        torch.optim.SGD(model.parameters(), lr=0.0), onednn="yes")
     conv = nn.Conv3d(2, 2, 3, padding=1)
-    with pytest.raises(RuntimeError, match="boom"), onednn_backward(conv, forward=True):
+    with pytest.raises(RuntimeError, match="boom"), onednn_backward(conv, forward="onednn"):
         assert "_conv_forward" in vars(conv)
         raise RuntimeError("boom")
     assert "_conv_forward" not in vars(conv)

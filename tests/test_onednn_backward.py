@@ -67,17 +67,25 @@ def test_ineligible_layers_keep_pytorchs_backward_and_an_error_restores_every_la
         assert "_conv_forward" not in vars(strided)
 
 
-def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
+def toy_runs(**configs: TTAConfig):
+    """A small CasMVSNet's scene adapted with each config: ``(model, scene, outputs, op counts)`` by name; every
+    layer is as it was after each call."""
     torch.manual_seed(0)
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     s = textured_plane_scene(views=4, height=32, width=64, seed=3)
     args = (s["imgs"] * 0.8, s["proj_matrices"], s["depth_values"])
     outs, counts = {}, {}
-    for flag in (False, True):
-        config = TTAConfig(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
+    for name, config in configs.items():
         tta = TTAWrapper.from_config(model, config, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
-        counts[flag] = _counts(lambda t=tta, f=flag: outs.__setitem__(f, t(*args)))
+        counts[name] = _counts(lambda t=tta, n=name: outs.__setitem__(n, t(*args)))
         assert not any("_conv_forward" in vars(m) for m in model.modules())
+    return model, s, outs, counts
+
+
+def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
+    _, _, runs, by_name = toy_runs(**{str(flag): TTAConfig(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
+                                      for flag in (False, True)})
+    outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}
     # each stride-1 3-D layer's backward pass became two oneDNN convolutions (the input's and the kernel's
     # gradients), as many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
     moved = counts[False]["aten::convolution_backward"] - counts[True]["aten::convolution_backward"]

@@ -14,8 +14,10 @@ shared.
 
 Test time (:func:`onednn_backward`): plain inference has no backward pass, so inside an adapting call each
 eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
-differentiates through oneDNN (:class:`BackwardOnly`). Meta-training (``forward=True``): forward and backward on
-oneDNN, for any batch and inside ``vmap``.
+differentiates through oneDNN (:class:`BackwardOnly`); with ``forward="graph"`` (``TTAConfig.onednn_forward``)
+the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
+guard's last candidate, the prediction) stay PyTorch's. Meta-training (``forward="onednn"``): forward and
+backward on oneDNN, for any batch and inside ``vmap``.
 
 Eligible: CPU, float32, zero padding of at most the kernel's size - 1, stride and dilation 1, one group (at test
 time also: one sample, not ``vmap``-batched); every other convolution keeps PyTorch's dispatch.
@@ -160,12 +162,19 @@ def stride1(conv: nn.Conv3d, x: Tensor, w: Tensor) -> bool:
 
 
 def conv_forward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None,
-                 otherwise: Callable | None = None) -> Tensor:
-    """``nn.Conv3d._conv_forward`` with its backward pass on oneDNN where eligible at test time; elsewhere
-    ``otherwise`` (default: ``nn.Conv3d``'s own)."""
+                 otherwise: Callable | None = None, graph_forward: bool = False) -> Tensor:
+    """``nn.Conv3d._conv_forward`` with its backward pass on oneDNN where eligible at test time, and with
+    ``graph_forward`` its forward pass too while autograd records; elsewhere ``otherwise`` (default:
+    ``nn.Conv3d``'s own)."""
     if stride1(conv, input, weight):
-        return BackwardOnly.apply(input.contiguous(), weight.contiguous(), bias, tuple(conv.padding))
+        fn = Stride1Conv3d if graph_forward and torch.is_grad_enabled() else BackwardOnly
+        return fn.apply(input.contiguous(), weight.contiguous(), bias, tuple(conv.padding))
     return (otherwise or nn.Conv3d._conv_forward)(conv, input, weight, bias)
+
+
+def graph_conv_forward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    """:func:`conv_forward` with the forward passes that build a graph on oneDNN."""
+    return conv_forward(conv, input, weight, bias, graph_forward=True)
 
 
 def forward_and_backward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
@@ -175,15 +184,21 @@ def forward_and_backward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: T
     return nn.Conv3d._conv_forward(conv, input, weight, bias)
 
 
+_FORWARDS = {"pytorch": conv_forward, "graph": graph_conv_forward, "onednn": forward_and_backward}
+
+
 @contextmanager
-def onednn_backward(model: nn.Module, enabled: bool = True, forward: bool = False) -> Iterator[None]:
+def onednn_backward(model: nn.Module, enabled: bool = True, forward: str = "pytorch") -> Iterator[None]:
     """Inside: every ``nn.Conv3d`` of ``model`` that runs ``nn.Conv3d``'s own convolution differentiates through
-    oneDNN where eligible, and with ``forward`` runs its forward pass there too; afterwards (also after an
-    exception) each is as it was."""
+    oneDNN where eligible, its forward pass as ``forward`` says: ``"pytorch"`` as PyTorch dispatches it,
+    ``"graph"`` on oneDNN while autograd records (one sample), ``"onednn"`` on oneDNN (any batch, ``vmap`` too);
+    afterwards (also after an exception) each is as it was."""
+    if forward not in _FORWARDS:
+        raise ValueError(f"forward must be one of {sorted(_FORWARDS)}, got {forward!r}")
     patched = [m for m in model.modules() if enabled and isinstance(m, nn.Conv3d)
                and type(m)._conv_forward is nn.Conv3d._conv_forward and "_conv_forward" not in vars(m)]
     for m in patched:
-        m._conv_forward = types.MethodType(forward_and_backward if forward else conv_forward, m)
+        m._conv_forward = types.MethodType(_FORWARDS[forward], m)
     try:
         yield
     finally:

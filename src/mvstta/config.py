@@ -72,6 +72,11 @@ class TTAConfig:
             ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward
             pass stays PyTorch's own (plain inference and the prediction's convolutions equal to the bit), the
             gradients equal to float rounding. ``False``: PyTorch's backward. (Test-time only.)
+        onednn_forward: on the CPU, the forward passes that build the steps' graphs run those convolutions on
+            oneDNN too (with their backward passes, as ``onednn_backward``); the passes without a graph (plain
+            inference, the guard's evaluation of the last candidate, the prediction) stay PyTorch's own. The
+            steps' losses and gradients then differ from PyTorch's at float rounding, which can move a guard
+            decision. ``False``: as ``onednn_backward`` says. (Test-time only.)
 
     Example:
         >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -102,6 +107,7 @@ class TTAConfig:
     adapt_scale: float = 1.0
     scene_samples: int | None = None
     onednn_backward: bool = False
+    onednn_forward: bool = False
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -160,8 +166,9 @@ class TTAConfig:
         if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
             raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
         self.adapt_scale = float(self.adapt_scale)
-        if not isinstance(self.onednn_backward, bool):
-            raise ValueError(f"onednn_backward must be True or False, got {self.onednn_backward!r}")
+        for name in ("onednn_backward", "onednn_forward"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.scene_samples is not None:
             if not _is_int(self.scene_samples) or self.scene_samples < 1:
                 raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")

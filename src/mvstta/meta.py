@@ -196,7 +196,7 @@ class MetaAuxTrainer:
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
         """Accumulate the meta-gradient of ``batch`` into the parameters' ``.grad`` (no optimizer step)."""
         start = time.perf_counter()
-        with onednn_backward(self.model, self.onednn, forward=True):
+        with onednn_backward(self.model, self.onednn, forward="onednn"):
             logs = self._meta_gradients(batch)
         self._sync_gradients()
         logs["seconds"] = time.perf_counter() - start

@@ -300,9 +300,9 @@ class TTAWrapper(nn.Module):
                    losses: list[float], report: dict) -> tuple[dict | None, float | None]:
         """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
         the last step, else ``None`` for what the caller must compute."""
-        c = self.config
+        c, forward = self.config, "graph" if self.config.onednn_forward else "pytorch"
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes, \
-                onednn_backward(self.model, c.onednn_backward):
+                onednn_backward(self.model, c.onednn_backward or c.onednn_forward, forward):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph

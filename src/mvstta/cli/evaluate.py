@@ -48,7 +48,8 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
-                "tta_max_step": "max_step", "onednn_backward": "onednn_backward"}
+                "tta_max_step": "max_step", "onednn_backward": "onednn_backward",
+                "onednn_forward": "onednn_forward"}
 #: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
 _FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
 #: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
@@ -93,6 +94,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
                         "(forward passes unchanged; checkpoint's; off without one)")
+    p.add_argument("--onednn-forward", action=argparse.BooleanOptionalAction, default=None,
+                   help="on the CPU, run the steps' forward passes through those convolutions on oneDNN too (plain "
+                        "inference and the prediction unchanged; checkpoint's; off without one)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
     p.add_argument("--scene-samples", type=non_negative_int, metavar="K",
                    help="per-scene adaptation: adapt on each scene's first K samples (each continuing from the "
@@ -335,7 +339,7 @@ def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
     shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
              "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
-             "scene_samples", "onednn_backward")
+             "scene_samples", "onednn_backward", "onednn_forward")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
