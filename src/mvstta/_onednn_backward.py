@@ -51,12 +51,12 @@ def _full(w: Tensor, p: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(k - 1 - q for k, q in zip(w.shape[2:], p))
 
 
-def _vmapped(fn: type[torch.autograd.Function], info, in_dims, *args) -> tuple[Tensor, int]:
-    """``fn`` over a ``vmap`` batch of size ``info.batch_size``: one call on the samples folded into the batch
-    when only the first tensor is batched (a shared kernel), else one call per sample."""
+def _vmapped(fn: type[torch.autograd.Function], info, in_dims, *args, fold: bool = True) -> tuple[Tensor, int]:
+    """``fn`` over a ``vmap`` batch of size ``info.batch_size``: with ``fold``, one call on the samples folded into
+    the batch when only the first tensor is batched (a shared kernel); else one call per sample."""
     tensors, rest = args[:-1], args[-1:]
     dims = in_dims[:len(tensors)]
-    if fn is not KernelGrad and all(d is None for d in dims[1:]):
+    if fold and all(d is None for d in dims[1:]):
         x = tensors[0].movedim(dims[0], 0)
         return fn.apply(x.flatten(0, 1), *tensors[1:], *rest).unflatten(0, (info.batch_size, -1)), 0
     outs = [fn.apply(*[t if d is None else t.select(d, i) for t, d in zip(tensors, dims)], *rest)
@@ -121,8 +121,8 @@ class KernelGrad(torch.autograd.Function):
         return dx, dg, None
 
     @staticmethod
-    def vmap(info, in_dims, x, g, p):
-        return _vmapped(KernelGrad, info, in_dims, x, g, p)
+    def vmap(info, in_dims, x, g, p):  # never folded: the kernel's gradient sums over its batch
+        return _vmapped(KernelGrad, info, in_dims, x, g, p, fold=False)
 
 
 class BackwardOnly(Stride1Conv3d):
@@ -142,6 +142,7 @@ def stride1_conv3d(x: Tensor, w: Tensor, b: Tensor | None, p: tuple[int, ...]) -
 
 
 def _on_cpu(conv: nn.Conv3d, x: Tensor) -> bool:
+    """Whether ``x`` is a float32 5-D input on the CPU for a zero-padded ``conv``."""
     return (x.device.type == "cpu" and x.dtype == torch.float32 and x.dim() == 5
             and conv.padding_mode == "zeros" and not isinstance(conv.padding, str))
 
