@@ -26,7 +26,7 @@ def describe(cfg) -> str:
             if stages else "photometric loss of the final depth")
     bound = f", each step at most {cfg.max_step:g} of its tensor's norm" if cfg.max_step is not None else ""
     backward = ", the 3-D convolutions' backward passes on oneDNN" if cfg.onednn_backward else ""
-    backward += ", the steps' forward passes on oneDNN" if getattr(cfg, "onednn_forward", False) else ""
+    backward += ", the steps' forward passes on oneDNN" if cfg.onednn_forward else ""
     return (f"{cfg.steps} {'guarded' if cfg.guard else 'plain'} steps, lr {cfg.lr:g}{bound}, {params}, {loss} over "
             f"{cfg.model_views} + {cfg.photo_views} views{backward}")
 
