@@ -3,13 +3,13 @@ dispatches it and on oneDNN (``mvstta._onednn_backward``). Writes benchmarks/con
 
     python benchmarks/conv3d_kernels.py [--reps 15]
 
-Each layer is a stride-1 3x3x3 convolution with zero padding 1 of CasMVSNet-cpu's regularisers at 96x128 (stage
-3's two shapes, stage 2's and stage 1's). Rows, each the forward pass and the gradients of the input and the kernel (a fixed
-output gradient): *vmap, a kernel per sample*: ``torch.func.vmap`` over the two samples with their own kernels,
-as meta-training's vectorised inner steps run them (PyTorch turns it into one grouped convolution); *batch of
-two, one kernel*: a supervised iteration's convolution; *one sample at a time*: the loop's (twice); *oneDNN,
-vmap, a kernel per sample*: the same ``vmap`` through ``Stride1Conv3d`` (``MetaAuxTrainer(onednn=True)``: one
-oneDNN convolution per sample). Median and min-max of ``--reps`` runs after a warm-up, one process, 2 threads.
+Each layer is a stride-1 3x3x3 convolution with zero padding 1 of CasMVSNet-cpu's regularisers at 96x128 (stage 3's
+two shapes, stage 2's and stage 1's). Rows, each the forward pass and the gradients of the input and the kernel (a
+fixed output gradient): *vmap, a kernel per sample*: ``torch.func.vmap`` over the two samples with their own
+kernels, as meta-training's vectorised inner steps run them (PyTorch turns it into one grouped convolution); *batch
+of two, one kernel*: a supervised iteration's convolution; *one sample at a time*: the loop's (twice); *oneDNN,
+vmap, a kernel per sample*: the same ``vmap`` through ``Stride1Conv3d`` (``MetaAuxTrainer(onednn=True)``: one oneDNN
+convolution per sample). Median and min-max of ``--reps`` runs after a warm-up, one process, 2 threads.
 """
 
 from __future__ import annotations
