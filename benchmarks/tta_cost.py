@@ -88,7 +88,8 @@ TEST_LEVERS = {
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]
 #: every meta-iteration again with the 3-D convolutions forward and backward on oneDNN
-#: (``MetaAuxTrainer(onednn=True)``), alternating also with a supervised iteration on oneDNN's convolutions
+#: (``MetaAuxTrainer(onednn=True)``), alternating also with a supervised iteration on oneDNN's convolutions; CPU
+#: only (on another device the option changes nothing)
 META_MODES += [f"{m}, onednn" for m in META_MODES[1:9]]
 COMMANDS: list[str] = []
 
@@ -344,7 +345,7 @@ def main() -> None:
     meta_data = str(data_dir(args.work, (96, 128)))
     meta = {m: run_child({"kind": "meta", "mode": m, "data": meta_data, "reps": args.reps + 2, "device": args.device},
                          runs / f"meta_{m.replace(' ', '_').replace(',', '')}.json")
-            for m in META_MODES if "meta" in args.sections}
+            for m in META_MODES if "meta" in args.sections and (args.device == "cpu" or "onednn" not in m)}
     write_page(args, rows, meta, parts)
 
 
