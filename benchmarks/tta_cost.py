@@ -90,7 +90,8 @@ META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order i
 #: every meta-iteration again with the 3-D convolutions forward and backward on oneDNN
 #: (``MetaAuxTrainer(onednn=True)``), alternating also with a supervised iteration on oneDNN's convolutions; CPU
 #: only (on another device the option changes nothing)
-META_MODES += [f"{m}, onednn" for m in META_MODES[1:9]]
+META_MODES += [f"{m}, onednn" for m in META_MODES
+               if m != "supervised" and not any(m.endswith(f", {off}") for off in LEVERS_OFF)]
 COMMANDS: list[str] = []
 
 
