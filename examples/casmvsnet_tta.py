@@ -5,7 +5,7 @@ CasMVSNet with ground truth on procedural training-domain scenes for ``--iters``
 evaluates a scene of another domain (``--preset``) as is and wrapped in ``TTAWrapper``, and prints the depth
 metrics of both.
 
-    python examples/casmvsnet_tta.py [--preset lighting] [--iters 150] [--steps 2] [--lr 1.0]
+    python examples/casmvsnet_tta.py [--preset lighting] [--iters 150] [--steps N] [--max-step T]
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="CasMVSNet state dict (torch.save(model.state_dict()))")
     ap.add_argument("--preset", default="lighting", choices=sorted(PRESETS), help="domain of the test scene")
     ap.add_argument("--iters", type=int, default=150, help="pre-training iterations without --checkpoint")
-    ap.add_argument("--steps", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=1.0)
+    ap.add_argument("--steps", type=int, help="adaptation steps (default: the library's)")
+    ap.add_argument("--max-step", type=float,
+                    help="each step at most this share of each tensor's norm (default: the library's)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.manual_seed(args.seed)
@@ -60,8 +61,10 @@ def main() -> None:
         print(f"pre-trained {args.iters} iterations in {time.perf_counter() - t0:.1f}s (last loss {loss.item():.3f})")
     model.eval()
 
-    # The two lines:
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=args.steps, lr=args.lr, model_views=3)
+    # The two lines (the library's defaults, but for what the command line overrides):
+    overrides = {k: v for k, v in {"steps": args.steps, "max_step": args.max_step}.items() if v is not None}
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), model_views=3,  # not the default: the model sees its 3
+                     **overrides)                                          # training views, the loss also a 4th
 
     generate_dataset(f"{work}/test", presets=args.preset, scenes=1, seed=0, **size)
     test = FolderDataset(f"{work}/test", num_views=3, extra_views=1, num_depth=64)

@@ -8,7 +8,7 @@ A GeoMVSNet-like model takes a list of per-view images, per-stage intrinsics and
 
 import torch
 
-from mvstta import ModelAdapter, PhotometricConsistencyLoss, PhotoTarget, TTAWrapper
+from mvstta import COARSEST_REGULARIZER, ModelAdapter, PhotometricConsistencyLoss, PhotoTarget, TTAWrapper
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import finest_stage
 from mvstta.models import TinyMVSNet
@@ -52,15 +52,20 @@ class GeoLikeAdapter(ModelAdapter):
         K_final = proj_matrices["intrinsics"][finest_stage(proj_matrices["intrinsics"])]  # the final depth's K
         return [PhotoTarget(outputs["depth"], K_final, proj_matrices["extrinsics"])]
 
+    def recipe(self, model, proj_matrices):
+        # What adapts by default: the regulariser of the one depth this adapter shows (found at the first call).
+        # Without this method, the generic default: every parameter, and a warning saying so.
+        return {"params": COARSEST_REGULARIZER}
+
 
 def main():
     scene = textured_plane_scene(views=4, height=32, width=40)
     cams = {"intrinsics": {k: v[:, :, 1, :3, :3] for k, v in scene["proj_matrices"].items()},
             "extrinsics": scene["extrinsics"]}
-    tta = TTAWrapper(GeoLikeModel().eval(), PhotometricConsistencyLoss(), steps=2, lr=1.0, adapter=GeoLikeAdapter(),
-                     model_views=3)
+    tta = TTAWrapper(GeoLikeModel().eval(), PhotometricConsistencyLoss(), adapter=GeoLikeAdapter(),
+                     model_views=3)  # not the default: the model sees 3 views, the loss all 4
     out = tta(scene["imgs"], cams, scene["depth_values"])
-    print(out["depth"].shape, out["tta"]["steps"])
+    print(out["depth"].shape, out["tta"]["steps"], tta.config.params)
 
 
 if __name__ == "__main__":

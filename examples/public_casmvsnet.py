@@ -5,7 +5,7 @@ builds it with the DTU settings of its ``train.sh``, optionally loads a checkpoi
 evaluates one scene of any layout mvstta reads (``--data``) as is and wrapped in ``TTAWrapper``.
 
     python examples/public_casmvsnet.py --repo ~/cascade-stereo --data ~/dtu_test --scene scan1 \
-        [--checkpoint casmvsnet.ckpt] [--views 5 --photo-views 2 --steps 2 --lr 0.01]
+        [--checkpoint casmvsnet.ckpt] [--views 5 --photo-views 2 --steps N]
 
 Nothing of the public code is copied into mvstta: it is imported from your checkout.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from mvstta import CascadeAdapter, DepthMetricAccumulator, PhotometricConsistencyLoss, TTAWrapper
+from mvstta import DepthMetricAccumulator, PhotometricConsistencyLoss, TTAWrapper
 from mvstta.data import open_dataset
 
 #: the public DTU training settings (CasMVSNet/train.sh)
@@ -47,16 +47,16 @@ def main() -> None:
     ap.add_argument("--photo-views", type=int, default=2, help="extra source views for the photometric loss")
     ap.add_argument("--num-depth", type=int, default=192)
     ap.add_argument("--samples", type=int, default=3, help="reference views to evaluate")
-    ap.add_argument("--steps", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=0.01)
+    ap.add_argument("--steps", type=int, help="adaptation steps (default: the library's)")
     args = ap.parse_args()
 
     model = public_model(args.repo, args.checkpoint)
     ds = open_dataset(args.data, num_views=args.views, extra_views=args.photo_views, num_depth=args.num_depth,
                       scenes=[args.scene] if args.scene else None)
-    # Line 1: wrap the unmodified model (every stage scored, so that every regulariser adapts) ...
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=args.steps, lr=args.lr, model_views=args.views,
-                     adapter=CascadeAdapter(stages=["stage1", "stage2", "stage3"]))
+    # Line 1: wrap the unmodified model (the library's defaults: its coarsest stage's regulariser adapts) ...
+    overrides = {"steps": args.steps} if args.steps is not None else {}
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), model_views=args.views,  # not the default: the loss
+                     **overrides)                                  # scores the --photo-views the model does not see
 
     accs = {"public CasMVSNet": DepthMetricAccumulator(), "+ MVS-TTA": DepthMetricAccumulator()}
     for i in range(min(args.samples, len(ds))):

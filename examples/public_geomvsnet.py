@@ -6,7 +6,7 @@ reference views of any layout mvstta reads (``--data``; images cropped to multip
 in ``TTAWrapper`` through ``ExpectationDepth(GeoMVSNetAdapter())``.
 
     python examples/public_geomvsnet.py --repo ~/GeoMVSNet --data ~/dtu_test --scene scan1 \
-        [--checkpoint geomvsnet.ckpt] [--views 5 --photo-views 2 --steps 2 --lr 0.01]
+        [--checkpoint geomvsnet.ckpt] [--views 5 --photo-views 2 --steps N]
 
 Nothing of the public code is copied into mvstta: it is imported from your checkout.
 """
@@ -48,8 +48,7 @@ def main() -> None:
     ap.add_argument("--photo-views", type=int, default=2, help="extra source views for the photometric loss")
     ap.add_argument("--num-depth", type=int, default=192)
     ap.add_argument("--samples", type=int, default=3, help="reference views to evaluate")
-    ap.add_argument("--steps", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=0.01)
+    ap.add_argument("--steps", type=int, help="adaptation steps (default: the library's)")
     args = ap.parse_args()
 
     model = public_model(args.repo, args.checkpoint)
@@ -57,8 +56,10 @@ def main() -> None:
                       scenes=[args.scene] if args.scene else None, divisible_by=64)
     adapter = GeoMVSNetAdapter()
     # Line 1: wrap the unmodified model (its argmax depth replaced by the expectation, for a gradient) ...
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=args.steps, lr=args.lr, model_views=args.views,
-                     adapter=ExpectationDepth(adapter))
+    overrides = {"steps": args.steps} if args.steps is not None else {}
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), adapter=ExpectationDepth(adapter),
+                     model_views=args.views,  # not the default: the loss scores the --photo-views the model does
+                     **overrides)             # not see
 
     accs = {"public GeoMVSNet": DepthMetricAccumulator(), "+ MVS-TTA": DepthMetricAccumulator()}
     for i in range(min(args.samples, len(ds))):

@@ -4,7 +4,7 @@ A small cascade model (``TinyMVSNet``) is briefly trained with ground truth on p
 then evaluated on an unseen plane scene twice: as is, and wrapped in ``TTAWrapper`` (a few photometric
 gradient steps per sample before predicting). Prints the depth metrics of both.
 
-    python examples/wrap_toy_model.py [--iters 150] [--steps 2] [--lr 1.0]
+    python examples/wrap_toy_model.py [--iters 150] [--steps N]
 """
 
 from __future__ import annotations
@@ -22,8 +22,7 @@ from mvstta.models import TinyMVSNet
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--iters", type=int, default=150, help="supervised pre-training iterations")
-    ap.add_argument("--steps", type=int, default=2, help="TTA steps")
-    ap.add_argument("--lr", type=float, default=1.0, help="TTA learning rate (plain SGD on the mean-reduced loss)")
+    ap.add_argument("--steps", type=int, help="TTA steps (default: the library's)")
     ap.add_argument("--test-scenes", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -45,8 +44,9 @@ def main() -> None:
     model.eval()
 
     # The two lines:
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=args.steps, lr=args.lr,
-                     model_views=3)  # the model sees 3 views, the photometric loss all 4
+    overrides = {"steps": args.steps} if args.steps is not None else {}
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), model_views=3,  # not the default: the model sees
+                     **overrides)                                  # the 3 views it was trained with, the loss all 4
 
     base_acc, tta_acc = DepthMetricAccumulator(), DepthMetricAccumulator()
     for s in range(args.test_scenes):

@@ -85,3 +85,24 @@ def assert_same_snapshot(a: dict, b: dict) -> None:
             assert torch.equal(ga, gb), f".grad of {k} changed"
     assert a["requires_grad"] == b["requires_grad"]
     assert a["training"] == b["training"]
+
+
+#: The settings the tests of adaptation's mechanics (guard, step rules, costs) were written for: unbounded steps of
+#: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition, PyTorch's backward
+#: passes. The library's defaults (the recipe) are tested in tests/test_recipe.py.
+MECHANICS = dict(params=None, photo_stages=None, max_step=None, backtracks=6, sufficient_decrease=0.5,
+                 onednn_backward=False)
+
+
+def wrapper(model, photo_loss=None, **fields):
+    """``TTAWrapper(model, photo_loss, **fields)`` with :data:`MECHANICS` where ``fields`` do not say otherwise."""
+    from mvstta import TTAWrapper
+
+    return TTAWrapper(model, photo_loss, **{**MECHANICS, **fields})
+
+
+def config(**fields):
+    """``TTAConfig(**fields)`` with :data:`MECHANICS` where ``fields`` do not say otherwise."""
+    from mvstta import TTAConfig
+
+    return TTAConfig(**{**MECHANICS, **fields})

@@ -92,7 +92,7 @@ def test_a_settings_words_say_where_its_backward_passes_run():
 
     page = benchmark_module("adaptation_page")
     cfg = TTAConfig(steps=3, lr=1.0, max_step=0.006, params=r"^cost_regularization\.0\.", photo_stages=["stage1"],
-                    model_views=3, photo_views=2)
+                    model_views=3, photo_views=2, onednn_backward=False)
     words = ("3 guarded steps, lr 1, each step at most 0.006 of its tensor's norm, parameters "
              r"`^cost_regularization\.0\.`, photometric loss of stage1's depth over 3 + 2 views")
     assert page.describe(cfg) == words

@@ -10,6 +10,7 @@ import time
 import pytest
 import torch
 
+from mvstta import TTAConfig
 from mvstta.cli import main
 from mvstta.models.registry import read_checkpoint
 
@@ -141,8 +142,12 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out
     assert "tta_steps" not in json.loads((ev / "metrics.json").read_text())["samples"][0]
     assert run("eval", "--data", data / "test", "--checkpoint", base / "model.pt", "--out", ev, "--overwrite",
-               "--num-depth", "32", "--no-files") == 0  # a supervised checkpoint stores no adaptation: the plain model
-    assert "adaptation: none (steps=0, from default)" in capsys.readouterr().out
+               "--num-depth", "32", "--no-files") == 0  # a supervised checkpoint stores no adaptation: the defaults
+    shown = capsys.readouterr().out
+    assert "adaptation: steps=3 (default)" in shown and "params='auto' (default)" in shown
+    recorded = json.loads((ev / "metrics.json").read_text())["tta"]["settings"]
+    assert {k: v for k, v in recorded.items() if k not in ("model_views", "photo_views")} == \
+        {k: v for k, v in TTAConfig().to_dict().items() if k not in ("model_views", "photo_views")}
 
 
 def test_killed_training_resumes_to_the_same_result(data, tmp_path):

@@ -149,7 +149,7 @@ def test_dtu_trees_get_the_papers_views_and_the_public_interval_scale(tmp_path, 
     plain = save_checkpoint(tmp_path / "plain.pt", build_model("tiny").eval(), "tiny", {})  # stores no settings
     assert run("eval", "--data", dtu, "--checkpoint", plain, "--out", tmp_path / "e", "--num-depth", "32",
                "--max-samples", "1", "--no-files") == 0
-    assert "the model sees 5 views" in capsys.readouterr().out
+    assert "model_views=5 (default)" in capsys.readouterr().out
     res = _summary(tmp_path / "e")
     assert res["data"]["layout"] == "DTUTestDataset" and res["data"]["interval_scale"] == 1.06
     assert res["data"]["views"] == 5 and res["data"]["photo_views"] == 2

@@ -37,8 +37,8 @@ def test_examples_run(args):
     if args[0] == "casmvsnet_tta.py":
         rows = [line.split() for line in res.stdout.splitlines() if line.startswith(("baseline", "MVS-TTA"))]
         assert [r[0] for r in rows] == ["baseline", "MVS-TTA"] and all(len(r) == 4 for r in rows)
-    else:
-        assert res.stdout.split()[-1] == "2"  # steps taken
+    else:  # steps taken, and what adapted: the adapter's recipe, the regulariser of the depth it shows
+        assert res.stdout.split()[-2:] == ["3", "['net.regularizers.2']"]
 
 
 def test_api_page_has_a_two_line_wrap():
@@ -128,3 +128,50 @@ def test_public_geomvsnet_example_runs_against_a_stand_in_checkout(tmp_path):
     assert res.returncode == 0, res.stderr
     rows = [line.split() for line in res.stdout.splitlines() if line.startswith(("public", "+ MVS-TTA"))]
     assert len(rows) == 2 and all(float(x) == float(x) for r in rows for x in r[-3:])
+
+
+#: where a user reads how to wrap a model: each call there uses the defaults, or says why it does not
+RECIPE_PLACES = [ROOT / "README.md", ROOT / "docs" / "api.md", ROOT / "docs" / "public_models.md",
+                 ROOT / "docs" / "adapters.md", ROOT / "src" / "mvstta" / "__init__.py",
+                 ROOT / "src" / "mvstta" / "cli" / "demo.py", *sorted((ROOT / "examples").glob("*.py"))]
+WHY = "# not the default:"
+
+
+def _code(path):
+    """``(first line number, code)`` of the code a user copies: fenced blocks of a page, the whole of a source."""
+    text = path.read_text()
+    if path.suffix != ".md":
+        return [(1, text)]
+    return [(text[: m.start(1)].count("\n") + 1, m.group(1)) for m in re.finditer(r"```\w*\n(.*?)```", text, re.S)]
+
+
+def _calls(code):
+    """``(offset, call text with its lines' comments)`` of every TTAWrapper(...), TTAWrapper.from_checkpoint(...)
+    and TTAConfig(...) call in ``code``."""
+    for m in re.finditer(r"\b(TTAWrapper(\.from_checkpoint)?|TTAConfig)\(", code):
+        depth, i = 1, m.end()
+        while depth and i < len(code):
+            depth += {"(": 1, ")": -1}.get(code[i], 0)
+            i += 1
+        end = code.find("\n", i)
+        yield m.start(), code[code.rfind("\n", 0, m.start()) + 1: len(code) if end < 0 else end]
+
+
+def test_every_place_that_shows_the_two_lines_uses_the_defaults_or_says_why():
+    import dataclasses
+
+    from mvstta import TTAConfig
+
+    fields = {f.name for f in dataclasses.fields(TTAConfig)}
+    bad, seen = [], 0
+    for path in RECIPE_PLACES:
+        for first, code in _code(path):
+            for offset, call in _calls(code):
+                seen += 1
+                bare = re.sub(r"#.*", "", call)
+                given = sorted(set(re.findall(r"\b(\w+)\s*=(?!=)", bare)) & fields)
+                if given and WHY not in call:
+                    bad.append(f"{path.relative_to(ROOT)}:{first + code[:offset].count(chr(10))} sets {given}")
+    assert seen >= 8, "the two lines are shown in these places"
+    assert not bad, "settings that differ from the defaults without '" + WHY + " <why>' beside them:\n" + \
+        "\n".join(bad)

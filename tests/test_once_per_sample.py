@@ -9,14 +9,14 @@ from torch import nn
 from torch.func import functional_call
 
 import mvstta.tta as tta_module
-from mvstta import PhotometricConsistencyLoss, TTAWrapper
+from mvstta import PhotometricConsistencyLoss
 from mvstta._functional import call_with, substituted
 from mvstta._inner_loop import photometric_objective
 from mvstta.adapters.base import CascadeAdapter, PhotoTarget
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
-from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot
+from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot, wrapper
 
 
 class _Counting(nn.Module):
@@ -74,7 +74,7 @@ def _tiny_call(monkeypatch=None):
     scene = textured_plane_scene(views=3, height=32, width=40, seed=1)
     model = TinyMVSNet().eval()
     before = snapshot(model)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=3, lr=1e-3)
+    tta = wrapper(model, PhotometricConsistencyLoss(top_k=2), steps=3, lr=1e-3)
     out = tta(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
     assert_same_snapshot(before, snapshot(model))
     return out
@@ -114,7 +114,7 @@ def test_an_adapting_call_leaves_a_buffer_the_model_writes_in_training_mode_as_i
     model.forward = forward.__get__(model)
     model.eval()
     before = snapshot(model)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=2, lr=0.1, params=["scale"],
+    tta = wrapper(model, PhotometricConsistencyLoss(top_k=2), steps=2, lr=0.1, params=["scale"],
                      adapter=CascadeAdapter(stages=["stage3"]))
     out = tta(scene["imgs"].float(), scene["proj_matrices"], scene["depth_values"].float())
     assert out["tta"]["steps"] >= 1

@@ -13,6 +13,8 @@ from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
 
+from ._toys import config
+
 
 def _ops(fn) -> set[str]:
     return set(_counts(fn))
@@ -75,15 +77,15 @@ def toy_runs(**configs: TTAConfig):
     s = textured_plane_scene(views=4, height=32, width=64, seed=3)
     args = (s["imgs"] * 0.8, s["proj_matrices"], s["depth_values"])
     outs, counts = {}, {}
-    for name, config in configs.items():
-        tta = TTAWrapper.from_config(model, config, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
+    for name, cfg in configs.items():
+        tta = TTAWrapper.from_config(model, cfg, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
         counts[name] = _counts(lambda t=tta, n=name: outs.__setitem__(n, t(*args)))
         assert not any("_conv_forward" in vars(m) for m in model.modules())
     return model, s, outs, counts
 
 
 def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
-    _, _, runs, by_name = toy_runs(**{str(flag): TTAConfig(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
+    _, _, runs, by_name = toy_runs(**{str(flag): config(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
                                       for flag in (False, True)})
     outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}
     # each stride-1 3-D layer's backward pass became two oneDNN convolutions (the input's and the kernel's
@@ -101,7 +103,7 @@ def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_roundin
 
 def test_config_field_is_checked_and_read_back():
     assert TTAConfig.from_dict(TTAConfig(onednn_backward=True).to_dict()).onednn_backward is True
-    assert TTAConfig().onednn_backward is False
+    assert TTAConfig().onednn_backward is True  # the recipe's; nothing changes off the CPU
     with pytest.raises(ValueError, match="onednn_backward must be True or False, got 1"):
         TTAConfig(onednn_backward=1)
 
@@ -110,7 +112,7 @@ def test_eval_option_overrides_the_checkpoints_setting():
     from mvstta.cli import build_parser
     from mvstta.cli.evaluate import describe_settings, tta_settings
 
-    ckpt = {"tta": TTAConfig(steps=2).to_dict()}
+    ckpt = {"tta": config(steps=2).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
     stored, sources = tta_settings(build_parser().parse_args(argv), ckpt)
     assert stored.onednn_backward is False and sources["onednn_backward"] == "checkpoint"

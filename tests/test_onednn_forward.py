@@ -12,6 +12,7 @@ from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
 
+from ._toys import config
 from .test_onednn_backward import _counts, _ops, toy_runs
 
 
@@ -44,7 +45,7 @@ def test_graph_forward_runs_on_onednn_while_autograd_records_and_stays_pytorchs_
 
 def test_the_wrapper_moves_the_steps_forward_passes_and_takes_the_same_steps_to_rounding():
     # unguarded steps: with the guard, rounding can flip a decision near its threshold (measured on the pages)
-    model, s, runs, by_name = toy_runs(**{str(flag): TTAConfig(steps=3, lr=0.05, model_views=3, guard=False,
+    model, s, runs, by_name = toy_runs(**{str(flag): config(steps=3, lr=0.05, model_views=3, guard=False,
                                                                onednn_backward=True, onednn_forward=flag)
                                           for flag in (False, True)})
     outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}

@@ -16,6 +16,7 @@ LAYERS = [
     {"losses"},
     {"adapters"},
     {"_functional"},
+    {"_recipe"},
     {"_inner_loop", "models"},
     {"_guard", "_vectorized"},
     {"tta", "meta"},

@@ -6,11 +6,11 @@ import re
 import pytest
 import torch
 
-from mvstta import ExpectationDepth, PhotometricConsistencyLoss, TTAWrapper
+from mvstta import ExpectationDepth, PhotometricConsistencyLoss
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
-from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot
+from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot, wrapper
 
 
 def _toy(dtype=torch.float64, device="cpu", views=4, init=0.9):
@@ -41,7 +41,7 @@ def _run(tta, scene):
 
 def test_adaptation_moves_depth_to_truth_and_lowers_loss(device, dtype):
     model, scene = _toy(dtype, device)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=5, lr=1e-3)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=5, lr=1e-3)
     out = _run(tta, scene)
     info = out["tta"]
     assert out["depth"].dtype == dtype and out["depth"].device.type == device.type
@@ -57,7 +57,7 @@ def test_matches_an_independent_manual_update():
     model, scene = _toy()
     loss_fn = PhotometricConsistencyLoss()
     lr, steps = 1e-3, 2
-    out = _run(TTAWrapper(model, loss_fn, steps=steps, lr=lr, guard=False), scene)  # the paper's plain steps
+    out = _run(wrapper(model, loss_fn, steps=steps, lr=lr, guard=False), scene)  # the paper's plain steps
     manual = copy.deepcopy(model)
     for _ in range(steps):
         with _by_hand_adaptation_mode(manual):
@@ -78,7 +78,7 @@ def test_model_untouched_including_flags_grads_and_bn_stats():
     model.bn.bias.requires_grad_(False)
     model.drop.train()  # mixed training flags
     before = snapshot(model)
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
     assert out["tta"]["steps"] == 3
     assert_same_snapshot(before, snapshot(model))
     # Non-vacuous: a training-mode forward of this model does change its BN statistics.
@@ -104,7 +104,7 @@ def test_model_untouched_when_loss_raises_mid_adaptation():
     model.train()
     before = snapshot(model)
     with pytest.raises(RuntimeError, match="boom"):
-        _run(TTAWrapper(model, _RaisesOnSecondCall(), steps=3, lr=1e-3), scene)
+        _run(wrapper(model, _RaisesOnSecondCall(), steps=3, lr=1e-3), scene)
     assert_same_snapshot(before, snapshot(model))
 
 
@@ -113,7 +113,7 @@ def test_steps_zero_returns_exactly_the_model_output():
     scene = textured_plane_scene(views=3)
     model = TinyMVSNet().eval()
     expected = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=0), scene)
     for key in ("depth", "photometric_confidence", "prob_volume"):
         assert torch.equal(out[key], expected[key])
     for stage in ("stage1", "stage2", "stage3"):
@@ -126,7 +126,7 @@ def test_steps_zero_returns_exactly_the_model_output():
 def test_first_loss_is_the_loss_of_the_unadapted_prediction():
     model, scene = _toy()
     loss_fn = PhotometricConsistencyLoss()
-    out = _run(TTAWrapper(model, loss_fn, steps=1, lr=1e-3), scene)
+    out = _run(wrapper(model, loss_fn, steps=1, lr=1e-3), scene)
     d = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
     ref = float(loss_fn(d, scene["imgs"], scene["intrinsics"], scene["extrinsics"]).detach())
     assert out["tta"]["loss"][0] == pytest.approx(ref, rel=1e-10)
@@ -140,7 +140,7 @@ def test_eval_mode_inplace_model_adapts_and_is_restored():
         model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"].sum().backward()
     model.zero_grad(set_to_none=True)
     before = snapshot(model)
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=10.0), scene)
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=10.0), scene)
     assert out["tta"]["steps"] == 3 and out["tta"]["loss"][-1] < out["tta"]["loss"][0]
     assert_same_snapshot(before, snapshot(model))
 
@@ -148,9 +148,9 @@ def test_eval_mode_inplace_model_adapts_and_is_restored():
 def test_params_selects_what_adapts():
     model, scene = _toy()
     loss_fn = PhotometricConsistencyLoss()
-    only_conv = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3, params=r"^conv\."), scene)
-    scale_only = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3, params=["scale"]), scene)
-    everything = _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3), scene)
+    only_conv = _run(wrapper(model, loss_fn, steps=2, lr=1e-3, params=r"^conv\."), scene)
+    scale_only = _run(wrapper(model, loss_fn, steps=2, lr=1e-3, params=["scale"]), scene)
+    everything = _run(wrapper(model, loss_fn, steps=2, lr=1e-3), scene)
     manual = copy.deepcopy(model)  # reference: only `scale` moves
     for _ in range(2):
         with _by_hand_adaptation_mode(manual):
@@ -163,13 +163,13 @@ def test_params_selects_what_adapts():
                                                            scene["depth_values"])["depth"])
     assert not torch.allclose(only_conv["depth"], scale_only["depth"])
     assert not torch.allclose(everything["depth"], scale_only["depth"])
-    assert TTAWrapper(model, loss_fn, params=["bn"]).param_names == ["bn.weight", "bn.bias"]
+    assert wrapper(model, loss_fn, params=["bn"]).param_names == ["bn.weight", "bn.bias"]
     with pytest.raises(ValueError, match="matches no parameter"):
-        TTAWrapper(model, loss_fn, params="nothing_like_this")
+        wrapper(model, loss_fn, params="nothing_like_this")
     with pytest.raises(ValueError, match="names no parameter"):
-        TTAWrapper(model, loss_fn, params=["conv.weightx"])
+        wrapper(model, loss_fn, params=["conv.weightx"])
     with pytest.raises(ValueError, match="not a valid regular expression"):
-        TTAWrapper(model, loss_fn, params="(")
+        wrapper(model, loss_fn, params="(")
 
 
 class _ViewSpyLoss(PhotometricConsistencyLoss):
@@ -185,17 +185,17 @@ class _ViewSpyLoss(PhotometricConsistencyLoss):
 def test_model_views_model_sees_n_loss_sees_all():
     model, scene = _toy(views=5)
     loss_fn = _ViewSpyLoss()
-    _run(TTAWrapper(model, loss_fn, steps=2, lr=1e-3, model_views=3), scene)
+    _run(wrapper(model, loss_fn, steps=2, lr=1e-3, model_views=3), scene)
     assert {c[1] for c in model.calls} == {3}
     assert set(loss_fn.views) == {5}
     with pytest.raises(ValueError, match="model_views=6"):
-        _run(TTAWrapper(model, loss_fn, steps=1, model_views=6), scene)
+        _run(wrapper(model, loss_fn, steps=1, model_views=6), scene)
 
 
 @pytest.mark.parametrize("ctx", [torch.no_grad, torch.inference_mode])
 def test_adapts_inside_no_grad_and_inference_mode(ctx):
     model, scene = _toy()
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3)
     expected = _run(tta, scene)
     with ctx():
         out = _run(tta, scene)
@@ -205,7 +205,7 @@ def test_adapts_inside_no_grad_and_inference_mode(ctx):
 
 def test_continual_mode_carries_adaptation_and_resets():
     model, scene = _toy()
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3, episodic=False)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3, episodic=False)
     first = _run(tta, scene)["tta"]["loss"]
     second = _run(tta, scene)["tta"]["loss"]
     assert second[0] == pytest.approx(first[-1], rel=1e-9)  # starts where the first sample ended
@@ -213,7 +213,7 @@ def test_continual_mode_carries_adaptation_and_resets():
     assert tta.adapted_parameters() is not None
     tta.reset()
     assert _run(tta, scene)["tta"]["loss"][0] == pytest.approx(first[0], rel=1e-9)
-    episodic = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3)
+    episodic = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3)
     assert _run(episodic, scene)["tta"]["loss"] == pytest.approx(_run(episodic, scene)["tta"]["loss"])
 
 
@@ -230,12 +230,12 @@ class _NaNOnCall(PhotometricConsistencyLoss):
 
 def test_nonfinite_loss_skips_and_keeps_last_finite_parameters():
     model, scene = _toy()
-    out = _run(TTAWrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False), scene)
-    one_step = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, guard=False), scene)
+    out = _run(wrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False), scene)
+    one_step = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, guard=False), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 1 and out["tta"]["skipped"] == 2
     assert math.isnan(out["tta"]["loss"][1])
     torch.testing.assert_close(out["depth"], one_step["depth"])
-    first = _run(TTAWrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3, guard=False), scene)
+    first = _run(wrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3, guard=False), scene)
     assert first["tta"]["steps"] == 0 and torch.isfinite(first["depth"]).all()
     torch.testing.assert_close(first["depth"], model(scene["imgs"], scene["proj_matrices"],
                                                      scene["depth_values"])["depth"])
@@ -258,7 +258,7 @@ class _InfGradLoss(PhotometricConsistencyLoss):
 
 def test_nonfinite_gradient_skips_step():
     model, scene = _toy()
-    out = _run(TTAWrapper(model, _InfGradLoss(), steps=2, lr=1e-3), scene)
+    out = _run(wrapper(model, _InfGradLoss(), steps=2, lr=1e-3), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 0
     with torch.no_grad():  # no step taken: exactly the plain model's output
         plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
@@ -272,7 +272,7 @@ def test_huge_step_that_makes_depth_nan_falls_back():
         def compute(self, depth, *a, **k):
             return super().compute(depth, *a, **k) + 1e300 * depth.mean() ** 2  # overflowing gradient
 
-    out = _run(TTAWrapper(model, _Explode(), steps=2, lr=1.0), scene)
+    out = _run(wrapper(model, _Explode(), steps=2, lr=1.0), scene)
     assert out["tta"]["nonfinite"] and torch.isfinite(out["depth"]).all()
     assert out["tta"]["steps"] == 0  # every step fell back: the plain model's output, not merely a finite one
     with torch.no_grad():
@@ -285,9 +285,9 @@ def test_argmax_model_warns_without_expectation_adapter():
     scene = textured_plane_scene(views=3)
     model = TinyMVSNet(head="argmax").eval()
     with pytest.warns(UserWarning, match="ExpectationDepth"):
-        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0), scene)
+        out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0), scene)
     assert out["tta"]["no_gradient"] and out["tta"]["steps"] == 0
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0, adapter=ExpectationDepth(),
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1.0, adapter=ExpectationDepth(),
                           guard=False), scene)
     assert out["tta"]["steps"] == 2 and not out["tta"]["no_gradient"]
     assert out["tta"]["loss"][-1] != out["tta"]["loss"][0]
@@ -295,7 +295,7 @@ def test_argmax_model_warns_without_expectation_adapter():
 
 def test_bad_input_raises_before_any_work():
     model, scene = _toy()
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2)
     bad_proj = {k: v[:, :2] for k, v in scene["proj_matrices"].items()}
     with pytest.raises(ValueError, match=re.escape("imgs (1, 4, 3, 32, 40) has 4 views but")):
         tta(scene["imgs"], bad_proj, scene["depth_values"])
@@ -303,11 +303,11 @@ def test_bad_input_raises_before_any_work():
         tta(scene["imgs"], scene["proj_matrices"], scene["depth_values"].flip(1))
     assert model.calls == []
     with pytest.raises(ValueError, match="steps"):
-        TTAWrapper(model, PhotometricConsistencyLoss(), steps=-1)
+        wrapper(model, PhotometricConsistencyLoss(), steps=-1)
     with pytest.raises(ValueError, match="lr"):
-        TTAWrapper(model, PhotometricConsistencyLoss(), lr=float("nan"))
+        wrapper(model, PhotometricConsistencyLoss(), lr=float("nan"))
     with pytest.raises(ValueError, match="model_views"):
-        TTAWrapper(model, PhotometricConsistencyLoss(), model_views=1)
+        wrapper(model, PhotometricConsistencyLoss(), model_views=1)
 
 
 class _NaNInEvalAboveScale(ScaledDepthToy):
@@ -324,7 +324,7 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     scene = textured_plane_scene(views=4, dtype=torch.float64, seed=3)
     model = _NaNInEvalAboveScale(scene["depth"]["stage3"], init_scale=0.9).eval()
     loss_fn = PhotometricConsistencyLoss()
-    runs = [_run(TTAWrapper(model, loss_fn, steps=k, lr=1e-3, guard=False), scene) for k in range(6)]
+    runs = [_run(wrapper(model, loss_fn, steps=k, lr=1e-3, guard=False), scene) for k in range(6)]
     finite_steps = [k for k, r in enumerate(runs) if r["tta"]["steps"] == k]
     assert finite_steps and finite_steps[-1] < 5  # eval NaN hits before 5 steps
     last_ok = finite_steps[-1]
@@ -333,7 +333,7 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     assert torch.isfinite(out["depth"]).all()
     torch.testing.assert_close(out["depth"], runs[last_ok]["depth"])
     # guarded: the last step's candidate is the prediction itself (own mode), so its NaN is a rejected step
-    guarded = _run(TTAWrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
+    guarded = _run(wrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
     assert guarded["tta"]["nonfinite"] and guarded["tta"]["rejected"] >= 1
     assert torch.isfinite(guarded["depth"]).all() and math.isfinite(guarded["tta"]["loss"][-1])
 
@@ -353,7 +353,7 @@ def test_steps_zero_runs_in_the_models_own_mode():
     mode's)."""
     scene = textured_plane_scene(views=4, dtype=torch.float64, seed=3)
     model = _ModeDependent(scene["depth"]["stage3"], init_scale=0.9).eval()
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=0), scene)
     with torch.no_grad():
         own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
     assert torch.equal(out["depth"], own)

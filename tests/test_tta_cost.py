@@ -8,7 +8,6 @@ from mvstta import (
     ExpectationDepth,
     PhotometricConsistencyLoss,
     ProjectionAdapter,
-    TTAConfig,
     TTAWrapper,
 )
 from mvstta._inner_loop import at_scale, photometric_objective, prepare
@@ -17,7 +16,7 @@ from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
 from mvstta.models import TinyMVSNet
 
-from ._toys import ResampledPriorToy, assert_same_snapshot, benchmark_module, snapshot
+from ._toys import ResampledPriorToy, assert_same_snapshot, benchmark_module, config, snapshot, wrapper
 from .test_tta import _run, _toy
 
 
@@ -80,9 +79,9 @@ def test_reduced_resolution_adapts_small_predicts_full_and_lowers_the_full_resol
     before = snapshot(model)
     shapes = _recorded(model)
     loss_fn = PhotometricConsistencyLoss()
-    plain = _run(TTAWrapper(model, loss_fn, steps=0, adapter=_adapter("cascade")), scene)
+    plain = _run(wrapper(model, loss_fn, steps=0, adapter=_adapter("cascade")), scene)
     shapes.clear()
-    cfg = TTAConfig(steps=3, lr=1e-3, adapt_scale=0.5)
+    cfg = config(steps=3, lr=1e-3, adapt_scale=0.5)
     out = _run(TTAWrapper.from_config(model, cfg, loss_fn, adapter=_adapter("cascade")), scene)
     info = out["tta"]
     assert info["steps"] == 3 and info["loss"][-1] < info["loss"][0]
@@ -101,8 +100,8 @@ def test_reduced_resolution_adapts_small_predicts_full_and_lowers_the_full_resol
 
 def test_full_scale_is_the_default_path_and_expectation_depth_keeps_the_multiple():
     model, scene = _toy()
-    a = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3), scene)
-    b = _run(TTAWrapper.from_config(model, TTAConfig(steps=2, lr=1e-3, adapt_scale=1.0)), scene)
+    a = _run(wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3), scene)
+    b = _run(TTAWrapper.from_config(model, config(steps=2, lr=1e-3, adapt_scale=1.0)), scene)
     assert torch.equal(a["depth"], b["depth"]) and a["tta"]["loss"] == b["tta"]["loss"]
     inner = CascadeAdapter()
     inner.size_multiple = 4
@@ -112,7 +111,7 @@ def test_full_scale_is_the_default_path_and_expectation_depth_keeps_the_multiple
 def test_bad_scales_and_adapters_without_rescale_are_named():
     for bad in (0, -0.5, 1.5, float("nan"), "0.5"):
         with pytest.raises(ValueError, match="adapt_scale"):
-            TTAConfig(adapt_scale=bad)
+            config(adapt_scale=bad)
 
     class NoRescale(ModelAdapter):
         size_multiple = 4
@@ -127,7 +126,7 @@ def test_bad_scales_and_adapters_without_rescale_are_named():
             return CascadeAdapter().photo_targets(outputs, proj_matrices)
 
     scene = textured_plane_scene(views=3, height=32, width=48)
-    tta = TTAWrapper.from_config(TinyMVSNet().eval(), TTAConfig(steps=1, adapt_scale=0.5), adapter=NoRescale())
+    tta = TTAWrapper.from_config(TinyMVSNet().eval(), config(steps=1, adapt_scale=0.5), adapter=NoRescale())
     with pytest.raises(NotImplementedError, match="NoRescale does not implement rescale"):
         _run(tta, scene)
 
@@ -142,7 +141,7 @@ def test_steps_cost_one_forward_each_and_the_last_candidate_is_the_prediction():
     calls = []
     loss_fn.register_forward_pre_hook(lambda m, args: calls.append(1))
     model.calls.clear()
-    out = _run(TTAWrapper.from_config(model, TTAConfig(steps=2, lr=1e-3, sufficient_decrease=0.0), loss_fn), scene)
+    out = _run(TTAWrapper.from_config(model, config(steps=2, lr=1e-3, sufficient_decrease=0.0), loss_fn), scene)
     assert out["tta"]["rejected"] == 0 and len(model.calls) == 3 and len(calls) == 3
     with torch.no_grad():
         expected = float(loss_fn(out["depth"], scene["imgs"], scene["intrinsics"], scene["extrinsics"]))
@@ -158,7 +157,7 @@ def test_concurrent_calls_equal_sequential_ones_and_leave_the_model_untouched():
     model = TinyMVSNet().eval()
     before = snapshot(model)
     scenes = [textured_plane_scene(views=3, height=32, width=40, seed=s) for s in range(4)]
-    wrappers = [TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.05) for _ in range(2)]
+    wrappers = [wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.05) for _ in range(2)]
     expected = [_run(wrappers[0], sc)["depth"] for sc in scenes]
     results: dict = {}
     start = threading.Barrier(4)
@@ -183,16 +182,16 @@ def test_concurrent_calls_equal_sequential_ones_and_leave_the_model_untouched():
 def test_inputs_the_model_cannot_take_are_named_before_any_work():
     model = TinyMVSNet().eval()
     scene = textured_plane_scene(views=3, height=32, width=40)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=1)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=1)
     with pytest.raises(ValueError, match="empty batch"):
         tta(scene["imgs"][:0], {k: v[:0] for k, v in scene["proj_matrices"].items()}, scene["depth_values"][:0])
     with pytest.raises(ValueError, match="imgs are torch.float32 but the model's parameter .* is torch.float64"):
-        TTAWrapper(TinyMVSNet().double().eval(), PhotometricConsistencyLoss(), steps=1)(
+        wrapper(TinyMVSNet().double().eval(), PhotometricConsistencyLoss(), steps=1)(
             scene["imgs"], scene["proj_matrices"], scene["depth_values"])
 
     on_meta = TinyMVSNet().to("meta").eval()  # another device, without a GPU
     with pytest.raises(ValueError, match="imgs are on cpu but the model's parameter .* is on meta"):
-        TTAWrapper(on_meta, PhotometricConsistencyLoss(), steps=1)(scene["imgs"], scene["proj_matrices"],
+        wrapper(on_meta, PhotometricConsistencyLoss(), steps=1)(scene["imgs"], scene["proj_matrices"],
                                                                     scene["depth_values"])
 
     class Channel(torch.nn.Module):  # depth (B, 1, h, w)
@@ -205,7 +204,7 @@ def test_inputs_the_model_cannot_take_are_named_before_any_work():
             return {**out, "depth": out["depth"][:, None]}
 
     with pytest.raises(ValueError, match=r"scored depth has shape \(1, 1, 32, 40\); expected \(B, h, w\)"):
-        _run(TTAWrapper(Channel().eval(), PhotometricConsistencyLoss(), steps=1), scene)
+        _run(wrapper(Channel().eval(), PhotometricConsistencyLoss(), steps=1), scene)
 
 
 def test_nonpositive_depth_is_flagged_and_warned():
@@ -213,9 +212,9 @@ def test_nonpositive_depth_is_flagged_and_warned():
     with torch.no_grad():
         model.prior[..., :4] *= -1  # some pixels behind the camera
     with pytest.warns(UserWarning, match="depth <= 0"):
-        info = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"]
+        info = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"]
     assert info["nonpositive_depth"] == pytest.approx(4 / model.prior.shape[-1], rel=1e-6)
-    assert _run(TTAWrapper(_toy()[0], PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"][
+    assert _run(wrapper(_toy()[0], PhotometricConsistencyLoss(), steps=1, lr=1e-3), scene)["tta"][
         "nonpositive_depth"] == 0
 
 
@@ -237,7 +236,7 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
     seconds, calls = defaultdict(float), defaultdict(int)
     with parts.instrumented(seconds, calls), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.003), scene)
+        out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.003), scene)
     info = out["tta"]
     assert info["steps"] == 3 and info["rejected"] > 0  # every step kept after backtracking: the counts below
     assert calls["forward"] == calls["loss"] == 1 + 3 + info["rejected"]
@@ -295,12 +294,12 @@ def test_the_cost_benchmarks_cuda_page_is_written_from_its_cached_results_withou
 
 def test_the_cost_benchmarks_cache_the_shipped_settings_rows_under_that_setting(monkeypatch):
     """A re-shipped checkpoint is measured again: the parts cache's name changes with the shipped setting."""
-    from mvstta import TTAConfig, TTAWrapper
+    from mvstta import TTAWrapper
 
     tc = benchmark_module("tta_cost")
     names = []
     for steps in (6, 3):
         monkeypatch.setattr(TTAWrapper, "from_checkpoint",
-                            classmethod(lambda cls, *a, s=steps, **k: type("W", (), {"config": TTAConfig(steps=s)})))
+                            classmethod(lambda cls, *a, s=steps, **k: type("W", (), {"config": config(steps=s)})))
         names.append(tc.parts_cache((96, 128), "shipped"))
     assert names[0] != names[1] and all(n.startswith("parts_96x128_") and n.endswith("_shipped.json") for n in names)

@@ -9,7 +9,7 @@ from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
 from mvstta._functional import adaptation_mode
 from mvstta.models import TinyMVSNet, save_checkpoint
 
-from ._toys import assert_same_snapshot, benchmark_module, snapshot
+from ._toys import assert_same_snapshot, benchmark_module, config, snapshot, wrapper
 from .test_tta import _run, _toy
 
 
@@ -23,10 +23,10 @@ def _photo(model, scene, loss_fn=None):
 def test_plain_steps_with_a_large_lr_raise_the_loss_and_guarded_ones_never_do():
     model, scene = _toy(init=0.97)
     before = _photo(model, scene)
-    plain = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3, guard=False), scene)["tta"]
+    plain = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3, guard=False), scene)["tta"]
     assert plain["loss"][-1] > before  # the failure the guard exists for
     with pytest.warns(UserWarning, match="rejected steps that raised the photometric loss"):
-        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)
+        out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)
     info = out["tta"]
     assert info["loss"][0] == pytest.approx(before)
     assert info["loss"][-1] <= before + 1e-12 and info["rejected"] > 0
@@ -37,7 +37,7 @@ def test_plain_steps_with_a_large_lr_raise_the_loss_and_guarded_ones_never_do():
 
 def test_guard_warns_once_per_wrapper_and_leaves_the_model_untouched():
     model, scene = _toy(init=0.97)
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.3)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.3)
     before = snapshot(model)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -50,8 +50,8 @@ def test_guard_warns_once_per_wrapper_and_leaves_the_model_untouched():
 def test_guard_takes_the_same_steps_as_plain_when_the_loss_falls():
     torch.manual_seed(0)
     model, scene = _toy()
-    plain = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=False), scene)
-    guarded = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
+    plain = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=False), scene)
+    guarded = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3), scene)
     assert guarded["tta"]["rejected"] == 0 and guarded["tta"]["step_scales"] == [1.0, 1.0, 1.0]
     torch.testing.assert_close(guarded["depth"], plain["depth"])
     assert guarded["tta"]["loss"] == pytest.approx(plain["tta"]["loss"])
@@ -61,13 +61,13 @@ def test_guard_costs_nothing_without_rejections_and_one_forward_per_rejection():
     model, scene = _toy()
     for guard in (False, True):
         model.calls.clear()
-        _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=guard), scene)
+        _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1e-3, guard=guard), scene)
         # plain: one forward per step and the prediction; guarded: the last step's candidate is the prediction
         assert len(model.calls) == 3 + 1
     model, scene = _toy(init=0.97)
     model.calls.clear()
     with pytest.warns(UserWarning):
-        info = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)["tta"]
+        info = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)["tta"]
     assert info["rejected"] > 0
     # one forward at theta, one per candidate (accepted or rejected), and the prediction unless it was the
     # last step's accepted candidate
@@ -86,15 +86,15 @@ class _Scaled(PhotometricConsistencyLoss):
 def test_relative_step_rule_does_not_depend_on_the_loss_scale():
     model, scene = _toy()
     kw = dict(steps=2, guard=False)
-    rel = [_run(TTAWrapper(model, _Scaled(f), lr=1e-3, step_rule="relative", **kw), scene)["depth"] for f in (1, 100)]
+    rel = [_run(wrapper(model, _Scaled(f), lr=1e-3, step_rule="relative", **kw), scene)["depth"] for f in (1, 100)]
     torch.testing.assert_close(rel[0], rel[1])
-    sgd = [_run(TTAWrapper(model, _Scaled(f), lr=1e-5, **kw), scene)["depth"] for f in (1, 100)]
+    sgd = [_run(wrapper(model, _Scaled(f), lr=1e-5, **kw), scene)["depth"] for f in (1, 100)]
     assert (sgd[0] - sgd[1]).abs().max() > 1e-4
 
 
 def test_relative_step_moves_each_tensor_by_lr_times_its_norm():
     model, scene = _toy()
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=0.01, params=["scale"],
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=0.01, params=["scale"],
                           step_rule="relative", guard=False), scene)
     # one step on the scalar `scale`: |delta| = lr * |scale|, downhill (the toy starts below the truth, 0.9 < 1)
     with torch.no_grad():
@@ -120,7 +120,7 @@ def test_max_step_bounds_the_relative_change_whatever_the_lr():
     model, scene = _toy()
 
     def scale_after(lr, max_step):  # one step on the scalar `scale` (0.9, below the truth): its new value
-        out = _run(TTAWrapper.from_config(model, TTAConfig(steps=1, lr=lr, params=["scale"], guard=False,
+        out = _run(TTAWrapper.from_config(model, config(steps=1, lr=lr, params=["scale"], guard=False,
                                                            max_step=max_step)), scene)
         with torch.no_grad():
             base = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
@@ -135,8 +135,8 @@ def test_max_step_bounds_the_relative_change_whatever_the_lr():
 
 def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
     model, scene = _toy()
-    a = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, params=["scale"], guard=False), scene)
-    b = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=1, lr=5.0, params=["scale"], guard=False,
+    a = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, params=["scale"], guard=False), scene)
+    b = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=5.0, params=["scale"], guard=False,
                         step_sizes={"scale": 1e-3}), scene)
     torch.testing.assert_close(a["depth"], b["depth"])
 
@@ -160,7 +160,7 @@ def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
 ])
 def test_bad_guard_and_step_settings_raise_when_built(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        TTAConfig(**kwargs)
+        config(**kwargs)
 
 
 class _MeanDepthLoss(torch.nn.Module):
@@ -184,7 +184,7 @@ def test_sufficient_decrease_backtracks_a_step_that_overshoots_the_minimum(c, sc
     with torch.no_grad():
         d0 = float(model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"].mean())
     m, t = float(model.prior.mean()), float(scene["depth"]["stage3"].mean())
-    tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=1.6 / (2 * m * m), params=["scale"],
+    tta = TTAWrapper.from_config(model, config(steps=1, lr=1.6 / (2 * m * m), params=["scale"],
                                                   max_coverage_drop=None, sufficient_decrease=c), _MeanDepthLoss(t))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the loss fell: backtracking for too little decrease is not warned about
@@ -197,31 +197,30 @@ def test_sufficient_decrease_backtracks_a_step_that_overshoots_the_minimum(c, sc
 def test_step_sizes_naming_unknown_parameters_raise_when_the_wrapper_is_built():
     model, _ = _toy()
     with pytest.raises(ValueError, match=r"step_sizes names \['nope'\]"):
-        TTAWrapper(model, PhotometricConsistencyLoss(), step_sizes={"nope": 1e-3})
+        wrapper(model, PhotometricConsistencyLoss(), step_sizes={"nope": 1e-3})
     with pytest.raises(ValueError, match=r"step_sizes names \['conv.weight'\]"):  # exists, but does not adapt
-        TTAWrapper(model, PhotometricConsistencyLoss(), params=["scale"], step_sizes={"conv.weight": 1e-3})
+        wrapper(model, PhotometricConsistencyLoss(), params=["scale"], step_sizes={"conv.weight": 1e-3})
 
 
 def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
     model, scene = _toy()
-    direct = TTAWrapper.from_config(model, TTAConfig(steps=3, lr=1e-3, params=["scale"], top_k=2))
+    direct = TTAWrapper.from_config(model, config(steps=3, lr=1e-3, params=["scale"], top_k=2))
     assert direct.photo_loss.top_k == 2 and direct.param_names == ["scale"] and _run(direct, scene)["tta"]["steps"] == 3
-    save_checkpoint(tmp_path / "t.pt", TinyMVSNet(), "tiny", {}, tta=TTAConfig(steps=1, lr=1e-3, guard=False))
+    save_checkpoint(tmp_path / "t.pt", TinyMVSNet(), "tiny", {}, tta=config(steps=1, lr=1e-3, guard=False))
     tta = TTAWrapper.from_checkpoint(tmp_path / "t.pt", steps=2)
     assert tta.config.steps == 2 and tta.config.lr == 1e-3 and not tta.config.guard and not tta.model.training
     save_checkpoint(tmp_path / "bare.pt", TinyMVSNet(), "tiny", {})
-    with pytest.raises(ValueError, match="holds no adaptation settings"):
-        TTAWrapper.from_checkpoint(tmp_path / "bare.pt")
+    assert TTAWrapper.from_checkpoint(tmp_path / "bare.pt").config == TTAConfig()  # no settings: the defaults
 
 
-def test_sufficient_decrease_defaults_on_but_settings_saved_without_it_keep_their_behaviour():
+def test_sufficient_decrease_is_off_by_default_and_settings_saved_without_it_read_back_off():
     from mvstta.models import tta_config
 
-    assert TTAConfig().sufficient_decrease == 0.5
-    new = TTAConfig(steps=2, lr=0.03).to_dict()
+    assert TTAConfig().sufficient_decrease == 0.0 and config().sufficient_decrease == 0.5
+    new = config(steps=2, lr=0.03).to_dict()
     assert tta_config({"tta": new}).sufficient_decrease == 0.5
     old = {k: v for k, v in new.items() if k != "sufficient_decrease"}  # as mvstta wrote it before the field
-    assert tta_config({"tta": old}) == TTAConfig(steps=2, lr=0.03, sufficient_decrease=0.0)
+    assert tta_config({"tta": old}) == config(steps=2, lr=0.03, sufficient_decrease=0.0)
     # the shipped meta checkpoint was validated with the plain guard and reads back with it
     assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.sufficient_decrease == 0.0
 
@@ -234,7 +233,7 @@ def test_photo_stages_score_every_stage_so_every_stage_adapts():
     model, scene = TinyMVSNet().eval(), textured_plane_scene(views=3, height=32, width=40)
     changed = {}
     for stages in (None, ["stage1", "stage2", "stage3"]):
-        tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=1e-2, guard=False, episodic=False,
+        tta = TTAWrapper.from_config(model, config(steps=1, lr=1e-2, guard=False, episodic=False,
                                                       photo_stages=stages))
         assert (stages is None) == (tta.adapter is None)
         if stages:
@@ -244,9 +243,16 @@ def test_photo_stages_score_every_stage_so_every_stage_adapts():
         changed[bool(stages)] = {k for k, v in tta.adapted_parameters().items() if not torch.equal(v, theta[k])}
     assert changed[False] < changed[True]  # the earlier stages' regularisers adapt only with their own loss
     with pytest.raises(ValueError, match="photo_stages"):
-        TTAConfig(photo_stages="stage3")
-    with pytest.raises(ValueError, match="custom adapter"):
-        TTAWrapper.from_config(model, TTAConfig(photo_stages=["stage3"]), adapter=CascadeAdapter())
+        config(photo_stages="stage3")
+    given = CascadeAdapter()
+    staged = TTAWrapper.from_config(model, config(photo_stages=["stage3"]), adapter=given)
+    assert staged.adapter.stages == ["stage3"] and given.stages is None  # a copy of the given adapter, staged
+    from mvstta import ProjectionAdapter
+
+    with pytest.raises(ValueError, match=r"photo_stages=\['stage3'\]: the adapter \(ProjectionAdapter\) has no stages"):
+        TTAWrapper.from_config(model, config(photo_stages=["stage3"]), adapter=ProjectionAdapter())
+    with pytest.raises(ValueError, match=r"scores \['stage1'\]"):
+        TTAWrapper.from_config(model, config(photo_stages=["stage3"]), adapter=CascadeAdapter(stages=["stage1"]))
 
 
 class _PullsDepthIn(PhotometricConsistencyLoss):
@@ -270,8 +276,8 @@ def test_coverage_guard_rejects_steps_that_push_depth_out_of_the_source_views():
     kw = dict(steps=3, lr=0.1, params=["scale"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        loss_only = _run(TTAWrapper.from_config(model, TTAConfig(**kw, max_coverage_drop=None), _PullsDepthIn()), scene)
-        guarded = _run(TTAWrapper.from_config(model, TTAConfig(**kw), _PullsDepthIn()), scene)
+        loss_only = _run(TTAWrapper.from_config(model, config(**kw, max_coverage_drop=None), _PullsDepthIn()), scene)
+        guarded = _run(TTAWrapper.from_config(model, config(**kw), _PullsDepthIn()), scene)
     assert loss_only["tta"]["rejected"] == 0 and _coverage(loss_only["depth"], scene) < start - 0.1
     assert guarded["tta"]["rejected"] > 0 and _coverage(guarded["depth"], scene) >= start - 3 * 0.01 - 1e-9
 
@@ -324,7 +330,7 @@ def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(mo
             switches._coverage_warp(separate)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                outs.append(_run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene))
+                outs.append(_run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene))
             outs[-1]["calls"] = len(calls)
     finally:
         switches._coverage_warp(False)

@@ -9,12 +9,12 @@ from mvstta import (
     ExpectationDepth,
     PhotometricConsistencyLoss,
     ProjectionAdapter,
-    TTAConfig,
     TTAWrapper,
 )
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
+from ._toys import config, wrapper
 from .test_tta import _run
 
 
@@ -48,7 +48,7 @@ def test_prefix_computed_once_gives_the_uncached_result(backbone, params, guard)
     layout = get_backbone(backbone).layout
     scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout=layout, num_depth=48)
     # (steps that lower the loss at all are kept: the untrained models are far from their first-order model)
-    cfg = TTAConfig(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None, sufficient_decrease=0.0)
+    cfg = config(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None, sufficient_decrease=0.0)
     feature_calls = _counting(model.feature)
     cached = _run(TTAWrapper.from_config(model, cfg), scene)
     with_split = len(feature_calls)
@@ -65,7 +65,7 @@ def test_prefix_computed_once_gives_the_uncached_result(backbone, params, guard)
     assert with_split == 4 * (1 + separate_prediction)
     forwards = 1 + info["steps"] + info["rejected"] + (info["steps"] < 2) if guard else info["steps"] + 1
     assert len(feature_calls) == 4 * forwards
-    unadapted = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
+    unadapted = _run(wrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
     assert (cached["depth"] - unadapted).abs().max() > 0
 
 
@@ -84,7 +84,7 @@ def test_steps_scoring_early_stages_stop_there_and_give_the_whole_models_result(
     torch.manual_seed(0)
     model = build_model("casmvsnet-cpu").eval()
     scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
-    cfg = TTAConfig(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None, sufficient_decrease=0.0)
+    cfg = config(steps=2, lr=0.05, params=params, guard=guard, photo_stages=None, sufficient_decrease=0.0)
     later = _counting(model.cost_regularization[2])
     early = _counting(model.cost_regularization[0])
     stopped = _run(TTAWrapper.from_config(model, cfg, adapter=CascadeAdapter(stages=["stage1"])), scene)
@@ -101,7 +101,7 @@ def test_steps_scoring_early_stages_stop_there_and_give_the_whole_models_result(
     torch.testing.assert_close(stopped["depth"], whole["depth"], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(stopped["stage1"]["depth"], whole["stage1"]["depth"], rtol=1e-5, atol=1e-5)
     assert stopped["tta"]["loss"] == pytest.approx(whole["tta"]["loss"], rel=1e-5)
-    unadapted = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
+    unadapted = _run(wrapper(model, PhotometricConsistencyLoss(), steps=0), scene)["depth"]
     assert (stopped["depth"] - unadapted).abs().max() > 0
 
 
@@ -116,7 +116,7 @@ def test_the_prediction_continuing_after_the_kept_candidates_stage_equals_the_wh
     torch.manual_seed(0)
     model = CasMVSNet(ndepths=(16, 8, 8), interval_ratios=(8, 4, 2), base_channels=4, head=head).eval()
     scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
-    cfg = TTAConfig(steps=2, lr=0.05, params=r"^cost_regularization\.0\.", photo_stages=None,
+    cfg = config(steps=2, lr=0.05, params=r"^cost_regularization\.0\.", photo_stages=None,
                     sufficient_decrease=0.0)
     wrap = (lambda a: ExpectationDepth(a)) if head == "argmax" else (lambda a: a)
     warps = []
@@ -163,7 +163,7 @@ def test_adapting_the_regularisers_last_layers_computes_its_first_ones_once(laye
 
     model, _ = load_checkpoint("casmvsnet-cpu-meta")  # trained: its stage-1 depth varies over the image
     scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="cascade", num_depth=48)
-    cfg = TTAConfig(steps=2, lr=0.5, params=rf"^cost_regularization\.0\.({layers})\.", photo_stages=None,
+    cfg = config(steps=2, lr=0.5, params=rf"^cost_regularization\.0\.({layers})\.", photo_stages=None,
                     sufficient_decrease=0.0)
     first = _counting(model.cost_regularization[0].conv0)
     fast = _run(TTAWrapper.from_config(model, cfg, adapter=CascadeAdapter(stages=["stage1"])), scene)

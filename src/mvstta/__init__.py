@@ -1,9 +1,10 @@
 """mvstta: test-time adaptation for multi-view stereo via meta-auxiliary learning (MVS-TTA).
 
-Wrap any MVS model in two lines::
+Wrap any MVS model in two lines (the defaults are the validated recipe; any TTAConfig field overrides one)::
 
     from mvstta import TTAWrapper, PhotometricConsistencyLoss
-    tta = TTAWrapper(model, PhotometricConsistencyLoss(), steps=2, lr=0.01)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss())
+    out = tta(imgs, proj_matrices, depth_values)
 """
 
 from ._checks import input_checks, set_input_checks
@@ -18,7 +19,7 @@ from .adapters import (
     ProjectionAdapter,
     auto_adapter,
 )
-from .config import TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
 from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
@@ -34,6 +35,8 @@ from .tta import TTAWrapper
 __version__ = "0.1.0"
 
 __all__ = [
+    "AUTO",
+    "COARSEST_REGULARIZER",
     "CascadeAdapter",
     "CascadeDepthLoss",
     "DepthMetricAccumulator",

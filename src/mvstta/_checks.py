@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from contextvars import ContextVar
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -167,3 +168,22 @@ def check_depth_values(depth_values: Tensor, batch: int, name: str = "depth_valu
 def check_depth_map(depth: Tensor, name: str = "depth") -> None:
     check_rank(depth, name, 3, "(B, h, w)")
     check_finite(depth, name)
+
+
+def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> None:
+    """Before the model runs: its parameters in the images' dtype and on their device, and ``H`` and ``W``
+    multiples of ``size_multiple`` (the model's ``size_multiple`` attribute, where it declares one), each said in
+    one line instead of an error deep inside the model."""
+    H, W = imgs.shape[-2:]
+    if size_multiple and (H % size_multiple or W % size_multiple):
+        raise ValueError(f"{type(model).__name__} needs image heights and widths divisible by {size_multiple}, got "
+                         f"imgs {_shape(imgs)} ({H}x{W}); resize or crop the images (the readers' divisible_by="
+                         f"{size_multiple}), with the cameras")
+    for name, p in model.named_parameters():
+        if p.is_floating_point() and p.dtype != imgs.dtype:
+            raise ValueError(f"imgs are {imgs.dtype} but the model's parameter {name!r} is {p.dtype}; convert one "
+                             f"(model.to({imgs.dtype}) or imgs.to({p.dtype}), with the cameras and depth_values)")
+        if p.device != imgs.device:
+            raise ValueError(f"imgs are on {imgs.device} but the model's parameter {name!r} is on {p.device}; move "
+                             "the inputs (imgs, proj_matrices, depth_values) or the model")
+        break  # the first parameter stands for the model

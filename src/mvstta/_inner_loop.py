@@ -16,6 +16,7 @@ MAML example with its one ``loss_for_task``.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -24,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import checks_enabled, input_checks
+from ._checks import check_model_inputs, checks_enabled, input_checks
 from ._functional import call_with
 from ._nested import map_nested
 from .adapters import CascadeAdapter, ExpectationDepth
@@ -80,7 +81,7 @@ def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, dept
             raise ValueError(f"imgs {tuple(imgs.shape)} is an empty batch (B = 0)")
         adapter.validate(imgs, proj_matrices, depth_values)
         if model is not None:
-            _check_model_and_inputs(model, imgs)
+            check_model_inputs(model, imgs, getattr(model, "size_multiple", None))
     V = imgs.shape[1]
     n = model_views if model_views is not None else V
     if n > V:
@@ -94,18 +95,6 @@ def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple
     ``multiple`` (at least one)."""
     h, w = (max(multiple, int(round(n * scale / multiple)) * multiple) for n in size)
     return h, w
-
-
-def _check_model_and_inputs(model: nn.Module, imgs: Tensor) -> None:
-    """A model whose parameters differ from the images in dtype or device fails deep inside; say so first."""
-    for name, p in model.named_parameters():
-        if p.is_floating_point() and p.dtype != imgs.dtype:
-            raise ValueError(f"imgs are {imgs.dtype} but the model's parameter {name!r} is {p.dtype}; convert one "
-                             f"(model.to({imgs.dtype}) or imgs.to({p.dtype}), with the cameras and depth_values)")
-        if p.device != imgs.device:
-            raise ValueError(f"imgs are on {imgs.device} but the model's parameter {name!r} is on {p.device}; move "
-                             "the inputs (imgs, proj_matrices, depth_values) or the model")
-        break  # the first parameter stands for the model
 
 
 def at_scale(task: Task, scale: float) -> Task:
@@ -136,16 +125,22 @@ def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
 
 
 def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
-    """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter`, inside
-    :class:`ExpectationDepth` where the backbone needs one."""
+    """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter` (a copy of the
+    given one, e.g. :class:`~mvstta.GeoMVSNetAdapter`, with those stages), inside :class:`ExpectationDepth` where
+    the backbone needs one."""
     if stages is None:
         return adapter
     if adapter is None:
         return CascadeAdapter(stages=stages)
-    if isinstance(adapter, ExpectationDepth) and adapter.inner is None:
-        return ExpectationDepth(CascadeAdapter(stages=stages))
-    raise ValueError(f"photo_stages={stages} builds its own CascadeAdapter; with a custom adapter "
-                     f"({type(adapter).__name__}) set the stages on it and leave photo_stages None")
+    if isinstance(adapter, ExpectationDepth):
+        return ExpectationDepth(with_photo_stages(adapter.inner, stages))
+    if isinstance(adapter, CascadeAdapter) and (adapter.stages is None or adapter.stages == list(stages)):
+        staged = copy.copy(adapter)
+        staged.stages, staged.stage_weights = list(stages), None
+        return staged
+    have = f"scores {adapter.stages}" if getattr(adapter, "stages", None) else "has no stages"
+    raise ValueError(f"photo_stages={stages}: the adapter ({type(adapter).__name__}) {have}; set the stages on it "
+                     "and leave photo_stages None")
 
 
 def photometric_objective(

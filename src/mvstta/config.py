@@ -7,7 +7,21 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["TTAConfig"]
+__all__ = ["AUTO", "COARSEST_REGULARIZER", "TTAConfig"]
+
+#: ``params`` / ``photo_stages``: the adapter's choice for the model (:meth:`~mvstta.ModelAdapter.recipe`), resolved
+#: at the wrapper's first call
+AUTO = "auto"
+#: ``params``: the modules that turn the coarsest stage's cost volume into its probability volume (the only stage's,
+#: for single-stage models), found at the first call from the model's outputs and gradients
+COARSEST_REGULARIZER = "coarsest-regularizer"
+#: the value each field added to TTAConfig after its first version had before it existed: a stored config without
+#: the field adapts as it did when it was saved (:meth:`TTAConfig.from_dict`, the one migration)
+BEFORE_THE_FIELD: dict[str, Any] = {
+    "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
+    "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
+    "scene_samples": None, "onednn_backward": False, "onednn_forward": False,
+}
 
 
 @dataclass
@@ -15,16 +29,23 @@ class TTAConfig:
     """How a model adapts to a test sample, in the manner of peft's ``LoraConfig``: saved with the weights and
     read back (:meth:`to_dict` / :meth:`from_dict`).
 
-    :class:`~mvstta.TTAWrapper` adapts with it (``TTAWrapper.from_config``), :class:`~mvstta.MetaAuxTrainer`
-    runs its inner loop with it (``episodic`` aside: every meta-training sample starts from ``theta``), a
-    checkpoint stores the settings it was made for under ``"tta"``, and ``mvstta eval`` / ``mvstta demo`` read
-    them from there.
+    The defaults are the recipe validated on the shifted domains (``docs/recipe.md``): 3 guarded steps, each at
+    most 0.006 of each adapted tensor's norm, of the parameters the model's adapter chooses (``params="auto"``: for
+    the cascade and MVSNet families the cost regulariser of the coarsest stage) on the photometric loss of the
+    stage the adapter chooses (``photo_stages="auto"``: the coarsest). :class:`~mvstta.TTAWrapper` adapts with it,
+    :class:`~mvstta.MetaAuxTrainer` runs its inner loop with it (``episodic`` aside: every meta-training sample
+    starts from ``theta``), a checkpoint stores the settings it was made for under ``"tta"``, and ``mvstta eval``
+    / ``mvstta demo`` read them from there.
 
     Attributes:
         steps: adaptation steps per sample (0: the plain model).
-        lr: step size ``alpha`` of ``phi <- phi - alpha * grad L_photo(phi)``.
-        params: which parameters adapt: ``None`` (all with ``requires_grad``), a regular expression, or a list
-            of parameter names / module prefixes (see ``docs/api.md``).
+        lr: step size ``alpha`` of ``phi <- phi - alpha * grad L_photo(phi)`` (with ``max_step``, a large ``lr``
+            makes every step the bound's length along the gradient).
+        params: which parameters adapt: ``"auto"`` (the adapter's choice, :meth:`~mvstta.ModelAdapter.recipe`),
+            ``"coarsest-regularizer"`` (the modules that turn the coarsest stage's cost volume into its probability
+            volume, found at the first call), ``None`` (all with ``requires_grad``), a regular expression, or a list
+            of parameter names / module prefixes (see ``docs/api.md``). The wrapper replaces the first two by the
+            module prefixes they select.
         model_views: ``N``, the views the model sees (the first ``N``); the loss sees all given. ``None``: all.
         episodic: ``True`` (the paper): every sample starts from ``theta``; ``False``: adaptation carries over
             from sample to sample (continual) until ``reset()``.
@@ -41,23 +62,20 @@ class TTAConfig:
             can fall by pushing depth out of the other images, which the loss alone does not catch. ``None``:
             the loss alone decides.
         sufficient_decrease: with ``guard``, a step must also lower the loss by at least this share of the
-            decrease its gradient predicts (Armijo's condition, ``L(phi') <= L(phi) - c <g, phi - phi'>``), so a
-            too large ``lr`` backtracks to a step the loss's first-order model supports instead of being kept
-            because it overshot only a little; ``0.5`` never steps past the minimum along the step on a quadratic
-            loss. ``0``: any step that does not raise the loss is kept (the behaviour of configs saved before
-            this field existed, which read back with ``0``: see :func:`~mvstta.models.tta_config`).
+            decrease its gradient predicts (Armijo's condition, ``L(phi') <= L(phi) - c <g, phi - phi'>``).
+            ``0``: any step that does not raise the loss is kept.
         step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
             per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
         max_step: a trust region relative to each adapted tensor: a step longer than ``max_step * |phi|``
-            (norms per tensor) is shortened to that length, so that a too large ``lr`` takes steps of at most that
-            relative size instead of overshooting (the guard's backtracking then shortens it further).
+            (norms per tensor) is shortened to that length (the guard's backtracking then shortens it further).
             ``None``: steps are not shortened. A tensor whose norm is zero does not move.
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
             cameras (``["stage1", "stage2", "stage3"]``: every stage's regulariser adapts, as
-            :class:`~mvstta.CascadeAdapter` ``(stages=...)``); ``None``: the final depth only.
+            :class:`~mvstta.CascadeAdapter` ``(stages=...)``); ``"auto"``: the adapter's choice (the coarsest
+            stage for cascades; for an adapter whose ``stages`` are set, those); ``None``: the final depth only.
         adapt_scale: the adaptation steps run on the images resized by about this factor (each side rounded to
             a multiple of the adapter's ``size_multiple``, cameras scaled to match), the prediction at full
             resolution with the adapted parameters: convolution weights do not depend on the image size, and a
@@ -71,42 +89,44 @@ class TTAConfig:
         onednn_backward: on the CPU, the adaptation steps' backward passes through one-sample, stride-1
             ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward
             pass stays PyTorch's own (plain inference and the prediction's convolutions equal to the bit), the
-            gradients equal to float rounding. ``False``: PyTorch's backward. (Test-time only.)
+            gradients equal to float rounding. Nothing changes on other devices. (Test-time only.)
         onednn_forward: on the CPU, the forward passes that build the steps' graphs run those convolutions on
             oneDNN too (with their backward passes, as ``onednn_backward``); the passes without a graph (plain
             inference, the guard's evaluation of the last candidate, the prediction) stay PyTorch's own. The
             steps' losses and gradients then differ from PyTorch's at float rounding, which can move a guard
-            decision. ``False``: as ``onednn_backward`` says. (Test-time only.)
+            decision. (Test-time only.)
 
     Example:
-        >>> cfg = TTAConfig(steps=2, lr=0.03, params="^cost_regularization\\\\.2\\\\.", model_views=3)
+        >>> cfg = TTAConfig(steps=2, params="^cost_regularization\\\\.2\\\\.", model_views=3)
         >>> TTAConfig.from_dict(cfg.to_dict()) == cfg
         True
+        >>> TTAConfig().steps, TTAConfig().max_step, TTAConfig().params
+        (3, 0.006, 'auto')
         >>> TTAConfig(steps=-1)
         Traceback (most recent call last):
         ...
         ValueError: steps must be an int >= 0, got -1
     """
 
-    steps: int = 2
-    lr: float = 0.01
-    params: str | list[str] | None = None
+    steps: int = 3
+    lr: float = 1.0
+    params: str | list[str] | None = AUTO
     model_views: int | None = None
     episodic: bool = True
     top_k: int = 3
     photo_views: int = 0
     guard: bool = True
-    backtracks: int = 6
+    backtracks: int = 3
     backtrack_factor: float = 0.5
     max_coverage_drop: float | None = 0.01
-    sufficient_decrease: float = 0.5
+    sufficient_decrease: float = 0.0
     step_rule: str = "sgd"
-    max_step: float | None = None
+    max_step: float | None = 0.006
     step_sizes: dict[str, float] | None = None
-    photo_stages: list[str] | None = None
+    photo_stages: str | list[str] | None = AUTO
     adapt_scale: float = 1.0
     scene_samples: int | None = None
-    onednn_backward: bool = False
+    onednn_backward: bool = True
     onednn_forward: bool = False
 
     def __post_init__(self) -> None:
@@ -156,10 +176,11 @@ class TTAConfig:
             if bad:
                 raise ValueError(f"step_sizes must be finite and > 0; got {bad}")
             self.step_sizes = {k: float(v) for k, v in self.step_sizes.items()}
-        if self.photo_stages is not None:
+        if self.photo_stages is not None and self.photo_stages != AUTO:
             if isinstance(self.photo_stages, str) or not self.photo_stages or not all(
                     isinstance(s, str) and s.startswith("stage") and s[5:].isdigit() for s in self.photo_stages):
-                raise ValueError(f"photo_stages must be None or a non-empty list like ['stage1', 'stage2', 'stage3'], "
+                raise ValueError(f"photo_stages must be 'auto', None or a non-empty list like ['stage1', 'stage2', "
+                                 "'stage3'], "
                                  f"got {self.photo_stages!r}")
             self.photo_stages = list(self.photo_stages)
 
@@ -182,7 +203,9 @@ class TTAConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], **overrides: Any) -> TTAConfig:
-        """The config saved by :meth:`to_dict`, with ``overrides`` applied.
+        """The config saved by :meth:`to_dict`, with ``overrides`` applied. A field that ``data`` lacks because it
+        was saved before the field existed takes the value it had then (:data:`BEFORE_THE_FIELD`: e.g. no
+        ``max_step`` means steps that were not shortened), any other missing field today's default.
 
         Raises:
             ValueError: an unknown key (naming it and the known ones) or an invalid value.
@@ -193,7 +216,7 @@ class TTAConfig:
         unknown = sorted(set(data) - known) + sorted(set(overrides) - known)
         if unknown:
             raise ValueError(f"unknown TTA config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**{**dict(data), **overrides})
+        return cls(**{**BEFORE_THE_FIELD, **dict(data), **overrides})
 
 
 def _is_int(x: object) -> bool:

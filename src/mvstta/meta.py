@@ -28,6 +28,7 @@ from ._functional import ParamSpec, select_parameter_names
 from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages, with_shared_prefix
 from ._nested import sample_of
 from ._onednn_backward import onednn_backward
+from ._recipe import pending
 from ._vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig
@@ -117,7 +118,8 @@ class MetaAuxTrainer:
         top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
         try:
             inner = TTAConfig(steps=inner_steps, lr=inner_lr, params=params, model_views=model_views,
-                              top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k)
+                              top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k, max_step=None,
+                              photo_stages=None)  # the paper's inner loop: plain steps on the final depth
         except ValueError as e:  # name the trainer's keywords, not the config's fields
             field, _, rest = str(e).partition(" ")
             raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
@@ -152,6 +154,10 @@ class MetaAuxTrainer:
         self.photo_loss = photo_loss
         self.primary_loss = primary_loss
         self.optimizer = optimizer
+        if pending(inner):
+            raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
+                             "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
+                             "tta.config after one call, or names")
         self.inner = inner
         self.first_order = bool(first_order)
         self.adapter = with_photo_stages(adapter, inner.photo_stages)

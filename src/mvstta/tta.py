@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._functional import ParamSpec, adaptation_mode, model_lock, select_parameter_names, substituted
+from ._functional import adaptation_mode, model_lock, select_parameter_names, substituted
 from ._guard import guarded_steps, leaves
 from ._inner_loop import (
     NO_GRADIENT,
@@ -35,6 +35,7 @@ from ._inner_loop import (
     with_shared_prefix,
 )
 from ._onednn_backward import onednn_backward
+from ._recipe import pending, resolve
 from .adapters.base import ModelAdapter
 from .config import TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
@@ -91,64 +92,59 @@ class TTAWrapper(nn.Module):
 
     Args:
         model: the MVS model, called as ``model(imgs, proj_matrices, depth_values, **kwargs)`` (see adapters).
-        photo_loss: the auxiliary loss, e.g. :class:`~mvstta.PhotometricConsistencyLoss`.
-        steps: number of adaptation steps (0 returns exactly the model's output; like every output of the
-            wrapper it is computed without a graph).
-        lr: adaptation learning rate ``alpha``.
+        photo_loss: the auxiliary loss, e.g. :class:`~mvstta.PhotometricConsistencyLoss` (``None``: that loss with
+            the config's ``top_k``).
+        config: a whole :class:`~mvstta.TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
-        params: which parameters adapt: ``None`` (all with ``requires_grad``), a regex, or names / module
-            prefixes (see ``docs/api.md``). The rest stay at ``theta``.
-        model_views: ``N``, the number of views the model sees (the first ``N``); the loss sees all views
-            given. ``None``: the model sees all.
-        episodic: ``True`` (the paper): every sample starts from ``theta``. ``False``: adaptation carries over
-            from sample to sample (continual, Tonioni et al.) until :meth:`reset`.
+        **fields: any :class:`~mvstta.TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
+            config's. ``top_k`` defaults to the loss's.
 
-        guard: keep only steps that do not raise the photometric loss, retrying rejected ones at smaller step
-            sizes (default); ``False``: the paper's plain steps. See :class:`~mvstta.TTAConfig`.
-        step_rule: ``"sgd"`` or ``"relative"`` (a per-tensor normalised step); step_sizes: per-tensor step
-            sizes in place of ``lr`` (see :class:`~mvstta.TTAConfig`).
-        scene_samples: per-scene adaptation (with ``episodic=False``): every call then names its scene,
-            ``tta(imgs, proj_matrices, depth_values, scene=...)``; the first ``scene_samples`` calls of a scene
-            adapt (each continuing from the last), later ones predict with the scene's adapted parameters at
-            the cost of plain inference; a call of a new scene starts again from ``theta``.
-
-    The keywords make the wrapper's :class:`~mvstta.TTAConfig` (``tta.config``, with ``top_k`` read from the
-    loss); :meth:`from_config` builds the wrapper from one, :meth:`from_checkpoint` from a checkpoint's.
+    With nothing given, the wrapper adapts as :class:`~mvstta.TTAConfig` says by default: 3 guarded steps, each at
+    most 0.006 of each adapted tensor's norm, of the parameters the adapter's :meth:`~mvstta.ModelAdapter.recipe`
+    chooses (cascade and MVSNet families: the coarsest stage's cost regulariser) on the photometric loss of the
+    stage it chooses (the coarsest). What ``"auto"`` leaves to the adapter is resolved at the first call, from the
+    model and its inputs, and written into ``tta.config`` (``params`` as module prefixes); a model the adapter
+    cannot read adapts every parameter on the final depth's loss, said in one warning. ``tta.config`` is what
+    :meth:`from_config` and a checkpoint's ``"tta"`` entry hold; :meth:`from_checkpoint` builds the wrapper from a
+    checkpoint.
 
     Example:
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> batch = textured_plane_scene(views=3, height=32, width=40)
         >>> model = TinyMVSNet().eval()  # your model
-        >>> tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), steps=2, lr=1e-3)
+        >>> tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2))
         >>> out = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
         >>> out["depth"].shape, out["tta"]["steps"] + out["tta"]["skipped"]
-        (torch.Size([1, 32, 40]), 2)
+        (torch.Size([1, 32, 40]), 3)
+        >>> tta.config.params, tta.config.photo_stages  # the adapter's choice, resolved at the first call
+        (['regularizers.0'], ['stage1'])
         >>> out["tta"]["loss"][-1] <= out["tta"]["loss"][0]  # guarded: never above the plain model's loss
         True
     """
 
-    def __init__(
-        self,
-        model: nn.Module,
-        photo_loss: nn.Module,
-        steps: int = 2,
-        lr: float = 0.01,
-        *,
-        adapter: ModelAdapter | None = None,
-        params: ParamSpec = None,
-        model_views: int | None = None,
-        episodic: bool = True,
-        guard: bool = True,
-        step_rule: str = "sgd",
-        step_sizes: dict[str, float] | None = None,
-        scene_samples: int | None = None,
-    ) -> None:
-        top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
-        config = TTAConfig(steps=steps, lr=lr, params=params, model_views=model_views, episodic=episodic,
-                           top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k, guard=guard,
-                           step_rule=step_rule, step_sizes=step_sizes, scene_samples=scene_samples)
-        self._setup(model, photo_loss, config, adapter)
+    def __init__(self, model: nn.Module, photo_loss: nn.Module | None = None, config: TTAConfig | None = None, *,
+                 adapter: ModelAdapter | None = None, **fields: Any) -> None:
+        super().__init__()
+        if config is not None and not isinstance(config, TTAConfig):
+            raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
+        top_k = getattr(photo_loss, "top_k", None)
+        if config is None and "top_k" not in fields and isinstance(top_k, int) and not isinstance(top_k, bool):
+            fields["top_k"] = top_k
+        try:
+            config = TTAConfig.from_dict((config or TTAConfig()).to_dict(), **fields)
+        except ValueError as e:
+            raise ValueError(f"TTAWrapper: {e}") from None
+        if not isinstance(model, nn.Module):
+            raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        self.model = model
+        self.photo_loss = photo_loss if photo_loss is not None else PhotometricConsistencyLoss(top_k=config.top_k)
+        self._user_adapter = adapter
+        self._settle(config)
+        self._state: dict[str, Tensor] | None = None
+        self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
+        self._scene: Hashable | None = None  # of the last call, with scene_samples
+        self._warned: set[str] = set()
 
     @classmethod
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
@@ -164,17 +160,14 @@ class TTAWrapper(nn.Module):
         """
         if not isinstance(config, TTAConfig):
             raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
-        adapter = with_photo_stages(adapter, config.photo_stages)
-        self = cls.__new__(cls)
-        self._setup(model, photo_loss if photo_loss is not None else PhotometricConsistencyLoss(top_k=config.top_k),
-                    config, adapter)
-        return self
+        return cls(model, photo_loss, config, adapter=adapter)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> TTAWrapper:
         """The model of an mvstta checkpoint (a path, or a shipped name such as ``"casmvsnet-cpu-meta"``)
-        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change).
+        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change); a
+        checkpoint without them adapts with the defaults.
 
         Example:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
@@ -184,32 +177,36 @@ class TTAWrapper(nn.Module):
         from .models.registry import get_backbone, load_checkpoint, tta_config
 
         model, ckpt = load_checkpoint(checkpoint, map_location=map_location)
-        config = tta_config(ckpt)
-        if config is None:
-            raise ValueError(f"{checkpoint} holds no adaptation settings ('tta'); build the wrapper with "
-                             "TTAWrapper(model, PhotometricConsistencyLoss(), steps=..., lr=...)")
-        return cls.from_config(model, dataclasses.replace(config, **overrides),
-                               adapter=get_backbone(ckpt["backbone"]).adapter())
+        config = tta_config(ckpt) or TTAConfig()
+        return cls(model, None, config, adapter=get_backbone(ckpt["backbone"]).adapter(), **overrides)
 
-    def _setup(self, model: nn.Module, photo_loss: nn.Module, config: TTAConfig, adapter: ModelAdapter | None
-               ) -> None:
-        super().__init__()
-        if not isinstance(model, nn.Module):
-            raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-        self.model = model
-        self.photo_loss = photo_loss
+    def _settle(self, config: TTAConfig) -> None:
+        """Take ``config``; where it leaves no choice to the adapter, its adapter and adapted parameters now."""
         self.config = config
-        self.adapter = adapter
-        self.param_names = select_parameter_names(model, config.params)
+        self.adapter = self._user_adapter
+        self.param_names: list[str] | None = None
+        if pending(config):
+            return
+        self.adapter = with_photo_stages(self._user_adapter, config.photo_stages)
+        self.param_names = select_parameter_names(self.model, config.params)
         unknown = sorted(set(config.step_sizes or {}) - set(self.param_names))
         if unknown:
             shown = ", ".join(self.param_names[:6]) + (", ..." if len(self.param_names) > 6 else "")
             raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
-                             f"{type(model).__name__} (adapted: {shown})")
-        self._state: dict[str, Tensor] | None = None
-        self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
-        self._scene: Hashable | None = None  # of the last call, with scene_samples
-        self._warned: set[str] = set()
+                             f"{type(self.model).__name__} (adapted: {shown})")
+
+    def _resolve(self, task: Task) -> Task:
+        """At the first call: the adapter's choices for this model (:func:`~mvstta._recipe.resolve`) made
+        concrete in ``self.config``; the task with the adapter that scores the chosen stages."""
+        with _autograd_copies():
+            t = task.for_autograd()
+            config, note = resolve(self.config, self.model, t.adapter, t.model_imgs, t.model_proj, t.depth_values,
+                                   t.kwargs)
+        if note:
+            warnings.warn(note, stacklevel=5)
+        self._user_adapter = self._user_adapter or (task.adapter if config.photo_stages else None)
+        self._settle(config)
+        return dataclasses.replace(task, adapter=self.adapter or task.adapter)
 
     steps = _config_field("steps", "Adaptation steps per sample.")
     lr = _config_field("lr", "Step size alpha.")
@@ -247,6 +244,8 @@ class TTAWrapper(nn.Module):
         start = time.perf_counter()
         task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views,
                        model=self.model)
+        if self.param_names is None:  # the first call: what the config leaves to the adapter
+            task = self._resolve(task)
         self._calls += 1
         if self.config.scene_samples is not None and self._calls > self.config.scene_samples:
             return self._carried(task, start)
@@ -390,7 +389,8 @@ class TTAWrapper(nn.Module):
 
     def extra_repr(self) -> str:
         c = self.config
-        return (f"steps={c.steps}, lr={c.lr}, params={len(self.param_names)} tensors, "
+        adapted = "auto" if self.param_names is None else f"{len(self.param_names)} tensors"
+        return (f"steps={c.steps}, lr={c.lr}, params={adapted}, "
                 f"model_views={c.model_views}, episodic={c.episodic}")
 
 

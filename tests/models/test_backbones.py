@@ -10,7 +10,6 @@ from mvstta import (
     HypothesisCrossEntropyLoss,
     MetaAuxTrainer,
     PhotometricConsistencyLoss,
-    TTAConfig,
     TTAWrapper,
     auto_adapter,
 )
@@ -20,7 +19,7 @@ from mvstta.data import FolderDataset
 from mvstta.data.synthetic import render_scene, write_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet
 
-from .._toys import assert_same_snapshot, snapshot
+from .._toys import assert_same_snapshot, config, snapshot
 
 SMALL_CAS = dict(ndepths=(16, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4))
 
@@ -91,7 +90,7 @@ def test_backbone_with_its_adapter(name, scene_root):
     before = snapshot(model)
     # (no sufficient-decrease condition: an untrained cascade's loss is far from its first-order model even at
     # this step, the later stages' hypotheses following the earlier depth, which the gradient does not see)
-    tta = TTAWrapper.from_config(model, TTAConfig(steps=1, lr=lr, model_views=n, sufficient_decrease=0.0),
+    tta = TTAWrapper.from_config(model, config(steps=1, lr=lr, model_views=n, sufficient_decrease=0.0),
                                  adapter=adapter)
     res = tta(imgs, proj, dv)
     assert res["tta"]["steps"] == 1

@@ -105,6 +105,8 @@ def test_eval_accepts_a_public_checkpoint_with_its_backbone(tmp_path, capsys):
     assert main(args) == 2
     assert "give --backbone casmvsnet or mvsnet" in capsys.readouterr().err
     assert main(args + ["--backbone", "casmvsnet-cpu"]) == 0
+    assert "adaptation: steps=3 (default)" in capsys.readouterr().out  # no stored settings: the defaults
+    assert main([*args, "--backbone", "casmvsnet-cpu", "--tta-steps", "0", "--overwrite"]) == 0
     assert "adaptation: none" in capsys.readouterr().out
 
 

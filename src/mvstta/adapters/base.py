@@ -6,7 +6,8 @@ An adapter answers four questions for the library, so that a model is never fork
 2. how to give it only its first ``N`` views (:meth:`ModelAdapter.select_views`);
 3. where the depth the photometric loss should see is, with the cameras at that depth's resolution
    (:meth:`ModelAdapter.photo_targets`);
-4. whether a batch of inputs is well formed (:meth:`ModelAdapter.validate`).
+4. whether a batch of inputs is well formed (:meth:`ModelAdapter.validate`);
+5. how the family adapts by default (:meth:`ModelAdapter.recipe`).
 
 Write your own by subclassing :class:`ModelAdapter` (see ``docs/adapters.md``).
 """
@@ -19,6 +20,7 @@ from typing import Any, NamedTuple
 from torch import Tensor
 
 from .. import _checks
+from ..config import COARSEST_REGULARIZER
 from ..geometry.cameras import decompose_projection, scale_intrinsics, split_cascade, stage_keys
 
 __all__ = ["CascadeAdapter", "ModelAdapter", "ModelSplit", "PhotoTarget", "ProjectionAdapter", "auto_adapter"]
@@ -82,6 +84,16 @@ class ModelAdapter:
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         """The camera input restricted to its first ``n`` views."""
         raise NotImplementedError
+
+    def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
+        """The family's default adaptation of ``model``, in the manner of peft's ``target_modules=None``: what the
+        wrapper uses where its config says ``"auto"``, as :class:`~mvstta.TTAConfig` fields: ``"params"``, and
+        optionally ``"photo_stages"`` (without it: the coarsest stage where the coarsest stage's regulariser
+        adapts, else the final depth). The generic default, for a model the adapter cannot read: every parameter
+        adapts (``params=None``) on the loss of the final depth, and the wrapper says so in one warning.
+        :class:`CascadeAdapter` and :class:`ProjectionAdapter` adapt the coarsest stage's cost regulariser
+        (``params="coarsest-regularizer"``), so on that stage's loss."""
+        return {"params": None}
 
     def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
         """Depth map(s) in ``outputs`` to score, each with the cameras of *all* views at its resolution."""
@@ -194,6 +206,11 @@ class CascadeAdapter(ModelAdapter):
             return proj_matrices[:, :n]
         return {k: v[:, :n] for k, v in proj_matrices.items()}
 
+    def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
+        """The coarsest stage's cost regulariser, on the photometric loss of that stage's depth (or of the stages
+        set on the adapter)."""
+        return {"params": COARSEST_REGULARIZER}
+
     def truncation(self, model: Any) -> Mapping[str, Any] | None:
         """With ``stages`` set, the model's own ``adaptation_stop(stages)`` (the reference CasMVSNet stops after
         the last scored stage when that is not its last), else ``None``."""
@@ -268,6 +285,10 @@ class ProjectionAdapter(ModelAdapter):
 
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return proj_matrices[:, :n]
+
+    def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
+        """The cost regulariser of the model's one stage, on the loss of the final depth."""
+        return {"params": COARSEST_REGULARIZER}
 
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         P = self._check(proj_matrices).clone()  # K @ [R | t]: K's rows scale with the projection's rows

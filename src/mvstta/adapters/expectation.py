@@ -66,6 +66,9 @@ class ExpectationDepth(ModelAdapter):
     def select_views(self, proj_matrices: Any, n: int) -> Any:
         return self._inner(proj_matrices).select_views(proj_matrices, n)
 
+    def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
+        return self._inner(proj_matrices).recipe(model, proj_matrices)
+
     def split(self, model: Any, adapted: Any) -> Any:
         return self.inner.split(model, adapted) if self.inner is not None else super().split(model, adapted)
 

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ..geometry.cameras import finest_stage, scale_intrinsics, split_cascade, stage_keys
-from .base import CascadeAdapter, ModelFn
+from .base import CascadeAdapter, ModelFn, PhotoTarget
 
 __all__ = ["GeoMVSNetAdapter"]
 
@@ -58,6 +58,11 @@ class GeoMVSNetAdapter(CascadeAdapter):
         for key in stage_keys(out):
             out[key] = _with_depth_values(out[key])
         return out
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        """The scored depths with the cameras of GeoMVSNet's own four stages (:func:`four_stage_cameras`): its
+        ``stage1`` is at 1/8 of the image, whatever stages the given cameras hold."""
+        return super().photo_targets(outputs, four_stage_cameras(proj_matrices))
 
 
 def _with_depth_values(level: Any) -> Any:

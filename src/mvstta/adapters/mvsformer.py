@@ -3,12 +3,13 @@ unmodified."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from .base import CascadeAdapter, ModelFn
+from .base import CascadeAdapter, ModelFn, PhotoTarget
 from .geomvsnet import four_stage_cameras
 
 __all__ = ["MVSFormerPPAdapter"]
@@ -58,3 +59,8 @@ class MVSFormerPPAdapter(CascadeAdapter):
         if self.tmp is not None:
             kwargs.setdefault("tmp", list(self.tmp))
         return super().call(model, (imgs - mean) / std, four_stage_cameras(proj_matrices), depth_values, **kwargs)
+
+    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
+        """The scored depths with the cameras of MVSFormer++'s own four stages (:func:`four_stage_cameras`): its
+        ``stage1`` is at 1/8 of the image, whatever stages the given cameras hold."""
+        return super().photo_targets(outputs, four_stage_cameras(proj_matrices))

@@ -50,50 +50,52 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
                 "tta_max_step": "max_step", "onednn_backward": "onednn_backward",
                 "onednn_forward": "onednn_forward"}
-#: what eval uses where neither an option nor the checkpoint says (a checkpoint without "tta": the plain model)
-_FALLBACK = {"steps": 0, "model_views": 3, "photo_views": 1}
+#: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
+#: TTAConfig's defaults, the recipe; --tta-steps 0 gives the plain model)
+_FALLBACK = {"model_views": 3, "photo_views": 1}
 #: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
-_FALLBACK_DTU = {"steps": 0, "model_views": 5, "photo_views": 2}
+_FALLBACK_DTU = {"model_views": 5, "photo_views": 2}
 
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint, with or without test-time adaptation",
                        description="Depth metrics (rel, tau_1.03, tau_1.10) per sample and on average. Writes "
                                    "OUT/metrics.json, OUT/metrics.csv, OUT/depth/*.pfm and OUT/vis/*.png. "
-                                   "Adapts with the settings stored in the checkpoint (its 'tta' entry); each "
-                                   "option below overrides one of them; --tta-steps 0 gives the plain model.")
+                                   "Adapts with the settings stored in the checkpoint (its 'tta' entry), or "
+                                   "without them with the library's defaults (the validated recipe); each option "
+                                   "below overrides one of them; --tta-steps 0 gives the plain model.")
     p.add_argument("--data", required=True, help="dataset folder (any layout the readers support)")
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, or a shipped name")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--backbone", help="refuse a checkpoint of another backbone; for a checkpoint of the public "
                                       "CasMVSNet or MVSNet code, the backbone to load it into (casmvsnet, mvsnet)")
     p.add_argument("--tta-steps", type=non_negative_int,
-                   help="adaptation steps (checkpoint's; 0 without one: the plain model)")
-    p.add_argument("--tta-lr", type=float, help="adaptation step size alpha (checkpoint's)")
+                   help="adaptation steps; 0: the plain model (checkpoint's; 3 without one)")
+    p.add_argument("--tta-lr", type=float, help="adaptation step size alpha (checkpoint's; 1 without one)")
     p.add_argument("--top-k", type=int, help="top-K source views of the photometric loss (checkpoint's)")
-    p.add_argument("--params", help="regex of the parameters that adapt (checkpoint's; all without one)")
+    p.add_argument("--params", help="regex of the parameters that adapt, or 'auto' (the adapter's choice: the "
+                                     "coarsest stage's cost regulariser) (checkpoint's; auto without one)")
     p.add_argument("--guard", action=argparse.BooleanOptionalAction, default=None,
                    help="keep only steps that do not raise the photometric loss (checkpoint's; on without one)")
     p.add_argument("--step-rule", choices=["sgd", "relative"], help="step rule (checkpoint's)")
     p.add_argument("--tta-max-step", type=float, metavar="T",
                    help="shorten each tensor's step to at most T times the tensor's norm; 0: not shortened "
-                        "(checkpoint's; not shortened without one)")
+                        "(checkpoint's; 0.006 without one)")
     p.add_argument("--sufficient-decrease", type=float, metavar="C",
                    help="with the guard, keep a step only if it lowers the loss by at least C times the decrease "
-                        "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0.5 without one, 0 for a "
-                        "checkpoint saved before this option)")
+                        "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0 without one)")
     p.add_argument("--backtracks", type=non_negative_int, metavar="R",
                    help="with the guard, retries of a rejected step, each at the config's backtrack_factor (0.5) "
-                        "times the last step size (checkpoint's; 6 without one)")
+                        "times the last step size (checkpoint's; 3 without one)")
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
-                   help="cascade stages the photometric loss scores, e.g. stage1 stage2 stage3 (checkpoint's; "
-                        "the final depth only without one)")
+                   help="cascade stages the photometric loss scores, e.g. stage1 stage2 stage3, or auto (checkpoint's; "
+                        "the coarsest stage without one: the adapter's choice)")
     p.add_argument("--tta-adapt-scale", type=float, metavar="S",
                    help="adapt on images resized by about S in (0, 1], predict at full resolution (checkpoint's; "
                         "1 without one)")
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
-                        "(forward passes unchanged; checkpoint's; off without one)")
+                        "(forward passes unchanged; checkpoint's; on without one)")
     p.add_argument("--onednn-forward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' forward passes through those convolutions on oneDNN too (plain "
                         "inference and the prediction unchanged; checkpoint's; off without one)")
@@ -125,6 +127,8 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
     if getattr(args, "continual", False):
         given["episodic"] = False
+    if given.get("photo_stages") == ["auto"]:  # the adapter's choice, as TTAConfig's default
+        given["photo_stages"] = "auto"
     if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
         given["max_step"] = None
     k = getattr(args, "scene_samples", None)

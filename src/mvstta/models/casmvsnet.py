@@ -89,6 +89,8 @@ class CasMVSNet(nn.Module):
         934304
     """
 
+    size_multiple = 32  #: H and W must be multiples of this (FPN and 3-D U-Net); the wrapper checks it first
+
     def __init__(
         self,
         ndepths: Sequence[int] = (48, 32, 8),

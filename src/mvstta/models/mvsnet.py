@@ -87,6 +87,8 @@ class MVSNet(nn.Module):
         (338129, 358195)
     """
 
+    size_multiple = 32  #: H and W must be multiples of this (features and 3-D U-Net); the wrapper checks it first
+
     def __init__(self, refine: bool = False, base_channels: int = 8, cr_base_channels: int = 8,
                  head: str = "expectation", warp_align_corners: bool = True) -> None:
         super().__init__()

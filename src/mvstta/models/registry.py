@@ -93,21 +93,10 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, co
     return write_checkpoint(path, entries)
 
 
-#: the value a setting had before it became a field of TTAConfig: a checkpoint saved without it adapts as it
-#: was validated, not with a later default
-_BEFORE_THE_FIELD = {"sufficient_decrease": 0.0}
-
-
 def tta_config(ckpt: Mapping[str, Any]) -> TTAConfig | None:
-    """The :class:`~mvstta.TTAConfig` stored in a checkpoint dict, or ``None`` when it has none. Fields the
-    stored settings lack (saved by an older mvstta) take the value they had then (``sufficient_decrease=0``),
-    not today's default."""
-    if ckpt.get("tta") is None:
-        return None
-    stored = ckpt["tta"]
-    if not isinstance(stored, Mapping):
-        return TTAConfig.from_dict(stored)  # raises, naming the type
-    return TTAConfig.from_dict({**_BEFORE_THE_FIELD, **stored})
+    """The :class:`~mvstta.TTAConfig` stored in a checkpoint dict, or ``None`` when it has none
+    (:meth:`TTAConfig.from_dict`: fields saved before they existed take the value they had then)."""
+    return None if ckpt.get("tta") is None else TTAConfig.from_dict(ckpt["tta"])
 
 
 def shipped_checkpoint(name: str) -> Path:

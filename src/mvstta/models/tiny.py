@@ -81,6 +81,8 @@ class TinyMVSNet(nn.Module):
         True
     """
 
+    size_multiple = 4  #: H and W must be multiples of this (1/4-resolution features); the wrapper checks it first
+
     def __init__(
         self,
         layout: str = "cascade",

@@ -1,0 +1,113 @@
+"""A model's default adaptation (private): the adapter's recipe made concrete on the first inputs.
+
+:func:`resolve` replaces a config's ``"auto"`` fields by the adapter's :meth:`~mvstta.ModelAdapter.recipe` and the
+structural ``params="coarsest-regularizer"`` by the module prefixes :func:`coarsest_regularizer` finds: one
+forward pass with a graph and one backward pass, once per wrapper.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._functional import adaptation_mode, call_with
+from .adapters.base import ModelAdapter
+from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
+from .geometry.cameras import stage_keys
+
+
+def pending(config: TTAConfig) -> bool:
+    """Whether ``config`` leaves a choice to the model's adapter, made at the first call (:func:`resolve`)."""
+    return AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
+
+
+def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
+            depth_values: Tensor, kwargs: Mapping[str, Any]) -> tuple[TTAConfig, str | None]:
+    """``config`` with ``params`` and ``photo_stages`` concrete for ``model`` on these inputs (the model's views),
+    and, where ``"auto"`` gave the generic default (every parameter, the final depth), one line saying so.
+
+    ``photo_stages="auto"`` is the adapter's recipe's where it names one; else the coarsest stage where the
+    coarsest stage's regulariser adapts (and the adapter scores no stages of its own); else ``None``, the final
+    depth (or the adapter's own stages)."""
+    recipe = adapter.recipe(model, proj_matrices) if AUTO in (config.params, config.photo_stages) else {}
+    params, stages, coarsest = recipe.get("params") if config.params == AUTO else config.params, \
+        config.photo_stages, None
+    if params == COARSEST_REGULARIZER:
+        found, coarsest = coarsest_regularizer(model, adapter, imgs, proj_matrices, depth_values, kwargs)
+        params = found or None
+    if stages == AUTO:
+        stages = recipe["photo_stages"] if "photo_stages" in recipe else (
+            [coarsest] if coarsest and params is not None and not _own_stages(adapter) else None)
+    note = None
+    if config.params == AUTO and params is None:
+        n = sum(1 for p in model.parameters() if p.requires_grad)
+        note = (f"mvstta: adapting all {n} parameter tensors of {type(model).__name__} on the final depth's "
+                f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
+                "regulariser in it); pass params= to choose")
+    return dataclasses.replace(config, params=params, photo_stages=stages), note
+
+
+def _own_stages(adapter: ModelAdapter) -> list[str] | None:
+    """The stages an adapter (or the one an :class:`~mvstta.ExpectationDepth` wraps) already scores."""
+    inner = getattr(adapter, "inner", None)
+    return getattr(adapter, "stages", None) or (getattr(inner, "stages", None) if inner is not None else None)
+
+
+def coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
+                         depth_values: Tensor, kwargs: Mapping[str, Any]) -> tuple[list[str], str | None]:
+    """The module prefixes of the coarsest stage's cost regulariser, and that stage's key in the outputs
+    (``None`` for a model without ``"stageK"`` outputs): the outermost submodules that receive 5-D
+    tensors ``(B, C, D, h, w)`` at the coarsest depth map's ``(h, w)`` only (cost volumes of that stage; not the
+    image stack, nor a module that every stage calls) and hold parameters that the coarsest stage's depth reaches.
+    No prefix when there is none, e.g. a regulariser shared by every stage.
+
+    Found by running the model once through ``adapter`` in adaptation mode (training mode, normalisation layers in
+    eval mode) with every parameter replaced by a fresh leaf, so the module is not written to and parameters with
+    ``requires_grad=False`` count too; one backward pass from the coarsest depth.
+    """
+    seen: dict[str, set[tuple[int, ...]]] = {}
+    names = {m: n for n, m in model.named_modules() if n}
+
+    def record(module: nn.Module, args: tuple, kw: dict) -> None:
+        first = next((a for a in (*args, *kw.values()) if isinstance(a, Tensor)), None)
+        if first is not None and first.dim() == 5 and module in names:
+            seen.setdefault(names[module], set()).add(tuple(first.shape))
+
+    leaves = {n: p.detach().requires_grad_(True) for n, p in model.named_parameters()}
+    hooks = [m.register_forward_pre_hook(record, with_kwargs=True) for m in names]
+    try:
+        with torch.enable_grad():  # also inside the caller's no_grad
+            with adaptation_mode(model):
+                out = call_with(model, adapter, leaves, imgs, proj_matrices, depth_values, kwargs)
+            depths, key = _stage_depths(out)
+            if not depths or not depths[0].requires_grad:
+                return [], None
+            reached = _reached(depths[0], leaves)
+    finally:
+        for h in hooks:
+            h.remove()
+    size = tuple(depths[0].shape[-2:])
+    found = [n for n, shapes in seen.items()
+             if all(s[-2:] == size and s != tuple(imgs.shape) for s in shapes)
+             and any(p == n or p.startswith(n + ".") for p in reached)]
+    found = [n for n in found if not any(n.startswith(o + ".") for o in found)]
+    return found, key if found else None
+
+
+def _stage_depths(out: Mapping) -> tuple[list[Tensor], str | None]:
+    """Each stage's depth, coarse to fine (``out["stageK"]["depth"]``), and the coarsest stage's key; or the one
+    ``out["depth"]`` and ``None``."""
+    keys = [k for k in stage_keys(out) if isinstance(out[k], Mapping) and isinstance(out[k].get("depth"), Tensor)]
+    if keys:
+        return [out[k]["depth"] for k in keys], keys[0]
+    return ([out["depth"]] if isinstance(out.get("depth"), Tensor) else []), None
+
+
+def _reached(value: Tensor, leaves: Mapping[str, Tensor]) -> set[str]:
+    """The names of the ``leaves`` that ``value`` depends on (through its graph)."""
+    grads: Sequence[Tensor | None] = torch.autograd.grad(value.sum(), list(leaves.values()), allow_unused=True)
+    return {n for n, g in zip(leaves, grads) if g is not None}

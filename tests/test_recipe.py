@@ -1,0 +1,206 @@
+"""The two lines give the recipe: TTAConfig's defaults, the adapter's structural choice of what adapts, the one
+migration of stored configs, and the checks made before any forward pass."""
+
+import dataclasses
+import warnings
+
+import pytest
+import torch
+from torch import nn
+
+from mvstta import CascadeAdapter, ExpectationDepth, PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta._functional import select_parameter_names
+from mvstta._recipe import coarsest_regularizer
+from mvstta.data.synthetic import textured_plane_scene
+from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet, build_model, load_checkpoint, tta_config
+from mvstta.models.registry import read_checkpoint, shipped_checkpoint
+
+from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot
+
+
+def _cascade(h=64, w=64, views=3, dtype=torch.float32):
+    return textured_plane_scene(views=views, height=h, width=w, seed=1, dtype=dtype)
+
+
+def _probe(model, batch, adapter=None):
+    adapter = adapter or CascadeAdapter()
+    return coarsest_regularizer(model.eval(), adapter, batch["imgs"], batch["proj_matrices"], batch["depth_values"],
+                                {})[0]
+
+
+def test_defaults_are_the_shipped_recipe():
+    c = TTAConfig()
+    assert (c.steps, c.lr, c.max_step, c.guard, c.backtracks, c.sufficient_decrease, c.max_coverage_drop) == \
+        (3, 1.0, 0.006, True, 3, 0.0, 0.01)
+    assert (c.params, c.photo_stages, c.onednn_backward) == ("auto", "auto", True)
+
+
+@pytest.mark.parametrize("model, batch, expected", [
+    (CasMVSNet(ndepths=(16, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)), "cascade", ["cost_regularization.0"]),
+    (TinyMVSNet(), "cascade", ["regularizers.0"]),
+    (TinyMVSNet(layout="projection"), "projection", ["regularizers.0"]),
+    (MVSNet(base_channels=4, cr_base_channels=4), "projection", ["cost_regularization"]),
+    (MVSNet(refine=True, base_channels=4, cr_base_channels=4), "projection", ["cost_regularization"]),
+])
+def test_the_probe_finds_the_coarsest_stage_regulariser(model, batch, expected):
+    b = _cascade()
+    if batch == "projection":
+        b = {**b, "proj_matrices": textured_plane_scene(views=3, height=64, width=64, seed=1,
+                                                        layout="projection")["proj_matrices"]}
+    before = snapshot(model.eval())
+    assert _probe(model, b, None if batch == "cascade" else _projection_adapter()) == expected
+    assert_same_snapshot(before, snapshot(model))  # nothing written, every mode restored
+
+
+def _projection_adapter():
+    from mvstta import ProjectionAdapter
+
+    return ProjectionAdapter()
+
+
+def test_the_probe_reads_argmax_heads_through_expectation_depth():
+    model = build_model("casmvsnet-argmax-cpu")
+    assert _probe(model, _cascade(), ExpectationDepth()) == ["cost_regularization.0"]
+    assert _probe(model, _cascade(), CascadeAdapter()) == []  # argmax depth: no gradient, nothing to find
+
+
+def test_the_probe_runs_inside_the_callers_no_grad_and_inference_mode():
+    b = _cascade(32, 40)
+    for mode in (torch.no_grad, torch.inference_mode):
+        tta = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2))
+        with mode():
+            tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+        assert tta.config.params == ["regularizers.0"]
+
+
+def test_the_probe_counts_frozen_parameters():
+    model = TinyMVSNet().requires_grad_(False)  # inference code often freezes everything
+    assert _probe(model, _cascade()) == ["regularizers.0"]
+
+
+class SharedRegulariser(nn.Module):
+    """Two stages that share one 3-D regulariser (CasMVSNet's share_cr): nothing belongs to the coarsest alone."""
+
+    def __init__(self):
+        super().__init__()
+        self.reg = nn.Conv3d(3, 1, 3, padding=1)
+
+    def forward(self, imgs, proj_matrices, depth_values):
+        out = {}
+        for k, f in ((1, 4), (2, 2)):
+            x = nn.functional.avg_pool2d(imgs[:, 0], f)
+            cost = x[:, :, None].expand(-1, -1, 4, -1, -1)
+            prob = torch.softmax(self.reg(cost)[:, 0], 1)
+            out[f"stage{k}"] = {"depth": (prob * torch.linspace(1, 2, 4).view(1, 4, 1, 1)).sum(1)}
+        out["depth"] = out["stage2"]["depth"]
+        return out
+
+
+def test_a_model_without_a_coarsest_regulariser_adapts_everything_and_says_so():
+    b = _cascade()
+    proj = {k: b["proj_matrices"][k] for k in ("stage1", "stage2")}
+    tta = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2))
+    with pytest.warns(UserWarning, match="adapting all 2 parameter tensors of SharedRegulariser.*no coarsest"):
+        tta(b["imgs"], proj, b["depth_values"])
+    assert tta.config.params is None and tta.config.photo_stages is None
+    assert tta.param_names == ["reg.weight", "reg.bias"]
+
+
+def test_two_lines_resolve_once_and_keep_the_choice_in_the_config():
+    model = TinyMVSNet().eval()
+    b = _cascade(32, 40)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2))
+    assert tta.config.params == "auto" and tta.param_names is None
+    out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert tta.config.params == ["regularizers.0"] and tta.config.photo_stages == ["stage1"]
+    assert isinstance(tta.adapter, CascadeAdapter) and tta.adapter.stages == ["stage1"]
+    assert out["tta"]["steps"] + out["tta"]["skipped"] == 3
+    names = tta.param_names
+    tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert tta.param_names == names
+    # the resolved config, saved and read back, adapts the same parameters without a probe
+    again = TTAWrapper.from_config(model, TTAConfig.from_dict(tta.config.to_dict()))
+    assert again.param_names == names
+
+
+def test_any_argument_overrides_one_field():
+    tta = TTAWrapper(TinyMVSNet(), PhotometricConsistencyLoss(), max_step=0.01, steps=2)
+    expected = dataclasses.replace(TTAConfig(), max_step=0.01, steps=2)
+    assert tta.config == expected
+    tta = TTAWrapper(TinyMVSNet(), PhotometricConsistencyLoss(), TTAConfig(steps=1), lr=0.5)
+    assert (tta.config.steps, tta.config.lr) == (1, 0.5)
+    with pytest.raises(ValueError, match=r"unknown TTA config key\(s\) \['max_steps'\]"):
+        TTAWrapper(TinyMVSNet(), PhotometricConsistencyLoss(), max_steps=0.01)
+    with pytest.raises(ValueError, match="max_step must be None or a finite float > 0"):
+        TTAWrapper(TinyMVSNet(), PhotometricConsistencyLoss(), max_step=-1.0)
+
+
+def test_the_loss_top_k_fills_the_config():
+    assert TTAWrapper(TinyMVSNet(), PhotometricConsistencyLoss(top_k=2)).config.top_k == 2
+    assert TTAWrapper(TinyMVSNet()).photo_loss.top_k == TTAConfig().top_k
+
+
+def test_the_defaults_reproduce_the_shipped_meta_checkpoints_settings():
+    """What the two lines give the supervised model equals what the meta checkpoint stores, but for the views eval
+    reads (model_views, photo_views: data settings, documented in src/mvstta/checkpoints/README.md)."""
+    model, _ = load_checkpoint("casmvsnet-cpu-baseline")
+    b = textured_plane_scene(views=3, height=96, width=128, seed=2)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss())
+    tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    stored = tta_config(read_checkpoint(shipped_checkpoint("casmvsnet-cpu-meta")))
+    assert set(select_parameter_names(model, stored.params)) == set(tta.param_names)
+    data_fields = {"model_views", "photo_views", "params"}
+    mine = {k: v for k, v in tta.config.to_dict().items() if k not in data_fields}
+    theirs = {k: v for k, v in stored.to_dict().items() if k not in data_fields}
+    assert mine == theirs
+
+
+def test_one_migration_for_stored_configs():
+    """A config saved before a field existed adapts as it did then, whichever way it is read."""
+    old = {"steps": 2, "lr": 0.01, "params": None, "model_views": 3, "episodic": True, "top_k": 3, "photo_views": 1,
+           "guard": True, "backtracks": 6, "backtrack_factor": 0.5, "max_coverage_drop": 0.01}
+    for config in (TTAConfig.from_dict(old), tta_config({"tta": old})):
+        assert (config.sufficient_decrease, config.max_step, config.photo_stages, config.onednn_backward) == \
+            (0.0, None, None, False)
+        assert config.params is None  # all parameters, as when it was saved
+    assert TTAConfig.from_dict({"steps": 2}).guard is False  # saved before the guard existed: plain steps
+    assert TTAConfig.from_dict(TTAConfig().to_dict()) == TTAConfig()
+
+
+def test_image_sizes_are_checked_before_any_forward_pass():
+    model = CasMVSNet(ndepths=(16, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
+    calls = []
+    model.register_forward_pre_hook(lambda m, a: calls.append(1))
+    b = _cascade(32, 40)
+    with pytest.raises(ValueError) as e:
+        TTAWrapper(model, PhotometricConsistencyLoss())(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert str(e.value).count("\n") == 0
+    assert "divisible by 32" in str(e.value) and "32x40" in str(e.value)
+    assert calls == []
+
+
+class _Rising(nn.Module):
+    """A photometric loss that every candidate raises: each evaluation returns a larger value (with a gradient)."""
+
+    top_k = 3
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, depth, imgs, intrinsics, extrinsics):
+        self.calls += 1
+        return self.calls + 1e-3 * depth.mean()
+
+
+def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
+    prior = torch.full((1, 16, 16), 2.0)
+    loss = _Rising()
+    tta = TTAWrapper(ScaledDepthToy(prior), loss, params=None, photo_stages=None, max_coverage_drop=None)
+    b = _cascade(16, 16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    c = tta.config
+    assert out["tta"]["steps"] == 0 and out["tta"]["rejected"] == c.backtracks + 1
+    assert loss.calls == 1 + (c.backtracks + 1)  # the first gradient, then one step's candidates: no second step
