@@ -34,6 +34,7 @@ from adaptation_page import (  # noqa: E402
     mean_over,
     write_page,
 )
+from run_experiments import BEFORE_RECIPE  # noqa: E402
 
 from mvstta import TTAConfig, TTAWrapper  # noqa: E402
 from mvstta.cli._common import ground_truth, predict, to_device  # noqa: E402
@@ -171,7 +172,7 @@ def cfg(**kw) -> TTAConfig:
     """2 steps, N = 3, 2 extra source views; the loss-only guard unless ``max_coverage_drop`` is given and no
     sufficient-decrease condition unless ``sufficient_decrease`` is (the families measured before these checks
     existed keep their meaning)."""
-    return TTAConfig(**{"steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None,
+    return TTAConfig(**{**BEFORE_RECIPE, "steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None,
                         "sufficient_decrease": 0.0, **kw})
 
 

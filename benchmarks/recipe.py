@@ -66,8 +66,15 @@ ROWS = {"supervised": ("casmvsnet-cpu-baseline", False, "supervised CasMVSNet-cp
         "meta": ("casmvsnet-cpu-meta", False, "meta-trained CasMVSNet-cpu (shipped), the two lines"),
         "meta-stored": ("casmvsnet-cpu-meta", True, "meta-trained CasMVSNet-cpu, its stored settings "
                         "(`TTAWrapper.from_checkpoint`)")}
-MVSNET = "mvs-supervised"
-MVSNET_TITLE = "supervised MVSNet-cpu (`--mvsnet`), the two lines"
+#: ``--mvsnet CKPT``: a supervised MVSNet-cpu, in the two lines and in the candidate single-stage recipes (each the
+#: two lines with these fields given) among which choose_single_stage picks the MVSNet family's default
+MVSNET_CANDIDATES = {"mvs-supervised": {}, "mvs-all": {"params": None}, "mvs-half": {"adapt_scale": 0.5},
+                     "mvs-half-2": {"adapt_scale": 0.5, "steps": 2}, "mvs-1": {"steps": 1}}
+MVSNET_TITLES = {"mvs-supervised": "supervised MVSNet-cpu (`--mvsnet`), the two lines",
+                 "mvs-all": "the same, every parameter adapting (`params=None`): full adaptation",
+                 "mvs-half": "the same, the steps at half resolution (`adapt_scale=0.5`)",
+                 "mvs-half-2": "the same, 2 steps at half resolution (`adapt_scale=0.5, steps=2`)",
+                 "mvs-1": "the same, 1 step (`steps=1`)"}
 #: split -> (first seed, title); val3: fresh validation scenes, seeds no other benchmark renders (theirs: training
 #: 1000+, validation 2000+, test 3000+, long scenes 3100+, fresh validation 4000+, the demo 4242, tests below 1000)
 SPLITS = {"val3": (5000, "Fresh validation scenes (seeds 5000+)"), "test": (3000, "Test scenes (seeds 3000+)")}
@@ -113,13 +120,13 @@ def weights_id(ckpt: str) -> str:
     return hashlib.sha1(checkpoint_file(ckpt).read_bytes()).hexdigest()[:8]
 
 
-def wrapper(ckpt: str, stored: bool) -> tuple[TTAWrapper, str]:
-    """The row's wrapper and the checkpoint's backbone: the two lines of the README with nothing else, or the
-    checkpoint's stored settings."""
+def wrapper(ckpt: str, stored: bool, fields: dict | None = None) -> tuple[TTAWrapper, str]:
+    """The row's wrapper and the checkpoint's backbone: the two lines of the README with nothing else (or with the
+    candidate's ``fields``), or the checkpoint's stored settings."""
     if stored:
         return TTAWrapper.from_checkpoint(ckpt), read_checkpoint(checkpoint_file(ckpt))["backbone"]
     model, ck = load_checkpoint(ckpt)
-    return TTAWrapper(model, PhotometricConsistencyLoss()), ck["backbone"]
+    return TTAWrapper(model, PhotometricConsistencyLoss(), **(fields or {})), ck["backbone"]
 
 
 def given_views(config, stored: bool, views: int) -> tuple[int, int]:
@@ -190,11 +197,12 @@ def measure(tta: TTAWrapper, backbone: str, batches: list[tuple], adapter=None) 
             "views": int(first["imgs"].shape[1]), "samples": rows}
 
 
-def cell(path: Path, ckpt: str, stored: bool, root: Path, domain: str, views: int, refs: list[int]) -> dict:
+def cell(path: Path, ckpt: str, stored: bool, fields: dict, root: Path, domain: str, views: int, refs: list[int]
+         ) -> dict:
     """One (row, split, size, domain): measured, or read back from ``path``."""
     if path.is_file():
         return json.loads(path.read_text())
-    tta, backbone = wrapper(ckpt, stored)
+    tta, backbone = wrapper(ckpt, stored, fields)
     n, extra = given_views(tta.config, stored, views)
     batches = samples(root, domain, get_backbone(backbone).layout, n, extra, refs)
     adapter = get_backbone(backbone).adapter() if stored else None  # as from_checkpoint builds it
@@ -252,6 +260,47 @@ def verdicts(summaries: dict[tuple[str, str, str], dict]) -> list[str]:
         out.append("Every row gains at every split and size, with the interval below zero, and no domain is worse "
                    "in mean.")
     return out
+
+
+#: the time budget and the share of full adaptation's gain of the single-stage rule (choose_single_stage)
+SINGLE_STAGE_COST, SINGLE_STAGE_GAIN = 2.0, 0.9
+
+
+def choose_single_stage(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str | None, list[str]]:
+    """The MVSNet family's default among MVSNET_CANDIDATES, by a rule fixed before any MVSNet cell was measured
+    (2026-12-19, committed with this function): on the fresh validation scenes of ``split``, at every size of
+    ``sizes``, a candidate must (1) cost at most SINGLE_STAGE_COST times plain inference (time / plain, sums of
+    seconds); (2) keep at least SINGLE_STAGE_GAIN of full adaptation's gain (``mvs-all``, every parameter: the
+    decrease of mean rel against plain inference; where ``mvs-all`` gains nothing, the candidate must not raise mean
+    rel); (3) leave no shifted domain worse in mean. Among those, the cheapest (mean time / plain over the sizes).
+
+    Returns the choice (``None`` when no candidate passes, or a cell is missing) and a line per candidate."""
+    full = {z: summaries.get(("mvs-all", split, z)) for z in sizes}
+    lines, passed = [], {}
+    for row in MVSNET_CANDIDATES:
+        cells = {z: summaries.get((row, split, z)) for z in sizes}
+        if any(c is None for c in cells.values()) or any(f is None for f in full.values()):
+            lines.append(f"`{row}`: not measured at every size on {split}.")
+            continue
+        failed = []
+        for z, c in cells.items():
+            gain, ref = -c["change"][0], -full[z]["change"][0]
+            if c["time_ratio"] > SINGLE_STAGE_COST:
+                failed.append(f"{c['time_ratio']:.2f}× plain at {z}")
+            if (ref > 0 and gain < SINGLE_STAGE_GAIN * ref) or (ref <= 0 and gain < 0):
+                failed.append(f"{gain / ref:.0%} of full adaptation's gain at {z}" if ref > 0
+                              else f"mean rel raised at {z}")
+            worse = [d for d in SHIFTED if c["domains"][d][0] > 0]
+            if worse:
+                failed.append(f"{', '.join(worse)} worse in mean at {z}")
+        share = ", ".join(f"{-cells[z]['change'][0] / -full[z]['change'][0]:.0%}" if full[z]["change"][0] < 0
+                          else "n/a" for z in sizes)
+        cost = ", ".join(f"{cells[z]['time_ratio']:.2f}×" for z in sizes)
+        lines.append(f"`{row}`: {cost} plain, {share} of full adaptation's gain ({' / '.join(sizes)}): "
+                     + ("passes" if not failed else "fails: " + "; ".join(failed)) + ".")
+        if not failed:
+            passed[row] = statistics.fmean(cells[z]["time_ratio"] for z in sizes)
+    return (min(passed, key=passed.get) if passed else None), lines
 
 
 def resolved(before: dict, after: dict) -> dict:
@@ -383,6 +432,12 @@ def write_page(args, titles: dict, results: dict, seconds: float) -> None:
     missing = [f"{r} {sp} {sz}" for r in titles for sp in args.splits for sz in sizes if (r, sp, sz) not in results]
     if missing:
         L += ["Not measured (no cached cell for every domain): " + "; ".join(missing) + ".", ""]
+    if any(k[0] in MVSNET_CANDIDATES for k in summaries):
+        choice, lines = choose_single_stage(summaries, sizes)
+        L += ["## The single-stage default (MVSNet family)", "", choose_single_stage.__doc__.split("\n\n")[0]
+              .replace("\n    ", " ").replace("``", "`"), "", *[f"* {x}" for x in lines], "",
+              (f"Chosen: `{choice}`." if choice else "No candidate passes: the family keeps the structural "
+               "default (the two lines' row), and the rule's targets are not met."), ""]
     L += ["## Where the two lines gain nothing", "", *[f"* {v}" for v in verdicts(summaries)], "",
           "## The settings used", "",
           "Each row's setting as `tta.config.to_dict()` after the first call of each cell, when the wrapper has "
@@ -402,9 +457,11 @@ def write_page(args, titles: dict, results: dict, seconds: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_recipe"))
-    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    ap.add_argument("--rows", nargs="*", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--mvsnet", metavar="CKPT", help="also a supervised MVSNet-cpu checkpoint with the two lines "
                     "(e.g. WORK/runs/mvs_baseline/model.pt of benchmarks/adaptation_sweep.py --mvsnet)")
+    ap.add_argument("--mvsnet-rows", nargs="+", default=list(MVSNET_CANDIDATES), choices=list(MVSNET_CANDIDATES),
+                    help="with --mvsnet: the two lines (mvs-supervised) and the candidate single-stage recipes")
     ap.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS))
     ap.add_argument("--sizes", nargs="+", type=parse_size, default=[(96, 128), (192, 256)], metavar="HxW")
     ap.add_argument("--scenes", type=int, default=6, help="scenes per domain and split")
@@ -425,9 +482,10 @@ def main() -> None:
     torch.set_num_threads(2)
     started = time.perf_counter()
     titles = {r: ROWS[r][2] for r in args.rows}
-    rows = {r: ROWS[r][:2] for r in args.rows}
+    rows = {r: (*ROWS[r][:2], {}) for r in args.rows}
     if args.mvsnet:
-        titles[MVSNET], rows[MVSNET] = MVSNET_TITLE, (str(Path(args.mvsnet).resolve()), False)
+        for r in args.mvsnet_rows:
+            titles[r], rows[r] = MVSNET_TITLES[r], (str(Path(args.mvsnet).resolve()), False, MVSNET_CANDIDATES[r])
     per_split = len(SHIFTED) * args.scenes * len(args.refs)
     if not args.page_only:
         print(f"{len(rows)} rows x {len(args.splits)} splits x {len(args.sizes)} sizes, {per_split} samples each: "
@@ -435,8 +493,8 @@ def main() -> None:
               "calls on 2 cores (docs/speed.md's times), plus rendering", file=sys.stderr, flush=True)
     # the cache key: each row's setting before its first call (a changed default is measured anew), its checkpoint's
     # file and the counts
-    keys = {r: f"{setting_key(wrapper(c, s)[0].config)}-{weights_id(c)}-s{args.scenes}-"
-               f"r{'.'.join(map(str, args.refs))}-v{args.views}" for r, (c, s) in rows.items()}
+    keys = {r: f"{setting_key(wrapper(c, s, f)[0].config)}-{weights_id(c)}-s{args.scenes}-"
+               f"r{'.'.join(map(str, args.refs))}-v{args.views}" for r, (c, s, f) in rows.items()}
     results: dict = {}
     todo = [(r, sp, sz) for sp in args.splits for sz in args.sizes for r in rows]
     for i, (r, split, size) in enumerate(todo, 1):

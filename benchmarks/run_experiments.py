@@ -55,6 +55,12 @@ def scenes_of(work: Path, split: str, preset: str) -> list[str]:
     return sorted(p.name for p in (work / "data" / split).iterdir() if p.name.startswith(preset + "_"))
 
 
+#: TTAConfig's defaults until 2026-12-19, when they became the validated recipe: what the benchmarks written before
+#: then built their settings on, pinned so that rerunning one measures what its page measured
+BEFORE_RECIPE = {"steps": 2, "lr": 0.01, "params": None, "backtracks": 6, "sufficient_decrease": 0.5,
+                 "max_step": None, "photo_stages": None, "onednn_backward": False}
+
+
 def evaluation(work: Path, name: str, ckpt: Path, split: str, preset: str, refs: list[int], steps: int = 0,
                lr: float = 1.0, params: str | None = None, top_k: int = 3, continual: bool = False,
                extra: tuple[str, ...] = (), subprocess_run: bool = False) -> dict:
@@ -66,7 +72,8 @@ def evaluation(work: Path, name: str, ckpt: Path, split: str, preset: str, refs:
     # steps (--no-guard) reproduce the tables of docs/results.md
     args += ["--tta-steps", str(steps)]
     if steps:
-        args += ["--tta-lr", f"{lr:g}", "--no-guard", "--params", params or ".*"]
+        args += ["--tta-lr", f"{lr:g}", "--no-guard", "--params", params or ".*", "--tta-max-step", "0",
+                 "--no-onednn-backward"]
         if continual:
             args += ["--continual"]
     mvstta(*args, subprocess_run=subprocess_run, needed=not (out / "metrics.json").is_file())
@@ -248,8 +255,8 @@ def ship(base: Path, meta: Path, full_sel: dict) -> None:
         cfg = dict(ck["config"])
         run = src.parent.name
         cfg["made_by"] = [c for c in COMMANDS if f"/runs/{run} " in c + " " and c.split()[1] in ("train", "meta-train")]
-        tta_cfg = None if not tta else TTAConfig(steps=2, lr=tta["lr"], params=tta["params"], top_k=3, photo_views=2,
-                                                 model_views=cfg["views"])
+        tta_cfg = None if not tta else TTAConfig(**{**BEFORE_RECIPE, "lr": tta["lr"], "params": tta["params"],
+                                                    "top_k": 3, "photo_views": 2, "model_views": cfg["views"]})
         save_checkpoint(dest / f"{name}.pt", model.float(), ck["backbone"], cfg, tta=tta_cfg, step=ck.get("step"))
     print(f"shipped checkpoints to {dest}")
 

@@ -50,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cost_parts  # noqa: E402
 from _cost_parts import SETTINGS, child_parts, parts_table  # noqa: E402
 from _cost_switches import _levers_off, _test_levers  # noqa: E402
+from run_experiments import BEFORE_RECIPE  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
@@ -146,7 +147,7 @@ def _setup(job: dict):
     else:
         torch.manual_seed(0)
         model = build_model("mvsnet-cpu").eval().to(_device(job))
-        cfg = TTAConfig(**MVSNET_TTA)
+        cfg = TTAConfig(**{**BEFORE_RECIPE, **MVSNET_TTA})
         tta = TTAWrapper.from_config(model, cfg)
         data = {"num_depth": 48, "interval_scale": 4.0, "layout": "projection"}
     ds = open_dataset(job["data"], num_views=job["views"], extra_views=cfg.photo_views, **data)
@@ -235,9 +236,9 @@ def child_meta(job: dict) -> dict:
         model = set_adaptation_mode(load_checkpoint("casmvsnet-cpu-baseline", map_location=_device(job))[0])
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
         stages = "per-stage" in mode
-        inner = TTAConfig(steps=1, lr=0.003 if stages else 0.03, model_views=3, photo_views=2,
-                          params=None if stages else r"^cost_regularization\.2\.",
-                          photo_stages=["stage1", "stage2", "stage3"] if stages else None)
+        inner = TTAConfig(**{**BEFORE_RECIPE, "steps": 1, "lr": 0.003 if stages else 0.03, "model_views": 3,
+                             "photo_views": 2, "params": None if stages else r"^cost_regularization\.2\.",
+                             "photo_stages": ["stage1", "stage2", "stage3"] if stages else None})
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
                                              first_order=mode.startswith("first"), vectorize="vectorized" in mode,
                                              onednn="onednn" in mode)

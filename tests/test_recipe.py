@@ -204,3 +204,21 @@ def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
     c = tta.config
     assert out["tta"]["steps"] == 0 and out["tta"]["rejected"] == c.backtracks + 1
     assert loss.calls == 1 + (c.backtracks + 1)  # the first gradient, then one step's candidates: no second step
+
+
+class _Recipe(CascadeAdapter):
+    """A family whose recipe also sets a step count and a reduced adaptation resolution."""
+
+    def recipe(self, model, proj_matrices):
+        return {"params": "coarsest-regularizer", "steps": 1, "adapt_scale": 0.5}
+
+
+def test_a_familys_recipe_sets_the_fields_the_user_did_not_give():
+    b = _cascade(64, 64)
+    tta = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), adapter=_Recipe(), steps=2)
+    out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert (tta.config.steps, tta.config.adapt_scale, tta.config.params) == (2, 0.5, ["regularizers.0"])
+    assert out["tta"]["steps"] + out["tta"]["skipped"] == 2
+    whole = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), TTAConfig(), adapter=_Recipe())
+    whole(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert (whole.config.steps, whole.config.adapt_scale) == (3, 1.0)  # a whole config is taken as it is

@@ -124,3 +124,25 @@ def test_the_two_lines_carry_nothing_but_the_librarys_defaults():
     assert tta.config == TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss()).config
     stored, _ = recipe.wrapper("casmvsnet-cpu-meta", True)
     assert stored.config == TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config
+
+
+def _cell(change, ratio, worse=None):
+    """A hand-made summary: mean change ``change``, every domain ``change`` but ``worse`` (+0.1), ``ratio`` × plain."""
+    domains = {d: ((0.1 if d == worse else change),) * 3 for d in DOMAINS}
+    return {"change": (change, change - 0.1, change + 0.1), "time_ratio": ratio, "domains": domains}
+
+
+def test_the_single_stage_rule_takes_the_cheapest_candidate_that_keeps_the_gain_by_hand():
+    recipe = benchmark_module("recipe")
+    sizes = ["96x128", "192x256"]
+    table = {"mvs-all": (-1.0, 8.0), "mvs-supervised": (-0.95, 5.0), "mvs-half": (-0.92, 1.9),
+             "mvs-half-2": (-0.85, 1.5), "mvs-1": (-0.95, 1.8)}
+    summaries = {(r, "val3", z): _cell(*table[r]) for r in table for z in sizes}
+    choice, lines = recipe.choose_single_stage(summaries, sizes)
+    assert choice == "mvs-1"  # mvs-half-2 is cheaper but keeps 85 % < 90 %; mvs-half costs more than mvs-1
+    assert any(line.startswith("`mvs-half-2`") and "85% of full adaptation's gain at 96x128" in line for line in lines)
+    assert any(line.startswith("`mvs-supervised`") and "5.00× plain at 96x128" in line for line in lines)
+    summaries[("mvs-1", "val3", "192x256")] = _cell(-0.95, 1.8, worse="noisy")  # a domain worse: it fails
+    assert recipe.choose_single_stage(summaries, sizes)[0] == "mvs-half"
+    del summaries[("mvs-all", "val3", "96x128")]  # the reference missing: no choice
+    assert recipe.choose_single_stage(summaries, sizes)[0] is None

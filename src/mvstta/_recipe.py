@@ -26,14 +26,19 @@ def pending(config: TTAConfig) -> bool:
 
 
 def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
-            depth_values: Tensor, kwargs: Mapping[str, Any]) -> tuple[TTAConfig, str | None]:
+            depth_values: Tensor, kwargs: Mapping[str, Any], free: set[str] | None = None
+            ) -> tuple[TTAConfig, str | None]:
     """``config`` with ``params`` and ``photo_stages`` concrete for ``model`` on these inputs (the model's views),
     and, where ``"auto"`` gave the generic default (every parameter, the final depth), one line saying so.
 
     ``photo_stages="auto"`` is the adapter's recipe's where it names one; else the coarsest stage where the
     coarsest stage's regulariser adapts (and the adapter scores no stages of its own); else ``None``, the final
-    depth (or the adapter's own stages)."""
-    recipe = adapter.recipe(model, proj_matrices) if AUTO in (config.params, config.photo_stages) else {}
+    depth (or the adapter's own stages). ``free``: for a config of TTAConfig's defaults, the fields the user did
+    not give: the recipe's other fields (e.g. a family's step count) replace those."""
+    recipe = adapter.recipe(model, proj_matrices) if free is not None or pending(config) else {}
+    extra = {k: v for k, v in recipe.items() if k not in ("params", "photo_stages") and free is not None
+             and k not in free}
+    config = TTAConfig.from_dict(config.to_dict(), **extra)
     params, stages, coarsest = recipe.get("params") if config.params == AUTO else config.params, \
         config.photo_stages, None
     if params == COARSEST_REGULARIZER:

@@ -37,7 +37,7 @@ from ._inner_loop import (
 from ._onednn_backward import onednn_backward
 from ._recipe import pending, resolve
 from .adapters.base import ModelAdapter
-from .config import TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
 
 __all__ = ["TTAWrapper"]
@@ -131,6 +131,7 @@ class TTAWrapper(nn.Module):
         top_k = getattr(photo_loss, "top_k", None)
         if config is None and "top_k" not in fields and isinstance(top_k, int) and not isinstance(top_k, bool):
             fields["top_k"] = top_k
+        self._free = set(fields) if config is None else None  # the defaults: the adapter's recipe may set the rest
         try:
             config = TTAConfig.from_dict((config or TTAConfig()).to_dict(), **fields)
         except ValueError as e:
@@ -177,23 +178,21 @@ class TTAWrapper(nn.Module):
         from .models.registry import get_backbone, load_checkpoint, tta_config
 
         model, ckpt = load_checkpoint(checkpoint, map_location=map_location)
-        config = tta_config(ckpt) or TTAConfig()
-        return cls(model, None, config, adapter=get_backbone(ckpt["backbone"]).adapter(), **overrides)
+        return cls(model, None, tta_config(ckpt), adapter=get_backbone(ckpt["backbone"]).adapter(), **overrides)
 
     def _settle(self, config: TTAConfig) -> None:
-        """Take ``config``; where it leaves no choice to the adapter, its adapter and adapted parameters now."""
-        self.config = config
-        self.adapter = self._user_adapter
-        self.param_names: list[str] | None = None
-        if pending(config):
-            return
-        self.adapter = with_photo_stages(self._user_adapter, config.photo_stages)
-        self.param_names = select_parameter_names(self.model, config.params)
-        unknown = sorted(set(config.step_sizes or {}) - set(self.param_names))
+        """Take ``config``; where it leaves no choice to the adapter, its adapter and adapted parameters now (the
+        parameters it names are checked now in any case)."""
+        self.config, self.adapter, self.param_names = config, self._user_adapter, None
+        names = None if config.params in (AUTO, COARSEST_REGULARIZER) else select_parameter_names(self.model,
+                                                                                                   config.params)
+        unknown = sorted(set(config.step_sizes or {}) - set(names or ())) if names is not None else None
         if unknown:
-            shown = ", ".join(self.param_names[:6]) + (", ..." if len(self.param_names) > 6 else "")
+            shown = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
             raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
                              f"{type(self.model).__name__} (adapted: {shown})")
+        if not (pending(config) or self._free is not None):
+            self.adapter, self.param_names = with_photo_stages(self._user_adapter, config.photo_stages), names
 
     def _resolve(self, task: Task) -> Task:
         """At the first call: the adapter's choices for this model (:func:`~mvstta._recipe.resolve`) made
@@ -201,7 +200,8 @@ class TTAWrapper(nn.Module):
         with _autograd_copies():
             t = task.for_autograd()
             config, note = resolve(self.config, self.model, t.adapter, t.model_imgs, t.model_proj, t.depth_values,
-                                   t.kwargs)
+                                   t.kwargs, self._free)
+        self._free = None
         if note:
             warnings.warn(note, stacklevel=5)
         self._user_adapter = self._user_adapter or (task.adapter if config.photo_stages else None)
