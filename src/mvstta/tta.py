@@ -191,8 +191,9 @@ class TTAWrapper(nn.Module):
             shown = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
             raise ValueError(f"step_sizes names {unknown}, which are not adapted parameters of "
                              f"{type(self.model).__name__} (adapted: {shown})")
-        if not (pending(config) or self._free is not None):
-            self.adapter, self.param_names = with_photo_stages(self._user_adapter, config.photo_stages), names
+        self.param_names, self._pending = names, pending(config) or self._free is not None
+        if not self._pending:
+            self.adapter = with_photo_stages(self._user_adapter, config.photo_stages)
 
     def _resolve(self, task: Task) -> Task:
         """At the first call: the adapter's choices for this model (:func:`~mvstta._recipe.resolve`) made
@@ -244,7 +245,7 @@ class TTAWrapper(nn.Module):
         start = time.perf_counter()
         task = prepare(self.adapter, imgs, proj_matrices, depth_values, kwargs, self.config.model_views,
                        model=self.model)
-        if self.param_names is None:  # the first call: what the config leaves to the adapter
+        if self._pending:  # the first call: what the config leaves to the adapter
             task = self._resolve(task)
         self._calls += 1
         if self.config.scene_samples is not None and self._calls > self.config.scene_samples:
