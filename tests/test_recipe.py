@@ -104,6 +104,10 @@ def test_a_model_without_a_coarsest_regulariser_adapts_everything_and_says_so():
         tta(b["imgs"], proj, b["depth_values"])
     assert tta.config.params is None and tta.config.photo_stages is None
     assert tta.param_names == ["reg.weight", "reg.bias"]
+    asked = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), params="coarsest-regularizer")
+    with pytest.warns(UserWarning, match="no coarsest"):  # asked for by name: said as well
+        asked(b["imgs"], proj, b["depth_values"])
+    assert asked.param_names == ["reg.weight", "reg.bias"]
 
 
 def test_two_lines_resolve_once_and_keep_the_choice_in_the_config():

@@ -39,8 +39,8 @@ def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Te
     extra = {k: v for k, v in recipe.items() if k not in ("params", "photo_stages") and free is not None
              and k not in free}
     config = TTAConfig.from_dict(config.to_dict(), **extra)
-    params, stages, coarsest = recipe.get("params") if config.params == AUTO else config.params, \
-        config.photo_stages, None
+    params = recipe.get("params") if config.params == AUTO else config.params
+    stages, coarsest = config.photo_stages, None
     if params == COARSEST_REGULARIZER:
         found, coarsest = coarsest_regularizer(model, adapter, imgs, proj_matrices, depth_values, kwargs)
         params = found or None
@@ -48,7 +48,7 @@ def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Te
         stages = recipe["photo_stages"] if "photo_stages" in recipe else (
             [coarsest] if coarsest and params is not None and not _own_stages(adapter) else None)
     note = None
-    if config.params == AUTO and params is None:
+    if config.params in (AUTO, COARSEST_REGULARIZER) and params is None:
         n = sum(1 for p in model.parameters() if p.requires_grad)
         note = (f"mvstta: adapting all {n} parameter tensors of {type(model).__name__} on the final depth's "
                 f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
