@@ -17,33 +17,45 @@ PRESETS = ["train", "weak_texture", "lighting", "outdoor", "noisy"]
 SHIFTED = PRESETS[1:]
 
 
-def describe(cfg) -> str:
+def describe(cfg, runtime: dict | None = None) -> str:
     """A TTAConfig's adaptation in words, for a page: ``2 guarded steps, lr 0.01, all parameters, per-stage
-    photometric loss over 3 + 2 views`` (and whether the backward passes run on oneDNN)."""
+    photometric loss over 3 + 2 views`` (and, by the wrapper's ``runtime`` options, whether the backward passes
+    run on oneDNN; ``None``: PyTorch's)."""
+    runtime = runtime or {}
     params = "all parameters" if cfg.params is None else f"parameters `{cfg.params}`"
     stages = cfg.photo_stages or []
     loss = ("per-stage photometric loss" if len(stages) > 1 else f"photometric loss of {stages[0]}'s depth"
             if stages else "photometric loss of the final depth")
     bound = f", each step at most {cfg.max_step:g} of its tensor's norm" if cfg.max_step is not None else ""
-    backward = ", the 3-D convolutions' backward passes on oneDNN" if cfg.onednn_backward else ""
-    backward += ", the steps' forward passes on oneDNN" if cfg.onednn_forward else ""
+    backward = ", the 3-D convolutions' backward passes on oneDNN" if runtime.get("onednn_backward") else ""
+    backward += ", the steps' forward passes on oneDNN" if runtime.get("onednn_forward") else ""
     return (f"{cfg.steps} {'guarded' if cfg.guard else 'plain'} steps, lr {cfg.lr:g}{bound}, {params}, {loss} over "
             f"{cfg.model_views} + {cfg.photo_views} views{backward}")
 
 
-def setting_key(config) -> str:
-    """A short name of an adaptation setting (a ``TTAConfig``), for a cache's folder or file: rows measured with
-    one setting are never read back for another. Fields added since at their defaults (``LATER_FIELDS``) are left
-    out, so that a setting measured before they existed keeps its key."""
+def setting_key(config, runtime: dict | None = None) -> str:
+    """A short name of an adaptation setting (a ``TTAConfig`` and the wrapper's ``runtime`` options, ``None``:
+    PyTorch's dispatch), for a cache's folder or file: rows measured with one setting are never read back for
+    another. Fields added since at their defaults (``LATER_FIELDS``) are left out, so that a setting measured
+    before they existed keeps its key."""
     import hashlib
     import json
 
-    fields = {k: v for k, v in config.to_dict().items() if k not in LATER_FIELDS or LATER_FIELDS[k] != v}
+    merged = {**config.to_dict(), **{"onednn_backward": False, "onednn_forward": False}, **(runtime or {})}
+    fields = {k: v for k, v in merged.items() if k not in LATER_FIELDS or LATER_FIELDS[k] != v}
     return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-#: TTAConfig fields added after settings were measured and cached, with their defaults
+#: TTAConfig fields (and runtime options) added after settings were measured and cached, with their defaults
 LATER_FIELDS = {"onednn_forward": False}
+
+
+def split_runtime(fields: dict) -> tuple[dict, dict]:
+    """``fields`` as (the TTAConfig fields, the wrapper's runtime options ``mvstta.RUNTIME_OPTIONS``)."""
+    from mvstta import RUNTIME_OPTIONS
+
+    return ({k: v for k, v in fields.items() if k not in RUNTIME_OPTIONS},
+            {k: v for k, v in fields.items() if k in RUNTIME_OPTIONS})
 
 
 def scene_means(rows: list[dict], key: str = "rel") -> dict[str, float]:

@@ -34,7 +34,7 @@ from adaptation_page import (  # noqa: E402
     mean_over,
     write_page,
 )
-from run_experiments import BEFORE_RECIPE  # noqa: E402
+from run_experiments import BEFORE_RECIPE, BEFORE_RECIPE_RUNTIME  # noqa: E402
 
 from mvstta import TTAConfig, TTAWrapper  # noqa: E402
 from mvstta.cli._common import ground_truth, predict, to_device  # noqa: E402
@@ -115,8 +115,9 @@ def samples(work: Path, split: str, preset: str, refs: tuple[int, ...], layout: 
 
 
 def evaluate(work: Path, name: str, ckpt: Path | str, split: str, preset: str, config: TTAConfig | None,
-             refs: tuple[int, ...] = (0,)) -> list[dict]:
-    """Per-sample metrics (cached in WORK/sweep/NAME/SPLIT/PRESET.json)."""
+             refs: tuple[int, ...] = (0,), runtime: dict | None = None) -> list[dict]:
+    """Per-sample metrics (cached in WORK/sweep/NAME/SPLIT/PRESET.json); ``runtime``: the wrapper's runtime
+    options (``None``: PyTorch's backward passes, as the sweeps ran before they were options)."""
     path = work / "sweep" / name / split / f"{preset}.json"
     if path.is_file():
         return json.loads(path.read_text())
@@ -124,7 +125,8 @@ def evaluate(work: Path, name: str, ckpt: Path | str, split: str, preset: str, c
     order, ds = samples(work, split, preset, refs, get_backbone(ck["backbone"]).layout)
     tta = None
     if config is not None and config.steps > 0:
-        tta = TTAWrapper.from_config(model, config, adapter=get_backbone(ck["backbone"]).adapter())
+        tta = TTAWrapper.from_config(model, config, adapter=get_backbone(ck["backbone"]).adapter(),
+                                     **(BEFORE_RECIPE_RUNTIME if runtime is None else runtime))
     rows = []
     for i in order:
         batch = to_device(torch.utils.data.default_collate([ds[i]]), torch.device("cpu"))

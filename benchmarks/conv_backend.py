@@ -44,7 +44,7 @@ from _one_dnn import BACKENDS, use_backend  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [(96, 128), (224, 352)]
 PROFILED = ["plain", "shipped"]
-#: the backend is this script's choice: the library's own option (``TTAConfig.onednn_backward``) stays off
+#: the backend is this script's choice: the library's own option (``TTAWrapper(onednn_backward=...)``) stays off
 PYTORCH_DISPATCH = {"onednn_backward": False}
 #: ``_cost_parts.SETTINGS`` as this script runs them (the option pinned off), each distinct setting once
 RUN: dict[str, dict] = {}

@@ -10,10 +10,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, TITLES, mean_over, paired  # noqa: E402
+from adaptation_page import SHIFTED, TITLES, mean_over, paired, split_runtime  # noqa: E402
 from adaptation_sweep import ARMIJO, COARSE, STAGES, cfg  # noqa: E402
+from run_experiments import BEFORE_RECIPE_RUNTIME  # noqa: E402
 
-from mvstta import TTAConfig  # noqa: E402
+from mvstta import RUNTIME_OPTIONS, TTAConfig  # noqa: E402
 from mvstta.models import shipped_checkpoint, tta_config  # noqa: E402
 from mvstta.models.registry import read_checkpoint  # noqa: E402
 
@@ -79,13 +80,19 @@ FAMILIES = {
 def config(family: str, alpha: float) -> TTAConfig:
     """2 steps over every parameter (unless the family says otherwise), N = 3, 2 extra source views; the family's
     loss and guard."""
-    return cfg(lr=alpha, **FAMILIES[family][2])
+    return cfg(lr=alpha, **split_runtime(FAMILIES[family][2])[0])
+
+
+def runtime(family: str) -> dict:
+    """The wrapper's runtime options the family runs with: PyTorch's backward passes unless it says otherwise."""
+    return {**BEFORE_RECIPE_RUNTIME, **split_runtime(FAMILIES[family][2])[1]}
 
 
 def shipped_is(family: str, alpha: float) -> bool:
     """Whether the shipped meta checkpoint adapts, per sample, as ``config(family, alpha)`` does."""
-    ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))
-    return dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
+    ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))  # run with the wrapper's defaults
+    return (dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
+            and {**RUNTIME_OPTIONS, **runtime(family)} == RUNTIME_OPTIONS)
 
 
 def shipped_among(cells: list[tuple[str, float]]) -> tuple[str, float] | None:

@@ -33,9 +33,9 @@ bottleneck and decoder) of stage 1's regulariser, each step at most 0.03 of its 
 settings: the regulariser's earlier layers run once per sample); and ``coarse2-cov-cap0.009`` /
 ``coarse3-cov-cap0.006``, the shipped bound's travel (6 x 0.003 of each tensor's norm) in 2 or 3 steps; and
 ``coarse6-cov-cap0.003-onednn`` / ``coarse3-cov-cap0.006-onednn``, the shipped setting and the 3-step one with the
-3-D convolutions' backward passes on oneDNN (``TTAConfig.onednn_backward``); and
+3-D convolutions' backward passes on oneDNN (``TTAWrapper(onednn_backward=True)``); and
 ``coarse3-cov-cap0.006-onednn-fwd``, the 3-step one with the steps' forward passes on oneDNN too
-(``TTAConfig.onednn_forward``). A
+(``TTAWrapper(onednn_forward=True)``). A
 family is run for the models it applies to, at every ``--alphas`` (and at the alpha of each ``--pairs
 FAMILY:ALPHA``, a setting to compare against); ``--out`` and ``--discussion`` write a page of some families on its
 own. ``--ship`` stores the setting chosen on the validation scenes of ``--choose-on`` in the shipped meta checkpoint,
@@ -72,6 +72,7 @@ from domain_families import (  # noqa: E402
     choose,
     config,
     pair,
+    runtime,
     settings,
 )
 from domain_page import write_page  # noqa: E402
@@ -121,8 +122,8 @@ def main() -> None:
         if args.page_only and not all((cache / f"{d}.json").is_file() for d in SHIFTED):
             return
         conf = config(fam, a) if a is not None else None
-        results[(split, m, fam, a)] = {d: evaluate(args.work, name, ckpts[m], split, d, conf, refs)
-                                       for d in SHIFTED}
+        results[(split, m, fam, a)] = {d: evaluate(args.work, name, ckpts[m], split, d, conf, refs,
+                                                   runtime(fam) if a is not None else None) for d in SHIFTED}
 
     cells = settings(args.families, args.alphas, args.pairs)
     for split in args.splits:

@@ -193,7 +193,8 @@ def measure(tta: TTAWrapper, backbone: str, batches: list[tuple], adapter=None) 
             if name == "adapted":
                 row[name].update({k: int(out["tta"][k]) for k in ("steps", "rejected", "skipped")})
         rows.append(row)
-    return {"config_before_call": before, "config": tta.config.to_dict(), "plain_is_steps0": same,
+    return {"config_before_call": before, "config": tta.config.to_dict(), "runtime": tta.runtime,
+            "plain_is_steps0": same,
             "views": int(first["imgs"].shape[1]), "samples": rows}
 
 
@@ -320,8 +321,8 @@ def settings_lines(row: str, cells: list[dict]) -> list[str]:
         views = group[0]["views"]
         seen = cfg.get("model_views") or views
         try:  # the model's views for the describe's "N + M views" when the model sees all it is given
-            words = describe(types.SimpleNamespace(**{"onednn_backward": False, "onednn_forward": False, **cfg,
-                                                      "model_views": seen, "photo_views": views - seen}))
+            words = describe(types.SimpleNamespace(**{**cfg, "model_views": seen, "photo_views": views - seen}),
+                             group[0].get("runtime", cfg))  # cells cached before the options left the config
         except (AttributeError, TypeError, IndexError):
             words = "(see the dictionary)"
         first = resolved(group[0]["config_before_call"], cfg)
@@ -493,8 +494,9 @@ def main() -> None:
               "calls on 2 cores (docs/speed.md's times), plus rendering", file=sys.stderr, flush=True)
     # the cache key: each row's setting before its first call (a changed default is measured anew), its checkpoint's
     # file and the counts
-    keys = {r: f"{setting_key(wrapper(c, s, f)[0].config)}-{weights_id(c)}-s{args.scenes}-"
-               f"r{'.'.join(map(str, args.refs))}-v{args.views}" for r, (c, s, f) in rows.items()}
+    keys = {r: f"{setting_key(w.config, w.runtime)}-{weights_id(c)}-s{args.scenes}-"
+               f"r{'.'.join(map(str, args.refs))}-v{args.views}"
+            for r, (c, s, f) in rows.items() for w in [wrapper(c, s, f)[0]]}
     results: dict = {}
     todo = [(r, sp, sz) for sp in args.splits for sz in args.sizes for r in rows]
     for i, (r, split, size) in enumerate(todo, 1):

@@ -58,7 +58,9 @@ def scenes_of(work: Path, split: str, preset: str) -> list[str]:
 #: TTAConfig's defaults until 2026-12-19, when they became the validated recipe: what the benchmarks written before
 #: then built their settings on, pinned so that rerunning one measures what its page measured
 BEFORE_RECIPE = {"steps": 2, "lr": 0.01, "params": None, "backtracks": 6, "sufficient_decrease": 0.5,
-                 "max_step": None, "photo_stages": None, "onednn_backward": False}
+                 "max_step": None, "photo_stages": None}
+#: ... and the runtime options of the wrapper they ran with (then a TTAConfig field): PyTorch's backward passes
+BEFORE_RECIPE_RUNTIME = {"onednn_backward": False}
 
 
 def evaluation(work: Path, name: str, ckpt: Path, split: str, preset: str, refs: list[int], steps: int = 0,

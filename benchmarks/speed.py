@@ -35,7 +35,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import LATER_FIELDS, SHIFTED, setting_key  # noqa: E402
+from adaptation_page import LATER_FIELDS, SHIFTED, setting_key, split_runtime  # noqa: E402
 from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from speed_page import gain, overrides, time_ratio, write_page  # noqa: E402
 
@@ -94,19 +94,20 @@ def setting(name: str) -> dict:
 
 def wrappers(scales: list[float], coarse_steps: list[int]) -> tuple[TTAWrapper, dict[str, TTAWrapper]]:
     base = reference()
-    out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **setting(f"{s:g}")))
-           for s in scales}
+    run = base.runtime  # FULL's
+    out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **setting(f"{s:g}")),
+                                            **run) for s in scales}
     last = dataclasses.replace(base.config, **LAST)
-    out["last"] = TTAWrapper.from_config(base.model, last)
-    out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel())
+    out["last"] = TTAWrapper.from_config(base.model, last, **run)
+    out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel(), **run)
     for k in coarse_steps:
         out[f"coarse {k}"] = TTAWrapper.from_config(base.model, dataclasses.replace(base.config,
-                                                                                    **setting(f"coarse {k}")))
+                                                                                    **setting(f"coarse {k}")), **run)
     if coarse_steps:
         k = max(coarse_steps)
         out[f"coarse {k}, no stop"] = TTAWrapper.from_config(
             base.model, dataclasses.replace(base.config, **{**COARSE, "photo_stages": None}, steps=k),
-            adapter=_NoStop(stages=COARSE["photo_stages"]))
+            adapter=_NoStop(stages=COARSE["photo_stages"]), **run)
     return base, out
 
 
@@ -154,7 +155,7 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
     under the setting, so a pass run under another name of the same setting is read back under ``name``)."""
     shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
     if cache.is_file():
-        return renamed(json.loads(cache.read_text()), name, shipped.config.to_dict())
+        return renamed(json.loads(cache.read_text()), name, {**shipped.config.to_dict(), **shipped.runtime})
     rows = []
     for batch, gt, mask in reference_views(root / split, preset, shipped.config.photo_views):
         t0 = time.perf_counter()
@@ -166,7 +167,8 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
         m = depth_metrics(out["depth"].detach(), gt, mask)
         rows.append({"scene": batch["scene"][0], name: {
             "rel": float(m["rel"][0]), "tau_1.03": float(m["tau_1.03"][0]), "seconds": seconds,
-            "plain_seconds": plain, "rejected": out["tta"]["rejected"], "config": shipped.config.to_dict()}})
+            "plain_seconds": plain, "rejected": out["tta"]["rejected"],
+            "config": {**shipped.config.to_dict(), **shipped.runtime}}})
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(rows))
     print(f"  {cache.parents[2].name} {split} {preset} {name}: "
@@ -187,9 +189,14 @@ def renamed(rows: list[dict], name: str, config: dict) -> list[dict]:
     return out
 
 
+def shipped_wrapper(name: str = "shipped") -> TTAWrapper:
+    """The shipped checkpoint adapting per sample with its setting, or its variant ``name``."""
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
+
+
 def shipped_config(name: str = "shipped"):
-    """The shipped checkpoint's per-sample setting, or its variant ``name``."""
-    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name)).config
+    """The recipe of :func:`shipped_wrapper` ``(name)``."""
+    return shipped_wrapper(name).config
 
 
 def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
@@ -199,7 +206,7 @@ def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
     if cache.is_file():
         return json.loads(cache.read_text())
     base = reference()
-    compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config)
+    compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config, **base.runtime)
     scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
     ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
     batches = [torch.utils.data.default_collate([ds[i]]) for i, (_, ref) in enumerate(ds.samples) if ref == 0]
@@ -293,11 +300,11 @@ def main() -> None:
         size = sizes[0]
         compiled = (size, compile_check(args.work / f"{size[0]}x{size[1]}" / "data",
                                         args.work / f"{size[0]}x{size[1]}" / "runs" / "compile.json"))
-    write_page(args, sizes, names, results, chosen, compiled, reference().config, shipped_config(), repeats)
+    write_page(args, sizes, names, results, chosen, compiled, reference(), shipped_wrapper(), repeats)
     if args.ship:  # per sample (per-scene settings were chosen for another setting: scene_adaptation.py --ship
         # chooses them again); the checkpoint's guard and views unchanged
         ship(CHECKPOINT, shipped_config(chosen) if chosen.startswith("shipped") else
-             dataclasses.replace(shipped_config(), **{**FULL, **setting(chosen)}))
+             dataclasses.replace(shipped_config(), **{**split_runtime(FULL)[0], **setting(chosen)}))
 
 
 def shipped_ratio(work: Path, size: tuple[int, int], split: str, rep: int) -> float:
@@ -310,7 +317,8 @@ def shipped_ratio(work: Path, size: tuple[int, int], split: str, rep: int) -> fl
 
 def key(name: str) -> str:
     """The cache key of the shipped setting or its variant ``name``."""
-    return setting_key(shipped_config(name))
+    w = shipped_wrapper(name)
+    return setting_key(w.config, w.runtime)
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cost_parts  # noqa: E402
 from _cost_parts import SETTINGS, child_parts, parts_table  # noqa: E402
 from _cost_switches import _levers_off, _test_levers  # noqa: E402
-from run_experiments import BEFORE_RECIPE  # noqa: E402
+from run_experiments import BEFORE_RECIPE, BEFORE_RECIPE_RUNTIME  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
@@ -148,7 +148,7 @@ def _setup(job: dict):
         torch.manual_seed(0)
         model = build_model("mvsnet-cpu").eval().to(_device(job))
         cfg = TTAConfig(**{**BEFORE_RECIPE, **MVSNET_TTA})
-        tta = TTAWrapper.from_config(model, cfg)
+        tta = TTAWrapper.from_config(model, cfg, **BEFORE_RECIPE_RUNTIME)
         data = {"num_depth": 48, "interval_scale": 4.0, "layout": "projection"}
     ds = open_dataset(job["data"], num_views=job["views"], extra_views=cfg.photo_views, **data)
     idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]
@@ -272,7 +272,8 @@ def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
 
 
 def shipped_config():
-    """The shipped meta checkpoint's per-sample setting (a ``TTAConfig``): what the CasMVSNet-cpu rows adapt with."""
+    """The shipped meta checkpoint's per-sample setting (a ``TTAConfig``): what the CasMVSNet-cpu rows adapt with,
+    with the wrapper's default runtime options (``mvstta.RUNTIME_OPTIONS``)."""
     from mvstta import TTAWrapper
 
     return TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
@@ -283,7 +284,9 @@ def shipped_key() -> str:
     another."""
     from adaptation_page import setting_key
 
-    return setting_key(shipped_config())
+    from mvstta import RUNTIME_OPTIONS
+
+    return setting_key(shipped_config(), RUNTIME_OPTIONS)
 
 
 def parts_cache(size: tuple[int, int], setting: str, key: str | None = None) -> str:
@@ -354,7 +357,10 @@ def main() -> None:
 def write_page(args, rows, meta, parts) -> None:
     from adaptation_page import describe
 
+    from mvstta import RUNTIME_OPTIONS
+
     cfg = shipped_config()
+    words = describe(cfg, RUNTIME_OPTIONS)
     threads = {r["threads"] for r in [r[3] for r in rows] + list(parts.values())}
     results = [r[3] for r in rows] + list(parts.values()) + list(meta.values())
     card = next((r["card"] for r in results if r.get("card")), None)
@@ -370,7 +376,7 @@ def write_page(args, rows, meta, parts) -> None:
         + ("; every timing waits for the device, and memory is the GPU's allocations). " if card else "). ")
         + __doc__.split("\n\n")[2].replace("\n", " ").replace("``", "`"),
         "",
-        f"CasMVSNet-cpu adapts every sample with the shipped steps: {describe(cfg)} (model + extra source views "
+        f"CasMVSNet-cpu adapts every sample with the shipped steps: {words} (model + extra source views "
         "for the loss).",
         "",
         "## Seconds per sample",

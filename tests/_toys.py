@@ -88,17 +88,17 @@ def assert_same_snapshot(a: dict, b: dict) -> None:
 
 
 #: The settings the tests of adaptation's mechanics (guard, step rules, costs) were written for: unbounded steps of
-#: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition, PyTorch's backward
-#: passes. The library's defaults (the recipe) are tested in tests/test_recipe.py.
-MECHANICS = dict(params=None, photo_stages=None, max_step=None, backtracks=6, sufficient_decrease=0.5,
-                 onednn_backward=False)
+#: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition (and, for
+#: :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested in tests/test_recipe.py.
+MECHANICS = dict(params=None, photo_stages=None, max_step=None, backtracks=6, sufficient_decrease=0.5)
 
 
 def wrapper(model, photo_loss=None, **fields):
-    """``TTAWrapper(model, photo_loss, **fields)`` with :data:`MECHANICS` where ``fields`` do not say otherwise."""
+    """``TTAWrapper(model, photo_loss, **fields)`` with :data:`MECHANICS` and PyTorch's backward passes where
+    ``fields`` do not say otherwise."""
     from mvstta import TTAWrapper
 
-    return TTAWrapper(model, photo_loss, **{**MECHANICS, **fields})
+    return TTAWrapper(model, photo_loss, **{**MECHANICS, "onednn_backward": False, **fields})
 
 
 def config(**fields):

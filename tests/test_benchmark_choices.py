@@ -81,10 +81,12 @@ def test_speed_variant_names_give_the_fields_they_change_with_their_types():
     assert page.overrides("shipped, onednn_backward=False") == {"onednn_backward": False}
     assert page.overrides(r"shipped, params=^cost_regularization\.0\.prob\.") == {
         "params": r"^cost_regularization\.0\.prob\."}
-    # the parsed variant is a valid TTAConfig: a boolean field given as text would be refused
-    from mvstta import TTAConfig
+    # the parsed variant is what the wrapper takes: a boolean option given as text would be refused
+    from mvstta import TTAWrapper
+    from mvstta.models import CasMVSNet
 
-    assert TTAConfig(**page.overrides("shipped, onednn_backward=True")).onednn_backward is True
+    tta = TTAWrapper(CasMVSNet(), **page.overrides("shipped, steps=2, onednn_backward=False"))
+    assert tta.runtime["onednn_backward"] is False and tta.config.steps == 2
 
 
 def test_a_settings_words_say_where_its_backward_passes_run():
@@ -92,12 +94,12 @@ def test_a_settings_words_say_where_its_backward_passes_run():
 
     page = benchmark_module("adaptation_page")
     cfg = TTAConfig(steps=3, lr=1.0, max_step=0.006, params=r"^cost_regularization\.0\.", photo_stages=["stage1"],
-                    model_views=3, photo_views=2, onednn_backward=False)
+                    model_views=3, photo_views=2)
     words = ("3 guarded steps, lr 1, each step at most 0.006 of its tensor's norm, parameters "
              r"`^cost_regularization\.0\.`, photometric loss of stage1's depth over 3 + 2 views")
     assert page.describe(cfg) == words
-    assert page.describe(TTAConfig(**{**cfg.to_dict(), "onednn_backward": True})) == (
-        words + ", the 3-D convolutions' backward passes on oneDNN")
+    assert page.describe(cfg, {"onednn_backward": False}) == words
+    assert page.describe(cfg, {"onednn_backward": True}) == words + ", the 3-D convolutions' backward passes on oneDNN"
 
 
 def test_a_cached_shipped_pass_is_read_back_under_the_name_asked_for_and_only_for_its_own_setting():

@@ -1,4 +1,4 @@
-"""TTAConfig(onednn_backward=True): inside an adapting call, the eligible nn.Conv3d layers keep PyTorch's forward
+"""TTAWrapper(onednn_backward=True): inside an adapting call, the eligible nn.Conv3d layers keep PyTorch's forward
 pass to the bit and differentiate through oneDNN convolutions, with the gradients of PyTorch's own path; outside
 it (and after an error) every layer is as it was."""
 
@@ -69,24 +69,25 @@ def test_ineligible_layers_keep_pytorchs_backward_and_an_error_restores_every_la
         assert "_conv_forward" not in vars(strided)
 
 
-def toy_runs(**configs: TTAConfig):
-    """A small CasMVSNet's scene adapted with each config: ``(model, scene, outputs, op counts)`` by name; every
-    layer is as it was after each call."""
+def toy_runs(cfg: TTAConfig, **runtimes: dict):
+    """A small CasMVSNet's scene adapted with ``cfg`` and each set of the wrapper's runtime options: ``(model,
+    scene, outputs, op counts)`` by name; every layer is as it was after each call."""
     torch.manual_seed(0)
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     s = textured_plane_scene(views=4, height=32, width=64, seed=3)
     args = (s["imgs"] * 0.8, s["proj_matrices"], s["depth_values"])
     outs, counts = {}, {}
-    for name, cfg in configs.items():
-        tta = TTAWrapper.from_config(model, cfg, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
+    for name, runtime in runtimes.items():
+        tta = TTAWrapper.from_config(model, cfg, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter(),
+                                     **runtime)
         counts[name] = _counts(lambda t=tta, n=name: outs.__setitem__(n, t(*args)))
         assert not any("_conv_forward" in vars(m) for m in model.modules())
     return model, s, outs, counts
 
 
 def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
-    _, _, runs, by_name = toy_runs(**{str(flag): config(steps=3, lr=0.05, model_views=3, onednn_backward=flag)
-                                      for flag in (False, True)})
+    _, _, runs, by_name = toy_runs(config(steps=3, lr=0.05, model_views=3),
+                                   **{str(flag): {"onednn_backward": flag} for flag in (False, True)})
     outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}
     # each stride-1 3-D layer's backward pass became two oneDNN convolutions (the input's and the kernel's
     # gradients), as many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
@@ -101,20 +102,32 @@ def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_roundin
     torch.testing.assert_close(fast["depth"], plain["depth"], rtol=1e-4, atol=1e-3)
 
 
-def test_config_field_is_checked_and_read_back():
-    assert TTAConfig.from_dict(TTAConfig(onednn_backward=True).to_dict()).onednn_backward is True
-    assert TTAConfig().onednn_backward is True  # the recipe's; nothing changes off the CPU
+def test_a_runtime_option_of_the_wrapper_not_a_field_of_the_recipe():
+    model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
+    # the defaults; nothing changes off the CPU
+    assert TTAWrapper(model).runtime == {"onednn_backward": True, "onednn_forward": False}
+    assert TTAWrapper(model, onednn_backward=False).runtime["onednn_backward"] is False
+    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", onednn_backward=False).runtime["onednn_backward"] is False
+    assert "onednn_backward" not in TTAConfig().to_dict()
     with pytest.raises(ValueError, match="onednn_backward must be True or False, got 1"):
-        TTAConfig(onednn_backward=1)
+        TTAWrapper(model, onednn_backward=1)
+    with pytest.raises(ValueError, match="onednn_backward: how the wrapper runs, not part of the recipe"):
+        TTAConfig.from_dict({}, onednn_backward=True)
+    # a config saved while it was a field (the shipped meta checkpoint's) reads back without it
+    stored = {**TTAConfig(steps=2).to_dict(), "onednn_backward": True, "onednn_forward": False}
+    assert TTAConfig.from_dict(stored) == TTAConfig(steps=2)
 
 
-def test_eval_option_overrides_the_checkpoints_setting():
+def test_eval_option_sets_the_wrappers_runtime_option():
     from mvstta.cli import build_parser
-    from mvstta.cli.evaluate import describe_settings, tta_settings
+    from mvstta.cli.evaluate import describe_settings, runtime_options, tta_settings
 
     ckpt = {"tta": config(steps=2).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
-    stored, sources = tta_settings(build_parser().parse_args(argv), ckpt)
-    assert stored.onednn_backward is False and sources["onednn_backward"] == "checkpoint"
-    on, sources = tta_settings(build_parser().parse_args([*argv, "--onednn-backward"]), ckpt)
-    assert on.onednn_backward is True and "onednn_backward=True (option)" in describe_settings(on, sources)
+    args = build_parser().parse_args(argv)
+    assert runtime_options(args) == {"onednn_backward": True, "onednn_forward": False}
+    off = build_parser().parse_args([*argv, "--no-onednn-backward"])
+    assert runtime_options(off) == {"onednn_backward": False, "onednn_forward": False}
+    stored, sources = tta_settings(off, ckpt)
+    assert stored == TTAConfig.from_dict(ckpt["tta"])  # the recipe is the checkpoint's
+    assert "onednn_backward=False (runtime)" in describe_settings(stored, sources, runtime_options(off))

@@ -1,4 +1,4 @@
-"""TTAConfig(onednn_forward=True): inside an adapting call, the forward passes that build a graph (the steps') run
+"""TTAWrapper(onednn_forward=True): inside an adapting call, the forward passes that build a graph (the steps') run
 the eligible nn.Conv3d layers on oneDNN; those without a graph (plain inference, the guard's last candidate, the
 prediction) stay PyTorch's to the bit; the steps equal onednn_backward's to float rounding."""
 
@@ -45,8 +45,8 @@ def test_graph_forward_runs_on_onednn_while_autograd_records_and_stays_pytorchs_
 
 def test_the_wrapper_moves_the_steps_forward_passes_and_takes_the_same_steps_to_rounding():
     # unguarded steps: with the guard, rounding can flip a decision near its threshold (measured on the pages)
-    model, s, runs, by_name = toy_runs(**{str(flag): config(steps=3, lr=0.05, model_views=3, guard=False,
-                                                               onednn_backward=True, onednn_forward=flag)
+    model, s, runs, by_name = toy_runs(config(steps=3, lr=0.05, model_views=3, guard=False),
+                                       **{str(flag): {"onednn_backward": True, "onednn_forward": flag}
                                           for flag in (False, True)})
     outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}
     # the steps' forward passes left PyTorch's slow path; the prediction's (and the guard's last candidate's)
@@ -70,40 +70,40 @@ def test_steps_zero_predicts_as_plain_inference_to_the_bit():
     torch.manual_seed(0)
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     s = textured_plane_scene(views=4, height=32, width=64, seed=3)
-    tta = TTAWrapper.from_config(model, TTAConfig(steps=0, model_views=3, onednn_forward=True),
-                                 PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter())
+    tta = TTAWrapper.from_config(model, TTAConfig(steps=0, model_views=3), PhotometricConsistencyLoss(top_k=2),
+                                 adapter=CascadeAdapter(), onednn_forward=True)
     out = tta(s["imgs"], s["proj_matrices"], s["depth_values"])
     with torch.no_grad():
         plain = model(s["imgs"][:, :3], {k: v[:, :3] for k, v in s["proj_matrices"].items()}, s["depth_values"])
     assert torch.equal(out["depth"], plain["depth"])
 
 
-def test_config_field_and_eval_option():
+def test_eval_option():
     from mvstta.cli import build_parser
-    from mvstta.cli.evaluate import describe_settings, tta_settings
+    from mvstta.cli.evaluate import describe_settings, runtime_options, tta_settings
 
-    assert TTAConfig.from_dict(TTAConfig(onednn_forward=True).to_dict()).onednn_forward is True
-    older = TTAConfig(steps=2).to_dict()
-    del older["onednn_forward"]  # a checkpoint saved before the field existed
-    assert TTAConfig.from_dict(older).onednn_forward is False
+    argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O", "--onednn-forward"]
+    args = build_parser().parse_args(argv)
+    assert runtime_options(args) == {"onednn_backward": True, "onednn_forward": True}
+    cfg, sources = tta_settings(args, {"tta": TTAConfig(steps=2).to_dict()})
+    assert "onednn_forward=True (runtime)" in describe_settings(cfg, sources, runtime_options(args))
     with pytest.raises(ValueError, match="onednn_forward must be True or False, got 'no'"):
-        TTAConfig(onednn_forward="no")
-    argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
-    on, sources = tta_settings(build_parser().parse_args([*argv, "--onednn-forward"]), {"tta": older})
-    assert on.onednn_forward is True and "onednn_forward=True (option)" in describe_settings(on, sources)
+        TTAWrapper(CasMVSNet(), onednn_forward="no")
 
 
-def test_a_settings_cache_key_is_the_same_as_before_the_field_existed():
+def test_a_settings_cache_key_is_the_same_as_before_the_options_left_the_config():
     import hashlib
     import json
 
     from ._toys import benchmark_module
 
     page = benchmark_module("adaptation_page")
-    cfg = TTAConfig(steps=3, max_step=0.006, onednn_backward=True)
-    older = {k: v for k, v in cfg.to_dict().items() if k != "onednn_forward"}
-    assert page.setting_key(cfg) == hashlib.sha1(json.dumps(older, sort_keys=True).encode()).hexdigest()[:10]
-    assert page.setting_key(TTAConfig(steps=3, max_step=0.006, onednn_backward=True, onednn_forward=True)) != \
-        page.setting_key(cfg)
-    assert page.describe(TTAConfig(steps=3, onednn_backward=True, onednn_forward=True)).endswith(
+    cfg = TTAConfig(steps=3, max_step=0.006)
+    # the key of a setting cached while onednn_backward was a field and before onednn_forward existed
+    older = {**cfg.to_dict(), "onednn_backward": True}
+    key = hashlib.sha1(json.dumps(older, sort_keys=True).encode()).hexdigest()[:10]
+    assert page.setting_key(cfg, {"onednn_backward": True}) == key
+    assert page.setting_key(cfg, {"onednn_backward": True, "onednn_forward": True}) != key
+    assert page.setting_key(cfg) != key  # no runtime options: PyTorch's backward passes
+    assert page.describe(cfg, {"onednn_backward": True, "onednn_forward": True}).endswith(
         "the 3-D convolutions' backward passes on oneDNN, the steps' forward passes on oneDNN")

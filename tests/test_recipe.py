@@ -32,7 +32,7 @@ def test_defaults_are_the_shipped_recipe():
     c = TTAConfig()
     assert (c.steps, c.lr, c.max_step, c.guard, c.backtracks, c.sufficient_decrease, c.max_coverage_drop) == \
         (3, 1.0, 0.006, True, 3, 0.0, 0.01)
-    assert (c.params, c.photo_stages, c.onednn_backward) == ("auto", "auto", True)
+    assert (c.params, c.photo_stages) == ("auto", "auto")
 
 
 @pytest.mark.parametrize("model, batch, expected", [
@@ -164,8 +164,7 @@ def test_one_migration_for_stored_configs():
     old = {"steps": 2, "lr": 0.01, "params": None, "model_views": 3, "episodic": True, "top_k": 3, "photo_views": 1,
            "guard": True, "backtracks": 6, "backtrack_factor": 0.5, "max_coverage_drop": 0.01}
     for config in (TTAConfig.from_dict(old), tta_config({"tta": old})):
-        assert (config.sufficient_decrease, config.max_step, config.photo_stages, config.onednn_backward) == \
-            (0.0, None, None, False)
+        assert (config.sufficient_decrease, config.max_step, config.photo_stages) == (0.0, None, None)
         assert config.params is None  # all parameters, as when it was saved
     assert TTAConfig.from_dict({"steps": 2}).guard is False  # saved before the guard existed: plain steps
     assert TTAConfig.from_dict(TTAConfig().to_dict()) == TTAConfig()

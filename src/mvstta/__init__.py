@@ -19,7 +19,7 @@ from .adapters import (
     ProjectionAdapter,
     auto_adapter,
 )
-from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig
 from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
@@ -52,6 +52,7 @@ __all__ = [
     "PhotometricConsistencyLoss",
     "PhotometricMaps",
     "ProjectionAdapter",
+    "RUNTIME_OPTIONS",
     "TTAConfig",
     "TTAWrapper",
     "__version__",

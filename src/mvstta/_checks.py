@@ -187,3 +187,18 @@ def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> N
             raise ValueError(f"imgs are on {imgs.device} but the model's parameter {name!r} is on {p.device}; move "
                              "the inputs (imgs, proj_matrices, depth_values) or the model")
         break  # the first parameter stands for the model
+
+
+#: what :class:`~mvstta.TTAWrapper` warns of, each at most once per wrapper
+ADAPTATION_WARNINGS = {
+    "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
+                "views see (out['tta']['rejected'] counts them with the steps backtracked for lowering it too "
+                "little); the prediction comes from the best iterate. Frequent rejections mean the steps (lr, or "
+                "max_step where it bounds them) are too large for this model and data. (Warned once per wrapper.)",
+    "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
+                         "share); the photometric loss does not score them, so a low loss says nothing there. "
+                         "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",
+    "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
+                   "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
+                   "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",
+}

@@ -1,4 +1,4 @@
-"""3-D convolutions on oneDNN with backward passes of their own (private; ``TTAConfig.onednn_backward`` at test
+"""3-D convolutions on oneDNN with backward passes of their own (private; ``TTAWrapper(onednn_backward=True)`` at test
 time, ``MetaAuxTrainer(onednn=True)`` in meta-training).
 
 For one sample on the CPU, PyTorch sends most 3-D convolutions of a cost-volume regulariser with few channels to
@@ -14,7 +14,7 @@ shared.
 
 Test time (:func:`onednn_backward`): plain inference has no backward pass, so inside an adapting call each
 eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
-differentiates through oneDNN (:class:`BackwardOnly`); with ``forward="graph"`` (``TTAConfig.onednn_forward``)
+differentiates through oneDNN (:class:`BackwardOnly`); with ``forward="graph"`` (``TTAWrapper(onednn_forward=True)``)
 the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
 guard's last candidate, the prediction) stay PyTorch's. Meta-training (``forward="onednn"``): forward and
 backward on oneDNN, for any batch and inside ``vmap``.

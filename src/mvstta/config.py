@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["AUTO", "COARSEST_REGULARIZER", "TTAConfig"]
+__all__ = ["AUTO", "COARSEST_REGULARIZER", "RUNTIME_OPTIONS", "TTAConfig"]
 
 #: ``params`` / ``photo_stages``: the adapter's choice for the model (:meth:`~mvstta.ModelAdapter.recipe`), resolved
 #: at the wrapper's first call
@@ -20,8 +20,12 @@ COARSEST_REGULARIZER = "coarsest-regularizer"
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
-    "scene_samples": None, "onednn_backward": False, "onednn_forward": False,
+    "scene_samples": None,
 }
+#: how :class:`~mvstta.TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the
+#: wrapper, not part of the recipe a config holds and a checkpoint prescribes (a config saved while they were
+#: TTAConfig fields reads back without them, :meth:`TTAConfig.from_dict`)
+RUNTIME_OPTIONS: dict[str, bool] = {"onednn_backward": True, "onednn_forward": False}
 
 
 @dataclass
@@ -86,15 +90,9 @@ class TTAConfig:
             from the parameters the previous one left; its later calls predict with those parameters at the
             cost of plain inference (no step, no loss); a new scene starts again from ``theta``. ``None``:
             every call adapts. (Test-time only.)
-        onednn_backward: on the CPU, the adaptation steps' backward passes through one-sample, stride-1
-            ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward
-            pass stays PyTorch's own (plain inference and the prediction's convolutions equal to the bit), the
-            gradients equal to float rounding. Nothing changes on other devices. (Test-time only.)
-        onednn_forward: on the CPU, the forward passes that build the steps' graphs run those convolutions on
-            oneDNN too (with their backward passes, as ``onednn_backward``); the passes without a graph (plain
-            inference, the guard's evaluation of the last candidate, the prediction) stay PyTorch's own. The
-            steps' losses and gradients then differ from PyTorch's at float rounding, which can move a guard
-            decision. (Test-time only.)
+
+    How the steps run on this machine (oneDNN convolutions on the CPU) is not part of the recipe: see
+    :data:`RUNTIME_OPTIONS` and :class:`~mvstta.TTAWrapper`'s keyword arguments.
 
     Example:
         >>> cfg = TTAConfig(steps=2, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -126,8 +124,6 @@ class TTAConfig:
     photo_stages: str | list[str] | None = AUTO
     adapt_scale: float = 1.0
     scene_samples: int | None = None
-    onednn_backward: bool = True
-    onednn_forward: bool = False
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -187,9 +183,6 @@ class TTAConfig:
         if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
             raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
         self.adapt_scale = float(self.adapt_scale)
-        for name in ("onednn_backward", "onednn_forward"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.scene_samples is not None:
             if not _is_int(self.scene_samples) or self.scene_samples < 1:
                 raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")
@@ -205,18 +198,25 @@ class TTAConfig:
     def from_dict(cls, data: Mapping[str, Any], **overrides: Any) -> TTAConfig:
         """The config saved by :meth:`to_dict`, with ``overrides`` applied. A field that ``data`` lacks because it
         was saved before the field existed takes the value it had then (:data:`BEFORE_THE_FIELD`: e.g. no
-        ``max_step`` means steps that were not shortened), any other missing field today's default.
+        ``max_step`` means steps that were not shortened), any other missing field today's default; the runtime
+        options a config saved while they were fields holds (:data:`RUNTIME_OPTIONS`) are not read.
 
         Raises:
-            ValueError: an unknown key (naming it and the known ones) or an invalid value.
+            ValueError: an unknown key (naming it and the known ones), a runtime option among ``overrides``, or an
+                invalid value.
         """
         if not isinstance(data, Mapping):
             raise ValueError(f"a TTA config must be a dict, got {type(data).__name__}")
+        runtime = sorted(set(overrides) & set(RUNTIME_OPTIONS))
+        if runtime:
+            raise ValueError(f"{', '.join(runtime)}: how the wrapper runs, not part of the recipe a TTAConfig holds; "
+                             f"pass it to TTAWrapper(..., {runtime[0]}=...)")
         known = {f.name for f in fields(cls)}
+        data = {k: v for k, v in data.items() if k not in RUNTIME_OPTIONS}
         unknown = sorted(set(data) - known) + sorted(set(overrides) - known)
         if unknown:
             raise ValueError(f"unknown TTA config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**{**BEFORE_THE_FIELD, **dict(data), **overrides})
+        return cls(**{**BEFORE_THE_FIELD, **data, **overrides})
 
 
 def _is_int(x: object) -> bool:

@@ -1,9 +1,6 @@
-"""Test-time adaptation: a few photometric gradient steps on a functional copy of the model (paper Eq. 13).
-
-One file for one idea, in the manner of TENT: :class:`TTAWrapper` wraps the user's ``nn.Module`` without
-touching it. Every forward adapts a functional copy of the selected parameters with plain gradient descent
-on the photometric consistency loss (the steps of :mod:`mvstta._inner_loop`) and returns the model's own
-output computed with the adapted parameters.
+"""Test-time adaptation (paper Eq. 13), in the manner of TENT: :class:`TTAWrapper` wraps the user's ``nn.Module``
+without touching it; every forward adapts a functional copy of the selected parameters with gradient steps on the
+photometric consistency loss (:mod:`mvstta._inner_loop`) and returns the model's own output at them.
 """
 
 from __future__ import annotations
@@ -20,6 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ._checks import ADAPTATION_WARNINGS
 from ._functional import adaptation_mode, model_lock, select_parameter_names, substituted
 from ._guard import guarded_steps, leaves
 from ._inner_loop import (
@@ -37,24 +35,10 @@ from ._inner_loop import (
 from ._onednn_backward import onednn_backward
 from ._recipe import pending, resolve
 from .adapters.base import ModelAdapter
-from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
 
 __all__ = ["TTAWrapper"]
-
-
-_WARNINGS = {
-    "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
-                "views see (out['tta']['rejected'] counts them with the steps backtracked for lowering it too "
-                "little); the prediction comes from the best iterate. Frequent rejections mean the steps (lr, or "
-                "max_step where it bounds them) are too large for this model and data. (Warned once per wrapper.)",
-    "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
-                         "share); the photometric loss does not score them, so a low loss says nothing there. "
-                         "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",
-    "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
-                   "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
-                   "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",
-}
 
 
 def _config_field(name: str, doc: str) -> property:
@@ -96,6 +80,13 @@ class TTAWrapper(nn.Module):
             the config's ``top_k``).
         config: a whole :class:`~mvstta.TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
+        onednn_backward: on the CPU, the steps' backward passes through one-sample, stride-1 ``nn.Conv3d``
+            layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward pass stays
+            PyTorch's own (plain inference and the prediction equal to the bit), the gradients equal to float
+            rounding. Nothing changes on other devices. Not part of the recipe (:data:`~mvstta.RUNTIME_OPTIONS`).
+        onednn_forward: on the CPU, the forward passes that build the steps' graphs run those convolutions on
+            oneDNN too; the passes without a graph stay PyTorch's. The steps' losses and gradients then differ
+            from PyTorch's at float rounding, which can move a guard decision.
         **fields: any :class:`~mvstta.TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
             config's. ``top_k`` defaults to the loss's.
 
@@ -124,10 +115,16 @@ class TTAWrapper(nn.Module):
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module | None = None, config: TTAConfig | None = None, *,
-                 adapter: ModelAdapter | None = None, **fields: Any) -> None:
+                 adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
+                 onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"], **fields: Any) -> None:
         super().__init__()
         if config is not None and not isinstance(config, TTAConfig):
             raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
+        for name, value in (("onednn_backward", onednn_backward), ("onednn_forward", onednn_forward)):
+            if not isinstance(value, bool):
+                raise ValueError(f"TTAWrapper: {name} must be True or False, got {value!r}")
+        #: how the steps run on this machine (:data:`~mvstta.RUNTIME_OPTIONS`), beside the recipe ``self.config``
+        self.runtime = {"onednn_backward": onednn_backward, "onednn_forward": onednn_forward}
         top_k = getattr(photo_loss, "top_k", None)
         if config is None and "top_k" not in fields and isinstance(top_k, int) and not isinstance(top_k, bool):
             fields["top_k"] = top_k
@@ -149,7 +146,8 @@ class TTAWrapper(nn.Module):
 
     @classmethod
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
-                    adapter: ModelAdapter | None = None) -> TTAWrapper:
+                    adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
+                    onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"]) -> TTAWrapper:
         """The wrapper a :class:`~mvstta.TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
         photometric loss defaults to ``PhotometricConsistencyLoss(top_k=config.top_k)``.
 
@@ -161,14 +159,15 @@ class TTAWrapper(nn.Module):
         """
         if not isinstance(config, TTAConfig):
             raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
-        return cls(model, photo_loss, config, adapter=adapter)
+        return cls(model, photo_loss, config, adapter=adapter, onednn_backward=onednn_backward,
+                   onednn_forward=onednn_forward)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> TTAWrapper:
         """The model of an mvstta checkpoint (a path, or a shipped name such as ``"casmvsnet-cpu-meta"``)
-        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change); a
-        checkpoint without them adapts with the defaults.
+        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change, or
+        the wrapper's runtime options); a checkpoint without them adapts with the defaults.
 
         Example:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
@@ -300,9 +299,9 @@ class TTAWrapper(nn.Module):
                    losses: list[float], report: dict) -> tuple[dict | None, float | None]:
         """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
         the last step, else ``None`` for what the caller must compute."""
-        c, forward = self.config, "graph" if self.config.onednn_forward else "pytorch"
+        c, on = self.config, self.runtime
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes, \
-                onednn_backward(self.model, c.onednn_backward or c.onednn_forward, forward):
+                onednn_backward(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
@@ -383,10 +382,10 @@ class TTAWrapper(nn.Module):
             report["nonfinite"] = True
 
     def _warn_once(self, key: str) -> None:
-        """Each warning of :data:`_WARNINGS` at most once per wrapper."""
+        """Each warning of :data:`~mvstta._checks.ADAPTATION_WARNINGS` at most once per wrapper."""
         if key not in self._warned:
             self._warned.add(key)
-            warnings.warn(_WARNINGS[key], stacklevel=4)
+            warnings.warn(ADAPTATION_WARNINGS[key], stacklevel=4)
 
     def extra_repr(self) -> str:
         c = self.config

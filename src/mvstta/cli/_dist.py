@@ -7,6 +7,7 @@ for a single process.
 
 from __future__ import annotations
 
+import gc
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -55,7 +56,12 @@ def process_group(device: str) -> Iterator[None]:
         yield
         dist.barrier()  # nobody tears the connections down while another rank still uses them
     finally:
+        # what still holds the group (a DistributedDataParallel in a reference cycle) is freed while the group is,
+        # not at interpreter exit, where freeing a gloo group's threads aborts the process ("terminate called
+        # without an active exception", seen once in CI after a finished run)
+        gc.collect()
         dist.destroy_process_group()
+        gc.collect()
 
 
 def gather(obj: Any) -> list[Any]:

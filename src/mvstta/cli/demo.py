@@ -113,7 +113,7 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{tta_cfg.steps} adaptation "
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
-          + (", backward passes on oneDNN" if tta_cfg.onednn_backward else "")
+          + (", backward passes on oneDNN" if tta.runtime["onednn_backward"] else "")
           + ". One scene: see docs/adaptation_domains_onednn.md and "
           "docs/scene_adaptation.md for the measured effect and its spread, docs/speed.md for the cost.")
 

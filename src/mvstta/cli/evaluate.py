@@ -16,7 +16,7 @@ import torch
 
 from .._checkpoint import ForeignCheckpoint
 from .._progress import Progress
-from ..config import TTAConfig
+from ..config import RUNTIME_OPTIONS, TTAConfig
 from ..data.io import write_image, write_pfm
 from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
@@ -48,8 +48,7 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
-                "tta_max_step": "max_step", "onednn_backward": "onednn_backward",
-                "onednn_forward": "onednn_forward"}
+                "tta_max_step": "max_step"}
 #: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
 #: TTAConfig's defaults, the recipe; --tta-steps 0 gives the plain model)
 _FALLBACK = {"model_views": 3, "photo_views": 1}
@@ -95,10 +94,11 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                         "1 without one)")
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
-                        "(forward passes unchanged; checkpoint's; on without one)")
+                        "(forward passes unchanged; how this machine runs, not a setting of the checkpoint; on by "
+                        "default)")
     p.add_argument("--onednn-forward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' forward passes through those convolutions on oneDNN too (plain "
-                        "inference and the prediction unchanged; checkpoint's; off without one)")
+                        "inference and the prediction unchanged; off by default)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
     p.add_argument("--scene-samples", type=non_negative_int, metavar="K",
                    help="per-scene adaptation: adapt on each scene's first K samples (each continuing from the "
@@ -141,8 +141,9 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         raise CLIError(str(e)) from None
 
 
-def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
-    """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict."""
+def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
+    """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict. ``config``: the
+    adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates)."""
     device = device_of(args.device)
     out = Path(args.out)
     main = _dist.is_main()  # under torchrun, rank 0 writes the record and the summaries
@@ -152,17 +153,22 @@ def evaluate(args: argparse.Namespace, quiet: bool = False) -> dict:
         raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
     model, ckpt = _load(args, device)
     backbone = ckpt["backbone"]
-    config, sources = tta_settings(args, ckpt, data_layout(Path(args.data)) if Path(args.data).exists() else "folder")
+    if config is None:
+        layout = data_layout(Path(args.data)) if Path(args.data).exists() else "folder"
+        config, sources = tta_settings(args, ckpt, layout)
+    else:
+        sources = dict.fromkeys(config.to_dict(), "given")
     ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
     torch.manual_seed(args.seed)
     tta = None
     if config.steps > 0:
         try:
-            tta = TTAWrapper.from_config(model, config, adapter=get_backbone(backbone).adapter())
+            tta = TTAWrapper.from_config(model, config, adapter=get_backbone(backbone).adapter(),
+                                         **runtime_options(args))
         except ValueError as e:
             raise CLIError(str(e)) from None
     if not quiet:
-        print(describe_settings(config, sources))
+        print(describe_settings(config, sources, runtime_options(args)))
     order = list(range(len(ds)))
     if getattr(args, "refs", None):
         order = [i for i, (_, ref) in enumerate(ds.samples) if ref in set(args.refs)]
@@ -337,14 +343,20 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def describe_settings(config: TTAConfig, sources: dict[str, str]) -> str:
-    """One line for the user: which adaptation runs and where its settings came from."""
+def runtime_options(args: argparse.Namespace) -> dict[str, bool]:
+    """The wrapper's runtime options (:data:`~mvstta.RUNTIME_OPTIONS`) with eval's options applied."""
+    return {k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in RUNTIME_OPTIONS.items()}
+
+
+def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: dict[str, bool] | None = None) -> str:
+    """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
     shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
              "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
-             "scene_samples", "onednn_backward", "onednn_forward")
+             "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
+    parts += [f"{k}={v!r} (runtime)" for k, v in (runtime or {}).items()]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
     return "adaptation: " + ", ".join(parts)
