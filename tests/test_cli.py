@@ -218,7 +218,7 @@ def test_user_errors_are_one_clear_line(data, tmp_path, capsys, argv, message):
 
 
 def test_help_for_every_command(capsys):
-    for cmd in ("synth", "train", "meta-train", "eval", "demo"):
+    for cmd in ("synth", "train", "meta-train", "eval", "tune", "demo"):
         with pytest.raises(SystemExit) as e:
             main([cmd, "--help"])
         assert e.value.code == 0

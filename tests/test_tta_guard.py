@@ -338,3 +338,14 @@ def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(mo
     assert outs[0]["tta"]["rejected"] == outs[1]["tta"]["rejected"] > 0
     assert outs[0]["tta"]["loss"] == outs[1]["tta"]["loss"]
     assert torch.equal(outs[0]["depth"], outs[1]["depth"])
+
+
+def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
+    """The next step would start from the same point with the same gradient: it is not tried."""
+    model, scene = _toy(init=0.97)
+    before = _photo(model, scene)
+    with pytest.warns(UserWarning, match="rejected steps"):
+        info = _run(wrapper(model, PhotometricConsistencyLoss(), steps=5, lr=1e4, backtracks=2), scene)["tta"]
+    # one step's candidate and its 2 retries, each rejected; not 5 x 3
+    assert info["rejected"] == 3 and info["steps"] == 0 and info["skipped"] == 5
+    assert info["loss"] == pytest.approx([before])  # no step taken: the loss of the prediction, the plain model

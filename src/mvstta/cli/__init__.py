@@ -1,4 +1,4 @@
-"""The ``mvstta`` command line: synth, train, meta-train, eval, demo."""
+"""The ``mvstta`` command line: synth, train, meta-train, eval, tune, demo."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .evaluate import add_eval_parser
     from .synth import add_synth_parser
     from .train import add_meta_parser, add_train_parser
+    from .tune import add_tune_parser
 
     p = argparse.ArgumentParser(prog="mvstta", description="Test-time adaptation for multi-view stereo (MVS-TTA).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -22,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_parser(sub)
     add_meta_parser(sub)
     add_eval_parser(sub)
+    add_tune_parser(sub)
     return p
 
 
