@@ -86,7 +86,7 @@ def coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, 
     hooks = [m.register_forward_pre_hook(record, with_kwargs=True) for m in names]
     try:
         with torch.enable_grad():  # also inside the caller's no_grad
-            with adaptation_mode(model):
+            with adaptation_mode(model, adapter.adapt_in_own_mode):
                 out = call_with(model, adapter, leaves, imgs, proj_matrices, depth_values, kwargs)
             depths, key = _stage_depths(out)
             if not depths or not depths[0].requires_grad:

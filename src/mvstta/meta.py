@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
-from ._functional import ParamSpec, select_parameter_names
+from ._functional import ParamSpec, plain_checkpoints, select_parameter_names
 from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages, with_shared_prefix
 from ._nested import sample_of
 from ._onednn_backward import onednn_backward
@@ -202,7 +202,7 @@ class MetaAuxTrainer:
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
         """Accumulate the meta-gradient of ``batch`` into the parameters' ``.grad`` (no optimizer step)."""
         start = time.perf_counter()
-        with onednn_backward(self.model, self.onednn, forward="onednn"):
+        with onednn_backward(self.model, self.onednn, forward="onednn"), plain_checkpoints(self.model):
             logs = self._meta_gradients(batch)
         self._sync_gradients()
         logs["seconds"] = time.perf_counter() - start

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ADAPTATION_WARNINGS
-from ._functional import adaptation_mode, model_lock, select_parameter_names, substituted
+from ._functional import adaptation_mode, model_lock, plain_checkpoints, select_parameter_names, substituted
 from ._guard import guarded_steps, leaves
 from ._inner_loop import (
     NO_GRADIENT,
@@ -59,8 +59,8 @@ class TTAWrapper(nn.Module):
     plus ``out["tta"]``:
 
     * ``"loss"``: floats, the photometric loss before each step taken and, last, of the returned prediction;
-    * ``"steps"``: steps taken; ``"skipped"``: steps not taken because a loss or gradient was non-finite
-      (adaptation stops there and the prediction uses the last finite parameters);
+    * ``"steps"``: steps taken; ``"skipped"``: steps not taken (adaptation stopped: a non-finite loss or gradient,
+      or a step the guard rejected with all its backtracks; the prediction uses the last kept parameters);
     * ``"nonfinite"``: whether that happened; ``"no_gradient"``: the loss did not depend on the adapted
       parameters (e.g. an argmax depth head: use :class:`~mvstta.ExpectationDepth`);
     * ``"adapted"``: ``False`` for a call of per-scene adaptation (``scene_samples``) after the scene's
@@ -69,10 +69,11 @@ class TTAWrapper(nn.Module):
     * ``"seconds"``: wall time of the whole call.
 
     The wrapped model is never written to: its parameters, buffers, ``.grad``, ``requires_grad`` and every
-    module's ``training`` flag are the same afterwards, also when the loss raises. During adaptation the model
-    runs in training mode with normalisation and dropout layers in eval mode (public MVS code has in-place
-    eval-mode paths that break autograd); the final prediction runs in the model's own mode. Adaptation works
-    inside the caller's ``torch.no_grad()`` or ``torch.inference_mode()``.
+    module's ``training`` flag are the same afterwards, also when the loss raises. The steps run the model in
+    training mode with normalisation and dropout layers in eval mode (public CasMVSNet / MVSNet code has in-place
+    eval-mode paths that break autograd), or in its own modes where the adapter says its prediction is
+    differentiable there (``adapt_in_own_mode``, MVSFormer++); the prediction runs in the model's own modes.
+    Gradient-checkpointed sections run as plain calls. Works inside ``torch.no_grad()`` / ``inference_mode()``.
 
     Args:
         model: the MVS model, called as ``model(imgs, proj_matrices, depth_values, **kwargs)`` (see adapters).
@@ -226,7 +227,8 @@ class TTAWrapper(nn.Module):
 
     def forward(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, *, scene: Hashable | None = None,
                 **kwargs: Any) -> dict:
-        with model_lock(self.model):  # adaptation swaps parameters and modes on the module: one call at a time
+        # adaptation swaps parameters and modes on the module: one call at a time; checkpointed sections run plain
+        with model_lock(self.model), plain_checkpoints(self.model):
             if self.config.scene_samples is not None:
                 self._enter_scene(scene)
             return self._forward(imgs, proj_matrices, depth_values, **kwargs)
@@ -300,7 +302,8 @@ class TTAWrapper(nn.Module):
         """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
         the last step, else ``None`` for what the caller must compute."""
         c, on = self.config, self.runtime
-        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model) as modes, \
+        own = task.adapter.adapt_in_own_mode
+        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model, own) as modes, \
                 onednn_backward(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
@@ -388,10 +391,8 @@ class TTAWrapper(nn.Module):
             warnings.warn(ADAPTATION_WARNINGS[key], stacklevel=4)
 
     def extra_repr(self) -> str:
-        c = self.config
-        adapted = "auto" if self.param_names is None else f"{len(self.param_names)} tensors"
-        return (f"steps={c.steps}, lr={c.lr}, params={adapted}, "
-                f"model_views={c.model_views}, episodic={c.episodic}")
+        c, adapted = self.config, "auto" if self.param_names is None else f"{len(self.param_names)} tensors"
+        return f"steps={c.steps}, lr={c.lr}, params={adapted}, model_views={c.model_views}, episodic={c.episodic}"
 
 
 def _autograd_copies() -> contextlib.AbstractContextManager:

@@ -66,9 +66,15 @@ class ModelAdapter:
     Attributes:
         size_multiple: image heights and widths the model accepts are multiples of this (32 for the cascade and
             MVSNet families); reduced-resolution adaptation (``TTAConfig.adapt_scale``) rounds to it.
+        adapt_in_own_mode: the adaptation steps run the model in the modes it predicts in (``True``: its
+            prediction's depth is differentiable there, e.g. MVSFormer++ in eval mode, so the steps, the guard and
+            the prediction score the same function), instead of in training mode with normalisation and dropout
+            in eval mode (``False``, the default: public CasMVSNet-style code has eval-mode paths that break
+            autograd or give a different depth head).
     """
 
     size_multiple: int = 32
+    adapt_in_own_mode: bool = False
 
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         """Run ``model`` (the user's module, or a functional stand-in with the same signature) on the inputs.

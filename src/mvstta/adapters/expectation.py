@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import torch
 from torch import Tensor
 
 from ..geometry.cameras import stage_keys
@@ -23,6 +24,10 @@ class ExpectationDepth(ModelAdapter):
     ``(B, D)``), the top level and each ``stageK`` dict, gets ``depth`` replaced by the expectation; the
     original is kept as ``depth_argmax``. When the top level has no probability volume its ``depth`` becomes
     the last stage's new depth. The model's internals (e.g. hypotheses of the next stage) are unchanged.
+    Where the inner adapter says the model sharpens a stage's distribution by a temperature ``t`` before its
+    expectation (``stage_temperatures``, e.g. MVSFormer++'s ``tmp``), that stage's depth is the expectation
+    under ``softmax(t * logits)`` (the logits ``prob_volume_pre`` where the model returns them, else
+    ``log(prob_volume)``), as the model's own eval-mode depth.
 
     Args:
         adapter: the adapter of the model's layout; ``None`` chooses it from the inputs (:func:`auto_adapter`).
@@ -40,19 +45,21 @@ class ExpectationDepth(ModelAdapter):
         return self.inner if self.inner is not None else auto_adapter(proj_matrices)
 
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
-        out = dict(self._inner(proj_matrices).call(model, imgs, proj_matrices, depth_values, **kwargs))
-        last_stage = None
+        inner = self._inner(proj_matrices)
+        out = dict(inner.call(model, imgs, proj_matrices, depth_values, **kwargs))
+        temperatures = getattr(inner, "stage_temperatures", None) or {}
+        last_stage, last_key = None, None
         for key in stage_keys(out):
             level = out[key]
             if isinstance(level, Mapping) and "prob_volume" in level and "depth_values" in level:
                 level = dict(level)
                 level["depth_argmax"] = level.get("depth")
-                level["depth"] = expectation_depth(level["prob_volume"], level["depth_values"])
+                level["depth"] = _expectation(level, temperatures.get(key, 1.0))
                 out[key] = level
-                last_stage = level
+                last_stage, last_key = level, key
         if "prob_volume" in out and "depth_values" in out:
             out["depth_argmax"] = out.get("depth")
-            out["depth"] = expectation_depth(out["prob_volume"], out["depth_values"])
+            out["depth"] = _expectation(out, temperatures.get(last_key, 1.0))
         elif last_stage is not None:
             out["depth_argmax"] = out.get("depth")
             out["depth"] = last_stage["depth"]
@@ -88,6 +95,10 @@ class ExpectationDepth(ModelAdapter):
         return self._inner(proj_matrices).rescale(proj_matrices, sx, sy)
 
     @property
+    def adapt_in_own_mode(self) -> bool:  # type: ignore[override]
+        return self.inner.adapt_in_own_mode if self.inner is not None else ModelAdapter.adapt_in_own_mode
+
+    @property
     def size_multiple(self) -> int:  # type: ignore[override]
         return self.inner.size_multiple if self.inner is not None else ModelAdapter.size_multiple
 
@@ -99,3 +110,13 @@ class ExpectationDepth(ModelAdapter):
 
     def validate(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> None:
         self._inner(proj_matrices).validate(imgs, proj_matrices, depth_values)
+
+
+def _expectation(level: Mapping, temperature: float) -> Tensor:
+    """``sum(softmax(t * logits) * depth_values, 1)`` of an output level (``t = 1``: its ``prob_volume``)."""
+    prob = level["prob_volume"]
+    if temperature != 1.0:
+        logits = level.get("prob_volume_pre")
+        logits = torch.log(prob.clamp_min(torch.finfo(prob.dtype).tiny)) if logits is None else logits
+        prob = torch.softmax(logits * temperature, dim=1)
+    return expectation_depth(prob, level["depth_values"])

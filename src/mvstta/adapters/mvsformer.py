@@ -14,6 +14,8 @@ from .geomvsnet import four_stage_cameras
 
 __all__ = ["MVSFormerPPAdapter"]
 
+#: the per-stage temperatures of MVSFormer++'s eval-mode expectation (``DINOv2MVSNet.forward``'s default ``tmp``)
+DEFAULT_TMP = (5.0, 5.0, 5.0, 1.0)
 #: the ImageNet statistics MVSFormer++'s loaders normalise images with (its model does not normalise)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -27,8 +29,11 @@ class MVSFormerPPAdapter(CascadeAdapter):
     normalised by the ImageNet mean and standard deviation, which its data loaders do (the model and its
     DINOv2 ViT see normalised images). Each stage returns ``depth``, ``prob_volume`` and per-pixel
     ``depth_values``; in training mode ``depth`` is argmax + gather (no gradient), in eval mode a
-    temperature-softmax expectation. Adaptation runs the model in training mode, so wrap this adapter in
-    :class:`~mvstta.ExpectationDepth`.
+    temperature-softmax expectation, differentiable: the steps run the model in the mode it predicts in
+    (``adapt_in_own_mode``), so a model in eval mode adapts as it is, with no :class:`~mvstta.ExpectationDepth`.
+    (For meta-training in training mode, wrap the adapter in :class:`~mvstta.ExpectationDepth`: it takes the
+    expectation with the model's temperatures, ``stage_temperatures``, the eval-mode depth.) Its regularisers'
+    gradient checkpointing runs as plain calls inside an adapting call (the wrapper's and the meta-trainer's).
 
     This adapter normalises the raw ``[0, 1]`` images for the model only (the photometric loss keeps the raw
     colours), builds the four stages' cameras from the finest stage of the given cascade cameras, and checks
@@ -40,14 +45,22 @@ class MVSFormerPPAdapter(CascadeAdapter):
 
     Example:
         >>> from mvstta import ExpectationDepth
-        >>> adapter = ExpectationDepth(MVSFormerPPAdapter())  # TTAWrapper(mvsformerpp, loss, adapter=adapter)
+        >>> adapter = MVSFormerPPAdapter()  # TTAWrapper(mvsformerpp.eval(), adapter=adapter)
+        >>> ExpectationDepth(adapter).adapt_in_own_mode, adapter.stage_temperatures["stage4"]
+        (True, 1.0)
     """
 
     size_multiple = 64
+    adapt_in_own_mode = True
 
     def __init__(self, tmp: list[float] | None = None) -> None:
         super().__init__()
         self.tmp = tmp
+
+    @property
+    def stage_temperatures(self) -> dict[str, float]:
+        """The temperature of each stage's eval-mode expectation (``tmp``, or the model's default)."""
+        return {f"stage{k}": float(t) for k, t in enumerate(self.tmp or DEFAULT_TMP, 1)}
 
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         H, W = imgs.shape[-2:]
