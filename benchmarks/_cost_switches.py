@@ -51,7 +51,7 @@ def _coverage_warp(on: bool) -> None:
 
     def separate(photo_loss, target, views, coverage, static=None):
         if coverage is not None:
-            coverage.append(inner.covered_share(target))
+            coverage.append(inner.covered_share(target.depth, target.intrinsics, target.extrinsics))
         return _SCORED[0](photo_loss, target, views, None, static)
 
     inner.scored = separate if on else _SCORED[0]

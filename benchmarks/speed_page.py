@@ -13,7 +13,7 @@ import torch
 from adaptation_page import SHIFTED, describe, scene_means
 from run_experiments import bootstrap, fmt
 
-from mvstta._inner_loop import adaptation_size
+from mvstta._task import adaptation_size
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,6 +1,6 @@
 """What an adapting call computes once per sample instead of at every forward pass and every loss evaluation:
 the tensors that do not adapt substituted once (``_functional.substituted``), and the parts of the photometric
-loss that the depth cannot change (``PhotometricConsistencyLoss._static``). Each must give the same bits as the
+loss that the depth cannot change (``PhotometricConsistencyLoss.fixed_parts``). Each must give the same bits as the
 per-pass computation, and leave the model as it was."""
 
 import pytest
@@ -138,12 +138,12 @@ def _loss_case(h, w, seed=0):
 def test_the_loss_with_its_static_parts_computed_once_equals_the_loss_computed_afresh_to_the_bit(kwargs, size):
     loss_fn = PhotometricConsistencyLoss(**kwargs)
     imgs, K, E, depths = _loss_case(*size)
-    static = loss_fn._static(depths[0], imgs, K, E)
+    static = loss_fn.fixed_parts(depths[0], imgs, K, E)
     for depth in depths:  # the same parts serve every depth of the sample
         a = depth.clone().requires_grad_(True)
         b = depth.clone().requires_grad_(True)
         value, maps = loss_fn.compute(a, imgs, K, E, return_maps=True)
-        cached, visibility, _ = loss_fn._evaluate(b, static)
+        cached, visibility, _ = loss_fn.evaluate_parts(b, static)
         assert torch.equal(value, cached) and torch.equal(maps.visibility, visibility)
         assert torch.equal(torch.autograd.grad(value, a)[0], torch.autograd.grad(cached, b)[0])
 

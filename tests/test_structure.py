@@ -16,7 +16,7 @@ LAYERS = [
     {"losses"},
     {"adapters"},
     {"_functional"},
-    {"_recipe"},
+    {"_recipe", "_task"},
     {"_inner_loop", "models"},
     {"_guard", "_vectorized"},
     {"tta", "meta"},
@@ -117,3 +117,30 @@ def test_one_inner_loop_and_a_short_forward():
     cls = next(n for n in ast.parse(tta).body if isinstance(n, ast.ClassDef) and n.name == "TTAWrapper")
     forward = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "forward")
     assert forward.end_lineno - forward.lineno + 1 <= 40
+
+
+def test_no_module_outside_the_losses_reaches_into_a_loss():
+    """The losses' private methods and attributes are theirs: the adaptation uses the loss's public protocol
+    (fixed_parts, evaluate_parts, parts_protocol)."""
+    private = set()
+    for path in (SRC / "losses").glob("*.py"):
+        for cls in (n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)):
+            for node in cls.body:
+                names = [node.name] if isinstance(node, ast.FunctionDef) else [
+                    t.id for t in getattr(node, "targets", [getattr(node, "target", None)]) if isinstance(t, ast.Name)]
+                private |= {n for n in names if n.startswith("_") and not n.startswith("__")}
+    assert private, "expected the losses to have private members"
+    outside = [p for p in SRC.rglob("*.py") if "losses" not in p.relative_to(SRC).parts]
+    reached = {(str(p.relative_to(SRC)), node.attr) for p in outside for node in ast.walk(ast.parse(p.read_text()))
+               if isinstance(node, ast.Attribute) and node.attr in private}
+    assert not reached
+
+
+def test_the_adapting_calls_functions_are_short():
+    """TTAWrapper._forward reads as prepare -> adapt -> predict -> report; no function of the adaptation's
+    modules is over 60 lines."""
+    for name in ("tta.py", "meta.py", "_inner_loop.py", "_guard.py"):
+        tree = ast.parse((SRC / name).read_text())
+        for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
+            limit = 25 if (name, fn.name) == ("tta.py", "_forward") else 60
+            assert fn.end_lineno - fn.lineno + 1 <= limit, f"{name}:{fn.name} has {fn.end_lineno - fn.lineno + 1}"

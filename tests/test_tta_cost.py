@@ -10,7 +10,8 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta._inner_loop import at_scale, photometric_objective, prepare
+from mvstta._inner_loop import photometric_objective
+from mvstta._task import at_scale, prepare
 from mvstta.adapters import ModelAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics

@@ -286,9 +286,10 @@ def test_coverage_read_from_the_loss_equals_the_separate_visibility_warp():
     """The guard's covered share comes from the loss's own visibility mask; it must equal covered_share (which
     warps again), and the loss must be the one computed without it, for depths that leave part of the scene out
     of the source views and in a batch of two."""
-    from mvstta._inner_loop import covered_share, photometric_objective
+    from mvstta._inner_loop import photometric_objective
     from mvstta.adapters import CascadeAdapter
     from mvstta.adapters.base import PhotoTarget
+    from mvstta.geometry.warp import covered_share
 
     _, scene = _toy()
     imgs, K, E = scene["imgs"], scene["intrinsics"], scene["extrinsics"]
@@ -304,7 +305,7 @@ def test_coverage_read_from_the_loss_equals_the_separate_visibility_warp():
     coverage = []
     with_cov = photometric_objective(loss_fn, _One(), {"depth": depth}, imgs, None, coverage)
     without = photometric_objective(loss_fn, _One(), {"depth": depth}, imgs, None)
-    expected = covered_share(PhotoTarget(depth, K, E))
+    expected = covered_share(depth, K, E)
     assert 0.3 < expected < 0.99  # neither everything nor nothing seen: the case that tells them apart
     assert coverage == [expected]
     assert float(with_cov) == float(without)
@@ -322,7 +323,7 @@ def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(mo
     switches = benchmark_module("_cost_switches")
     calls = []
     real = inner.covered_share
-    monkeypatch.setattr(inner, "covered_share", lambda t: calls.append(1) or real(t))
+    monkeypatch.setattr(inner, "covered_share", lambda *a: calls.append(1) or real(*a))
     model, scene = _toy(init=0.97)
     outs = []
     try:

@@ -1,13 +1,10 @@
 """The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
 
-* :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
-  :func:`at_scale`: the same task at a reduced resolution;
-* :func:`with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
-  computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
-  that the inner and the outer forwards share it);
-* :func:`photometric_objective`: the auxiliary loss of a model output over *all* views;
-* :class:`InnerLoop`: the model called with substituted parameters, and one adaptation step
-  ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``.
+* :func:`photometric_objective`: the auxiliary loss of a model output over *all* views (of a task of
+  :mod:`mvstta._task`);
+* :class:`InnerLoop`: the model called with substituted parameters, one adaptation step
+  ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``, and the
+  plain steps' loop ``run(start, steps) -> Steps``.
 
 :class:`~mvstta.TTAWrapper` (detached steps from a copy of ``theta``) and :class:`~mvstta.MetaAuxTrainer`
 (steps that keep the graph back to ``theta``) are siblings over these pieces, in the manner of functorch's
@@ -16,131 +13,70 @@ MAML example with its one ``loss_for_task``.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_model_inputs, checks_enabled, input_checks
+from ._checks import input_checks
 from ._functional import call_with
-from ._nested import map_nested
-from .adapters import CascadeAdapter, ExpectationDepth
-from .adapters.base import ModelAdapter, ModelSplit, PhotoTarget, auto_adapter
+from ._task import Task
+from .adapters.base import ModelAdapter, PhotoTarget
 from .geometry.cameras import resize_images
-from .geometry.warp import pixel_coordinates_in_source, relative_pose, visible_in_source
+from .geometry.warp import covered_share
 from .losses.photometric import PhotometricConsistencyLoss
 
-#: Step outcomes: the step was taken; the loss or a gradient was non-finite; the loss does not depend on the
-#: adapted parameters. Only ``OK`` returns new parameters.
-OK, NONFINITE, NO_GRADIENT = "ok", "nonfinite", "no_gradient"
+
+class Status(str, Enum):
+    """How a step (or a run of steps) ended: taken; the loss or a gradient was non-finite; the loss does not depend
+    on the adapted parameters. Only ``OK`` gives new parameters."""
+
+    OK = "ok"
+    NONFINITE = "nonfinite"
+    NO_GRADIENT = "no_gradient"
+
+
+OK, NONFINITE, NO_GRADIENT = Status.OK, Status.NONFINITE, Status.NO_GRADIENT
 
 
 @dataclass
-class Task:
-    """One batch's inputs, validated, with the views the model sees and the views the loss sees.
+class Steps:
+    """What a run of adaptation steps did (:meth:`InnerLoop.run`, :func:`~mvstta._guard.guarded_steps`).
 
     Attributes:
-        adapter: how to call the model and where its depth and cameras are.
-        imgs: ``(B, V, 3, H, W)`` every view (the photometric loss's).
-        proj_matrices: the cameras of every view, in the adapter's layout.
-        depth_values: the model's hypotheses.
-        kwargs: further keyword arguments of the model.
-        model_imgs: ``(B, N, 3, H, W)``, the first ``N`` views; ``model_proj``: their cameras.
+        params: the iterates kept, ``params[0]`` the start.
+        losses: the photometric loss at each iterate a step was tried from (NaN where it was non-finite).
+        status: how the run ended (``OK``: every step taken, or the guard stopped at its best iterate).
+        rejected: candidate steps the guard rejected; ``harmful``: whether one of them raised the loss or shrank
+            the covered area (not only lowered the loss too little).
+        nonfinite: whether some loss or gradient was non-finite (also a rejected candidate's).
+        scales: the step-size factor of each kept step.
+        final: the loss at ``params[-1]`` where the run computed it, else ``None``.
+        prediction: the model's output at ``params[-1]`` in its own modes where the run computed it, else ``None``.
     """
 
-    adapter: ModelAdapter
-    imgs: Tensor
-    proj_matrices: Any
-    depth_values: Tensor
-    kwargs: dict[str, Any]
-    model_imgs: Tensor
-    model_proj: Any
+    params: list[dict[str, Tensor]]
+    losses: list[float] = field(default_factory=list)
+    status: Status = OK
+    rejected: int = 0
+    harmful: bool = False
+    nonfinite: bool = False
+    scales: list[float] = field(default_factory=list)
+    final: float | None = None
+    prediction: dict | None = None
 
-    def for_autograd(self) -> Task:
-        """A copy whose inference-mode tensors are cloned into ordinary ones that autograd may use."""
-        fix = lambda t: t.clone() if t.is_inference() else t  # noqa: E731
-        return Task(self.adapter, fix(self.imgs), map_nested(fix, self.proj_matrices), fix(self.depth_values),
-                    map_nested(fix, self.kwargs), fix(self.model_imgs), map_nested(fix, self.model_proj))
-
-
-def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, depth_values: Tensor,
-            kwargs: Mapping[str, Any] | None, model_views: int | None, model: nn.Module | None = None) -> Task:
-    """The input prologue of every adaptation: choose the adapter, validate the inputs once (unless
-    :func:`~mvstta.set_input_checks` turned checks off), select the model's first ``model_views`` views.
-
-    Raises:
-        ValueError: malformed inputs (naming the tensor), or ``model_views`` above the views given.
-    """
-    adapter = adapter if adapter is not None else auto_adapter(proj_matrices)
-    if checks_enabled():
-        if isinstance(imgs, Tensor) and imgs.dim() == 5 and imgs.shape[0] == 0:
-            raise ValueError(f"imgs {tuple(imgs.shape)} is an empty batch (B = 0)")
-        adapter.validate(imgs, proj_matrices, depth_values)
-        if model is not None:
-            check_model_inputs(model, imgs, getattr(model, "size_multiple", None))
-    V = imgs.shape[1]
-    n = model_views if model_views is not None else V
-    if n > V:
-        raise ValueError(f"model_views={n} but imgs {tuple(imgs.shape)} holds only {V} views")
-    return Task(adapter, imgs, proj_matrices, depth_values, dict(kwargs or {}), imgs[:, :n],
-                adapter.select_views(proj_matrices, n))
+    @property
+    def taken(self) -> int:
+        return len(self.params) - 1
 
 
-def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple[int, int]:
-    """``(h, w)`` of reduced-resolution adaptation: each side times ``scale``, rounded to a multiple of
-    ``multiple`` (at least one)."""
-    h, w = (max(multiple, int(round(n * scale / multiple)) * multiple) for n in size)
-    return h, w
-
-
-def at_scale(task: Task, scale: float) -> Task:
-    """The task with its images resized by about ``scale`` (:func:`adaptation_size` with the adapter's
-    ``size_multiple``) and its cameras rescaled by the exact ratios per axis (reduced-resolution adaptation).
-    ``scale == 1``, or a size that rounds back to the original, gives the task itself."""
-    H, W = task.imgs.shape[-2:]
-    h, w = adaptation_size((H, W), scale, int(task.adapter.size_multiple))
-    if scale >= 1 or (h, w) == (H, W):
-        return task
-    B, V, C = task.imgs.shape[:3]
-    imgs = resize_images(task.imgs.reshape(B * V, C, H, W), (h, w)).view(B, V, C, h, w)
-    proj = task.adapter.rescale(task.proj_matrices, w / W, h / H)
-    n = task.model_imgs.shape[1]
-    return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
-                task.adapter.select_views(proj, n))
-
-
-def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
-    """``task`` with ``split``'s prefix computed now, with the module's own parameters, and passed to every call
-    of the model (the prefix uses no adapted parameter, so every forward pass of the steps, and of meta-training's
-    outer loss, would recompute the same tensors); the task itself for ``split=None``. Under ``torch.no_grad``
-    (test-time steps) the prefix has no graph; otherwise its graph reaches the module's parameters."""
-    if split is None:
-        return task
-    prefix = split.prefix(task.model_imgs, task.model_proj, task.depth_values)
-    return replace(task, kwargs={**task.kwargs, split.keyword: prefix})
-
-
-def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
-    """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter` (a copy of the
-    given one, e.g. :class:`~mvstta.GeoMVSNetAdapter`, with those stages), inside :class:`ExpectationDepth` where
-    the backbone needs one."""
-    if stages is None:
-        return adapter
-    if adapter is None:
-        return CascadeAdapter(stages=stages)
-    if isinstance(adapter, ExpectationDepth):
-        return ExpectationDepth(with_photo_stages(adapter.inner, stages))
-    if isinstance(adapter, CascadeAdapter) and (adapter.stages is None or adapter.stages == list(stages)):
-        staged = copy.copy(adapter)
-        staged.stages, staged.stage_weights = list(stages), None
-        return staged
-    have = f"scores {adapter.stages}" if getattr(adapter, "stages", None) else "has no stages"
-    raise ValueError(f"photo_stages={stages}: the adapter ({type(adapter).__name__}) {have}; set the stages on it "
-                     "and leave photo_stages None")
+def leaves(params: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Detached copies that require grad: the leaves of one step's graph."""
+    return {k: v.detach().requires_grad_(True) for k, v in params.items()}
 
 
 def photometric_objective(
@@ -164,7 +100,7 @@ def photometric_objective(
         cache: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`), what the loss of each scored
             depth uses that the depth's values cannot change, filled on first use, for the steps of one sample:
             the images resized to its size (the loss's first step), and for the library's own ``compute`` the
-            rest of its parts (``PhotometricConsistencyLoss._static``; the same numbers). Not where a graph would
+            rest of its parts (``PhotometricConsistencyLoss.fixed_parts``; the same numbers). Not where a graph would
             need them: images (or, for the loss's parts, cameras) that require grad.
         check_finite: ``False`` skips the finiteness check (a data-dependent branch, which ``torch.func.vmap``
             cannot take): a non-finite depth then gives a non-finite loss.
@@ -186,7 +122,8 @@ def photometric_objective(
                 views = cache[size]
                 if _keeps_parts(photo_loss, target):
                     if (i, size) not in cache:
-                        cache[i, size] = photo_loss._static(target.depth, views, target.intrinsics, target.extrinsics)
+                        cache[i, size] = photo_loss.fixed_parts(target.depth, views, target.intrinsics,
+                                                                target.extrinsics)
                     static = cache[i, size]
             value = target.weight * scored(photo_loss, target, views, coverage, static)
             total = value if total is None else total + value
@@ -202,13 +139,13 @@ def scored(photo_loss: nn.Module, target: PhotoTarget, views: Tensor, coverage: 
     warping again; a subclass that changes ``forward`` or ``compute`` may not return it)."""
     if _own_compute(photo_loss) and (coverage is not None or static is not None):
         if static is None:
-            static = photo_loss._static(target.depth, views, target.intrinsics, target.extrinsics)
-        value, visibility, _ = photo_loss._evaluate(target.depth, static)
+            static = photo_loss.fixed_parts(target.depth, views, target.intrinsics, target.extrinsics)
+        value, visibility, _ = photo_loss.evaluate_parts(target.depth, static)
         if coverage is not None:
             coverage.append(float(visibility.amax(1).mean()))
         return value
     if coverage is not None:
-        coverage.append(covered_share(target))
+        coverage.append(covered_share(target.depth, target.intrinsics, target.extrinsics))
     return photo_loss(target.depth, views, target.intrinsics, target.extrinsics)
 
 
@@ -219,28 +156,10 @@ def _keeps_parts(photo_loss: nn.Module, target: PhotoTarget) -> bool:
 
 
 def _own_compute(photo_loss: nn.Module) -> bool:
-    """Whether ``photo_loss`` is a :class:`~mvstta.PhotometricConsistencyLoss` called and computed as the
-    library's (no ``forward`` or ``compute`` of a subclass, no forward hooks): what may be evaluated from its
-    parts without calling the module."""
-    kind = type(photo_loss)
-    return (getattr(kind, "compute", None) is PhotometricConsistencyLoss.compute
-            and getattr(kind, "forward", None) is PhotometricConsistencyLoss.forward
-            and not (photo_loss._forward_hooks or photo_loss._forward_pre_hooks))
-
-
-def covered_share(target: PhotoTarget) -> float:
-    """The share of the reference pixels of ``target.depth`` ``(B, h, w)`` that land in front of and inside at
-    least one source view (``target.intrinsics`` are at ``(h, w)``): what the masked photometric loss scores."""
-    with torch.no_grad():
-        depth, K, E = target.depth.detach(), target.intrinsics, target.extrinsics
-        B, h, w = depth.shape
-        M = K.shape[1] - 1
-        d = depth[:, None, None].expand(B, M, 1, h, w).reshape(B * M, 1, h, w)
-        rel = relative_pose(E[:, :1].expand(B, M, 4, 4).reshape(-1, 4, 4), E[:, 1:].reshape(-1, 4, 4))
-        u, v, z = pixel_coordinates_in_source(d, K[:, :1].expand(B, M, 3, 3).reshape(-1, 3, 3),
-                                              K[:, 1:].reshape(-1, 3, 3), rel)
-        seen = visible_in_source(u, v, z, d, (h, w))  # the loss's visibility, sources resized to (h, w)
-        return float(seen.view(B, M, h, w).any(1).to(depth.dtype).mean())
+    """Whether ``photo_loss`` may be evaluated from its parts without calling the module: it says so
+    (:attr:`~mvstta.PhotometricConsistencyLoss.parts_protocol`) and has no forward hooks."""
+    return bool(getattr(photo_loss, "parts_protocol", False)) and not (photo_loss._forward_hooks
+                                                                        or photo_loss._forward_pre_hooks)
 
 
 def all_finite(tensors: Sequence[Tensor]) -> bool:
@@ -385,3 +304,24 @@ class InnerLoop:
         """
         value, grads, status = self.gradient(params, create_graph=create_graph)
         return (self.update(params, grads) if status == OK else None), value, status
+
+    def run(self, start: dict[str, Tensor], steps: int, *, create_graph: bool = False, graph: bool = False) -> Steps:
+        """Up to ``steps`` plain steps from ``start``, stopping at the first that fails.
+
+        Args:
+            start: the first iterate.
+            create_graph: keep the graph of each gradient (second-order meta-gradients).
+            graph: the iterates keep their graph back to ``start`` (meta-training: ``start`` is ``theta``);
+                ``False``: each step starts from detached leaves and keeps detached iterates (test time).
+        """
+        res = Steps([start])
+        for _ in range(steps):
+            params = res.params[-1] if graph else leaves(res.params[-1])
+            new, loss, res.status = self.step(params, create_graph=create_graph)
+            res.losses.append(loss)
+            if res.status != OK:
+                res.nonfinite = res.status == NONFINITE
+                break
+            res.params.append(new if graph else {k: v.detach() for k, v in new.items()})
+            res.scales.append(1.0)
+        return res

@@ -18,8 +18,9 @@ from torch.func import grad, vmap
 
 from ._checks import input_checks
 from ._functional import _FROZEN_MODE_TYPES
-from ._inner_loop import InnerLoop, prepare, with_shared_prefix
+from ._inner_loop import InnerLoop
 from ._nested import map_nested
+from ._task import prepare, with_shared_prefix
 from .adapters.base import ModelAdapter, ModelSplit
 from .config import TTAConfig
 

@@ -25,12 +25,14 @@ from torch import Tensor, nn
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
 from ._functional import ParamSpec, plain_checkpoints, select_parameter_names
-from ._inner_loop import NONFINITE, OK, InnerLoop, prepare, with_photo_stages, with_shared_prefix
+from ._inner_loop import NONFINITE, InnerLoop
 from ._nested import sample_of
 from ._onednn_backward import onednn_backward
 from ._recipe import pending
+from ._task import prepare, with_shared_prefix
 from ._vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
+from .adapters.staging import with_photo_stages
 from .config import TTAConfig
 
 __all__ = ["MetaAuxTrainer"]
@@ -242,16 +244,13 @@ class MetaAuxTrainer:
                 task = with_shared_prefix(task, split)
             loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
                              rule=self.inner.step_rule, max_step=self.inner.max_step)
-            phi = theta
-            for k in range(steps):
-                new, loss, status = loop.step(phi, create_graph=not self.first_order)
+            run = loop.run(theta, steps, create_graph=not self.first_order, graph=True)
+            for k, loss in enumerate(run.losses):
                 if not math.isnan(loss):
                     inner_sums[k] += loss
                     inner_counts[k] += 1
-                skipped_inner += status == NONFINITE
-                if status != OK:
-                    break
-                phi = new
+            skipped_inner += run.status == NONFINITE
+            phi = run.params[-1]
             primary = self.primary_loss(loop.outputs(phi), sample)
             at_theta = self.primary_loss(loop.outputs(theta), sample) if w else None
             outer = primary + w * at_theta if w else primary

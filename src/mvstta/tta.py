@@ -19,22 +19,13 @@ from torch import Tensor, nn
 
 from ._checks import ADAPTATION_WARNINGS
 from ._functional import adaptation_mode, model_lock, plain_checkpoints, select_parameter_names, substituted
-from ._guard import guarded_steps, leaves
-from ._inner_loop import (
-    NO_GRADIENT,
-    OK,
-    InnerLoop,
-    Task,
-    all_finite,
-    at_scale,
-    photometric_objective,
-    prepare,
-    with_photo_stages,
-    with_shared_prefix,
-)
+from ._guard import guarded_steps
+from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
 from ._onednn_backward import onednn_backward
 from ._recipe import pending, resolve
+from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
+from .adapters.staging import with_photo_stages
 from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig
 from .losses.photometric import PhotometricConsistencyLoss
 
@@ -254,29 +245,12 @@ class TTAWrapper(nn.Module):
         with _autograd_copies():
             theta, fixed = self._theta_and_fixed()
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
-        history, losses = [phi], []
-        report = {"nonfinite": False, "no_gradient": False, "rejected": 0, "step_scales": []}
         with substituted(self.model, fixed) as tied:  # the tensors that do not adapt: once for the whole call
-            out, final = self._adapt_all(task, tied, history, losses, report) if self.config.steps else (None, None)
-            if out is None and len(history) == 1 and history[0] is theta:  # nothing adapted: the model's own output
-                with torch.no_grad():  # without a graph, as every prediction of the wrapper
-                    out = task.adapter.call(self.model, task.model_imgs, task.model_proj, depth_values, **kwargs)
-            elif out is None:
-                out = self._predict(self._loop(task, tied), history, report)
-        if final is None:
-            with torch.no_grad():
-                loss = photometric_objective(self.photo_loss, task.adapter, out, imgs, proj_matrices)
-            final = math.nan if loss is None else float(loss)
-        losses.append(final)
-        self._check_depth(out, task, report)
+            res = self._adapt(task, tied, phi)
+            out = self._prediction(task, tied, res, theta)
         if not self.config.episodic:
-            self._state = {k: v.detach() for k, v in history[-1].items()}
-        out = dict(out)
-        taken = len(history) - 1
-        out["tta"] = {"loss": losses, "steps": taken, "skipped": self.config.steps - taken, **report,
-                      "step_scales": report["step_scales"][:taken], "adapted": True,
-                      "seconds": time.perf_counter() - start}
-        return out
+            self._state = {k: v.detach() for k, v in res.params[-1].items()}
+        return self._report(out, task, res, start)
 
     def _loop(self, task: Task, tied: bool, **kwargs: Any) -> InnerLoop:
         """The inner loop on ``task`` inside :func:`substituted` (``tied``: what it yielded)."""
@@ -297,14 +271,14 @@ class TTAWrapper(nn.Module):
         self._check_depth(out, task, report)
         return {**out, "tta": {**report, "seconds": time.perf_counter() - start}}
 
-    def _adapt_all(self, task: Task, tied: bool, history: list[dict[str, Tensor]],
-                   losses: list[float], report: dict) -> tuple[dict | None, float | None]:
-        """The adaptation steps (at ``adapt_scale``): ``(prediction, its loss)`` where they come for free from
-        the last step, else ``None`` for what the caller must compute."""
+    def _adapt(self, task: Task, tied: bool, phi: dict[str, Tensor]) -> Steps:
+        """The adaptation steps from ``phi`` (at ``adapt_scale``; guarded or plain), with the prediction and its
+        loss where they come for free from the last step."""
         c, on = self.config, self.runtime
-        own = task.adapter.adapt_in_own_mode
-        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model, own) as modes, \
-                onednn_backward(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
+        if not c.steps:
+            return Steps([phi])
+        with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model, task.adapter.adapt_in_own_mode) \
+                as modes, onednn_backward(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
@@ -312,26 +286,49 @@ class TTAWrapper(nn.Module):
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
             loop = self._loop(stepping, tied, step_sizes=c.step_sizes, rule=c.step_rule, max_step=c.max_step)
-            if c.guard:
-                out, final = guarded_steps(loop, modes, c, history, losses, report, self._step_ok, self._warn_once)
-            else:
-                out, final = None, self._adapt(loop, history, losses, report)
-            if small is task and stop and len(history) > 1:  # a truncated candidate is no prediction: the whole
-                resumed = None  # model, with the prefix, or continuing after the kept candidate's stages
-                if out is not None and split is not None:
-                    prefix = task.adapter.resume(self.model, adapting.kwargs[split.keyword], out)
+            res = guarded_steps(loop, modes, c, phi) if c.guard else loop.run(phi, c.steps)
+            self._warn_about(res)
+            if small is not task:  # the prediction is at full resolution; the objective at the adaptation's
+                res.prediction = None
+                if res.final is None and res.taken:
+                    with torch.no_grad():
+                        loss = loop.loss(loop.outputs(res.params[-1]))
+                    res.final = math.nan if loss is None else float(loss)
+            elif stop and res.taken:  # a truncated candidate is no prediction: the whole model, with the prefix,
+                resumed = None  # or continuing after the kept candidate's stages
+                if res.prediction is not None and split is not None:
+                    prefix = task.adapter.resume(self.model, adapting.kwargs[split.keyword], res.prediction)
                     if prefix is not None:
                         resumed = self._loop(dataclasses.replace(
                             adapting, kwargs={**adapting.kwargs, split.keyword: prefix}), tied)
                 with modes.own(), torch.no_grad():
-                    out = self._predict(self._loop(adapting, tied), history, report, resumed)
-            if small is task:
-                return out, final
-            if final is None and len(history) > 1:  # the objective at the adaptation resolution
-                with torch.no_grad():
-                    loss = loop.loss(loop.outputs(history[-1]))
-                final = math.nan if loss is None else float(loss)
-            return None, final  # the prediction is at full resolution
+                    res.prediction = self._predict(self._loop(adapting, tied), res, resumed)
+            return res
+
+    def _prediction(self, task: Task, tied: bool, res: Steps, theta: dict[str, Tensor]) -> dict:
+        """The model's output at the adapted parameters: the one the steps computed, or the model's own call
+        when nothing adapted, or one more forward pass."""
+        if res.prediction is not None:
+            return res.prediction
+        if res.taken == 0 and res.params[0] is theta:  # nothing adapted: the model's own output, without a graph
+            with torch.no_grad():
+                return task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values,
+                                         **task.kwargs)
+        return self._predict(self._loop(task, tied), res)
+
+    def _report(self, out: dict, task: Task, res: Steps, start: float) -> dict:
+        """``out`` with ``out["tta"]``: the losses (the prediction's last), steps and what went wrong."""
+        final = res.final
+        if final is None:
+            with torch.no_grad():
+                loss = photometric_objective(self.photo_loss, task.adapter, out, task.imgs, task.proj_matrices)
+            final = math.nan if loss is None else float(loss)
+        report = {"nonfinite": res.nonfinite, "no_gradient": res.status == NO_GRADIENT, "rejected": res.rejected,
+                  "step_scales": res.scales[:res.taken]}
+        self._check_depth(out, task, report)
+        return {**out, "tta": {"loss": [*res.losses, final], "steps": res.taken,
+                               "skipped": self.config.steps - res.taken, **report, "adapted": True,
+                               "seconds": time.perf_counter() - start}}
 
     def _theta_and_fixed(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Detached ``theta`` of the adapted parameters; detached copies of the other parameters and buffers."""
@@ -340,17 +337,6 @@ class TTAWrapper(nn.Module):
         fixed = {k: p.detach() for k, p in named.items() if k not in theta}
         fixed.update({k: b.clone() for k, b in self.model.named_buffers()})
         return theta, fixed
-
-    def _adapt(self, loop: InnerLoop, history: list[dict[str, Tensor]], losses: list[float], report: dict) -> None:
-        """The paper's plain steps from ``history[-1]``, appending each new iterate and the loss before it (the
-        last iterate's loss is not known: ``None``)."""
-        for _ in range(self.config.steps):
-            new, loss, status = loop.step(leaves(history[-1]), create_graph=False)
-            losses.append(loss)
-            if not self._step_ok(status, report):
-                break
-            history.append({k: v.detach() for k, v in new.items()})
-            report["step_scales"].append(1.0)
 
     def _check_depth(self, out: dict, task: Task, report: dict) -> None:
         """``report["nonpositive_depth"]``: the share of scored depth pixels <= 0 (the photometric loss does not
@@ -362,27 +348,24 @@ class TTAWrapper(nn.Module):
         if share > 0:
             self._warn_once("nonpositive_depth")
 
-    def _step_ok(self, status: str, report: dict) -> bool:
-        if status == NO_GRADIENT:
-            report["no_gradient"] = True
+    def _warn_about(self, res: Steps) -> None:
+        if res.harmful:
+            self._warn_once("rejected")
+        if res.status == NO_GRADIENT:
             self._warn_once("no_gradient")
-        elif status != OK:
-            report["nonfinite"] = True
-        return status == OK
 
     @staticmethod
-    def _predict(loop: InnerLoop, history: list[dict[str, Tensor]], report: dict,
-                 resumed: InnerLoop | None = None) -> dict:
+    def _predict(loop: InnerLoop, res: Steps, resumed: InnerLoop | None = None) -> dict:
         """The model's output (in its own mode) at the last iterate whose scored depth is finite; ``resumed``,
-        when given, computes it at ``history[-1]`` (continuing after what the kept candidate computed)."""
+        when given, computes it at ``res.params[-1]`` (continuing after what the kept candidate computed)."""
         while True:
-            out = (resumed or loop).outputs(history[-1])
+            out = (resumed or loop).outputs(res.params[-1])
             resumed = None
             t = loop.task
-            if len(history) == 1 or all_finite([p.depth for p in t.adapter.photo_targets(out, t.model_proj)]):
+            if res.taken == 0 or all_finite([p.depth for p in t.adapter.photo_targets(out, t.model_proj)]):
                 return out
-            history.pop()  # the prediction at these parameters is not finite: fall back one step
-            report["nonfinite"] = True
+            res.params.pop()  # the prediction at these parameters is not finite: fall back one step
+            res.nonfinite = True
 
     def _warn_once(self, key: str) -> None:
         """Each warning of :data:`~mvstta._checks.ADAPTATION_WARNINGS` at most once per wrapper."""

@@ -184,3 +184,40 @@ def test_top_k_chooses_per_pixel_not_per_image():
     one_view = [k1(depth, same[:, [0, v]], K[:, [0, v]], E[:, [0, v]]) for v in (1, 2)]
     assert min(one_view) > 0.05  # each source alone sees a corrupted half
     torch.testing.assert_close(k1(depth, same, K, E), torch.zeros((), dtype=depth.dtype), rtol=0, atol=1e-12)
+
+
+def test_a_subclass_that_changes_the_loss_says_whether_its_parts_still_compute_it():
+    class Plain(PhotometricConsistencyLoss):  # the library's loss with other defaults
+        pass
+
+    class OtherCompute(PhotometricConsistencyLoss):
+        def compute(self, depth, imgs, intrinsics, extrinsics, return_maps=False):
+            return super().compute(depth, imgs, intrinsics, extrinsics, return_maps) * 2
+
+    class Below(OtherCompute):
+        pass
+
+    class OwnParts(PhotometricConsistencyLoss):  # a changed loss that gives its parts too
+        def compute(self, depth, imgs, intrinsics, extrinsics, return_maps=False):
+            return self.evaluate_parts(depth, self.fixed_parts(depth, imgs, intrinsics, extrinsics))[0]
+
+        def fixed_parts(self, *args):
+            return super().fixed_parts(*args)
+
+        def evaluate_parts(self, depth, parts, return_maps=False):
+            loss, vis, maps = super().evaluate_parts(depth, parts, return_maps)
+            return loss * 2, vis, maps
+
+    assert PhotometricConsistencyLoss.parts_protocol and Plain.parts_protocol and OwnParts.parts_protocol
+    assert not OtherCompute.parts_protocol and not Below.parts_protocol
+    # the parts give the loss itself: the same number as the call
+    torch.manual_seed(0)
+    imgs = torch.rand(1, 3, 3, 16, 16)
+    K = torch.tensor([[16.0, 0, 7.5], [0, 16.0, 7.5], [0, 0, 1]]).expand(1, 3, 3, 3)
+    E = torch.eye(4).repeat(1, 3, 1, 1)
+    E[0, 1, 0, 3], E[0, 2, 1, 3] = 0.05, -0.05
+    depth = torch.full((1, 16, 16), 2.0)
+    for loss_fn in (PhotometricConsistencyLoss(top_k=2), OwnParts(top_k=2)):
+        value, visibility, _ = loss_fn.evaluate_parts(depth, loss_fn.fixed_parts(depth, imgs, K, E))
+        assert float(value) == float(loss_fn(depth, imgs, K, E))
+        assert visibility.shape == (1, 2, 16, 16) and 0 < float(visibility.amax(1).mean()) <= 1

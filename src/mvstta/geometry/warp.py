@@ -10,7 +10,7 @@ from torch import Tensor
 
 from .. import _checks
 
-__all__ = ["inverse_warp", "relative_pose", "pixel_coordinates_in_source"]
+__all__ = ["covered_share", "inverse_warp", "relative_pose", "pixel_coordinates_in_source"]
 
 
 def relative_pose(extrinsics_ref: Tensor, extrinsics_src: Tensor) -> Tensor:
@@ -140,6 +140,29 @@ def visible_in_source(u: Tensor, v: Tensor, z: Tensor, depth: Tensor, size: tupl
     if finite is None:
         finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])
     return (z > eps) & (depth[:, 0] > 0) & finite & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+
+
+def covered_share(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> float:
+    """The share of the reference pixels of ``depth`` ``(B, h, w)`` that land in front of and inside at least one
+    source view (``intrinsics`` ``(B, V, 3, 3)`` at ``(h, w)``, ``extrinsics`` ``(B, V, 4, 4)``, view 0 the
+    reference): what the masked photometric loss scores.
+
+    Example:
+        >>> from mvstta.data.synthetic import textured_plane_scene
+        >>> s = textured_plane_scene(views=3, height=32, width=40)
+        >>> 0.5 < covered_share(s["depth"]["stage3"], s["intrinsics"], s["extrinsics"]) <= 1.0
+        True
+    """
+    with torch.no_grad():
+        depth, K, E = depth.detach(), intrinsics, extrinsics
+        B, h, w = depth.shape
+        M = K.shape[1] - 1
+        d = depth[:, None, None].expand(B, M, 1, h, w).reshape(B * M, 1, h, w)
+        rel = relative_pose(E[:, :1].expand(B, M, 4, 4).reshape(-1, 4, 4), E[:, 1:].reshape(-1, 4, 4))
+        u, v, z = pixel_coordinates_in_source(d, K[:, :1].expand(B, M, 3, 3).reshape(-1, 3, 3),
+                                              K[:, 1:].reshape(-1, 3, 3), rel)
+        seen = visible_in_source(u, v, z, d, (h, w))  # the loss's visibility, sources resized to (h, w)
+        return float(seen.view(B, M, h, w).any(1).to(depth.dtype).mean())
 
 
 def _inverse_warp(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -129,6 +130,18 @@ class PhotometricConsistencyLoss(nn.Module):
         self.grad_weight = float(grad_weight)
         self.ssim_window = int(ssim_window)
 
+    #: whether :meth:`fixed_parts` / :meth:`evaluate_parts` compute this class's loss: true for the library's
+    #: loss and for subclasses that keep its ``forward`` and ``compute`` or define both methods themselves; for
+    #: others the adaptation calls the loss as a module at every evaluation (and warps once more for coverage)
+    parts_protocol: bool = True
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        owner = {n: next(i for i, k in enumerate(cls.__mro__) if n in vars(k))  # 0: this class, 1: its parent, ...
+                 for n in ("forward", "compute", "fixed_parts", "evaluate_parts")}
+        cls.parts_protocol = max(owner["fixed_parts"], owner["evaluate_parts"]) <= min(owner["forward"],
+                                                                                       owner["compute"])
+
     def extra_repr(self) -> str:
         return (f"top_k={self.top_k}, huber_delta={self.huber_delta}, reproj_weight={self.reproj_weight}, "
                 f"ssim_weight={self.ssim_weight}, smooth_weight={self.smooth_weight}")
@@ -163,12 +176,14 @@ class PhotometricConsistencyLoss(nn.Module):
     ) -> Tensor | tuple[Tensor, PhotometricMaps]:
         """The loss without input checks (:meth:`forward` runs them first unless turned off, see
         :func:`~mvstta.input_checks`). Subclasses that change the loss override this method."""
-        loss, _, maps = self._evaluate(depth, self._static(depth, imgs, intrinsics, extrinsics), return_maps)
+        loss, _, maps = self.evaluate_parts(depth, self.fixed_parts(depth, imgs, intrinsics, extrinsics), return_maps)
         return (loss, maps) if return_maps else loss
 
-    def _static(self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> _Static:
+    def fixed_parts(self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> LossParts:
         """What the loss of a ``(B, h, w)`` depth of this dtype and device uses that the depth's values cannot
-        change: computed once where several depths are scored against the same views (the adaptation steps)."""
+        change (the images at the depth's size, the views folded into the batch, the cameras and relative poses,
+        the pixel rays, the reference's SSIM moments): computed once where several depths are scored against the
+        same views (the adaptation steps), then :meth:`evaluate_parts`. The same numbers as :meth:`compute`."""
         B, V = imgs.shape[:2]
         h, w = depth.shape[-2:]
         M = V - 1
@@ -184,13 +199,13 @@ class PhotometricConsistencyLoss(nn.Module):
         moments = None
         if self.ssim_weight > 0 and self.ssim_window // 2 < min(h, w):
             moments = first_moments(ref_rep, self.ssim_window)
-        return _Static(ref, ref_rep, small[:, 1:].reshape(B * M, 3, h, w), K_ref, K_src,
+        return LossParts(ref, ref_rep, small[:, 1:].reshape(B * M, 3, h, w), K_ref, K_src,
                        relative_pose(E_ref, E_src), rays, moments)
 
-    def _evaluate(self, depth: Tensor, static: _Static, return_maps: bool = False
-                  ) -> tuple[Tensor, Tensor, PhotometricMaps | None]:
-        """``(loss, visibility (B, M, h, w), maps or None)`` of ``depth`` ``(B, h, w)`` with :meth:`_static`'s
-        parts."""
+    def evaluate_parts(self, depth: Tensor, static: LossParts, return_maps: bool = False
+                       ) -> tuple[Tensor, Tensor, PhotometricMaps | None]:
+        """``(loss, visibility (B, M, h, w), maps or None)`` of ``depth`` ``(B, h, w)`` with :meth:`fixed_parts`'
+        parts. ``visibility.amax(1).mean()`` is the share of the reference pixels some source view sees."""
         B, h, w = depth.shape
         st = static
         M = st.ref_rep.shape[0] // B
@@ -249,12 +264,12 @@ class PhotometricConsistencyLoss(nn.Module):
 
 
 @dataclass
-class _Static:
-    """The parts of the loss of one depth map that its values cannot change (private; made by
-    ``PhotometricConsistencyLoss._static``): the reference ``(B, 3, h, w)`` and, with the ``M`` source views folded
-    into the batch, the reference repeated and the source views ``(B*M, 3, h, w)``, the cameras ``(B*M, 3, 3)``
-    and ``src_from_ref`` ``(B*M, 4, 4)``, the pixel rays ``(B*M, h, w, 3)`` and the reference's SSIM moments
-    (``None`` without the stencils' SSIM)."""
+class LossParts:
+    """The parts of the loss of one depth map that its values cannot change (made by
+    :meth:`PhotometricConsistencyLoss.fixed_parts`, read by its ``evaluate_parts``): the reference ``(B, 3, h, w)``
+    and, with the ``M`` source views folded into the batch, the reference repeated and the source views
+    ``(B*M, 3, h, w)``, the cameras ``(B*M, 3, 3)`` and ``src_from_ref`` ``(B*M, 4, 4)``, the pixel rays
+    ``(B*M, h, w, 3)`` and the reference's SSIM moments (``None`` without the stencils' SSIM)."""
 
     ref: Tensor
     ref_rep: Tensor

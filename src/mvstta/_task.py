@@ -1,0 +1,109 @@
+"""One adaptation task (private): a batch's validated inputs, the views the model and the loss see, at full or
+reduced resolution, with what the adapted parameters cannot change computed once.
+
+* :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
+* :func:`at_scale`: the same task at a reduced resolution;
+* :func:`with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
+  computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
+  that the inner and the outer forwards share it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+from torch import Tensor, nn
+
+from ._checks import check_model_inputs, checks_enabled
+from ._nested import map_nested
+from .adapters.base import ModelAdapter, ModelSplit, auto_adapter
+from .geometry.cameras import resize_images
+
+__all__ = ["Task", "adaptation_size", "at_scale", "prepare", "with_shared_prefix"]
+
+
+@dataclass
+class Task:
+    """One batch's inputs, validated, with the views the model sees and the views the loss sees.
+
+    Attributes:
+        adapter: how to call the model and where its depth and cameras are.
+        imgs: ``(B, V, 3, H, W)`` every view (the photometric loss's).
+        proj_matrices: the cameras of every view, in the adapter's layout.
+        depth_values: the model's hypotheses.
+        kwargs: further keyword arguments of the model.
+        model_imgs: ``(B, N, 3, H, W)``, the first ``N`` views; ``model_proj``: their cameras.
+    """
+
+    adapter: ModelAdapter
+    imgs: Tensor
+    proj_matrices: Any
+    depth_values: Tensor
+    kwargs: dict[str, Any]
+    model_imgs: Tensor
+    model_proj: Any
+
+    def for_autograd(self) -> Task:
+        """A copy whose inference-mode tensors are cloned into ordinary ones that autograd may use."""
+        fix = lambda t: t.clone() if t.is_inference() else t  # noqa: E731
+        return Task(self.adapter, fix(self.imgs), map_nested(fix, self.proj_matrices), fix(self.depth_values),
+                    map_nested(fix, self.kwargs), fix(self.model_imgs), map_nested(fix, self.model_proj))
+
+
+def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, depth_values: Tensor,
+            kwargs: Mapping[str, Any] | None, model_views: int | None, model: nn.Module | None = None) -> Task:
+    """The input prologue of every adaptation: choose the adapter, validate the inputs once (unless
+    :func:`~mvstta.set_input_checks` turned checks off), select the model's first ``model_views`` views.
+
+    Raises:
+        ValueError: malformed inputs (naming the tensor), or ``model_views`` above the views given.
+    """
+    adapter = adapter if adapter is not None else auto_adapter(proj_matrices)
+    if checks_enabled():
+        if isinstance(imgs, Tensor) and imgs.dim() == 5 and imgs.shape[0] == 0:
+            raise ValueError(f"imgs {tuple(imgs.shape)} is an empty batch (B = 0)")
+        adapter.validate(imgs, proj_matrices, depth_values)
+        if model is not None:
+            check_model_inputs(model, imgs, getattr(model, "size_multiple", None))
+    V = imgs.shape[1]
+    n = model_views if model_views is not None else V
+    if n > V:
+        raise ValueError(f"model_views={n} but imgs {tuple(imgs.shape)} holds only {V} views")
+    return Task(adapter, imgs, proj_matrices, depth_values, dict(kwargs or {}), imgs[:, :n],
+                adapter.select_views(proj_matrices, n))
+
+
+def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple[int, int]:
+    """``(h, w)`` of reduced-resolution adaptation: each side times ``scale``, rounded to a multiple of
+    ``multiple`` (at least one)."""
+    h, w = (max(multiple, int(round(n * scale / multiple)) * multiple) for n in size)
+    return h, w
+
+
+def at_scale(task: Task, scale: float) -> Task:
+    """The task with its images resized by about ``scale`` (:func:`adaptation_size` with the adapter's
+    ``size_multiple``) and its cameras rescaled by the exact ratios per axis (reduced-resolution adaptation).
+    ``scale == 1``, or a size that rounds back to the original, gives the task itself."""
+    H, W = task.imgs.shape[-2:]
+    h, w = adaptation_size((H, W), scale, int(task.adapter.size_multiple))
+    if scale >= 1 or (h, w) == (H, W):
+        return task
+    B, V, C = task.imgs.shape[:3]
+    imgs = resize_images(task.imgs.reshape(B * V, C, H, W), (h, w)).view(B, V, C, h, w)
+    proj = task.adapter.rescale(task.proj_matrices, w / W, h / H)
+    n = task.model_imgs.shape[1]
+    return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
+                task.adapter.select_views(proj, n))
+
+
+def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
+    """``task`` with ``split``'s prefix computed now, with the module's own parameters, and passed to every call
+    of the model (the prefix uses no adapted parameter, so every forward pass of the steps, and of meta-training's
+    outer loss, would recompute the same tensors); the task itself for ``split=None``. Under ``torch.no_grad``
+    (test-time steps) the prefix has no graph; otherwise its graph reaches the module's parameters."""
+    if split is None:
+        return task
+    prefix = split.prefix(task.model_imgs, task.model_proj, task.depth_values)
+    return replace(task, kwargs={**task.kwargs, split.keyword: prefix})
