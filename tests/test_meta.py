@@ -352,3 +352,19 @@ def test_casmvsnet_meta_gradient_of_the_last_regulariser_recipe_matches_higher(f
     assert any(float(ours[n].abs().sum()) > 0 for n in ours if n.startswith("feature."))
     for n in ours:
         torch.testing.assert_close(ours[n], ref[n], rtol=1e-7, atol=1e-12)
+
+
+def test_the_inner_loop_as_a_config_is_the_same_call_and_not_mixed_with_its_keywords():
+    from mvstta import TTAConfig
+    from mvstta.models import TinyMVSNet
+
+    model = TinyMVSNet()
+    args = (model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(), torch.optim.SGD(model.parameters(), 0.1))
+    inner = TTAConfig(steps=2, lr=0.5, params=None, photo_stages=None, max_step=None, top_k=2)
+    a, b = MetaAuxTrainer(*args, inner=inner), MetaAuxTrainer.from_config(*args, inner)
+    assert a.inner == b.inner == inner and a.param_names == b.param_names
+    assert MetaAuxTrainer(*args, inner_steps=2, inner_lr=0.5).inner == inner  # top_k read from the loss
+    with pytest.raises(ValueError, match="not both"):
+        MetaAuxTrainer(*args, inner=inner, inner_steps=3)
+    with pytest.raises(ValueError, match="inner must be a TTAConfig"):
+        MetaAuxTrainer(*args, inner={"steps": 2})

@@ -26,10 +26,10 @@ def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, start: dict[
 
     Returns the kept iterates with the loss before each step (``Steps``): ``final`` the loss of the last iterate
     (``None`` when the first gradient failed, ``status`` then says why), ``prediction`` the last candidate's
-    output (in the model's own modes) when it was kept.
+    output (in the model's own modes) when it was kept. The coverage check needs ``loop`` built with
+    ``track_coverage`` where ``config.max_coverage_drop`` is set.
     """
     c, res = config, Steps([start])
-    loop.track_coverage = c.max_coverage_drop is not None
     value, grads, res.status = loop.gradient(leaves(start))
     coverage = loop.coverage
     if res.status != OK:

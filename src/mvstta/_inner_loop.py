@@ -196,6 +196,10 @@ class InnerLoop:
             scale (``None``: not shortened).
         tie_weights: substitute a tied tensor under all its names (``False`` only for a model known to tie
             none: :func:`substituted`).
+        track_coverage: each :meth:`loss` also sets ``coverage``, the share of the scored reference pixels some
+            source view sees (the guard's check).
+        check_finite: ``False`` skips the finiteness check of the scored depth (a data-dependent branch, which
+            ``torch.func.vmap`` cannot take; :func:`photometric_objective`).
 
     What a split of the model lets the steps compute once travels in ``task.kwargs``
     (:func:`with_shared_prefix`).
@@ -203,15 +207,15 @@ class InnerLoop:
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
-                 rule: str = "sgd", max_step: float | None = None, tie_weights: bool = True) -> None:
+                 rule: str = "sgd", max_step: float | None = None, tie_weights: bool = True,
+                 track_coverage: bool = False, check_finite: bool = True) -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
         self.tie_weights = tie_weights
         self.max_step = max_step
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
-        self.track_coverage = False
-        self.check_finite = True  # False under vmap (see photometric_objective)
+        self.track_coverage, self.check_finite = track_coverage, check_finite
         self._cache: dict[tuple, Any] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
             else None
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)

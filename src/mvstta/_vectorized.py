@@ -71,8 +71,9 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
             task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                            sample.get("model_kwargs"), inner.model_views)
             task = with_shared_prefix(task, split)
-        loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule, inner.max_step)
-        loop.check_finite = False  # a data-dependent check: non-finite steps are masked below instead
+        # no data-dependent finiteness check: non-finite steps are masked below instead
+        loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule, inner.max_step,
+                         check_finite=False)
 
         def objective(params: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
             loss = loop.loss(loop.outputs(params))

@@ -219,6 +219,13 @@ class TTAConfig:
         return cls(**{**BEFORE_THE_FIELD, **data, **overrides})
 
 
+def loss_top_k(photo_loss: object) -> int | None:
+    """The ``top_k`` of a photometric loss (an int attribute), or ``None`` when it has none: what a config built
+    around the loss takes for its own ``top_k``."""
+    top_k = getattr(photo_loss, "top_k", None)
+    return top_k if _is_int(top_k) else None
+
+
 def _is_int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 

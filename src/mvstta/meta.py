@@ -33,7 +33,7 @@ from ._task import prepare, with_shared_prefix
 from ._vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
 from .adapters.staging import with_photo_stages
-from .config import TTAConfig
+from .config import TTAConfig, loss_top_k
 
 __all__ = ["MetaAuxTrainer"]
 
@@ -73,9 +73,11 @@ class MetaAuxTrainer:
         primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner
             steps) added to each sample's outer loss; ``0`` (default) is the paper's outer loss alone. It costs
             one more forward and backward pass per sample.
+        inner: the inner loop as a whole :class:`~mvstta.TTAConfig`, in place of ``inner_steps``, ``inner_lr``,
+            ``params`` and ``model_views`` (:meth:`from_config` is this call).
 
     The inner-loop keywords make the trainer's :class:`~mvstta.TTAConfig` (``trainer.inner``), saved with its
-    state; :meth:`from_config` builds the trainer from one instead. The inner steps are those of
+    state. The inner steps are those of
     :class:`~mvstta.TTAWrapper` (one shared implementation), taken here with the graph back to ``theta``.
 
     ``step(batch)`` takes a dict with ``imgs`` ``(B, V, 3, H, W)``, ``proj_matrices``, ``depth_values`` and the
@@ -116,17 +118,38 @@ class MetaAuxTrainer:
         vectorize: bool = False,
         primary_at_start: float = 0.0,
         onednn: bool = False,
+        inner: TTAConfig | None = None,
     ) -> None:
-        top_k = getattr(photo_loss, "top_k", TTAConfig.top_k)
-        try:
-            inner = TTAConfig(steps=inner_steps, lr=inner_lr, params=params, model_views=model_views,
-                              top_k=top_k if isinstance(top_k, int) else TTAConfig.top_k, max_step=None,
-                              photo_stages=None)  # the paper's inner loop: plain steps on the final depth
-        except ValueError as e:  # name the trainer's keywords, not the config's fields
-            field, _, rest = str(e).partition(" ")
-            raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
-        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize, primary_at_start, onednn)
+        if inner is None:
+            try:
+                inner = TTAConfig(steps=inner_steps, lr=inner_lr, params=params, model_views=model_views,
+                                  top_k=loss_top_k(photo_loss) or TTAConfig.top_k, max_step=None,
+                                  photo_stages=None)  # the paper's inner loop: plain steps on the final depth
+            except ValueError as e:  # name the trainer's keywords, not the config's fields
+                field, _, rest = str(e).partition(" ")
+                raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
+        elif not isinstance(inner, TTAConfig):
+            raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
+        elif (inner_steps, inner_lr, params, model_views) != (1, 1e-4, None, None):
+            raise ValueError("give the inner loop either as inner=TTAConfig(...) or as inner_steps / inner_lr / "
+                             "params / model_views, not both")
+        if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
+                                                      and math.isfinite(primary_at_start) and primary_at_start >= 0):
+            raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
+        if pending(inner):
+            raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
+                             "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
+                             "tta.config after one call, or names")
+        if not isinstance(onednn, bool):
+            raise ValueError(f"onednn must be True or False, got {onednn!r}")
+        self.model, self.photo_loss, self.primary_loss, self.optimizer = model, photo_loss, primary_loss, optimizer
+        self.primary_at_start, self.inner, self.first_order = float(primary_at_start), inner, bool(first_order)
+        self.adapter = with_photo_stages(adapter, inner.photo_stages)
+        self.param_names = select_parameter_names(model, inner.params)
+        self.step_count, self.vectorize, self.onednn = 0, bool(vectorize), onednn
+        self.log_step_sizes: dict[str, nn.Parameter] = {}
+        if learn_step_sizes:
+            self._learn_step_sizes(step_size_lr)
 
     @classmethod
     def from_config(cls, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
@@ -135,43 +158,10 @@ class MetaAuxTrainer:
                     step_size_lr: float | None = None, vectorize: bool = False,
                     primary_at_start: float = 0.0, onednn: bool = False) -> MetaAuxTrainer:
         """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
-        ``model_views``; every sample starts from ``theta``)."""
-        if not isinstance(inner, TTAConfig):
-            raise ValueError(f"inner must be a TTAConfig, got {type(inner).__name__}")
-        self = cls.__new__(cls)
-        self._setup(model, photo_loss, primary_loss, optimizer, inner, first_order, adapter, learn_step_sizes,
-                    step_size_lr, vectorize, primary_at_start, onednn)
-        return self
-
-    def _setup(self, model: nn.Module, photo_loss: nn.Module, primary_loss: PrimaryLoss,
-               optimizer: torch.optim.Optimizer, inner: TTAConfig, first_order: bool,
-               adapter: ModelAdapter | None, learn_step_sizes: bool = False,
-               step_size_lr: float | None = None, vectorize: bool = False,
-               primary_at_start: float = 0.0, onednn: bool = False) -> None:
-        if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
-                                                      and math.isfinite(primary_at_start) and primary_at_start >= 0):
-            raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
-        self.primary_at_start = float(primary_at_start)
-        self.model = model
-        self.photo_loss = photo_loss
-        self.primary_loss = primary_loss
-        self.optimizer = optimizer
-        if pending(inner):
-            raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
-                             "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
-                             "tta.config after one call, or names")
-        self.inner = inner
-        self.first_order = bool(first_order)
-        self.adapter = with_photo_stages(adapter, inner.photo_stages)
-        self.param_names = select_parameter_names(model, inner.params)
-        self.step_count = 0
-        self.vectorize = bool(vectorize)
-        if not isinstance(onednn, bool):
-            raise ValueError(f"onednn must be True or False, got {onednn!r}")
-        self.onednn = onednn
-        self.log_step_sizes: dict[str, nn.Parameter] = {}
-        if learn_step_sizes:
-            self._learn_step_sizes(step_size_lr)
+        ``model_views``; every sample starts from ``theta``): ``MetaAuxTrainer(..., inner=inner)``."""
+        return cls(model, photo_loss, primary_loss, optimizer, first_order=first_order, adapter=adapter,
+                   learn_step_sizes=learn_step_sizes, step_size_lr=step_size_lr, vectorize=vectorize,
+                   primary_at_start=primary_at_start, onednn=onednn, inner=inner)
 
     def _learn_step_sizes(self, step_size_lr: float | None) -> None:
         """Meta-SGD (Li et al. 2017): one inner step size per adapted tensor, ``exp(log_alpha)`` (positive),

@@ -26,7 +26,7 @@ from ._recipe import pending, resolve
 from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
 from .adapters.staging import with_photo_stages
-from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig, loss_top_k
 from .losses.photometric import PhotometricConsistencyLoss
 
 __all__ = ["TTAWrapper"]
@@ -117,9 +117,8 @@ class TTAWrapper(nn.Module):
                 raise ValueError(f"TTAWrapper: {name} must be True or False, got {value!r}")
         #: how the steps run on this machine (:data:`~mvstta.RUNTIME_OPTIONS`), beside the recipe ``self.config``
         self.runtime = {"onednn_backward": onednn_backward, "onednn_forward": onednn_forward}
-        top_k = getattr(photo_loss, "top_k", None)
-        if config is None and "top_k" not in fields and isinstance(top_k, int) and not isinstance(top_k, bool):
-            fields["top_k"] = top_k
+        if config is None and "top_k" not in fields and loss_top_k(photo_loss) is not None:
+            fields["top_k"] = loss_top_k(photo_loss)
         self._free = set(fields) if config is None else None  # the defaults: the adapter's recipe may set the rest
         try:
             config = TTAConfig.from_dict((config or TTAConfig()).to_dict(), **fields)
@@ -285,7 +284,8 @@ class TTAWrapper(nn.Module):
                 adapting = with_shared_prefix(small.for_autograd(), split)
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
-            loop = self._loop(stepping, tied, step_sizes=c.step_sizes, rule=c.step_rule, max_step=c.max_step)
+            loop = self._loop(stepping, tied, step_sizes=c.step_sizes, rule=c.step_rule, max_step=c.max_step,
+                              track_coverage=c.guard and c.max_coverage_drop is not None)
             res = guarded_steps(loop, modes, c, phi) if c.guard else loop.run(phi, c.steps)
             self._warn_about(res)
             if small is not task:  # the prediction is at full resolution; the objective at the adaptation's
