@@ -201,7 +201,7 @@ def child_memory(job: dict) -> dict:
 def child_meta(job: dict) -> dict:
     from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
     from mvstta._functional import set_adaptation_mode
-    from mvstta._onednn_backward import onednn_backward
+    from mvstta._onednn_conv3d import onednn_backward
     from mvstta.cli._common import to_device
     from mvstta.data import open_dataset
     from mvstta.losses import CascadeDepthLoss

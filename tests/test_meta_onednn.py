@@ -10,7 +10,7 @@ from torch.func import grad, vmap
 from torch.profiler import profile, record_function
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
-from mvstta._onednn_backward import Stride1Conv3d, onednn_backward
+from mvstta._onednn_conv3d import Stride1Conv3d, onednn_backward
 
 from .test_meta_vectorized import LAST, _batch, _grads, _model
 

@@ -8,7 +8,7 @@ from torch import nn
 from torch.profiler import profile
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._onednn_backward import onednn_backward
+from mvstta._onednn_conv3d import onednn_backward
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet

@@ -27,7 +27,7 @@ from ._checks import input_checks
 from ._functional import ParamSpec, plain_checkpoints, select_parameter_names
 from ._inner_loop import NONFINITE, InnerLoop
 from ._nested import sample_of
-from ._onednn_backward import onednn_backward
+from ._onednn_conv3d import onednn_backward
 from ._recipe import pending
 from ._task import prepare, with_shared_prefix
 from ._vectorized import meta_losses, shared_split

@@ -21,7 +21,7 @@ from ._checks import ADAPTATION_WARNINGS
 from ._functional import adaptation_mode, model_lock, plain_checkpoints, select_parameter_names, substituted
 from ._guard import guarded_steps
 from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
-from ._onednn_backward import onednn_backward
+from ._onednn_conv3d import onednn_backward
 from ._recipe import pending, resolve
 from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
