@@ -82,6 +82,18 @@ def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Ten
     return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
 
 
+def theta_and_fixed(model: nn.Module, names: Sequence[str], detached: bool
+                    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """``theta``, the parameters ``names`` of ``model``, and ``fixed``, its other parameters and its buffers:
+    ``detached`` (test time: detached parameters, cloned buffers, so that a module writing a buffer writes the
+    copy), or the module's own tensors (meta-training: the graph reaches them)."""
+    named = dict(model.named_parameters())
+    theta = {k: named[k].detach() if detached else named[k] for k in names}
+    fixed = {k: p.detach() if detached else p for k, p in named.items() if k not in theta}
+    fixed.update({k: b.clone() if detached else b for k, b in model.named_buffers()})
+    return theta, fixed
+
+
 @contextmanager
 def substituted(model: nn.Module, tensors: Mapping[str, Tensor]) -> Iterator[bool]:
     """Inside: ``tensors`` (parameters and buffers, by name; tied names follow) in place of the module's own, as

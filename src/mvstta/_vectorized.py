@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from torch.func import grad, vmap
 
 from ._checks import input_checks
-from ._functional import _FROZEN_MODE_TYPES
+from ._functional import _FROZEN_MODE_TYPES, theta_and_fixed
 from ._inner_loop import InnerLoop
 from ._nested import map_nested
 from ._task import prepare, with_shared_prefix
@@ -58,10 +58,7 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
     ``theta``'s gradient: the trainer reruns such a meta-batch in the loop.
     Differentiable back to ``theta`` (the model's parameters), through the inner steps unless ``first_order``.
     """
-    named = dict(model.named_parameters())
-    theta = {k: named[k] for k in param_names}
-    fixed = {k: v for k, v in named.items() if k not in theta}
-    fixed.update(dict(model.named_buffers()))
+    theta, fixed = theta_and_fixed(model, param_names, detached=False)
     B = batch["imgs"].shape[0]
     split = shared_split(adapter, model, param_names)
 

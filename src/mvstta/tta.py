@@ -18,7 +18,14 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ADAPTATION_WARNINGS
-from ._functional import adaptation_mode, model_lock, plain_checkpoints, select_parameter_names, substituted
+from ._functional import (
+    adaptation_mode,
+    model_lock,
+    plain_checkpoints,
+    select_parameter_names,
+    substituted,
+    theta_and_fixed,
+)
 from ._guard import guarded_steps
 from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
 from ._onednn_conv3d import onednn_backward
@@ -242,7 +249,7 @@ class TTAWrapper(nn.Module):
         if self.config.scene_samples is not None and self._calls > self.config.scene_samples:
             return self._carried(task, start)
         with _autograd_copies():
-            theta, fixed = self._theta_and_fixed()
+            theta, fixed = theta_and_fixed(self.model, self.param_names, detached=True)
         phi = dict(self._state) if (not self.config.episodic and self._state is not None) else theta
         with substituted(self.model, fixed) as tied:  # the tensors that do not adapt: once for the whole call
             res = self._adapt(task, tied, phi)
@@ -262,7 +269,7 @@ class TTAWrapper(nn.Module):
             with torch.no_grad():
                 out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values, **task.kwargs)
         else:
-            _, fixed = self._theta_and_fixed()
+            _, fixed = theta_and_fixed(self.model, self.param_names, detached=True)
             with substituted(self.model, fixed) as tied:
                 out = self._loop(task, tied).outputs(self._state)
         report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "rejected": 0,
@@ -329,14 +336,6 @@ class TTAWrapper(nn.Module):
         return {**out, "tta": {"loss": [*res.losses, final], "steps": res.taken,
                                "skipped": self.config.steps - res.taken, **report, "adapted": True,
                                "seconds": time.perf_counter() - start}}
-
-    def _theta_and_fixed(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """Detached ``theta`` of the adapted parameters; detached copies of the other parameters and buffers."""
-        named = dict(self.model.named_parameters())
-        theta = {k: named[k].detach() for k in self.param_names}
-        fixed = {k: p.detach() for k, p in named.items() if k not in theta}
-        fixed.update({k: b.clone() for k, b in self.model.named_buffers()})
-        return theta, fixed
 
     def _check_depth(self, out: dict, task: Task, report: dict) -> None:
         """``report["nonpositive_depth"]``: the share of scored depth pixels <= 0 (the photometric loss does not
