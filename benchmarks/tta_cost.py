@@ -201,7 +201,7 @@ def child_memory(job: dict) -> dict:
 def child_meta(job: dict) -> dict:
     from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
     from mvstta._functional import set_adaptation_mode
-    from mvstta._onednn_conv3d import onednn_backward
+    from mvstta._onednn_conv3d import onednn_conv3d
     from mvstta.cli._common import to_device
     from mvstta.data import open_dataset
     from mvstta.losses import CascadeDepthLoss
@@ -228,7 +228,7 @@ def child_meta(job: dict) -> dict:
         onednn_opt = torch.optim.Adam(onednn_model.parameters(), lr=1e-5)
 
         def supervised_onednn() -> None:
-            with onednn_backward(onednn_model, forward="onednn"):
+            with onednn_conv3d(onednn_model, forward="onednn"):
                 supervised(onednn_model, onednn_opt)
 
         steps["supervised, onednn"] = supervised_onednn

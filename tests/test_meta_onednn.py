@@ -10,7 +10,7 @@ from torch.func import grad, vmap
 from torch.profiler import profile, record_function
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
-from mvstta._onednn_conv3d import Stride1Conv3d, onednn_backward
+from mvstta._onednn_conv3d import Stride1Conv3d, onednn_conv3d
 
 from .test_meta_vectorized import LAST, _batch, _grads, _model
 
@@ -107,7 +107,7 @@ def test_onednn_flag_is_checked_and_an_error_restores_every_layer():
         MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
                        torch.optim.SGD(model.parameters(), lr=0.0), onednn="yes")
     conv = nn.Conv3d(2, 2, 3, padding=1)
-    with pytest.raises(RuntimeError, match="boom"), onednn_backward(conv, forward="onednn"):
+    with pytest.raises(RuntimeError, match="boom"), onednn_conv3d(conv, forward="onednn"):
         assert "_conv_forward" in vars(conv)
         raise RuntimeError("boom")
     assert "_conv_forward" not in vars(conv)

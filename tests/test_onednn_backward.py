@@ -8,7 +8,7 @@ from torch import nn
 from torch.profiler import profile
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._onednn_conv3d import onednn_backward
+from mvstta._onednn_conv3d import onednn_conv3d
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
@@ -39,7 +39,7 @@ def test_forward_equal_to_the_bit_gradients_equal_to_rounding_backward_on_onednn
     conv = model[0]
     x = torch.randn(1, 8, 8, 12, 16, requires_grad=True)  # 1 x 8 x 8 x 12 < 20,480: PyTorch's slow path
     default = _run(conv, x)
-    with onednn_backward(model):
+    with onednn_conv3d(model):
         assert all("_conv_forward" in vars(m) for m in (model[0], model[2]))
         ours = _run(conv, x)
         with torch.no_grad():
@@ -57,15 +57,15 @@ def test_forward_equal_to_the_bit_gradients_equal_to_rounding_backward_on_onednn
 def test_ineligible_layers_keep_pytorchs_backward_and_an_error_restores_every_layer():
     strided = nn.Conv3d(4, 4, 3, stride=2, padding=1)
     x = torch.randn(1, 4, 8, 8, 8, requires_grad=True)
-    with onednn_backward(strided):
+    with onednn_conv3d(strided):
         assert "aten::convolution_backward" in _ops(lambda: strided(x).sum().backward())
         double = nn.Conv3d(4, 4, 3, padding=1).double()
-        with onednn_backward(double):
+        with onednn_conv3d(double):
             assert "aten::convolution_backward" in _ops(lambda: double(x.double()).sum().backward())
-    with pytest.raises(RuntimeError, match="inside"), onednn_backward(strided):
+    with pytest.raises(RuntimeError, match="inside"), onednn_conv3d(strided):
         raise RuntimeError("inside")
     assert "_conv_forward" not in vars(strided)
-    with onednn_backward(strided, enabled=False):
+    with onednn_conv3d(strided, enabled=False):
         assert "_conv_forward" not in vars(strided)
 
 

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._onednn_conv3d import onednn_backward
+from mvstta._onednn_conv3d import onednn_conv3d
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
@@ -24,7 +24,7 @@ def test_graph_forward_runs_on_onednn_while_autograd_records_and_stays_pytorchs_
     gx, gw = torch.autograd.grad(y.square().sum(), [x, conv.weight])
     with torch.no_grad():
         plain = conv(x)
-    with onednn_backward(conv, forward="graph"):
+    with onednn_conv3d(conv, forward="graph"):
         with torch.no_grad():
             assert torch.equal(conv(x), plain)  # no graph: PyTorch's convolution, to the bit
             ops = _ops(lambda: conv(x))
@@ -39,7 +39,7 @@ def test_graph_forward_runs_on_onednn_while_autograd_records_and_stays_pytorchs_
     torch.testing.assert_close(ogw, gw, rtol=1e-4, atol=1e-5 * float(gw.abs().max()))
     assert "_conv_forward" not in vars(conv)
     with pytest.raises(ValueError, match="forward must be one of \\['graph', 'onednn', 'pytorch'\\], got 'yes'"), \
-            onednn_backward(conv, forward="yes"):
+            onednn_conv3d(conv, forward="yes"):
         pass
 
 

@@ -12,7 +12,7 @@ the derivatives of that are convolutions again, so second derivatives (meta-trai
 ``torch.func.vmap`` the samples run one after another where the kernels differ, as one batch where they are
 shared.
 
-Test time (:func:`onednn_backward`): plain inference has no backward pass, so inside an adapting call each
+Test time (:func:`onednn_conv3d`): plain inference has no backward pass, so inside an adapting call each
 eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
 differentiates through oneDNN (:class:`BackwardOnly`); with ``forward="graph"`` (``TTAWrapper(onednn_forward=True)``)
 the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
@@ -28,6 +28,7 @@ from __future__ import annotations
 import types
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -185,11 +186,13 @@ def forward_and_backward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: T
     return nn.Conv3d._conv_forward(conv, input, weight, bias)
 
 
+#: where the forward passes of the convolutions :func:`onednn_conv3d` patches run
+Forward = Literal["pytorch", "graph", "onednn"]
 _FORWARDS = {"pytorch": conv_forward, "graph": graph_conv_forward, "onednn": forward_and_backward}
 
 
 @contextmanager
-def onednn_backward(model: nn.Module, enabled: bool = True, forward: str = "pytorch") -> Iterator[None]:
+def onednn_conv3d(model: nn.Module, enabled: bool = True, forward: Forward = "pytorch") -> Iterator[None]:
     """Inside: every ``nn.Conv3d`` of ``model`` that runs ``nn.Conv3d``'s own convolution differentiates through
     oneDNN where eligible, its forward pass as ``forward`` says: ``"pytorch"`` as PyTorch dispatches it,
     ``"graph"`` on oneDNN while autograd records (one sample), ``"onednn"`` on oneDNN (any batch, ``vmap`` too);

@@ -27,7 +27,7 @@ from ._checks import input_checks
 from ._functional import ParamSpec, plain_checkpoints, select_parameter_names
 from ._inner_loop import NONFINITE, InnerLoop
 from ._nested import sample_of
-from ._onednn_conv3d import onednn_backward
+from ._onednn_conv3d import onednn_conv3d
 from ._recipe import pending
 from ._task import prepare, with_shared_prefix
 from ._vectorized import meta_losses, shared_split
@@ -194,7 +194,7 @@ class MetaAuxTrainer:
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
         """Accumulate the meta-gradient of ``batch`` into the parameters' ``.grad`` (no optimizer step)."""
         start = time.perf_counter()
-        with onednn_backward(self.model, self.onednn, forward="onednn"), plain_checkpoints(self.model):
+        with onednn_conv3d(self.model, self.onednn, forward="onednn"), plain_checkpoints(self.model):
             logs = self._meta_gradients(batch)
         self._sync_gradients()
         logs["seconds"] = time.perf_counter() - start

@@ -28,7 +28,7 @@ from ._functional import (
 )
 from ._guard import guarded_steps
 from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
-from ._onednn_conv3d import onednn_backward
+from ._onednn_conv3d import onednn_conv3d
 from ._recipe import pending, resolve
 from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
@@ -284,7 +284,7 @@ class TTAWrapper(nn.Module):
         if not c.steps:
             return Steps([phi])
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model, task.adapter.adapt_in_own_mode) \
-                as modes, onednn_backward(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
+                as modes, onednn_conv3d(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
             small = at_scale(task, c.adapt_scale)
             split = task.adapter.split(self.model, self.param_names)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
