@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.func import grad as func_grad
 
 from ._checks import input_checks
 from ._functional import call_with
@@ -329,3 +330,30 @@ class InnerLoop:
             res.params.append(new if graph else {k: v.detach() for k, v in new.items()})
             res.scales.append(1.0)
         return res
+
+    def run_masked(self, start: dict[str, Tensor], steps: int, *, first_order: bool = False
+                   ) -> tuple[dict[str, Tensor], list[Tensor], list[Tensor]]:
+        """:meth:`run`'s steps without a data-dependent branch, for ``torch.func.vmap`` (meta-training's
+        vectorised samples; build the loop with ``check_finite=False``): the gradient by ``torch.func.grad``, and
+        a step that is not finite, or follows one, leaves the parameters where they are instead of ending the run.
+
+        Returns ``(the last parameters, the loss before each step, whether each step was taken)``, the last two
+        as tensors.
+        """
+
+        def objective(params: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+            loss = self.loss(self.outputs(params))
+            return loss, loss.detach()
+
+        phi, values, taken = start, [], []
+        for _ in range(steps):
+            g, value = func_grad(objective, has_aux=True)(phi)
+            grads = [g[k].detach() if first_order else g[k] for k in phi]
+            ok = torch.isfinite(value) & torch.stack([torch.isfinite(x).all() for x in grads]).all()
+            if taken:
+                ok = ok & taken[-1]  # the loop stops at the first step it cannot take
+            new = self.update(phi, grads)
+            phi = {k: torch.where(ok, new[k], phi[k]) for k in phi}
+            values.append(value)
+            taken.append(ok)
+        return phi, values, taken

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.func import grad, vmap
+from torch.func import vmap
 
 from ._checks import input_checks
 from ._functional import _FROZEN_MODE_TYPES, theta_and_fixed
@@ -72,21 +72,7 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
         loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule, inner.max_step,
                          check_finite=False)
 
-        def objective(params: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-            loss = loop.loss(loop.outputs(params))
-            return loss, loss.detach()
-
-        phi, values, taken = theta, [], []
-        for _ in range(inner.steps):
-            g, value = grad(objective, has_aux=True)(phi)
-            grads = [g[k].detach() if first_order else g[k] for k in phi]
-            ok = torch.isfinite(value) & torch.stack([torch.isfinite(x).all() for x in grads]).all()
-            if taken:
-                ok = ok & taken[-1]  # the loop stops at the first step it cannot take
-            new = loop.update(phi, grads)
-            phi = {k: torch.where(ok, new[k], phi[k]) for k in phi}
-            values.append(value)
-            taken.append(ok)
+        phi, values, taken = loop.run_masked(theta, inner.steps, first_order=first_order)
         primary = primary_loss(loop.outputs(phi), sample)
         start = primary_loss(loop.outputs(theta), sample) if at_start else primary.new_zeros(())
         empty = primary.new_zeros(0)
