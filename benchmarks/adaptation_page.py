@@ -41,7 +41,7 @@ def setting_key(config, runtime: dict | None = None) -> str:
     import hashlib
     import json
 
-    merged = {**config.to_dict(), **{"onednn_backward": False, "onednn_forward": False}, **(runtime or {})}
+    merged = {**config.to_dict(), "onednn_backward": False, "onednn_forward": False, **(runtime or {})}
     fields = {k: v for k, v in merged.items() if k not in LATER_FIELDS or LATER_FIELDS[k] != v}
     return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:10]
 

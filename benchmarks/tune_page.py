@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from run_experiments import bootstrap  # noqa: E402
 
+from mvstta.cli.tune import scene_means  # noqa: E402
+
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]
 #: validation seeds 7000+: 6000+ were seen by the first run, under the rule before (every scene no worse in mean)
 SEEDS = {"val": 7000, "test": 3000}
@@ -53,14 +55,6 @@ def evaluation(data: Path, checkpoint, out: Path, refs: list[int], *extra) -> di
     return json.loads((out / "metrics.json").read_text())
 
 
-def per_scene(result: dict) -> dict[str, float]:
-    by: dict[str, list[float]] = {}
-    for s in result["samples"]:
-        if s["rel"] == s["rel"]:
-            by.setdefault(s["scene"], []).append(s["rel"])
-    return {k: statistics.fmean(v) for k, v in by.items()}
-
-
 def one_size(args, size: tuple[int, int]) -> list[str]:
     val, test = scenes(args.work, "val", size, args.scenes), scenes(args.work, "test", size, args.scenes)
     tuned = args.work / f"{size[0]}x{size[1]}" / "tuned"
@@ -71,7 +65,7 @@ def one_size(args, size: tuple[int, int]) -> list[str]:
     runs = args.work / f"{size[0]}x{size[1]}" / "test_runs"
     plain = evaluation(test, args.checkpoint, runs / "plain", args.refs, "--tta-steps", 0)
     ours = evaluation(test, tuned / "model.pt", runs / "tuned", args.refs)
-    a, b = per_scene(ours), per_scene(plain)
+    a, b = scene_means(ours["samples"]), scene_means(plain["samples"])
     deltas = {k: a[k] - b[k] for k in b}
     mean, lo, hi = bootstrap(list(deltas.values()))
     by_domain = {d: statistics.fmean(v for k, v in deltas.items() if k.startswith(d + "_")) for d in SHIFTED}
