@@ -38,23 +38,23 @@ def _prefix_levers(on: bool) -> None:
     CasMVSNet.adaptation_resume = resume if on else None
 
 
-_SCORED: list = []  # mvstta._inner_loop.scored, before _coverage_warp replaced it
+_SCORED: list = []  # mvstta._objective.scored, before _coverage_warp replaced it
 
 
 def _coverage_warp(on: bool) -> None:
     """The guard's covered share from a warp of its own at every evaluation (``on``: the code before
     2026-12-18) or read from the photometric loss's visibility mask (the default), switched in this process."""
-    import mvstta._inner_loop as inner
+    import mvstta._objective as objective
 
     if not _SCORED:
-        _SCORED.append(inner.scored)
+        _SCORED.append(objective.scored)
 
     def separate(photo_loss, target, views, coverage, static=None):
         if coverage is not None:
-            coverage.append(inner.covered_share(target.depth, target.intrinsics, target.extrinsics))
+            coverage.append(objective.covered_share(target.depth, target.intrinsics, target.extrinsics))
         return _SCORED[0](photo_loss, target, views, None, static)
 
-    inner.scored = separate if on else _SCORED[0]
+    objective.scored = separate if on else _SCORED[0]
 
 
 def _levers_off(what: str) -> None:
@@ -85,7 +85,7 @@ def _small_op_levers(on: bool) -> None:
     functional.Modes.adapt = adapt if on else (lambda self: functional.set_adaptation_mode(self.model))
 
 
-_ONCE: list = []  # mvstta.tta.substituted, InnerLoop.outputs, _inner_loop._keeps_parts before _once_levers
+_ONCE: list = []  # mvstta.tta.substituted, InnerLoop.outputs, _objective._keeps_parts before _once_levers
 _PER_PASS: list[dict] = []  # the tensors that do not adapt, for every forward pass (the lever off)
 
 
@@ -105,10 +105,11 @@ def _once_levers(on: bool) -> None:
     evaluation (the code before 2026-12-18), switched in this process. Either gives the same numbers to the last
     bit."""
     import mvstta._inner_loop as inner
+    import mvstta._objective as objective
     import mvstta.tta as tta
 
     if not _ONCE:
-        _ONCE.extend([tta.substituted, inner.InnerLoop.outputs, inner._keeps_parts])
+        _ONCE.extend([tta.substituted, inner.InnerLoop.outputs, objective._keeps_parts])
     substituted, outputs, keeps = _ONCE
 
     def every_pass(self, params):
@@ -116,7 +117,7 @@ def _once_levers(on: bool) -> None:
 
     tta.substituted = substituted if on else _per_pass
     inner.InnerLoop.outputs = outputs if on else every_pass
-    inner._keeps_parts = keeps if on else (lambda photo_loss, target: False)
+    objective._keeps_parts = keeps if on else (lambda photo_loss, target: False)
 
 
 def _test_levers(mode: str) -> None:

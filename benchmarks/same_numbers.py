@@ -4,9 +4,10 @@
 
 Checks out ``REV`` into a temporary git worktree, then runs with each source tree (``PYTHONPATH``): the demo;
 ``mvstta eval`` of the shipped checkpoints on two procedural ``lighting`` scenes without adaptation, with
-2 steps of the validated setting, and with continual all-parameter adaptation; 4 iterations of ``mvstta
-train`` and 3 of ``mvstta meta-train`` of the tiny backbone. Prints every metric, photometric loss and weight
-comparison and exits 1 if any differs (timings aside). For restructuring changes, where nothing may move.
+2 steps of the validated setting, with continual all-parameter adaptation, and with 3 unguarded steps;
+4 iterations of ``mvstta train`` and 3 of ``mvstta meta-train`` of the tiny backbone. Prints every metric,
+photometric loss and weight comparison and exits 1 if any differs (timings aside). For restructuring changes,
+where nothing may move.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ COMMANDS = [
     "--tta-lr 0.03 --photo-views 2 --params ^cost_regularization\\.2\\.",
     "eval --data {o}/data --checkpoint casmvsnet-cpu-baseline --out {o}/evall --no-files --max-samples 3 "
     "--tta-steps 2 --tta-lr 0.01 --continual",
+    "eval --data {o}/data --checkpoint casmvsnet-cpu-meta --out {o}/evplain --no-files --max-samples 3 --tta-steps 3 "
+    "--no-guard",
     "synth --out {o}/tr --presets train --scenes 2 --views 5 --size 32 40 --seed 1",
     "train --data {o}/tr --out {o}/run --backbone tiny --iters 4 --save-every 2 --num-depth 32",
     "meta-train --data {o}/tr --init {o}/run/model.pt --out {o}/meta --iters 3 --save-every 2 --num-depth 32 "
@@ -52,7 +55,7 @@ def run_all(src: Path, out: Path) -> None:
 
 def compare(a: Path, b: Path) -> list[tuple[str, object, object]]:
     rows = []
-    for name in ("ev0", "ev2", "evall"):
+    for name in ("ev0", "ev2", "evall", "evplain"):
         A, B = (json.loads((d / name / "metrics.json").read_text()) for d in (a, b))
         for k in ("rel", "tau_1.03", "tau_1.10"):
             rows.append((f"{name} {k}", A["summary"][k], B["summary"][k]))

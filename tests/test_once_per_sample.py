@@ -178,11 +178,12 @@ def test_the_cost_benchmarks_once_per_sample_switch_adapts_to_the_same_bits_and_
     """benchmarks/tta_cost.py times the substitution at every pass and the loss's parts at every evaluation beside
     the default: both must adapt to the same numbers, and the switch must put the library back."""
     import mvstta._inner_loop as inner
+    import mvstta._objective as objective
 
     from ._toys import benchmark_module
 
     switches = benchmark_module("_cost_switches")
-    before = (tta_module.substituted, inner.InnerLoop.outputs, inner._keeps_parts)
+    before = (tta_module.substituted, inner.InnerLoop.outputs, objective._keeps_parts)
     outs = []
     for on in (True, False):
         switches._once_levers(on)
@@ -192,4 +193,4 @@ def test_the_cost_benchmarks_once_per_sample_switch_adapts_to_the_same_bits_and_
             switches._once_levers(True)
     assert outs[0]["tta"]["loss"] == outs[1]["tta"]["loss"] and outs[0]["tta"]["steps"] == 3
     assert torch.equal(outs[0]["depth"], outs[1]["depth"])
-    assert (tta_module.substituted, inner.InnerLoop.outputs, inner._keeps_parts) == before
+    assert (tta_module.substituted, inner.InnerLoop.outputs, objective._keeps_parts) == before

@@ -16,9 +16,9 @@ LAYERS = [
     {"losses"},
     {"adapters"},
     {"_functional"},
-    {"_recipe", "_task"},
+    {"_recipe", "_task", "_guard", "_objective"},
     {"_inner_loop", "models"},
-    {"_guard", "_vectorized"},
+    {"_vectorized"},
     {"tta", "meta"},
     {"cli"},
     {"__main__"},  # python -m mvstta: the command line
@@ -119,6 +119,35 @@ def test_one_inner_loop_and_a_short_forward():
     assert forward.end_lineno - forward.lineno + 1 <= 40
 
 
+def test_one_arrow_from_the_wrappers_to_the_loop_and_from_the_loop_to_the_loss():
+    """The wrapper and the trainer reach the steps, the guard and the loss only through the inner loop; the guard
+    is a policy the loop applies (it imports no loop); the loop reaches the loss through its objective."""
+    modules = _modules()
+    for name in ("mvstta.tta", "mvstta.meta", "mvstta._vectorized"):
+        reached = _imports(name, modules[name], top_level_only=False)
+        assert "mvstta._inner_loop" in reached, name
+        assert not {m for m in reached if m == "mvstta._guard" or m.startswith("mvstta.losses")}, name
+    guard = _imports("mvstta._guard", modules["mvstta._guard"], top_level_only=False)
+    assert "mvstta._inner_loop" not in guard
+    loop = _imports("mvstta._inner_loop", modules["mvstta._inner_loop"], top_level_only=False)
+    assert {"mvstta._guard", "mvstta._objective"} <= loop and not {m for m in loop if m.startswith("mvstta.losses")}
+    assert "mvstta.losses.photometric" in _imports("mvstta._objective", modules["mvstta._objective"], False)
+
+
+def test_one_steps_loop():
+    """Only InnerLoop.run (and run_masked, its branch-free form for vmap) takes steps: no other module of the
+    adaptation calls a loop's gradient, evaluation, backward pass or update."""
+    primitives = {"gradient", "evaluate", "backward", "update", "step"}
+    for name in ("tta.py", "meta.py", "_vectorized.py", "_guard.py"):
+        calls = [(node.func.value.id, node.func.attr) for node in ast.walk(ast.parse((SRC / name).read_text()))
+                 if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                 and isinstance(node.func.value, ast.Name) and "loop" in node.func.value.id.lower()]
+        assert not [c for c in calls if c[1] in primitives], (name, calls)
+    loop = next(n for n in ast.parse((SRC / "_inner_loop.py").read_text()).body
+                if isinstance(n, ast.ClassDef) and n.name == "InnerLoop")
+    assert {"run", "run_masked"} <= {n.name for n in loop.body if isinstance(n, ast.FunctionDef)}
+
+
 def test_no_module_outside_the_losses_reaches_into_a_loss():
     """The losses' private methods and attributes are theirs: the adaptation uses the loss's public protocol
     (fixed_parts, evaluate_parts, parts_protocol)."""
@@ -139,7 +168,7 @@ def test_no_module_outside_the_losses_reaches_into_a_loss():
 def test_the_adapting_calls_functions_are_short():
     """TTAWrapper._forward reads as prepare -> adapt -> predict -> report; no function of the adaptation's
     modules is over 60 lines."""
-    for name in ("tta.py", "meta.py", "_inner_loop.py", "_guard.py"):
+    for name in ("tta.py", "meta.py", "_inner_loop.py", "_guard.py", "_objective.py"):
         tree = ast.parse((SRC / name).read_text())
         for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
             limit = 25 if (name, fn.name) == ("tta.py", "_forward") else 60

@@ -318,12 +318,12 @@ def test_coverage_read_from_the_loss_equals_the_separate_visibility_warp():
 def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(monkeypatch):
     """benchmarks/tta_cost.py times the guard with the covered share from a warp of its own beside the default;
     both must adapt identically (the lever changes the cost, not the result), and the switch must take effect."""
-    import mvstta._inner_loop as inner
+    import mvstta._objective as objective
 
     switches = benchmark_module("_cost_switches")
     calls = []
-    real = inner.covered_share
-    monkeypatch.setattr(inner, "covered_share", lambda *a: calls.append(1) or real(*a))
+    real = objective.covered_share
+    monkeypatch.setattr(objective, "covered_share", lambda *a: calls.append(1) or real(*a))
     model, scene = _toy(init=0.97)
     outs = []
     try:

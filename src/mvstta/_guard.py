@@ -1,87 +1,84 @@
-"""Guarded adaptation steps (private): a step is kept only if it does not raise the photometric loss.
+"""The guard (private): the policy by which :meth:`~mvstta._inner_loop.InnerLoop.run` keeps a step only if it does
+not raise the photometric loss (``TTAConfig.guard``).
 
-A rejected candidate is retried at a smaller step size (backtracking); the last candidate is evaluated in the
-model's own mode without a graph, so that when it is kept its output is the prediction. Used by
-:class:`~mvstta.TTAWrapper` (``TTAConfig.guard``).
+A rejected candidate is retried at a smaller step size (backtracking). The guard decides; the loop computes.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ._functional import Modes
-from ._inner_loop import NONFINITE, OK, InnerLoop, Steps, leaves
 from .config import TTAConfig
 
 
-def guarded_steps(loop: InnerLoop, modes: Modes, config: TTAConfig, start: dict[str, Tensor]) -> Steps:
-    """Up to ``config.steps`` steps from ``start`` that never raise the photometric loss (nor shrink the covered
-    area by more than ``config.max_coverage_drop``, nor lower it by less than ``config.sufficient_decrease`` times
-    the decrease the gradient predicts); a candidate's loss is computed anyway, for the next step's gradient, and
-    its backward pass only when it is kept. A step rejected with all its backtracks ends the run at the best
-    iterate (the next step would start from the same point with the same gradient).
+@dataclass(frozen=True)
+class Guard:
+    """When a candidate step is kept, and at which step sizes it is tried.
 
-    Returns the kept iterates with the loss before each step (``Steps``): ``final`` the loss of the last iterate
-    (``None`` when the first gradient failed, ``status`` then says why), ``prediction`` the last candidate's
-    output (in the model's own modes) when it was kept. The coverage check needs ``loop`` built with
-    ``track_coverage`` where ``config.max_coverage_drop`` is set.
+    Attributes:
+        backtracks: retries of a rejected candidate, each at ``backtrack_factor`` times the last step size.
+        backtrack_factor: the step-size factor per retry, in (0, 1).
+        max_coverage_drop: a candidate is also rejected when the share of scored reference pixels that some
+            source view sees falls by more than this (``None``: not checked).
+        sufficient_decrease: a candidate must also lower the loss by at least this share of the decrease the
+            gradient predicts (:func:`predicted_decrease`).
+
+    Example:
+        >>> guard = Guard.of(TTAConfig())
+        >>> list(guard.scales())
+        [1.0, 0.5, 0.25, 0.125]
+        >>> guard.judge(1.0, 0.9, coverage=(0.8, 0.8), needed=0.0)
+        (True, False)
+        >>> guard.judge(1.0, 1.1, coverage=(0.8, 0.8), needed=0.0)  # the loss rose: rejected, harmful
+        (False, True)
     """
-    c, res = config, Steps([start])
-    value, grads, res.status = loop.gradient(leaves(start))
-    coverage = loop.coverage
-    if res.status != OK:
-        res.losses.append(value)
-        res.nonfinite = res.status == NONFINITE
-        return res
-    for k in range(c.steps):
-        last = k == c.steps - 1  # the last candidate needs its loss, not its gradient
+
+    backtracks: int
+    backtrack_factor: float
+    max_coverage_drop: float | None
+    sufficient_decrease: float
+
+    @classmethod
+    def of(cls, config: TTAConfig) -> Guard | None:
+        """The guard ``config`` asks for, or ``None`` for plain steps."""
+        if not config.guard:
+            return None
+        return cls(config.backtracks, config.backtrack_factor, config.max_coverage_drop, config.sufficient_decrease)
+
+    @property
+    def needs_coverage(self) -> bool:
+        """Whether :meth:`judge` reads the covered share (the loop must then measure it)."""
+        return self.max_coverage_drop is not None
+
+    def scales(self) -> Iterator[float]:
+        """The step-size factor of each try of one step: 1, then each backtrack's."""
         scale = 1.0
-        for _ in range(c.backtracks + 1):
-            cand = {n: t.detach() for n, t in loop.update(res.params[-1], grads, scale).items()}
-            if last:
-                c_out, c_value = evaluate(loop, modes, cand)
-                c_grads, c_status = None, (OK if math.isfinite(c_value) else NONFINITE)
-            else:
-                cand = leaves(cand)
-                c_loss, c_value, c_status = loop.evaluate(cand)
-            needed = c.sufficient_decrease and c.sufficient_decrease * predicted_decrease(res.params[-1], cand,
-                                                                                          grads)
-            harmful = c_value > value or not (
-                coverage is None or loop.coverage is None or loop.coverage >= coverage - c.max_coverage_drop)
-            accepted = c_status == OK and c_value <= value - needed and not harmful
-            if accepted and not last:  # the backward only for a candidate that is kept
-                c_grads, c_status = loop.backward(c_loss, cand)
-                accepted = c_status == OK
-            if accepted:
-                break
-            res.nonfinite |= c_status == NONFINITE
-            res.rejected += 1
-            res.harmful |= c_status == OK and harmful  # the loss rose, or the area shrank (not: fell too little)
-            scale *= c.backtrack_factor
-        else:  # every retry was rejected: stay at the best iterate
-            break
-        res.losses.append(value)
-        res.params.append({n: t.detach() for n, t in cand.items()})
-        res.scales.append(scale)
-        value, grads, coverage = c_value, c_grads, loop.coverage
-        res.prediction = c_out if last else None
-    res.final = value
-    return res
+        for _ in range(self.backtracks + 1):
+            yield scale
+            scale *= self.backtrack_factor
+
+    def needed(self, params: Mapping[str, Tensor], cand: Mapping[str, Tensor], grads: Sequence[Tensor]) -> float:
+        """The decrease a candidate must reach (0 without ``sufficient_decrease``)."""
+        return self.sufficient_decrease and self.sufficient_decrease * predicted_decrease(params, cand, grads)
+
+    def judge(self, value: float, cand_value: float, *, coverage: tuple[float | None, float | None],
+              needed: float) -> tuple[bool, bool]:
+        """``(kept, harmful)`` for a candidate with a finite loss ``cand_value`` from an iterate at ``value``;
+        ``coverage`` the covered shares ``(at the iterate, at the candidate)`` where measured. Harmful: the loss
+        rose or the covered area shrank (not: the loss fell too little)."""
+        before, after = coverage
+        shrank = not (self.max_coverage_drop is None or before is None or after is None
+                      or after >= before - self.max_coverage_drop)
+        harmful = cand_value > value or shrank
+        return cand_value <= value - needed and not harmful, harmful
 
 
-def predicted_decrease(params: dict[str, Tensor], cand: dict[str, Tensor], grads: list[Tensor]) -> float:
+def predicted_decrease(params: Mapping[str, Tensor], cand: Mapping[str, Tensor], grads: Sequence[Tensor]) -> float:
     """``<g, params - cand>``: the decrease of the loss its first-order model predicts for the step (``lr |g|^2``
     for plain SGD, whatever the step rule or per-tensor step sizes)."""
     with torch.no_grad():
         return float(sum((g * (p - c)).sum() for p, c, g in zip(params.values(), cand.values(), grads)))
-
-
-def evaluate(loop: InnerLoop, modes: Modes, params: dict[str, Tensor]) -> tuple[dict, float]:
-    """``(output, loss)`` at ``params`` with the model in its own modes and no graph: a candidate prediction."""
-    with modes.own(), torch.no_grad():
-        out = loop.outputs(params)
-        loss = loop.loss(out)
-    return out, (math.nan if loss is None or not bool(torch.isfinite(loss)) else float(loss))

@@ -1,10 +1,10 @@
 """The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
 
-* :func:`photometric_objective`: the auxiliary loss of a model output over *all* views (of a task of
-  :mod:`mvstta._task`);
-* :class:`InnerLoop`: the model called with substituted parameters, one adaptation step
-  ``step(params, create_graph) -> (new params, loss, status)``, ``phi <- phi - lr * grad L_photo(phi)``, and the
-  plain steps' loop ``run(start, steps) -> Steps``.
+* :func:`~mvstta._objective.photometric_objective` (re-exported): the auxiliary loss of a model output over *all*
+  views;
+* :class:`InnerLoop`: the model called with substituted parameters and the one steps loop
+  ``run(start, steps) -> Steps``, ``phi <- phi - lr * grad L_photo(phi)``, plain or under a
+  :class:`~mvstta._guard.Guard` (the policy that keeps a step only if it does not raise the loss).
 
 :class:`~mvstta.TTAWrapper` (detached steps from a copy of ``theta``) and :class:`~mvstta.MetaAuxTrainer`
 (steps that keep the graph back to ``theta``) are siblings over these pieces, in the manner of functorch's
@@ -23,14 +23,14 @@ import torch
 from torch import Tensor, nn
 from torch.func import grad as func_grad
 
-from ._checks import input_checks
-from ._functional import call_with
+from ._functional import Modes, call_with
+from ._guard import Guard
+from ._objective import default_photo_loss, objective_cache, photometric_objective
 from ._task import Task
-from .adapters.base import ModelAdapter, PhotoTarget
-from .geometry.cameras import resize_images
-from .geometry.warp import covered_share
-from .losses.photometric import PhotometricConsistencyLoss
+from .config import TTAConfig
 
+__all__ = ["NONFINITE", "NO_GRADIENT", "OK", "InnerLoop", "Status", "Steps", "all_finite", "default_photo_loss",
+           "leaves", "photometric_objective"]
 
 class Status(str, Enum):
     """How a step (or a run of steps) ended: taken; the loss or a gradient was non-finite; the loss does not depend
@@ -46,7 +46,7 @@ OK, NONFINITE, NO_GRADIENT = Status.OK, Status.NONFINITE, Status.NO_GRADIENT
 
 @dataclass
 class Steps:
-    """What a run of adaptation steps did (:meth:`InnerLoop.run`, :func:`~mvstta._guard.guarded_steps`).
+    """What a run of adaptation steps did (:meth:`InnerLoop.run`).
 
     Attributes:
         params: the iterates kept, ``params[0]`` the start.
@@ -75,92 +75,25 @@ class Steps:
         return len(self.params) - 1
 
 
+@dataclass
+class _Candidate:
+    """One try of a step (:meth:`InnerLoop.run`): its parameters, step-size factor and, where computed, its loss
+    value and status, the loss and the leaves it was computed at (for the backward pass), its gradient, and its
+    output in the model's own modes."""
+
+    params: dict[str, Tensor]
+    scale: float
+    value: float | None = None
+    status: Status = OK
+    loss: Tensor | None = None
+    at: dict[str, Tensor] | None = None
+    grads: list[Tensor] | None = None
+    output: dict | None = None
+
+
 def leaves(params: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Detached copies that require grad: the leaves of one step's graph."""
     return {k: v.detach().requires_grad_(True) for k, v in params.items()}
-
-
-def photometric_objective(
-    photo_loss: nn.Module, adapter: ModelAdapter, outputs: Mapping, imgs: Tensor, proj_matrices: Any,
-    coverage: list[float] | None = None, cache: dict[tuple, Any] | None = None, check_finite: bool = True,
-) -> Tensor | None:
-    """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
-
-    The loss runs with input checks off (:func:`~mvstta.input_checks`): :func:`prepare` validated the images
-    and cameras once, and the depth's finiteness is checked here.
-
-    Args:
-        photo_loss: e.g. :class:`~mvstta.PhotometricConsistencyLoss`, called as
-            ``photo_loss(depth, imgs, intrinsics, extrinsics)``.
-        adapter: says which depth(s) to score and with which cameras.
-        outputs: the model's output dict.
-        imgs: ``(B, V, 3, H, W)`` all views (reference first), including those the model did not see.
-        proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
-        coverage: when given, receives per scored depth the share of its pixels that at least one source view
-            sees (:func:`scored`).
-        cache: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`), what the loss of each scored
-            depth uses that the depth's values cannot change, filled on first use, for the steps of one sample:
-            the images resized to its size (the loss's first step), and for the library's own ``compute`` the
-            rest of its parts (``PhotometricConsistencyLoss.fixed_parts``; the same numbers). Not where a graph would
-            need them: images (or, for the loss's parts, cameras) that require grad.
-        check_finite: ``False`` skips the finiteness check (a data-dependent branch, which ``torch.func.vmap``
-            cannot take): a non-finite depth then gives a non-finite loss.
-    """
-    total = None
-    with input_checks(False):
-        for i, target in enumerate(adapter.photo_targets(outputs, proj_matrices)):
-            if target.depth.dim() != 3:
-                raise ValueError(f"the scored depth has shape {tuple(target.depth.shape)}; expected (B, h, w) "
-                                 "(a (B, 1, h, w) output needs an adapter that squeezes the channel)")
-            if check_finite and not bool(torch.isfinite(target.depth).all()):
-                return None
-            views, static = imgs, None
-            if cache is not None and not imgs.requires_grad:
-                size = tuple(target.depth.shape[-2:])
-                if size not in cache:
-                    B, V, C, H, W = imgs.shape
-                    cache[size] = resize_images(imgs.reshape(B * V, C, H, W), size).view(B, V, C, *size)
-                views = cache[size]
-                if _keeps_parts(photo_loss, target):
-                    if (i, size) not in cache:
-                        cache[i, size] = photo_loss.fixed_parts(target.depth, views, target.intrinsics,
-                                                                target.extrinsics)
-                    static = cache[i, size]
-            value = target.weight * scored(photo_loss, target, views, coverage, static)
-            total = value if total is None else total + value
-    return total
-
-
-def scored(photo_loss: nn.Module, target: PhotoTarget, views: Tensor, coverage: list[float] | None,
-           static: Any = None) -> Tensor:
-    """``photo_loss`` of one scored depth over ``views`` (at its resolution), with ``static``, its parts that the
-    depth cannot change, where computed before (the library's own loss only); appends its :func:`covered_share`
-    to ``coverage`` when given, read from the loss's own visibility mask for a
-    :class:`~mvstta.PhotometricConsistencyLoss` called and computed as the library's (the same mask, without
-    warping again; a subclass that changes ``forward`` or ``compute`` may not return it)."""
-    if _own_compute(photo_loss) and (coverage is not None or static is not None):
-        if static is None:
-            static = photo_loss.fixed_parts(target.depth, views, target.intrinsics, target.extrinsics)
-        value, visibility, _ = photo_loss.evaluate_parts(target.depth, static)
-        if coverage is not None:
-            coverage.append(float(visibility.amax(1).mean()))
-        return value
-    if coverage is not None:
-        coverage.append(covered_share(target.depth, target.intrinsics, target.extrinsics))
-    return photo_loss(target.depth, views, target.intrinsics, target.extrinsics)
-
-
-def _keeps_parts(photo_loss: nn.Module, target: PhotoTarget) -> bool:
-    """Whether the parts of ``photo_loss`` for ``target`` may serve the sample's later evaluations: the library's
-    own loss, and cameras without a graph."""
-    return _own_compute(photo_loss) and not (target.intrinsics.requires_grad or target.extrinsics.requires_grad)
-
-
-def _own_compute(photo_loss: nn.Module) -> bool:
-    """Whether ``photo_loss`` may be evaluated from its parts without calling the module: it says so
-    (:attr:`~mvstta.PhotometricConsistencyLoss.parts_protocol`) and has no forward hooks."""
-    return bool(getattr(photo_loss, "parts_protocol", False)) and not (photo_loss._forward_hooks
-                                                                        or photo_loss._forward_pre_hooks)
 
 
 def all_finite(tensors: Sequence[Tensor]) -> bool:
@@ -197,8 +130,9 @@ class InnerLoop:
             scale (``None``: not shortened).
         tie_weights: substitute a tied tensor under all its names (``False`` only for a model known to tie
             none: :func:`substituted`).
-        track_coverage: each :meth:`loss` also sets ``coverage``, the share of the scored reference pixels some
-            source view sees (the guard's check).
+        guard: the policy by which :meth:`run` keeps or rejects a step (``None``: every step is taken). Where it
+            checks coverage, each :meth:`loss` also sets ``coverage``, the share of the scored reference pixels some
+            source view sees.
         check_finite: ``False`` skips the finiteness check of the scored depth (a data-dependent branch, which
             ``torch.func.vmap`` cannot take; :func:`photometric_objective`).
 
@@ -209,17 +143,25 @@ class InnerLoop:
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
                  rule: str = "sgd", max_step: float | None = None, tie_weights: bool = True,
-                 track_coverage: bool = False, check_finite: bool = True) -> None:
+                 guard: Guard | None = None, check_finite: bool = True) -> None:
         self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
         self.tie_weights = tie_weights
         self.max_step = max_step
         self.fixed = dict(fixed or {})
         self.step_sizes = dict(step_sizes or {})
         self.rule = rule
-        self.track_coverage, self.check_finite = track_coverage, check_finite
-        self._cache: dict[tuple, Any] | None = {} if isinstance(photo_loss, PhotometricConsistencyLoss) \
-            else None
+        self.guard, self.check_finite = guard, check_finite
+        self.track_coverage = guard is not None and guard.needs_coverage
+        self._cache = objective_cache(photo_loss)
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
+
+    @classmethod
+    def from_config(cls, model: nn.Module, photo_loss: nn.Module, task: Task, config: TTAConfig, **kwargs: Any
+                    ) -> InnerLoop:
+        """The loop of ``config``'s test-time steps: its step size, step rule, bound, per-tensor step sizes and
+        guard (``kwargs``: the other arguments)."""
+        return cls(model, photo_loss, task, config.lr, step_sizes=config.step_sizes, rule=config.step_rule,
+                   max_step=config.max_step, guard=Guard.of(config), **kwargs)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
@@ -295,41 +237,93 @@ class InnerLoop:
                                       .tolist())
         return dict(zip(params, torch._foreach_sub(p, torch._foreach_mul(step, scale))))
 
-    def step(self, params: dict[str, Tensor], *, create_graph: bool
-             ) -> tuple[dict[str, Tensor] | None, float, str]:
-        """One plain step ``update(params, grad L_photo(params))``.
+    def run(self, start: dict[str, Tensor], steps: int, *, modes: Modes | None = None, create_graph: bool = False,
+            graph: bool = False) -> Steps:
+        """Up to ``steps`` steps ``phi <- update(phi, grad L_photo(phi))`` from ``start``: the one steps loop of
+        test-time adaptation and meta-training.
 
-        Args:
-            params: the adapted tensors, each requiring grad (leaves, or functions of ``theta`` for meta-training).
-            create_graph: keep the graph of the gradient (second-order meta-gradients).
-
-        Returns:
-            ``(new params, loss before the step, status)``: ``new`` is ``None`` unless ``status`` is :data:`OK`;
-            the loss is NaN when it was non-finite. Unused parameters get a zero gradient.
-        """
-        value, grads, status = self.gradient(params, create_graph=create_graph)
-        return (self.update(params, grads) if status == OK else None), value, status
-
-    def run(self, start: dict[str, Tensor], steps: int, *, create_graph: bool = False, graph: bool = False) -> Steps:
-        """Up to ``steps`` plain steps from ``start``, stopping at the first that fails.
+        Without a guard every step is taken; the run stops at the first iterate whose loss or gradient fails (it
+        is kept; ``status`` says why). With the loop's :class:`~mvstta._guard.Guard`, a candidate is kept only if
+        the guard accepts it, else retried at its smaller step sizes; a step rejected with all its tries ends the
+        run at the best iterate. A candidate's loss is computed anyway, for the next step's gradient, and its
+        backward pass only when it is kept.
 
         Args:
             start: the first iterate.
+            modes: with a guard, the last candidate runs in ``modes.own()`` without a graph, so that when it is
+                kept its output is the prediction (``Steps.prediction``) and its loss ``Steps.final``.
             create_graph: keep the graph of each gradient (second-order meta-gradients).
             graph: the iterates keep their graph back to ``start`` (meta-training: ``start`` is ``theta``);
                 ``False``: each step starts from detached leaves and keeps detached iterates (test time).
         """
         res = Steps([start])
-        for _ in range(steps):
-            params = res.params[-1] if graph else leaves(res.params[-1])
-            new, loss, res.status = self.step(params, create_graph=create_graph)
-            res.losses.append(loss)
-            if res.status != OK:
-                res.nonfinite = res.status == NONFINITE
+        if not steps:
+            return res
+        value, grads, res.status = self.gradient(start if graph else leaves(start), create_graph=create_graph)
+        coverage = self.coverage
+        if res.status != OK:
+            res.losses.append(value)
+            res.nonfinite = res.status == NONFINITE
+            return res
+        for k in range(steps):
+            last = k == steps - 1
+            cand = self._next(res, value, grads, coverage, modes if last else None, last, create_graph, graph)
+            if cand is None:  # rejected with all its tries: the next step would start from the same point
                 break
-            res.params.append(new if graph else {k: v.detach() for k, v in new.items()})
-            res.scales.append(1.0)
+            res.losses.append(value)
+            res.params.append(cand.params)
+            res.scales.append(cand.scale)
+            value, grads, coverage, res.prediction = cand.value, cand.grads, self.coverage, cand.output
+            if cand.status != OK:  # a plain step cannot go on from this iterate
+                res.losses.append(value)
+                res.status, res.nonfinite, value = cand.status, cand.status == NONFINITE, None
+                break
+        res.final = value
         return res
+
+    def _next(self, res: Steps, value: float, grads: list[Tensor], coverage: float | None, modes: Modes | None,
+              last: bool, create_graph: bool, graph: bool) -> _Candidate | None:
+        """The next kept iterate from ``res.params[-1]``, or ``None`` where the guard rejected every try (counted
+        in ``res``)."""
+        params, guard = res.params[-1], self.guard
+        for scale in (guard.scales() if guard is not None else (1.0,)):
+            cand = self._candidate(params, grads, scale, evaluate=guard is not None or not last,
+                                   modes=modes if guard is not None else None, graph=graph)
+            kept = harmful = False
+            if guard is None:
+                kept = True
+            elif cand.status == OK:
+                kept, harmful = guard.judge(value, cand.value, coverage=(coverage, self.coverage),
+                                            needed=guard.needed(params, cand.params, grads))
+            if kept and not last and cand.loss is not None:  # the backward only for a candidate kept
+                cand.grads, cand.status = self.backward(cand.loss, cand.at, create_graph=create_graph)
+                kept = guard is None or cand.status == OK
+            if kept:
+                return cand
+            res.nonfinite |= cand.status == NONFINITE
+            res.rejected += 1
+            res.harmful |= harmful
+        return None
+
+    def _candidate(self, params: dict[str, Tensor], grads: list[Tensor], scale: float, *, evaluate: bool,
+                   modes: Modes | None, graph: bool) -> _Candidate:
+        """``params`` moved by ``scale`` times the step, and (``evaluate``) its loss: with ``modes``, in the
+        model's own modes without a graph (its output kept), else with the graph its gradient needs."""
+        new = self.update(params, grads, scale)
+        if not graph:
+            new = {n: t.detach() for n, t in new.items()}
+        if not evaluate:
+            return _Candidate(new, scale)
+        if modes is not None:
+            with modes.own(), torch.no_grad():
+                out = self.outputs(new)
+                loss = self.loss(out)
+            finite = loss is not None and bool(torch.isfinite(loss))
+            return _Candidate(new, scale, value=float(loss) if finite else math.nan,
+                              status=OK if finite else NONFINITE, output=out)
+        at = new if graph else leaves(new)
+        loss, value, status = self.evaluate(at)
+        return _Candidate(new, scale, value=value, status=status, loss=loss, at=at)
 
     def run_masked(self, start: dict[str, Tensor], steps: int, *, first_order: bool = False
                    ) -> tuple[dict[str, Tensor], list[Tensor], list[Tensor]]:

@@ -26,15 +26,13 @@ from ._functional import (
     substituted,
     theta_and_fixed,
 )
-from ._guard import guarded_steps
-from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
+from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, default_photo_loss, photometric_objective
 from ._onednn_conv3d import onednn_conv3d
 from ._recipe import pending, resolve
 from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
 from .adapters.staging import with_photo_stages
 from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig, loss_top_k
-from .losses.photometric import PhotometricConsistencyLoss
 
 __all__ = ["TTAWrapper"]
 
@@ -102,6 +100,7 @@ class TTAWrapper(nn.Module):
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> batch = textured_plane_scene(views=3, height=32, width=40)
+        >>> from mvstta import PhotometricConsistencyLoss
         >>> model = TinyMVSNet().eval()  # your model
         >>> tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2))
         >>> out = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
@@ -134,7 +133,7 @@ class TTAWrapper(nn.Module):
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
         self.model = model
-        self.photo_loss = photo_loss if photo_loss is not None else PhotometricConsistencyLoss(top_k=config.top_k)
+        self.photo_loss = photo_loss if photo_loss is not None else default_photo_loss(config.top_k)
         self._user_adapter = adapter
         self._settle(config)
         self._state: dict[str, Tensor] | None = None
@@ -291,9 +290,8 @@ class TTAWrapper(nn.Module):
                 adapting = with_shared_prefix(small.for_autograd(), split)
             stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
-            loop = self._loop(stepping, tied, step_sizes=c.step_sizes, rule=c.step_rule, max_step=c.max_step,
-                              track_coverage=c.guard and c.max_coverage_drop is not None)
-            res = guarded_steps(loop, modes, c, phi) if c.guard else loop.run(phi, c.steps)
+            loop = InnerLoop.from_config(self.model, self.photo_loss, stepping, c, tie_weights=tied)
+            res = loop.run(phi, c.steps, modes=modes)
             self._warn_about(res)
             if small is not task:  # the prediction is at full resolution; the objective at the adaptation's
                 res.prediction = None
