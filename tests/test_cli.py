@@ -56,7 +56,7 @@ def test_train_eval_and_outputs(data, tmp_path, capsys):
     mean_rel = sum(s["rel"] for s in res["samples"]) / 4
     assert res["summary"]["rel"] == pytest.approx(mean_rel)
     assert (ev / "metrics.csv").read_text().splitlines()[0].startswith("scene,ref_view,rel")
-    assert len(list((ev / "depth").glob("*.pfm"))) == 4 and len(list((ev / "vis").glob("*_error.png"))) == 4
+    assert len(list(ev.glob("*/depth_est/*.pfm"))) == 4 and len(list(ev.glob("*/vis/*_error.png"))) == 4
 
 
 def test_meta_train_runs_and_changes_the_model(data, tmp_path):

@@ -68,12 +68,15 @@ def test_an_interrupted_eval_resumes_to_the_uninterrupted_result(data, ckpt, tmp
 def test_a_finished_folder_is_replaced_only_on_request(data, ckpt, tmp_path, capsys):  # noqa: F811
     out = tmp_path / "e"
     assert _eval(data, ckpt, out, "--max-samples", "2") == 0
-    stale = out / "depth" / "old_scene_00000000.pfm"
+    stale = out / "old_scene" / "depth_est" / "00000000.pfm"
+    stale.parent.mkdir(parents=True)
     write_pfm(stale, np.ones((2, 2), np.float32))
+    stale_cloud = out / "old_scene.ply"
+    stale_cloud.write_bytes(b"ply\n")
     assert _eval(data, ckpt, out) == 2
     assert "--overwrite" in capsys.readouterr().err and _summary(out)["summary"]["samples"] == 2
     assert _eval(data, ckpt, out, "--overwrite") == 0
-    assert not stale.exists() and _summary(out)["summary"]["samples"] == 4
+    assert not stale.exists() and not stale_cloud.exists() and _summary(out)["summary"]["samples"] == 4
     assert _eval(data, ckpt, out, "--overwrite", "--resume") == 2
 
 

@@ -62,7 +62,7 @@ def test_two_process_eval_merges_into_the_single_process_result(setup):
         assert x["rel"] == pytest.approx(y["rel"], rel=1e-6) and x["tta_loss_last"] == pytest.approx(
             y["tta_loss_last"], rel=1e-6)
     assert a["summary"]["rel"] == pytest.approx(b["summary"]["rel"], rel=1e-6) and len(b["samples"]) == 4
-    assert len(list((setup / "ev2" / "depth").glob("*.pfm"))) == 4  # every rank wrote its depth maps
+    assert len(list((setup / "ev2").glob("*/depth_est/*.pfm"))) == 4  # every rank wrote its depth maps
 
 
 def test_two_process_per_scene_eval_equals_one_process(setup):

@@ -1,4 +1,4 @@
-"""The ``mvstta`` command line: synth, train, meta-train, eval, tune, demo."""
+"""The ``mvstta`` command line: synth, train, meta-train, eval, fuse, tune, demo."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from ._dist import process_group
 def build_parser() -> argparse.ArgumentParser:
     from .demo import add_demo_parser
     from .evaluate import add_eval_parser
+    from .fuse import add_fuse_parser
     from .synth import add_synth_parser
     from .train import add_meta_parser, add_train_parser
     from .tune import add_tune_parser
@@ -23,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_parser(sub)
     add_meta_parser(sub)
     add_eval_parser(sub)
+    add_fuse_parser(sub)
     add_tune_parser(sub)
     return p
 

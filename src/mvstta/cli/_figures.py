@@ -46,3 +46,33 @@ def labelled_grid(tiles: list[tuple[str, np.ndarray]], columns: int, scale: int 
         canvas.paste(tile, (x0, y0 + cap))
         draw.text((x0, y0 + 2), title, fill=(0, 0, 0))
     return np.asarray(canvas)
+
+
+#: the background of a cloud coloured by error (whose largest errors are white)
+ERROR_BACKGROUND = (0.72, 0.78, 0.86)
+
+
+def cloud_rgb(points: np.ndarray, colors: np.ndarray, K: np.ndarray, E: np.ndarray, size: tuple[int, int],
+              background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
+    """Points ``(N, 3)`` with colours ``(N, 3)`` in [0, 1] seen by a camera (K at ``size = (h, w)``, E
+    world-to-camera): each pixel shows its nearest point, ``background`` where none lands."""
+    h, w = size
+    cam = points @ E[:3, :3].T + E[:3, 3]
+    front = cam[:, 2] > 0
+    cam, colors = cam[front], colors[front]
+    uv = cam @ K.T
+    u = np.round(uv[:, 0] / uv[:, 2]).astype(np.int64)
+    v = np.round(uv[:, 1] / uv[:, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z, colors = u[inside], v[inside], cam[inside, 2], colors[inside]
+    order = np.argsort(-z)  # far first: the nearest point of a pixel is written last
+    image = np.empty((h, w, 3))
+    image[:] = background
+    image[v[order], u[order]] = colors[order]
+    return image
+
+
+def error_colors(distance: np.ndarray, max_distance: float) -> np.ndarray:
+    """Distances ``(N,)`` -> RGB ``(N, 3)``: 0 black, ``max_distance`` and above white-hot (as :func:`error_rgb`)."""
+    x = np.clip(distance / max(max_distance, 1e-12), 0, 1)
+    return np.stack([np.clip(3 * x, 0, 1), np.clip(3 * x - 1, 0, 1), np.clip(3 * x - 2, 0, 1)], -1)

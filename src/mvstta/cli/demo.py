@@ -12,6 +12,8 @@ import torch
 
 DEMO_PRESET = "lighting"
 DEMO_SEED = 4242  # outside the seed ranges of the training, validation and test scenes
+#: the fused clouds' filter: the public CasMVSNet's, with 3 agreeing source views (the scene has 5 per view)
+DEMO_MIN_VIEWS = 3
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,8 +23,8 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
                        description="Runs the shipped supervised CasMVSNet (baseline), the same model wrapped in the "
                                    "two lines with the library's defaults (baseline + TTA), and the shipped "
                                    "meta-trained one adapting with its stored settings (MVS-TTA) on a procedural "
-                                   f"scene of the '{DEMO_PRESET}' domain, prints their metrics and times, and writes "
-                                   "a figure.")
+                                   f"scene of the '{DEMO_PRESET}' domain, prints their metrics and times, fuses each "
+                                   "one's depth maps into a point cloud, and writes a figure.")
     p.add_argument("--out", default="mvstta_demo", help="folder for the figure and metrics (default: ./mvstta_demo)")
     p.add_argument("--preset", default=DEMO_PRESET, help=f"domain of the scene (default: {DEMO_PRESET})")
     add_common(p)
@@ -41,6 +43,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from ..tta import TTAWrapper
     from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
     from ._figures import depth_rgb, error_rgb, labelled_grid
+    from ._outputs import view_output
     from ._records import check_writable
 
     if args.preset not in PRESETS:
@@ -69,6 +72,7 @@ def run_demo(args: argparse.Namespace) -> int:
                     "scene")
         ds = FolderDataset(tmp, num_views=views, extra_views=photo, num_depth=cfg["num_depth"])
         items = [ds[i] for i in range(len(ds))]
+        pairs = {ref: [v for v, _ in src] for ref, src in ds.pairs("scene").items()}
     print(f"scene: '{args.preset}' domain, {len(items)} reference views at {w}x{h} (WxH) "
           f"(rendered in {time.perf_counter() - t0:.1f}s)")
     tta = TTAWrapper.from_config(meta_model, tta_cfg)
@@ -76,21 +80,23 @@ def run_demo(args: argparse.Namespace) -> int:
     names = ("baseline", "baseline + TTA", "MVS-TTA")
     accs = {name: DepthMetricAccumulator() for name in names}
     seconds = dict.fromkeys(names, 0.0)
-    first = {}
+    first, fused = {}, {name: {} for name in names}
     for i, item in enumerate(items):
         b = to_device(default_collate([item]), device)
         gt, mask = ground_truth(b)
         t = time.perf_counter()
-        base = predict(base_model, base_ckpt["backbone"], b, views)["depth"]
+        base = predict(base_model, base_ckpt["backbone"], b, views)
         seconds["baseline"] += time.perf_counter() - t
         t = time.perf_counter()
-        plain = two_lines(b["imgs"][:, :views], _views(b["proj_matrices"], views), b["depth_values"])["depth"]
+        plain = two_lines(b["imgs"][:, :views], _views(b["proj_matrices"], views), b["depth_values"])
         seconds["baseline + TTA"] += time.perf_counter() - t
         t = time.perf_counter()
         per_scene = {"scene": "scene"} if tta_cfg.scene_samples is not None else {}  # one scene, many views
-        full = tta(b["imgs"], b["proj_matrices"], b["depth_values"], **per_scene)["depth"]
+        full = tta(b["imgs"], b["proj_matrices"], b["depth_values"], **per_scene)
         seconds["MVS-TTA"] += time.perf_counter() - t
-        depths = dict(zip(names, (base, plain, full)))
+        for name, pred in zip(names, (base, plain, full)):
+            fused[name][int(item["ref_view"])] = view_output(pred, b, base_ckpt["backbone"], int(item["ref_view"]))
+        depths = {name: pred["depth"] for name, pred in zip(names, (base, plain, full))}
         for name in names:
             accs[name].update(depths[name], gt, mask)
         if i == 0:
@@ -124,11 +130,54 @@ def run_demo(args: argparse.Namespace) -> int:
     tiles = [("reference image", first["img"]), *((f"{n} depth", depth_rgb(first[n], lo, hi)) for n in names),
              ("ground truth", depth_rgb(g, lo, hi, v)),
              *((f"{n} error (0-10%)", error_rgb(first[n], g, v)) for n in names)]
+    clouds = _cloud_tiles(pairs, fused, names)
+    tiles += clouds.pop("tiles")
+    for name in names:
+        rows[name].update(clouds[name])
+    print(f"fused clouds (the public CasMVSNet filter, >= {DEMO_MIN_VIEWS} source views agreeing): "
+          + "; ".join(f"{n} {clouds[n]['cloud_points']} points, {clouds[n]['cloud_within_1pct']:.1f} % within 1 % "
+                      "of the true depth" for n in names))
     write_image(out / "demo.png", labelled_grid(tiles, columns=4).astype(np.float64) / 255.0)
     write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg.to_dict(),
                                    "two_lines": two_lines.config.to_dict()})
     print(f"wrote {out / 'demo.png'}")
     return 0
+
+
+def _cloud_tiles(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
+    """Each method's depth maps fused into a cloud (:func:`~mvstta.fusion.fuse_views`), seen from view 0 and
+    coloured by each point's relative depth error (0-5 %), beside the ground truth's points; with each cloud's
+    points and share within 1 % of the true depth."""
+    import torch
+
+    from ..fusion import FusionOptions, fuse_views, points_of
+    from ._figures import ERROR_BACKGROUND, cloud_rgb, error_colors
+
+    first = next(iter(fused[names[0]].values()))
+    K0, E0, size = first.camera.intrinsic, first.camera.extrinsic, first.depth.shape
+    gt_points = [points_of(torch.from_numpy(o.gt_depth), torch.from_numpy(o.gt_depth > 0),
+                           torch.from_numpy(o.camera.intrinsic), torch.from_numpy(o.camera.extrinsic)).numpy()
+                 for o in fused[names[0]].values()]
+    gt_colors = [o.image[o.gt_depth > 0] for o in fused[names[0]].values()]
+    out = {"tiles": [("ground-truth points", cloud_rgb(np.concatenate(gt_points), np.concatenate(gt_colors), K0, E0,
+                                                       size))]}
+    for name in names:
+        views = fused[name]
+        cloud = fuse_views(pairs, views.__getitem__, FusionOptions(min_views=DEMO_MIN_VIEWS))
+        err = np.zeros(len(cloud.points))
+        for v, o in views.items():
+            sel = cloud.view_of == v
+            cam = cloud.points[sel] @ o.camera.extrinsic[:3, :3].T + o.camera.extrinsic[:3, 3]
+            uv = cam @ o.camera.intrinsic.T
+            x = np.clip(np.round(uv[:, 0] / uv[:, 2]).astype(int), 0, size[1] - 1)
+            y = np.clip(np.round(uv[:, 1] / uv[:, 2]).astype(int), 0, size[0] - 1)
+            gt = o.gt_depth[y, x]
+            err[sel] = np.where(gt > 0, np.abs(cam[:, 2] - gt) / np.where(gt > 0, gt, 1), np.inf)
+        out[name] = {"cloud_points": int(len(cloud.points)),
+                     "cloud_within_1pct": 100.0 * float(np.mean(err < 0.01)) if len(err) else 0.0}
+        out["tiles"].append((f"{name} cloud (error 0-5%)", cloud_rgb(cloud.points, error_colors(err, 0.05), K0, E0,
+                                                                      size, ERROR_BACKGROUND)))
+    return out
 
 
 def _views(proj_matrices: dict, n: int) -> dict:

@@ -11,13 +11,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from .._checkpoint import ForeignCheckpoint
 from .._progress import Progress
 from ..config import RUNTIME_OPTIONS, TTAConfig
-from ..data.io import write_image, write_pfm
 from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
 from ..models.registry import get_backbone, load_checkpoint, tta_config
@@ -40,8 +38,9 @@ from ._common import (
     write_json,
     write_text_atomic,
 )
-from ._figures import depth_rgb, error_rgb
+from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
 from ._records import SampleRecord, check_writable
+from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
 #: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
@@ -59,7 +58,10 @@ _FALLBACK_DTU = {"model_views": 5, "photo_views": 2}
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint, with or without test-time adaptation",
                        description="Depth metrics (rel, tau_1.03, tau_1.10) per sample and on average. Writes "
-                                   "OUT/metrics.json, OUT/metrics.csv, OUT/depth/*.pfm and OUT/vis/*.png. "
+                                   "OUT/metrics.json, OUT/metrics.csv and, per scene, the layout of the public "
+                                   "CasMVSNet test script: OUT/SCENE/depth_est, confidence, cams, images, pair.txt "
+                                   "(and depth_gt where the data has ground truth, vis with pictures); --fuse fuses "
+                                   "them into point clouds (mvstta fuse). "
                                    "Adapts with the settings stored in the checkpoint (its 'tta' entry), or "
                                    "without them with the library's defaults (the validated recipe); each option "
                                    "below overrides one of them; --tta-steps 0 gives the plain model.")
@@ -107,10 +109,13 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-samples", type=positive_int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
     p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
+    p.add_argument("--fuse", action="store_true", help="then fuse the depth maps into one PLY per scene and score "
+                                                       "the clouds where there is ground truth (mvstta fuse)")
     p.add_argument("--resume", action="store_true",
                    help="continue the interrupted eval in OUT (its samples.jsonl), skipping the samples it holds")
     p.add_argument("--overwrite", action="store_true", help="start anew in an OUT that holds an earlier eval")
     add_data_options(p, views=None, photo_views=None, default_help="checkpoint's; without one 3 and 1, on DTU 5 and 2")
+    add_fusion_options(p)
     add_common(p)
     p.set_defaults(func=run_eval)
 
@@ -181,11 +186,8 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     if main:
         record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
                               overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
-                              per_sample=("depth/*.pfm", "vis/*.png"))
+                              per_sample=PER_SAMPLE)
     done = _dist.broadcast(set(record.done) if record else None)
-    if not args.no_files:
-        (out / "depth").mkdir(parents=True, exist_ok=True)
-        (out / "vis").mkdir(parents=True, exist_ok=True)
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -210,6 +212,8 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     if record is None:  # another rank: rank 0 writes the results
         return {}
     rows = [record.done[ds.samples[i]] for i in order]
+    if not args.no_files:
+        write_pairs(out, ds, rows)
     samples = [r for r in rows if "error" not in r]
     errors = [r for r in rows if "error" in r]
     valid = [s for s in samples if s["rel"] == s["rel"]]
@@ -311,25 +315,15 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
         row.update(tta_steps=info["steps"], tta_loss_first=losses[0], tta_loss_last=losses[-1],
                    tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0),
                    tta_adapted=info.get("adapted", True))
-    if write and not args.no_files:
-        _write_sample(out, row, depth[0].cpu().numpy(), gt[0].cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+    if write and not args.no_files and not write_sample(out, row, pred, batch, backbone):
+        warn_without_confidence()
     return row
 
 
-def _write_sample(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> None:
-    name = f"{row['scene']}_{row['ref_view']:08d}"
-    write_pfm(out / "depth" / f"{name}.pfm", depth)
-    g = gt[valid] if valid.any() else depth.reshape(-1)
-    lo, hi = float(g.min()), float(g.max())
-    if depth.shape != gt.shape:
-        import torch.nn.functional as F
-
-        depth = F.interpolate(torch.from_numpy(depth)[None, None], size=gt.shape, mode="nearest")[0, 0].numpy()
-    write_image(out / "vis" / f"{name}_depth.png", depth_rgb(depth, lo, hi))
-    write_image(out / "vis" / f"{name}_error.png", error_rgb(depth, gt, valid))
-
-
 def run_eval(args: argparse.Namespace) -> int:
+    if args.fuse and args.no_files:
+        raise CLIError("--fuse fuses the depth maps eval writes: drop --no-files")
+    options = fusion_options(args) if args.fuse else None
     res = evaluate(args)
     if not res:  # not rank 0 under torchrun
         return 0
@@ -337,6 +331,9 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
     print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
     print(f"wrote {Path(args.out) / 'metrics.json'}")
+    if options is not None:
+        print(f"fusion: {options.describe()}")
+        fuse_outputs(Path(args.out), options, args)
     if res["errors"]:
         return fail(f"{len(res['errors'])} sample(s) failed and are left out of the summary (listed under "
                     f"'errors' in {Path(args.out) / 'metrics.json'})", code=1)

@@ -208,6 +208,10 @@ class MVSDataset(Dataset):
                     raise MVSFormatError(pair_path, f"view {v} (entry of reference {ref}) has no image: {img}")
         return entries
 
+    def pairs(self, scene: str) -> dict[int, list[tuple[int, float]]]:
+        """The scene's ``pair.txt``: ``{ref: [(src, score), ...]}``, best first."""
+        return read_pair(self._files.pair_path(self.root, scene))
+
     # ---- Dataset -----------------------------------------------------------------------------------------
     @property
     def samples(self) -> list[tuple[str, int]]:

@@ -13,7 +13,7 @@ from .cameras import (
     stage_factors,
     stage_keys,
 )
-from .warp import inverse_warp, pixel_coordinates_in_source, relative_pose
+from .warp import inverse_warp, pixel_coordinates_in_source, relative_pose, reproject_with_depth
 
 __all__ = [
     "cascade_proj_matrices",
@@ -24,6 +24,7 @@ __all__ = [
     "pixel_coordinates_in_source",
     "proj_matrices_for",
     "relative_pose",
+    "reproject_with_depth",
     "resize_images",
     "scale_intrinsics",
     "single_proj_matrices",

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from .. import _checks
 
-__all__ = ["covered_share", "inverse_warp", "relative_pose", "pixel_coordinates_in_source"]
+__all__ = ["covered_share", "inverse_warp", "relative_pose", "pixel_coordinates_in_source", "reproject_with_depth"]
 
 
 def relative_pose(extrinsics_ref: Tensor, extrinsics_src: Tensor) -> Tensor:
@@ -165,6 +165,63 @@ def covered_share(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> floa
         return float(seen.view(B, M, h, w).any(1).to(depth.dtype).mean())
 
 
+def reproject_with_depth(depth_ref: Tensor, depth_src: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor,
+                         src_from_ref: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor, Tensor]:
+    """Each reference pixel taken to the source view at its depth, and back at the source's depth there: the
+    round trip by which geometric consistency is checked (the public MVSNet fusion's ``reproject_with_depth``).
+
+    Reference pixel ``(u, v)`` lands at ``(u_s, v_s)`` in the source (:func:`pixel_coordinates_in_source`);
+    ``depth_src`` is sampled there bilinearly (0 outside the image, as the public code's ``cv2.remap``); that point
+    of the source is projected back into the reference.
+
+    Args:
+        depth_ref: ``(B, h, w)`` reference depth.
+        depth_src: ``(B, hs, ws)`` source depth.
+        intrinsics_ref: ``(B, 3, 3)`` K at ``(h, w)``; ``intrinsics_src`` ``(B, 3, 3)`` K at ``(hs, ws)``.
+        src_from_ref: ``(B, 4, 4)``, see :func:`relative_pose`.
+        eps: points at or behind a camera's depth ``eps`` come back with depth 0.
+
+    Returns:
+        ``(depth, u, v)``, each ``(B, h, w)``: the round trip's depth in the reference camera and where it lands
+        in the reference image (0 depth and non-finite coordinates where the source has no depth there).
+
+    Example:
+        >>> K = torch.tensor([[[20.0, 0, 9.5], [0, 20.0, 7.5], [0, 0, 1]]])
+        >>> pose = torch.eye(4)[None].clone()
+        >>> pose[0, 0, 3] = 0.1  # the source camera 0.1 to the side
+        >>> d = torch.full((1, 16, 20), 2.0)  # a fronto-parallel plane seen by both
+        >>> back, u, v = reproject_with_depth(d, d, K, K, pose)
+        >>> bool(torch.allclose(back[0, 4:12, 4:12], d[0, 4:12, 4:12]))
+        True
+        >>> float((u[0, 8, 8] - 8).abs()) < 1e-4
+        True
+    """
+    B, h, w = depth_ref.shape
+    u, v, z = pixel_coordinates_in_source(depth_ref[:, None], intrinsics_ref, intrinsics_src, src_from_ref, eps)
+    finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth_ref) & (z > eps)
+    sampled = _sample(depth_src[:, None], u, v, finite)[:, 0]  # (B, h, w)
+    ones = torch.ones_like(u)
+    rays = torch.stack((u, v, ones), -1).reshape(B, h * w, 3) @ torch.linalg.inv(intrinsics_src).transpose(-1, -2)
+    points_src = rays * sampled.reshape(B, h * w, 1)
+    points_ref = transform_points(torch.linalg.inv(src_from_ref), points_src)
+    cam = points_ref @ intrinsics_ref.transpose(-1, -2)
+    depth = points_ref[..., 2].reshape(B, h, w)
+    depth = torch.where(sampled > 0, depth, torch.zeros_like(depth))
+    u_back = (cam[..., 0] / cam[..., 2]).reshape(B, h, w)
+    v_back = (cam[..., 1] / cam[..., 2]).reshape(B, h, w)
+    return depth, u_back, v_back
+
+
+def _sample(image: Tensor, u: Tensor, v: Tensor, finite: Tensor) -> Tensor:
+    """``image`` ``(B, C, Hs, Ws)`` sampled bilinearly at pixel coordinates ``u, v`` ``(B, h, w)`` (pixel centres
+    at integers; 0 outside the image and where ``finite`` is False)."""
+    Hs, Ws = image.shape[-2:]
+    grid = torch.stack((2.0 * u / (Ws - 1) - 1.0, 2.0 * v / (Hs - 1) - 1.0), dim=-1)
+    # Non-finite coordinates would poison grid_sample (and its gradient); park them outside the image.
+    grid = torch.where(finite[..., None], grid, torch.full_like(grid, -2.0))
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
 def _inverse_warp(
     src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor,
     eps: float = 1e-6, rays: Tensor | None = None,
@@ -175,10 +232,4 @@ def _inverse_warp(
     u, v, z = pixel_coordinates_in_source(depth, intrinsics_ref, intrinsics_src, src_from_ref, eps, rays)
     finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])
     valid = visible_in_source(u, v, z, depth, (Hs, Ws), eps, finite)
-    gx = 2.0 * u / (Ws - 1) - 1.0
-    gy = 2.0 * v / (Hs - 1) - 1.0
-    grid = torch.stack((gx, gy), dim=-1)
-    # Non-finite coordinates would poison grid_sample (and its gradient); park them outside the image.
-    grid = torch.where(finite[..., None], grid, torch.full_like(grid, -2.0))
-    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    return warped, valid[:, None].to(src_image.dtype)
+    return _sample(src_image, u, v, finite), valid[:, None].to(src_image.dtype)

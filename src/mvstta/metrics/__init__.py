@@ -1,4 +1,4 @@
-"""Depth metrics."""
+"""Depth metrics; point-cloud metrics in :mod:`mvstta.metrics.pointcloud` (they need scipy)."""
 
 from .depth import DepthMetricAccumulator, depth_metrics
 

@@ -1,0 +1,111 @@
+"""What ``mvstta eval`` writes per sample: the public per-scene layout (:mod:`mvstta.data.outputs`) and its
+pictures in ``OUT/<scene>/vis`` (inside the scene folder, so that the public fusion script, which takes every
+folder of OUT for a scene, reads only scenes)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..adapters.base import auto_adapter
+from ..data.io import Camera, write_image
+from ..data.outputs import CAMS, CONFIDENCE, DEPTH, GT, IMAGES, PAIR, ViewOutput, write_scene_pairs, write_view
+from ..geometry.cameras import resize_images
+from ..models._common import photometric_confidence
+from ..models.registry import get_backbone
+from ._common import ground_truth
+from ._figures import depth_rgb, error_rgb
+
+VIS = "vis"
+#: the per-sample files under OUT and what fusion made of them (what --overwrite removes)
+PER_SAMPLE = (f"*/{DEPTH}/*.pfm", f"*/{CONFIDENCE}/*.pfm", f"*/{CAMS}/*_cam.txt", f"*/{IMAGES}/*.jpg",
+              f"*/{GT}/*.pfm", f"*/{PAIR}", f"*/{VIS}/*.png", "*.ply", "fusion.json")
+NO_CONFIDENCE = ("the model's output has neither 'photometric_confidence' nor 'prob_volume': no confidence maps "
+                 "are written, and fusion needs --min-confidence 0")
+
+
+def confidence_of(pred: dict, size: tuple[int, int]) -> Tensor | None:
+    """The confidence ``(B, h, w)`` of the returned prediction at the depth map's ``size``: the model's
+    ``photometric_confidence``, else the probability mass around the expected hypothesis of its ``prob_volume``
+    (the public MVSNet's); ``None`` where it has neither."""
+    conf = pred.get("photometric_confidence")
+    if conf is None and isinstance(pred.get("prob_volume"), Tensor) and pred["prob_volume"].dim() == 4:
+        conf = photometric_confidence(pred["prob_volume"].detach())
+    if conf is None:
+        return None
+    conf = conf.detach().float()
+    if conf.dim() == 4 and conf.shape[1] == 1:
+        conf = conf[:, 0]
+    if tuple(conf.shape[-2:]) != size:
+        conf = F.interpolate(conf[:, None], size=size, mode="nearest")[:, 0]
+    return conf
+
+
+def view_output(pred: dict, batch: dict, backbone: str, view: int) -> ViewOutput:
+    """The returned prediction of a one-sample ``batch`` as the layout's view: its depth and confidence, the depth
+    map's camera (K at its resolution, from the cameras the model was given), the reference image at its size, and
+    the ground truth there (0 where none) where the batch has it."""
+    depth = pred["depth"].detach()[0].float()
+    size = tuple(depth.shape)
+    proj = batch["proj_matrices"]
+    adapter = get_backbone(backbone).adapter() or auto_adapter(proj)
+    target = adapter.photo_targets({**pred, "depth": pred["depth"].detach()}, proj)[0]
+    K, E = target.intrinsics[0, 0].double().cpu().numpy(), target.extrinsics[0, 0].double().cpu().numpy()
+    hyp = batch["depth_values"][0].double().cpu()
+    hyp = hyp.reshape(hyp.shape[0], -1)[:, 0] if hyp.dim() > 1 else hyp
+    camera = Camera(E, K, float(hyp[0]), float((hyp[-1] - hyp[0]) / max(len(hyp) - 1, 1)), len(hyp), float(hyp[-1]))
+    image = resize_images(batch["imgs"][:, 0].float(), size)[0].permute(1, 2, 0).cpu().numpy()
+    conf = confidence_of(pred, size)
+    gt_at = None
+    if "depth" in batch:
+        gt, mask = ground_truth(batch)
+        gt_at = _at(gt[0].float(), size)
+        valid = _at(mask[0].float(), size) > 0.5
+        gt_at = torch.where(valid, gt_at, torch.zeros_like(gt_at)).cpu().numpy()
+    return ViewOutput(view, depth.cpu().numpy(), None if conf is None else conf[0].cpu().numpy(), camera,
+                      np.clip(image, 0, 1), gt_at)
+
+
+def write_sample(out: Path, row: dict, pred: dict, batch: dict, backbone: str) -> bool:
+    """The sample's view in ``OUT/<scene>/`` (:func:`view_output`) and its pictures in ``OUT/<scene>/vis``;
+    returns whether a confidence was written."""
+    view = view_output(pred, batch, backbone, int(row["ref_view"]))
+    write_view(out / row["scene"], view)
+    gt, mask = ground_truth(batch)
+    _write_pictures(out, row, view.depth, gt[0].float().cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+    return view.confidence is not None
+
+
+def _at(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """``(h, w)`` ``x`` at ``size`` by nearest neighbour."""
+    return x if tuple(x.shape) == size else F.interpolate(x[None, None], size=size, mode="nearest")[0, 0]
+
+
+def warn_without_confidence() -> None:
+    warnings.warn(NO_CONFIDENCE, stacklevel=2)
+
+
+def write_pairs(out: Path, ds, rows: list[dict]) -> None:
+    """Each scene's ``pair.txt``: the reference views written, each with the dataset's source views among them."""
+    scenes: dict[str, list[int]] = {}
+    for r in rows:
+        if "error" not in r and (out / r["scene"] / DEPTH / f"{int(r['ref_view']):08d}.pfm").is_file():
+            scenes.setdefault(r["scene"], []).append(int(r["ref_view"]))
+    for scene, views in scenes.items():
+        write_scene_pairs(out / scene, ds.pairs(scene), views)
+
+
+def _write_pictures(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> None:
+    folder, name = out / row["scene"] / VIS, f"{row['ref_view']:08d}"
+    g = gt[valid] if valid.any() else depth.reshape(-1)
+    lo, hi = float(g.min()), float(g.max())
+    if depth.shape != gt.shape:
+        depth = F.interpolate(torch.from_numpy(depth)[None, None], size=gt.shape, mode="nearest")[0, 0].numpy()
+    folder.mkdir(parents=True, exist_ok=True)
+    write_image(folder / f"{name}_depth.png", depth_rgb(depth, lo, hi))
+    write_image(folder / f"{name}_error.png", error_rgb(depth, gt, valid))

@@ -1,0 +1,186 @@
+"""``mvstta fuse``: the depth maps ``mvstta eval`` wrote (the public per-scene layout) fused into one PLY per scene,
+scored against the ground truth where the layout has it."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import warnings
+from pathlib import Path
+
+from .._progress import Progress
+from ..data.outputs import DEPTH, PAIR
+from ..fusion import FusionOptions, fuse_scene, ground_truth_cloud, ply_name, warn_if_empty, write_ply
+from ._common import CLIError, write_json
+
+#: metric distances, as shares of the scene's median ground-truth depth, where not given
+F_THRESHOLD_SHARE, MAX_DIST_SHARE = 0.01, 0.1
+RESULT = "fusion.json"
+
+
+def add_fusion_options(p: argparse.ArgumentParser) -> None:
+    """The filter's and the metrics' options (``mvstta fuse`` and ``mvstta eval --fuse``)."""
+    d = FusionOptions()
+    g = p.add_argument_group("fusion (the public code's defaults)")
+    g.add_argument("--fusion", choices=("standard", "dynamic"), default=d.method,
+                   help="standard: CasMVSNet's filter_depth; dynamic: the dynamic consistency of later public code")
+    g.add_argument("--min-confidence", type=float, default=d.min_confidence,
+                   help=f"keep pixels with confidence above this (default {d.min_confidence}; 0: every pixel)")
+    g.add_argument("--min-views", type=int, default=d.min_views,
+                   help=f"standard: agreeing source views needed (default {d.min_views})")
+    g.add_argument("--pixel-error", type=float, default=d.max_pixel_error,
+                   help=f"standard: reprojection error below this, in pixels (default {d.max_pixel_error})")
+    g.add_argument("--depth-error", type=float, default=d.max_depth_error,
+                   help=f"standard: relative depth error below this (default {d.max_depth_error})")
+    g.add_argument("--dist-base", type=float, default=d.dist_base,
+                   help=f"dynamic: pixels allowed per level (default {d.dist_base})")
+    g.add_argument("--rel-diff-base", type=float, default=d.rel_diff_base,
+                   help="dynamic: relative depth allowed per level (default 1/1300)")
+    g.add_argument("--f-threshold", type=float, default=None,
+                   help="distance of precision, recall and F-score, in scene units (default: "
+                        f"{F_THRESHOLD_SHARE:g} of the scene's median ground-truth depth)")
+    g.add_argument("--max-dist", type=float, default=None,
+                   help="distances from this on are left out of accuracy and completeness (default: "
+                        f"{MAX_DIST_SHARE:g} of the scene's median ground-truth depth)")
+    g.add_argument("--density", type=float, default=None,
+                   help="reduce both clouds to this point spacing before scoring (default: not reduced)")
+
+
+def fusion_options(args: argparse.Namespace) -> FusionOptions:
+    try:
+        return FusionOptions(method=args.fusion, min_confidence=args.min_confidence, min_views=args.min_views,
+                             max_pixel_error=args.pixel_error, max_depth_error=args.depth_error,
+                             dist_base=args.dist_base, rel_diff_base=args.rel_diff_base)
+    except ValueError as e:
+        raise CLIError(f"fusion options: {e}") from None
+
+
+def add_fuse_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fuse", help="fuse eval's depth maps into point clouds (PLY)",
+                       description="Filter the depth maps in OUT (the per-scene layout mvstta eval writes) by "
+                                   "confidence and geometric consistency with each view's source views, and write "
+                                   "one PLY per scene to OUT (mvsnetNNN_l3.ply for a DTU scanN, else SCENE.ply). "
+                                   f"Scores each cloud where the layout has ground truth; results in OUT/{RESULT}.")
+    p.add_argument("out", help="the eval output folder")
+    p.add_argument("--scenes", nargs="+", default=None, help="the scenes to fuse (default: every scene folder)")
+    add_fusion_options(p)
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
+    p.set_defaults(func=run_fuse)
+
+
+def scene_folders(out: Path, scenes: list[str] | None = None) -> list[Path]:
+    """The scene folders of an eval output (those with ``pair.txt`` and depth maps), or the ``scenes`` named."""
+    if scenes is not None:
+        missing = [s for s in scenes if not (out / s / PAIR).is_file()]
+        if missing:
+            raise CLIError(f"--scenes {missing}: no {PAIR} in {', '.join(str(out / s) for s in missing)}")
+        return [out / s for s in scenes]
+    found = sorted(p for p in out.iterdir() if (p / PAIR).is_file() and (p / DEPTH).is_dir()) if out.is_dir() else []
+    if not found:
+        raise CLIError(f"{out} holds no scene folder with {PAIR} and {DEPTH}/ (write them with mvstta eval)")
+    return found
+
+
+def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, scenes: list[str] | None = None,
+                 quiet: bool = False) -> dict:
+    """Fuse every scene folder of ``out`` (or ``scenes``), write the PLYs and ``out/fusion.json`` (with the metric
+    options of ``args``); returns its content."""
+    from ..metrics.pointcloud import cloud_metrics
+
+    folders = scene_folders(out, scenes)
+    results = {}
+    for folder in folders:
+        cloud = fuse_scene(folder, options, progress=_progress(f"fuse {folder.name}", enabled=not quiet))
+        row = {"points": len(cloud.points), "views": len(cloud.views), "seconds": cloud.seconds,
+               "seconds_per_view": cloud.seconds / max(len(cloud.views), 1), "per_view": cloud.views}
+        if warn_if_empty(cloud, folder.name, options):
+            write_ply(out / ply_name(folder.name), cloud.points, cloud.colors)
+            row["ply"] = ply_name(folder.name)
+            gt = ground_truth_cloud(folder, list(cloud.views))
+            if gt is not None and len(gt):
+                row["metrics"] = scene_metrics(cloud.points, gt, folder, args, cloud_metrics)
+            row["picture"] = str(draw_cloud(folder, cloud, gt, row.get("metrics")).relative_to(out))
+        results[folder.name] = row
+        if not quiet:
+            m = row.get("metrics")
+            print(f"{folder.name}: {row['points']} points from {row['views']} views in {row['seconds']:.1f} s"
+                  + (f"; accuracy {m['accuracy']:.4g}, completeness {m['completeness']:.4g}, F-score "
+                     f"{m['fscore']:.1f} % at {m['threshold']:.4g}" if m else ""))
+    summary = {}
+    scored = [r["metrics"] for r in results.values() if "metrics" in r]
+    if scored:
+        summary = {k: statistics.fmean(m[k] for m in scored) for k in ("accuracy", "completeness", "overall",
+                                                                       "precision", "recall", "fscore")}
+    result = {"options": options.to_dict(), "scenes": results, "summary": summary}
+    write_json(out / RESULT, result)
+    return result
+
+
+def draw_cloud(folder: Path, cloud, gt, metrics: dict | None) -> Path:
+    """``<scene>/vis/cloud.png``: the fused cloud seen from its first reference view, in its colours and, where
+    there is ground truth, coloured by each point's distance to it (black 0, white-hot 2x the F-score's
+    threshold and more)."""
+    import numpy as np
+
+    from ..data.io import read_cam, read_pfm, write_image
+    from ..data.outputs import view_paths
+    from ._figures import ERROR_BACKGROUND, cloud_rgb, error_colors, labelled_grid
+
+    first = next(iter(cloud.views))
+    cam = read_cam(view_paths(folder, first)["cam"])
+    size = read_pfm(view_paths(folder, first)["depth"]).shape
+    tiles = [(f"fused: {len(cloud.points)} points", cloud_rgb(cloud.points, cloud.colors / 255.0, cam.intrinsic,
+                                                             cam.extrinsic, size))]
+    if metrics is not None:
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(gt).query(cloud.points)
+        tiles.append((f"error, F {metrics['fscore']:.0f} %", cloud_rgb(
+            cloud.points, error_colors(distance, 2 * metrics["threshold"]), cam.intrinsic, cam.extrinsic, size,
+            ERROR_BACKGROUND)))
+    path = folder / "vis" / "cloud.png"
+    path.parent.mkdir(exist_ok=True)
+    write_image(path, labelled_grid(tiles, columns=len(tiles)).astype(np.float64) / 255.0)
+    return path
+
+
+def _progress(desc: str, enabled: bool):
+    """A ``(done, total)`` callback drawing a progress line (made at the first call, when the total is known)."""
+    bars: list[Progress] = []
+
+    def update(done: int, total: int) -> None:
+        if not bars:
+            bars.append(Progress(total, desc, enabled=enabled, every=10))
+        bars[0].update(done)
+
+    return update
+
+
+def scene_metrics(points, gt, folder: Path, args: argparse.Namespace, cloud_metrics) -> dict:
+    """The cloud's metrics against ``gt``, with the distances of ``args`` or the defaults relative to the scene's
+    median ground-truth depth (recorded beside them)."""
+    import numpy as np
+
+    from ..data.io import read_cam
+
+    depths = []
+    for cam in sorted((folder / "cams").glob("*_cam.txt")):
+        E = read_cam(cam).extrinsic
+        depths.append(np.median((gt @ E[:3, :3].T + E[:3, 3])[:, 2]))
+    scale = float(np.median(depths)) if depths else 1.0
+    threshold = args.f_threshold if args.f_threshold is not None else F_THRESHOLD_SHARE * scale
+    max_dist = args.max_dist if args.max_dist is not None else MAX_DIST_SHARE * scale
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m = cloud_metrics(points, gt, threshold, max_dist=max_dist, density=args.density)
+    return {**m, "threshold": threshold, "max_dist": max_dist, "density": args.density}
+
+
+def run_fuse(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if not out.is_dir():
+        raise CLIError(f"eval output folder not found: {out}")
+    options = fusion_options(args)
+    print(f"fusion: {options.describe()}")
+    fuse_outputs(out, options, args, args.scenes)
+    return 0
