@@ -124,9 +124,22 @@ def test_invalid_counts_are_refused_by_the_parser(data, ckpt, tmp_path, capsys, 
 
 
 def test_resume_cleans_orphans_and_keeps_a_cut_log_readable(data, tmp_path):  # noqa: F811
+    """A checkpoint written before the log was stored in it: the history comes from log.csv, whose cut-short
+    row is reported."""
+    import signal
+
+    import torch
+
+    from mvstta.models.registry import read_checkpoint
+
+    from ._faults import run_faulty
+
     out = tmp_path / "t"
-    args = ["train", "--data", data / "train", "--out", out, "--save-every", "2", *TRAIN]
-    assert run(*args, "--iters", "4") == 0
+    args = ["train", "--data", data / "train", "--out", out, "--save-every", "2", "--iters", "4", *TRAIN]
+    assert run_faulty("kill", "last.pt", 2, *args).returncode == -signal.SIGKILL  # last.pt and log.csv at step 2
+    state = read_checkpoint(out / "last.pt")
+    del state["log"]
+    torch.save(state, out / "last.pt")
     orphans = [out / "last.pt.abc123.tmp", out / "config.json.tmp", out / "log.csv.tmp"]
     for p in orphans:
         p.write_bytes(b"half")
@@ -135,11 +148,11 @@ def test_resume_cleans_orphans_and_keeps_a_cut_log_readable(data, tmp_path):  # 
     log = out / "log.csv"
     text = log.read_text()
     log.write_text(text[: text.rindex("\n", 0, len(text) - 1) + 5])  # the last row cut short
-    with pytest.warns(UserWarning, match=r"lacks steps 4\.\.4 \(1 of 4\)"):
-        assert run(*args, "--iters", "6") == 0
+    with pytest.warns(UserWarning, match=r"lacks steps 2\.\.2 \(1 of 2\)"):
+        assert run(*args) == 0
     assert not any(p.exists() for p in orphans) and keep.exists()
     steps = [int(r.split(",")[0]) for r in log.read_text().splitlines()[1:]]
-    assert steps == [1, 2, 3, 5, 6]  # the readable history kept, the lost row reported
+    assert steps == [1, 3, 4]  # the readable history kept, the lost row reported
 
 
 def test_dtu_trees_get_the_papers_views_and_the_public_interval_scale(tmp_path, capsys):  # noqa: F811

@@ -350,3 +350,20 @@ def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
     # one step's candidate and its 2 retries, each rejected; not 5 x 3
     assert info["rejected"] == 3 and info["steps"] == 0 and info["skipped"] == 5
     assert info["loss"] == pytest.approx([before])  # no step taken: the loss of the prediction, the plain model
+
+
+def test_backtracking_follows_the_configured_factor_and_count():
+    """Each try of a step is the last one's size times backtrack_factor, backtracks times at most."""
+    import math
+
+    from mvstta._guard import Guard
+
+    assert list(Guard.of(TTAConfig(backtracks=2, backtrack_factor=0.3)).scales()) == pytest.approx([1, 0.3, 0.09])
+    assert Guard.of(TTAConfig(guard=False)) is None
+    model, scene = _toy(init=0.97)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        info = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.01, backtrack_factor=0.3), scene)["tta"]
+    powers = [round(math.log(s, 0.3), 9) for s in info["step_scales"]]
+    assert info["steps"] == 3 and any(p > 0 for p in powers)  # some steps were backtracked
+    assert all(p == int(p) and 0 <= p <= 6 for p in powers)  # each a power of 0.3 (not of 0.5), at most 6 tries

@@ -145,7 +145,7 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
                           split=getattr(args, "split", None))
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
-    if need_gt and "depth" not in ds[0]:
+    if need_gt and not ds.has_ground_truth:
         raise CLIError(f"{root}: this command needs ground-truth depth, and the dataset has none")
     return ds
 
@@ -230,12 +230,15 @@ def rng_state() -> dict:
 
 
 def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any], start: int, desc: str,
-                  train_step: Callable[[dict], dict[str, float]], save_last: Callable[[int], None],
-                  shown: Callable[[dict[str, float]], dict[str, float]], every: int = 25) -> None:
+                  train_step: Callable[[dict], dict[str, float]], save_last: Callable[[int, list[dict]], None],
+                  shown: Callable[[dict[str, float]], dict[str, float]], every: int = 25,
+                  history: list[dict] | None = None) -> None:
     """The resumable loop of ``train`` and ``meta-train``: iterations ``start .. args.iters`` over epoch-wise
     permutations of ``ds`` fixed by ``args.seed``; ``train_step(batch) -> logs``; every ``args.save_every``
-    iterations (and at the end) ``save_last(iterations done)`` and ``out/log.csv`` (the logs of every
-    iteration, kept across resumes).
+    iterations (and at the end) ``save_last(iterations done, log)`` and ``out/log.csv``, the logs of every
+    iteration. ``save_last`` stores the log in the checkpoint, so that the log and the state it belongs to are
+    written in one atomic step; ``history`` is the log of the checkpoint resumed from (``None``: none stored,
+    ``out/log.csv`` is read instead).
 
     Under torchrun, ``args.batch_size`` is the global batch: each of the ``n`` processes takes its consecutive
     ``batch_size / n`` samples of the same global batch (so a run continues identically with another ``n``),
@@ -252,7 +255,7 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
         if n > 1:
             print(f"{n} processes: global batch {args.batch_size} = {per_rank} per process x {n}")
     device = device_of(args.device)
-    rows: list[dict] = []
+    rows = earlier_log(out, start, history) if main else []
     bar = Progress(args.iters, desc, start=start, every=every, enabled=main)
     t0 = time.perf_counter()
     for step in range(start, args.iters):
@@ -263,26 +266,40 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
                      "elapsed": time.perf_counter() - t0})
         bar.update(step + 1, **shown(logs))
         if main and ((step + 1) % args.save_every == 0 or step + 1 == args.iters):
-            save_last(step + 1)
-            _write_log(out, rows, start)
+            save_last(step + 1, rows)
+            _write_log(out, rows)
 
 
-def _write_log(out: Path, rows: list[dict], resumed_step: int) -> None:
-    """``out/log.csv``: the rows of the run so far (those of an earlier run up to ``resumed_step`` kept),
-    written atomically."""
-    path = out / "log.csv"
-    keep = _read_log(path, resumed_step) if path.is_file() and resumed_step > 0 else []
-    fields = list(rows[0]) if rows else (list(keep[0]) if keep else ["step"])
+def earlier_log(out: Path, start: int, history: list[dict] | None) -> list[dict]:
+    """The log rows of the iterations before ``start``: the resumed checkpoint's, else (a checkpoint written
+    before it stored them) those of ``out/log.csv``; a warning says which steps the history lacks."""
+    if start == 0:
+        return []
+    if history is not None:
+        rows = [dict(r) for r in history if int(r["step"]) <= start]
+    else:
+        rows = _read_log(out / "log.csv", start) if (out / "log.csv").is_file() else []
+    have = {int(r["step"]) for r in rows}
+    missing = [k for k in range(1, start + 1) if k not in have]
+    if missing:
+        warnings.warn(f"{out / 'log.csv'}: the training history lacks steps {missing[0]}..{missing[-1]} "
+                      f"({len(missing)} of {start}); the rest is kept", stacklevel=3)
+    return rows
+
+
+def _write_log(out: Path, rows: list[dict]) -> None:
+    """``out/log.csv``: every row of the run so far, written atomically."""
+    fields = list(dict.fromkeys(k for r in rows for k in r)) or ["step"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
-    w.writerows(keep + rows)
-    write_text_atomic(path, buf.getvalue())
+    w.writerows(rows)
+    write_text_atomic(out / "log.csv", buf.getvalue())
 
 
 def _read_log(path: Path, upto: int) -> list[dict]:
     """The rows of ``path`` with ``step <= upto``; rows that cannot be read (a log cut short by an older
-    version's non-atomic write) are dropped with a warning that says which steps the history lacks."""
+    version's non-atomic write) are dropped (:func:`earlier_log` says which steps are missing)."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     keep = []
@@ -292,9 +309,4 @@ def _read_log(path: Path, upto: int) -> list[dict]:
                 keep.append(r)
         except (KeyError, TypeError, ValueError):
             continue
-    have = {int(r["step"]) for r in keep}
-    missing = [k for k in range(1, upto + 1) if k not in have]
-    if missing:
-        warnings.warn(f"{path}: the training history lacks steps {missing[0]}..{missing[-1]} ({len(missing)} of "
-                      f"{upto}); the rest is kept", stacklevel=3)
     return keep

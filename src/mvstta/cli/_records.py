@@ -73,10 +73,17 @@ class SampleRecord:
             except json.JSONDecodeError:
                 raise CLIError(f"{self.path}, line {k + 1}: not a JSON record; use --overwrite to start anew") from None
             if k == 0:
-                if entry.get("header") != json.loads(json.dumps(header)):
-                    raise CLIError(f"{self.path} was made with other settings; use --overwrite to start anew or "
-                                   "another --out")
+                if not isinstance(entry, dict) or "header" not in entry:
+                    raise CLIError(f"{self.path}, line 1: not the record's header; use --overwrite to start anew")
+                given = json.loads(json.dumps(header))
+                if entry["header"] != given:
+                    raise CLIError(f"{self.path} was made with other settings: {differences(entry['header'], given)} "
+                                   "(recorded -> given); use --overwrite to start anew or another --out")
             else:
+                if not (isinstance(entry, dict) and "header" not in entry and isinstance(entry.get("scene"), str)
+                        and isinstance(entry.get("ref_view"), int)):
+                    raise CLIError(f"{self.path}, line {k + 1}: not a sample's record (a JSON object with 'scene' "
+                                   "and 'ref_view'); use --overwrite to start anew")
                 self.done[(entry["scene"], int(entry["ref_view"]))] = entry
             good += len(line.encode()) + 1
         if not complete:
@@ -92,6 +99,77 @@ class SampleRecord:
             os.fsync(f.fileno())
 
     def add(self, row: dict[str, Any]) -> None:
-        """Record one finished (or failed) sample."""
+        """Record one finished (or failed) sample; a later row of the same sample replaces an earlier one."""
         self._append(row)
         self.done[(row["scene"], int(row["ref_view"]))] = row
+
+    @property
+    def finished(self) -> set[tuple[str, int]]:
+        """The samples with a result; a failed sample is not one (a resumed run tries it again)."""
+        return {k for k, row in self.done.items() if "error" not in row}
+
+
+def differences(recorded: Any, given: Any, where: str = "") -> str:
+    """The entries in which two nested settings dicts differ, as ``name: recorded -> given``."""
+    if isinstance(recorded, dict) and isinstance(given, dict):
+        parts = [differences(recorded.get(k), given.get(k), f"{where}{k}" if not where else f"{where}.{k}")
+                 for k in sorted(set(recorded) | set(given), key=str) if recorded.get(k) != given.get(k)]
+        return "; ".join(p for p in parts if p)
+    return f"{where.removeprefix('settings.')}: {recorded!r} -> {given!r}"
+
+
+class OutputLock:
+    """``OUT/.mvstta.lock`` for the duration of a run, so that two runs never write one folder: it holds the
+    process id and host of its owner; a lock whose owner on this host is no longer running is stale and taken
+    over. Released on any exit of the ``with`` block (a killed run leaves a stale lock, which the next run takes).
+    """
+
+    NAME = ".mvstta.lock"
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / self.NAME
+        self.held = False
+
+    def __enter__(self) -> OutputLock:
+        import socket
+
+        mine = f"{os.getpid()} {socket.gethostname()}"
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                owner = self._owner()
+                if owner is not None:
+                    raise CLIError(f"{self.path.parent} is being written by another mvstta run ({owner}); wait for "
+                                   f"it, or remove {self.path} if that run is gone") from None
+                self.path.unlink(missing_ok=True)  # stale: its owner is not running
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(mine)
+            self.held = True
+            return self
+        raise CLIError(f"cannot take {self.path}")
+
+    def _owner(self) -> str | None:
+        """The live owner of the lock (``"pid P on host H"``), or ``None`` when it is stale."""
+        import socket
+
+        try:
+            pid_text, _, host = self.path.read_text().partition(" ")
+            pid = int(pid_text)
+        except (OSError, ValueError):
+            return None
+        if host.strip() != socket.gethostname():
+            return f"pid {pid} on host {host.strip()}"  # another host: cannot tell, so it counts as live
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return None
+        except PermissionError:
+            pass
+        return f"pid {pid}"
+
+    def __exit__(self, *exc: object) -> None:
+        if self.held:
+            self.path.unlink(missing_ok=True)
+            self.held = False

@@ -9,11 +9,12 @@ import math
 import statistics
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import torch
 
-from .._checkpoint import ForeignCheckpoint
+from .._checkpoint import ForeignCheckpoint, weights_hash
 from .._progress import Progress
 from ..config import RUNTIME_OPTIONS, TTAConfig
 from ..metrics import depth_metrics
@@ -39,7 +40,7 @@ from ._common import (
     write_text_atomic,
 )
 from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
-from ._records import SampleRecord, check_writable
+from ._records import OutputLock, SampleRecord, check_writable
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
 #: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
@@ -148,12 +149,19 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
 
 def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict. ``config``: the
-    adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates)."""
+    adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates).
+    The output folder is locked for the run (:class:`~mvstta.cli._records.OutputLock`, rank 0 under torchrun)."""
+    if _dist.is_main():
+        check_writable(Path(args.out))
+        with OutputLock(Path(args.out)):
+            return _evaluate(args, quiet, config)
+    return _evaluate(args, quiet, config)
+
+
+def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -> dict:
     device = device_of(args.device)
     out = Path(args.out)
     main = _dist.is_main()  # under torchrun, rank 0 writes the record and the summaries
-    if main:
-        check_writable(out)
     if args.resume and args.overwrite:
         raise CLIError("--resume continues the eval in --out, --overwrite starts anew: give one of them")
     model, ckpt = _load(args, device)
@@ -181,13 +189,13 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
             raise CLIError(f"--refs {args.refs}: no scene of {args.data} has these reference views")
     if args.max_samples is not None:
         order = order[: args.max_samples]
-    settings = {k: v for k, v in vars(args).items() if k not in _NOT_SETTINGS}
+    settings = record_settings(args, ckpt, model)
     record = None
     if main:
         record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
                               overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
                               per_sample=PER_SAMPLE)
-    done = _dist.broadcast(set(record.done) if record else None)
+    done = _dist.broadcast(record.finished if record else None)
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -225,6 +233,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     summary["seconds_per_sample"] = statistics.fmean(s["seconds"] for s in samples)
     summary["samples"] = len(valid)
     summary["failed"] = len(errors)
+    summary["without_ground_truth"] = len(samples) - len(valid)
     try:
         import resource
 
@@ -246,6 +255,18 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     write_text_atomic(out / "metrics.csv", buf.getvalue())
     write_json(out / "metrics.json", result)  # last: its presence means a finished run
     return result
+
+
+def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:
+    """What a resumed eval must share with the record it continues: the options that change a result, with the
+    paths made absolute (``--data ./d`` and ``--data d`` are one folder) and the weights' hash (a checkpoint file
+    replaced by another model is another run)."""
+    settings = {k: v for k, v in vars(args).items() if k not in _NOT_SETTINGS}
+    for key in ("data", "out", "checkpoint"):
+        if settings.get(key) is not None and Path(settings[key]).exists():
+            settings[key] = str(Path(settings[key]).resolve())
+    settings["weights_sha256"] = ckpt.get("model_sha256") or weights_hash(model.state_dict())
+    return settings
 
 
 def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Module, dict]:
@@ -331,12 +352,16 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
     print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
     print(f"wrote {Path(args.out) / 'metrics.json'}")
+    blind = [r for r in res["samples"] if r["rel"] != r["rel"]]
+    if blind:
+        warnings.warn(f"{len(blind)} sample(s) have no valid ground-truth pixel and are left out of the summary "
+                      f"(the first: {blind[0]['scene']} view {blind[0]['ref_view']})", stacklevel=2)
     if options is not None:
         print(f"fusion: {options.describe()}")
         fuse_outputs(Path(args.out), options, args)
     if res["errors"]:
         return fail(f"{len(res['errors'])} sample(s) failed and are left out of the summary (listed under "
-                    f"'errors' in {Path(args.out) / 'metrics.json'})", code=1)
+                    f"'errors' in {Path(args.out) / 'metrics.json'}); --resume tries them again", code=1)
     return 0
 
 

@@ -25,6 +25,7 @@ from ._common import (
     rng_state,
     training_loop,
 )
+from ._records import OutputLock, check_writable
 
 LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
           "cross-entropy": HypothesisCrossEntropyLoss}
@@ -98,7 +99,43 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_meta)
 
 
+def _keep_schedule(sched, milestones: list[int], start: int, saved_iters: int | None, iters: int, out: Path) -> None:
+    """A run resumed with another ``--iters``: its learning-rate milestones (60 % and 80 % of ``--iters``) become
+    the new ones when no decay has happened before ``start`` under either (the run is then the one a fresh run
+    with the new ``--iters`` makes); otherwise the change is refused."""
+    if saved_iters is None or saved_iters == iters:
+        return
+    old = sorted(sched.milestones)
+    if start >= min(old[0], milestones[0]):
+        raise CLIError(f"{out / 'last.pt'} was trained for --iters {saved_iters}: its learning rate already "
+                       f"followed milestones {old} (60 % and 80 % of --iters) up to iteration {start}, which "
+                       f"--iters {iters} would put at {milestones}; finish with --iters {saved_iters}, or use "
+                       "another --out")
+    from collections import Counter
+
+    sched.milestones = Counter(milestones)
+    if _dist.is_main():
+        print(f"--iters {iters} (was {saved_iters}): the learning rate will halve at iterations {milestones}")
+
+
 def run_train(args: argparse.Namespace) -> int:
+    return _locked(Path(args.out), _train, args)
+
+
+def run_meta(args: argparse.Namespace) -> int:
+    return _locked(Path(args.out), _meta, args)
+
+
+def _locked(out: Path, run, args: argparse.Namespace) -> int:
+    """``run(args)`` with ``out`` locked for it (rank 0 under torchrun: the one that writes)."""
+    if not _dist.is_main():
+        return run(args)
+    check_writable(out)
+    with OutputLock(out):
+        return run(args)
+
+
+def _train(args: argparse.Namespace) -> int:
     backbone = check_backbone(args.backbone)
     device = device_of(args.device)
     out = Path(args.out)
@@ -123,6 +160,7 @@ def run_train(args: argparse.Namespace) -> int:
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"]["torch"])
         start = int(state["step"])
+        _keep_schedule(sched, milestones, start, state["config"].get("iters"), args.iters, out)
         if _dist.is_main():
             print(f"resuming {out / 'last.pt'} at iteration {start}/{args.iters}")
 
@@ -140,19 +178,19 @@ def run_train(args: argparse.Namespace) -> int:
         sched.step()
         return {"loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"]}
 
-    def save_last(done: int) -> None:
+    def save_last(done: int, log: list[dict]) -> None:
         save_checkpoint(out / "last.pt", model, backbone, config, optimizer=opt.state_dict(),
-                        scheduler=sched.state_dict(), step=done, rng=rng_state())
+                        scheduler=sched.state_dict(), step=done, rng=rng_state(), log=log)
 
     training_loop(args, ds, out, config, start, f"train {backbone}", train_step, save_last,
-                  lambda logs: {"loss": logs["loss"]})
+                  lambda logs: {"loss": logs["loss"]}, history=state.get("log") if state else None)
     if _dist.is_main():
         save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
         print(f"wrote {out / 'model.pt'}")
     return 0
 
 
-def run_meta(args: argparse.Namespace) -> int:
+def _meta(args: argparse.Namespace) -> int:
     device = device_of(args.device)
     out = Path(args.out)
     try:
@@ -204,12 +242,12 @@ def run_meta(args: argparse.Namespace) -> int:
         if _dist.is_main():
             print(f"resuming {out / 'last.pt'} at meta-iteration {start}/{args.iters}")
 
-    def save_last(done: int) -> None:
-        trainer.save(out / "last.pt", backbone=backbone, config=config, iteration=done, rng=rng_state())
+    def save_last(done: int, log: list[dict]) -> None:
+        trainer.save(out / "last.pt", backbone=backbone, config=config, iteration=done, rng=rng_state(), log=log)
 
     training_loop(args, ds, out, config, start, f"meta-train {backbone}", trainer.step, save_last,
                   lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
-                  every=10)
+                  every=10, history=state.get("log") if state else None)
     tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
     if _dist.is_main():
         save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..geometry.cameras import proj_matrices_for, resize_images, scale_intrinsics, stage_factors
 from ._layouts import FileLayout, Sample
-from .io import Camera, read_cam, read_image, read_pfm
+from .io import Camera, MVSFormatError, read_cam, read_image, read_pfm
 
 __all__ = ["Item", "check_divisible", "crop", "pack", "read_ground_truth", "read_views", "resize"]
 
@@ -113,8 +113,8 @@ def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item)
         if raw is not None:
             _note_once(root, f"{root}: no full-resolution ground truth ({raw} and the like are absent); using "
                              f"{files.depth.split('/')[0]}/ brought to the image size by nearest neighbour")
-        gt = read_pfm(files.path(root, files.depth, sample))
-        gt = _nearest_resize(gt[..., 0] if gt.ndim == 3 else gt, hw)
+        path = files.path(root, files.depth, sample)
+        gt = _nearest_resize(_one_depth_map(read_pfm(path), hw, path), hw)
         mask_path = files.path(root, files.mask, sample) if files.mask else None
         mask_fit = lambda m, p: _nearest_resize(m, hw)  # noqa: E731
     mask = np.isfinite(gt) & (gt > 0)
@@ -127,10 +127,30 @@ def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item)
     return replace(item, depth=gt, mask=mask)
 
 
+#: the largest factor by which a ground-truth depth map may be smaller than its image (DTU's training depth maps
+#: are a quarter of the images)
+MAX_GT_FACTOR = 8
+
+
+def _one_depth_map(gt: np.ndarray, hw: tuple[int, int], path: Path) -> np.ndarray:
+    """``gt`` if it is a one-channel depth map of the image's shape or the same shape smaller by a factor of at most
+    :data:`MAX_GT_FACTOR`; an :class:`MVSFormatError` naming the file otherwise (a colour PFM, a map of another
+    aspect ratio, a map too small to be this image's)."""
+    if gt.ndim != 2:
+        raise MVSFormatError(path, f"a depth map must have one channel, got {gt.shape[2]} (a colour PFM)")
+    (gh, gw), (h, w) = gt.shape, hw
+    fy, fx = h / gh, w / gw
+    if abs(fy - fx) > 0.02 * max(fy, fx) + 1.0 / min(gh, gw) or max(fy, fx) > MAX_GT_FACTOR or min(fy, fx) < 1:
+        raise MVSFormatError(path, f"the depth map is {gw}x{gh} (WxH) but its image is {w}x{h}: ground truth must "
+                                   f"have the image's size, or that size divided by a factor of at most "
+                                   f"{MAX_GT_FACTOR}")
+    return gt
+
+
 def _raw(a: np.ndarray, step: int, hw: tuple[int, int], path: Path) -> np.ndarray:
     """Every ``step``-th pixel of a full-resolution map, centre-cropped to ``hw``."""
     if a.ndim == 3:
-        a = a[..., 0]
+        raise MVSFormatError(path, f"a depth map must have one channel, got {a.shape[2]} (a colour PFM)")
     a = a[::step, ::step]
     h, w = hw
     if a.shape[0] < h or a.shape[1] < w:

@@ -208,6 +208,11 @@ class MVSDataset(Dataset):
                     raise MVSFormatError(pair_path, f"view {v} (entry of reference {ref}) has no image: {img}")
         return entries
 
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the items hold ground-truth ``depth`` and ``mask`` (known without reading an item)."""
+        return self._has_depth
+
     def pairs(self, scene: str) -> dict[int, list[tuple[int, float]]]:
         """The scene's ``pair.txt``: ``{ref: [(src, score), ...]}``, best first."""
         return read_pair(self._files.pair_path(self.root, scene))

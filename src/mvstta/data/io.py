@@ -39,6 +39,20 @@ class MVSFormatError(ValueError):
         self.line = line
 
 
+def write_atomic(path: PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder renamed over it: ``path`` holds its old
+    content or ``data``, never a part of it. A failure names the file (``OSError`` with its errno)."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, p)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, f"cannot write {p}: {e.strerror or e}") from None
+
+
 def _require_file(path: PathLike, what: str) -> Path:
     p = Path(path)
     if not p.is_file():
@@ -111,9 +125,7 @@ def write_pfm(path: PathLike, image: np.ndarray) -> None:
     else:
         raise ValueError(f"write_pfm: image must be (H, W) or (H, W, 3), got {arr.shape} for {path}")
     h, w = arr.shape[:2]
-    with open(path, "wb") as f:
-        f.write(f"{kind}\n{w} {h}\n-1\n".encode("ascii"))
-        f.write(np.flipud(arr).astype("<f4").tobytes())
+    write_atomic(path, f"{kind}\n{w} {h}\n-1\n".encode("ascii") + np.flipud(arr).astype("<f4").tobytes())
 
 
 # ----------------------------------------------------------------------------------------------- cams
@@ -230,7 +242,7 @@ def write_cam(path: PathLike, cam: Camera) -> None:
         if cam.depth_max is not None:
             depth.append(f"{cam.depth_max:.10g}")
     rows += ["", " ".join(depth), ""]
-    Path(path).write_text("\n".join(rows))
+    write_atomic(path, "\n".join(rows).encode())
 
 
 # ----------------------------------------------------------------------------------------------- pairs
@@ -297,7 +309,7 @@ def write_pair(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) -> Non
     for ref in sorted(pairs):
         rows.append(str(ref))
         rows.append(" ".join([str(len(pairs[ref]))] + [f"{v} {s:.6g}" for v, s in pairs[ref]]))
-    Path(path).write_text("\n".join(rows) + "\n")
+    write_atomic(path, ("\n".join(rows) + "\n").encode())
 
 
 # ----------------------------------------------------------------------------------------------- images
@@ -352,12 +364,14 @@ def _pil_mode(p: Path) -> str | None:
         return None
 
 
-def write_image(path: PathLike, image: np.ndarray) -> None:
-    """Write ``(H, W, 3)`` floats in [0, 1] as an 8-bit image (format from the suffix; PNG is lossless)."""
+def write_image(path: PathLike, image: np.ndarray, **options) -> None:
+    """Write ``(H, W, 3)`` floats in [0, 1] as an 8-bit image (format from the suffix; PNG is lossless), atomically
+    (:func:`write_atomic`); ``options`` go to the encoder (e.g. ``quality=95`` for JPEG)."""
     import imageio.v3 as iio
 
     arr = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
-    iio.imwrite(path, np.round(arr * 255.0).astype(np.uint8))
+    data = iio.imwrite("<bytes>", np.round(arr * 255.0).astype(np.uint8), extension=Path(path).suffix, **options)
+    write_atomic(path, data)
 
 
 def _natural_key(s: str) -> list:

@@ -28,6 +28,7 @@ from .io import (
     read_pair,
     read_pfm,
     write_cam,
+    write_image,
     write_pair,
     write_pfm,
 )
@@ -92,10 +93,7 @@ def write_view(scene_dir: PathLike, out: ViewOutput) -> None:
     if out.gt_depth is not None:
         write_pfm(paths["gt"], out.gt_depth)
     write_cam(paths["cam"], out.camera)
-    import imageio.v3 as iio
-
-    pixels = np.round(np.clip(np.asarray(out.image, dtype=np.float64), 0, 1) * 255).astype(np.uint8)
-    iio.imwrite(paths["image"], pixels, quality=95)
+    write_image(paths["image"], out.image, quality=95)
 
 
 def read_view(scene_dir: PathLike, view: int, *, confidence: bool = True, gt: bool = False) -> ViewOutput:
