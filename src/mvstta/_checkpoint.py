@@ -85,11 +85,24 @@ def load_weights_only(path: str | os.PathLike) -> Any:
         return torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:
         text = str(e)
-        if "weights_only" in text or "Weights only load failed" in text:
+        with open(p, "rb") as f:
+            head = f.read(4)
+        if head[:2] == b"PK" and not _complete_zip(p):
+            why = "the file is cut short: its archive has no end (copy or download it again)"
+        elif head[:2] != b"PK" and head[:1] != b"\x80":
+            why = f"it is not a torch file: it begins with {head!r}, where a torch file begins with b'PK'"
+        elif "weights_only" in text or "Weights only load failed" in text:
             why = "it holds Python objects besides tensors and plain containers, which are never unpickled"
         else:
             why = (text.strip().splitlines() or [type(e).__name__])[0]
         raise ValueError(f"{p} is not a readable checkpoint ({why})") from None
+
+
+def _complete_zip(p: Path) -> bool:
+    """Whether ``p`` ends with a zip archive's end-of-central-directory record (a torch file cut short has none)."""
+    import zipfile
+
+    return zipfile.is_zipfile(p)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

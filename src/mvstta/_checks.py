@@ -198,6 +198,9 @@ ADAPTATION_WARNINGS = {
     "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
                          "share); the photometric loss does not score them, so a low loss says nothing there. "
                          "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",
+    "nonfinite": "test-time adaptation met a non-finite photometric loss or gradient (NaN or inf in the model's "
+                 "depth, or in the loss) and stopped there; the prediction comes from the last finite iterate "
+                 "(out['tta']['nonfinite'] marks the samples). (Warned once per wrapper.)",
     "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
                    "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
                    "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",

@@ -70,6 +70,9 @@ class TTAWrapper(nn.Module):
     eval-mode paths that break autograd), or in its own modes where the adapter says its prediction is
     differentiable there (``adapt_in_own_mode``, MVSFormer++); the prediction runs in the model's own modes.
     Gradient-checkpointed sections run as plain calls. Works inside ``torch.no_grad()`` / ``inference_mode()``.
+    The output carries no autograd graph, also for inputs that require grad (adaptation is inference; gradients
+    through the steps are :class:`~mvstta.MetaAuxTrainer`'s). Wrap the model itself, not a ``torch.compile``'d
+    one: each adapting call substitutes new parameter tensors, which a compiled module recompiles for.
 
     Args:
         model: the MVS model, called as ``model(imgs, proj_matrices, depth_values, **kwargs)`` (see adapters).
@@ -269,7 +272,7 @@ class TTAWrapper(nn.Module):
                 out = task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values, **task.kwargs)
         else:
             _, fixed = theta_and_fixed(self.model, self.param_names, detached=True)
-            with substituted(self.model, fixed) as tied:
+            with substituted(self.model, fixed) as tied, torch.no_grad():
                 out = self._loop(task, tied).outputs(self._state)
         report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "rejected": 0,
                   "step_scales": [], "adapted": False}
@@ -315,11 +318,11 @@ class TTAWrapper(nn.Module):
         when nothing adapted, or one more forward pass."""
         if res.prediction is not None:
             return res.prediction
-        if res.taken == 0 and res.params[0] is theta:  # nothing adapted: the model's own output, without a graph
-            with torch.no_grad():
+        with torch.no_grad():  # the output carries no graph, whatever the steps did
+            if res.taken == 0 and res.params[0] is theta:  # nothing adapted: the model's own output
                 return task.adapter.call(self.model, task.model_imgs, task.model_proj, task.depth_values,
                                          **task.kwargs)
-        return self._predict(self._loop(task, tied), res)
+            return self._predict(self._loop(task, tied), res)
 
     def _report(self, out: dict, task: Task, res: Steps, start: float) -> dict:
         """``out`` with ``out["tta"]``: the losses (the prediction's last), steps and what went wrong."""
@@ -348,6 +351,8 @@ class TTAWrapper(nn.Module):
     def _warn_about(self, res: Steps) -> None:
         if res.harmful:
             self._warn_once("rejected")
+        if res.nonfinite:
+            self._warn_once("nonfinite")
         if res.status == NO_GRADIENT:
             self._warn_once("no_gradient")
 

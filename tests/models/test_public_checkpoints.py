@@ -84,6 +84,9 @@ def test_every_key_is_mapped_or_reported(tmp_path):
         "shape": ({**public, "feature.out1.weight": torch.ones(2, 2)},
                   r"shapes that differ: \['feature.out1.weight \(2, 2\) -> feature.out1.weight \(32, 32, 1, 1\)"),
         "not tensors": ({"model": {"a": 1}}, "expected a state dict of tensors"),
+        "collision": ({**public, **{k.replace(".conv.weight", ".0.weight"): v for k, v in public.items()
+                                    if k.endswith(".conv.weight")}},
+                      r"keys that map to the same weight: \[.\S+\.conv\.weight and \S+\.0\.weight -> "),
     }
     for name, (sd, message) in cases.items():
         torch.save(sd, tmp_path / f"{name}.ckpt")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from ._common import CLIError, fail, set_debug
@@ -36,18 +37,37 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     set_debug(getattr(args, "debug", False))
+    previous = _terminate_as_interrupt()
     try:
         with process_group(str(getattr(args, "device", "cpu"))):  # torchrun: one process of many
             return int(args.func(args) or 0)
     except CLIError as e:
         return fail(str(e))
     except KeyboardInterrupt:
-        return fail("interrupted; run the same command again to resume (eval: with --resume)")
+        return fail("interrupted; what was saved is consistent: run the same command again to resume (eval: with "
+                    "--resume)")
     except (ValueError, OSError, RuntimeError) as e:  # a file or input the command could not use
         from ._common import reraise
 
         reraise(e)
         return fail(f"{type(e).__name__}: {e} (--debug shows the traceback)")
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _terminate_as_interrupt():
+    """SIGTERM (a scheduler stopping the job, ``kill``) ends a command as Ctrl-C does: through the same cleanup and
+    its one-line message; returns the handler it replaced (``None`` off the main thread, where none is set)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, interrupt)
 
 
 if __name__ == "__main__":

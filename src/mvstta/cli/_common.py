@@ -144,10 +144,24 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
                           layout=get_backbone(backbone).layout, scenes=args.scenes,
                           split=getattr(args, "split", None))
     except (ValueError, FileNotFoundError) as e:
-        raise CLIError(str(e)) from None
+        raise CLIError(option_names(str(e))) from None
     if need_gt and not ds.has_ground_truth:
         raise CLIError(f"{root}: this command needs ground-truth depth, and the dataset has none")
     return ds
+
+
+#: the datasets' argument names in their messages -> the command line's options
+_OPTION_NAMES = {"num_views=": "--views ", "extra_views=": "--photo-views ", "lower num_views or extra_views":
+                 "lower --views or --photo-views (without them the views come from the checkpoint's stored "
+                 "settings: --views is the model's, --photo-views the loss's extra views)",
+                 "num_depth=": "--num-depth ", "image_size=": "--image-size "}
+
+
+def option_names(message: str) -> str:
+    """A library message in the command line's words: its argument names as the options that set them."""
+    for name, option in _OPTION_NAMES.items():
+        message = message.replace(name, option)
+    return message
 
 
 def data_layout(root: Path) -> str:
@@ -159,7 +173,13 @@ def data_layout(root: Path) -> str:
 
 
 def batch_of(ds, indices: list[int], device: torch.device) -> dict:
-    return to_device(default_collate([ds[i] for i in indices]), device)
+    items = [ds[i] for i in indices]
+    sizes = {tuple(it["imgs"].shape[-2:]) for it in items}
+    if len(sizes) > 1:
+        where = ", ".join(f"{it['scene']} view {it['ref_view']}: {tuple(it['imgs'].shape[-2:])}" for it in items)
+        raise CLIError(f"a batch holds images of different sizes ({where}); give --image-size H W to bring them "
+                       "to one size, or --batch-size 1")
+    return to_device(default_collate(items), device)
 
 
 def step_indices(n: int, step: int, batch_size: int, seed: int) -> list[int]:

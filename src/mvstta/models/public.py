@@ -72,12 +72,16 @@ def from_public_state_dict(model: nn.Module, public: Mapping[str, Any], where: s
     """The public code's weights (``public``: its checkpoint dict or state dict) under ``model``'s names.
 
     Raises:
-        ValueError: keys that map to no weight of ``model``, weights of ``model`` that nothing fills, or
-            shapes that differ; each listed (the first 8, with the count).
+        ValueError: keys that map to no weight of ``model``, weights of ``model`` that nothing fills, shapes
+            that differ, or several keys that map to one weight; each listed (the first 8, with the count).
     """
     rename = _renamer(model)
     sd = _weights(public, where)
-    mapped = {rename(k): (k, v) for k, v in sd.items()}
+    mapped, sources = {}, {}
+    for k, v in sd.items():
+        mapped[rename(k)] = (k, v)
+        sources.setdefault(rename(k), []).append(k)
+    collide = sorted(f"{' and '.join(ks)} -> {name}" for name, ks in sources.items() if len(ks) > 1)
     ours = model.state_dict()
     unknown = sorted(src for name, (src, _) in mapped.items() if name not in ours)
     missing = sorted(name for name in ours if name not in mapped)
@@ -85,7 +89,7 @@ def from_public_state_dict(model: nn.Module, public: Mapping[str, Any], where: s
                     if name in ours and tuple(v.shape) != tuple(ours[name].shape))
     problems = [f"{len(items)} {what}: {items[:8]}{' ...' if len(items) > 8 else ''}" for what, items in
                 (("keys that map to no weight", unknown), ("weights that nothing fills", missing),
-                 ("shapes that differ", shapes)) if items]
+                 ("shapes that differ", shapes), ("keys that map to the same weight", collide)) if items]
     if problems:
         raise ValueError(f"{where} does not fit {type(model).__name__}: " + "; ".join(problems))
     return {name: v.to(ours[name].dtype) if ours[name].is_floating_point() else v for name, (_, v) in mapped.items()}

@@ -133,6 +133,11 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
         raise ValueError(f"{path}: unknown backbone {name!r}; known: {sorted(BACKBONES)}")
     if backbone is not None and name != backbone:
         raise ValueError(f"{path} is a {name!r} checkpoint, not {backbone!r}")
+    bad = sorted(k for k, v in ckpt["model"].items()
+                 if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if bad:
+        raise ValueError(f"{path}: {len(bad)} weight tensor(s) hold NaN or inf values ({', '.join(bad[:4])}"
+                         f"{' ...' if len(bad) > 4 else ''}); the training that wrote it diverged")
     model = build_model(name)
     try:
         model.load_state_dict(ckpt["model"])

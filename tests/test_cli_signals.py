@@ -1,0 +1,107 @@
+"""Reliability, second round (continued): SIGTERM, checkpoints that are not checkpoints, batches of mixed sizes,
+non-finite losses and weights, outputs without a graph, the command line's own option names."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import pytest
+import torch
+
+from mvstta import PhotometricConsistencyLoss
+from mvstta.models import build_model, load_checkpoint, save_checkpoint
+
+from ._toys import wrapper
+from .test_cli import TRAIN, data, run  # noqa: F401
+from .test_tta import _NaNOnCall, _run, _toy
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def test_sigterm_ends_a_run_with_one_line_and_the_run_resumes(data, tmp_path):  # noqa: F811
+    out = tmp_path / "t"
+    cmd = [sys.executable, "-m", "mvstta.cli", "train", "--data", str(data / "train"), "--out", str(out),
+           "--iters", "400", "--save-every", "1", *map(str, TRAIN)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 120
+    while not (out / "last.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    assert "interrupted; what was saved is consistent: run the same command again to resume" in err
+    assert "Traceback" not in err and not (out / ".mvstta.lock").exists()
+
+
+def test_a_cut_short_or_foreign_file_given_as_checkpoint_says_which(tmp_path):
+    from mvstta.models.registry import shipped_checkpoint
+
+    whole = shipped_checkpoint("casmvsnet-cpu-baseline").read_bytes()
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError, match=r"cut\.pt is not a readable checkpoint \(the file is cut short"):
+        load_checkpoint(cut)
+    text = tmp_path / "notes.pt"
+    text.write_text("just some notes\n")
+    with pytest.raises(ValueError, match=r"notes\.pt is not a readable checkpoint \(it is not a torch file: it "
+                                         r"begins with b'just'"):
+        load_checkpoint(text)
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_naming_them(tmp_path):
+    model = build_model("tiny")
+    with torch.no_grad():
+        next(model.parameters()).fill_(math.nan)
+    save_checkpoint(tmp_path / "nan.pt", model, "tiny", {})
+    with pytest.raises(ValueError, match=r"1 weight tensor\(s\) hold NaN or inf values \(\S+\); the training"):
+        load_checkpoint(tmp_path / "nan.pt")
+
+
+def test_a_batch_of_images_of_different_sizes_is_named(data, tmp_path, capsys):  # noqa: F811
+    import shutil
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(data / "train", mixed)
+    assert run("synth", "--out", tmp_path / "big", "--presets", "train", "--scenes", "1", "--views", "4", "--size",
+               "64", "80", "--seed", "99") == 0
+    shutil.copytree(tmp_path / "big" / "train_00099", mixed / "train_00099")
+    assert run("train", "--data", mixed, "--out", tmp_path / "t", "--iters", "3", *TRAIN) == 2
+    err = capsys.readouterr().err
+    assert "a batch holds images of different sizes" in err and "--image-size" in err
+
+
+def test_a_nonfinite_loss_is_warned_once_per_wrapper():
+    model, scene = _toy()
+    tta = wrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False)
+    with pytest.warns(UserWarning, match="met a non-finite photometric loss or gradient") as caught:
+        assert _run(tta, scene)["tta"]["nonfinite"]
+        tta.photo_loss.n = 0
+        assert _run(tta, scene)["tta"]["nonfinite"]
+    assert sum("non-finite" in str(w.message) for w in caught) == 1
+
+
+@pytest.mark.parametrize("fields", [dict(steps=2), dict(steps=1), dict(steps=1, guard=False), dict(steps=0),
+                                    dict(steps=2, guard=False)], ids=str)
+def test_the_output_never_carries_a_graph_even_for_inputs_that_require_grad(fields):
+    model, scene = _toy()
+    imgs = scene["imgs"].clone().requires_grad_(True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = wrapper(model, PhotometricConsistencyLoss(), lr=1e-3, **fields)(imgs, scene["proj_matrices"],
+                                                                             scene["depth_values"])
+    assert not out["depth"].requires_grad and out["depth"].grad_fn is None
+
+
+def test_the_command_line_names_its_options_not_the_librarys_arguments(data, tmp_path, capsys):  # noqa: F811
+    ckpt = tmp_path / "run"
+    assert run("train", "--data", data / "train", "--out", ckpt, "--iters", "1", *TRAIN) == 0
+    assert run("eval", "--data", data / "test", "--checkpoint", ckpt / "model.pt", "--out", tmp_path / "e",
+               "--views", "4", "--photo-views", "2", "--num-depth", "32") == 2
+    err = capsys.readouterr().err
+    assert "--views 4 + --photo-views 2 - 1 reference" in err and "lower --views or --photo-views" in err
+    assert "num_views" not in err and "extra_views" not in err
