@@ -105,3 +105,30 @@ def test_the_command_line_names_its_options_not_the_librarys_arguments(data, tmp
     err = capsys.readouterr().err
     assert "--views 4 + --photo-views 2 - 1 reference" in err and "lower --views or --photo-views" in err
     assert "num_views" not in err and "extra_views" not in err
+
+
+def test_a_large_reduction_averages_blocks_first_and_keeps_the_sampling_positions():
+    """resize_images by more than AREA_FIRST_ABOVE: the positions of the MVSNet convention (a linear ramp comes out
+    as x * W / w), at the memory of a small image."""
+    from mvstta.geometry.cameras import resize_images
+
+    H, W = 400, 500
+    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    out = resize_images(torch.stack([x, y])[None], (40, 50))
+    torch.testing.assert_close(out[0, 0, 5:35, 5:45], (torch.arange(50.0) * 10)[5:45].expand(30, 40).double())
+    torch.testing.assert_close(out[0, 1, 5:35, 5:45], (torch.arange(40.0) * 10)[5:35, None].expand(30, 40).double())
+
+
+def test_images_too_large_for_this_machine_are_refused_before_any_work(data, tmp_path, monkeypatch, capsys):  # noqa: F811
+    import mvstta.cli._common as common
+
+    monkeypatch.setattr(common, "_physical_memory", lambda: 32 * 40 * 3 * 4 * 2.5 * 3 / 0.5)  # 3 views: half of it
+    with pytest.warns(UserWarning, match=r"its 40x32 images take about 0\.0 GiB per sample to read \(3 views\)"):
+        assert run("eval", "--data", data / "test", "--checkpoint", "casmvsnet-cpu-baseline", "--out",
+                   tmp_path / "w", "--tta-steps", "0", "--views", "3", "--photo-views", "0", "--num-depth", "32",
+                   "--no-files") == 0
+    monkeypatch.setattr(common, "_physical_memory", lambda: 32 * 40 * 3 * 4 * 2.5 * 3)  # all of it
+    assert run("eval", "--data", data / "test", "--checkpoint", "casmvsnet-cpu-baseline", "--out", tmp_path / "r",
+               "--tta-steps", "0", "--views", "3", "--photo-views", "0", "--num-depth", "32") == 2
+    assert "resize the images on disk first" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "samples.jsonl").exists()

@@ -115,3 +115,29 @@ def test_bad_step_size_lr():
     model, _, _ = _toy_batch()
     with pytest.raises(ValueError, match="step_size_lr"):
         _trainer(model, PhotometricConsistencyLoss(), 1, 1e-3, step_size_lr=-1.0)
+
+
+def test_learned_step_sizes_start_at_the_configs_step_sizes():
+    from mvstta import TTAConfig
+    from mvstta.models import TinyMVSNet
+
+    model = TinyMVSNet().train()
+    name = next(n for n, _ in model.named_parameters())
+    trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
+                             torch.optim.SGD(model.parameters(), lr=0.0), learn_step_sizes=True,
+                             inner=TTAConfig(steps=1, lr=1e-3, params=[name], step_sizes={name: 0.25}, max_step=None,
+                                             photo_stages=None))
+    assert trainer.step_sizes() == pytest.approx({name: 0.25})
+
+
+def test_a_meta_batch_whose_every_outer_loss_is_skipped_takes_no_optimizer_step():
+    from mvstta.data.synthetic import textured_plane_scene
+    from mvstta.models import TinyMVSNet
+
+    model = TinyMVSNet().train()
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(), lambda out, batch: torch.tensor(math.nan), opt)
+    before = {k: v.clone() for k, v in model.named_parameters()}
+    logs = trainer.step(textured_plane_scene(views=3, height=32, width=40))
+    assert logs["skipped_outer"] == 1 and logs["step"] == 0 and trainer.step_count == 0 and not opt.state
+    assert all(torch.equal(before[k], v) for k, v in model.named_parameters())

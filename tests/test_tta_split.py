@@ -220,3 +220,21 @@ def test_splits_are_offered_only_when_nothing_before_them_adapts():
                 part = cas(scene["imgs"], scene["proj_matrices"], scene["depth_values"], prefix=pre)
                 assert torch.equal(part["depth"], whole["depth"]) and torch.equal(part["stage1"]["depth"],
                                                                                    whole["stage1"]["depth"])
+
+
+def test_a_split_wrapper_called_on_two_scenes_predicts_the_second_as_a_fresh_wrapper_does():
+    """What the split computes once belongs to one call: nothing of the first scene is reused for the second."""
+    import warnings
+
+    from mvstta.models import load_checkpoint
+
+    model, _ = load_checkpoint("casmvsnet-cpu-baseline")
+    scenes = [textured_plane_scene(views=3, height=64, width=96, num_depth=48, seed=s) for s in (1, 2)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tta = TTAWrapper(model, PhotometricConsistencyLoss())
+        outs = [tta(s["imgs"], s["proj_matrices"], s["depth_values"]) for s in scenes]
+        fresh = TTAWrapper(model, PhotometricConsistencyLoss())(scenes[1]["imgs"], scenes[1]["proj_matrices"],
+                                                                 scenes[1]["depth_values"])
+    assert tta.adapter.split(model, tta.param_names) is not None  # the split path ran
+    assert torch.equal(outs[1]["depth"], fresh["depth"]) and not torch.equal(outs[0]["depth"], outs[1]["depth"])

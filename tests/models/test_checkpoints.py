@@ -32,7 +32,8 @@ def test_the_hash_covers_names_shapes_dtypes_and_values():
     h = weights_hash(sd)
     assert weights_hash({"a": sd["a"].clone(), "b": torch.tensor(3)}) == h
     for other in ({"a": sd["a"].view(3, 2), "b": sd["b"]}, {"a": sd["a"].double(), "b": sd["b"]},
-                  {"c": sd["a"], "b": sd["b"]}, {"a": sd["a"] + 1e-6, "b": sd["b"]}):
+                  {"c": sd["a"], "b": sd["b"]}, {"a": sd["a"] + 1e-6, "b": sd["b"]},
+                  {"aa": sd["a"], "b": sd["b"]}):  # a new name in the same sort order: the names count too
         assert weights_hash(other) != h
 
 

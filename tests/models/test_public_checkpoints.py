@@ -131,3 +131,21 @@ def test_the_public_warp_convention_as_it_runs_under_modern_torch():
     model = build_model("casmvsnet-cpu")
     assert model.warp_align_corners and not build_model("mvsnet-cpu").__class__(warp_align_corners=False) \
         .warp_align_corners
+
+
+def test_a_state_dict_container_and_the_warp_convention_as_given(tmp_path):
+    """{"state_dict": sd} (what some public scripts save) loads the same weights; warp_align_corners=False is
+    what the model then uses and what the checkpoint records."""
+    src = _randomise(build_model("casmvsnet"))
+    torch.save({"state_dict": _public_layout(src)}, tmp_path / "sd.ckpt")
+    model, ckpt = load_public_checkpoint(tmp_path / "sd.ckpt", "casmvsnet", warp_align_corners=False)
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in src.state_dict().items())
+    assert model.warp_align_corners is False and ckpt["config"]["warp_align_corners"] is False
+    scene = textured_plane_scene(views=3, height=64, width=96, num_depth=48)
+    src.warp_align_corners = False
+    with torch.no_grad():
+        same = src(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+        got = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+        src.warp_align_corners = True
+        other = src(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    assert torch.equal(got, same) and not torch.equal(got, other)

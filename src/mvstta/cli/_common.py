@@ -147,7 +147,37 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
         raise CLIError(option_names(str(e))) from None
     if need_gt and not ds.has_ground_truth:
         raise CLIError(f"{root}: this command needs ground-truth depth, and the dataset has none")
+    check_memory(ds, root)
     return ds
+
+
+#: bytes held per stored pixel of each view while a sample is read: its float32 RGB and the working copies of
+#: decoding and resizing
+BYTES_PER_PIXEL = 3 * 4 * 2.5
+
+
+def check_memory(ds, root: Path) -> None:
+    """Before any work: the memory one sample takes to read (its views at their stored size), against this
+    machine's; refused above 80 % of it, warned above 25 %, with the numbers."""
+    shape = ds.image_shape(0) if len(ds) else None
+    total = _physical_memory()
+    if shape is None or total is None:
+        return
+    views = ds.num_views + ds.extra_views
+    need = views * shape[0] * shape[1] * BYTES_PER_PIXEL
+    what = (f"{root}: its {shape[1]}x{shape[0]} images take about {need / 2**30:.1f} GiB per sample to read "
+            f"({views} views), of this machine's {total / 2**30:.1f} GiB")
+    if need > 0.8 * total:
+        raise CLIError(f"{what}; resize the images on disk first (--image-size resizes after reading)")
+    if need > 0.25 * total:
+        warnings.warn(what, stacklevel=2)
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not on this platform
+        return None
 
 
 #: the datasets' argument names in their messages -> the command line's options

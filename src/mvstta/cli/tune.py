@@ -36,7 +36,7 @@ from ._common import (
     write_json,
     write_text_atomic,
 )
-from ._records import check_writable
+from ._records import OutputLock, check_writable
 
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults
 CANDIDATES: dict[str, dict] = {
@@ -163,10 +163,15 @@ def table(rows: list[dict], chosen: str) -> list[str]:
 
 
 def run_tune(args: argparse.Namespace) -> int:
-    from .evaluate import _load, evaluate, tta_settings
-
     out = Path(args.out)
     check_writable(out)
+    with OutputLock(out):  # one run per folder
+        return _tune(args, out)
+
+
+def _tune(args: argparse.Namespace, out: Path) -> int:
+    from .evaluate import _load, evaluate, tta_settings
+
     if args.resume and args.overwrite:
         raise CLIError("--resume continues the tune in --out, --overwrite starts anew: give one of them")
     if not (args.max_cost > 0):

@@ -213,6 +213,18 @@ class MVSDataset(Dataset):
         """Whether the items hold ground-truth ``depth`` and ``mask`` (known without reading an item)."""
         return self._has_depth
 
+    def image_shape(self, index: int) -> tuple[int, int] | None:
+        """``(H, W)`` of item ``index``'s reference image as stored, read from its header (the pixels are not
+        decoded); ``None`` where the header cannot be read."""
+        sample = self._samples[index]
+        try:
+            from PIL import Image
+
+            with Image.open(self._files.image_path(self.root, sample, sample.ref)) as im:
+                return im.height, im.width
+        except Exception:
+            return None
+
     def pairs(self, scene: str) -> dict[int, list[tuple[int, float]]]:
         """The scene's ``pair.txt``: ``{ref: [(src, score), ...]}``, best first."""
         return read_pair(self._files.pair_path(self.root, scene))

@@ -110,12 +110,19 @@ def scale_intrinsics(intrinsics: Tensor, sx: float, sy: float | None = None) -> 
     return K
 
 
+#: reductions by more than this factor (on both axes) first average k x k blocks (k = half the factor), so that the
+#: low-pass filter runs on an image near the output's size instead of the input's
+AREA_FIRST_ABOVE = 4.0
+
+
 def resize_images(imgs: Tensor, size: tuple[int, int]) -> Tensor:
     """Resize images consistently with the MVSNet convention for scaling intrinsics.
 
     MVS code scales K's first two rows by ``w / W`` (and ``h / H``) for a lower resolution, which maps full-res
     pixel ``x`` to ``x * w / W``. This function samples the image exactly there (bilinear, after a Gaussian
-    low-pass when downsampling), so the resized image and the scaled K describe the same camera.
+    low-pass when downsampling), so the resized image and the scaled K describe the same camera. A reduction by
+    more than :data:`AREA_FIRST_ABOVE` first averages blocks of pixels (the same sampling positions), so that its
+    memory stays near the output's.
 
     Args:
         imgs: ``(N, C, H, W)``.
@@ -133,12 +140,18 @@ def resize_images(imgs: Tensor, size: tuple[int, int]) -> Tensor:
     if (H, W) == (h, w):
         return imgs
     sy, sx = H / h, W / w
+    ys = torch.arange(h, dtype=imgs.dtype, device=imgs.device) * sy  # where each output pixel samples the input
+    xs = torch.arange(w, dtype=imgs.dtype, device=imgs.device) * sx
+    k = int(min(sy, sx) // 2) if min(sy, sx) > AREA_FIRST_ABOVE else 1
+    if k > 1:  # a large reduction: k x k block means first, so that the low-pass runs on a small image
+        imgs = F.avg_pool2d(imgs, k)
+        H, W = imgs.shape[-2:]
+        ys, xs = (ys - (k - 1) / 2) / k, (xs - (k - 1) / 2) / k  # block j's centre is input pixel j k + (k - 1) / 2
+        sy, sx = sy / k, sx / k
     if sy > 1 or sx > 1:
         sig = (max(0.5 * (sy - 1), 1e-3), max(0.5 * (sx - 1), 1e-3))
         ks = (2 * int(round(2 * sig[0])) + 1, 2 * int(round(2 * sig[1])) + 1)
         imgs = gaussian_blur2d(imgs, ks, sig, border_type="replicate")
-    ys = torch.arange(h, dtype=imgs.dtype, device=imgs.device) * sy
-    xs = torch.arange(w, dtype=imgs.dtype, device=imgs.device) * sx
     gy = (2 * ys / (H - 1) - 1).clamp(-1, 1)
     gx = (2 * xs / (W - 1) - 1).clamp(-1, 1)
     grid = torch.stack(torch.meshgrid(gx, gy, indexing="xy"), dim=-1)  # (h, w, 2)
