@@ -5,7 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 from torch import Tensor, nn
 
@@ -13,10 +12,12 @@ from torch import Tensor, nn
 def benchmark_module(name: str):
     """A module of ``benchmarks/`` (not installed with the package: the tests that check a benchmark's rule or
     switch import it from the checkout)."""
+    import importlib
+
     folder = str(Path(__file__).resolve().parents[1] / "benchmarks")
     if folder not in sys.path:
         sys.path.insert(0, folder)
-    return pytest.importorskip(name)
+    return importlib.import_module(name)  # a benchmark that does not import is a failure, never a skip
 
 
 class ScaledDepthToy(nn.Module):

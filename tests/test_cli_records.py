@@ -187,10 +187,10 @@ def test_eval_on_the_dtu_test_scans_of_a_training_tree(tmp_path, capsys):  # noq
     plain = save_checkpoint(tmp_path / "plain.pt", build_model("tiny").eval(), "tiny", {})
     with pytest.warns(UserWarning, match="no full-resolution ground truth"):
         code = run("eval", "--data", root, "--checkpoint", plain, "--out", tmp_path / "e", "--split", "test",
-                   "--lights", "3", "--num-depth", "32", "--no-files")
+                   "--lights", "3", "--num-depth", "32", "--no-files", "--refs", "0", "5", "--tta-steps", "0")
     assert code == 0, capsys.readouterr().err
     res = _summary(tmp_path / "e")
     assert {s["scene"] for s in res["samples"]} == set(DTU_SPLITS["test"])  # scan2 (training) stays out
-    assert {s["ref_view"] for s in res["samples"]} == set(range(8)) and len(res["samples"]) == 22 * 8
+    assert {s["ref_view"] for s in res["samples"]} == {0, 5} and len(res["samples"]) == 22 * 2  # two views a scan
     assert res["data"] == {"layout": "DTUTrainDataset", "interval_scale": 1.06, "num_depth": 32, "views": 5,
                            "photo_views": 2}

@@ -100,8 +100,8 @@ def test_a_killed_rank_ends_the_run_and_a_restart_resumes(setup):
     except subprocess.TimeoutExpired:
         proc.kill()
         pytest.fail("the run hung after one rank was killed")
-    assert proc.returncode != 0
-    assert "SIGKILL" in err or "failed" in err.lower() or "error" in err.lower()
+    assert proc.returncode == 1, err  # torchrun's status for a failed worker
+    assert "SIGKILL" in err  # torchrun names the signal that ended the killed rank
     done = read_checkpoint(out / "last.pt")["iteration"]
     # the restart may use another number of processes: --batch-size is the global batch
     assert run("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", out,

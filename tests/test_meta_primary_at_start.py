@@ -61,7 +61,7 @@ def test_bad_weight_is_refused_by_name(w):
                        torch.optim.SGD(model.parameters(), lr=0.0), primary_at_start=w)
 
 
-def test_meta_train_option_is_recorded_saved_and_changes_the_run(tmp_path):
+def test_meta_train_option_is_recorded_saved_and_changes_the_run(tmp_path, capsys):
     from mvstta.cli import main
 
     common, base = cli_base(tmp_path)
@@ -79,4 +79,5 @@ def test_meta_train_option_is_recorded_saved_and_changes_the_run(tmp_path):
     # resuming with another weight is refused, naming the setting
     assert main(["meta-train", *common, "--init", str(base / "model.pt"), "--out", str(runs[True]), "--iters", "3",
                  "--photo-views", "1", "--alpha", "0.03", "--params", LAST, "--beta", "1e-2",
-                 "--primary-at-start", "2"]) != 0
+                 "--primary-at-start", "2"]) == 2
+    assert "primary_at_start" in capsys.readouterr().err

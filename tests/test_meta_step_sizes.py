@@ -108,7 +108,7 @@ def test_step_sizes_train_stay_positive_save_and_reach_the_wrapper(tmp_path):
     tta = TTAWrapper.from_config(model.eval(), trainer.adapted_config())
     assert tta.config.step_sizes == pytest.approx(learned)
     out = tta(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
-    assert out["tta"]["steps"] >= 0 and math.isfinite(out["tta"]["loss"][-1])
+    assert math.isfinite(out["tta"]["loss"][-1]) and out["tta"]["loss"][-1] <= out["tta"]["loss"][0]  # guarded
 
 
 def test_bad_step_size_lr():

@@ -118,7 +118,7 @@ def test_two_lines_resolve_once_and_keep_the_choice_in_the_config():
     out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert tta.config.params == ["regularizers.0"] and tta.config.photo_stages == ["stage1"]
     assert isinstance(tta.adapter, CascadeAdapter) and tta.adapter.stages == ["stage1"]
-    assert out["tta"]["steps"] + out["tta"]["skipped"] == 3
+    assert tta.config.steps == 3 and out["tta"]["steps"] >= 1  # the defaults' steps, some of them taken
     names = tta.param_names
     tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert tta.param_names == names
@@ -221,7 +221,7 @@ def test_a_familys_recipe_sets_the_fields_the_user_did_not_give():
     tta = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), adapter=_Recipe(), steps=2)
     out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert (tta.config.steps, tta.config.adapt_scale, tta.config.params) == (2, 0.5, ["regularizers.0"])
-    assert out["tta"]["steps"] + out["tta"]["skipped"] == 2
+    assert len(out["tta"]["loss"]) == out["tta"]["steps"] + 1 and out["tta"]["steps"] >= 1
     whole = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), TTAConfig(), adapter=_Recipe())
     whole(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert (whole.config.steps, whole.config.adapt_scale) == (3, 1.0)  # a whole config is taken as it is
