@@ -116,9 +116,10 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert all(s["tta_steps"] + s["tta_rejected"] >= 1 for s in res["samples"])
     assert res["tta"]["settings"]["adapt_scale"] == 1.0
     for option, field, good, bad, refused in (
-            ("--tta-adapt-scale", "adapt_scale", 0.5, 2, "adapt_scale must be a float in (0, 1]"),
-            ("--sufficient-decrease", "sufficient_decrease", 0.5, 1, "sufficient_decrease must be a float in [0, 1)"),
-            ("--tta-max-step", "max_step", 0.01, -1, "max_step must be None or a finite float > 0")):
+            ("--tta-adapt-scale", "adapt_scale", 0.5, 2, "--tta-adapt-scale: must be a float in (0, 1]"),
+            ("--sufficient-decrease", "sufficient_decrease", 0.5, 1,
+             "--sufficient-decrease: must be a float in [0, 1)"),
+            ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0")):
         assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                    "--num-depth", "32", "--no-files", option, str(good)) == 0
         assert f"{field}={good} (option)" in capsys.readouterr().out
@@ -136,7 +137,7 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["backtracks"] == 2
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--backtracks", "0") == 2  # the guard needs a retry
-    assert "backtracks must be an int >= 1 with guard=True" in capsys.readouterr().err
+    assert "--backtracks: must be an int >= 1 with guard=True" in capsys.readouterr().err
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--tta-steps", "0") == 0
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out

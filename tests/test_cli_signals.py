@@ -105,6 +105,12 @@ def test_the_command_line_names_its_options_not_the_librarys_arguments(data, tmp
     err = capsys.readouterr().err
     assert "--views 4 + --photo-views 2 - 1 reference" in err and "lower --views or --photo-views" in err
     assert "num_views" not in err and "extra_views" not in err
+    for option, value, words in (("--tta-lr", "-1", "must be a finite float > 0, got -1.0"),
+                                 ("--tta-adapt-scale", "3", "must be a float in (0, 1], got 3.0"),
+                                 ("--views", "1", "must be an int >= 2")):
+        assert run("eval", "--data", data / "test", "--checkpoint", ckpt / "model.pt", "--out", tmp_path / "e",
+                   option, value, "--num-depth", "32") == 2
+        assert f"mvstta: error: {option}: {words}" in capsys.readouterr().err
 
 
 def test_a_large_reduction_averages_blocks_first_and_keeps_the_sampling_positions():

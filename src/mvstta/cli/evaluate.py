@@ -144,7 +144,19 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     try:
         return TTAConfig.from_dict(base, **given), sources
     except ValueError as e:
-        raise CLIError(str(e)) from None
+        raise CLIError(_in_option_words(str(e), given)) from None
+
+
+def _in_option_words(message: str, given: dict) -> str:
+    """A TTAConfig error in the command line's words: the field it names as the option that set it (or as the
+    checkpoint's stored value, where no option did)."""
+    field = message.split(" ", 1)[0]
+    options = {f: "--" + o.replace("_", "-") for o, f in _TTA_OPTIONS.items()}
+    if field not in options:
+        return message
+    if field in given:
+        return f"{options[field]}: {message.removeprefix(field + ' ')}"
+    return f"the checkpoint's stored {field} (set it with {options[field]}): {message.removeprefix(field + ' ')}"
 
 
 def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
