@@ -12,7 +12,7 @@ no settings: the library's defaults, the recipe). Metrics per scene from ``fusio
 scene's ground-truth depth maps back-projected; F-score at 1 % of the median ground-truth depth); per domain the
 mean over scenes and the 95 % paired bootstrap interval over scenes of the change. ``--public`` also runs the
 public ``filter_depth`` on the plain outputs (``benchmarks/public_fusion.py``). Each eval is resumable and skipped
-when its ``fusion.json`` exists.
+when its ``fusion.json`` exists; an eval folder without it (a finished eval) is fused again.
 """
 
 from __future__ import annotations
@@ -57,7 +57,9 @@ def run(work: Path, scenes: int, size: tuple[int, int], checkpoint: str) -> dict
         names = [f"{domain}_{SEED + i:05d}" for i in range(scenes)]
         for mode, extra in (("plain", ["--tta-steps", "0"]), ("adapted", [])):
             out = work / f"{domain}_{mode}"
-            if not (out / "fusion.json").exists():
+            if (out / "metrics.json").exists() and not (out / "fusion.json").exists():  # evaluated: fuse again
+                mvstta("fuse", out)
+            elif not (out / "fusion.json").exists():
                 resume = ["--resume"] if (out / "samples.jsonl").exists() else []
                 mvstta("eval", "--data", data, "--checkpoint", checkpoint, "--out", out, "--scenes", *names,
                        "--fuse", *extra, *resume)

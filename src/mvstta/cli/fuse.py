@@ -98,7 +98,7 @@ def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, sc
             row["ply"] = ply_name(folder.name)
             gt = ground_truth_cloud(folder, list(cloud.views))
             if gt is not None and len(gt):
-                row["metrics"] = scene_metrics(cloud.points, gt, folder, args, cloud_metrics)
+                row["metrics"] = scene_metrics(cloud.points, gt, folder, list(cloud.views), args, cloud_metrics)
             row["picture"] = str(draw_cloud(folder, cloud, gt, row.get("metrics")).relative_to(out))
         results[folder.name] = row
         if not quiet:
@@ -156,24 +156,24 @@ def _progress(desc: str, enabled: bool):
     return update
 
 
-def scene_metrics(points, gt, folder: Path, args: argparse.Namespace, cloud_metrics) -> dict:
-    """The cloud's metrics against ``gt``, with the distances of ``args`` or the defaults relative to the scene's
-    median ground-truth depth (recorded beside them)."""
+def scene_metrics(points, gt, folder: Path, views: list[int], args: argparse.Namespace, cloud_metrics) -> dict:
+    """The cloud's metrics against ``gt``, with the distances of ``args`` or the defaults relative to the median
+    of the scene's ground-truth depths (those of ``views``; recorded beside them)."""
     import numpy as np
 
-    from ..data.io import read_cam
+    from ..data.io import read_pfm
+    from ..data.outputs import view_paths
 
-    depths = []
-    for cam in sorted((folder / "cams").glob("*_cam.txt")):
-        E = read_cam(cam).extrinsic
-        depths.append(np.median((gt @ E[:3, :3].T + E[:3, 3])[:, 2]))
-    scale = float(np.median(depths)) if depths else 1.0
+    depths = np.concatenate([d[np.isfinite(d) & (d > 0)] for d in (read_pfm(view_paths(folder, v)["gt"])
+                                                                     for v in views)])
+    scale = float(np.median(depths))
     threshold = args.f_threshold if args.f_threshold is not None else F_THRESHOLD_SHARE * scale
     max_dist = args.max_dist if args.max_dist is not None else MAX_DIST_SHARE * scale
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         m = cloud_metrics(points, gt, threshold, max_dist=max_dist, density=args.density)
-    return {**m, "threshold": threshold, "max_dist": max_dist, "density": args.density}
+    return {**m, "threshold": threshold, "max_dist": max_dist, "density": args.density,
+            "median_gt_depth": scale}
 
 
 def run_fuse(args: argparse.Namespace) -> int:
