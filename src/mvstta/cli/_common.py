@@ -23,6 +23,7 @@ from .._nested import map_nested
 from .._progress import Progress
 from ..adapters import auto_adapter
 from ..data import detect_layout, open_dataset
+from ..data.io import write_atomic
 from ..geometry import finest_stage
 from ..models.registry import BACKBONES, get_backbone
 from . import _dist
@@ -226,21 +227,18 @@ def to_device(x: Any, device: torch.device) -> Any:
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """``path`` holds either its old content or ``text``, never a part of it."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    """``path`` holds either its old content or ``text``, never a part of it (:func:`~mvstta.data.io.write_atomic`)."""
+    write_atomic(path, text.encode())
 
 
 def write_json(path: Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-#: temporary files of the atomic writes (checkpoints, JSON, CSV) that a killed run can leave behind
-_ORPHANS = ("*.pt.*.tmp", "*.json.tmp", "*.csv.tmp")
+#: temporary files of the atomic writes (checkpoints, JSON, CSV) that a killed run can leave behind (the last two:
+#: those of older versions)
+_ORPHANS = ("*.pt.*.tmp", ".*.json.*.tmp", ".*.csv.*.tmp", "*.json.tmp", "*.csv.tmp")
+
 
 
 def remove_orphans(out: Path) -> list[Path]:

@@ -104,8 +104,7 @@ def _write_pictures(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, val
     folder, name = out / row["scene"] / VIS, f"{row['ref_view']:08d}"
     g = gt[valid] if valid.any() else depth.reshape(-1)
     lo, hi = float(g.min()), float(g.max())
-    if depth.shape != gt.shape:
-        depth = F.interpolate(torch.from_numpy(depth)[None, None], size=gt.shape, mode="nearest")[0, 0].numpy()
+    depth = _at(torch.from_numpy(depth), gt.shape).numpy()
     folder.mkdir(parents=True, exist_ok=True)
     write_image(folder / f"{name}_depth.png", depth_rgb(depth, lo, hi))
     write_image(folder / f"{name}_error.png", error_rgb(depth, gt, valid))

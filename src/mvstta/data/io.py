@@ -40,17 +40,23 @@ class MVSFormatError(ValueError):
 
 
 def write_atomic(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder renamed over it: ``path`` holds its old
-    content or ``data``, never a part of it. A failure names the file (``OSError`` with its errno)."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder (flushed to disk), renamed over it:
+    ``path`` holds its old content or ``data``, never a part of it, and no temporary file stays behind an error or an
+    interruption. A failure names the file (``OSError`` with its errno)."""
     p = Path(path)
     tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, p)
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise OSError(e.errno, f"cannot write {p}: {e.strerror or e}") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _require_file(path: PathLike, what: str) -> Path:

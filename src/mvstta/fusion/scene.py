@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import os
+import io
 import re
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -14,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.io import MVSFormatError, PathLike
+from ..data.io import MVSFormatError, PathLike, read_cam, read_pfm, write_atomic
 from ..data.outputs import PAIR, ViewOutput, read_scene_pairs, read_view, view_paths
 from .filter import FusionOptions, filter_view, points_of
 
@@ -124,13 +123,18 @@ def ground_truth_cloud(scene_dir: PathLike, views: list[int] | None = None) -> n
     views = list(read_scene_pairs(scene_dir)) if views is None else views
     clouds = []
     for v in views:
-        if not view_paths(scene_dir, v)["gt"].is_file():
+        paths = view_paths(scene_dir, v)
+        if not paths["gt"].is_file():
             return None
-        out = read_view(scene_dir, v, confidence=False, gt=True)
-        gt = torch.from_numpy(out.gt_depth)
+        gt, cam = read_pfm(paths["gt"]), read_cam(paths["cam"])  # the image is not needed
+        size = read_pfm(paths["depth"]).shape  # the size the camera's K is for
+        if gt.shape != size:
+            raise MVSFormatError(paths["gt"], f"gt is {gt.shape[1]}x{gt.shape[0]} but the depth map {paths['depth']} "
+                                              f"is {size[1]}x{size[0]}")
+        gt = torch.from_numpy(gt)
         valid = torch.isfinite(gt) & (gt > 0)
-        clouds.append(points_of(gt, valid, torch.from_numpy(out.camera.intrinsic.astype(np.float32)),
-                                torch.from_numpy(out.camera.extrinsic.astype(np.float32))).numpy())
+        clouds.append(points_of(gt, valid, torch.from_numpy(cam.intrinsic.astype(np.float32)),
+                                torch.from_numpy(cam.extrinsic.astype(np.float32))).numpy())
     return np.concatenate(clouds) if clouds else None
 
 
@@ -148,8 +152,8 @@ def ply_name(scene: str) -> str:
 
 def write_ply(path: PathLike, points: np.ndarray, colors: np.ndarray) -> None:
     """Write a binary PLY of vertices ``x, y, z`` (float32) and ``red, green, blue`` (uint8), as the public fusion
-    does, atomically (a temporary file in the same folder, then renamed: an interrupted write leaves no half
-    file). Refuses an empty cloud (``ValueError``) rather than writing one silently."""
+    does, atomically (:func:`~mvstta.data.io.write_atomic`: an interrupted write leaves no half file). Refuses an
+    empty cloud (``ValueError``) rather than writing one silently."""
     from plyfile import PlyData, PlyElement
 
     points, colors = np.asarray(points, np.float32), np.asarray(colors, np.uint8)
@@ -164,15 +168,9 @@ def write_ply(path: PathLike, points: np.ndarray, colors: np.ndarray) -> None:
         vertex[k] = points[:, i]
     for i, k in enumerate(("red", "green", "blue")):
         vertex[k] = colors[:, i]
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<").write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<").write(buf)
+    write_atomic(path, buf.getvalue())
 
 
 def read_ply(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
