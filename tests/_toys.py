@@ -63,6 +63,18 @@ class ResampledPriorToy(ScaledDepthToy):
         return {self.stage: {"depth": depth}, "depth": depth}
 
 
+def op_counts(fn) -> dict[str, int]:
+    """How many times each operator ran in ``fn()`` (``aten::...`` names), from the profiler's raw events: the
+    profiler's ``key_averages()`` takes seconds for a run of many small ops, these a tenth of a second."""
+    from collections import Counter
+
+    from torch.profiler import profile
+
+    with profile() as prof:
+        fn()
+    return dict(Counter(e.name() for e in prof.profiler.kineto_results.events()))
+
+
 def snapshot(model: nn.Module) -> dict:
     """Everything TTA must leave untouched, cloned."""
     return {

@@ -1,11 +1,7 @@
 """The command line end to end on tiny data: synth, train (with kill and resume), meta-train, eval, errors."""
 
 import json
-import os
 import signal
-import subprocess
-import sys
-import time
 
 import pytest
 import torch
@@ -152,35 +148,23 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
 
 
 def test_killed_training_resumes_to_the_same_result(data, tmp_path):
-    args = ["train", "--data", data / "train", "--iters", "40", "--save-every", "2", *TRAIN]
+    """SIGKILL as the 4th checkpoint is about to replace last.pt (which holds step 6): the resumed run ends
+    bit-identical to the uninterrupted one (tests/_faults.py kills at that moment, not after a wall-clock wait)."""
+    from ._faults import run_faulty
+
+    args = ["train", "--data", data / "train", "--iters", "12", "--save-every", "2", *TRAIN]
     straight = tmp_path / "straight"
     assert run(*args, "--out", straight) == 0
     killed = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "mvstta.cli", *[str(a) for a in args], "--out", str(killed)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline:  # kill it once a checkpoint before the end exists
-        if (killed / "last.pt").exists():
-            try:
-                if 2 <= read_checkpoint(killed / "last.pt")["step"] < 30:
-                    break
-            except Exception:
-                pass
-        if proc.poll() is not None:
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "training finished before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert run_faulty("kill", "last.pt", 4, *args, "--out", killed).returncode == -signal.SIGKILL
     assert not (killed / "model.pt").exists()
-    resumed_from = read_checkpoint(killed / "last.pt")["step"]
-    assert 2 <= resumed_from < 40
+    assert read_checkpoint(killed / "last.pt")["step"] == 6
     assert run(*args, "--out", killed) == 0  # resumes from last.pt
     a, b = read_checkpoint(straight / "model.pt")["model"], read_checkpoint(killed / "model.pt")["model"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
     rows = (killed / "log.csv").read_text().splitlines()
-    assert [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, 41))
+    assert [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, 13))
 
 
 def test_resume_with_other_settings_is_refused(data, tmp_path, capsys):
@@ -244,7 +228,7 @@ def test_meta_training_continues_from_its_checkpoint_to_the_same_result(data, tm
 def test_eval_max_step_zero_removes_the_checkpoints_bound():
     from mvstta import TTAConfig
     from mvstta.cli import build_parser
-    from mvstta.cli.evaluate import tta_settings
+    from mvstta.cli._settings import tta_settings
 
     ckpt = {"tta": TTAConfig(steps=2, max_step=0.01).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]

@@ -1,6 +1,7 @@
 """Reliability, second round (continued): SIGTERM, checkpoints that are not checkpoints, batches of mixed sizes,
 non-finite losses and weights, outputs without a graph, the command line's own option names."""
 
+import json
 import math
 import os
 import signal
@@ -138,3 +139,19 @@ def test_images_too_large_for_this_machine_are_refused_before_any_work(data, tmp
                "--tta-steps", "0", "--views", "3", "--photo-views", "0", "--num-depth", "32") == 2
     assert "resize the images on disk first" in capsys.readouterr().err
     assert not (tmp_path / "r" / "samples.jsonl").exists()
+
+
+def test_loss_only_views_the_scenes_lack_are_lowered_once_unless_given(data, tmp_path, capsys):  # noqa: F811
+    """The shipped meta checkpoint stores 3 model views + 2 loss-only views; the scenes list 3 source views."""
+    args = ["eval", "--data", data / "test", "--checkpoint", "casmvsnet-cpu-meta", "--num-depth", "32",
+            "--max-samples", "1", "--no-files"]
+    with pytest.warns(UserWarning, match=r"lists only 3 source views .* uses 1 view\(s\) beyond the model's 3, "
+                                         r"not 2 \(from the checkpoint; .*--photo-views sets them\)") as seen:
+        assert run(*args, "--out", tmp_path / "low") == 0
+    assert sum("lists only" in str(w.message) for w in seen) == 1
+    res = json.loads((tmp_path / "low" / "metrics.json").read_text())
+    assert res["tta"]["settings"]["photo_views"] == 1 and res["tta"]["sources"]["photo_views"] == "the scenes' views"
+    assert res["data"]["photo_views"] == 1 and res["samples"][0]["tta_steps"] >= 1
+    capsys.readouterr()
+    assert run(*args, "--photo-views", "2", "--out", tmp_path / "given") == 2  # given: kept, and refused
+    assert "--views 3 + --photo-views 2 - 1 reference" in capsys.readouterr().err

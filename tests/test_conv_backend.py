@@ -4,9 +4,8 @@ first and second derivatives as PyTorch's own path, on the ops it names, and onl
 import pytest
 import torch
 from torch import nn
-from torch.profiler import profile
 
-from ._toys import benchmark_module
+from ._toys import benchmark_module, op_counts
 
 
 @pytest.fixture
@@ -20,9 +19,7 @@ def one_dnn():
 
 
 def _ops(fn) -> set[str]:
-    with profile() as prof:
-        fn()
-    return {e.key for e in prof.key_averages()}
+    return set(op_counts(fn))
 
 
 def _derivatives(conv: nn.Conv3d, x: torch.Tensor) -> list[torch.Tensor]:

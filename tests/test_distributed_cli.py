@@ -122,3 +122,25 @@ def test_two_process_supervised_training_runs_with_ddp_and_writes_once(setup):
     three = torchrun("train", "--data", setup / "train", "--out", setup / "ddp3", "--iters", "1", *TRAIN[:2],
                      "--batch-size", "3", *TRAIN[4:])
     assert three.returncode != 0 and "must be divisible by the 2 processes" in three.stderr
+
+
+def test_a_write_that_fails_on_one_rank_stops_every_rank_with_its_message_and_keeps_the_round(setup):
+    """Rank 1 cannot write its first depth map (a full disk): rank 0 says so, naming the rank and the file, rank
+    0's sample of that round is recorded, and --resume finishes the run."""
+    from ._faults import run_faulty
+
+    out = setup / "full"
+    args = ["eval", "--data", setup / "test", "--checkpoint", setup / "base" / "model.pt", "--num-depth", "32",
+            "--views", "3", "--photo-views", "0", "--out", out]
+    res = run_faulty("full", ".00000001.pfm", 10, *args, processes=2, timeout=240)
+    assert res.returncode == 1, res.stderr  # torchrun's status when a worker exits with an error
+    said = [line for line in res.stderr.splitlines() if line.startswith("mvstta: error:")]
+    assert len(said) == 1, res.stderr  # once, by rank 0
+    for part in ("rank 1: OSError:", "cannot write", "00000001.pfm", "No space left"):
+        assert part in said[0], said[0]
+    assert "--resume continues" in said[0] and "Connection closed" not in res.stderr
+    rows = [json.loads(r) for r in (out / "samples.jsonl").read_text().splitlines()[1:]]
+    assert [r["ref_view"] for r in rows] == [0]  # rank 0's sample of the failed round
+    assert not list(out.glob("*/depth_est/*1.pfm*"))  # no partial file
+    assert run(*args, "--resume") == 0
+    assert json.loads((out / "metrics.json").read_text())["summary"]["samples"] == 4

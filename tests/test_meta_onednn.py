@@ -12,6 +12,7 @@ from torch.profiler import profile, record_function
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
 from mvstta._onednn_conv3d import Stride1Conv3d, onednn_conv3d
 
+from ._toys import op_counts
 from .test_meta_vectorized import LAST, _batch, _grads, _model
 
 
@@ -86,9 +87,7 @@ def test_trainer_in_float32_runs_its_3d_convolutions_on_onednn_and_restores_the_
         trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
                                  torch.optim.SGD(model.parameters(), lr=0.0), inner_steps=1, inner_lr=0.03,
                                  model_views=3, params=LAST, vectorize=vectorize, onednn=flag)
-        with profile() as prof:
-            trainer.compute_gradients(batch)
-        counts[flag] = {e.key: e.count for e in prof.key_averages()}
+        counts[flag] = op_counts(lambda t=trainer: t.compute_gradients(batch))
         grads[flag] = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
         assert not any("_conv_forward" in vars(m) for m in model.modules())
     # the stride-1 layers left PyTorch's convolution and its backward and double backward passes (the strided

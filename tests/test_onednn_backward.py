@@ -5,7 +5,6 @@ it (and after an error) every layer is as it was."""
 import pytest
 import torch
 from torch import nn
-from torch.profiler import profile
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
 from mvstta._onednn_conv3d import onednn_conv3d
@@ -13,7 +12,7 @@ from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
 
-from ._toys import config
+from ._toys import config, op_counts
 
 
 def _ops(fn) -> set[str]:
@@ -21,9 +20,7 @@ def _ops(fn) -> set[str]:
 
 
 def _counts(fn) -> dict[str, int]:
-    with profile() as prof:
-        fn()
-    return {e.key: e.count for e in prof.key_averages()}
+    return op_counts(fn)
 
 
 def _run(conv, x):
@@ -120,7 +117,7 @@ def test_a_runtime_option_of_the_wrapper_not_a_field_of_the_recipe():
 
 def test_eval_option_sets_the_wrappers_runtime_option():
     from mvstta.cli import build_parser
-    from mvstta.cli.evaluate import describe_settings, runtime_options, tta_settings
+    from mvstta.cli._settings import describe_settings, runtime_options, tta_settings
 
     ckpt = {"tta": config(steps=2).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]

@@ -80,7 +80,7 @@ def test_steps_zero_predicts_as_plain_inference_to_the_bit():
 
 def test_eval_option():
     from mvstta.cli import build_parser
-    from mvstta.cli.evaluate import describe_settings, runtime_options, tta_settings
+    from mvstta.cli._settings import describe_settings, runtime_options, tta_settings
 
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O", "--onednn-forward"]
     args = build_parser().parse_args(argv)

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         with process_group(str(getattr(args, "device", "cpu"))):  # torchrun: one process of many
             return int(args.func(args) or 0)
     except CLIError as e:
-        return fail(str(e))
+        return 2 if e.quiet else fail(str(e))
     except KeyboardInterrupt:
         return fail("interrupted; what was saved is consistent: run the same command again to resume (eval: with "
                     "--resume)")

@@ -30,7 +30,12 @@ from . import _dist
 
 
 class CLIError(Exception):
-    """A user error: printed as one line without a traceback, exit status 2."""
+    """A user error: printed as one line without a traceback, exit status 2. ``quiet``: exit with the status but
+    print nothing (under torchrun, a rank that stops with an error rank 0 prints)."""
+
+    def __init__(self, message: str, quiet: bool = False):
+        super().__init__(message)
+        self.quiet = quiet
 
 
 def add_common(p: argparse.ArgumentParser) -> None:

@@ -16,10 +16,10 @@ import torch
 
 from .._checkpoint import ForeignCheckpoint, weights_hash
 from .._progress import Progress
-from ..config import RUNTIME_OPTIONS, TTAConfig
+from ..config import TTAConfig
 from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
-from ..models.registry import get_backbone, load_checkpoint, tta_config
+from ..models.registry import get_backbone, load_checkpoint
 from ..tta import TTAWrapper
 from . import _dist
 from ._common import (
@@ -28,7 +28,6 @@ from ._common import (
     add_data_options,
     batch_of,
     data_layout,
-    dataset,
     device_of,
     fail,
     ground_truth,
@@ -41,19 +40,8 @@ from ._common import (
 )
 from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, check_writable
+from ._settings import dataset_for, describe_settings, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
-
-#: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
-_TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
-                "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
-                "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
-                "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
-                "tta_max_step": "max_step"}
-#: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
-#: TTAConfig's defaults, the recipe; --tta-steps 0 gives the plain model)
-_FALLBACK = {"model_views": 3, "photo_views": 1}
-#: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
-_FALLBACK_DTU = {"model_views": 5, "photo_views": 2}
 
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
@@ -121,44 +109,6 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_eval)
 
 
-def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -> tuple[TTAConfig, dict[str, str]]:
-    """The adaptation eval runs: the checkpoint's stored config with the given options applied, and where each
-    field came from (``"option"``, ``"checkpoint"`` or ``"default"``)."""
-    try:
-        stored = tta_config(ckpt)
-    except ValueError as e:
-        raise CLIError(f"{args.checkpoint}: {e}") from None
-    fallback = _FALLBACK_DTU if layout.startswith("dtu") else _FALLBACK
-    base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **fallback}
-    given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
-    if getattr(args, "continual", False):
-        given["episodic"] = False
-    if given.get("photo_stages") == ["auto"]:  # the adapter's choice, as TTAConfig's default
-        given["photo_stages"] = "auto"
-    if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
-        given["max_step"] = None
-    k = getattr(args, "scene_samples", None)
-    if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
-        given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
-    sources = {k: "option" if k in given else ("checkpoint" if stored is not None else "default") for k in base}
-    try:
-        return TTAConfig.from_dict(base, **given), sources
-    except ValueError as e:
-        raise CLIError(_in_option_words(str(e), given)) from None
-
-
-def _in_option_words(message: str, given: dict) -> str:
-    """A TTAConfig error in the command line's words: the field it names as the option that set it (or as the
-    checkpoint's stored value, where no option did)."""
-    field = message.split(" ", 1)[0]
-    options = {f: "--" + o.replace("_", "-") for o, f in _TTA_OPTIONS.items()}
-    if field not in options:
-        return message
-    if field in given:
-        return f"{options[field]}: {message.removeprefix(field + ' ')}"
-    return f"the checkpoint's stored {field} (set it with {options[field]}): {message.removeprefix(field + ' ')}"
-
-
 def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict. ``config``: the
     adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates).
@@ -183,7 +133,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
         config, sources = tta_settings(args, ckpt, layout)
     else:
         sources = dict.fromkeys(config.to_dict(), "given")
-    ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views)
+    ds, config = dataset_for(args, backbone, config, sources)
     torch.manual_seed(args.seed)
     tta = None
     if config.steps > 0:
@@ -216,12 +166,18 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
     finished = len(order) - sum(record for items in work for _, record in items)
     mine = work[rank]
     for j in range(max(map(len, work))):  # a round: one sample per rank, gathered by rank 0 as it finishes
-        result = None
+        result, failure = None, None
         if j < len(mine):
             i, keep = mine[j]
-            result = _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=keep)
+            try:
+                result = _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=keep)
+            except (ValueError, OSError, RuntimeError) as e:  # its files could not be written (a full disk)
+                reraise(e)
+                failure = (f"rank {rank}: " if n > 1 else "") + f"{type(e).__name__}: {e}"
             result = result if keep else None
-        for row in _dist.gather(result):
+        gathered = _dist.gather((result, failure))
+        failures = [f for _, f in gathered if f is not None]
+        for row, _ in gathered:
             if row is None or record is None:
                 continue
             record.add(row)
@@ -229,6 +185,9 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
             if "error" in row and not quiet:
                 sys.stderr.write(f"mvstta: sample {row['scene']} view {row['ref_view']} skipped: {row['error']}\n")
             bar.update(finished, rel=row.get("rel", math.nan))
+        if failures:  # every rank stops after the same round, whose finished samples are recorded
+            raise CLIError("; ".join(failures) + "; the samples finished before it are recorded in "
+                           f"{out / 'samples.jsonl'}: --resume continues", quiet=not main)
     if record is None:  # another rank: rank 0 writes the results
         return {}
     rows = [record.done[ds.samples[i]] for i in order]
@@ -377,20 +336,3 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def runtime_options(args: argparse.Namespace) -> dict[str, bool]:
-    """The wrapper's runtime options (:data:`~mvstta.RUNTIME_OPTIONS`) with eval's options applied."""
-    return {k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in RUNTIME_OPTIONS.items()}
-
-
-def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: dict[str, bool] | None = None) -> str:
-    """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
-    if config.steps == 0:
-        return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
-             "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
-             "scene_samples")
-    parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
-    parts += [f"{k}={v!r} (runtime)" for k, v in (runtime or {}).items()]
-    if config.step_sizes:
-        parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
-    return "adaptation: " + ", ".join(parts)

@@ -170,7 +170,8 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace, out: Path) -> int:
-    from .evaluate import _load, evaluate, tta_settings
+    from ._settings import tta_settings
+    from .evaluate import _load, evaluate
 
     if args.resume and args.overwrite:
         raise CLIError("--resume continues the tune in --out, --overwrite starts anew: give one of them")

@@ -1,0 +1,102 @@
+"""The adaptation ``mvstta eval`` runs (private): the checkpoint's stored settings with the options applied, where
+each came from, and the dataset with the views they ask for."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import warnings
+
+from ..config import RUNTIME_OPTIONS, TTAConfig
+from ..models.registry import tta_config
+from ._common import CLIError, dataset
+
+#: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
+_TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
+                "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
+                "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
+                "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
+                "tta_max_step": "max_step"}
+#: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
+#: TTAConfig's defaults, the recipe; --tta-steps 0 gives the plain model)
+_FALLBACK = {"model_views": 3, "photo_views": 1}
+#: ... on the DTU trees: the paper's N = 5 views for the model, and more source views for the loss (M > N - 1)
+_FALLBACK_DTU = {"model_views": 5, "photo_views": 2}
+
+
+def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -> tuple[TTAConfig, dict[str, str]]:
+    """The adaptation eval runs: the checkpoint's stored config with the given options applied, and where each
+    field came from (``"option"``, ``"checkpoint"`` or ``"default"``)."""
+    try:
+        stored = tta_config(ckpt)
+    except ValueError as e:
+        raise CLIError(f"{args.checkpoint}: {e}") from None
+    fallback = _FALLBACK_DTU if layout.startswith("dtu") else _FALLBACK
+    base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **fallback}
+    given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
+    if getattr(args, "continual", False):
+        given["episodic"] = False
+    if given.get("photo_stages") == ["auto"]:  # the adapter's choice, as TTAConfig's default
+        given["photo_stages"] = "auto"
+    if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
+        given["max_step"] = None
+    k = getattr(args, "scene_samples", None)
+    if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
+        given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
+    sources = {k: "option" if k in given else ("checkpoint" if stored is not None else "default") for k in base}
+    try:
+        return TTAConfig.from_dict(base, **given), sources
+    except ValueError as e:
+        raise CLIError(_in_option_words(str(e), given)) from None
+
+
+def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str]):
+    """The dataset with the views ``config`` asks for, and the config. Loss-only views (``photo_views``) that no
+    option set and the scenes' ``pair.txt`` lack are lowered to the views every entry lists (they serve only the
+    loss), said once; ``--photo-views`` given is kept, and too many is an error."""
+    if config.photo_views == 0 or sources.get("photo_views") in ("option", "given"):
+        return dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views), config
+    ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=0)
+    listed = min(len(src) for scene in ds.scenes for src in ds.pairs(scene).values())
+    have = listed - (config.model_views - 1)
+    if have < config.photo_views:
+        warnings.warn(f"{args.data}: pair.txt lists only {listed} source views for some reference view: the loss "
+                      f"uses {have} view(s) beyond the model's {config.model_views}, not {config.photo_views} (from "
+                      f"the {sources['photo_views']}; they serve only the loss; --photo-views sets them)",
+                      stacklevel=2)
+        config = dataclasses.replace(config, photo_views=have)
+        sources["photo_views"] = "the scenes' views"
+    if config.photo_views == 0:
+        return ds, config
+    return dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views), config
+
+
+def _in_option_words(message: str, given: dict) -> str:
+    """A TTAConfig error in the command line's words: the field it names as the option that set it (or as the
+    checkpoint's stored value, where no option did)."""
+    field = message.split(" ", 1)[0]
+    options = {f: "--" + o.replace("_", "-") for o, f in _TTA_OPTIONS.items()}
+    if field not in options:
+        return message
+    if field in given:
+        return f"{options[field]}: {message.removeprefix(field + ' ')}"
+    return f"the checkpoint's stored {field} (set it with {options[field]}): {message.removeprefix(field + ' ')}"
+
+
+def runtime_options(args: argparse.Namespace) -> dict[str, bool]:
+    """The wrapper's runtime options (:data:`~mvstta.RUNTIME_OPTIONS`) with eval's options applied."""
+    return {k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in RUNTIME_OPTIONS.items()}
+
+
+def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: dict[str, bool] | None = None) -> str:
+    """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
+    if config.steps == 0:
+        return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
+    shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
+             "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
+             "scene_samples")
+    parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
+    parts += [f"{k}={v!r} (runtime)" for k, v in (runtime or {}).items()]
+    if config.step_sizes:
+        parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
+    return "adaptation: " + ", ".join(parts)
