@@ -52,7 +52,7 @@ def test_train_eval_and_outputs(data, tmp_path, capsys):
     mean_rel = sum(s["rel"] for s in res["samples"]) / 4
     assert res["summary"]["rel"] == pytest.approx(mean_rel)
     assert (ev / "metrics.csv").read_text().splitlines()[0].startswith("scene,ref_view,rel")
-    assert len(list(ev.glob("*/depth_est/*.pfm"))) == 4 and len(list(ev.glob("*/vis/*_error.png"))) == 4
+    assert len(list(ev.glob("*/depth_est/*.pfm"))) == 4 and len(list(ev.glob("*/vis/0*.png"))) == 4
 
 
 def test_meta_train_runs_and_changes_the_model(data, tmp_path):
@@ -236,3 +236,26 @@ def test_eval_max_step_zero_removes_the_checkpoints_bound():
     assert stored.max_step == 0.01 and sources["max_step"] == "checkpoint"
     off, sources = tta_settings(build_parser().parse_args([*argv, "--tta-max-step", "0"]), ckpt)
     assert off.max_step is None and sources["max_step"] == "option" and off.steps == 2
+
+
+def test_every_option_has_help_with_its_default_and_there_is_a_version(capsys):
+    import argparse
+
+    from mvstta import __version__
+    from mvstta.cli import build_parser
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for name, command in commands.items():
+        text = " ".join(command.format_help().split())
+        for action in command._actions:
+            if not action.option_strings or action.help == argparse.SUPPRESS:
+                continue
+            assert action.help, f"{name} {action.option_strings[0]}: no help"
+            shown = action.default
+            if shown not in (None, False, True, argparse.SUPPRESS):
+                shown = " ".join(map(str, shown)) if isinstance(shown, list) else str(shown)
+                assert "default" in action.help or f"(default: {shown})" in text, f"{name} {action.option_strings[0]}"
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"mvstta {__version__}"

@@ -32,6 +32,7 @@ def test_demo_runs_and_writes_a_figure(tmp_path):
     res = subprocess.run([sys.executable, "-m", "mvstta.cli", "demo", "--out", str(tmp_path / "demo")],
                          capture_output=True, text=True, timeout=600)  # a hang guard, not a speed check
     assert res.returncode == 0, res.stderr
+    assert "Warning" not in res.stderr, res.stderr  # the shipped settings on the shipped scene warn of nothing
     lines = res.stdout.splitlines()
     rows = {line.split()[0]: [float(x) for x in line.split()[1:]] for line in lines
             if line.startswith(("baseline", "MVS-TTA")) and len(line.split()) == 5}
@@ -39,5 +40,5 @@ def test_demo_runs_and_writes_a_figure(tmp_path):
     info = json.loads((tmp_path / "demo" / "demo.json").read_text())
     assert info["rows"]["MVS-TTA"]["rel"] == pytest.approx(rows["MVS-TTA"][0], abs=1e-3)
     img = iio.imread(tmp_path / "demo" / "demo.png")
-    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[1] > 3 * 128
+    assert img.ndim == 3 and img.shape[2] in (3, 4) and img.shape[1] >= 1000  # 4 readable columns
     assert np.asarray(img).std() > 10  # not blank

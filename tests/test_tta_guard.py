@@ -25,7 +25,7 @@ def test_plain_steps_with_a_large_lr_raise_the_loss_and_guarded_ones_never_do():
     before = _photo(model, scene)
     plain = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3, guard=False), scene)["tta"]
     assert plain["loss"][-1] > before  # the failure the guard exists for
-    with pytest.warns(UserWarning, match="rejected steps that raised the photometric loss"):
+    with pytest.warns(UserWarning, match=r"kept [01] of the 3 steps asked over 1 call\(s\): the guard rejected"):
         out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.3), scene)
     info = out["tta"]
     assert info["loss"][0] == pytest.approx(before)
@@ -43,7 +43,7 @@ def test_guard_warns_once_per_wrapper_and_leaves_the_model_untouched():
         warnings.simplefilter("always")
         for _ in range(3):
             _run(tta, scene)
-    assert sum("rejected steps" in str(w.message) for w in caught) == 1
+    assert sum("the guard rejected" in str(w.message) for w in caught) == 1
     assert_same_snapshot(before, snapshot(model))
 
 
@@ -345,7 +345,7 @@ def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
     """The next step would start from the same point with the same gradient: it is not tried."""
     model, scene = _toy(init=0.97)
     before = _photo(model, scene)
-    with pytest.warns(UserWarning, match="rejected steps"):
+    with pytest.warns(UserWarning, match=r"kept 0 of the 5 steps asked over 1 call\(s\)"):
         info = _run(wrapper(model, PhotometricConsistencyLoss(), steps=5, lr=1e4, backtracks=2), scene)["tta"]
     # one step's candidate and its 2 retries, each rejected; not 5 x 3
     assert info["rejected"] == 3 and info["steps"] == 0 and info["skipped"] == 5
@@ -367,3 +367,22 @@ def test_backtracking_follows_the_configured_factor_and_count():
     powers = [round(math.log(s, 0.3), 9) for s in info["step_scales"]]
     assert info["steps"] == 3 and any(p > 0 for p in powers)  # some steps were backtracked
     assert all(p == int(p) and 0 <= p <= 6 for p in powers)  # each a power of 0.3 (not of 0.5), at most 6 tries
+
+
+def test_the_rejection_warning_counts_the_steps_kept_over_the_calls_and_needs_most_of_them_lost():
+    """Calls that keep most of their steps (a step rejected now and then is the guard at work) do not warn; once
+    fewer than half the steps asked so far were kept, one warning says how many of how many, over how many calls."""
+    model, scene = _toy(init=0.97)
+    gentle = wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        infos = [_run(gentle, scene)["tta"] for _ in range(2)]
+    assert all(i["steps"] == 3 for i in infos) and sum(i["rejected"] for i in infos) > 0  # rejected, kept smaller
+    harsh = wrapper(model, PhotometricConsistencyLoss(), steps=5, lr=1e4, backtracks=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            assert _run(harsh, scene)["tta"]["steps"] == 0
+    said = [str(w.message) for w in caught if "the guard" in str(w.message)]
+    assert len(said) == 1 and said[0].startswith("test-time adaptation kept 0 of the 5 steps asked over 1 call(s)")
+    assert "lower max_step" in said[0]

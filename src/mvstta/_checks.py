@@ -191,10 +191,12 @@ def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> N
 
 #: what :class:`~mvstta.TTAWrapper` warns of, each at most once per wrapper
 ADAPTATION_WARNINGS = {
-    "rejected": "test-time adaptation rejected steps that raised the photometric loss or shrank the area the source "
-                "views see (out['tta']['rejected'] counts them with the steps backtracked for lowering it too "
-                "little); the prediction comes from the best iterate. Frequent rejections mean the steps (lr, or "
-                "max_step where it bounds them) are too large for this model and data. (Warned once per wrapper.)",
+    "rejected": "test-time adaptation kept {kept} of the {asked} steps asked over {calls} call(s): the guard "
+                "rejected the others and each smaller retry of them (they raised the photometric loss or shrank the "
+                "area the source views see), so those predictions come from the last kept iterate "
+                "(out['tta']['steps'] and out['tta']['rejected'] count them per call). Steps this often rejected "
+                "are too long for this model and data: lower max_step (lr where max_step is None). (Warned once "
+                "per wrapper, when fewer than half the steps asked so far were kept.)",
     "nonpositive_depth": "the model predicted depth <= 0 at some pixels (out['tta']['nonpositive_depth'] is their "
                          "share); the photometric loss does not score them, so a low loss says nothing there. "
                          "Check the depth_values range and the model's depth head. (Warned once per wrapper.)",

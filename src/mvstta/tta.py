@@ -143,6 +143,7 @@ class TTAWrapper(nn.Module):
         self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
         self._scene: Hashable | None = None  # of the last call, with scene_samples
         self._warned: set[str] = set()
+        self._tally = (0, 0, 0)  # calls, steps asked and steps kept by the guard (for its warning)
 
     @classmethod
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
@@ -349,8 +350,11 @@ class TTAWrapper(nn.Module):
             self._warn_once("nonpositive_depth")
 
     def _warn_about(self, res: Steps) -> None:
-        if res.harmful:
-            self._warn_once("rejected")
+        if not (res.nonfinite or res.status == NO_GRADIENT):  # the steps the guard let through, so far
+            calls, asked, kept = self._tally
+            self._tally = (calls + 1, asked + self.config.steps, kept + res.taken)
+            if res.harmful and 2 * self._tally[2] < self._tally[1]:
+                self._warn_once("rejected", **dict(zip(("calls", "asked", "kept"), self._tally)))
         if res.nonfinite:
             self._warn_once("nonfinite")
         if res.status == NO_GRADIENT:
@@ -369,11 +373,12 @@ class TTAWrapper(nn.Module):
             res.params.pop()  # the prediction at these parameters is not finite: fall back one step
             res.nonfinite = True
 
-    def _warn_once(self, key: str) -> None:
-        """Each warning of :data:`~mvstta._checks.ADAPTATION_WARNINGS` at most once per wrapper."""
+    def _warn_once(self, key: str, **numbers: int) -> None:
+        """Each warning of :data:`~mvstta._checks.ADAPTATION_WARNINGS` (with ``numbers`` filled in) at most once
+        per wrapper."""
         if key not in self._warned:
             self._warned.add(key)
-            warnings.warn(ADAPTATION_WARNINGS[key], stacklevel=4)
+            warnings.warn(ADAPTATION_WARNINGS[key].format(**numbers), stacklevel=4)
 
     def extra_repr(self) -> str:
         c, adapted = self.config, "auto" if self.param_names is None else f"{len(self.param_names)} tensors"

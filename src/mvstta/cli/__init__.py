@@ -11,6 +11,7 @@ from ._dist import process_group
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
     from .demo import add_demo_parser
     from .evaluate import add_eval_parser
     from .fuse import add_fuse_parser
@@ -19,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .tune import add_tune_parser
 
     p = argparse.ArgumentParser(prog="mvstta", description="Test-time adaptation for multi-view stereo (MVS-TTA).")
+    p.add_argument("--version", action="version", version=f"mvstta {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     add_demo_parser(sub)
     add_synth_parser(sub)
@@ -27,7 +29,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parser(sub)
     add_fuse_parser(sub)
     add_tune_parser(sub)
+    for command in sub.choices.values():
+        command.formatter_class = _WithDefaults
     return p
+
+
+class _WithDefaults(argparse.HelpFormatter):
+    """Help that shows each option's default, unless its text already says it or there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not action.option_strings or "default" in text or action.default in (None, False, True, argparse.SUPPRESS):
+            return text
+        value = " ".join(map(str, action.default)) if isinstance(action.default, (list, tuple)) else action.default
+        return f"{text} (default: {str(value).replace('%', '%%')})"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,10 +82,12 @@ non_negative_int = _int_at_least(0)
 def add_data_options(p: argparse.ArgumentParser, views: int | None = 3, photo_views: int | None = 0,
                      default_help: str = "") -> None:
     p.add_argument("--views", type=int, default=views,
-                   help=f"N: views the model sees, reference included ({default_help or views})")
+                   help="N: views the model sees, reference included" + (f" (default: {default_help})" if default_help
+                                                                         else ""))
     p.add_argument("--photo-views", type=int, default=photo_views,
-                   help=f"extra source views for the photometric loss only ({default_help or photo_views})")
-    p.add_argument("--num-depth", type=int, default=192, help="depth hypotheses read from the cam files (192)")
+                   help="extra source views for the photometric loss only" + (f" (default: {default_help})"
+                                                                              if default_help else ""))
+    p.add_argument("--num-depth", type=int, default=192, help="depth hypotheses read from the cam files")
     p.add_argument("--interval-scale", type=float, default=None,
                    help="scale of the cam files' depth interval (the layout's: 1.06 for DTU, as the public code; "
                         "1.0 otherwise)")

@@ -1,78 +1,114 @@
-"""Colour maps and labelled image grids without plotting libraries (private)."""
+"""The commands' pictures (private), drawn with matplotlib (imported here only, on the Agg canvas: no display).
+
+Depth is drawn in ``turbo`` between the ground truth's range, errors in ``inferno`` from 0 (black); a pixel without
+ground truth is grey in every panel, so it never reads as "no error".
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-
-def turbo(x: np.ndarray) -> np.ndarray:
-    """Values in [0, 1] ``(H, W)`` -> RGB ``(H, W, 3)`` in a turbo-like map (blue low, red high)."""
-    x = np.clip(x, 0.0, 1.0)
-    r = np.clip(1.5 - np.abs(4 * x - 3), 0, 1)
-    g = np.clip(1.5 - np.abs(4 * x - 2), 0, 1)
-    b = np.clip(1.5 - np.abs(4 * x - 1), 0, 1)
-    return np.stack([r, g, b], -1)
+#: pixels without ground truth, and the background of rendered clouds
+NO_DATA = "#b8b8b8"
+DEPTH_MAP, ERROR_MAP = "turbo", "inferno"
 
 
-def depth_rgb(depth: np.ndarray, lo: float, hi: float, valid: np.ndarray | None = None) -> np.ndarray:
-    rgb = turbo((depth - lo) / max(hi - lo, 1e-9))
-    if valid is not None:
-        rgb = rgb * valid[..., None]
-    return rgb
+def figure(rows: int, columns: int, panel: tuple[float, float]):
+    """A figure of ``rows x columns`` panels of ``panel`` inches (width, height): ``(fig, axes[rows][columns])``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(columns * panel[0] + 1.2, rows * panel[1] + 0.6), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, columns, squeeze=False)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    return fig, axes
 
 
-def error_rgb(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, max_rel: float = 0.10) -> np.ndarray:
-    """Relative error ``|pred - gt| / gt`` from 0 (black) to ``max_rel`` and above (white-hot)."""
-    rel = np.where(valid, np.abs(pred - gt) / np.where(gt > 0, gt, 1.0), 0.0)
-    x = np.clip(rel / max_rel, 0, 1)
-    rgb = np.stack([np.clip(3 * x, 0, 1), np.clip(3 * x - 1, 0, 1), np.clip(3 * x - 2, 0, 1)], -1)
-    return rgb * valid[..., None]
+def save(fig, path: Path) -> Path:
+    """``fig`` as a PNG at ``path`` (a temporary file, then renamed: never half a picture)."""
+    import io
+
+    from ..data.io import write_atomic
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, buf.getvalue())
+    return path
 
 
-def labelled_grid(tiles: list[tuple[str, np.ndarray]], columns: int, scale: int = 2) -> np.ndarray:
-    """Tiles ``(H, W, 3)`` in [0, 1] with a caption above each, as one uint8 image."""
-    from PIL import Image, ImageDraw
-
-    h, w = tiles[0][1].shape[:2]
-    h, w = h * scale, w * scale
-    cap = 16
-    rows = (len(tiles) + columns - 1) // columns
-    canvas = Image.new("RGB", (columns * (w + 4) + 4, rows * (h + cap + 4) + 4), (255, 255, 255))
-    draw = ImageDraw.Draw(canvas)
-    for i, (title, img) in enumerate(tiles):
-        r, c = divmod(i, columns)
-        x0, y0 = 4 + c * (w + 4), 4 + r * (h + cap + 4)
-        tile = Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)).resize((w, h), Image.NEAREST)
-        canvas.paste(tile, (x0, y0 + cap))
-        draw.text((x0, y0 + 2), title, fill=(0, 0, 0))
-    return np.asarray(canvas)
+def image_panel(ax, image: np.ndarray, title: str) -> None:
+    """An RGB ``(H, W, 3)`` image in [0, 1]."""
+    ax.imshow(np.clip(image, 0, 1), interpolation="nearest")
+    ax.set_title(title, fontsize=10)
 
 
-#: the background of a cloud coloured by error (whose largest errors are white)
-ERROR_BACKGROUND = (0.72, 0.78, 0.86)
+def depth_panel(ax, depth: np.ndarray, lo: float, hi: float, title: str, valid: np.ndarray | None = None):
+    """Depth ``(H, W)`` between ``lo`` and ``hi``; ``valid`` False pixels grey. Returns the image (for a colour
+    bar)."""
+    shown = np.ma.masked_array(depth, mask=~np.isfinite(depth) if valid is None else ~valid)
+    im = ax.imshow(shown, cmap=_cmap(DEPTH_MAP), vmin=lo, vmax=hi, interpolation="nearest")
+    ax.set_title(title, fontsize=10)
+    return im
 
 
-def cloud_rgb(points: np.ndarray, colors: np.ndarray, K: np.ndarray, E: np.ndarray, size: tuple[int, int],
-              background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
-    """Points ``(N, 3)`` with colours ``(N, 3)`` in [0, 1] seen by a camera (K at ``size = (h, w)``, E
-    world-to-camera): each pixel shows its nearest point, ``background`` where none lands."""
+def relative_error(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``|pred - gt| / gt`` in percent where ``valid``, NaN elsewhere."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(valid & (gt > 0), 100.0 * np.abs(pred - gt) / gt, np.nan)
+
+
+def error_panel(ax, percent: np.ndarray, top: float, title: str):
+    """Errors in percent ``(H, W)`` from 0 to ``top`` (and above); NaN pixels grey. Returns the image."""
+    im = ax.imshow(np.ma.masked_invalid(percent), cmap=_cmap(ERROR_MAP), vmin=0.0, vmax=top,
+                   interpolation="nearest")
+    ax.set_title(title, fontsize=10)
+    return im
+
+
+def colour_bar(fig, im, axes, label: str) -> None:
+    """A colour bar for ``im`` beside ``axes`` (a row or column of panels), with ``label`` (its units)."""
+    bar = fig.colorbar(im, ax=list(np.ravel(axes)), shrink=0.9, pad=0.01)
+    bar.set_label(label, fontsize=9)
+    bar.ax.tick_params(labelsize=8)
+
+
+def _cmap(name: str):
+    from matplotlib import colormaps
+
+    return colormaps[name].with_extremes(bad=NO_DATA)
+
+
+def cloud_image(points: np.ndarray, values: np.ndarray, K: np.ndarray, E: np.ndarray,
+                size: tuple[int, int]) -> np.ndarray:
+    """Points ``(N, 3)`` seen by a camera (K at ``size = (h, w)``, E world-to-camera), each pixel holding the
+    ``values`` ``(N, ...)`` of its nearest point: ``(h, w, ...)``, NaN where no point lands."""
     h, w = size
     cam = points @ E[:3, :3].T + E[:3, 3]
     front = cam[:, 2] > 0
-    cam, colors = cam[front], colors[front]
+    cam, values = cam[front], np.asarray(values, dtype=np.float64)[front]
     uv = cam @ K.T
     u = np.round(uv[:, 0] / uv[:, 2]).astype(np.int64)
     v = np.round(uv[:, 1] / uv[:, 2]).astype(np.int64)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, z, colors = u[inside], v[inside], cam[inside, 2], colors[inside]
+    u, v, z, values = u[inside], v[inside], cam[inside, 2], values[inside]
     order = np.argsort(-z)  # far first: the nearest point of a pixel is written last
-    image = np.empty((h, w, 3))
-    image[:] = background
-    image[v[order], u[order]] = colors[order]
+    image = np.full((h, w, *values.shape[1:]), np.nan)
+    image[v[order], u[order]] = values[order]
     return image
 
 
-def error_colors(distance: np.ndarray, max_distance: float) -> np.ndarray:
-    """Distances ``(N,)`` -> RGB ``(N, 3)``: 0 black, ``max_distance`` and above white-hot (as :func:`error_rgb`)."""
-    x = np.clip(distance / max(max_distance, 1e-12), 0, 1)
-    return np.stack([np.clip(3 * x, 0, 1), np.clip(3 * x - 1, 0, 1), np.clip(3 * x - 2, 0, 1)], -1)
+def cloud_rgb(points: np.ndarray, colors: np.ndarray, K: np.ndarray, E: np.ndarray,
+              size: tuple[int, int]) -> np.ndarray:
+    """:func:`cloud_image` of colours ``(N, 3)`` in [0, 1]: an RGB image, :data:`NO_DATA` grey where no point
+    lands."""
+    from matplotlib.colors import to_rgb
+
+    image = cloud_image(points, colors, K, E, size)
+    empty = np.isnan(image[..., 0])
+    image[empty] = to_rgb(NO_DATA)
+    return image

@@ -13,13 +13,12 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..adapters.base import auto_adapter
-from ..data.io import Camera, write_image
+from ..data.io import Camera
 from ..data.outputs import CAMS, CONFIDENCE, DEPTH, GT, IMAGES, PAIR, ViewOutput, write_scene_pairs, write_view
 from ..geometry.cameras import resize_images
 from ..models._common import photometric_confidence
 from ..models.registry import get_backbone
 from ._common import ground_truth
-from ._figures import depth_rgb, error_rgb
 
 VIS = "vis"
 #: the per-sample files under OUT and what fusion made of them (what --overwrite removes)
@@ -71,13 +70,14 @@ def view_output(pred: dict, batch: dict, backbone: str, view: int) -> ViewOutput
                       np.clip(image, 0, 1), gt_at)
 
 
-def write_sample(out: Path, row: dict, pred: dict, batch: dict, backbone: str) -> bool:
-    """The sample's view in ``OUT/<scene>/`` (:func:`view_output`) and its pictures in ``OUT/<scene>/vis``;
-    returns whether a confidence was written."""
+def write_sample(out: Path, row: dict, pred: dict, batch: dict, backbone: str, pictures: bool = True) -> bool:
+    """The sample's view in ``OUT/<scene>/`` (:func:`view_output`) and, with ``pictures``, its picture in
+    ``OUT/<scene>/vis``; returns whether a confidence was written."""
     view = view_output(pred, batch, backbone, int(row["ref_view"]))
     write_view(out / row["scene"], view)
-    gt, mask = ground_truth(batch)
-    _write_pictures(out, row, view.depth, gt[0].float().cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+    if pictures:
+        gt, mask = ground_truth(batch)
+        _write_pictures(out, row, view, gt[0].float().cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
     return view.confidence is not None
 
 
@@ -100,11 +100,24 @@ def write_pairs(out: Path, ds, rows: list[dict]) -> None:
         write_scene_pairs(out / scene, ds.pairs(scene), views)
 
 
-def _write_pictures(out: Path, row: dict, depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> None:
-    folder, name = out / row["scene"] / VIS, f"{row['ref_view']:08d}"
-    g = gt[valid] if valid.any() else depth.reshape(-1)
-    lo, hi = float(g.min()), float(g.max())
-    depth = _at(torch.from_numpy(depth), gt.shape).numpy()
-    folder.mkdir(parents=True, exist_ok=True)
-    write_image(folder / f"{name}_depth.png", depth_rgb(depth, lo, hi))
-    write_image(folder / f"{name}_error.png", error_rgb(depth, gt, valid))
+def _write_pictures(out: Path, row: dict, view: ViewOutput, gt: np.ndarray, valid: np.ndarray) -> Path:
+    """``OUT/<scene>/vis/<view>.png``: the reference image, the depth, the ground truth (one colour bar, in the
+    cam files' depth units) and the relative error in percent, at the ground truth's resolution, with the sample's
+    metrics in the title."""
+    from . import _figures as fig_
+
+    depth = _at(torch.from_numpy(view.depth), gt.shape).numpy()
+    g = gt[valid] if valid.any() else depth[np.isfinite(depth)].reshape(-1)
+    lo, hi = (float(g.min()), float(g.max())) if g.size else (0.0, 1.0)
+    h, w = gt.shape
+    fig, axes = fig_.figure(1, 4, (3.2, 3.2 * h / w + 0.4))
+    fig_.image_panel(axes[0][0], view.image, f"reference image (view {row['ref_view']})")
+    im = fig_.depth_panel(axes[0][1], depth, lo, hi, "depth")
+    fig_.depth_panel(axes[0][2], gt, lo, hi, "ground truth (grey: none)", valid)
+    fig_.colour_bar(fig, im, axes[0][1:3], "depth (cam-file units)")
+    err = fig_.error_panel(axes[0][3], fig_.relative_error(depth, gt, valid), 10.0, "relative error")
+    fig_.colour_bar(fig, err, axes[0][3], "|depth - gt| / gt (%)")
+    metrics = (f": rel {row['rel']:.2f} %, tau 1.03 {row['tau_1.03']:.1f} %" if row.get("rel") == row.get("rel")
+               else ": no ground truth")
+    fig.suptitle(f"{row['scene']} view {row['ref_view']}{metrics}", fontsize=11)
+    return fig_.save(fig, out / row["scene"] / VIS / f"{row['ref_view']:08d}.png")

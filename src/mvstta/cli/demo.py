@@ -35,14 +35,12 @@ def run_demo(args: argparse.Namespace) -> int:
     from torch.utils.data import default_collate
 
     from ..data import FolderDataset
-    from ..data.io import write_image
     from ..data.synthetic import PRESETS, render_scene, write_scene
     from ..losses import PhotometricConsistencyLoss
     from ..metrics import DepthMetricAccumulator
     from ..models.registry import load_checkpoint, tta_config
     from ..tta import TTAWrapper
     from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
-    from ._figures import depth_rgb, error_rgb, labelled_grid
     from ._outputs import view_output
     from ._records import check_writable
 
@@ -125,33 +123,54 @@ def run_demo(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    g, v = first["gt"], first["valid"]
-    lo, hi = float(g[v].min()), float(g[v].max())
-    tiles = [("reference image", first["img"]), *((f"{n} depth", depth_rgb(first[n], lo, hi)) for n in names),
-             ("ground truth", depth_rgb(g, lo, hi, v)),
-             *((f"{n} error (0-10%)", error_rgb(first[n], g, v)) for n in names)]
-    clouds = _cloud_tiles(pairs, fused, names)
-    tiles += clouds.pop("tiles")
+    clouds = _clouds(pairs, fused, names)
     for name in names:
-        rows[name].update(clouds[name])
+        rows[name].update({k: v for k, v in clouds[name].items() if k != "image"})
     print(f"fused clouds (the public CasMVSNet filter, >= {DEMO_MIN_VIEWS} source views agreeing): "
           + "; ".join(f"{n} {clouds[n]['cloud_points']} points, {clouds[n]['cloud_within_1pct']:.1f} % within 1 % "
                       "of the true depth" for n in names))
-    write_image(out / "demo.png", labelled_grid(tiles, columns=4).astype(np.float64) / 255.0)
+    _figure(out / "demo.png", first, rows, clouds, names, args.preset)
     write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg.to_dict(),
                                    "two_lines": two_lines.config.to_dict()})
     print(f"wrote {out / 'demo.png'}")
     return 0
 
 
-def _cloud_tiles(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
-    """Each method's depth maps fused into a cloud (:func:`~mvstta.fusion.fuse_views`), seen from view 0 and
-    coloured by each point's relative depth error (0-5 %), beside the ground truth's points; with each cloud's
-    points and share within 1 % of the true depth."""
+def _figure(path: Path, first: dict, rows: dict, clouds: dict, names: tuple[str, ...], preset: str) -> None:
+    """``demo.png``: per method (columns) the first view's depth, its relative error and the fused cloud's point
+    errors, beside the ground truth, the reference image and the ground truth's points; one colour bar a row."""
+    from . import _figures as fig_
+
+    g, v = first["gt"], first["valid"]
+    lo, hi = float(g[v].min()), float(g[v].max())
+    h, w = g.shape
+    fig, axes = fig_.figure(3, 1 + len(names), (3.0, 3.0 * h / w + 0.45))
+    im = fig_.depth_panel(axes[0][0], g, lo, hi, "ground truth (grey: none)", v)
+    fig_.image_panel(axes[1][0], first["img"], "reference image")
+    fig_.image_panel(axes[2][0], clouds["gt"], "ground-truth points")
+    for c, name in enumerate(names, start=1):
+        r = rows[name]
+        fig_.depth_panel(axes[0][c], first[name], lo, hi, f"{name}: rel {r['rel']:.2f} %")
+        err = fig_.error_panel(axes[1][c], fig_.relative_error(first[name], g, v), 10.0,
+                               f"{name}: tau 1.03 {r['tau_1.03']:.1f} %")
+        pts = fig_.error_panel(axes[2][c], clouds[name]["image"], 5.0,
+                               f"{name}: {r['cloud_points']} points, {r['cloud_within_1pct']:.0f} % within 1 %")
+    fig_.colour_bar(fig, im, axes[0], "depth (scene units)")
+    fig_.colour_bar(fig, err, axes[1], "relative depth error (%)")
+    fig_.colour_bar(fig, pts, axes[2], "point's relative depth error (%)")
+    fig.suptitle(f"a '{preset}' scene, view 0 (rel and tau 1.03: mean over the scene's views); fused clouds seen "
+                 "from view 0", fontsize=11)
+    fig_.save(fig, path)
+
+
+def _clouds(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
+    """Each method's depth maps fused into a cloud (:func:`~mvstta.fusion.fuse_views`) and seen from view 0:
+    ``{name: {cloud_points, cloud_within_1pct, image}}`` (``image``: each pixel's point's relative depth error in
+    percent, NaN where none), and ``"gt"``: the ground truth's points in their colours."""
     import torch
 
     from ..fusion import FusionOptions, fuse_views, points_of
-    from ._figures import ERROR_BACKGROUND, cloud_rgb, error_colors
+    from ._figures import cloud_image, cloud_rgb
 
     first = next(iter(fused[names[0]].values()))
     K0, E0, size = first.camera.intrinsic, first.camera.extrinsic, first.depth.shape
@@ -159,8 +178,7 @@ def _cloud_tiles(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
                            torch.from_numpy(o.camera.intrinsic), torch.from_numpy(o.camera.extrinsic)).numpy()
                  for o in fused[names[0]].values()]
     gt_colors = [o.image[o.gt_depth > 0] for o in fused[names[0]].values()]
-    out = {"tiles": [("ground-truth points", cloud_rgb(np.concatenate(gt_points), np.concatenate(gt_colors), K0, E0,
-                                                       size))]}
+    out = {"gt": cloud_rgb(np.concatenate(gt_points), np.concatenate(gt_colors), K0, E0, size)}
     for name in names:
         views = fused[name]
         cloud = fuse_views(pairs, views.__getitem__, FusionOptions(min_views=DEMO_MIN_VIEWS))
@@ -174,9 +192,9 @@ def _cloud_tiles(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
             gt = o.gt_depth[y, x]
             err[sel] = np.where(gt > 0, np.abs(cam[:, 2] - gt) / np.where(gt > 0, gt, 1), np.inf)
         out[name] = {"cloud_points": int(len(cloud.points)),
-                     "cloud_within_1pct": 100.0 * float(np.mean(err < 0.01)) if len(err) else 0.0}
-        out["tiles"].append((f"{name} cloud (error 0-5%)", cloud_rgb(cloud.points, error_colors(err, 0.05), K0, E0,
-                                                                      size, ERROR_BACKGROUND)))
+                     "cloud_within_1pct": 100.0 * float(np.mean(err < 0.01)) if len(err) else 0.0,
+                     "image": cloud_image(cloud.points, np.where(np.isfinite(err), 100.0 * err, np.nan), K0, E0,
+                                          size)}
     return out
 
 

@@ -98,6 +98,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-samples", type=positive_int, help="evaluate only the first samples")
     p.add_argument("--refs", type=int, nargs="+", help="only these reference view ids of every scene")
     p.add_argument("--no-files", action="store_true", help="write only the metrics, no depth maps or pictures")
+    p.add_argument("--no-pictures", action="store_true",
+                   help="no per-sample picture in OUT/<scene>/vis (about 0.5 s each at DTU's size)")
     p.add_argument("--fuse", action="store_true", help="then fuse the depth maps into one PLY per scene and score "
                                                        "the clouds where there is ground truth (mvstta fuse)")
     p.add_argument("--resume", action="store_true",
@@ -258,7 +260,7 @@ def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Modu
 
 
 #: eval options that do not change a sample's result (a resumed run may differ in them)
-_NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug")
+_NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug", "no_pictures")
 
 
 def _work_lists(ds, order: list[int], done, scene_samples: int | None, n: int) -> list[list[tuple[int, bool]]]:
@@ -307,7 +309,8 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
         row.update(tta_steps=info["steps"], tta_loss_first=losses[0], tta_loss_last=losses[-1],
                    tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0),
                    tta_adapted=info.get("adapted", True))
-    if write and not args.no_files and not write_sample(out, row, pred, batch, backbone):
+    if write and not args.no_files and not write_sample(out, row, pred, batch, backbone,
+                                                        pictures=not getattr(args, "no_pictures", False)):
         warn_without_confidence()
     return row
 

@@ -118,30 +118,28 @@ def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, sc
 
 def draw_cloud(folder: Path, cloud, gt, metrics: dict | None) -> Path:
     """``<scene>/vis/cloud.png``: the fused cloud seen from its first reference view, in its colours and, where
-    there is ground truth, coloured by each point's distance to it (black 0, white-hot 2x the F-score's
-    threshold and more)."""
-    import numpy as np
-
-    from ..data.io import read_cam, read_pfm, write_image
+    there is ground truth, coloured by each point's distance to it (0 to twice the F-score's threshold, with a
+    colour bar in the cams' units)."""
+    from ..data.io import read_cam, read_pfm
     from ..data.outputs import view_paths
-    from ._figures import ERROR_BACKGROUND, cloud_rgb, error_colors, labelled_grid
+    from . import _figures as fig_
 
     first = next(iter(cloud.views))
     cam = read_cam(view_paths(folder, first)["cam"])
-    size = read_pfm(view_paths(folder, first)["depth"]).shape
-    tiles = [(f"fused: {len(cloud.points)} points", cloud_rgb(cloud.points, cloud.colors / 255.0, cam.intrinsic,
-                                                             cam.extrinsic, size))]
+    size = read_pfm(view_paths(folder, first)["depth"]).shape  # the cam's K is at the depth map's size
+    fig, axes = fig_.figure(1, 1 if metrics is None else 2, (4.0, 4.0 * size[0] / size[1] + 0.45))
+    fig_.image_panel(axes[0][0], fig_.cloud_rgb(cloud.points, cloud.colors / 255.0, cam.intrinsic, cam.extrinsic,
+                                                size), f"{len(cloud.points)} points, seen from view {first}")
     if metrics is not None:
         from scipy.spatial import cKDTree
 
         distance, _ = cKDTree(gt).query(cloud.points)
-        tiles.append((f"error, F {metrics['fscore']:.0f} %", cloud_rgb(
-            cloud.points, error_colors(distance, 2 * metrics["threshold"]), cam.intrinsic, cam.extrinsic, size,
-            ERROR_BACKGROUND)))
-    path = folder / "vis" / "cloud.png"
-    path.parent.mkdir(exist_ok=True)
-    write_image(path, labelled_grid(tiles, columns=len(tiles)).astype(np.float64) / 255.0)
-    return path
+        image = fig_.cloud_image(cloud.points, distance, cam.intrinsic, cam.extrinsic, size)
+        im = fig_.error_panel(axes[0][1], image, 2 * metrics["threshold"],
+                              f"distance to the ground truth (F-score {metrics['fscore']:.1f} %)")
+        fig_.colour_bar(fig, im, axes[0][1], "distance (cam units)")
+    fig.suptitle(folder.name, fontsize=11)
+    return fig_.save(fig, folder / "vis" / "cloud.png")
 
 
 def _progress(desc: str, enabled: bool):

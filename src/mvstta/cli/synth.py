@@ -16,7 +16,8 @@ def add_synth_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--presets", nargs="+", default=["train"], help=f"domains: {', '.join(PRESETS)}")
     p.add_argument("--scenes", type=int, default=10, help="scenes per preset")
     p.add_argument("--views", type=int, default=10, help="views per scene")
-    p.add_argument("--size", type=int, nargs=2, default=[128, 160], metavar=("H", "W"))
+    p.add_argument("--size", type=int, nargs=2, default=[128, 160], metavar=("H", "W"),
+                   help="image height and width in pixels")
     p.add_argument("--overwrite", action="store_true", help="replace existing scene folders")
     add_common(p)
     p.set_defaults(func=run_synth)

@@ -43,8 +43,9 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="training dataset folder (any layout the readers support)")
     p.add_argument("--out", required=True, help="output folder (last.pt, model.pt, config.json, log.csv)")
     p.add_argument("--backbone", default="casmvsnet-cpu", help=f"one of {', '.join(sorted(BACKBONES))}")
-    p.add_argument("--iters", type=int, default=2000)
-    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--iters", type=int, default=2000, help="training iterations (batches)")
+    p.add_argument("--batch-size", type=int, default=2,
+                   help="samples per iteration (the global batch under torchrun)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate, halved at 60%% and 80%% of --iters")
     p.add_argument("--loss", default="auto", choices=["auto", *LOSSES], help="primary loss (auto: by head)")
     p.add_argument("--save-every", type=int, default=50, help="checkpoint interval in iterations")
@@ -93,7 +94,7 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bn", default="frozen", choices=["frozen", "train"],
                    help="batch norm during meta-training: frozen (running statistics, as at test-time adaptation; "
                         "default) or train (batch statistics, updated)")
-    p.add_argument("--save-every", type=int, default=20)
+    p.add_argument("--save-every", type=int, default=20, help="checkpoint interval in meta-iterations")
     add_data_options(p, views=3, photo_views=1)
     add_common(p)
     p.set_defaults(func=run_meta)

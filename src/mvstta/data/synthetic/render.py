@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -284,16 +285,27 @@ def generate_dataset(
     names = [presets] if isinstance(presets, str) else list(presets)
     for n in names:
         get_preset(n)
-    jobs = [(n, seed + i) for n in names for i in range(scenes)]
+    jobs = [(n, seed + i) for i in range(scenes) for n in names]  # presets in turn: each one is timed early
     if not overwrite:
         clash = [out / f"{n}_{s:05d}" for n, s in jobs if (out / f"{n}_{s:05d}").exists()]
         if clash:
             raise FileExistsError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass overwrite=True "
                                   "(--overwrite) to replace them")
-    paths = []
+    paths = {}
     bar = Progress(len(jobs), "synth", enabled=progress, every=1)
+    took: dict[str, list[float]] = {}
     for i, (n, s) in enumerate(jobs):
+        t0 = time.perf_counter()
         scene = render_scene(n, seed=s, views=views, height=height, width=width)
-        paths.append(write_scene(scene, out, f"{n}_{s:05d}", overwrite=overwrite))
-        bar.update(i + 1)
-    return paths
+        paths[n, s] = write_scene(scene, out, f"{n}_{s:05d}", overwrite=overwrite)
+        took.setdefault(n, []).append(time.perf_counter() - t0)
+        bar.update(i + 1, left=_time_left(took, [m for m, _ in jobs[i + 1:]]))
+    return [paths[n, seed + i] for n in names for i in range(scenes)]
+
+
+def _time_left(took: dict[str, list[float]], pending: list[str]) -> float:
+    """Seconds the ``pending`` scenes take at their presets' mean times so far (presets differ several-fold);
+    ``nan`` while a pending preset has not been timed."""
+    if any(n not in took for n in pending):
+        return math.nan
+    return sum(sum(took[n]) / len(took[n]) for n in pending)
