@@ -1,5 +1,5 @@
 """How much does adaptation depend on its step size? Plain vs guarded vs relative vs learned steps; writes
-docs/adaptation.md and docs/img/adaptation_sensitivity.png.
+docs/records/adaptation.md and docs/records/img/adaptation_sensitivity.png.
 
     python benchmarks/adaptation_sweep.py [--work /tmp/mvstta_sweep] [--ship]
 

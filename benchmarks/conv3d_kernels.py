@@ -1,5 +1,5 @@
 """What one 3-D convolution of a cost-volume regulariser costs, forward and backward, for two samples, as PyTorch
-dispatches it and on oneDNN (``mvstta._onednn_conv3d``). Writes benchmarks/conv3d_kernels.txt.
+dispatches it and on oneDNN (``mvstta._onednn_conv3d``). Writes benchmarks/outputs/conv3d_kernels.txt.
 
     python benchmarks/conv3d_kernels.py [--reps 15]
 
@@ -27,7 +27,7 @@ from torch.func import vmap
 
 from mvstta._onednn_conv3d import Stride1Conv3d
 
-OUT = Path(__file__).resolve().parent / "conv3d_kernels.txt"
+OUT = Path(__file__).resolve().parent / "outputs" / "conv3d_kernels.txt"
 #: (in channels, out channels, depth, height, width)
 LAYERS = [(4, 4, 8, 96, 128), (4, 1, 8, 96, 128), (8, 8, 4, 48, 64), (16, 16, 4, 24, 32)]
 

@@ -1,5 +1,5 @@
 """What the CPU's 3-D convolution backend does to plain inference and to the cost of adaptation. Writes
-docs/conv_backend.md.
+docs/records/conv_backend.md.
 
     python benchmarks/conv_backend.py [--work /tmp/tta_cost] [--reps 5]
 
@@ -190,7 +190,7 @@ def write_page(args, results: dict) -> None:
                       *_cost_parts.parts_table({(f"{h}×{w}", k): v for k, v in r["parts"].items()})[len(
                           _cost_parts.PARTS) + 2:]]
         lines.append("")
-    discussion = ROOT / "benchmarks" / "conv_backend_discussion.md"
+    discussion = ROOT / "benchmarks" / "discussions" / "conv_backend_discussion.md"
     if discussion.is_file():
         lines += [discussion.read_text().strip(), ""]
     lines += ["Commands run for the data (WORK is `--work`):", "", "```", *sorted(set(tta_cost.COMMANDS)), "```", ""]

@@ -1,6 +1,6 @@
 """Time per meta-training iteration with 1 and 2 processes (torchrun, gloo on the CPU), same global batch.
 
-    python benchmarks/distributed_scaling.py [--iters 30] [--batch-size 4] > benchmarks/distributed_scaling.txt
+    python benchmarks/distributed_scaling.py [--iters 30] [--batch-size 4] > benchmarks/outputs/distributed_scaling.txt
 
 Procedural training scenes (96x128), the CPU CasMVSNet meta-trained from the shipped supervised checkpoint
 with the shipped recipe's inner loop (1 step, last regulariser); seconds per iteration from ``log.csv`` (the

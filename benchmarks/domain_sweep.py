@@ -1,12 +1,12 @@
 """Is guarded adaptation worse than the plain model on any shifted domain, at any step size? The step-size sweep of
-``adaptation_sweep.py`` per domain, on every reference view of its test scenes; writes docs/adaptation_domains.md
-and docs/img/adaptation_domains.png.
+``adaptation_sweep.py`` per domain, on every reference view of its test scenes; writes
+docs/records/adaptation_domains.md and docs/records/img/adaptation_domains.png.
 
     python benchmarks/domain_sweep.py [--work /tmp/mvstta_sweep] [--models meta supervised mvs-meta mvs-supervised]
         [--families stages-armijo6 stages-plain stages-cov cov-armijo6 plain coarse6-cov ...]
         [--alphas 0.001 0.01 0.1 1 10] [--pairs stages-cov:0.01] [--refs 0 1 2 3 4 5 6 7] [--splits test val val2]
-        [--page-only] [--ship] [--choose-on val|val2] [--rule mean|interval] [--out docs/adaptation_domains.md]
-        [--discussion benchmarks/domain_sweep_discussion.md] [--title TITLE]
+        [--page-only] [--ship] [--choose-on val|val2] [--rule mean|interval] [--out docs/records/adaptation_domains.md]
+        [--discussion benchmarks/discussions/domain_sweep_discussion.md] [--title TITLE]
 
 ``adaptation_sweep.py`` scores reference view 0 of 10 test scenes per domain: 10 samples, too few to tell a domain's
 mean change of a few hundredths of rel from scene-to-scene noise. Here every one of a scene's 8 views is a reference
@@ -95,9 +95,10 @@ def main() -> None:
     ap.add_argument("--page-only", action="store_true", help="write the page from what is cached, run nothing new")
     ap.add_argument("--ship", action="store_true", help="store the setting chosen on validation in the shipped meta "
                     "checkpoint (per sample: scene_adaptation.py --ship chooses per-scene settings for it)")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "adaptation_domains.md",
-                    help="the page (its plot: docs/img/<its name>.png)")
-    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "domain_sweep_discussion.md",
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "adaptation_domains.md",
+                    help="the page (its plot: img/<its name>.png beside it)")
+    ap.add_argument("--discussion", type=Path,
+                    default=ROOT / "benchmarks" / "discussions" / "domain_sweep_discussion.md",
                     help="the reading appended to the page")
     ap.add_argument("--title", default="Adaptation per domain: every reference view of the test scenes")
     args = ap.parse_args()

@@ -1,5 +1,5 @@
 """Two questions about the guard's signal, measured on the validation scenes of ``adaptation_sweep.py``;
-writes benchmarks/guard_diagnostic.txt.
+writes benchmarks/outputs/guard_diagnostic.txt.
 
     python benchmarks/guard_diagnostic.py [--work /tmp/mvstta_sweep]
 
@@ -141,7 +141,7 @@ def main() -> None:
             print(lines[-1], flush=True)
     lines += ["", "2. held-out views as the guard's signal (validation, refs 0, 3, 6 of each scene)"]
     held_out(args.work, lines)
-    (ROOT / "benchmarks" / "guard_diagnostic.txt").write_text("\n".join(lines) + "\n")
+    (ROOT / "benchmarks" / "outputs" / "guard_diagnostic.txt").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

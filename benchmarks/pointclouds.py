@@ -1,12 +1,13 @@
 """Does test-time adaptation improve the fused point cloud? Plain inference against the recipe (the two lines'
 defaults), fused with the public CasMVSNet filter's defaults, on the shifted-domain test scenes; writes
-docs/pointclouds.md and docs/img/pointclouds.png.
+docs/records/pointclouds.md and docs/records/img/pointclouds.png.
 
     python benchmarks/pointclouds.py [--work /tmp/mvstta_pointclouds] [--scenes 12] [--size 96 128]
         [--checkpoint casmvsnet-cpu-baseline] [--public CASCADE_STEREO_CHECKOUT]
 
 Data: ``mvstta synth`` of the four shifted domains, ``--scenes`` scenes each, 8 views, seeds 3000+ (the standard
-test scenes of docs/recipe.md). Each domain is evaluated twice with ``mvstta eval --fuse`` on every reference view:
+test scenes of docs/records/recipe.md). Each domain is evaluated twice with ``mvstta eval --fuse`` on every
+reference view:
 ``--tta-steps 0`` (plain inference) and with the checkpoint's adaptation (the shipped supervised checkpoint holds
 no settings: the library's defaults, the recipe). Metrics per scene from ``fusion.json`` (its ground truth: the
 scene's ground-truth depth maps back-projected; F-score at 1 % of the median ground-truth depth); per domain the
@@ -177,7 +178,7 @@ def write_page(args: argparse.Namespace, rows: list[dict], public: str | None) -
                   "reference view. The kept points' coordinates can differ slightly (the last column): the public "
                   "code samples the source depth with `cv2.remap`, whose bilinear weights are fixed-point (1/32 "
                   "pixel), mvstta with exact weights, and the averaged depth follows.", "", public, ""]
-    (ROOT / "docs" / "pointclouds.md").write_text("\n".join(lines))
+    (ROOT / "docs" / "records" / "pointclouds.md").write_text("\n".join(lines))
 
 
 def main() -> int:
@@ -191,9 +192,10 @@ def main() -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     results = run(args.work, args.scenes, tuple(args.size), args.checkpoint)
     rows = domain_rows(results)
-    (ROOT / "docs" / "img").mkdir(exist_ok=True)
+    (ROOT / "docs" / "records" / "img").mkdir(exist_ok=True)
     worst = max(rows, key=lambda r: r["overall"]["plain"])
-    plot(ROOT / "docs" / "img" / "pointclouds.png", args.work, worst["domain"], f"{worst['domain']}_{SEED:05d}")
+    plot(ROOT / "docs" / "records" / "img" / "pointclouds.png", args.work, worst["domain"],
+         f"{worst['domain']}_{SEED:05d}")
     public = None
     if args.public:
         table = args.work / "public_fusion.md"
@@ -202,7 +204,7 @@ def main() -> int:
                        capture_output=True)
         public = "\n".join(table.read_text().splitlines()[2:])
     write_page(args, rows, public)
-    print((ROOT / "docs" / "pointclouds.md").read_text())
+    print((ROOT / "docs" / "records" / "pointclouds.md").read_text())
     return 0
 
 

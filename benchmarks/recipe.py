@@ -1,11 +1,11 @@
 """The two lines with the library's defaults against plain inference: what ``TTAWrapper(model,
 PhotometricConsistencyLoss())`` - no other argument - gains and costs on the shifted domains, for each shipped
-CasMVSNet-cpu checkpoint, on fresh validation and on test scenes, at two image sizes; writes docs/recipe.md and
-docs/img/recipe.png.
+CasMVSNet-cpu checkpoint, on fresh validation and on test scenes, at two image sizes; writes docs/records/recipe.md and
+docs/records/img/recipe.png.
 
     python benchmarks/recipe.py [--work /tmp/mvstta_recipe] [--rows supervised meta meta-stored] [--mvsnet CKPT]
         [--splits val3 test] [--sizes 96x128 192x256] [--scenes 6] [--refs 0 1 2 3 4 5 6 7] [--views 3] [--page-only]
-        [--out docs/recipe.md] [--discussion benchmarks/recipe_discussion.md] [--title TITLE]
+        [--out docs/records/recipe.md] [--discussion benchmarks/discussions/recipe_discussion.md] [--title TITLE]
 
 Rows (``ROWS``): ``supervised`` and ``meta``, the shipped supervised and meta-trained checkpoints, each
 ``load_checkpoint`` and then the two lines, so that they adapt with whatever the library's defaults are when this
@@ -78,7 +78,8 @@ MVSNET_TITLES = {"mvs-supervised": "supervised MVSNet-cpu (`--mvsnet`), the two 
 #: split -> (first seed, title); val3: fresh validation scenes, seeds no other benchmark renders (theirs: training
 #: 1000+, validation 2000+, test 3000+, long scenes 3100+, fresh validation 4000+, the demo 4242, tests below 1000)
 SPLITS = {"val3": (5000, "Fresh validation scenes (seeds 5000+)"), "test": (3000, "Test scenes (seeds 3000+)")}
-#: seconds per sample on 2 cores of the shipped meta checkpoint, plain and with its 3 coarse steps (docs/speed.md)
+#: seconds per sample on 2 cores of the shipped meta checkpoint, plain and with its 3 coarse steps
+#: (docs/records/speed.md)
 NOMINAL = {(96, 128): (0.14, 0.25), (192, 256): (0.60, 1.05)}
 COMMANDS: list[str] = []
 
@@ -101,8 +102,8 @@ def order(i: int) -> tuple[str, str]:
 
 
 def expected_minutes(rows: int, splits: int, sizes: list[tuple[int, int]], samples_per_split: int) -> float:
-    """The run's timed calls in minutes from docs/speed.md's per-sample times (other sizes scaled by pixels), with
-    each cell's untimed first pair: an estimate for a machine like that page's."""
+    """The run's timed calls in minutes from docs/records/speed.md's per-sample times (other sizes scaled by
+    pixels), with each cell's untimed first pair: an estimate for a machine like that page's."""
     total = 0.0
     for s in sizes:
         plain, adapted = NOMINAL.get(s, tuple(t * s[0] * s[1] / (96 * 128) for t in NOMINAL[(96, 128)]))
@@ -471,9 +472,9 @@ def main() -> None:
                          "timed calls with the three default rows)")
     ap.add_argument("--views", type=int, default=3, help="views the two lines are given per sample")
     ap.add_argument("--page-only", action="store_true", help="write the page from the cache, run nothing new")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "recipe.md",
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "recipe.md",
                     help="the page (its figure: img/<its name>.png beside it)")
-    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "recipe_discussion.md",
+    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "discussions" / "recipe_discussion.md",
                     help="the reading spliced into the page")
     ap.add_argument("--title", default="The two lines with the library's defaults against plain inference")
     args = ap.parse_args()
@@ -491,7 +492,7 @@ def main() -> None:
     if not args.page_only:
         print(f"{len(rows)} rows x {len(args.splits)} splits x {len(args.sizes)} sizes, {per_split} samples each: "
               f"about {expected_minutes(len(rows), len(args.splits), args.sizes, per_split):.0f} min of timed "
-              "calls on 2 cores (docs/speed.md's times), plus rendering", file=sys.stderr, flush=True)
+              "calls on 2 cores (docs/records/speed.md's times), plus rendering", file=sys.stderr, flush=True)
     # the cache key: each row's setting before its first call (a changed default is measured anew), its checkpoint's
     # file and the counts
     keys = {r: f"{setting_key(w.config, w.runtime)}-{weights_id(c)}-s{args.scenes}-"

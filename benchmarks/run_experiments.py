@@ -1,4 +1,4 @@
-"""The paper's experiments at CPU scale, end to end; writes docs/results.md with tables, plots and commands.
+"""The paper's experiments at CPU scale, end to end; writes docs/records/results.md with tables, plots and commands.
 
     python benchmarks/run_experiments.py [--work /tmp/mvstta_exp] [--phases all] [--ship]
 
@@ -71,7 +71,7 @@ def evaluation(work: Path, name: str, ckpt: Path, split: str, preset: str, refs:
             "--scenes", *scenes_of(work, split, preset), "--refs", *map(str, refs), "--no-files", "--resume",
             "--top-k", str(top_k), *extra]
     # every setting explicit: eval otherwise adapts with the checkpoint's stored settings; the paper's plain
-    # steps (--no-guard) reproduce the tables of docs/results.md
+    # steps (--no-guard) reproduce the tables of docs/records/results.md
     args += ["--tta-steps", str(steps)]
     if steps:
         args += ["--tta-lr", f"{lr:g}", "--no-guard", "--params", params or ".*", "--tta-max-step", "0",
@@ -303,7 +303,7 @@ def plot(path: Path, curve: dict, title: str) -> None:
 
 def write_page(work, table4, tta_sel, full_sel, tta_rows, full_rows, steps_curve, topk, continual, timing, mvs,
                seconds) -> None:
-    img = ROOT / "docs" / "img"
+    img = ROOT / "docs" / "records" / "img"
     img.mkdir(parents=True, exist_ok=True)
     plot(img / "results_steps.png", steps_curve, "CasMVSNet (CPU size), shifted test domains, mean and 95% interval")
     L = ["# Results at CPU scale", "",
@@ -322,7 +322,7 @@ def write_page(work, table4, tta_sel, full_sel, tta_rows, full_rows, steps_curve
          "scenes in brackets (5 scenes per domain, 3 reference views each, 96×128 images); Δ columns are paired "
          "differences to the baseline on the same scenes.", "",
          "## Setup", "",
-         "* Data: procedural scenes ([synthetic.md](synthetic.md)). Training: 40 scenes of the `train` domain "
+         "* Data: procedural scenes ([synthetic.md](../synthetic.md)). Training: 40 scenes of the `train` domain "
          "(seeds 1000–1039); validation: 3 scenes per domain (seeds 2000–2002); test: 5 scenes per domain "
          "(seeds 3000–3004). 8 views per scene; the model sees N = 3 views, the photometric loss M = 4 source views.",
          "* Backbone: CasMVSNet, CPU size (`casmvsnet-cpu`: 16/8/8 hypotheses, interval ratios 8/4/2, 4-channel "
@@ -393,12 +393,12 @@ def write_page(work, table4, tta_sel, full_sel, tta_rows, full_rows, steps_curve
         L.append(f"| supervised | {'no TTA' if lr is None else f'{lr:g}'} | {params or 'all'} | {rel:.3f} |")
     for lr, params, rel, beta in full_rows:
         L.append(f"| meta-trained, β = {beta} | {lr or 'no TTA'} | {params or 'all'} | {rel:.3f} |")
-    notes = ROOT / "benchmarks" / "results_discussion.md"
+    notes = ROOT / "benchmarks" / "discussions" / "results_discussion.md"
     if notes.is_file():  # hand-written reading of the tables above (no numbers of its own)
         L += ["", notes.read_text().strip(), ""]
     L += ["", "## Commands", "", "Run in this order (the script runs them; each resumes if interrupted):", "",
           "```bash", *sorted(set(COMMANDS), key=COMMANDS.index), "```", ""]
-    (ROOT / "docs" / "results.md").write_text("\n".join(L))
+    (ROOT / "docs" / "records" / "results.md").write_text("\n".join(L))
     print(f"wrote {ROOT / 'docs' / 'results.md'}")
 
 

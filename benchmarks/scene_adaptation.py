@@ -1,5 +1,5 @@
 """Per-scene adaptation: adapt on a scene's first K samples, predict its other views with their parameters.
-Writes docs/scene_adaptation.md.
+Writes docs/records/scene_adaptation.md.
 
     python benchmarks/scene_adaptation.py [--work /tmp/scene] [--ks 1 2 3 4] [--ship]
 
@@ -214,7 +214,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/scene"))
     ap.add_argument("--ks", type=int, nargs="+", default=[1, 2, 3, 4])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "scene_adaptation.md")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "scene_adaptation.md")
     ap.add_argument("--ship", action="store_true",
                     help="store the validation-chosen K in the shipped meta checkpoint's adaptation settings")
     args = ap.parse_args()
@@ -290,7 +290,7 @@ def write_page(args, val, val_modes, test, long, picked, k, minutes) -> None:
         *table(long, ["plain", "per-sample", *picked]),
         "",
     ]
-    discussion = ROOT / "benchmarks" / "scene_adaptation_discussion.md"
+    discussion = ROOT / "benchmarks" / "discussions" / "scene_adaptation_discussion.md"
     if discussion.is_file():
         lines += [discussion.read_text().strip(), ""]
     lines += ["Commands run for the data (WORK is `--work`):", "", "```", *COMMANDS, "```", ""]

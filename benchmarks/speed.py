@@ -1,9 +1,9 @@
 """What does adaptation cost on top of inference, and what does a cheaper setting keep of its accuracy?
-Writes docs/speed.md.
+Writes docs/records/speed.md.
 
     python benchmarks/speed.py [--work /tmp/mvstta_speed] [--scales 1 0.7 0.5 0.25] [--coarse-steps 2 4 6]
         [--shipped [--variants steps=4 adapt_scale=0.7 onednn_backward=True ...]] [--compile] [--ship]
-        [--out docs/speed.md] [--discussion benchmarks/speed_discussion.md] [--title TITLE]
+        [--out docs/records/speed.md] [--discussion benchmarks/discussions/speed_discussion.md] [--title TITLE]
 
 For every image size (procedural scenes of the four shifted domains, rendered at that size from the seeds of
 ``adaptation_sweep.py``: 5 validation scenes per domain from 2000, 10 test scenes from 3000, reference view 0) each
@@ -248,8 +248,8 @@ def main() -> None:
     ap.add_argument("--scales", nargs="+", type=float, default=[1.0, 0.7, 0.5, 0.25])
     ap.add_argument("--coarse-steps", nargs="*", type=int, default=[2, 4, 6],
                     help="step counts of the coarse-stage settings")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "speed.md")
-    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "speed_discussion.md",
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "speed.md")
+    ap.add_argument("--discussion", type=Path, default=ROOT / "benchmarks" / "discussions" / "speed_discussion.md",
                     help="the reading appended to the page")
     ap.add_argument("--title", default="What adaptation costs")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile of the model (minutes)")

@@ -1,4 +1,5 @@
-"""The page of ``benchmarks/speed.py`` (docs/speed.md): statistics of its per-sample rows, the tables and the text."""
+"""The page of ``benchmarks/speed.py`` (docs/records/speed.md): statistics of its per-sample rows, the tables and
+the text."""
 
 from __future__ import annotations
 
@@ -104,7 +105,7 @@ def label(name: str) -> str:
 
 
 def write_page(args, sizes, names, results, chosen, compiled, reference, shipped, repeats=None) -> None:
-    """docs/speed.md (``args.out``); ``reference``: the wrapper of full-resolution adaptation; ``shipped``: the
+    """docs/records/speed.md (``args.out``); ``reference``: the wrapper of full-resolution adaptation; ``shipped``: the
     shipped setting's;
     ``repeats``: per (size, split) the shipped setting's *time / plain* in further passes."""
     minutes = sum(r[n]["seconds"] for rows in results.values() for rs in rows.values() for r in rs

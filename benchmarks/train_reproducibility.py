@@ -2,7 +2,7 @@
 checkout and with another revision, and compares their logged losses with the run's own, bit for bit.
 
     python benchmarks/train_reproducibility.py --run /tmp/mvstta_sweep/runs/mvs_baseline --base 76e9916 \
-        [--steps 200] > benchmarks/train_reproducibility.txt
+        [--steps 200] > benchmarks/outputs/train_reproducibility.txt
 
 The command is rebuilt from the run's ``config.json`` (same data, options and seed; the full ``--iters``, since
 the learning-rate schedule depends on it); each rerun is stopped once its ``log.csv`` has ``--steps`` rows.

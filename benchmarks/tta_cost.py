@@ -1,5 +1,5 @@
 """What adaptation costs as views, pixels and backbones change, with peak memory, and what a meta-iteration
-costs against a supervised one. Writes docs/cost_scaling.md.
+costs against a supervised one. Writes docs/records/cost_scaling.md.
 
     python benchmarks/tta_cost.py [--work /tmp/tta_cost] [--reps 3] [--device cuda] [--sections time parts meta]
 
@@ -315,7 +315,8 @@ def cost_args(doc: str, reps: int, page: str, sections: tuple[str, ...] = ()) ->
     torch.set_num_threads(2)
     warnings.simplefilter("ignore", UserWarning)
     args = ap.parse_args()
-    args.out = args.out or ROOT / "docs" / (page if args.device == "cpu" else page.replace(".md", f"_{args.device}.md"))
+    name = page if args.device == "cpu" else page.replace(".md", f"_{args.device}.md")
+    args.out = args.out or ROOT / "docs" / "records" / name
     return args
 
 
@@ -426,7 +427,7 @@ def write_page(args, rows, meta, parts) -> None:
         also = f"{med(one)} | {statistics.median(s) / statistics.median(one):.2f}×" if one else "— | —"
         lines.append(f"| {m} | {med(s)} | {med(sup)} | {statistics.median(s) / statistics.median(sup):.2f}× | "
                      f"{also} |")
-    discussion = ROOT / "benchmarks" / f"tta_cost{flag.replace(' --device ', '_')}_discussion.md"
+    discussion = ROOT / "benchmarks" / "discussions" / f"tta_cost{flag.replace(' --device ', '_')}_discussion.md"
     if discussion.is_file():
         lines += ["", discussion.read_text().strip()]
     lines += ["", "Commands run for the data (WORK is `--work`):", "", "```", *sorted(set(COMMANDS)), "```", ""]

@@ -1,4 +1,4 @@
-"""``mvstta tune`` as a user runs it, and what its choice does on scenes it did not see: docs/tune.md.
+"""``mvstta tune`` as a user runs it, and what its choice does on scenes it did not see: docs/records/tune.md.
 
     python benchmarks/tune_page.py [--work /tmp/mvstta_tune] [--checkpoint casmvsnet-cpu-baseline]
         [--sizes 96x128 192x256] [--scenes 3] [--refs 0 2 4]
@@ -100,7 +100,7 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["96x128", "192x256"])
     ap.add_argument("--scenes", type=int, default=3, help="scenes per domain and split")
     ap.add_argument("--refs", type=int, nargs="+", default=[0, 2, 4])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "tune.md")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "tune.md")
     args = ap.parse_args()
     torch.set_num_threads(2)
     sections = [line for s in args.sizes for line in one_size(args, tuple(int(x) for x in s.split("x")))]
@@ -118,7 +118,7 @@ def main() -> None:
         "no adaptation. Candidates: the library's defaults, 2 and 1 steps, step bounds 0.003 and 0.012 of each "
         "tensor's norm, the steps at half resolution.",
         "",
-        "*The rule before* ([benchmarks/tune_every_scene_run.md](../benchmarks/tune_every_scene_run.md)). The "
+        "*The rule before* (`benchmarks/discussions/tune_every_scene_run.md`). The "
         "first run (validation seeds 6000+, the same test scenes, 2026-12-21) asked that no validation scene be "
         "worse in mean (now `--every-scene`). At 96×128 every candidate made 3 or 4 of the 12 scenes worse "
         "while lowering the mean rel by 0.64 to 2.15 (the defaults by 2.00, 15 %), so it chose no adaptation; at "

@@ -1,6 +1,6 @@
 """How much does the feature warp's grid_sample convention change a trained model's depth?
 
-    python benchmarks/warp_convention.py [--scenes 5] > benchmarks/warp_convention.txt
+    python benchmarks/warp_convention.py [--scenes 5] > benchmarks/outputs/warp_convention.txt
 
 The public MVSNet / CasMVSNet code normalises its sampling coordinates for ``align_corners=True`` and calls
 ``grid_sample`` without the argument: under the torch it was written for (<= 1.2) that is ``True``, under

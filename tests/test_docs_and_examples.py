@@ -1,5 +1,6 @@
 """The documentation's code runs as written, and so do the examples."""
 
+import os
 import re
 import subprocess
 import sys
@@ -8,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 
 def _blocks(path):
@@ -175,3 +176,14 @@ def test_every_place_that_shows_the_two_lines_uses_the_defaults_or_says_why():
     assert seen >= 8, "the two lines are shown in these places"
     assert not bad, "settings that differ from the defaults without '" + WHY + " <why>' beside them:\n" + \
         "\n".join(bad)
+
+
+def test_the_documentation_site_builds_without_a_warning(tmp_path):
+    """mkdocs (material, mkdocstrings) in strict mode: a broken link, a page missing from the navigation's
+    targets or a docstring the reference cannot render fails the build."""
+    res = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--config-file",
+                          str(ROOT / "mkdocs.yml"), "--site-dir", str(tmp_path / "site")], capture_output=True,
+                         text=True, timeout=600, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "site" / "reference" / "index.html").is_file()
+    assert "TTAWrapper" in (tmp_path / "site" / "reference" / "index.html").read_text()

@@ -1,5 +1,5 @@
-"""The pure parts of ``benchmarks/recipe.py`` (docs/recipe.md) on hand-worked rows: its statistics, the sentences
-that say where the two lines gain nothing, and the record of the setting each cell was measured with."""
+"""The pure parts of ``benchmarks/recipe.py`` (docs/records/recipe.md) on hand-worked rows: its statistics, the
+sentences that say where the two lines gain nothing, and the record of the setting each cell was measured with."""
 
 import argparse
 import types

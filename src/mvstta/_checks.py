@@ -35,7 +35,7 @@ def checks_enabled() -> bool:
 def set_input_checks(enabled: bool) -> None:
     """Turn input validation on or off for the whole process (default on).
 
-    Example:
+    Examples:
         >>> from mvstta import set_input_checks
         >>> set_input_checks(False); set_input_checks(True)
     """
@@ -47,7 +47,7 @@ def set_input_checks(enabled: bool) -> None:
 def input_checks(enabled: bool) -> Iterator[None]:
     """Turn input validation on or off inside a ``with`` block (this thread or asyncio task only).
 
-    Example:
+    Examples:
         >>> from mvstta import input_checks, PhotometricConsistencyLoss
         >>> loss_fn = PhotometricConsistencyLoss()
         >>> with input_checks(False):  # inputs known to be well formed: skip the per-call checks

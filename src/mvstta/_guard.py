@@ -27,7 +27,7 @@ class Guard:
         sufficient_decrease: a candidate must also lower the loss by at least this share of the decrease the
             gradient predicts (:func:`predicted_decrease`).
 
-    Example:
+    Examples:
         >>> guard = Guard.of(TTAConfig())
         >>> list(guard.scales())
         [1.0, 0.5, 0.25, 0.125]

@@ -12,7 +12,7 @@ def map_nested(fn: Callable[[Any], Any], x: Any, types: tuple[type, ...] = (Tens
     """``fn`` applied to every leaf of one of ``types`` inside nested mappings (which become dicts); other
     leaves are returned unchanged.
 
-    Example:
+    Examples:
         >>> import torch
         >>> map_nested(lambda t: t * 2, {"a": torch.ones(1), "b": {"c": torch.ones(1)}, "n": "name"})
         {'a': tensor([2.]), 'b': {'c': tensor([2.])}, 'n': 'name'}
@@ -26,7 +26,7 @@ def sample_of(batch: Any, b: int, size: int) -> Any:
     """Sample ``b`` of a batch of ``size``: tensors with leading dim ``size`` sliced to ``b:b+1`` (and lists or
     tuples of length ``size``, e.g. collated scene names), inside nested mappings; everything else as is.
 
-    Example:
+    Examples:
         >>> import torch
         >>> sample_of({"imgs": torch.zeros(2, 3), "scene": ["a", "b"], "n": 5}, 1, 2)["scene"]
         ['b']

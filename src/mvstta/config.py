@@ -33,7 +33,7 @@ class TTAConfig:
     """How a model adapts to a test sample, in the manner of peft's ``LoraConfig``: saved with the weights and
     read back (:meth:`to_dict` / :meth:`from_dict`).
 
-    The defaults are the recipe validated on the shifted domains (``docs/recipe.md``): 3 guarded steps, each at
+    The defaults are the recipe validated on the shifted domains (``docs/records/recipe.md``): 3 guarded steps, each at
     most 0.006 of each adapted tensor's norm, of the parameters the model's adapter chooses (``params="auto"``: for
     the cascade and MVSNet families the cost regulariser of the coarsest stage) on the photometric loss of the
     stage the adapter chooses (``photo_stages="auto"``: the coarsest). :class:`~mvstta.TTAWrapper` adapts with it,
@@ -94,7 +94,7 @@ class TTAConfig:
     How the steps run on this machine (oneDNN convolutions on the CPU) is not part of the recipe: see
     :data:`RUNTIME_OPTIONS` and :class:`~mvstta.TTAWrapper`'s keyword arguments.
 
-    Example:
+    Examples:
         >>> cfg = TTAConfig(steps=2, params="^cost_regularization\\\\.2\\\\.", model_views=3)
         >>> TTAConfig.from_dict(cfg.to_dict()) == cfg
         True

@@ -90,7 +90,7 @@ class MetaAuxTrainer:
     Data-parallel training: when ``torch.distributed`` is initialised, gradients are summed over ranks after
     the outer backward (each rank holding its part of the meta-batch), so Eq. 12's sum spans all ranks.
 
-    Example:
+    Examples:
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> model = TinyMVSNet().train()

@@ -99,7 +99,7 @@ class TTAWrapper(nn.Module):
     :meth:`from_config` and a checkpoint's ``"tta"`` entry hold; :meth:`from_checkpoint` builds the wrapper from a
     checkpoint.
 
-    Example:
+    Examples:
         >>> from mvstta.models import TinyMVSNet
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> batch = textured_plane_scene(views=3, height=32, width=40)
@@ -152,7 +152,7 @@ class TTAWrapper(nn.Module):
         """The wrapper a :class:`~mvstta.TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
         photometric loss defaults to ``PhotometricConsistencyLoss(top_k=config.top_k)``.
 
-        Example:
+        Examples:
             >>> from mvstta.models import TinyMVSNet
             >>> tta = TTAWrapper.from_config(TinyMVSNet().eval(), TTAConfig(steps=1, lr=1e-3))
             >>> tta.config.steps, tta.photo_loss.top_k
@@ -170,7 +170,7 @@ class TTAWrapper(nn.Module):
         wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change, or
         the wrapper's runtime options); a checkpoint without them adapts with the defaults.
 
-        Example:
+        Examples:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
             >>> tta.config.steps, tta.config.guard
             (3, True)

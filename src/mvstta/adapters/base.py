@@ -178,7 +178,7 @@ class CascadeAdapter(ModelAdapter):
             detaches each stage's depth before the next).
         stage_weights: per-stage multipliers of the loss, same length as ``stages``.
 
-    Example:
+    Examples:
         >>> adapter = CascadeAdapter()
         >>> P = torch.eye(4).expand(1, 3, 2, 4, 4).clone()
         >>> adapter.select_views({"stage1": P}, 2)["stage1"].shape
@@ -274,7 +274,7 @@ class ProjectionAdapter(ModelAdapter):
     ``proj_matrices`` is ``(B, V, 4, 4)`` holding ``K @ [R | t]`` with K at the depth map's resolution (1/4 of
     the image in MVSNet); the final depth is ``out["depth"]``.
 
-    Example:
+    Examples:
         >>> ProjectionAdapter().select_views(torch.eye(4).expand(2, 5, 4, 4), 3).shape
         torch.Size([2, 3, 4, 4])
     """

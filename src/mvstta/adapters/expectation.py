@@ -32,7 +32,7 @@ class ExpectationDepth(ModelAdapter):
     Args:
         adapter: the adapter of the model's layout; ``None`` chooses it from the inputs (:func:`auto_adapter`).
 
-    Example:
+    Examples:
         >>> from mvstta import CascadeAdapter
         >>> adapter = ExpectationDepth()          # layout chosen at the first call
         >>> adapter = ExpectationDepth(CascadeAdapter(stages=["stage1", "stage2"]))

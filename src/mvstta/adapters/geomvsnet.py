@@ -37,7 +37,7 @@ class GeoMVSNetAdapter(CascadeAdapter):
     depths (bounded by them and differentiable; over inverse depth it would follow GeoMVSNet's spacing, but
     the loss scores depth). The photometric loss scores the final depth with the finest stage's cameras.
 
-    Example:
+    Examples:
         >>> from mvstta import ExpectationDepth
         >>> adapter = ExpectationDepth(GeoMVSNetAdapter())  # TTAWrapper(geomvsnet, loss, adapter=adapter)
     """
@@ -91,7 +91,7 @@ def geomvsnet_cameras(proj_matrices: Any) -> tuple[dict[str, Tensor], dict[str, 
     """GeoMVSNet's ``(proj_matrices, intrinsics_matrices)`` from cascade cameras: :func:`four_stage_cameras`,
     and the reference view's K of each stage.
 
-    Example:
+    Examples:
         >>> P = torch.zeros(1, 2, 2, 4, 4); P[:, :, 0] = torch.eye(4); P[:, :, 1, :3, :3] = torch.eye(3) * 8
         >>> projs, K = geomvsnet_cameras({"stage3": P})
         >>> float(projs["stage1"][0, 0, 1, 0, 0]), float(K["stage3"][0, 0, 0])

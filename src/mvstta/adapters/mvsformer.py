@@ -43,7 +43,7 @@ class MVSFormerPPAdapter(CascadeAdapter):
     Args:
         tmp: the per-stage temperatures of its eval-mode expectation (``None``: the model's default).
 
-    Example:
+    Examples:
         >>> from mvstta import ExpectationDepth
         >>> adapter = MVSFormerPPAdapter()  # TTAWrapper(mvsformerpp.eval(), adapter=adapter)
         >>> ExpectationDepth(adapter).adapt_in_own_mode, adapter.stage_temperatures["stage4"]

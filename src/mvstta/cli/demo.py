@@ -118,8 +118,8 @@ def run_demo(args: argparse.Namespace) -> int:
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
           + (", backward passes on oneDNN" if tta.runtime["onednn_backward"] else "")
-          + ". One scene: see docs/adaptation_domains_onednn.md and "
-          "docs/scene_adaptation.md for the measured effect and its spread, docs/speed.md for the cost.")
+          + ". One scene: docs/settings.md says what to expect, docs/records/ has the measurements with their "
+          "spread.")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -56,7 +56,7 @@ class FileLayout:
         per_light: one item per (light, reference view); the dataset gives the lights.
         expects: what the tree holds, for error messages.
 
-    Example:
+    Examples:
         >>> DTU_TRAIN.path(Path("dtu"), DTU_TRAIN.images[0], Sample("scan3", 0, (1, 2), light=6)).as_posix()
         'dtu/Rectified/scan3_train/rect_001_6_r5000.png'
         >>> DTU_TRAIN.scene_name("scan3_train"), FOLDER.scene_name("scan3_train")

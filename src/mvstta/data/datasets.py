@@ -264,9 +264,7 @@ class FolderDataset(MVSDataset):
     Scenes are the sub-folders holding an ``images`` folder. Ground truth is returned when every scene has a
     ``depths`` folder (then each reference view needs its PFM); keys stay the same for every item.
 
-    Args:
-        root: the folder of scenes.
-        **kwargs: the options of :class:`MVSDataset`.
+    ``root``: the folder of scenes; the other arguments are :class:`MVSDataset`'s.
     """
 
     _files = FOLDER
@@ -278,9 +276,7 @@ class DTUTestDataset(FolderDataset):
 
     The layout of :class:`FolderDataset`; by default the scenes are the folders named ``scan*``.
 
-    Args:
-        root: the folder holding ``scan1``, ``scan4``, ...
-        **kwargs: the options of :class:`MVSDataset`.
+    ``root``: the folder holding ``scan1``, ``scan4``, ...; the other arguments are :class:`MVSDataset`'s.
     """
 
     _files = DTU_TEST
@@ -330,9 +326,7 @@ class BlendedMVSDataset(MVSDataset):
     not used) and ``mask`` also requires ``depth_min <= gt <= depth_max`` (reference cam).
     Scenes are the sub-folders holding a ``blended_images`` folder.
 
-    Args:
-        root: the folder of scenes.
-        **kwargs: the options of :class:`MVSDataset`.
+    ``root``: the folder of scenes; the other arguments are :class:`MVSDataset`'s.
     """
 
     _files = BLENDEDMVS

@@ -63,7 +63,7 @@ class ViewOutput:
 def view_paths(scene_dir: PathLike, view: int) -> dict[str, Path]:
     """The files of ``view`` in a scene folder: ``depth``, ``confidence``, ``cam``, ``image``, ``gt``.
 
-    Example:
+    Examples:
         >>> sorted(str(p) for p in view_paths("out/scan1", 3).values())  # doctest: +NORMALIZE_WHITESPACE
         ['out/scan1/cams/00000003_cam.txt', 'out/scan1/confidence/00000003.pfm',
          'out/scan1/depth_est/00000003.pfm', 'out/scan1/depth_gt/00000003.pfm', 'out/scan1/images/00000003.jpg']

@@ -1,7 +1,7 @@
 """Fusion: depth maps of the public output layout (:mod:`mvstta.data.outputs`) filtered by confidence and
 geometric consistency, back-projected into one coloured point cloud per scene, written as PLY.
 
-Example:
+Examples:
     >>> from mvstta.fusion import FusionOptions
     >>> FusionOptions(method="dynamic").min_confidence
     0.9

@@ -39,7 +39,7 @@ class FusionOptions:
         dist_base: ``"dynamic"``: the pixel threshold per level (1/4).
         rel_diff_base: ``"dynamic"``: the relative depth threshold per level (1/1300).
 
-    Example:
+    Examples:
         >>> FusionOptions().describe()
         'standard: confidence > 0.9, >= 5 source views within 1 px and 0.01 relative depth'
     """
@@ -112,7 +112,7 @@ def filter_view(depth_ref: Tensor, confidence: Tensor | None, K_ref: Tensor, E_r
         ``(mask, depth)``: bool ``(h, w)``; ``(h, w)`` the mean of the reference depth and the agreeing sources'
         round-trip depths.
 
-    Example:
+    Examples:
         >>> K = torch.tensor([[20.0, 0, 9.5], [0, 20.0, 7.5], [0, 0, 1]])
         >>> E = torch.eye(4).expand(5, 4, 4).clone()
         >>> E[:, 0, 3] = torch.linspace(-0.2, 0.2, 5)  # five source cameras beside the reference

@@ -142,7 +142,7 @@ def ply_name(scene: str) -> str:
     """The file name of a scene's cloud: the public CasMVSNet's ``mvsnet{N:03d}_l3.ply`` for a DTU ``scanN``
     (what the DTU evaluation reads), else ``<scene>.ply``.
 
-    Example:
+    Examples:
         >>> ply_name("scan4"), ply_name("Family")
         ('mvsnet004_l3.ply', 'Family.ply')
     """

@@ -50,7 +50,7 @@ def stage_keys(keys: Iterable[Any] | Mapping) -> list[str]:
 
     Other keys are left out, so a model's output dict can be passed whole.
 
-    Example:
+    Examples:
         >>> stage_keys({"stage10": 0, "depth": 1, "stage2": 2, "stage1": 3})
         ['stage1', 'stage2', 'stage10']
     """
@@ -64,7 +64,7 @@ def finest_stage(keys: Iterable[Any] | Mapping) -> str:
     Raises:
         ValueError: when there is none, listing the keys found.
 
-    Example:
+    Examples:
         >>> finest_stage({"stage1": 0, "stage3": 0, "stage2": 0})
         'stage3'
     """
@@ -78,7 +78,7 @@ def finest_stage(keys: Iterable[Any] | Mapping) -> str:
 def stage_factors(stages: int = 3) -> dict[str, int]:
     """Each stage's downsampling factor relative to the image: the last is 1, each earlier one twice the next.
 
-    Example:
+    Examples:
         >>> stage_factors(3)
         {'stage1': 4, 'stage2': 2, 'stage3': 1}
     """
@@ -100,7 +100,7 @@ def scale_intrinsics(intrinsics: Tensor, sx: float, sy: float | None = None) -> 
     Returns:
         ``(..., 3, 3)``, a new tensor.
 
-    Example:
+    Examples:
         >>> scale_intrinsics(torch.eye(3) * 8, 0.25)[..., :2, :].diagonal().tolist()
         [2.0, 2.0]
     """
@@ -131,7 +131,7 @@ def resize_images(imgs: Tensor, size: tuple[int, int]) -> Tensor:
     Returns:
         ``(N, C, h, w)``.
 
-    Example:
+    Examples:
         >>> resize_images(torch.rand(2, 3, 16, 20), (8, 10)).shape
         torch.Size([2, 3, 8, 10])
     """
@@ -187,7 +187,7 @@ def decompose_projection(P: Tensor) -> tuple[Tensor, Tensor]:
     Returns:
         ``(K (..., 3, 3), E (..., 4, 4))``.
 
-    Example:
+    Examples:
         >>> K = torch.tensor([[50.0, 0, 20], [0, 40.0, 15], [0, 0, 1]])
         >>> E = torch.eye(4); E[:3, 3] = torch.tensor([0.1, -0.2, 2.0])
         >>> K2, E2 = decompose_projection(compose_projection(K, E))
@@ -245,7 +245,7 @@ def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 
     Returns:
         ``{"stage1": (..., V, 2, 4, 4), ...}``: ``P[..., 0]`` the extrinsic, ``P[..., 1, :3, :3]`` the stage's K.
 
-    Example:
+    Examples:
         >>> P = cascade_proj_matrices(torch.eye(3).expand(1, 2, 3, 3), torch.eye(4).expand(1, 2, 4, 4))
         >>> sorted(P), P["stage1"].shape, float(P["stage1"][0, 0, 1, 0, 0])
         (['stage1', 'stage2', 'stage3'], torch.Size([1, 2, 2, 4, 4]), 0.25)

@@ -23,7 +23,7 @@ def relative_pose(extrinsics_ref: Tensor, extrinsics_src: Tensor) -> Tensor:
     Returns:
         ``src_from_ref = E_src @ E_ref^-1``, ``(B, 4, 4)``.
 
-    Example:
+    Examples:
         >>> E = torch.eye(4)[None]
         >>> relative_pose(E, E).shape
         torch.Size([1, 4, 4])
@@ -99,7 +99,7 @@ def inverse_warp(
     Raises:
         ValueError: a tensor with the wrong rank, shape or batch size.
 
-    Example:
+    Examples:
         >>> img = torch.rand(1, 3, 8, 10)
         >>> K = torch.tensor([[[10.0, 0, 4.5], [0, 10.0, 3.5], [0, 0, 1]]])
         >>> warped, valid = inverse_warp(img, torch.ones(1, 1, 8, 10), K, K, torch.eye(4)[None])
@@ -147,7 +147,7 @@ def covered_share(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> floa
     source view (``intrinsics`` ``(B, V, 3, 3)`` at ``(h, w)``, ``extrinsics`` ``(B, V, 4, 4)``, view 0 the
     reference): what the masked photometric loss scores.
 
-    Example:
+    Examples:
         >>> from mvstta.data.synthetic import textured_plane_scene
         >>> s = textured_plane_scene(views=3, height=32, width=40)
         >>> 0.5 < covered_share(s["depth"]["stage3"], s["intrinsics"], s["extrinsics"]) <= 1.0
@@ -185,7 +185,7 @@ def reproject_with_depth(depth_ref: Tensor, depth_src: Tensor, intrinsics_ref: T
         ``(depth, u, v)``, each ``(B, h, w)``: the round trip's depth in the reference camera and where it lands
         in the reference image (0 depth and non-finite coordinates where the source has no depth there).
 
-    Example:
+    Examples:
         >>> K = torch.tensor([[[20.0, 0, 9.5], [0, 20.0, 7.5], [0, 0, 1]]])
         >>> pose = torch.eye(4)[None].clone()
         >>> pose[0, 0, 3] = 0.1  # the source camera 0.1 to the side

@@ -92,7 +92,7 @@ class PhotometricConsistencyLoss(nn.Module):
 
         Returns a scalar tensor, or ``(loss, PhotometricMaps)`` with ``return_maps=True``.
 
-    Example:
+    Examples:
         >>> loss_fn = PhotometricConsistencyLoss(top_k=1)
         >>> imgs = torch.rand(1, 2, 3, 8, 8)
         >>> K = torch.tensor([[8.0, 0, 3.5], [0, 8.0, 3.5], [0, 0, 1]]).expand(1, 2, 3, 3)

@@ -49,7 +49,7 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     set). Without indexing or a data-dependent branch, so that it runs under ``torch.func.vmap`` (vectorised
     meta-training); values outside the mask, finite or not, do not enter the result or its gradient.
 
-    Example:
+    Examples:
         >>> masked_mean(torch.tensor([1.0, 2.0, float("nan")]), torch.tensor([True, True, False]))
         tensor(1.5000)
     """
@@ -96,7 +96,7 @@ class CascadeDepthLoss(_StagewiseDepthLoss):
         ``batch["depth"]`` and ``batch["mask"]``: dicts ``{"stageK": (B, h_K, w_K)}`` (or tensors). Returns a
         scalar.
 
-    Example:
+    Examples:
         >>> gt = {"stage1": torch.ones(1, 4, 4)}
         >>> CascadeDepthLoss()({"stage1": {"depth": torch.ones(1, 4, 4)}}, {"depth": gt, "mask": gt})
         tensor(0.)
@@ -165,7 +165,7 @@ class HypothesisCrossEntropyLoss(_StagewiseDepthLoss):
         ``loss(outputs, batch)``: outputs per stage hold ``prob_volume`` ``(B, D, h, w)`` and ``depth_values``
         ``(B, D, h, w)`` or ``(B, D)``; ground truth as in :class:`CascadeDepthLoss`.
 
-    Example:
+    Examples:
         >>> prob = torch.tensor([0.1, 0.7, 0.2]).view(1, 3, 1, 1)
         >>> out = {"prob_volume": prob, "depth_values": torch.tensor([[1.0, 2.0, 3.0]])}
         >>> gt = torch.full((1, 1, 1), 2.2)

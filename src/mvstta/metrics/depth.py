@@ -38,7 +38,7 @@ def depth_metrics(
     Returns:
         ``{"rel", "tau_1.03", "tau_1.10"}``, each ``(B,)``; NaN for a sample without any valid pixel.
 
-    Example:
+    Examples:
         >>> gt = torch.tensor([[[1.0, 2.0], [4.0, 0.0]]])
         >>> pred = torch.tensor([[[1.0, 2.1], [2.0, 5.0]]])
         >>> {k: round(float(v), 3) for k, v in depth_metrics(pred, gt).items()}
@@ -91,7 +91,7 @@ class DepthMetricAccumulator:
 
     Samples without a valid pixel are counted in ``skipped`` and left out of the averages.
 
-    Example:
+    Examples:
         >>> acc = DepthMetricAccumulator()
         >>> _ = acc.update(torch.ones(2, 4, 4), torch.ones(2, 4, 4))
         >>> acc.compute()["rel"], acc.count

@@ -34,7 +34,7 @@ def downsample(points: np.ndarray, density: float, seed: int = 0) -> np.ndarray:
     random order fixed by ``seed``, each point not yet removed removes its neighbours within ``density`` (the DTU
     evaluation's reduction to a fixed density).
 
-    Example:
+    Examples:
         >>> pts = np.array([[0, 0, 0], [0.05, 0, 0], [1, 0, 0]], dtype=float)
         >>> len(downsample(pts, 0.1))
         2
@@ -72,7 +72,7 @@ def cloud_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float, *, max_dis
             the points the ground truth could have seen).
         seed: the order of the downsampling.
 
-    Example:
+    Examples:
         >>> g = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0), [0.0]), -1).reshape(-1, 3)
         >>> m = cloud_metrics(g + [0, 0, 0.5], g, threshold=1.0)  # the plane shifted by 0.5
         >>> m["accuracy"], m["completeness"], m["fscore"]

@@ -84,7 +84,7 @@ class CasMVSNet(nn.Module):
         ``(B, D)``. Returns ``{"stageK": {"depth" (B, h_K, w_K), "photometric_confidence", "prob_volume"
         (B, D_K, h_K, w_K), "depth_values" (B, D_K, h_K, w_K)}}`` and the last stage's keys at the top level.
 
-    Example:
+    Examples:
         >>> sum(p.numel() for p in CasMVSNet().parameters())
         934304
     """

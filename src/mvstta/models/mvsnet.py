@@ -82,7 +82,7 @@ class MVSNet(nn.Module):
         with D divisible by 8. Returns ``{"depth" (B, H/4, W/4), "photometric_confidence", "prob_volume"
         (B, D, H/4, W/4), "depth_values" (B, D, H/4, W/4)}`` (+ ``"refined_depth"``).
 
-    Example:
+    Examples:
         >>> sum(p.numel() for p in MVSNet().parameters()), sum(p.numel() for p in MVSNet(refine=True).parameters())
         (338129, 358195)
     """

@@ -75,7 +75,7 @@ class TinyMVSNet(nn.Module):
         divisible by 4) and ``depth_values`` ``(B, D)``. Returns ``{"depth", "photometric_confidence",
         "prob_volume", "depth_values"}`` and, for the cascade, ``"stageK"`` dicts with the same keys.
 
-    Example:
+    Examples:
         >>> model = TinyMVSNet()
         >>> sum(p.numel() for p in model.parameters()) < 20000
         True

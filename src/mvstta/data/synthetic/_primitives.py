@@ -62,7 +62,7 @@ def camera_rays(K: Tensor, E: Tensor, height: int, width: int, ss: int = 1) -> t
         the camera centre ``(3,)`` and world directions ``(height * ss, width * ss, 3)`` with camera-z
         component 1 (so the ray parameter of a hit is its z-depth).
 
-    Example:
+    Examples:
         >>> K = torch.tensor([[50.0, 0.0, 9.5], [0.0, 50.0, 7.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
         >>> centre, dirs = camera_rays(K, torch.eye(4, dtype=torch.float64), 16, 20, ss=2)
         >>> centre.tolist(), dirs.shape, dirs[..., 2].unique().tolist()

@@ -78,7 +78,7 @@ def textured_plane_scene(
         tensors (projection); ``intrinsics`` ``(B, V, 3, 3)`` (full resolution) and ``extrinsics``
         ``(B, V, 4, 4)``.
 
-    Example:
+    Examples:
         >>> scene = textured_plane_scene(views=2, height=16, width=20)
         >>> scene["imgs"].shape, scene["depth"]["stage3"].shape
         (torch.Size([1, 2, 3, 16, 20]), torch.Size([1, 16, 20]))

@@ -164,7 +164,7 @@ def render_scene(preset: str | DomainPreset = "train", seed: int = 0, views: int
     Returns:
         a :class:`SyntheticScene`.
 
-    Example:
+    Examples:
         >>> scene = render_scene("train", seed=1, views=3, height=32, width=40)
         >>> scene.images.shape, scene.depths.shape, len(scene.pairs[0])
         ((3, 32, 40, 3), (3, 32, 40), 2)
