@@ -121,3 +121,27 @@ def test_the_shipped_ratio_from_pass_to_pass_by_hand():
     lines = page.repeat_table(results, {((96, 128), "test"): [1.2, 1.9]})
     assert "`--repeat-shipped 2`" in lines[0]
     assert lines[-1] == "| 96×128 | test | 1.50 | 1.20, 1.90 | 1.50 (1.20–1.90) |"
+
+
+def _domains(*per_domain):
+    """Results by shifted domain, one row per scene with the given rel values."""
+    shifted = benchmark_module("adaptation_page").SHIFTED
+    return {p: [{"scene": f"{p}_{i}", "ref_view": 0, "rel": v} for i, v in enumerate(vals)]
+            for p, vals in zip(shifted, per_domain)}
+
+
+def test_meta_study_chooses_the_clear_best_candidate_and_ships_only_a_gain_of_five_percent_everywhere():
+    study = benchmark_module("meta_study")
+    reference = _domains(*[[10.0, 10.0, 10.0]] * 4)
+    clear = _domains(*[[9.0, 9.0, 9.0]] * 4)  # 10 % lower on every scene
+    mixed = _domains(*[[7.0, 12.0, 10.5]] * 4)  # lower in mean, but the interval reaches zero
+    slight = _domains(*[[9.8, 9.8, 9.8]] * 4)  # 2 % lower on every scene
+    assert study.choose({"clear": clear, "mixed": mixed, "slight": slight}, reference) == "clear"
+    assert study.choose({"mixed": mixed, "slight": slight}, reference) == "slight"
+    assert study.choose({"mixed": mixed}, reference) is None
+    assert study.ship(clear, reference) == (True, "10.0 % below the reference, every domain better")
+    ok, why = study.ship(slight, reference)
+    assert not ok and why == "2.0 % below the reference, not 5 %"
+    one_worse = _domains([8.0] * 3, [8.0] * 3, [8.0] * 3, [10.1] * 3)
+    ok, why = study.ship(one_worse, reference)
+    assert not ok and why.startswith("worse in mean on ") and why.endswith(study.SHIFTED[3])

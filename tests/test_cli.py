@@ -92,6 +92,8 @@ def test_meta_train_max_step_bounds_the_inner_steps(data, tmp_path):
     assert unbounded["primary_loss"] != pytest.approx(a["primary_loss"], rel=1e-4)
 
 
+# a 2-iteration model on 32x40 toy scenes: its steps may be rejected; which settings run is the point here
+@pytest.mark.filterwarnings("ignore:test-time adaptation kept:UserWarning")
 def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(data, tmp_path, capsys):
     base = tmp_path / "base"
     assert run("train", "--data", data / "train", "--out", base, "--iters", "2", *TRAIN) == 0

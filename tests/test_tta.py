@@ -230,12 +230,14 @@ class _NaNOnCall(PhotometricConsistencyLoss):
 
 def test_nonfinite_loss_skips_and_keeps_last_finite_parameters():
     model, scene = _toy()
-    out = _run(wrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False), scene)
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):
+        out = _run(wrapper(model, _NaNOnCall(bad_call=2), steps=3, lr=1e-3, guard=False), scene)
     one_step = _run(wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e-3, guard=False), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 1 and out["tta"]["skipped"] == 2
     assert math.isnan(out["tta"]["loss"][1])
     torch.testing.assert_close(out["depth"], one_step["depth"])
-    first = _run(wrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3, guard=False), scene)
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):
+        first = _run(wrapper(model, _NaNOnCall(bad_call=1), steps=3, lr=1e-3, guard=False), scene)
     assert first["tta"]["steps"] == 0 and torch.isfinite(first["depth"]).all()
     torch.testing.assert_close(first["depth"], model(scene["imgs"], scene["proj_matrices"],
                                                      scene["depth_values"])["depth"])
@@ -258,7 +260,8 @@ class _InfGradLoss(PhotometricConsistencyLoss):
 
 def test_nonfinite_gradient_skips_step():
     model, scene = _toy()
-    out = _run(wrapper(model, _InfGradLoss(), steps=2, lr=1e-3), scene)
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):
+        out = _run(wrapper(model, _InfGradLoss(), steps=2, lr=1e-3), scene)
     assert out["tta"]["nonfinite"] and out["tta"]["steps"] == 0
     with torch.no_grad():  # no step taken: exactly the plain model's output
         plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
@@ -272,7 +275,8 @@ def test_huge_step_that_makes_depth_nan_falls_back():
         def compute(self, depth, *a, **k):
             return super().compute(depth, *a, **k) + 1e300 * depth.mean() ** 2  # overflowing gradient
 
-    out = _run(wrapper(model, _Explode(), steps=2, lr=1.0), scene)
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):
+        out = _run(wrapper(model, _Explode(), steps=2, lr=1.0), scene)
     assert out["tta"]["nonfinite"] and torch.isfinite(out["depth"]).all()
     assert out["tta"]["steps"] == 0  # every step fell back: the plain model's output, not merely a finite one
     with torch.no_grad():
@@ -324,7 +328,8 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     scene = textured_plane_scene(views=4, dtype=torch.float64, seed=3)
     model = _NaNInEvalAboveScale(scene["depth"]["stage3"], init_scale=0.9).eval()
     loss_fn = PhotometricConsistencyLoss()
-    runs = [_run(wrapper(model, loss_fn, steps=k, lr=1e-3, guard=False), scene) for k in range(6)]
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):  # the runs past the threshold
+        runs = [_run(wrapper(model, loss_fn, steps=k, lr=1e-3, guard=False), scene) for k in range(6)]
     finite_steps = [k for k, r in enumerate(runs) if r["tta"]["steps"] == k]
     assert finite_steps and finite_steps[-1] < 5  # eval NaN hits before 5 steps
     last_ok = finite_steps[-1]
@@ -333,7 +338,8 @@ def test_nonfinite_final_prediction_falls_back_to_last_finite_parameters():
     assert torch.isfinite(out["depth"]).all()
     torch.testing.assert_close(out["depth"], runs[last_ok]["depth"])
     # guarded: the last step's candidate is the prediction itself (own mode), so its NaN is a rejected step
-    guarded = _run(wrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
+    with pytest.warns(UserWarning, match="non-finite photometric loss or gradient"):
+        guarded = _run(wrapper(model, loss_fn, steps=last_ok + 1, lr=1e-3), scene)
     assert guarded["tta"]["nonfinite"] and guarded["tta"]["rejected"] >= 1
     assert torch.isfinite(guarded["depth"]).all() and math.isfinite(guarded["tta"]["loss"][-1])
 

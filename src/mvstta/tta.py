@@ -334,6 +334,8 @@ class TTAWrapper(nn.Module):
             final = math.nan if loss is None else float(loss)
         report = {"nonfinite": res.nonfinite, "no_gradient": res.status == NO_GRADIENT, "rejected": res.rejected,
                   "step_scales": res.scales[:res.taken]}
+        if res.nonfinite:  # also where only the prediction was not finite and fell back a step
+            self._warn_once("nonfinite")
         self._check_depth(out, task, report)
         return {**out, "tta": {"loss": [*res.losses, final], "steps": res.taken,
                                "skipped": self.config.steps - res.taken, **report, "adapted": True,

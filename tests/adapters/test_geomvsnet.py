@@ -87,8 +87,9 @@ def test_tta_through_the_adapter_lowers_the_loss_and_leaves_the_model_untouched(
     s = _scene()
     model = GeoStandIn().double().eval()
     before = snapshot(model)
-    out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0,
-                          adapter=ExpectationDepth(GeoMVSNetAdapter())), s)
+    with pytest.warns(UserWarning, match="adapting all 8 parameter tensors of GeoStandIn"):  # it has no regulariser
+        out = _run(TTAWrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0,
+                              adapter=ExpectationDepth(GeoMVSNetAdapter())), s)
     info = out["tta"]
     assert info["steps"] >= 1 and info["loss"][-1] < info["loss"][0] and not info["no_gradient"]
     assert out["depth"].shape == (1, 64, 64) and "depth_argmax" in out
@@ -99,7 +100,8 @@ def test_tta_through_the_adapter_lowers_the_loss_and_leaves_the_model_untouched(
 
 def test_without_expectation_depth_the_wrapper_reports_no_gradient():
     s = _scene()
-    with pytest.warns(UserWarning, match="does not depend on the adapted parameters"):
+    with pytest.warns(UserWarning, match="does not depend on the adapted parameters"), \
+            pytest.warns(UserWarning, match="adapting all 8 parameter tensors of GeoStandIn"):
         info = _run(TTAWrapper(GeoStandIn().double().eval(), PhotometricConsistencyLoss(), steps=2,
                                adapter=GeoMVSNetAdapter()), s)["tta"]
     assert info["no_gradient"] and info["steps"] == 0

@@ -1,6 +1,7 @@
 """MVS datasets (mvstta.data.datasets) on small trees built on the fly in each real layout."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -22,6 +23,9 @@ from mvstta.data import (
     write_pfm,
 )
 from mvstta.geometry import resize_images
+
+# the DTU training fixtures here carry Depths/ only; the test of Depths_raw asserts this warning
+pytestmark = pytest.mark.filterwarnings("ignore:.* no full-resolution ground truth:UserWarning")
 
 H, W = 32, 40
 
@@ -305,8 +309,10 @@ def test_batch_runs_through_the_core(tmp_path):
     # this fixture's scene is not consistent with its cameras; only the contract is checked here
     batch["depth_values"] = torch.linspace(0.2, 2.0, 16).expand(2, 16).clone()
     torch.manual_seed(0)
-    out = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(), steps=1, lr=1e-3)(
-        batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+    with warnings.catch_warnings():  # the fixture's images do not fit its cameras: the step may well be rejected
+        warnings.filterwarnings("ignore", "test-time adaptation kept", UserWarning)
+        out = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(), steps=1, lr=1e-3)(
+            batch["imgs"], batch["proj_matrices"], batch["depth_values"])
     assert out["depth"].shape == (2, H, W) and bool(torch.isfinite(out["depth"]).all())
     assert torch.isfinite(CascadeDepthLoss()(out, batch))
 
