@@ -131,6 +131,23 @@ def row(name: str, results: dict, reference: dict | None) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def training_table(work: Path, trained: list[str], window: int = 100) -> list[str]:
+    """Each trained candidate's outer loss (the primary loss after the inner steps, summed over the meta-batch)
+    and inner loss before the first step, averaged over its first and last ``window`` meta-iterations
+    (WORK/runs/NAME/log.csv)."""
+    import csv
+
+    lines = ["| candidate | outer loss, first / last 100 iterations | photometric loss at theta, first / last 100 |",
+             "|---|---|---|"]
+    for m in trained:
+        rows = list(csv.DictReader((work / "runs" / m / "log.csv").open()))
+        first, last = rows[:window], rows[-window:]
+        mean = lambda rs, k: statistics.fmean(float(r[k]) for r in rs)  # noqa: E731
+        lines.append(f"| `{m}` | {mean(first, 'primary_loss'):.2f} / {mean(last, 'primary_loss'):.2f} | "
+                     f"{mean(first, 'inner_loss_0'):.3f} / {mean(last, 'inner_loss_0'):.3f} |")
+    return [*lines, ""] if trained else []
+
+
 def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
     trained = [m for m in CANDIDATES if ("val7", m) in scored]
     ref_val, ref_test = scored[("val7", "supervised")], scored[("test", "supervised")]
@@ -152,6 +169,7 @@ def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
     lines += [f"* `{m}`: {it} meta-iterations, outer learning rate {b:g}" + (f", `{' '.join(x)}`" if x else "")
               + ("" if m in trained else " (not trained yet)") for m, (it, b, x) in CANDIDATES.items()]
     lines += ["* `shipped meta`: today's `casmvsnet-cpu-meta` (200 iterations, another inner loop).", ""]
+    lines += training_table(work, trained)
     for split, title in (("val7", "Fresh validation scenes (seeds 7000+)"), ("test", "Test scenes (seeds 3000+)")):
         ref = ref_val if split == "val7" else ref_test
         lines += [f"## {title}", "", head, "|---|---|---|---|---|---|", row("supervised (the reference)", ref, None)]
@@ -169,6 +187,9 @@ def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
         lines.append(f"Chosen on validation: `{chosen}`. On test: {why}: "
                      + ("it ships (rule 5)." if ok else "it does not ship (rule 5); the shipped meta checkpoint "
                         "stays, and at this model size meta-training adds nothing measurable."))
+    discussion = ROOT / "benchmarks" / "discussions" / "meta_study_discussion.md"
+    if discussion.is_file():
+        lines += ["", discussion.read_text().rstrip()]
     lines += ["", "## Commands", "", *[f"    {c}" for c in dict.fromkeys(COMMANDS)], ""]
     out = ROOT / "docs" / "records" / "meta_study.md"
     out.write_text("\n".join(lines))
@@ -180,7 +201,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_meta_study"))
     ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
     ap.add_argument("--train-only", action="store_true", help="train the candidates, score nothing")
-    ap.add_argument("--page-only", action="store_true", help="write the page from what is trained and scored")
+    ap.add_argument("--page-only", action="store_true",
+                    help="train nothing: score what is trained (cached cells are reused) and write the page")
     args = ap.parse_args()
     t0 = time.perf_counter()
     torch.set_num_threads(2)
