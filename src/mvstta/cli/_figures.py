@@ -83,19 +83,26 @@ def _cmap(name: str):
     return colormaps[name].with_extremes(bad=NO_DATA)
 
 
+def project(points: np.ndarray, K: np.ndarray, E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points ``(N, 3)`` in a camera (K, E world-to-camera): their nearest pixel columns and rows ``(N,)`` (int)
+    and depths ``(N,)`` (points at depth <= 0 get meaningless pixels)."""
+    cam = points @ E[:3, :3].T + E[:3, 3]
+    uv = cam @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = np.round(uv[:, 0] / uv[:, 2]), np.round(uv[:, 1] / uv[:, 2])
+    bad = ~(np.isfinite(u) & np.isfinite(v))
+    u[bad], v[bad] = -1, -1
+    return u.astype(np.int64), v.astype(np.int64), cam[:, 2]
+
+
 def cloud_image(points: np.ndarray, values: np.ndarray, K: np.ndarray, E: np.ndarray,
                 size: tuple[int, int]) -> np.ndarray:
     """Points ``(N, 3)`` seen by a camera (K at ``size = (h, w)``, E world-to-camera), each pixel holding the
     ``values`` ``(N, ...)`` of its nearest point: ``(h, w, ...)``, NaN where no point lands."""
     h, w = size
-    cam = points @ E[:3, :3].T + E[:3, 3]
-    front = cam[:, 2] > 0
-    cam, values = cam[front], np.asarray(values, dtype=np.float64)[front]
-    uv = cam @ K.T
-    u = np.round(uv[:, 0] / uv[:, 2]).astype(np.int64)
-    v = np.round(uv[:, 1] / uv[:, 2]).astype(np.int64)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, z, values = u[inside], v[inside], cam[inside, 2], values[inside]
+    u, v, z = project(points, K, E)
+    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z, values = u[inside], v[inside], z[inside], np.asarray(values, dtype=np.float64)[inside]
     order = np.argsort(-z)  # far first: the nearest point of a pixel is written last
     image = np.full((h, w, *values.shape[1:]), np.nan)
     image[v[order], u[order]] = values[order]

@@ -170,7 +170,7 @@ def _clouds(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
     import torch
 
     from ..fusion import FusionOptions, fuse_views, points_of
-    from ._figures import cloud_image, cloud_rgb
+    from ._figures import cloud_image, cloud_rgb, project
 
     first = next(iter(fused[names[0]].values()))
     K0, E0, size = first.camera.intrinsic, first.camera.extrinsic, first.depth.shape
@@ -184,13 +184,10 @@ def _clouds(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
         cloud = fuse_views(pairs, views.__getitem__, FusionOptions(min_views=DEMO_MIN_VIEWS))
         err = np.zeros(len(cloud.points))
         for v, o in views.items():
-            sel = cloud.view_of == v
-            cam = cloud.points[sel] @ o.camera.extrinsic[:3, :3].T + o.camera.extrinsic[:3, 3]
-            uv = cam @ o.camera.intrinsic.T
-            x = np.clip(np.round(uv[:, 0] / uv[:, 2]).astype(int), 0, size[1] - 1)
-            y = np.clip(np.round(uv[:, 1] / uv[:, 2]).astype(int), 0, size[0] - 1)
-            gt = o.gt_depth[y, x]
-            err[sel] = np.where(gt > 0, np.abs(cam[:, 2] - gt) / np.where(gt > 0, gt, 1), np.inf)
+            sel = cloud.view_of == v  # each point in the view it came from: its pixel's ground truth
+            x, y, z = project(cloud.points[sel], o.camera.intrinsic, o.camera.extrinsic)
+            gt = o.gt_depth[np.clip(y, 0, size[0] - 1), np.clip(x, 0, size[1] - 1)]
+            err[sel] = np.where(gt > 0, np.abs(z - gt) / np.where(gt > 0, gt, 1), np.inf)
         out[name] = {"cloud_points": int(len(cloud.points)),
                      "cloud_within_1pct": 100.0 * float(np.mean(err < 0.01)) if len(err) else 0.0,
                      "image": cloud_image(cloud.points, np.where(np.isfinite(err), 100.0 * err, np.nan), K0, E0,
