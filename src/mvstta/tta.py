@@ -334,7 +334,7 @@ class TTAWrapper(nn.Module):
             final = math.nan if loss is None else float(loss)
         report = {"nonfinite": res.nonfinite, "no_gradient": res.status == NO_GRADIENT, "rejected": res.rejected,
                   "step_scales": res.scales[:res.taken]}
-        if res.nonfinite:  # also where only the prediction was not finite and fell back a step
+        if res.nonfinite:  # in the steps, or only in the prediction, which fell back a step
             self._warn_once("nonfinite")
         self._check_depth(out, task, report)
         return {**out, "tta": {"loss": [*res.losses, final], "steps": res.taken,
@@ -357,9 +357,7 @@ class TTAWrapper(nn.Module):
             self._tally = (calls + 1, asked + self.config.steps, kept + res.taken)
             if res.harmful and 2 * self._tally[2] < self._tally[1]:
                 self._warn_once("rejected", **dict(zip(("calls", "asked", "kept"), self._tally)))
-        if res.nonfinite:
-            self._warn_once("nonfinite")
-        if res.status == NO_GRADIENT:
+        if res.status == NO_GRADIENT:  # (a non-finite loss or prediction is warned of in _report, for both)
             self._warn_once("no_gradient")
 
     @staticmethod
