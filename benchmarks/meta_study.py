@@ -11,6 +11,7 @@ shipped supervised CasMVSNet-cpu on the training scenes with that recipe as the 
 guard is test-time only), longer than the shipped meta checkpoint (200 iterations) and with the
 vectorised/oneDNN meta-iteration; the shipped meta checkpoint is scored too. Training is resumable: run the
 same command again and each ``mvstta meta-train`` continues from its ``last.pt``; scored cells are cached.
+A second round (``CANDIDATES_2``, ``RULE_2``) meta-trains with a smooth stand-in for the bounded steps.
 
 The rule, fixed before any candidate was trained or scored (``RULE``, ``choose`` and ``ship``):
 """
@@ -48,7 +49,22 @@ RULE = """\
    reference's, with the paired interval below zero and no domain worse in mean. Otherwise the shipped meta
    checkpoint stays, and the README and the checkpoint's description say that at this model size
    meta-training adds nothing measurable."""
-__doc__ += "\n" + RULE + "\n"
+RULE_2 = """\
+Round 2, fixed on 2026-12-21 after round 1's first candidate was scored and `benchmarks/meta_gradient_check.py`
+had run, before any of its own candidates was trained or scored:
+
+1. Training scenes, validation and test scenes, the test-time recipe and the reference are round 1's (rules 1-3).
+2. Its candidates meta-train with a smooth stand-in for the recipe's bounded steps: 3 plain steps of stage 1's
+   regulariser on stage 1's loss, each tensor with a fixed step size of 0.006 times its norm over the mean norm
+   of its photometric gradient at the supervised weights on 16 training samples evenly spaced over the training
+   set (so that a first step travels the bound's length on average, while the inner loop stays smooth in the
+   weights); 2000 meta-iterations, batch 2, outer learning rate 1e-5, vectorised, oneDNN:
+   * `smooth`: as above;
+   * `smooth-shifts`: as above, each sample's views under one random global change of gamma, contrast,
+     saturation and hue (`--task-shift 1`), none of which is a perturbation of the four test domains.
+3. Rules 4 and 5 choose and ship among round 2's candidates alone, against the same reference. Should both
+   rounds ship a candidate, the one with the lower validation mean rel ships."""
+__doc__ += "\n" + RULE + "\n\n" + RULE_2 + "\n"
 
 #: the test-time recipe with the views eval gives it (the shipped meta checkpoint's stored setting)
 RECIPE = TTAConfig(model_views=3, photo_views=2)
@@ -66,6 +82,14 @@ CANDIDATES = {
     "recipe-meta-sgd": (2000, 1e-5, ("--learn-step-sizes", "--step-size-lr", "0.01")),
     "recipe-first-order": (2000, 1e-5, ("--first-order",)),
 }
+#: round 2: plain steps with calibrated per-tensor step sizes (``calibrate``) in place of the bound
+INNER_2 = ("--params", r"^cost_regularization\.0\.", "--photo-stages", "stage1", "--inner-steps", "3", "--alpha",
+           "1", "--tta-steps", "3")
+CANDIDATES_2 = {
+    "smooth": (2000, 1e-5, ()),
+    "smooth-shifts": (2000, 1e-5, ("--task-shift", "1")),
+}
+ROUNDS = {"round 1": CANDIDATES, "round 2": CANDIDATES_2}
 SHIP_GAIN = 0.05
 
 
@@ -75,14 +99,67 @@ def make_data(work: Path) -> None:
                 "--size", 96, 128, "--seed", seed, needed=not (work / "data" / split).is_dir())
 
 
+def calibrate(work: Path, samples: int = 16, bound: float = 0.006) -> Path:
+    """Round 2's step sizes (rule 2), written once to WORK/runs/smooth_step_sizes.json: per tensor of stage 1's
+    regulariser, ``bound * |theta| / mean |g|``, ``g`` its gradient of stage 1's photometric loss at the shipped
+    supervised weights, over ``samples`` training samples evenly spaced over the training set."""
+    import json
+
+    from torch.utils.data import default_collate
+
+    from mvstta import PhotometricConsistencyLoss
+    from mvstta._functional import select_parameter_names, set_adaptation_mode
+    from mvstta._inner_loop import OK, InnerLoop
+    from mvstta._task import prepare
+    from mvstta.adapters.staging import with_photo_stages
+    from mvstta.data import open_dataset
+    from mvstta.models import get_backbone, load_checkpoint
+
+    path = work / "runs" / "smooth_step_sizes.json"
+    if path.is_file():
+        return path
+    model, ck = load_checkpoint("casmvsnet-cpu-baseline")
+    set_adaptation_mode(model)
+    adapter = with_photo_stages(get_backbone(ck["backbone"]).adapter(), ["stage1"])
+    names = select_parameter_names(model, r"^cost_regularization\.0\.")
+    theta = {k: v for k, v in model.named_parameters() if k in names}
+    ds = open_dataset(work / "data" / "train", num_views=3, extra_views=2, num_depth=192)
+    sums = dict.fromkeys(names, 0.0)
+    picked = [round(i * len(ds) / samples) for i in range(samples)]
+    for i in picked:
+        s = default_collate([ds[i]])
+        task = prepare(adapter, s["imgs"], s["proj_matrices"], s["depth_values"], None, 3)
+        _, grads, status = InnerLoop(model, PhotometricConsistencyLoss(top_k=3), task, 1.0).gradient(theta)
+        if status != OK:
+            raise RuntimeError(f"training sample {i}: the photometric gradient is {status}")
+        for k, g in zip(names, grads):
+            sums[k] += float(g.norm())
+    sizes = {k: bound * float(theta[k].detach().norm()) / (sums[k] / len(picked)) for k in names}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(sizes, indent=1))
+    print(f"wrote {path}: {len(sizes)} step sizes from samples {picked}")
+    return path
+
+
+def candidate(name: str) -> tuple[int, float, tuple, bool]:
+    """``(meta-iterations, outer learning rate, extra options, round 2?)`` of candidate ``name``."""
+    if name in CANDIDATES:
+        return (*CANDIDATES[name], False)
+    return (*CANDIDATES_2[name], True)
+
+
 def train(work: Path, name: str, needed: bool = True) -> Path:
     """``mvstta meta-train`` of candidate ``name`` into WORK/runs/NAME (continued from its last.pt)."""
-    iters, beta, extra = CANDIDATES[name]
+    iters, beta, extra, smooth = candidate(name)
     out = work / "runs" / name
+    needed = needed and not (out / "model.pt").is_file()
+    inner = INNER
+    if smooth:
+        inner = (*INNER_2, "--step-sizes", calibrate(work) if needed else work / "runs" / "smooth_step_sizes.json")
     run_cli("meta-train", "--data", work / "data" / "train", "--init", shipped_checkpoint("casmvsnet-cpu-baseline"),
-            "--out", out, "--iters", iters, "--batch-size", 2, *INNER, "--beta", f"{beta:g}", "--views", 3,
+            "--out", out, "--iters", iters, "--batch-size", 2, *inner, "--beta", f"{beta:g}", "--views", 3,
             "--photo-views", 2, "--num-depth", 192, "--vectorize", "--onednn", *extra, "--save-every", 50,
-            needed=needed and not (out / "model.pt").is_file())
+            needed=needed)
     return out / "model.pt"
 
 
@@ -148,10 +225,27 @@ def training_table(work: Path, trained: list[str], window: int = 100) -> list[st
     return [*lines, ""] if trained else []
 
 
+def verdict(scored: dict, names: list[str]) -> tuple[str | None, bool, str]:
+    """Rules 4 and 5 over candidates ``names`` (all trained and scored): ``(chosen, ships, one sentence)``."""
+    chosen = choose({m: scored[("val7", m)] for m in names}, scored[("val7", "supervised")])
+    if chosen is None:
+        return None, False, "No candidate qualifies on validation (rule 4)."
+    ok, why = ship(scored[("test", chosen)], scored[("test", "supervised")])
+    return chosen, ok, (f"Chosen on validation: `{chosen}`. On test: {why}: "
+                        + ("it ships (rule 5)." if ok else "it does not ship (rule 5)."))
+
+
+def candidate_lines(work: Path, names: dict, trained: list[str], inner: tuple, note: str) -> list[str]:
+    lines = [f"Meta-trained from the shipped supervised checkpoint, inner loop `{' '.join(inner)}`{note}, batch 2, "
+             "vectorised, oneDNN:", ""]
+    lines += [f"* `{m}`: {it} meta-iterations, outer learning rate {b:g}" + (f", `{' '.join(x)}`" if x else "")
+              + ("" if m in trained else " (not trained yet)") for m, (it, b, x) in names.items()]
+    return [*lines, "", *training_table(work, [m for m in names if m in trained])]
+
+
 def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
-    trained = [m for m in CANDIDATES if ("val7", m) in scored]
+    trained = [m for r in ROUNDS.values() for m in r if ("val7", m) in scored]
     ref_val, ref_test = scored[("val7", "supervised")], scored[("test", "supervised")]
-    chosen = choose({m: scored[("val7", m)] for m in trained}, ref_val)
     head = "| model | mean rel | change vs the reference [95 % interval] | change, % | per domain | domains worse |"
     lines = [
         "# Meta-auxiliary training against the supervised model adapting the same way", "",
@@ -163,30 +257,34 @@ def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
         "of the four shifted domains (reference views 0, 2, 4, 6); intervals are 95 % paired bootstrap intervals "
         "over scenes.", "",
         "## The rule, fixed before any candidate was trained or scored", "", RULE, "",
-        "## Candidates", "",
-        f"Meta-trained from the shipped supervised checkpoint, inner loop `{' '.join(INNER)}`, batch 2, "
-        "vectorised, oneDNN:", ""]
-    lines += [f"* `{m}`: {it} meta-iterations, outer learning rate {b:g}" + (f", `{' '.join(x)}`" if x else "")
-              + ("" if m in trained else " (not trained yet)") for m, (it, b, x) in CANDIDATES.items()]
-    lines += ["* `shipped meta`: today's `casmvsnet-cpu-meta` (200 iterations, another inner loop).", ""]
-    lines += training_table(work, trained)
+        "## Round 1: the recipe's bounded steps as the inner loop", "",
+        *candidate_lines(work, CANDIDATES, trained, INNER, ""),
+        "## Round 2: a smooth stand-in for the bound", "", RULE_2, "",
+        *candidate_lines(work, CANDIDATES_2, trained, INNER_2,
+                         " with the per-tensor step sizes of `WORK/runs/smooth_step_sizes.json` (`--step-sizes`)"),
+        "`shipped meta` below is today's `casmvsnet-cpu-meta` (200 iterations, another inner loop).", ""]
     for split, title in (("val7", "Fresh validation scenes (seeds 7000+)"), ("test", "Test scenes (seeds 3000+)")):
         ref = ref_val if split == "val7" else ref_test
         lines += [f"## {title}", "", head, "|---|---|---|---|---|---|", row("supervised (the reference)", ref, None)]
         lines += [row(m, scored[(split, m)], ref) for m in ["shipped meta", *trained] if (split, m) in scored]
         lines.append("")
     lines += ["## Verdict", ""]
-    missing = [m for m in CANDIDATES if m not in trained]
-    if missing:
-        lines.append(f"Not every candidate is trained yet ({', '.join(missing)}): the rule is not applied.")
-    elif chosen is None:
-        lines.append("No candidate qualifies on validation (rule 4): the shipped meta checkpoint stays; at this "
-                     "model size meta-training adds nothing measurable over adapting the supervised model.")
-    else:
-        ok, why = ship(scored[("test", chosen)], ref_test)
-        lines.append(f"Chosen on validation: `{chosen}`. On test: {why}: "
-                     + ("it ships (rule 5)." if ok else "it does not ship (rule 5); the shipped meta checkpoint "
-                        "stays, and at this model size meta-training adds nothing measurable."))
+    shipping = []
+    for title, names in ROUNDS.items():
+        missing = [m for m in names if m not in trained]
+        if missing:
+            lines.append(f"* {title.capitalize()}: not every candidate is trained yet ({', '.join(missing)}): its "
+                         "rule is not applied.")
+            continue
+        chosen, ok, sentence = verdict(scored, list(names))
+        lines.append(f"* {title.capitalize()}: {sentence}")
+        shipping += [chosen] if ok else []
+    if shipping:
+        best = min(shipping, key=lambda m: mean_rel(scored[("val7", m)]))
+        lines += ["", f"`{best}` ships as `casmvsnet-cpu-meta`."]
+    elif all(m in trained for r in ROUNDS.values() for m in r):
+        lines += ["", "No candidate ships: the shipped meta checkpoint stays; at this model size meta-training adds "
+                  "nothing measurable over adapting the supervised model."]
     discussion = ROOT / "benchmarks" / "discussions" / "meta_study_discussion.md"
     if discussion.is_file():
         lines += ["", discussion.read_text().rstrip()]
@@ -199,7 +297,8 @@ def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_meta_study"))
-    ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
+    every = [*CANDIDATES, *CANDIDATES_2]
+    ap.add_argument("--candidates", nargs="+", default=every, choices=every)
     ap.add_argument("--train-only", action="store_true", help="train the candidates, score nothing")
     ap.add_argument("--page-only", action="store_true",
                     help="train nothing: score what is trained (cached cells are reused) and write the page")

@@ -33,11 +33,12 @@ META = ["--iters", "4", "--batch-size", "2", "--views", "3", "--photo-views", "1
 
 
 def test_two_process_meta_training_equals_one_process_and_writes_one_checkpoint(setup):
+    """With --task-shift too: each sample's change depends on its place in the global batch, not on the rank."""
     one, two = setup / "meta1", setup / "meta2"
     assert run("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", one,
-               *META) == 0
+               *META, "--task-shift", "1") == 0
     res = torchrun("meta-train", "--data", setup / "train", "--init", setup / "base" / "model.pt", "--out", two,
-                   *META)
+                   *META, "--task-shift", "1")
     assert res.returncode == 0, res.stderr
     assert "global batch 2 = 1 per process x 2" in res.stdout
     assert sorted(p.name for p in two.iterdir()) == ["config.json", "last.pt", "log.csv", "model.pt"]

@@ -287,13 +287,16 @@ def rng_state() -> dict:
 def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any], start: int, desc: str,
                   train_step: Callable[[dict], dict[str, float]], save_last: Callable[[int, list[dict]], None],
                   shown: Callable[[dict[str, float]], dict[str, float]], every: int = 25,
-                  history: list[dict] | None = None) -> None:
+                  history: list[dict] | None = None,
+                  augment: Callable[[dict, list[int]], dict] | None = None) -> None:
     """The resumable loop of ``train`` and ``meta-train``: iterations ``start .. args.iters`` over epoch-wise
     permutations of ``ds`` fixed by ``args.seed``; ``train_step(batch) -> logs``; every ``args.save_every``
     iterations (and at the end) ``save_last(iterations done, log)`` and ``out/log.csv``, the logs of every
     iteration. ``save_last`` stores the log in the checkpoint, so that the log and the state it belongs to are
     written in one atomic step; ``history`` is the log of the checkpoint resumed from (``None``: none stored,
-    ``out/log.csv`` is read instead).
+    ``out/log.csv`` is read instead). ``augment(batch, numbers) -> batch``, if given, changes each batch before
+    ``train_step``; ``numbers`` are its samples' places in the run (``step * args.batch_size + j``), the same
+    for any number of processes and on resume.
 
     Under torchrun, ``args.batch_size`` is the global batch: each of the ``n`` processes takes its consecutive
     ``batch_size / n`` samples of the same global batch (so a run continues identically with another ``n``),
@@ -315,8 +318,11 @@ def training_loop(args: argparse.Namespace, ds, out: Path, config: dict[str, Any
     t0 = time.perf_counter()
     for step in range(start, args.iters):
         every_index = step_indices(len(ds), step, args.batch_size, args.seed)  # the same global batch for any n
-        logs = _dist.reduce_logs(train_step(batch_of(ds, every_index[rank * per_rank:(rank + 1) * per_rank],
-                                                     device)))
+        mine = range(rank * per_rank, (rank + 1) * per_rank)
+        batch = batch_of(ds, [every_index[j] for j in mine], device)
+        if augment is not None:
+            batch = augment(batch, [step * args.batch_size + j for j in mine])
+        logs = _dist.reduce_logs(train_step(batch))
         rows.append({"step": step + 1, **{k: v for k, v in logs.items() if k != "step"},
                      "elapsed": time.perf_counter() - t0})
         bar.update(step + 1, **shown(logs))

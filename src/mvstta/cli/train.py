@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import math
 from pathlib import Path
 
 import torch
@@ -35,6 +37,40 @@ def primary_loss(name: str, backbone: str):
     if name == "auto":
         name = "cross-entropy" if get_backbone(backbone).head == "argmax" else "smooth-l1"
     return name, LOSSES[name]()
+
+
+def read_step_sizes(path: str | None) -> dict[str, float] | None:
+    """``--step-sizes``: the JSON object in ``path`` ({parameter name: step size}), or ``None``."""
+    if path is None:
+        return None
+    try:
+        sizes = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CLIError(f"--step-sizes {path}: no such file") from None
+    except (OSError, ValueError) as e:
+        raise CLIError(f"--step-sizes {path}: not a readable JSON file ({e})") from None
+    if not isinstance(sizes, dict):
+        raise CLIError(f"--step-sizes {path}: must hold a JSON object {{parameter name: step size}}, "
+                       f"got a {type(sizes).__name__}")
+    bad = {k: v for k, v in sizes.items()
+           if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)}
+    if bad:
+        raise CLIError(f"--step-sizes {path}: every step size must be a finite number > 0; got {bad}")
+    return sizes
+
+
+def task_shifts(strength: float, seed: int):
+    """``training_loop``'s ``augment`` for ``--task-shift``: sample number ``k`` of the run gets the change drawn
+    from ``(seed, k)``, whichever process runs it and however often the run was resumed."""
+    from ..data.augment import photometric_shift
+
+    def augment(batch: dict, numbers: list[int]) -> dict:
+        imgs = batch["imgs"]
+        shifted = [photometric_shift(imgs[b].cpu(), torch.Generator().manual_seed(seed * 1_000_003 + k),
+                                     strength).to(imgs.device) for b, k in enumerate(numbers)]
+        return {**batch, "imgs": torch.stack(shifted)}
+
+    return augment
 
 
 def add_train_parser(sub: argparse._SubParsersAction) -> None:
@@ -79,9 +115,18 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step-rule", default="sgd", choices=["sgd", "relative"],
                    help="inner step rule: sgd (phi - alpha g) or relative (phi - alpha |phi| g/|g| per tensor)")
     p.add_argument("--learn-step-sizes", action="store_true",
-                   help="learn one inner step size per adapted tensor (Meta-SGD), starting at --alpha")
+                   help="learn one inner step size per adapted tensor (Meta-SGD), starting at --alpha (or "
+                        "--step-sizes)")
     p.add_argument("--step-size-lr", type=float, help="outer learning rate of the learned log step sizes "
                                                         "(default: --beta)")
+    p.add_argument("--step-sizes", metavar="FILE",
+                   help="JSON file of per-tensor inner step sizes ({parameter name: step size}), in place of "
+                        "--alpha for those tensors (TTAConfig.step_sizes; with --learn-step-sizes, where they "
+                        "start; default: --alpha for every tensor)")
+    p.add_argument("--task-shift", type=float, metavar="S",
+                   help="give each sample's views one random global change of gamma, contrast, saturation and "
+                        "hue of strength S (mvstta.data.augment.photometric_shift), drawn from --seed and the "
+                        "sample's place in the run (default: none)")
     p.add_argument("--photo-stages", nargs="+", metavar="STAGE",
                    help="cascade stages the photometric loss scores (default: the final depth only)")
     p.add_argument("--max-step", type=float, metavar="T",
@@ -207,7 +252,8 @@ def _meta(args: argparse.Namespace) -> int:
               "params": args.params,
               "primary_at_start": args.primary_at_start, "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
-              "step_size_lr": args.step_size_lr, "tta_steps": args.tta_steps,
+              "step_size_lr": args.step_size_lr, "step_sizes": read_step_sizes(args.step_sizes),
+              "task_shift": args.task_shift, "tta_steps": args.tta_steps,
               "photo_stages": args.photo_stages, "max_step": args.max_step,
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
@@ -224,7 +270,7 @@ def _meta(args: argparse.Namespace) -> int:
     try:
         inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
                           top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule,
-                          photo_stages=args.photo_stages, max_step=args.max_step)
+                          photo_stages=args.photo_stages, max_step=args.max_step, step_sizes=config["step_sizes"])
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
                                              onednn=args.onednn,
@@ -232,8 +278,14 @@ def _meta(args: argparse.Namespace) -> int:
                                              learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr,
                                              primary_at_start=args.primary_at_start or 0.0)
         TTAConfig(steps=args.tta_steps)  # checked before the work starts
+        if args.task_shift is not None and not (args.task_shift >= 0 and math.isfinite(args.task_shift)):
+            raise ValueError(f"--task-shift must be a finite number >= 0, got {args.task_shift}")
     except ValueError as e:
         raise CLIError(str(e)) from None
+    unknown = sorted(set(inner.step_sizes or {}) - set(trainer.param_names))
+    if unknown:
+        raise CLIError(f"{args.step_sizes}: {len(unknown)} names are not among the {len(trainer.param_names)} "
+                       f"tensors the inner loop adapts (--params {args.params}): {', '.join(unknown[:5])}")
     start = 0
     state = resume_state(out, config)
     if state is not None:
@@ -248,7 +300,8 @@ def _meta(args: argparse.Namespace) -> int:
 
     training_loop(args, ds, out, config, start, f"meta-train {backbone}", trainer.step, save_last,
                   lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
-                  every=10, history=state.get("log") if state else None)
+                  every=10, history=state.get("log") if state else None,
+                  augment=None if args.task_shift is None else task_shifts(args.task_shift, args.seed))
     tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
     if _dist.is_main():
         save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)
