@@ -4,10 +4,10 @@ A checkpoint is a dict ``{"format": FORMAT, "model": state_dict, ...}``; what el
 wrote it, always under the same keys:
 
 * ``"backbone"``, ``"config"``: the named backbone and the command-line configuration that made it
-  (``mvstta train`` / ``meta-train``, :func:`mvstta.models.save_checkpoint`);
-* ``"tta"``: a :class:`~mvstta.TTAConfig` as a dict: the adaptation the weights were made for;
+  (``mvstta train`` / ``meta-train``, `mvstta.models.save_checkpoint`);
+* ``"tta"``: a `TTAConfig` as a dict: the adaptation the weights were made for;
 * ``"optimizer"``, ``"scheduler"``, ``"step"``, ``"rng"``, ``"first_order"``: training state to resume from
-  (:meth:`mvstta.MetaAuxTrainer.save`, the CLI's ``last.pt``).
+  (`mvstta.MetaAuxTrainer.save`, the CLI's ``last.pt``).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def weights_hash(state_dict: Mapping[str, Any]) -> str:
 
 def write_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
     """Write ``state`` (which must hold ``"model"``) in the checkpoint format, atomically, with the hash of the
-    weights (``"model_sha256"``) that :func:`read_checkpoint` verifies."""
+    weights (``"model_sha256"``) that `read_checkpoint` verifies."""
     if "model" not in state:
         raise ValueError(f"a checkpoint needs 'model'; got {sorted(state)}")
     return atomic_torch_save({"format": FORMAT, **state, "model_sha256": weights_hash(state["model"])}, path)

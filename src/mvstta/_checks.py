@@ -1,12 +1,12 @@
 """Input validation shared by the public functions, and the one switch that turns it off.
 
-Every check raises :class:`ValueError` naming the tensor, its shape and what was expected, before any
-work is done. Public entry points (the photometric loss, :func:`~mvstta.inverse_warp`, the adapters'
-``validate`` in the adaptation loop) check their inputs only while :func:`checks_enabled` is true; as
+Every check raises `ValueError` naming the tensor, its shape and what was expected, before any
+work is done. Public entry points (the photometric loss, `inverse_warp`, the adapters'
+``validate`` in the adaptation loop) check their inputs only while `checks_enabled` is true; as
 kornia's ``KORNIA_CHECK`` switch, this lets a hot loop validate once and then skip the checks:
 
-* :func:`set_input_checks` turns them on or off for the whole process;
-* :func:`input_checks` turns them on or off inside a ``with`` block, for the current thread or task only
+* `set_input_checks` turns them on or off for the whole process;
+* `input_checks` turns them on or off inside a ``with`` block, for the current thread or task only
   (the adaptation loop uses ``with input_checks(False)`` after validating its inputs once).
 """
 
@@ -27,7 +27,7 @@ _SCOPED: ContextVar[bool | None] = ContextVar("mvstta_input_checks", default=Non
 
 
 def checks_enabled() -> bool:
-    """Whether public functions validate their inputs here and now (see :func:`input_checks`)."""
+    """Whether public functions validate their inputs here and now (see `input_checks`)."""
     scoped = _SCOPED.get()
     return _GLOBAL if scoped is None else scoped
 
@@ -189,7 +189,7 @@ def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> N
         break  # the first parameter stands for the model
 
 
-#: what :class:`~mvstta.TTAWrapper` warns of, each at most once per wrapper
+#: what `TTAWrapper` warns of, each at most once per wrapper
 ADAPTATION_WARNINGS = {
     "rejected": "test-time adaptation kept {kept} of the {asked} steps asked over {calls} call(s): the guard "
                 "rejected the others and each smaller retry of them (they raised the photometric loss or shrank the "

@@ -34,7 +34,7 @@ def select_parameter_names(model: nn.Module, params: ParamSpec) -> list[str]:
     """Names of the parameters that adapt.
 
     * ``None``: every parameter with ``requires_grad`` (all of them for a freshly built model);
-    * a string: a regular expression, matched with :func:`re.search` against each parameter's full name;
+    * a string: a regular expression, matched with `re.search` against each parameter's full name;
     * a sequence of strings: each is a parameter name or a module prefix (``"reg.stage3"`` selects
       ``reg.stage3.*``), as peft's ``target_modules``.
 
@@ -74,7 +74,7 @@ def select_parameter_names(model: nn.Module, params: ParamSpec) -> list[str]:
 def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
               proj_matrices: Any, depth_values: Tensor, kwargs: Mapping[str, Any], tie_weights: bool = True) -> dict:
     """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted (``tie_weights``:
-    also under the other names of tied tensors, as :func:`~torch.func.functional_call`)."""
+    also under the other names of tied tensors, as `functional_call`)."""
 
     def model_fn(*args: Any, **kw: Any) -> Any:
         return functional_call(model, dict(tensors), args, kw, strict=False, tie_weights=tie_weights)
@@ -97,7 +97,7 @@ def theta_and_fixed(model: nn.Module, names: Sequence[str], detached: bool
 @contextmanager
 def substituted(model: nn.Module, tensors: Mapping[str, Tensor]) -> Iterator[bool]:
     """Inside: ``tensors`` (parameters and buffers, by name; tied names follow) in place of the module's own, as
-    :func:`~torch.func.functional_call` substitutes them for one call; afterwards (also after an exception) the
+    `functional_call` substitutes them for one call; afterwards (also after an exception) the
     module's own again. Yields whether the module ties tensors (one under several names): only then must each
     call inside look for the other names of what it substitutes (``InnerLoop(tie_weights=)``).
 
@@ -111,7 +111,7 @@ def substituted(model: nn.Module, tensors: Mapping[str, Tensor]) -> Iterator[boo
 
 
 class Modes:
-    """The ``training`` flags of every module of a model as they were before :func:`adaptation_mode`."""
+    """The ``training`` flags of every module of a model as they were before `adaptation_mode`."""
 
     def __init__(self, model: nn.Module, own: bool = False) -> None:
         self.model, self.own_modes = model, own
@@ -123,7 +123,7 @@ class Modes:
             m.training = flag
 
     def adapt(self) -> None:
-        """:func:`set_adaptation_mode` (with ``own``: the model's own flags); from the second time on, the flags it
+        """`set_adaptation_mode` (with ``own``: the model's own flags); from the second time on, the flags it
         set the first time (the same modules: an adapting call holds the model's lock)."""
         if self.own_modes:
             self.restore()
@@ -136,7 +136,7 @@ class Modes:
 
     @contextmanager
     def own(self) -> Iterator[None]:
-        """Inside :func:`adaptation_mode`: the model in its own modes for a while (a prediction), then back."""
+        """Inside `adaptation_mode`: the model in its own modes for a while (a prediction), then back."""
         self.restore()
         try:
             yield
@@ -148,11 +148,11 @@ class Modes:
 def adaptation_mode(model: nn.Module, own: bool = False) -> Iterator[Modes]:
     """Run ``model`` in training mode with normalisation and dropout layers in eval mode (``own``: in the modes
     it has, those it predicts in); restore every module's ``training`` flag afterwards, also on error. Yields the
-    saved flags (:class:`Modes`).
+    saved flags (`Modes`).
 
     Training mode avoids the in-place eval-mode paths of public MVS code that break autograd; normalisation
     layers keep their running statistics (used, never updated), as at inference. An adapter whose model's
-    prediction mode is differentiable asks for ``own`` (:attr:`~mvstta.ModelAdapter.adapt_in_own_mode`).
+    prediction mode is differentiable asks for ``own`` (`adapt_in_own_mode`).
     """
     modes = Modes(model, own)
     try:
@@ -163,7 +163,7 @@ def adaptation_mode(model: nn.Module, own: bool = False) -> Iterator[Modes]:
 
 
 def set_adaptation_mode(model: nn.Module) -> nn.Module:
-    """The mode of :func:`adaptation_mode`, set and left in place (meta-training with frozen normalisation)."""
+    """The mode of `adaptation_mode`, set and left in place (meta-training with frozen normalisation)."""
     model.train()
     for m in model.modules():
         if isinstance(m, _FROZEN_MODE_TYPES):

@@ -1,4 +1,4 @@
-"""The guard (private): the policy by which :meth:`~mvstta._inner_loop.InnerLoop.run` keeps a step only if it does
+"""The guard (private): the policy by which `run` keeps a step only if it does
 not raise the photometric loss (``TTAConfig.guard``).
 
 A rejected candidate is retried at a smaller step size (backtracking). The guard decides; the loop computes.
@@ -25,7 +25,7 @@ class Guard:
         max_coverage_drop: a candidate is also rejected when the share of scored reference pixels that some
             source view sees falls by more than this (``None``: not checked).
         sufficient_decrease: a candidate must also lower the loss by at least this share of the decrease the
-            gradient predicts (:func:`predicted_decrease`).
+            gradient predicts (`predicted_decrease`).
 
     Examples:
         >>> guard = Guard.of(TTAConfig())
@@ -51,7 +51,7 @@ class Guard:
 
     @property
     def needs_coverage(self) -> bool:
-        """Whether :meth:`judge` reads the covered share (the loop must then measure it)."""
+        """Whether `judge` reads the covered share (the loop must then measure it)."""
         return self.max_coverage_drop is not None
 
     def scales(self) -> Iterator[float]:

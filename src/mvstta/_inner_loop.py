@@ -1,12 +1,12 @@
 """The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
 
-* :func:`~mvstta._objective.photometric_objective` (re-exported): the auxiliary loss of a model output over *all*
+* `photometric_objective` (re-exported): the auxiliary loss of a model output over *all*
   views;
-* :class:`InnerLoop`: the model called with substituted parameters and the one steps loop
+* `InnerLoop`: the model called with substituted parameters and the one steps loop
   ``run(start, steps) -> Steps``, ``phi <- phi - lr * grad L_photo(phi)``, plain or under a
-  :class:`~mvstta._guard.Guard` (the policy that keeps a step only if it does not raise the loss).
+  `Guard` (the policy that keeps a step only if it does not raise the loss).
 
-:class:`~mvstta.TTAWrapper` (detached steps from a copy of ``theta``) and :class:`~mvstta.MetaAuxTrainer`
+`TTAWrapper` (detached steps from a copy of ``theta``) and `MetaAuxTrainer`
 (steps that keep the graph back to ``theta``) are siblings over these pieces, in the manner of functorch's
 MAML example with its one ``loss_for_task``.
 """
@@ -46,7 +46,7 @@ OK, NONFINITE, NO_GRADIENT = Status.OK, Status.NONFINITE, Status.NO_GRADIENT
 
 @dataclass
 class Steps:
-    """What a run of adaptation steps did (:meth:`InnerLoop.run`).
+    """What a run of adaptation steps did (`InnerLoop.run`).
 
     Attributes:
         params: the iterates kept, ``params[0]`` the start.
@@ -77,7 +77,7 @@ class Steps:
 
 @dataclass
 class _Candidate:
-    """One try of a step (:meth:`InnerLoop.run`): its parameters, step-size factor and, where computed, its loss
+    """One try of a step (`InnerLoop.run`): its parameters, step-size factor and, where computed, its loss
     value and status, the loss and the leaves it was computed at (for the backward pass), its gradient, and its
     output in the model's own modes."""
 
@@ -119,7 +119,7 @@ class InnerLoop:
     Args:
         model: the user's module (never written to: parameters are substituted with ``functional_call``).
         photo_loss: the auxiliary loss.
-        task: from :func:`prepare`.
+        task: from `prepare`.
         lr: the step size ``alpha``.
         fixed: tensors substituted besides the adapted ones (e.g. detached copies of the other parameters and
             buffers); missing names fall back to the module's own.
@@ -129,15 +129,15 @@ class InnerLoop:
         max_step: each tensor's step is shortened to at most ``max_step * |p|`` before the guard's backtracking
             scale (``None``: not shortened).
         tie_weights: substitute a tied tensor under all its names (``False`` only for a model known to tie
-            none: :func:`substituted`).
-        guard: the policy by which :meth:`run` keeps or rejects a step (``None``: every step is taken). Where it
-            checks coverage, each :meth:`loss` also sets ``coverage``, the share of the scored reference pixels some
+            none: `substituted`).
+        guard: the policy by which `run` keeps or rejects a step (``None``: every step is taken). Where it
+            checks coverage, each `loss` also sets ``coverage``, the share of the scored reference pixels some
             source view sees.
         check_finite: ``False`` skips the finiteness check of the scored depth (a data-dependent branch, which
-            ``torch.func.vmap`` cannot take; :func:`photometric_objective`).
+            ``torch.func.vmap`` cannot take; `photometric_objective`).
 
     What a split of the model lets the steps compute once travels in ``task.kwargs``
-    (:func:`with_shared_prefix`).
+    (`with_shared_prefix`).
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module, task: Task, lr: float,
@@ -179,7 +179,7 @@ class InnerLoop:
 
     def evaluate(self, params: dict[str, Tensor]) -> tuple[Tensor | None, float, str]:
         """``(loss, its value, status)`` at ``params``: one forward; the loss is ``None`` (value NaN) and the
-        status :data:`NONFINITE` when it was non-finite. Keep the loss for :meth:`backward`."""
+        status `NONFINITE` when it was non-finite. Keep the loss for `backward`."""
         loss = self.loss(self.outputs(params))
         if loss is None or not bool(torch.isfinite(loss)):
             return None, math.nan, NONFINITE
@@ -188,7 +188,7 @@ class InnerLoop:
     def backward(self, loss: Tensor, params: dict[str, Tensor], *, create_graph: bool = False
                  ) -> tuple[list[Tensor] | None, str]:
         """``(gradient of loss, status)``: one tensor per entry of ``params`` (zero where unused), or ``None``
-        with :data:`NO_GRADIENT` / :data:`NONFINITE`."""
+        with `NO_GRADIENT` / `NONFINITE`."""
         if not loss.requires_grad:
             return None, NO_GRADIENT
         grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph, allow_unused=True)
@@ -199,8 +199,8 @@ class InnerLoop:
 
     def gradient(self, params: dict[str, Tensor], *, create_graph: bool = False
                  ) -> tuple[float, list[Tensor] | None, str]:
-        """``(loss, gradient, status)`` at ``params``: :meth:`evaluate` then :meth:`backward`. The loss is NaN
-        when it was non-finite; the gradient is ``None`` unless ``status`` is :data:`OK`."""
+        """``(loss, gradient, status)`` at ``params``: `evaluate` then `backward`. The loss is NaN
+        when it was non-finite; the gradient is ``None`` unless ``status`` is `OK`."""
         loss, value, status = self.evaluate(params)
         if status != OK:
             return value, None, status
@@ -227,7 +227,7 @@ class InnerLoop:
 
     def _update_foreach(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float
                         ) -> dict[str, Tensor]:
-        """:meth:`update`'s plain steps as the same operations on every tensor at once (equal to the last bit):
+        """`update`'s plain steps as the same operations on every tensor at once (equal to the last bit):
         for test-time steps, where nothing needs a graph."""
         p, step = list(params.values()), torch._foreach_mul(list(grads), self.lr)
         if self.max_step is not None:
@@ -243,7 +243,7 @@ class InnerLoop:
         test-time adaptation and meta-training.
 
         Without a guard every step is taken; the run stops at the first iterate whose loss or gradient fails (it
-        is kept; ``status`` says why). With the loop's :class:`~mvstta._guard.Guard`, a candidate is kept only if
+        is kept; ``status`` says why). With the loop's `Guard`, a candidate is kept only if
         the guard accepts it, else retried at its smaller step sizes; a step rejected with all its tries ends the
         run at the best iterate. A candidate's loss is computed anyway, for the next step's gradient, and its
         backward pass only when it is kept.
@@ -327,7 +327,7 @@ class InnerLoop:
 
     def run_masked(self, start: dict[str, Tensor], steps: int, *, first_order: bool = False
                    ) -> tuple[dict[str, Tensor], list[Tensor], list[Tensor]]:
-        """:meth:`run`'s steps without a data-dependent branch, for ``torch.func.vmap`` (meta-training's
+        """`run`'s steps without a data-dependent branch, for ``torch.func.vmap`` (meta-training's
         vectorised samples; build the loop with ``check_finite=False``): the gradient by ``torch.func.grad``, and
         a step that is not finite, or follows one, leaves the parameters where they are instead of ending the run.
 

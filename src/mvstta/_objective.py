@@ -1,7 +1,7 @@
 """The photometric objective of a model output (private): what the adaptation's steps minimise.
 
-:func:`photometric_objective` scores the depth(s) an adapter names over *all* views of a task (of
-:mod:`mvstta._task`), through the loss's public protocol (:class:`~mvstta.PhotometricConsistencyLoss`'s
+`photometric_objective` scores the depth(s) an adapter names over *all* views of a task (of
+`mvstta._task`), through the loss's public protocol (`PhotometricConsistencyLoss`'s
 ``fixed_parts`` / ``evaluate_parts``) where the loss offers it, and measures the covered share the guard checks.
 """
 
@@ -21,12 +21,12 @@ from .losses.photometric import PhotometricConsistencyLoss
 
 
 def default_photo_loss(top_k: int) -> nn.Module:
-    """The auxiliary loss of a wrapper given none: :class:`~mvstta.PhotometricConsistencyLoss` with ``top_k``."""
+    """The auxiliary loss of a wrapper given none: `PhotometricConsistencyLoss` with ``top_k``."""
     return PhotometricConsistencyLoss(top_k=top_k)
 
 
 def objective_cache(photo_loss: nn.Module) -> dict[tuple, Any] | None:
-    """An empty cache for :func:`photometric_objective` over the steps of one sample, or ``None`` where the loss
+    """An empty cache for `photometric_objective` over the steps of one sample, or ``None`` where the loss
     is not the library's (its inputs are then prepared by the loss itself)."""
     return {} if isinstance(photo_loss, PhotometricConsistencyLoss) else None
 
@@ -37,19 +37,19 @@ def photometric_objective(
 ) -> Tensor | None:
     """The photometric loss of a model output over all views; ``None`` when a scored depth is non-finite.
 
-    The loss runs with input checks off (:func:`~mvstta.input_checks`): :func:`prepare` validated the images
+    The loss runs with input checks off (`input_checks`): `prepare` validated the images
     and cameras once, and the depth's finiteness is checked here.
 
     Args:
-        photo_loss: e.g. :class:`~mvstta.PhotometricConsistencyLoss`, called as
+        photo_loss: e.g. `PhotometricConsistencyLoss`, called as
             ``photo_loss(depth, imgs, intrinsics, extrinsics)``.
         adapter: says which depth(s) to score and with which cameras.
         outputs: the model's output dict.
         imgs: ``(B, V, 3, H, W)`` all views (reference first), including those the model did not see.
         proj_matrices: the cameras of all ``V`` views, in the adapter's layout.
         coverage: when given, receives per scored depth the share of its pixels that at least one source view
-            sees (:func:`scored`).
-        cache: when given (only for :class:`~mvstta.PhotometricConsistencyLoss`), what the loss of each scored
+            sees (`scored`).
+        cache: when given (only for `PhotometricConsistencyLoss`), what the loss of each scored
             depth uses that the depth's values cannot change, filled on first use, for the steps of one sample:
             the images resized to its size (the loss's first step), and for the library's own ``compute`` the
             rest of its parts (``PhotometricConsistencyLoss.fixed_parts``; the same numbers). Not where a graph would
@@ -85,9 +85,9 @@ def photometric_objective(
 def scored(photo_loss: nn.Module, target: PhotoTarget, views: Tensor, coverage: list[float] | None,
            static: Any = None) -> Tensor:
     """``photo_loss`` of one scored depth over ``views`` (at its resolution), with ``static``, its parts that the
-    depth cannot change, where computed before (the library's own loss only); appends its :func:`covered_share`
+    depth cannot change, where computed before (the library's own loss only); appends its `covered_share`
     to ``coverage`` when given, read from the loss's own visibility mask for a
-    :class:`~mvstta.PhotometricConsistencyLoss` called and computed as the library's (the same mask, without
+    `PhotometricConsistencyLoss` called and computed as the library's (the same mask, without
     warping again; a subclass that changes ``forward`` or ``compute`` may not return it)."""
     if _own_compute(photo_loss) and (coverage is not None or static is not None):
         if static is None:
@@ -109,6 +109,6 @@ def _keeps_parts(photo_loss: nn.Module, target: PhotoTarget) -> bool:
 
 def _own_compute(photo_loss: nn.Module) -> bool:
     """Whether ``photo_loss`` may be evaluated from its parts without calling the module: it says so
-    (:attr:`~mvstta.PhotometricConsistencyLoss.parts_protocol`) and has no forward hooks."""
+    (`parts_protocol`) and has no forward hooks."""
     return bool(getattr(photo_loss, "parts_protocol", False)) and not (photo_loss._forward_hooks
                                                                         or photo_loss._forward_pre_hooks)

@@ -5,16 +5,16 @@ For one sample on the CPU, PyTorch sends most 3-D convolutions of a cost-volume 
 its slow unfold path, forward (``aten::slow_conv3d_forward``) and backward (``aten::convolution_backward``); a
 ``vmap``-batched convolution with a kernel per sample becomes a grouped convolution, which oneDNN runs slowly
 with few channels per group. Here a stride-1 convolution with zero padding ``p`` runs as a oneDNN convolution
-(:class:`Stride1Conv3d`), and so do its derivatives: the input's gradient is the output's gradient convolved with
+(`Stride1Conv3d`), and so do its derivatives: the input's gradient is the output's gradient convolved with
 the flipped, transposed kernel (the same convolution, padding ``k - 1 - p``), and the kernel's gradient
-(:class:`KernelGrad`) is the input convolved with the output's gradient, the input's channels taken as a batch;
+(`KernelGrad`) is the input convolved with the output's gradient, the input's channels taken as a batch;
 the derivatives of that are convolutions again, so second derivatives (meta-training's) follow. Under
 ``torch.func.vmap`` the samples run one after another where the kernels differ, as one batch where they are
 shared.
 
-Test time (:func:`onednn_conv3d`): plain inference has no backward pass, so inside an adapting call each
+Test time (`onednn_conv3d`): plain inference has no backward pass, so inside an adapting call each
 eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
-differentiates through oneDNN (:class:`BackwardOnly`); with ``forward="graph"`` (``TTAWrapper(onednn_forward=True)``)
+differentiates through oneDNN (`BackwardOnly`); with ``forward="graph"`` (``TTAWrapper(onednn_forward=True)``)
 the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
 guard's last candidate, the prediction) stay PyTorch's. Meta-training (``forward="onednn"``): forward and
 backward on oneDNN, for any batch and inside ``vmap``.
@@ -127,7 +127,7 @@ class KernelGrad(torch.autograd.Function):
 
 
 class BackwardOnly(Stride1Conv3d):
-    """The same convolution with its forward pass as PyTorch dispatches it and :class:`Stride1Conv3d`'s backward."""
+    """The same convolution with its forward pass as PyTorch dispatches it and `Stride1Conv3d`'s backward."""
 
     @staticmethod
     def forward(x: Tensor, w: Tensor, b: Tensor | None, p: tuple[int, int, int]) -> Tensor:
@@ -175,7 +175,7 @@ def conv_forward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | 
 
 
 def graph_conv_forward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    """:func:`conv_forward` with the forward passes that build a graph on oneDNN."""
+    """`conv_forward` with the forward passes that build a graph on oneDNN."""
     return conv_forward(conv, input, weight, bias, graph_forward=True)
 
 
@@ -186,7 +186,7 @@ def forward_and_backward(conv: nn.Conv3d, input: Tensor, weight: Tensor, bias: T
     return nn.Conv3d._conv_forward(conv, input, weight, bias)
 
 
-#: where the forward passes of the convolutions :func:`onednn_conv3d` patches run
+#: where the forward passes of the convolutions `onednn_conv3d` patches run
 Forward = Literal["pytorch", "graph", "onednn"]
 _FORWARDS = {"pytorch": conv_forward, "graph": graph_conv_forward, "onednn": forward_and_backward}
 

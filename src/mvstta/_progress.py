@@ -12,7 +12,7 @@ class Progress:
 
     On a terminal: a tqdm bar with the rate, the elapsed and the remaining time and ``values``. Otherwise (a log
     file, a batch job) one line every ``every`` items or every ``interval`` seconds, whichever comes first, and at
-    the first and the last item. ``left=`` given to :meth:`update` replaces the estimate from the mean rate
+    the first and the last item. ``left=`` given to `update` replaces the estimate from the mean rate
     (``math.nan``: not known yet), for work whose items differ in cost.
     """
 

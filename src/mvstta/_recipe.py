@@ -1,7 +1,7 @@
 """A model's default adaptation (private): the adapter's recipe made concrete on the first inputs.
 
-:func:`resolve` replaces a config's ``"auto"`` fields by the adapter's :meth:`~mvstta.ModelAdapter.recipe` and the
-structural ``params="coarsest-regularizer"`` by the module prefixes :func:`coarsest_regularizer` finds: one
+`resolve` replaces a config's ``"auto"`` fields by the adapter's `recipe` and the
+structural ``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds: one
 forward pass with a graph and one backward pass, once per wrapper.
 """
 
@@ -21,7 +21,7 @@ from .geometry.cameras import stage_keys
 
 
 def pending(config: TTAConfig) -> bool:
-    """Whether ``config`` leaves a choice to the model's adapter, made at the first call (:func:`resolve`)."""
+    """Whether ``config`` leaves a choice to the model's adapter, made at the first call (`resolve`)."""
     return AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
 
 
@@ -57,7 +57,7 @@ def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Te
 
 
 def _own_stages(adapter: ModelAdapter) -> list[str] | None:
-    """The stages an adapter (or the one an :class:`~mvstta.ExpectationDepth` wraps) already scores."""
+    """The stages an adapter (or the one an `ExpectationDepth` wraps) already scores."""
     inner = getattr(adapter, "inner", None)
     return getattr(adapter, "stages", None) or (getattr(inner, "stages", None) if inner is not None else None)
 

@@ -1,9 +1,9 @@
 """One adaptation task (private): a batch's validated inputs, the views the model and the loss see, at full or
 reduced resolution, with what the adapted parameters cannot change computed once.
 
-* :func:`prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
-* :func:`at_scale`: the same task at a reduced resolution;
-* :func:`with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
+* `prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
+* `at_scale`: the same task at a reduced resolution;
+* `with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
   computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
   that the inner and the outer forwards share it).
 """
@@ -55,7 +55,7 @@ class Task:
 def prepare(adapter: ModelAdapter | None, imgs: Tensor, proj_matrices: Any, depth_values: Tensor,
             kwargs: Mapping[str, Any] | None, model_views: int | None, model: nn.Module | None = None) -> Task:
     """The input prologue of every adaptation: choose the adapter, validate the inputs once (unless
-    :func:`~mvstta.set_input_checks` turned checks off), select the model's first ``model_views`` views.
+    `set_input_checks` turned checks off), select the model's first ``model_views`` views.
 
     Raises:
         ValueError: malformed inputs (naming the tensor), or ``model_views`` above the views given.
@@ -83,7 +83,7 @@ def adaptation_size(size: tuple[int, int], scale: float, multiple: int) -> tuple
 
 
 def at_scale(task: Task, scale: float) -> Task:
-    """The task with its images resized by about ``scale`` (:func:`adaptation_size` with the adapter's
+    """The task with its images resized by about ``scale`` (`adaptation_size` with the adapter's
     ``size_multiple``) and its cameras rescaled by the exact ratios per axis (reduced-resolution adaptation).
     ``scale == 1``, or a size that rounds back to the original, gives the task itself."""
     H, W = task.imgs.shape[-2:]

@@ -1,7 +1,7 @@
 """Vectorised meta-iterations (private): the per-sample inner loops of a meta-batch as one batched computation.
 
-:class:`~mvstta.MetaAuxTrainer` (``vectorize=True``) runs the same functional steps as its per-sample loop,
-:class:`~mvstta._inner_loop.InnerLoop`'s ``outputs``, ``loss`` and ``update``, inside ``torch.func.vmap`` over
+`MetaAuxTrainer` (``vectorize=True``) runs the same functional steps as its per-sample loop,
+`InnerLoop`'s ``outputs``, ``loss`` and ``update``, inside ``torch.func.vmap`` over
 the samples, so that the model runs once per step on the whole meta-batch with per-sample parameters. It needs
 a model, adapter and losses without data-dependent Python control flow or in-place updates of unbatched buffers
 (e.g. batch norm in training mode); where ``vmap`` refuses them the trainer falls back to the loop.
@@ -38,7 +38,7 @@ def batched_tensors(batch: Mapping, size: int) -> dict[str, Any]:
 
 
 def shared_split(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str]) -> ModelSplit | None:
-    """The split (:meth:`~mvstta.ModelAdapter.split`) whose prefix meta-training may compute once per sample and
+    """The split (`split`) whose prefix meta-training may compute once per sample and
     share between the inner and the outer forward passes, or ``None``. Not while a normalisation or dropout layer
     is in training mode: each forward pass would update running statistics or draw a mask, and sharing would
     change how many."""

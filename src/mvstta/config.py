@@ -9,35 +9,35 @@ from typing import Any
 
 __all__ = ["AUTO", "COARSEST_REGULARIZER", "RUNTIME_OPTIONS", "TTAConfig"]
 
-#: ``params`` / ``photo_stages``: the adapter's choice for the model (:meth:`~mvstta.ModelAdapter.recipe`), resolved
+#: ``params`` / ``photo_stages``: the adapter's choice for the model (`recipe`), resolved
 #: at the wrapper's first call
 AUTO = "auto"
 #: ``params``: the modules that turn the coarsest stage's cost volume into its probability volume (the only stage's,
 #: for single-stage models), found at the first call from the model's outputs and gradients
 COARSEST_REGULARIZER = "coarsest-regularizer"
 #: the value each field added to TTAConfig after its first version had before it existed: a stored config without
-#: the field adapts as it did when it was saved (:meth:`TTAConfig.from_dict`, the one migration)
+#: the field adapts as it did when it was saved (`TTAConfig.from_dict`, the one migration)
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
     "scene_samples": None,
 }
-#: how :class:`~mvstta.TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the
+#: how `TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the
 #: wrapper, not part of the recipe a config holds and a checkpoint prescribes (a config saved while they were
-#: TTAConfig fields reads back without them, :meth:`TTAConfig.from_dict`)
+#: TTAConfig fields reads back without them, `TTAConfig.from_dict`)
 RUNTIME_OPTIONS: dict[str, bool] = {"onednn_backward": True, "onednn_forward": False}
 
 
 @dataclass
 class TTAConfig:
     """How a model adapts to a test sample, in the manner of peft's ``LoraConfig``: saved with the weights and
-    read back (:meth:`to_dict` / :meth:`from_dict`).
+    read back (`to_dict` / `from_dict`).
 
     The defaults are the recipe validated on the shifted domains (``docs/records/recipe.md``): 3 guarded steps, each at
     most 0.006 of each adapted tensor's norm, of the parameters the model's adapter chooses (``params="auto"``: for
     the cascade and MVSNet families the cost regulariser of the coarsest stage) on the photometric loss of the
-    stage the adapter chooses (``photo_stages="auto"``: the coarsest). :class:`~mvstta.TTAWrapper` adapts with it,
-    :class:`~mvstta.MetaAuxTrainer` runs its inner loop with it (``episodic`` aside: every meta-training sample
+    stage the adapter chooses (``photo_stages="auto"``: the coarsest). `TTAWrapper` adapts with it,
+    `MetaAuxTrainer` runs its inner loop with it (``episodic`` aside: every meta-training sample
     starts from ``theta``), a checkpoint stores the settings it was made for under ``"tta"``, and ``mvstta eval``
     / ``mvstta demo`` read them from there.
 
@@ -45,7 +45,7 @@ class TTAConfig:
         steps: adaptation steps per sample (0: the plain model).
         lr: step size ``alpha`` of ``phi <- phi - alpha * grad L_photo(phi)`` (with ``max_step``, a large ``lr``
             makes every step the bound's length along the gradient).
-        params: which parameters adapt: ``"auto"`` (the adapter's choice, :meth:`~mvstta.ModelAdapter.recipe`),
+        params: which parameters adapt: ``"auto"`` (the adapter's choice, `recipe`),
             ``"coarsest-regularizer"`` (the modules that turn the coarsest stage's cost volume into its probability
             volume, found at the first call), ``None`` (all with ``requires_grad``), a regular expression, or a list
             of parameter names / module prefixes (see ``docs/api.md``). The wrapper replaces the first two by the
@@ -78,7 +78,7 @@ class TTAConfig:
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
             cameras (``["stage1", "stage2", "stage3"]``: every stage's regulariser adapts, as
-            :class:`~mvstta.CascadeAdapter` ``(stages=...)``); ``"auto"``: the adapter's choice (the coarsest
+            `CascadeAdapter` ``(stages=...)``); ``"auto"``: the adapter's choice (the coarsest
             stage for cascades; for an adapter whose ``stages`` are set, those); ``None``: the final depth only.
         adapt_scale: the adaptation steps run on the images resized by about this factor (each side rounded to
             a multiple of the adapter's ``size_multiple``, cameras scaled to match), the prediction at full
@@ -92,7 +92,7 @@ class TTAConfig:
             every call adapts. (Test-time only.)
 
     How the steps run on this machine (oneDNN convolutions on the CPU) is not part of the recipe: see
-    :data:`RUNTIME_OPTIONS` and :class:`~mvstta.TTAWrapper`'s keyword arguments.
+    `RUNTIME_OPTIONS` and `TTAWrapper`'s keyword arguments.
 
     Examples:
         >>> cfg = TTAConfig(steps=2, params="^cost_regularization\\\\.2\\\\.", model_views=3)
@@ -196,10 +196,10 @@ class TTAConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], **overrides: Any) -> TTAConfig:
-        """The config saved by :meth:`to_dict`, with ``overrides`` applied. A field that ``data`` lacks because it
-        was saved before the field existed takes the value it had then (:data:`BEFORE_THE_FIELD`: e.g. no
+        """The config saved by `to_dict`, with ``overrides`` applied. A field that ``data`` lacks because it
+        was saved before the field existed takes the value it had then (`BEFORE_THE_FIELD`: e.g. no
         ``max_step`` means steps that were not shortened), any other missing field today's default; the runtime
-        options a config saved while they were fields holds (:data:`RUNTIME_OPTIONS`) are not read.
+        options a config saved while they were fields holds (`RUNTIME_OPTIONS`) are not read.
 
         Raises:
             ValueError: an unknown key (naming it and the known ones), a runtime option among ``overrides``, or an

@@ -49,15 +49,15 @@ class MetaAuxTrainer:
 
     Args:
         model: the MVS model (its parameters are ``theta``).
-        photo_loss: the auxiliary loss, e.g. :class:`~mvstta.PhotometricConsistencyLoss`.
-        primary_loss: ``primary_loss(outputs, batch) -> scalar``, e.g. :class:`~mvstta.CascadeDepthLoss`; it
+        photo_loss: the auxiliary loss, e.g. `PhotometricConsistencyLoss`.
+        primary_loss: ``primary_loss(outputs, batch) -> scalar``, e.g. `CascadeDepthLoss`; it
             receives one sample's batch dict (batch size 1).
         optimizer: a ``torch.optim`` optimizer over the model's parameters (the outer learning rate ``beta``).
         inner_steps: photometric steps per sample.
         inner_lr: inner learning rate ``alpha``.
         first_order: drop second-order terms (the inner gradient is taken without ``create_graph``).
         adapter: how to call the model; ``None`` picks one from the camera layout.
-        params: which parameters the inner loop adapts (as :class:`~mvstta.TTAWrapper`); all parameters in
+        params: which parameters the inner loop adapts (as `TTAWrapper`); all parameters in
             ``optimizer`` receive the outer gradient.
         model_views: ``N``, the views the model sees (inner and outer); the photometric loss sees all.
         vectorize: run the inner loops of a meta-batch as one batched computation (``torch.func.vmap`` over
@@ -73,12 +73,12 @@ class MetaAuxTrainer:
         primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner
             steps) added to each sample's outer loss; ``0`` (default) is the paper's outer loss alone. It costs
             one more forward and backward pass per sample.
-        inner: the inner loop as a whole :class:`~mvstta.TTAConfig`, in place of ``inner_steps``, ``inner_lr``,
-            ``params`` and ``model_views`` (:meth:`from_config` is this call).
+        inner: the inner loop as a whole `TTAConfig`, in place of ``inner_steps``, ``inner_lr``,
+            ``params`` and ``model_views`` (`from_config` is this call).
 
-    The inner-loop keywords make the trainer's :class:`~mvstta.TTAConfig` (``trainer.inner``), saved with its
+    The inner-loop keywords make the trainer's `TTAConfig` (``trainer.inner``), saved with its
     state. The inner steps are those of
-    :class:`~mvstta.TTAWrapper` (one shared implementation), taken here with the graph back to ``theta``.
+    `TTAWrapper` (one shared implementation), taken here with the graph back to ``theta``.
 
     ``step(batch)`` takes a dict with ``imgs`` ``(B, V, 3, H, W)``, ``proj_matrices``, ``depth_values`` and the
     ground truth ``primary_loss`` reads (``depth``/``mask``, per stage for cascade models), optionally
@@ -157,7 +157,7 @@ class MetaAuxTrainer:
                     adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
                     step_size_lr: float | None = None, vectorize: bool = False,
                     primary_at_start: float = 0.0, onednn: bool = False) -> MetaAuxTrainer:
-        """The trainer whose inner loop a :class:`~mvstta.TTAConfig` describes (``steps``, ``lr``, ``params``,
+        """The trainer whose inner loop a `TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``): ``MetaAuxTrainer(..., inner=inner)``."""
         return cls(model, photo_loss, primary_loss, optimizer, first_order=first_order, adapter=adapter,
                    learn_step_sizes=learn_step_sizes, step_size_lr=step_size_lr, vectorize=vectorize,
@@ -186,7 +186,7 @@ class MetaAuxTrainer:
         return {k: float(v.detach().exp()) for k, v in self.log_step_sizes.items()}
 
     def adapted_config(self) -> TTAConfig:
-        """The inner loop's :class:`~mvstta.TTAConfig` with the learned step sizes: what test-time adaptation
+        """The inner loop's `TTAConfig` with the learned step sizes: what test-time adaptation
         should use (saved in checkpoints as ``"tta"``)."""
         return dataclasses.replace(self.inner, step_sizes=self.step_sizes() or self.inner.step_sizes)
 
@@ -260,7 +260,7 @@ class MetaAuxTrainer:
         return logs
 
     def _vectorized(self, adapter: ModelAdapter, batch: Mapping) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
-        """The meta-batch's losses from one vectorised computation (:mod:`mvstta._vectorized`), or ``None``
+        """The meta-batch's losses from one vectorised computation (`mvstta._vectorized`), or ``None``
         when ``torch.func.vmap`` cannot run this model, adapter or loss: then (with one warning) the trainer
         runs its samples one after another from now on."""
         try:
@@ -333,7 +333,7 @@ class MetaAuxTrainer:
         return write_checkpoint(path, {**extra, **self.state_dict()})
 
     def load(self, path: str | os.PathLike) -> dict[str, Any]:
-        """Resume from a file written by :meth:`save` (loaded with ``weights_only=True``); returns the whole
+        """Resume from a file written by `save` (loaded with ``weights_only=True``); returns the whole
         checkpoint dict (for the ``extra`` entries)."""
         path = Path(path)
         if not path.is_file():

@@ -1,6 +1,6 @@
-"""Test-time adaptation (paper Eq. 13), in the manner of TENT: :class:`TTAWrapper` wraps the user's ``nn.Module``
+"""Test-time adaptation (paper Eq. 13), in the manner of TENT: `TTAWrapper` wraps the user's ``nn.Module``
 without touching it; every forward adapts a functional copy of the selected parameters with gradient steps on the
-photometric consistency loss (:mod:`mvstta._inner_loop`) and returns the model's own output at them.
+photometric consistency loss (`mvstta._inner_loop`) and returns the model's own output at them.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ __all__ = ["TTAWrapper"]
 
 
 def _config_field(name: str, doc: str) -> property:
-    """An attribute that reads and (validated) replaces one field of the wrapper's :class:`TTAConfig`."""
+    """An attribute that reads and (validated) replaces one field of the wrapper's `TTAConfig`."""
 
     def set_field(self: TTAWrapper, value: Any) -> None:
         self.config = dataclasses.replace(self.config, **{name: value})
@@ -58,7 +58,7 @@ class TTAWrapper(nn.Module):
     * ``"steps"``: steps taken; ``"skipped"``: steps not taken (adaptation stopped: a non-finite loss or gradient,
       or a step the guard rejected with all its backtracks; the prediction uses the last kept parameters);
     * ``"nonfinite"``: whether that happened; ``"no_gradient"``: the loss did not depend on the adapted
-      parameters (e.g. an argmax depth head: use :class:`~mvstta.ExpectationDepth`);
+      parameters (e.g. an argmax depth head: use `ExpectationDepth`);
     * ``"adapted"``: ``False`` for a call of per-scene adaptation (``scene_samples``) after the scene's
       adapting samples: it predicted with the carried parameters, took no step and computed no loss (``"loss"``
       is empty);
@@ -71,32 +71,32 @@ class TTAWrapper(nn.Module):
     differentiable there (``adapt_in_own_mode``, MVSFormer++); the prediction runs in the model's own modes.
     Gradient-checkpointed sections run as plain calls. Works inside ``torch.no_grad()`` / ``inference_mode()``.
     The output carries no autograd graph, also for inputs that require grad (adaptation is inference; gradients
-    through the steps are :class:`~mvstta.MetaAuxTrainer`'s). Wrap the model itself, not a ``torch.compile``'d
+    through the steps are `MetaAuxTrainer`'s). Wrap the model itself, not a ``torch.compile``'d
     one: each adapting call substitutes new parameter tensors, which a compiled module recompiles for.
 
     Args:
         model: the MVS model, called as ``model(imgs, proj_matrices, depth_values, **kwargs)`` (see adapters).
-        photo_loss: the auxiliary loss, e.g. :class:`~mvstta.PhotometricConsistencyLoss` (``None``: that loss with
+        photo_loss: the auxiliary loss, e.g. `PhotometricConsistencyLoss` (``None``: that loss with
             the config's ``top_k``).
-        config: a whole :class:`~mvstta.TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
+        config: a whole `TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
         onednn_backward: on the CPU, the steps' backward passes through one-sample, stride-1 ``nn.Conv3d``
             layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every forward pass stays
             PyTorch's own (plain inference and the prediction equal to the bit), the gradients equal to float
-            rounding. Nothing changes on other devices. Not part of the recipe (:data:`~mvstta.RUNTIME_OPTIONS`).
+            rounding. Nothing changes on other devices. Not part of the recipe (`RUNTIME_OPTIONS`).
         onednn_forward: on the CPU, the forward passes that build the steps' graphs run those convolutions on
             oneDNN too; the passes without a graph stay PyTorch's. The steps' losses and gradients then differ
             from PyTorch's at float rounding, which can move a guard decision.
-        **fields: any :class:`~mvstta.TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
+        **fields: any `TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
             config's. ``top_k`` defaults to the loss's.
 
-    With nothing given, the wrapper adapts as :class:`~mvstta.TTAConfig` says by default: 3 guarded steps, each at
-    most 0.006 of each adapted tensor's norm, of the parameters the adapter's :meth:`~mvstta.ModelAdapter.recipe`
+    With nothing given, the wrapper adapts as `TTAConfig` says by default: 3 guarded steps, each at
+    most 0.006 of each adapted tensor's norm, of the parameters the adapter's `recipe`
     chooses (cascade and MVSNet families: the coarsest stage's cost regulariser) on the photometric loss of the
     stage it chooses (the coarsest). What ``"auto"`` leaves to the adapter is resolved at the first call, from the
     model and its inputs, and written into ``tta.config`` (``params`` as module prefixes); a model the adapter
     cannot read adapts every parameter on the final depth's loss, said in one warning. ``tta.config`` is what
-    :meth:`from_config` and a checkpoint's ``"tta"`` entry hold; :meth:`from_checkpoint` builds the wrapper from a
+    `from_config` and a checkpoint's ``"tta"`` entry hold; `from_checkpoint` builds the wrapper from a
     checkpoint.
 
     Examples:
@@ -124,7 +124,7 @@ class TTAWrapper(nn.Module):
         for name, value in (("onednn_backward", onednn_backward), ("onednn_forward", onednn_forward)):
             if not isinstance(value, bool):
                 raise ValueError(f"TTAWrapper: {name} must be True or False, got {value!r}")
-        #: how the steps run on this machine (:data:`~mvstta.RUNTIME_OPTIONS`), beside the recipe ``self.config``
+        #: how the steps run on this machine (`RUNTIME_OPTIONS`), beside the recipe ``self.config``
         self.runtime = {"onednn_backward": onednn_backward, "onednn_forward": onednn_forward}
         if config is None and "top_k" not in fields and loss_top_k(photo_loss) is not None:
             fields["top_k"] = loss_top_k(photo_loss)
@@ -149,7 +149,7 @@ class TTAWrapper(nn.Module):
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
                     adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
                     onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"]) -> TTAWrapper:
-        """The wrapper a :class:`~mvstta.TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
+        """The wrapper a `TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
         photometric loss defaults to ``PhotometricConsistencyLoss(top_k=config.top_k)``.
 
         Examples:
@@ -167,7 +167,7 @@ class TTAWrapper(nn.Module):
     def from_checkpoint(cls, checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> TTAWrapper:
         """The model of an mvstta checkpoint (a path, or a shipped name such as ``"casmvsnet-cpu-meta"``)
-        wrapped with the adaptation settings stored in it (``overrides``: :class:`TTAConfig` fields to change, or
+        wrapped with the adaptation settings stored in it (``overrides``: `TTAConfig` fields to change, or
         the wrapper's runtime options); a checkpoint without them adapts with the defaults.
 
         Examples:
@@ -196,7 +196,7 @@ class TTAWrapper(nn.Module):
             self.adapter = with_photo_stages(self._user_adapter, config.photo_stages)
 
     def _resolve(self, task: Task) -> Task:
-        """At the first call: the adapter's choices for this model (:func:`~mvstta._recipe.resolve`) made
+        """At the first call: the adapter's choices for this model (`resolve`) made
         concrete in ``self.config``; the task with the adapter that scores the chosen stages."""
         with _autograd_copies():
             t = task.for_autograd()
@@ -262,7 +262,7 @@ class TTAWrapper(nn.Module):
         return self._report(out, task, res, start)
 
     def _loop(self, task: Task, tied: bool, **kwargs: Any) -> InnerLoop:
-        """The inner loop on ``task`` inside :func:`substituted` (``tied``: what it yielded)."""
+        """The inner loop on ``task`` inside `substituted` (``tied``: what it yielded)."""
         return InnerLoop(self.model, self.photo_loss, task, self.config.lr, tie_weights=tied, **kwargs)
 
     def _carried(self, task: Task, start: float) -> dict:
@@ -374,7 +374,7 @@ class TTAWrapper(nn.Module):
             res.nonfinite = True
 
     def _warn_once(self, key: str, **numbers: int) -> None:
-        """Each warning of :data:`~mvstta._checks.ADAPTATION_WARNINGS` (with ``numbers`` filled in) at most once
+        """Each warning of `ADAPTATION_WARNINGS` (with ``numbers`` filled in) at most once
         per wrapper."""
         if key not in self._warned:
             self._warned.add(key)

@@ -2,14 +2,14 @@
 
 An adapter answers four questions for the library, so that a model is never forked:
 
-1. how to call the model (:meth:`ModelAdapter.call`, default ``model(imgs, proj_matrices, depth_values)``);
-2. how to give it only its first ``N`` views (:meth:`ModelAdapter.select_views`);
+1. how to call the model (`ModelAdapter.call`, default ``model(imgs, proj_matrices, depth_values)``);
+2. how to give it only its first ``N`` views (`ModelAdapter.select_views`);
 3. where the depth the photometric loss should see is, with the cameras at that depth's resolution
-   (:meth:`ModelAdapter.photo_targets`);
-4. whether a batch of inputs is well formed (:meth:`ModelAdapter.validate`);
-5. how the family adapts by default (:meth:`ModelAdapter.recipe`).
+   (`ModelAdapter.photo_targets`);
+4. whether a batch of inputs is well formed (`ModelAdapter.validate`);
+5. how the family adapts by default (`ModelAdapter.recipe`).
 
-Write your own by subclassing :class:`ModelAdapter` (see ``docs/adapters.md``).
+Write your own by subclassing `ModelAdapter` (see ``docs/adapters.md``).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class ModelSplit(NamedTuple):
 class ModelAdapter:
     """Base class and protocol of an adapter. Subclasses override what differs from the default contract.
 
-    The default :meth:`call` is the MVSNet-family signature ``model(imgs, proj_matrices, depth_values, **kw)``
+    The default `call` is the MVSNet-family signature ``model(imgs, proj_matrices, depth_values, **kw)``
     with ``imgs`` ``(B, V, 3, H, W)`` and ``depth_values`` ``(B, D)``.
 
     Attributes:
@@ -79,7 +79,7 @@ class ModelAdapter:
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         """Run ``model`` (the user's module, or a functional stand-in with the same signature) on the inputs.
 
-        Returns the model's output dict, possibly post-processed (see :class:`~mvstta.ExpectationDepth`).
+        Returns the model's output dict, possibly post-processed (see `ExpectationDepth`).
         """
         out = model(imgs, proj_matrices, depth_values, **kwargs)
         if not isinstance(out, Mapping):
@@ -93,11 +93,11 @@ class ModelAdapter:
 
     def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
         """The family's default adaptation of ``model``, in the manner of peft's ``target_modules=None``: what the
-        wrapper uses where its config says ``"auto"``, as :class:`~mvstta.TTAConfig` fields: ``"params"``, and
+        wrapper uses where its config says ``"auto"``, as `TTAConfig` fields: ``"params"``, and
         optionally ``"photo_stages"`` (without it: the coarsest stage where the coarsest stage's regulariser
         adapts, else the final depth). The generic default, for a model the adapter cannot read: every parameter
         adapts (``params=None``) on the loss of the final depth, and the wrapper says so in one warning.
-        :class:`CascadeAdapter` and :class:`ProjectionAdapter` adapt the coarsest stage's cost regulariser
+        `CascadeAdapter` and `ProjectionAdapter` adapt the coarsest stage's cost regulariser
         (``params="coarsest-regularizer"``), so on that stage's loss."""
         return {"params": None}
 
@@ -107,22 +107,22 @@ class ModelAdapter:
 
     def split(self, model: Any, adapted: Sequence[str]) -> ModelSplit | None:
         """What adaptation of the parameters named ``adapted`` may compute once per sample (a
-        :class:`ModelSplit`), or ``None``: every step runs the whole model. The default asks the model's own
+        `ModelSplit`), or ``None``: every step runs the whole model. The default asks the model's own
         ``adaptation_split(adapted)`` (the reference CasMVSNet and MVSNet have one); override it to offer a
         split for a model you cannot change."""
         offer = getattr(model, "adaptation_split", None)
         return offer(list(adapted)) if callable(offer) else None
 
     def truncation(self, model: Any) -> Mapping[str, Any] | None:
-        """Keyword arguments with which ``model`` computes only what :meth:`photo_targets` reads, for the
+        """Keyword arguments with which ``model`` computes only what `photo_targets` reads, for the
         adaptation steps (the prediction still runs the whole model), or ``None``: the steps run the whole
-        model. The default offers none; :class:`CascadeAdapter` asks the model's ``adaptation_stop(stages)``
+        model. The default offers none; `CascadeAdapter` asks the model's ``adaptation_stop(stages)``
         when the loss scores only earlier stages."""
         return None
 
     def resume(self, model: Any, prefix: Any, outputs: Mapping) -> Any | None:
-        """A prefix (of :meth:`split`) with which ``model`` continues after ``outputs``, a forward pass that
-        :meth:`truncation` stopped, computed in the model's own mode at the parameters of the prediction: the
+        """A prefix (of `split`) with which ``model`` continues after ``outputs``, a forward pass that
+        `truncation` stopped, computed in the model's own mode at the parameters of the prediction: the
         prediction then does not compute those stages again. ``None``: the prediction runs the model after
         ``prefix``. The default asks the model's own ``adaptation_resume(prefix, outputs)`` (the reference
         CasMVSNet has one)."""
@@ -131,7 +131,7 @@ class ModelAdapter:
 
     def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
         """The camera input for images resized by ``sx`` horizontally and ``sy`` vertically (every K's first
-        row times ``sx``, second row times ``sy``: :func:`~mvstta.geometry.scale_intrinsics`); needed only for
+        row times ``sx``, second row times ``sy``: `scale_intrinsics`); needed only for
         reduced-resolution adaptation."""
         raise NotImplementedError(f"{type(self).__name__} does not implement rescale(); reduced-resolution "
                                   "adaptation (adapt_scale < 1) needs it")
@@ -319,8 +319,8 @@ class ProjectionAdapter(ModelAdapter):
 def auto_adapter(proj_matrices: Any) -> ModelAdapter:
     """Choose the adapter from the camera input's layout.
 
-    * dict of per-stage ``(B, V, 2, 4, 4)``, or one ``(B, V, 2, 4, 4)`` tensor: :class:`CascadeAdapter`;
-    * ``(B, V, 4, 4)`` tensor: :class:`ProjectionAdapter`.
+    * dict of per-stage ``(B, V, 2, 4, 4)``, or one ``(B, V, 2, 4, 4)`` tensor: `CascadeAdapter`;
+    * ``(B, V, 4, 4)`` tensor: `ProjectionAdapter`.
 
     Raises:
         ValueError: for any other layout, with what was found.

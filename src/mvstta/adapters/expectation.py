@@ -30,7 +30,7 @@ class ExpectationDepth(ModelAdapter):
     ``log(prob_volume)``), as the model's own eval-mode depth.
 
     Args:
-        adapter: the adapter of the model's layout; ``None`` chooses it from the inputs (:func:`auto_adapter`).
+        adapter: the adapter of the model's layout; ``None`` chooses it from the inputs (`auto_adapter`).
 
     Examples:
         >>> from mvstta import CascadeAdapter

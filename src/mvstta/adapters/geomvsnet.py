@@ -32,7 +32,7 @@ class GeoMVSNetAdapter(CascadeAdapter):
     stages, ``depth_values`` ``(B, D)``), builds the four stages' cameras from the finest stage's (K scaled by
     1/8 … 1, as the public loader scales its cameras), the reference view's K per stage (the public loader
     passes the last view's; for DTU they are equal), the range ``(min, max)`` and the list of images, and
-    copies each level's ``depth_hypo`` to ``depth_values``, so that :class:`~mvstta.ExpectationDepth` can
+    copies each level's ``depth_hypo`` to ``depth_values``, so that `ExpectationDepth` can
     replace the argmax depth by ``sum(prob_volume * depth_hypo)``: the expectation over the hypotheses'
     depths (bounded by them and differentiable; over inverse depth it would follow GeoMVSNet's spacing, but
     the loss scores depth). The photometric loss scores the final depth with the finest stage's cameras.
@@ -60,7 +60,7 @@ class GeoMVSNetAdapter(CascadeAdapter):
         return out
 
     def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
-        """The scored depths with the cameras of GeoMVSNet's own four stages (:func:`four_stage_cameras`): its
+        """The scored depths with the cameras of GeoMVSNet's own four stages (`four_stage_cameras`): its
         ``stage1`` is at 1/8 of the image, whatever stages the given cameras hold."""
         return super().photo_targets(outputs, four_stage_cameras(proj_matrices))
 
@@ -88,7 +88,7 @@ def four_stage_cameras(proj_matrices: Any) -> dict[str, Tensor]:
 
 
 def geomvsnet_cameras(proj_matrices: Any) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """GeoMVSNet's ``(proj_matrices, intrinsics_matrices)`` from cascade cameras: :func:`four_stage_cameras`,
+    """GeoMVSNet's ``(proj_matrices, intrinsics_matrices)`` from cascade cameras: `four_stage_cameras`,
     and the reference view's K of each stage.
 
     Examples:

@@ -30,8 +30,8 @@ class MVSFormerPPAdapter(CascadeAdapter):
     DINOv2 ViT see normalised images). Each stage returns ``depth``, ``prob_volume`` and per-pixel
     ``depth_values``; in training mode ``depth`` is argmax + gather (no gradient), in eval mode a
     temperature-softmax expectation, differentiable: the steps run the model in the mode it predicts in
-    (``adapt_in_own_mode``), so a model in eval mode adapts as it is, with no :class:`~mvstta.ExpectationDepth`.
-    (For meta-training in training mode, wrap the adapter in :class:`~mvstta.ExpectationDepth`: it takes the
+    (``adapt_in_own_mode``), so a model in eval mode adapts as it is, with no `ExpectationDepth`.
+    (For meta-training in training mode, wrap the adapter in `ExpectationDepth`: it takes the
     expectation with the model's temperatures, ``stage_temperatures``, the eval-mode depth.) Its regularisers'
     gradient checkpointing runs as plain calls inside an adapting call (the wrapper's and the meta-trainer's).
 
@@ -74,6 +74,6 @@ class MVSFormerPPAdapter(CascadeAdapter):
         return super().call(model, (imgs - mean) / std, four_stage_cameras(proj_matrices), depth_values, **kwargs)
 
     def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
-        """The scored depths with the cameras of MVSFormer++'s own four stages (:func:`four_stage_cameras`): its
+        """The scored depths with the cameras of MVSFormer++'s own four stages (`four_stage_cameras`): its
         ``stage1`` is at 1/8 of the image, whatever stages the given cameras hold."""
         return super().photo_targets(outputs, four_stage_cameras(proj_matrices))

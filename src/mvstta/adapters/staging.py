@@ -11,8 +11,8 @@ __all__ = ["with_photo_stages"]
 
 
 def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
-    """The adapter that scores ``stages`` (a config's ``photo_stages``): a :class:`CascadeAdapter` (a copy of the
-    given one, e.g. :class:`~mvstta.GeoMVSNetAdapter`, with those stages), inside :class:`ExpectationDepth` where
+    """The adapter that scores ``stages`` (a config's ``photo_stages``): a `CascadeAdapter` (a copy of the
+    given one, e.g. `GeoMVSNetAdapter`, with those stages), inside `ExpectationDepth` where
     the backbone needs one."""
     if stages is None:
         return adapter

@@ -203,7 +203,7 @@ def option_names(message: str) -> str:
 
 
 def data_layout(root: Path) -> str:
-    """:func:`~mvstta.data.detect_layout` with errors as CLIError."""
+    """`detect_layout` with errors as CLIError."""
     try:
         return detect_layout(root)
     except (ValueError, FileNotFoundError) as e:
@@ -234,7 +234,7 @@ def to_device(x: Any, device: torch.device) -> Any:
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """``path`` holds either its old content or ``text``, never a part of it (:func:`~mvstta.data.io.write_atomic`)."""
+    """``path`` holds either its old content or ``text``, never a part of it (`write_atomic`)."""
     write_atomic(path, text.encode())
 
 
@@ -360,7 +360,7 @@ def _write_log(out: Path, rows: list[dict]) -> None:
 
 def _read_log(path: Path, upto: int) -> list[dict]:
     """The rows of ``path`` with ``step <= upto``; rows that cannot be read (a log cut short by an older
-    version's non-atomic write) are dropped (:func:`earlier_log` says which steps are missing)."""
+    version's non-atomic write) are dropped (`earlier_log` says which steps are missing)."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     keep = []

@@ -111,7 +111,7 @@ def cloud_image(points: np.ndarray, values: np.ndarray, K: np.ndarray, E: np.nda
 
 def cloud_rgb(points: np.ndarray, colors: np.ndarray, K: np.ndarray, E: np.ndarray,
               size: tuple[int, int]) -> np.ndarray:
-    """:func:`cloud_image` of colours ``(N, 3)`` in [0, 1]: an RGB image, :data:`NO_DATA` grey where no point
+    """`cloud_image` of colours ``(N, 3)`` in [0, 1]: an RGB image, `NO_DATA` grey where no point
     lands."""
     from matplotlib.colors import to_rgb
 

@@ -1,4 +1,4 @@
-"""What ``mvstta eval`` writes per sample: the public per-scene layout (:mod:`mvstta.data.outputs`) and its
+"""What ``mvstta eval`` writes per sample: the public per-scene layout (`mvstta.data.outputs`) and its
 pictures in ``OUT/<scene>/vis`` (inside the scene folder, so that the public fusion script, which takes every
 folder of OUT for a scene, reads only scenes)."""
 
@@ -71,7 +71,7 @@ def view_output(pred: dict, batch: dict, backbone: str, view: int) -> ViewOutput
 
 
 def write_sample(out: Path, row: dict, pred: dict, batch: dict, backbone: str, pictures: bool = True) -> bool:
-    """The sample's view in ``OUT/<scene>/`` (:func:`view_output`) and, with ``pictures``, its picture in
+    """The sample's view in ``OUT/<scene>/`` (`view_output`) and, with ``pictures``, its picture in
     ``OUT/<scene>/vis``; returns whether a confidence was written."""
     view = view_output(pred, batch, backbone, int(row["ref_view"]))
     write_view(out / row["scene"], view)

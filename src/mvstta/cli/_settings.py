@@ -84,7 +84,7 @@ def _in_option_words(message: str, given: dict) -> str:
 
 
 def runtime_options(args: argparse.Namespace) -> dict[str, bool]:
-    """The wrapper's runtime options (:data:`~mvstta.RUNTIME_OPTIONS`) with eval's options applied."""
+    """The wrapper's runtime options (`RUNTIME_OPTIONS`) with eval's options applied."""
     return {k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in RUNTIME_OPTIONS.items()}
 
 

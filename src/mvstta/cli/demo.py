@@ -164,7 +164,7 @@ def _figure(path: Path, first: dict, rows: dict, clouds: dict, names: tuple[str,
 
 
 def _clouds(pairs: dict, fused: dict, names: tuple[str, ...]) -> dict:
-    """Each method's depth maps fused into a cloud (:func:`~mvstta.fusion.fuse_views`) and seen from view 0:
+    """Each method's depth maps fused into a cloud (`fuse_views`) and seen from view 0:
     ``{name: {cloud_points, cloud_within_1pct, image}}`` (``image``: each pixel's point's relative depth error in
     percent, NaN where none), and ``"gt"``: the ground truth's points in their colours."""
     import torch

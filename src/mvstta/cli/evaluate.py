@@ -114,7 +114,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
 def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict. ``config``: the
     adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates).
-    The output folder is locked for the run (:class:`~mvstta.cli._records.OutputLock`, rank 0 under torchrun)."""
+    The output folder is locked for the run (`OutputLock`, rank 0 under torchrun)."""
     if _dist.is_main():
         check_writable(Path(args.out))
         with OutputLock(Path(args.out)):

@@ -1,8 +1,8 @@
 """``mvstta tune``: the adaptation recipe for a user's own model, chosen on their validation scenes.
 
-Every candidate of a fixed set (:data:`CANDIDATES`, the library's defaults among them, and the checkpoint's stored
+Every candidate of a fixed set (`CANDIDATES`, the library's defaults among them, and the checkpoint's stored
 settings where it has some) is evaluated as ``mvstta eval`` would, beside plain inference, on the scenes of
-``--data``. :func:`choose` applies the rule fixed before any of them is scored: a candidate qualifies when it
+``--data``. `choose` applies the rule fixed before any of them is scored: a candidate qualifies when it
 lowers mean rel beyond the scene-to-scene spread (the 95 % paired bootstrap interval over scenes of its change
 from plain inference lies below zero; with ``--every-scene``, also no scene worse in mean) and its seconds per
 sample are at most ``--max-cost`` times plain inference's (medians over the samples); the qualifying candidate
@@ -83,7 +83,7 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def candidates(stored: TTAConfig | None, base: TTAConfig) -> dict[str, TTAConfig]:
-    """The configs scored: plain inference, each of :data:`CANDIDATES` on the defaults with ``base``'s views and
+    """The configs scored: plain inference, each of `CANDIDATES` on the defaults with ``base``'s views and
     ``top_k``, and ``stored`` (the checkpoint's) where it is not one of them."""
     views = {k: getattr(base, k) for k in ("model_views", "photo_views", "top_k")}
     out = {PLAIN: TTAConfig.from_dict(base.to_dict(), steps=0)}
@@ -110,7 +110,7 @@ def interval(deltas: list[float], n: int = 2000, seed: int = 0) -> tuple[float, 
 
 
 def score(results: dict[str, dict], max_cost: float = MAX_COST, every_scene: bool = False) -> list[dict]:
-    """One row per candidate of ``results`` (name -> eval result, :data:`PLAIN` among them): mean rel over scenes,
+    """One row per candidate of ``results`` (name -> eval result, `PLAIN` among them): mean rel over scenes,
     its change from plain inference with its interval, the scenes made worse, the cost, and whether the rule
     admits it."""
     plain = scene_means(results[PLAIN]["samples"])
@@ -143,13 +143,13 @@ def _median_seconds(result: dict) -> float:
 
 
 def choose(rows: list[dict]) -> str:
-    """The qualifying candidate with the lowest mean rel (the cheaper on a tie); :data:`PLAIN` when none is."""
+    """The qualifying candidate with the lowest mean rel (the cheaper on a tie); `PLAIN` when none is."""
     ok = [r for r in rows if r["qualifies"]]
     return min(ok, key=lambda r: (r["rel"], r["cost"]))["name"] if ok else PLAIN
 
 
 def table(rows: list[dict], chosen: str) -> list[str]:
-    """The markdown table of :func:`score`'s rows, the chosen one marked."""
+    """The markdown table of `score`'s rows, the chosen one marked."""
     lines = ["| candidate | mean rel | change [95 % interval] | worst scene | scenes worse | time / plain "
              "| qualifies |",
              "|---|---|---|---|---|---|---|"]

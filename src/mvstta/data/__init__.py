@@ -1,5 +1,5 @@
 """Data: readers for the MVSNet-family formats and datasets over them (DTU, BlendedMVS, plain folders);
-procedural scenes in :mod:`mvstta.data.synthetic`."""
+procedural scenes in `mvstta.data.synthetic`."""
 
 from .datasets import (
     BlendedMVSDataset,

@@ -1,7 +1,7 @@
 """Reading one dataset item (private): views and cameras, ground truth, resizing, cropping, the batch dict.
 
-Each step takes and returns an :class:`Item` (the views of one sample at their current size); :func:`pack`
-turns it into the batch dict described in :mod:`mvstta.data.datasets`.
+Each step takes and returns an `Item` (the views of one sample at their current size); `pack`
+turns it into the batch dict described in `mvstta.data.datasets`.
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def read_views(files: FileLayout, root: Path, sample: Sample) -> Item:
 
 def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item) -> Item:
     """``item`` with the reference view's depth and mask at the image size: the full-resolution files where the
-    layout has them and they exist (subsampled and centre-cropped, :class:`FileLayout`), otherwise the depth
+    layout has them and they exist (subsampled and centre-cropped, `FileLayout`), otherwise the depth
     file brought to the image size by nearest neighbour (with a note, once per tree, where full-resolution
     ground truth was expected).
 
@@ -134,7 +134,7 @@ MAX_GT_FACTOR = 8
 
 def _one_depth_map(gt: np.ndarray, hw: tuple[int, int], path: Path) -> np.ndarray:
     """``gt`` if it is a one-channel depth map of the image's shape or the same shape smaller by a factor of at most
-    :data:`MAX_GT_FACTOR`; an :class:`MVSFormatError` naming the file otherwise (a colour PFM, a map of another
+    `MAX_GT_FACTOR`; an `MVSFormatError` naming the file otherwise (a colour PFM, a map of another
     aspect ratio, a map too small to be this image's)."""
     if gt.ndim != 2:
         raise MVSFormatError(path, f"a depth map must have one channel, got {gt.shape[2]} (a colour PFM)")
@@ -234,7 +234,7 @@ def depth_hypotheses(cam: Camera, num_depth: int, interval_scale: float, span_ca
 
 def pack(item: Item, sample: Sample, *, layout: str, stages: int, num_depth: int, interval_scale: float,
          span_cam_range: bool = False) -> dict:
-    """The batch dict of ``item`` (keys and shapes in :mod:`mvstta.data.datasets`)."""
+    """The batch dict of ``item`` (keys and shapes in `mvstta.data.datasets`)."""
     out: dict = {"imgs": item.images.contiguous().float()}
     cams = proj_matrices_for(layout, item.K, item.E, stages)
     out["proj_matrices"] = {k: v.float() for k, v in cams.items()} if layout == "cascade" else cams.float()

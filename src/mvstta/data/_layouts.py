@@ -1,6 +1,6 @@
-"""Where each dataset tree keeps its files (private): one frozen :class:`FileLayout` of path templates per tree.
+"""Where each dataset tree keeps its files (private): one frozen `FileLayout` of path templates per tree.
 
-Templates are relative to the dataset root and filled by :meth:`str.format` with ``scene`` (the scene name),
+Templates are relative to the dataset root and filled by `str.format` with ``scene`` (the scene name),
 ``vid`` (the view id; the reference view for ground truth), ``vid1`` (``vid + 1``, for DTU's 1-based image
 names) and ``light`` (the light index of DTU training items, ``None`` elsewhere).
 """
@@ -81,7 +81,7 @@ class FileLayout:
     per_light: bool = False
 
     def scene_name(self, name: str) -> str:
-        """``name`` without the suffix of :attr:`scene_dir`'s last component (``"scan1_train"`` -> ``"scan1"``)."""
+        """``name`` without the suffix of `scene_dir`'s last component (``"scan1_train"`` -> ``"scan1"``)."""
         suffix = Path(self.scene_dir).name.split("{scene}", 1)[1]
         return name[: -len(suffix)] if suffix and name.endswith(suffix) else name
 

@@ -19,7 +19,7 @@ def photometric_shift(imgs: Tensor, generator: torch.Generator, strength: float 
     function of the pixel's colour alone and applied alike to every view, so that the views stay photo-consistent
     with one another while the sample looks like another domain.
 
-    Each factor is drawn uniformly on the log scale within ``strength`` times its :data:`SHIFT_RANGES` entry
+    Each factor is drawn uniformly on the log scale within ``strength`` times its `SHIFT_RANGES` entry
     (the hue rotation uniformly in radians). A global gain (exposure, white balance) and per-view changes are
     deliberately absent: they are what the ``lighting`` domain of the procedural scenes does.
 

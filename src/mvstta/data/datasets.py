@@ -2,7 +2,7 @@
 
 Every tree holds, per scene, a ``pair.txt`` (each reference view's source views, best first) and, per view, an
 image and a cam file (world-to-camera extrinsic, intrinsic, depth range of the hypotheses), plus ground-truth
-depth maps (PFM) where it has them; :mod:`mvstta.data.io` reads these formats. The trees differ only in where
+depth maps (PFM) where it has them; `mvstta.data.io` reads these formats. The trees differ only in where
 the files are (one path template each, see the classes).
 
 Every dataset returns, per item, the batch dict the core consumes (``V = num_views + extra_views`` views,
@@ -18,7 +18,7 @@ the reference first, then the source views of ``pair.txt`` in file order; ``S = 
 * ``intrinsics``: ``(V, 3, 3)`` at full resolution (after resizing and cropping); ``extrinsics``: ``(V, 4, 4)``.
 * where ground truth exists: ``depth`` and ``mask`` (float 0/1): ``{"stageK": (h_K, w_K)}`` in the cascade
   layout, ``(H / 4, W / 4)`` tensors in the projection layout. Non-finite ground truth is stored as 0.
-* ``scene`` (str), ``ref_view`` (int), ``view_ids``: ``(V,)`` int64; :class:`DTUTrainDataset` adds ``light``.
+* ``scene`` (str), ``ref_view`` (int), ``view_ids``: ``(V,)`` int64; `DTUTrainDataset` adds ``light``.
 
 torch's default collate batches these dicts (a leading ``B`` on every tensor).
 """
@@ -70,7 +70,7 @@ class MVSDataset(Dataset):
         extra_views: further source views (the next ones in ``pair.txt``), only for the photometric loss.
         num_depth: ``D``, number of depth hypotheses.
         interval_scale: factor on the cam file's depth interval; ``None``: the layout's default
-            (:attr:`default_interval_scale`: 1.06 for the DTU trees, as both public codebases train and test
+            (`default_interval_scale`: 1.06 for the DTU trees, as both public codebases train and test
             with, 1.0 otherwise).
         image_size: ``(H, W)`` to resize every image to (K's first row scales by ``W / W0``, its second by
             ``H / H0``); ``None`` keeps the files' size.
@@ -79,7 +79,7 @@ class MVSDataset(Dataset):
         layout: ``"cascade"`` (per-stage dicts) or ``"projection"`` (MVSNet ``K @ E`` at 1/4 resolution).
         stages: number of cascade stages (the last at full resolution).
         scenes: scene names to use, or ``None`` for every scene found in ``root`` (natural sort).
-        split: ``"train"``, ``"val"`` or ``"test"``: the standard split's scenes (:mod:`mvstta.data.splits`;
+        split: ``"train"``, ``"val"`` or ``"test"``: the standard split's scenes (`mvstta.data.splits`;
             DTU and BlendedMVS), each of which must be present; in place of ``scenes``.
 
     Raises:
@@ -95,7 +95,7 @@ class MVSDataset(Dataset):
     _files: ClassVar[FileLayout | None] = None
     #: ``interval_scale`` when none is given.
     default_interval_scale: ClassVar[float] = 1.0
-    #: the dataset whose standard splits ``split=`` selects (:func:`mvstta.data.splits.split_scenes`), if any
+    #: the dataset whose standard splits ``split=`` selects (`mvstta.data.splits.split_scenes`), if any
     split_of: ClassVar[str | None] = None
 
     def __init__(
@@ -264,7 +264,7 @@ class FolderDataset(MVSDataset):
     Scenes are the sub-folders holding an ``images`` folder. Ground truth is returned when every scene has a
     ``depths`` folder (then each reference view needs its PFM); keys stay the same for every item.
 
-    ``root``: the folder of scenes; the other arguments are :class:`MVSDataset`'s.
+    ``root``: the folder of scenes; the other arguments are `MVSDataset`'s.
     """
 
     _files = FOLDER
@@ -274,9 +274,9 @@ class FolderDataset(MVSDataset):
 class DTUTestDataset(FolderDataset):
     """The DTU test tree: ``scanN/images/{vid:08}.jpg``, ``scanN/cams/{vid:08}_cam.txt``, ``scanN/pair.txt``.
 
-    The layout of :class:`FolderDataset`; by default the scenes are the folders named ``scan*``.
+    The layout of `FolderDataset`; by default the scenes are the folders named ``scan*``.
 
-    ``root``: the folder holding ``scan1``, ``scan4``, ...; the other arguments are :class:`MVSDataset`'s.
+    ``root``: the folder holding ``scan1``, ``scan4``, ...; the other arguments are `MVSDataset`'s.
     """
 
     _files = DTU_TEST
@@ -298,7 +298,7 @@ class DTUTrainDataset(MVSDataset):
     Args:
         root: the folder holding ``Cameras``, ``Rectified`` and ``Depths``.
         lights: light indices (DTU has 0..6).
-        **kwargs: the options of :class:`MVSDataset`; ``scenes`` are ``scanN`` names (default: every
+        **kwargs: the options of `MVSDataset`; ``scenes`` are ``scanN`` names (default: every
             ``Rectified/scan*_train``).
     """
 
@@ -326,7 +326,7 @@ class BlendedMVSDataset(MVSDataset):
     not used) and ``mask`` also requires ``depth_min <= gt <= depth_max`` (reference cam).
     Scenes are the sub-folders holding a ``blended_images`` folder.
 
-    ``root``: the folder of scenes; the other arguments are :class:`MVSDataset`'s.
+    ``root``: the folder of scenes; the other arguments are `MVSDataset`'s.
     """
 
     _files = BLENDEDMVS
@@ -382,13 +382,13 @@ def detect_layout(root: PathLike) -> str:
 
 
 def open_dataset(root: PathLike, **kwargs) -> MVSDataset:
-    """Build the dataset class of ``root``'s layout (:func:`detect_layout`).
+    """Build the dataset class of ``root``'s layout (`detect_layout`).
 
     Args:
         root: the dataset folder.
-        **kwargs: passed to the class (the options of :class:`MVSDataset`; ``lights`` for DTU training).
+        **kwargs: passed to the class (the options of `MVSDataset`; ``lights`` for DTU training).
 
     Returns:
-        a :class:`DTUTrainDataset`, :class:`BlendedMVSDataset` or :class:`FolderDataset`.
+        a `DTUTrainDataset`, `BlendedMVSDataset` or `FolderDataset`.
     """
     return _LAYOUTS[detect_layout(root)](root, **kwargs)

@@ -1,6 +1,6 @@
 """Readers and writers of the MVSNet-family file formats: PFM depth maps, cam files, pair.txt, images.
 
-Every reader raises :class:`MVSFormatError` (a ``ValueError``) naming the file, the line where it applies, and
+Every reader raises `MVSFormatError` (a ``ValueError``) naming the file, the line where it applies, and
 what was expected.
 """
 
@@ -237,7 +237,7 @@ def read_cam(path: PathLike) -> Camera:
 
 
 def write_cam(path: PathLike, cam: Camera) -> None:
-    """Write a cam file in the MVSNet layout (the inverse of :func:`read_cam`)."""
+    """Write a cam file in the MVSNet layout (the inverse of `read_cam`)."""
     rows = ["extrinsic"]
     rows += [" ".join(f"{v:.10g}" for v in r) for r in np.asarray(cam.extrinsic, dtype=np.float64)]
     rows += ["", "intrinsic"]
@@ -310,7 +310,7 @@ def _views_text(bound: int | None) -> str:
 
 
 def write_pair(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:
-    """Write ``pair.txt`` (the inverse of :func:`read_pair`)."""
+    """Write ``pair.txt`` (the inverse of `read_pair`)."""
     rows = [str(len(pairs))]
     for ref in sorted(pairs):
         rows.append(str(ref))
@@ -372,7 +372,7 @@ def _pil_mode(p: Path) -> str | None:
 
 def write_image(path: PathLike, image: np.ndarray, **options) -> None:
     """Write ``(H, W, 3)`` floats in [0, 1] as an 8-bit image (format from the suffix; PNG is lossless), atomically
-    (:func:`write_atomic`); ``options`` go to the encoder (e.g. ``quality=95`` for JPEG)."""
+    (`write_atomic`); ``options`` go to the encoder (e.g. ``quality=95`` for JPEG)."""
     import imageio.v3 as iio
 
     arr = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)

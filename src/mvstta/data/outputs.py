@@ -8,7 +8,7 @@ fusion scripts read, and what ``mvstta eval`` writes::
     OUT/<scene>/pair.txt                    the views written, each with its source views among them
     OUT/<scene>/depth_gt/{view:08d}.pfm     where the data has it, the ground-truth depth at (h, w) (0: none)
 
-A scene folder is also a scene of :class:`~mvstta.data.FolderDataset` (``images``, ``cams``, ``pair.txt``).
+A scene folder is also a scene of `FolderDataset` (``images``, ``cams``, ``pair.txt``).
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def written_views(scene_dir: PathLike) -> list[int]:
 
 def write_scene_pairs(scene_dir: PathLike, pairs: Mapping[int, Sequence[tuple[int, float]]],
                       views: Sequence[int] | None = None) -> dict[int, list[tuple[int, float]]]:
-    """Write ``pair.txt`` for the views written (``views``, default :func:`written_views`): each with the source
+    """Write ``pair.txt`` for the views written (``views``, default `written_views`): each with the source
     views of ``pairs`` (the dataset's, best first) that were written too; returns what it wrote."""
     have = set(written_views(scene_dir) if views is None else views)
     kept = {ref: [(v, s) for v, s in pairs[ref] if v in have and v != ref] for ref in sorted(have) if ref in pairs}

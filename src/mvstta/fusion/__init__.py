@@ -1,4 +1,4 @@
-"""Fusion: depth maps of the public output layout (:mod:`mvstta.data.outputs`) filtered by confidence and
+"""Fusion: depth maps of the public output layout (`mvstta.data.outputs`) filtered by confidence and
 geometric consistency, back-projected into one coloured point cloud per scene, written as PLY.
 
 Examples:

@@ -2,7 +2,7 @@
 enough source views agree with it geometrically; the agreeing depths are averaged.
 
 Geometric agreement of a reference pixel with one source view is the round trip of
-:func:`~mvstta.geometry.reproject_with_depth`: the pixel, taken into the source at its depth and back at the
+`reproject_with_depth`: the pixel, taken into the source at its depth and back at the
 source's depth there, must land within ``max_pixel_error`` pixels of itself at a depth within
 ``max_depth_error`` (relative) of its own. ``"standard"`` is CasMVSNet's ``filter_depth`` (one threshold pair, at
 least ``min_views`` agreeing sources); ``"dynamic"`` the dynamic consistency of later public code (level ``i`` of
@@ -104,7 +104,7 @@ def filter_view(depth_ref: Tensor, confidence: Tensor | None, K_ref: Tensor, E_r
     """Which reference pixels survive the filter, and their fused depth.
 
     Args:
-        depth_ref, K_ref, E_ref, depth_src, K_src, E_src: as :func:`consistency`.
+        depth_ref, K_ref, E_ref, depth_src, K_src, E_src: as `consistency`.
         confidence: ``(h, w)``, or ``None`` with ``options.min_confidence == 0``.
         options: the thresholds (``None``: the public code's defaults).
 

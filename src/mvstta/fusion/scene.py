@@ -1,4 +1,4 @@
-"""Fusing a scene folder of the public output layout (:mod:`mvstta.data.outputs`) into one coloured point cloud."""
+"""Fusing a scene folder of the public output layout (`mvstta.data.outputs`) into one coloured point cloud."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class FusedCloud:
 def fuse_scene(scene_dir: PathLike, options: FusionOptions | None = None,
                progress: Callable[[int, int], None] | None = None) -> FusedCloud:
     """Filter every reference view of a scene folder's ``pair.txt`` against its source views and back-project what
-    survives (:func:`fuse_views` over the folder's files).
+    survives (`fuse_views` over the folder's files).
 
     Args:
         scene_dir: a scene folder with ``pair.txt``, ``depth_est/``, ``confidence/``, ``cams/`` and ``images/``.
@@ -152,7 +152,7 @@ def ply_name(scene: str) -> str:
 
 def write_ply(path: PathLike, points: np.ndarray, colors: np.ndarray) -> None:
     """Write a binary PLY of vertices ``x, y, z`` (float32) and ``red, green, blue`` (uint8), as the public fusion
-    does, atomically (:func:`~mvstta.data.io.write_atomic`: an interrupted write leaves no half file). Refuses an
+    does, atomically (`write_atomic`: an interrupted write leaves no half file). Refuses an
     empty cloud (``ValueError``) rather than writing one silently."""
     from plyfile import PlyData, PlyElement
 

@@ -3,14 +3,14 @@
 Every piece of camera bookkeeping lives here, so that readers, adapters and backbones agree on it:
 
 * the **single layout** (MVSNet): ``(B, V, 4, 4)`` holding ``K @ [R | t]``, K at 1/4 of the image
-  (:func:`compose_projection`, :func:`decompose_projection`, :func:`single_proj_matrices`);
+  (`compose_projection`, `decompose_projection`, `single_proj_matrices`);
 * the **cascade layout** (CasMVSNet family): ``{"stage1": P1, ...}``, each ``(B, V, 2, 4, 4)`` with
   ``P[..., 0, :, :]`` the world-to-camera extrinsic and ``P[..., 1, :3, :3]`` that stage's K
-  (:func:`cascade_proj_matrices`, :func:`split_cascade`);
-* stage names ``"stage1"``, ``"stage2"``, ... ordered coarse to fine (:func:`stage_keys`, :func:`finest_stage`,
-  :func:`stage_factors`);
-* K scaled with the image (:func:`scale_intrinsics`) and images resampled exactly where scaled K says
-  (:func:`resize_images`).
+  (`cascade_proj_matrices`, `split_cascade`);
+* stage names ``"stage1"``, ``"stage2"``, ... ordered coarse to fine (`stage_keys`, `finest_stage`,
+  `stage_factors`);
+* K scaled with the image (`scale_intrinsics`) and images resampled exactly where scaled K says
+  (`resize_images`).
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def stage_factors(stages: int = 3) -> dict[str, int]:
 # ------------------------------------------------------------------------------------------------ intrinsics
 def scale_intrinsics(intrinsics: Tensor, sx: float, sy: float | None = None) -> Tensor:
     """K for an image resized by ``sx`` horizontally and ``sy`` vertically (MVSNet convention: K's first row
-    times ``sx``, second row times ``sy``; pixel ``x`` maps to ``x * sx``, see :func:`resize_images`).
+    times ``sx``, second row times ``sy``; pixel ``x`` maps to ``x * sx``, see `resize_images`).
 
     Args:
         intrinsics: ``(..., 3, 3)``.
@@ -121,7 +121,7 @@ def resize_images(imgs: Tensor, size: tuple[int, int]) -> Tensor:
     MVS code scales K's first two rows by ``w / W`` (and ``h / H``) for a lower resolution, which maps full-res
     pixel ``x`` to ``x * w / W``. This function samples the image exactly there (bilinear, after a Gaussian
     low-pass when downsampling), so the resized image and the scaled K describe the same camera. A reduction by
-    more than :data:`AREA_FIRST_ABOVE` first averages blocks of pixels (the same sampling positions), so that its
+    more than `AREA_FIRST_ABOVE` first averages blocks of pixels (the same sampling positions), so that its
     memory stays near the output's.
 
     Args:
@@ -179,7 +179,7 @@ def decompose_projection(P: Tensor) -> tuple[Tensor, Tensor]:
     """Split ``P = K @ [R | t]`` (4x4, last row ``[0, 0, 0, 1]``) into K and the world-to-camera extrinsic.
 
     RQ decomposition of ``P[:3, :3]`` with K's diagonal made positive and ``K[2, 2] = 1``; inverse of
-    :func:`compose_projection`.
+    `compose_projection`.
 
     Args:
         P: ``(..., 4, 4)``.
@@ -240,7 +240,7 @@ def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 
         intrinsics: ``(..., V, 3, 3)`` K at full resolution.
         extrinsics: ``(..., V, 4, 4)`` world-to-camera.
         stages: number of stages; the last is at full resolution, each earlier one at half the next (K's first
-            two rows halved, see :func:`stage_factors`), as CasMVSNet's stage 1 at 1/4 for three stages.
+            two rows halved, see `stage_factors`), as CasMVSNet's stage 1 at 1/4 for three stages.
 
     Returns:
         ``{"stage1": (..., V, 2, 4, 4), ...}``: ``P[..., 0]`` the extrinsic, ``P[..., 1, :3, :3]`` the stage's K.
@@ -261,8 +261,8 @@ def cascade_proj_matrices(intrinsics: Tensor, extrinsics: Tensor, stages: int = 
 
 
 def proj_matrices_for(layout: str, intrinsics: Tensor, extrinsics: Tensor, stages: int = 3) -> Any:
-    """The cameras in a model family's layout: ``"cascade"`` (:func:`cascade_proj_matrices`) or ``"projection"``
-    (:func:`single_proj_matrices`), from full-resolution K ``(..., V, 3, 3)`` and E ``(..., V, 4, 4)``."""
+    """The cameras in a model family's layout: ``"cascade"`` (`cascade_proj_matrices`) or ``"projection"``
+    (`single_proj_matrices`), from full-resolution K ``(..., V, 3, 3)`` and E ``(..., V, 4, 4)``."""
     if layout == "cascade":
         return cascade_proj_matrices(intrinsics, extrinsics, stages)
     if layout == "projection":

@@ -44,10 +44,10 @@ def pixel_coordinates_in_source(
         depth: reference depth ``(B, 1, h, w)``.
         intrinsics_ref: ``(B, 3, 3)`` at the depth map's resolution.
         intrinsics_src: ``(B, 3, 3)`` at the source image's resolution.
-        src_from_ref: ``(B, 4, 4)``, see :func:`relative_pose`.
+        src_from_ref: ``(B, 4, 4)``, see `relative_pose`.
         eps: points with source-camera depth at or below ``eps`` are behind the camera.
         rays: ``(B, h, w, 3)`` the reference pixels' rays ``K_ref^-1 (u, v, 1)`` (their points at depth 1,
-            :func:`kornia.geometry.depth.depth_to_3d_v2` of ones), when computed once for several depth maps.
+            `kornia.geometry.depth.depth_to_3d_v2` of ones), when computed once for several depth maps.
 
     Returns:
         ``(u, v, z)``, each ``(B, h, w)``: source pixel coordinates and the point's depth in the source camera.
@@ -88,7 +88,7 @@ def inverse_warp(
         depth: ``(B, 1, h, w)`` depth of the reference view (z in the reference camera).
         intrinsics_ref: ``(B, 3, 3)`` reference K at the depth map's resolution.
         intrinsics_src: ``(B, 3, 3)`` source K at ``src_image``'s resolution (it may differ from the reference's).
-        src_from_ref: ``(B, 4, 4)`` reference-camera to source-camera motion, see :func:`relative_pose`.
+        src_from_ref: ``(B, 4, 4)`` reference-camera to source-camera motion, see `relative_pose`.
         eps: minimum source-camera depth of a visible point.
 
     Returns:
@@ -133,7 +133,7 @@ def _check_warp_inputs(src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor,
 def visible_in_source(u: Tensor, v: Tensor, z: Tensor, depth: Tensor, size: tuple[int, int], eps: float = 1e-6,
                       finite: Tensor | None = None) -> Tensor:
     """Which reference pixels a source view sees: in front of its camera, inside its ``size = (Hs, Ws)`` image,
-    at a finite, positive reference depth. ``u, v, z`` ``(B, h, w)`` from :func:`pixel_coordinates_in_source`,
+    at a finite, positive reference depth. ``u, v, z`` ``(B, h, w)`` from `pixel_coordinates_in_source`,
     ``depth`` ``(B, 1, h, w)``; ``finite``: the finiteness of ``u``, ``v`` and depth where already computed.
     Returns a bool ``(B, h, w)``."""
     Hs, Ws = size
@@ -170,7 +170,7 @@ def reproject_with_depth(depth_ref: Tensor, depth_src: Tensor, intrinsics_ref: T
     """Each reference pixel taken to the source view at its depth, and back at the source's depth there: the
     round trip by which geometric consistency is checked (the public MVSNet fusion's ``reproject_with_depth``).
 
-    Reference pixel ``(u, v)`` lands at ``(u_s, v_s)`` in the source (:func:`pixel_coordinates_in_source`);
+    Reference pixel ``(u, v)`` lands at ``(u_s, v_s)`` in the source (`pixel_coordinates_in_source`);
     ``depth_src`` is sampled there bilinearly (0 outside the image, as the public code's ``cv2.remap``); that point
     of the source is projected back into the reference.
 
@@ -178,7 +178,7 @@ def reproject_with_depth(depth_ref: Tensor, depth_src: Tensor, intrinsics_ref: T
         depth_ref: ``(B, h, w)`` reference depth.
         depth_src: ``(B, hs, ws)`` source depth.
         intrinsics_ref: ``(B, 3, 3)`` K at ``(h, w)``; ``intrinsics_src`` ``(B, 3, 3)`` K at ``(hs, ws)``.
-        src_from_ref: ``(B, 4, 4)``, see :func:`relative_pose`.
+        src_from_ref: ``(B, 4, 4)``, see `relative_pose`.
         eps: points at or behind a camera's depth ``eps`` come back with depth 0.
 
     Returns:
@@ -226,8 +226,8 @@ def _inverse_warp(
     src_image: Tensor, depth: Tensor, intrinsics_ref: Tensor, intrinsics_src: Tensor, src_from_ref: Tensor,
     eps: float = 1e-6, rays: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """:func:`inverse_warp` without the input checks (for the loss, which checks once); ``rays`` as
-    :func:`pixel_coordinates_in_source`'s."""
+    """`inverse_warp` without the input checks (for the loss, which checks once); ``rays`` as
+    `pixel_coordinates_in_source`'s."""
     Hs, Ws = src_image.shape[-2:]
     u, v, z = pixel_coordinates_in_source(depth, intrinsics_ref, intrinsics_src, src_from_ref, eps, rays)
     finite = torch.isfinite(u) & torch.isfinite(v) & torch.isfinite(depth[:, 0])

@@ -3,7 +3,7 @@
 The photometric loss filters every warped source view with 3-tap stencils (image gradients, SSIM's Gaussian
 window). As depthwise convolutions they cost more on the CPU than the model's own convolutions, above all in
 the double backward pass of second-order meta-training; as sums of shifted slices they are elementwise work.
-They equal :func:`kornia.filters.spatial_gradient` (``mode="diff"``) and :func:`kornia.metrics.ssim`
+They equal `kornia.filters.spatial_gradient` (``mode="diff"``) and `kornia.metrics.ssim`
 (``padding="same"``) up to float rounding (``tests/losses/test_stencils.py``).
 """
 
@@ -49,7 +49,7 @@ def local_mean(x: Tensor, taps: list[float]) -> Tensor:
 
 def first_moments(img1: Tensor, window: int) -> tuple[Tensor, Tensor]:
     """SSIM's local moments of the first image alone, ``(mean, mean of squares)``, each ``(N, C, h, w)``: what
-    :func:`ssim_map` of one image against several others can compute once (``first=``)."""
+    `ssim_map` of one image against several others can compute once (``first=``)."""
     taps = gaussian_window(window)
     return local_mean(img1, taps), local_mean(img1 * img1, taps)
 
@@ -57,7 +57,7 @@ def first_moments(img1: Tensor, window: int) -> tuple[Tensor, Tensor]:
 def ssim_map(img1: Tensor, img2: Tensor, window: int, max_val: float = 1.0, eps: float = 1e-12,
              first: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Per-pixel SSIM ``(N, C, h, w)`` with a Gaussian window (sigma 1.5) of ``window`` taps, reflected borders
-    (as :func:`kornia.metrics.ssim` with ``padding="same"``). ``first``: :func:`first_moments` of ``img1``, when
+    (as `kornia.metrics.ssim` with ``padding="same"``). ``first``: `first_moments` of ``img1``, when
     already computed (the same numbers)."""
     taps = gaussian_window(window)
     c1, c2 = (0.01 * max_val) ** 2, (0.03 * max_val) ** 2

@@ -21,7 +21,7 @@ __all__ = ["PhotometricConsistencyLoss", "PhotometricMaps"]
 
 @dataclass
 class PhotometricMaps:
-    """Per-pixel pieces of :class:`PhotometricConsistencyLoss`, for pictures and debugging.
+    """Per-pixel pieces of `PhotometricConsistencyLoss`, for pictures and debugging.
 
     Attributes:
         per_pixel: ``(B, h, w)`` weighted per-pixel loss: reprojection summed over the chosen top-K views
@@ -55,7 +55,7 @@ class PhotometricConsistencyLoss(nn.Module):
     r"""Self-supervised cross-view photometric consistency, paper Eq. 8-10.
 
     Each of the ``M = V - 1`` source views is warped into the reference with the predicted depth
-    (:func:`~mvstta.geometry.inverse_warp`). Per pixel and source view
+    (`inverse_warp`). Per pixel and source view
 
     .. math::
         L^m_{reproj}(u) = \mathrm{huber}_\delta(I_1(u) - \hat I^m_1(u)) V^m(u)
@@ -69,7 +69,7 @@ class PhotometricConsistencyLoss(nn.Module):
     ``L_smooth`` is the edge-aware first-order smoothness of the mean-normalised depth.
 
     Images are used raw, in [0, 1], at the depth map's resolution (resized inside with
-    :func:`~mvstta.geometry.resize_images`).
+    `resize_images`).
     Gradient and SSIM terms use the visibility mask eroded by their stencil's radius so that the zero padding
     outside a warped view never enters them.
 
@@ -130,7 +130,7 @@ class PhotometricConsistencyLoss(nn.Module):
         self.grad_weight = float(grad_weight)
         self.ssim_window = int(ssim_window)
 
-    #: whether :meth:`fixed_parts` / :meth:`evaluate_parts` compute this class's loss: true for the library's
+    #: whether `fixed_parts` / `evaluate_parts` compute this class's loss: true for the library's
     #: loss and for subclasses that keep its ``forward`` and ``compute`` or define both methods themselves; for
     #: others the adaptation calls the loss as a module at every evaluation (and warps once more for coverage)
     parts_protocol: bool = True
@@ -174,8 +174,8 @@ class PhotometricConsistencyLoss(nn.Module):
     def compute(
         self, depth: Tensor, imgs: Tensor, intrinsics: Tensor, extrinsics: Tensor, return_maps: bool = False
     ) -> Tensor | tuple[Tensor, PhotometricMaps]:
-        """The loss without input checks (:meth:`forward` runs them first unless turned off, see
-        :func:`~mvstta.input_checks`). Subclasses that change the loss override this method."""
+        """The loss without input checks (`forward` runs them first unless turned off, see
+        `input_checks`). Subclasses that change the loss override this method."""
         loss, _, maps = self.evaluate_parts(depth, self.fixed_parts(depth, imgs, intrinsics, extrinsics), return_maps)
         return (loss, maps) if return_maps else loss
 
@@ -183,7 +183,7 @@ class PhotometricConsistencyLoss(nn.Module):
         """What the loss of a ``(B, h, w)`` depth of this dtype and device uses that the depth's values cannot
         change (the images at the depth's size, the views folded into the batch, the cameras and relative poses,
         the pixel rays, the reference's SSIM moments): computed once where several depths are scored against the
-        same views (the adaptation steps), then :meth:`evaluate_parts`. The same numbers as :meth:`compute`."""
+        same views (the adaptation steps), then `evaluate_parts`. The same numbers as `compute`."""
         B, V = imgs.shape[:2]
         h, w = depth.shape[-2:]
         M = V - 1
@@ -204,7 +204,7 @@ class PhotometricConsistencyLoss(nn.Module):
 
     def evaluate_parts(self, depth: Tensor, static: LossParts, return_maps: bool = False
                        ) -> tuple[Tensor, Tensor, PhotometricMaps | None]:
-        """``(loss, visibility (B, M, h, w), maps or None)`` of ``depth`` ``(B, h, w)`` with :meth:`fixed_parts`'
+        """``(loss, visibility (B, M, h, w), maps or None)`` of ``depth`` ``(B, h, w)`` with `fixed_parts`'
         parts. ``visibility.amax(1).mean()`` is the share of the reference pixels some source view sees."""
         B, h, w = depth.shape
         st = static
@@ -266,7 +266,7 @@ class PhotometricConsistencyLoss(nn.Module):
 @dataclass
 class LossParts:
     """The parts of the loss of one depth map that its values cannot change (made by
-    :meth:`PhotometricConsistencyLoss.fixed_parts`, read by its ``evaluate_parts``): the reference ``(B, 3, h, w)``
+    `PhotometricConsistencyLoss.fixed_parts`, read by its ``evaluate_parts``): the reference ``(B, 3, h, w)``
     and, with the ``M`` source views folded into the batch, the reference repeated and the source views
     ``(B*M, 3, h, w)``, the cameras ``(B*M, 3, 3)`` and ``src_from_ref`` ``(B*M, 4, 4)``, the pixel rays
     ``(B*M, h, w, 3)`` and the reference's SSIM moments (``None`` without the stencils' SSIM)."""

@@ -134,14 +134,14 @@ class ExpectationDepthLoss(_StagewiseDepthLoss):
     """L1 loss on the expectation depth, for classification (winner-take-all) backbones (paper Sec. 3.1).
 
     Per supervised stage, the depth is ``sum(prob_volume * depth_values, 1)`` from that stage's outputs, and
-    the loss is the mean absolute error over ``mask > 0.5``, weighted as in :class:`CascadeDepthLoss`.
+    the loss is the mean absolute error over ``mask > 0.5``, weighted as in `CascadeDepthLoss`.
 
     Args:
         stage_weights: weight of each stage, first to last.
 
     Call:
         ``loss(outputs, batch)``: outputs per stage (or at the top level) hold ``prob_volume`` ``(B, D, h, w)``
-        and ``depth_values`` ``(B, D, h, w)`` or ``(B, D)``; ground truth as in :class:`CascadeDepthLoss`.
+        and ``depth_values`` ``(B, D, h, w)`` or ``(B, D)``; ground truth as in `CascadeDepthLoss`.
     """
 
     def _term(self, out: Mapping, gt: Tensor, mask: Tensor, where: str) -> Tensor:
@@ -163,7 +163,7 @@ class HypothesisCrossEntropyLoss(_StagewiseDepthLoss):
 
     Call:
         ``loss(outputs, batch)``: outputs per stage hold ``prob_volume`` ``(B, D, h, w)`` and ``depth_values``
-        ``(B, D, h, w)`` or ``(B, D)``; ground truth as in :class:`CascadeDepthLoss`.
+        ``(B, D, h, w)`` or ``(B, D)``; ground truth as in `CascadeDepthLoss`.
 
     Examples:
         >>> prob = torch.tensor([0.1, 0.7, 0.2]).view(1, 3, 1, 1)

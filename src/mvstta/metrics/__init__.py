@@ -1,4 +1,4 @@
-"""Depth metrics; point-cloud metrics in :mod:`mvstta.metrics.pointcloud` (they need scipy)."""
+"""Depth metrics; point-cloud metrics in `mvstta.metrics.pointcloud` (they need scipy)."""
 
 from .depth import DepthMetricAccumulator, depth_metrics
 

@@ -87,7 +87,7 @@ def depth_metrics(
 
 
 class DepthMetricAccumulator:
-    """Averages :func:`depth_metrics` per sample, then over samples.
+    """Averages `depth_metrics` per sample, then over samples.
 
     Samples without a valid pixel are counted in ``skipped`` and left out of the averages.
 

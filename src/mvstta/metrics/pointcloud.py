@@ -1,6 +1,6 @@
 """Point-cloud metrics: DTU's accuracy, completeness and overall; Tanks and Temples' precision, recall and F-score.
 
-Nearest neighbours come from :class:`scipy.spatial.cKDTree` (``pip install "mvstta[fusion]"``).
+Nearest neighbours come from `scipy.spatial.cKDTree` (``pip install "mvstta[fusion]"``).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def cloud_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float, *, max_dis
         threshold: the distance of precision and recall.
         max_dist: distances at or above this are left out of accuracy and completeness.
         density: where given, both clouds are first reduced so that no two points are closer than this
-            (:func:`downsample`).
+            (`downsample`).
         pred_mask, gt_mask: bool ``(N,)`` / ``(M,)``, where given the points that count (an observation mask:
             the points the ground truth could have seen).
         seed: the order of the downsampling.

@@ -2,7 +2,7 @@
 
 The backbones are called as the public MVS code calls its models, ``model(imgs, proj_matrices, depth_values)``
 with ``imgs`` ``(B, V, 3, H, W)`` in [0, 1], cameras in the cascade (CasMVSNet) or single (MVSNet) layout of
-:mod:`mvstta.geometry.cameras`, ``depth_values`` ``(B, D)``, and return a dict with the final ``depth``
+`mvstta.geometry.cameras`, ``depth_values`` ``(B, D)``, and return a dict with the final ``depth``
 ``(B, h, w)`` (cascade models also ``stageK`` dicts, each with ``depth``, ``prob_volume`` and ``depth_values``).
 """
 

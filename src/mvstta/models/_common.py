@@ -130,9 +130,9 @@ class DeconvBnReLU3D(nn.Sequential):
 class CostRegNet(nn.Module):
     """The MVSNet/CasMVSNet 3D U-Net cost regulariser: ``(B, C, D, h, w)`` -> ``(B, D, h, w)`` logits.
 
-    D, h and w must be divisible by 8 (three stride-2 levels). Its layers run in the order of :attr:`LAYERS`
-    (the decoder's adds the encoder output of :attr:`SKIPS`); ``forward(x, state)`` resumes after the layers
-    whose outputs ``state`` (from :meth:`state`) holds: what adaptation of later layers computes once.
+    D, h and w must be divisible by 8 (three stride-2 levels). Its layers run in the order of `LAYERS`
+    (the decoder's adds the encoder output of `SKIPS`); ``forward(x, state)`` resumes after the layers
+    whose outputs ``state`` (from `state`) holds: what adaptation of later layers computes once.
     """
 
     LAYERS = ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6", "conv7", "conv9", "conv11", "prob")
@@ -156,7 +156,7 @@ class CostRegNet(nn.Module):
         return self._run(x, dict(state or {}), self.LAYERS)["prob"].squeeze(1)
 
     def state(self, x: Tensor, layers: int) -> dict[str, Tensor]:
-        """The outputs of the first ``layers`` of :attr:`LAYERS` on ``x``, for ``forward(x, state)``."""
+        """The outputs of the first ``layers`` of `LAYERS` on ``x``, for ``forward(x, state)``."""
         return self._run(x, {}, self.LAYERS[:layers])
 
     def _run(self, x: Tensor, out: dict[str, Tensor], names: tuple[str, ...]) -> dict[str, Tensor]:

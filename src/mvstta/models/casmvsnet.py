@@ -72,8 +72,8 @@ class CasMVSNet(nn.Module):
         base_channels: feature-network width (8 in the public model).
         cr_base_channels: regulariser widths per stage (8, 8, 8).
         head: ``"expectation"`` (soft-argmax) or ``"argmax"`` (winner-take-all, like TransMVSNet/GeoMVSNet:
-            no depth gradient; train it with :class:`~mvstta.ExpectationDepthLoss` or
-            :class:`~mvstta.HypothesisCrossEntropyLoss`, adapt it through :class:`~mvstta.ExpectationDepth`).
+            no depth gradient; train it with `ExpectationDepthLoss` or
+            `HypothesisCrossEntropyLoss`, adapt it through `ExpectationDepth`).
         warp_align_corners: the feature warp's ``grid_sample`` convention (``True``: the one the public
             checkpoints were trained with; ``False``: the public code as it runs unchanged under torch >= 1.3;
             see ``docs/public_models.md``).
@@ -117,7 +117,7 @@ class CasMVSNet(nn.Module):
 
     def forward(self, imgs: Tensor, proj_matrices: Mapping[str, Tensor], depth_values: Tensor,
                 prefix: Mapping[str, Any] | None = None, last_stage: int = 3) -> dict[str, Any]:
-        """See the class docstring; ``prefix`` (from :meth:`compute_prefix` on the same inputs) skips the
+        """See the class docstring; ``prefix`` (from `compute_prefix` on the same inputs) skips the
         features and the stages it holds; ``last_stage`` < 3 stops after that stage (the outputs then hold
         ``"stage1"`` .. ``f"stage{last_stage}"`` only, without the top-level final keys)."""
         B, V, _, H, W = imgs.shape
@@ -152,7 +152,7 @@ class CasMVSNet(nn.Module):
         return prefix
 
     def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
-        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features, the
+        """What adaptation may compute once per sample (`split`): the features, the
         stages before the first whose regulariser adapts, that stage's cost volume and its regulariser's layers
         before the first that adapts, when no feature parameter adapts (later stages see the earlier depth
         detached, so it does not change while only later parameters do)."""
@@ -166,14 +166,14 @@ class CasMVSNet(nn.Module):
 
     def adaptation_resume(self, prefix: Mapping[str, Any], outputs: Mapping[str, Any]) -> dict[str, Any]:
         """The prefix that continues after the stages in ``outputs`` (a forward pass stopped by
-        :meth:`adaptation_stop`, with the parameters the prediction uses): the prediction then runs only the
-        later stages (:meth:`~mvstta.ModelAdapter.resume`)."""
+        `adaptation_stop`, with the parameters the prediction uses): the prediction then runs only the
+        later stages (`resume`)."""
         done = {k: v for k, v in outputs.items() if k in ("stage1", "stage2")}
         return {"features": prefix["features"], "stages": done}
 
     def adaptation_stop(self, scored: Sequence[str]) -> dict[str, int] | None:
         """What adaptation steps whose loss scores only the stages named in ``scored`` may skip
-        (:meth:`~mvstta.ModelAdapter.truncation`): the stages after the last scored one (no scored depth
+        (`truncation`): the stages after the last scored one (no scored depth
         depends on them)."""
         known = {f"stage{k}": k for k in (1, 2, 3)}
         if not scored or any(s not in known for s in scored):

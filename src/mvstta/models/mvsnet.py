@@ -74,7 +74,7 @@ class MVSNet(nn.Module):
         base_channels: feature width (8).
         cr_base_channels: regulariser width (8).
         head: ``"expectation"`` or ``"argmax"``.
-        warp_align_corners: the feature warp's ``grid_sample`` convention (as :class:`CasMVSNet`).
+        warp_align_corners: the feature warp's ``grid_sample`` convention (as `CasMVSNet`).
 
     Call:
         ``model(imgs, proj_matrices, depth_values)``: ``imgs`` ``(B, V, 3, H, W)`` (H, W divisible by 32),
@@ -102,7 +102,7 @@ class MVSNet(nn.Module):
 
     def forward(self, imgs: Tensor, proj_matrices: Tensor, depth_values: Tensor,
                 prefix: list[Tensor] | None = None) -> dict[str, Any]:
-        """See the class docstring; ``prefix`` (from :meth:`compute_prefix` on the same images) are the
+        """See the class docstring; ``prefix`` (from `compute_prefix` on the same images) are the
         features of every view."""
         B, V, _, H, W = imgs.shape
         if H % 32 or W % 32:
@@ -130,7 +130,7 @@ class MVSNet(nn.Module):
         return [self.feature(imgs[:, v]) for v in range(imgs.shape[1])]
 
     def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
-        """What adaptation may compute once per sample (:meth:`~mvstta.ModelAdapter.split`): the features,
+        """What adaptation may compute once per sample (`split`): the features,
         when no feature parameter adapts."""
         if any(not n.startswith(("cost_regularization.", "refine_network.")) for n in adapted):
             return None

@@ -1,6 +1,6 @@
 """Checkpoints of the public CasMVSNet (cascade-stereo) and MVSNet (MVSNet_pytorch) code in the reference backbones.
 
-The reference :class:`~mvstta.models.CasMVSNet` and :class:`~mvstta.models.MVSNet` have the public
+The reference `CasMVSNet` and `MVSNet` have the public
 architectures, module for module; only the names of some modules differ. The public convolution wrappers hold
 ``.conv`` and ``.bn`` where ours are ``nn.Sequential`` (``.0``, ``.1``), and the public MVSNet names its eight
 feature layers ``feature.conv0`` … ``feature.conv6`` and ``feature.feature`` where ours is ``feature.net.0`` …
@@ -110,7 +110,7 @@ def load_public_checkpoint(path: str | os.PathLike, backbone: str = "casmvsnet",
             trained (torch <= 1.2); ``False`` as the public code runs unchanged under torch >= 1.3.
 
     Returns:
-        ``(model in eval mode, a checkpoint dict {"backbone", "config", "model"})`` as :func:`load_checkpoint`,
+        ``(model in eval mode, a checkpoint dict {"backbone", "config", "model"})`` as `load_checkpoint`,
         without adaptation settings.
     """
     from .registry import get_backbone

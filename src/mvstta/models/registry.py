@@ -45,7 +45,7 @@ class Backbone:
         return self.cls(**self.kwargs)
 
     def adapter(self) -> ModelAdapter | None:
-        """How adaptation calls it: argmax heads through :class:`~mvstta.ExpectationDepth` (their depth has no
+        """How adaptation calls it: argmax heads through `ExpectationDepth` (their depth has no
         gradient); ``None`` otherwise (the adapter is chosen from the camera layout)."""
         return ExpectationDepth() if self.head == "argmax" else None
 
@@ -66,14 +66,14 @@ _SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def get_backbone(name: str) -> Backbone:
-    """The registered backbone ``name`` (see :data:`BACKBONES`)."""
+    """The registered backbone ``name`` (see `BACKBONES`)."""
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; choose from {sorted(BACKBONES)}")
     return BACKBONES[name]
 
 
 def build_model(name: str) -> nn.Module:
-    """A freshly initialised backbone by name (see :data:`BACKBONES`)."""
+    """A freshly initialised backbone by name (see `BACKBONES`)."""
     return get_backbone(name).build()
 
 
@@ -83,7 +83,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, co
     rename).
 
     Args:
-        tta: the adaptation the weights are made for, read back by :func:`tta_config`.
+        tta: the adaptation the weights are made for, read back by `tta_config`.
         state: an optimizer/scheduler state dict, the step count, RNG states: anything
             ``torch.load(weights_only=True)`` can read back.
     """
@@ -94,8 +94,8 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, backbone: str, co
 
 
 def tta_config(ckpt: Mapping[str, Any]) -> TTAConfig | None:
-    """The :class:`~mvstta.TTAConfig` stored in a checkpoint dict, or ``None`` when it has none
-    (:meth:`TTAConfig.from_dict`: fields saved before they existed take the value they had then)."""
+    """The `TTAConfig` stored in a checkpoint dict, or ``None`` when it has none
+    (`TTAConfig.from_dict`: fields saved before they existed take the value they had then)."""
     return None if ckpt.get("tta") is None else TTAConfig.from_dict(ckpt["tta"])
 
 
@@ -113,7 +113,7 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
     """Build the checkpoint's backbone and load its weights.
 
     Args:
-        path: a file written by :func:`save_checkpoint` (or the name of a shipped checkpoint).
+        path: a file written by `save_checkpoint` (or the name of a shipped checkpoint).
         backbone: when given, the checkpoint must be of this backbone.
 
     Returns:

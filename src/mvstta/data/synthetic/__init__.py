@@ -1,9 +1,9 @@
 """Procedural multi-view scenes with exact ground-truth depth.
 
-* :func:`render_scene` / :func:`write_scene` / :func:`generate_dataset`: textured primitives (planes, boxes,
+* `render_scene` / `write_scene` / `generate_dataset`: textured primitives (planes, boxes,
   spheres, cylinders on a ground plane) ray-cast from a DTU-like camera cap or a free trajectory, in domain
-  presets (:data:`PRESETS`), written in the DTU test-tree layout plus depth maps.
-* :func:`textured_plane_scene`: a one-plane scene in memory, in the batch-dict contract, for tests.
+  presets (`PRESETS`), written in the DTU test-tree layout plus depth maps.
+* `textured_plane_scene`: a one-plane scene in memory, in the batch-dict contract, for tests.
 """
 
 from .plane import look_at, textured_plane_scene

@@ -1,9 +1,9 @@
 """Camera rays and their analytic intersection with the scene primitives (private).
 
 Rays are ``origins + t * dirs`` with ``origins`` ``(3,)`` (one camera) or ``(N, 3)`` (one per ray, e.g.
-shadow rays) and ``dirs`` ``(N, 3)``. :func:`intersect` returns ``(t (N,), normal (N, 3))`` with ``t = inf``
-where the ray misses (or only hits behind ``eps``); :func:`cast` the nearest hit among several primitives.
-:func:`camera_rays` makes the per-pixel rays of a camera, scaled so that ``t`` is the z-depth of the hit.
+shadow rays) and ``dirs`` ``(N, 3)``. `intersect` returns ``(t (N,), normal (N, 3))`` with ``t = inf``
+where the ray misses (or only hits behind ``eps``); `cast` the nearest hit among several primitives.
+`camera_rays` makes the per-pixel rays of a camera, scaled so that ``t`` is the z-depth of the hit.
 """
 
 from __future__ import annotations

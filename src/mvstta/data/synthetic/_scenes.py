@@ -47,7 +47,7 @@ class Texture:
 
 @dataclass
 class SceneObject:
-    """A primitive of :mod:`._primitives` and its texture."""
+    """A primitive of `._primitives` and its texture."""
 
     prim: object
     texture: Texture

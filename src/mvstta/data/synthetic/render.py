@@ -154,7 +154,7 @@ def render_scene(preset: str | DomainPreset = "train", seed: int = 0, views: int
     The same ``(preset, seed, views, height, width, supersample)`` always gives the same scene, bit for bit.
 
     Args:
-        preset: a name from :data:`~mvstta.data.synthetic.PRESETS` or a :class:`DomainPreset`.
+        preset: a name from `PRESETS` or a `DomainPreset`.
         seed: the scene's seed.
         views: number of cameras.
         height, width: image size.
@@ -162,7 +162,7 @@ def render_scene(preset: str | DomainPreset = "train", seed: int = 0, views: int
             pixel centres.
 
     Returns:
-        a :class:`SyntheticScene`.
+        a `SyntheticScene`.
 
     Examples:
         >>> scene = render_scene("train", seed=1, views=3, height=32, width=40)
