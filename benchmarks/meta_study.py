@@ -229,9 +229,9 @@ def verdict(scored: dict, names: list[str]) -> tuple[str | None, bool, str]:
     """Rules 4 and 5 over candidates ``names`` (all trained and scored): ``(chosen, ships, one sentence)``."""
     chosen = choose({m: scored[("val7", m)] for m in names}, scored[("val7", "supervised")])
     if chosen is None:
-        return None, False, "No candidate qualifies on validation (rule 4)."
+        return None, False, "no candidate qualifies on validation (rule 4)."
     ok, why = ship(scored[("test", chosen)], scored[("test", "supervised")])
-    return chosen, ok, (f"Chosen on validation: `{chosen}`. On test: {why}: "
+    return chosen, ok, (f"chosen on validation: `{chosen}`; on test: {why}: "
                         + ("it ships (rule 5)." if ok else "it does not ship (rule 5)."))
 
 
