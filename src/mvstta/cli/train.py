@@ -52,11 +52,7 @@ def read_step_sizes(path: str | None) -> dict[str, float] | None:
     if not isinstance(sizes, dict):
         raise CLIError(f"--step-sizes {path}: must hold a JSON object {{parameter name: step size}}, "
                        f"got a {type(sizes).__name__}")
-    bad = {k: v for k, v in sizes.items()
-           if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)}
-    if bad:
-        raise CLIError(f"--step-sizes {path}: every step size must be a finite number > 0; got {bad}")
-    return sizes
+    return sizes  # its values are checked by TTAConfig
 
 
 def task_shifts(strength: float, seed: int):
@@ -281,7 +277,10 @@ def _meta(args: argparse.Namespace) -> int:
         if args.task_shift is not None and not (args.task_shift >= 0 and math.isfinite(args.task_shift)):
             raise ValueError(f"--task-shift must be a finite number >= 0, got {args.task_shift}")
     except ValueError as e:
-        raise CLIError(str(e)) from None
+        message = str(e)
+        if args.step_sizes is not None and message.startswith("step_sizes "):
+            message = f"--step-sizes {args.step_sizes}: {message.removeprefix('step_sizes ')}"
+        raise CLIError(message) from None
     unknown = sorted(set(inner.step_sizes or {}) - set(trainer.param_names))
     if unknown:
         raise CLIError(f"{args.step_sizes}: {len(unknown)} names are not among the {len(trainer.param_names)} "
