@@ -130,6 +130,20 @@ def test_learned_step_sizes_start_at_the_configs_step_sizes():
     assert trainer.step_sizes() == pytest.approx({name: 0.25})
 
 
+def test_step_sizes_for_tensors_the_inner_loop_does_not_adapt_are_refused_by_name():
+    from mvstta import TTAConfig
+    from mvstta.models import TinyMVSNet
+
+    model = TinyMVSNet().train()
+    first, second = [n for n, _ in model.named_parameters()][:2]
+    inner = TTAConfig(steps=1, lr=1e-3, params=[first], step_sizes={first: 0.1, second: 0.2}, max_step=None,
+                      photo_stages=None)
+    with pytest.raises(ValueError, match=rf"step_sizes names 1 tensors that the inner loop does not adapt "
+                                         rf"\(params=\['{first}'\] selects 1\): {second}$"):
+        MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
+                       torch.optim.SGD(model.parameters(), lr=0.0), inner=inner)
+
+
 def test_a_meta_batch_whose_every_outer_loss_is_skipped_takes_no_optimizer_step():
     from mvstta.data.synthetic import textured_plane_scene
     from mvstta.models import TinyMVSNet

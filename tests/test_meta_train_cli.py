@@ -55,7 +55,7 @@ def test_a_step_size_file_with_alpha_for_every_tensor_is_the_same_run_as_alpha(b
     ("[1, 2]", "must hold a JSON object {parameter name: step size}, got a list"),
     ("{not json", "not a readable JSON file"),
     ('{"a": -1}', "must be finite and > 0; got {'a': -1}"),
-    ('{"no.such.tensor": 0.1}', "1 names are not among the .* tensors the inner loop adapts .*: no.such.tensor"),
+    ('{"no.such.tensor": 0.1}', "names 1 tensors that the inner loop does not adapt .*: no.such.tensor"),
 ])
 def test_bad_step_size_files_are_refused_naming_the_file(base, tmp_path, capsys, content, message):
     common, model_dir = base

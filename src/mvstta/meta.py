@@ -146,6 +146,10 @@ class MetaAuxTrainer:
         self.primary_at_start, self.inner, self.first_order = float(primary_at_start), inner, bool(first_order)
         self.adapter = with_photo_stages(adapter, inner.photo_stages)
         self.param_names = select_parameter_names(model, inner.params)
+        unknown = sorted(set(inner.step_sizes or {}) - set(self.param_names))
+        if unknown:
+            raise ValueError(f"step_sizes names {len(unknown)} tensors that the inner loop does not adapt "
+                             f"(params={inner.params!r} selects {len(self.param_names)}): {', '.join(unknown[:5])}")
         self.step_count, self.vectorize, self.onednn = 0, bool(vectorize), onednn
         self.log_step_sizes: dict[str, nn.Parameter] = {}
         if learn_step_sizes:

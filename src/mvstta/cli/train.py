@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import torch
@@ -58,7 +57,9 @@ def read_step_sizes(path: str | None) -> dict[str, float] | None:
 def task_shifts(strength: float, seed: int):
     """``training_loop``'s ``augment`` for ``--task-shift``: sample number ``k`` of the run gets the change drawn
     from ``(seed, k)``, whichever process runs it and however often the run was resumed."""
-    from ..data.augment import photometric_shift
+    from ..data.augment import check_strength, photometric_shift
+
+    check_strength(strength, "--task-shift")
 
     def augment(batch: dict, numbers: list[int]) -> dict:
         imgs = batch["imgs"]
@@ -274,17 +275,12 @@ def _meta(args: argparse.Namespace) -> int:
                                              learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr,
                                              primary_at_start=args.primary_at_start or 0.0)
         TTAConfig(steps=args.tta_steps)  # checked before the work starts
-        if args.task_shift is not None and not (args.task_shift >= 0 and math.isfinite(args.task_shift)):
-            raise ValueError(f"--task-shift must be a finite number >= 0, got {args.task_shift}")
+        augment = None if args.task_shift is None else task_shifts(args.task_shift, args.seed)
     except ValueError as e:
         message = str(e)
         if args.step_sizes is not None and message.startswith("step_sizes "):
             message = f"--step-sizes {args.step_sizes}: {message.removeprefix('step_sizes ')}"
         raise CLIError(message) from None
-    unknown = sorted(set(inner.step_sizes or {}) - set(trainer.param_names))
-    if unknown:
-        raise CLIError(f"{args.step_sizes}: {len(unknown)} names are not among the {len(trainer.param_names)} "
-                       f"tensors the inner loop adapts (--params {args.params}): {', '.join(unknown[:5])}")
     start = 0
     state = resume_state(out, config)
     if state is not None:
@@ -300,7 +296,7 @@ def _meta(args: argparse.Namespace) -> int:
     training_loop(args, ds, out, config, start, f"meta-train {backbone}", trainer.step, save_last,
                   lambda logs: {"primary": logs["primary_loss"], "photo": logs.get("inner_loss_0", float("nan"))},
                   every=10, history=state.get("log") if state else None,
-                  augment=None if args.task_shift is None else task_shifts(args.task_shift, args.seed))
+                  augment=augment)
     tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
     if _dist.is_main():
         save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)

@@ -14,6 +14,13 @@ __all__ = ["SHIFT_RANGES", "photometric_shift"]
 SHIFT_RANGES = {"gamma": 0.4, "contrast": 0.35, "saturation": 0.5, "hue": 0.3}
 
 
+def check_strength(strength: float, name: str = "strength") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``strength`` is a finite number >= 0."""
+    if isinstance(strength, bool) or not (isinstance(strength, (int, float)) and math.isfinite(strength)
+                                          and strength >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {strength!r}")
+
+
 def photometric_shift(imgs: Tensor, generator: torch.Generator, strength: float = 1.0) -> Tensor:
     """``imgs`` under one random global change of saturation, hue, contrast (about mid-grey) and gamma, each a
     function of the pixel's colour alone and applied alike to every view, so that the views stay photo-consistent
@@ -41,8 +48,7 @@ def photometric_shift(imgs: Tensor, generator: torch.Generator, strength: float 
 
     if imgs.ndim != 4 or imgs.shape[1] != 3:
         raise ValueError(f"imgs must be (V, 3, H, W) RGB, got shape {tuple(imgs.shape)}")
-    if not (isinstance(strength, (int, float)) and math.isfinite(strength) and strength >= 0):
-        raise ValueError(f"strength must be a finite number >= 0, got {strength!r}")
+    check_strength(strength)
     u = torch.rand(4, generator=generator, dtype=torch.float64) * 2 - 1
     r = SHIFT_RANGES
     gamma, contrast, saturation = (math.exp(strength * r[k] * float(x))
