@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from mvstta.data import MVSFormatError, read_cam, read_image, read_pair, read_pfm
+from mvstta.data import MVSFormatError, read_cam, read_image, read_pair, read_pfm, read_pfm_shape
 
 from .test_io import CAM_TEXT
 
@@ -73,6 +73,11 @@ def _check(reader, tmp_path, name, data, message):
 @pytest.mark.parametrize("data,message", PFM, ids=[m[:40] for _, m in PFM])
 def test_pfm(tmp_path, data, message):
     _check(read_pfm, tmp_path, "d.pfm", data, message)
+
+
+@pytest.mark.parametrize("data,message", PFM[:-1], ids=[m[:40] for _, m in PFM[:-1]])
+def test_pfm_shape_gives_the_readers_header_errors(tmp_path, data, message):
+    _check(read_pfm_shape, tmp_path, "d.pfm", data, message)
 
 
 @pytest.mark.parametrize("data,message", CAMS, ids=[m[:40] for _, m in CAMS])

@@ -10,6 +10,7 @@ from mvstta.data import (
     read_image,
     read_pair,
     read_pfm,
+    read_pfm_shape,
     write_cam,
     write_image,
     write_pair,
@@ -63,6 +64,21 @@ def test_pfm_big_endian_positive_scale(tmp_path):
     path = tmp_path / "be.pfm"
     path.write_bytes(b"Pf\n3 2\n1.0\n" + np.flipud(arr).astype(">f4").tobytes())
     np.testing.assert_array_equal(read_pfm(path), arr)
+
+
+@pytest.mark.parametrize("arr, header", [
+    (np.zeros((3, 4), np.float32), b"Pf\n4 3\n-1\n"),
+    (np.zeros((5, 6, 3), np.float32), b"PF\n6 5\n-1\n"),
+    (np.zeros((2, 7), np.float32), b"Pf\n# a comment line\n7\n2 -1.0\n"),  # comments, tokens over lines
+])
+def test_pfm_shape_is_the_readers_shape_from_the_header_alone(tmp_path, arr, header):
+    path = tmp_path / "d.pfm"
+    path.write_bytes(header + np.flipud(arr).astype("<f4").tobytes())
+    assert read_pfm_shape(path) == read_pfm(path).shape == arr.shape
+    path.write_bytes(header + b"\0" * 8)  # the body is not read: a truncated one is the reader's error only
+    assert read_pfm_shape(path) == arr.shape
+    with pytest.raises(MVSFormatError, match="truncated PFM data"):
+        read_pfm(path)
 
 
 def test_pfm_truncated_data_names_the_file(tmp_path):

@@ -120,13 +120,13 @@ def draw_cloud(folder: Path, cloud, gt, metrics: dict | None) -> Path:
     """``<scene>/vis/cloud.png``: the fused cloud seen from its first reference view, in its colours and, where
     there is ground truth, coloured by each point's distance to it (0 to twice the F-score's threshold, with a
     colour bar in the cams' units)."""
-    from ..data.io import read_cam, read_pfm
+    from ..data.io import read_cam, read_pfm_shape
     from ..data.outputs import view_paths
     from . import _figures as fig_
 
     first = next(iter(cloud.views))
     cam = read_cam(view_paths(folder, first)["cam"])
-    size = read_pfm(view_paths(folder, first)["depth"]).shape  # the cam's K is at the depth map's size
+    size = read_pfm_shape(view_paths(folder, first)["depth"])  # the cam's K is at the depth map's size
     fig, axes = fig_.figure(1, 1 if metrics is None else 2, (4.0, 4.0 * size[0] / size[1] + 0.45))
     fig_.image_panel(axes[0][0], fig_.cloud_rgb(cloud.points, cloud.colors / 255.0, cam.intrinsic, cam.extrinsic,
                                                 size), f"{len(cloud.points)} points, seen from view {first}")

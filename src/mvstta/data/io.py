@@ -13,18 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = [
-    "Camera",
-    "MVSFormatError",
-    "read_cam",
-    "read_image",
-    "read_pair",
-    "read_pfm",
-    "write_cam",
-    "write_image",
-    "write_pair",
-    "write_pfm",
-]
+__all__ = ["Camera", "MVSFormatError", "read_cam", "read_image", "read_pair", "read_pfm", "read_pfm_shape",
+           "write_cam", "write_image", "write_pair", "write_pfm"]
 
 PathLike = str | os.PathLike
 
@@ -77,13 +67,8 @@ def _read_text(p: Path) -> str:
                                 "text") from None
 
 
-def read_pfm(path: PathLike) -> np.ndarray:
-    """Read a PFM image: ``(H, W)`` float32 for ``Pf`` (grey), ``(H, W, 3)`` for ``PF`` (colour).
-
-    Rows are stored bottom-up; the sign of the scale gives the endianness (negative: little-endian).
-    """
-    p = _require_file(path, "PFM file")
-    data = p.read_bytes()
+def _pfm_header(p: Path, data: bytes) -> tuple[tuple[int, ...], float, int]:
+    """The shape, scale and the body's offset of the PFM file ``p`` whose bytes (or first bytes) are ``data``."""
     pos = 0
     header: list[str] = []
     line_no = 0
@@ -109,16 +94,38 @@ def read_pfm(path: PathLike) -> np.ndarray:
                              line_no) from None
     if width <= 0 or height <= 0 or scale == 0:
         raise MVSFormatError(p, f"expected positive width/height and a nonzero scale, got {header[1:4]}", line_no)
-    channels = 3 if header[0] == "PF" else 1
-    count = width * height * channels
+    return ((height, width, 3) if header[0] == "PF" else (height, width)), scale, pos
+
+
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM image: ``(H, W)`` float32 for ``Pf`` (grey), ``(H, W, 3)`` for ``PF`` (colour).
+
+    Rows are stored bottom-up; the sign of the scale gives the endianness (negative: little-endian).
+    """
+    p = _require_file(path, "PFM file")
+    data = p.read_bytes()
+    shape, scale, pos = _pfm_header(p, data)
+    count = int(np.prod(shape))
     body = data[pos:]
     if len(body) < 4 * count:
         raise MVSFormatError(p, f"truncated PFM data: {len(body)} bytes, expected {4 * count} for "
-                                f"{width}x{height}x{channels} float32")
+                                f"{shape[1]}x{shape[0]}x{count // (shape[0] * shape[1])} float32")
     dtype = "<f4" if scale < 0 else ">f4"
     arr = np.frombuffer(body, dtype=dtype, count=count).astype(np.float32)
-    shape = (height, width, 3) if channels == 3 else (height, width)
     return np.ascontiguousarray(np.flipud(arr.reshape(shape)))
+
+
+def read_pfm_shape(path: PathLike) -> tuple[int, ...]:
+    """The shape `read_pfm` would return for ``path`` (``(H, W)`` or ``(H, W, 3)``), from its header lines alone,
+    with the same errors for a bad header; the body is neither read nor checked."""
+    p = _require_file(path, "PFM file")
+    lines, tokens = [], 0
+    with p.open("rb") as f:
+        while tokens < 4 and (line := f.readline()):
+            lines.append(line)
+            text = line.decode("ascii", errors="replace").strip()
+            tokens += 0 if text.startswith("#") else len(text.split())
+    return _pfm_header(p, b"".join(lines))[0]
 
 
 def write_pfm(path: PathLike, image: np.ndarray) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.io import MVSFormatError, PathLike, read_cam, read_pfm, write_atomic
+from ..data.io import MVSFormatError, PathLike, read_cam, read_pfm, read_pfm_shape, write_atomic
 from ..data.outputs import PAIR, ViewOutput, read_scene_pairs, read_view, view_paths
 from .filter import FusionOptions, filter_view, points_of
 
@@ -127,7 +127,7 @@ def ground_truth_cloud(scene_dir: PathLike, views: list[int] | None = None) -> n
         if not paths["gt"].is_file():
             return None
         gt, cam = read_pfm(paths["gt"]), read_cam(paths["cam"])  # the image is not needed
-        size = read_pfm(paths["depth"]).shape  # the size the camera's K is for
+        size = read_pfm_shape(paths["depth"])  # the size the camera's K is for
         if gt.shape != size:
             raise MVSFormatError(paths["gt"], f"gt is {gt.shape[1]}x{gt.shape[0]} but the depth map {paths['depth']} "
                                               f"is {size[1]}x{size[0]}")
