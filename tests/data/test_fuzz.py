@@ -1,4 +1,5 @@
-"""The three text parsers on arbitrary bytes: a result or MVSFormatError, never another exception or a hang."""
+"""The three text parsers on arbitrary bytes: a result or MVSFormatError, never another exception or a hang
+(and the PFM header reader in agreement with the PFM reader)."""
 
 import tempfile
 from pathlib import Path
@@ -7,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mvstta.data import MVSFormatError, read_cam, read_pair, read_pfm
+from mvstta.data import MVSFormatError, read_cam, read_pair, read_pfm, read_pfm_shape
 
 from .test_io import CAM_TEXT
 
@@ -44,5 +45,29 @@ def test_parsers_never_raise_anything_but_mvs_format_error(kind):
     @given(_cases(kind))
     def run(data):
         _parse(kind, data)
+
+    run()
+
+
+def test_pfm_shape_agrees_with_the_reader_on_arbitrary_bytes():
+    """Where read_pfm reads a file, read_pfm_shape gives its shape; where read_pfm_shape refuses one, read_pfm
+    refuses it with the same message; read_pfm alone refuses a truncated body."""
+    path = _DIR / "case_shape.pfm"
+
+    @settings(max_examples=300, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
+    @given(_cases("pfm"))
+    def run(data):
+        path.write_bytes(data)
+        try:
+            shape = read_pfm_shape(path)
+        except MVSFormatError as e:
+            with pytest.raises(MVSFormatError) as full:
+                read_pfm(path)
+            assert str(full.value) == str(e)
+            return
+        try:
+            assert read_pfm(path).shape == shape
+        except MVSFormatError as e:
+            assert "truncated PFM data" in str(e)
 
     run()

@@ -9,7 +9,9 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -67,18 +69,14 @@ def _read_text(p: Path) -> str:
                                 "text") from None
 
 
-def _pfm_header(p: Path, data: bytes) -> tuple[tuple[int, ...], float, int]:
-    """The shape, scale and the body's offset of the PFM file ``p`` whose bytes (or first bytes) are ``data``."""
-    pos = 0
+def _pfm_header(p: Path, f: BinaryIO) -> tuple[tuple[int, ...], float, int]:
+    """The shape, the scale and the body's offset of the PFM file ``p``, from its header lines read off ``f``."""
     header: list[str] = []
-    line_no = 0
-    while len(header) < 4 and pos < len(data):
-        end = data.find(b"\n", pos)
-        if end < 0:
-            end = len(data)
+    line_no = pos = 0
+    while len(header) < 4 and (line := f.readline()):
         line_no += 1
-        text = data[pos:end].decode("ascii", errors="replace").strip()
-        pos = end + 1
+        pos += len(line)
+        text = line.decode("ascii", errors="replace").strip()
         if text.startswith("#"):
             continue
         header.extend(text.split())
@@ -104,12 +102,13 @@ def read_pfm(path: PathLike) -> np.ndarray:
     """
     p = _require_file(path, "PFM file")
     data = p.read_bytes()
-    shape, scale, pos = _pfm_header(p, data)
+    shape, scale, pos = _pfm_header(p, BytesIO(data))
     count = int(np.prod(shape))
     body = data[pos:]
     if len(body) < 4 * count:
+        channels = shape[2] if len(shape) == 3 else 1
         raise MVSFormatError(p, f"truncated PFM data: {len(body)} bytes, expected {4 * count} for "
-                                f"{shape[1]}x{shape[0]}x{count // (shape[0] * shape[1])} float32")
+                                f"{shape[1]}x{shape[0]}x{channels} float32")
     dtype = "<f4" if scale < 0 else ">f4"
     arr = np.frombuffer(body, dtype=dtype, count=count).astype(np.float32)
     return np.ascontiguousarray(np.flipud(arr.reshape(shape)))
@@ -119,13 +118,8 @@ def read_pfm_shape(path: PathLike) -> tuple[int, ...]:
     """The shape `read_pfm` would return for ``path`` (``(H, W)`` or ``(H, W, 3)``), from its header lines alone,
     with the same errors for a bad header; the body is neither read nor checked."""
     p = _require_file(path, "PFM file")
-    lines, tokens = [], 0
     with p.open("rb") as f:
-        while tokens < 4 and (line := f.readline()):
-            lines.append(line)
-            text = line.decode("ascii", errors="replace").strip()
-            tokens += 0 if text.startswith("#") else len(text.split())
-    return _pfm_header(p, b"".join(lines))[0]
+        return _pfm_header(p, f)[0]
 
 
 def write_pfm(path: PathLike, image: np.ndarray) -> None:
