@@ -1,5 +1,6 @@
 """Does meta-auxiliary training earn its place? Models meta-trained for exactly the test-time recipe, each scored
-against the supervised model adapting with the same recipe. Writes docs/records/meta_study.md.
+against the supervised model adapting with the same recipe. Writes docs/records/meta_study.md (its figure:
+docs/records/img/meta_study.png).
 
     python benchmarks/meta_study.py [--work /tmp/mvstta_meta_study] [--candidates NAME ...] [--train-only]
         [--page-only]
@@ -225,6 +226,44 @@ def training_table(work: Path, trained: list[str], window: int = 100) -> list[st
     return [*lines, ""] if trained else []
 
 
+def plot(work: Path, scored: dict, trained: list[str], path: Path, window: int = 50) -> Path:
+    """The figure of the page: each trained candidate's outer loss over its meta-iterations (a running mean over
+    ``window``; WORK/runs/NAME/log.csv), and every scored model's change of mean rel against the reference on
+    validation and test with its 95 % paired interval."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (curves, changes) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.2, 1]})
+    colours = {m: plt.get_cmap("tab10")(i) for i, m in enumerate(["shipped meta", *trained])}
+    for m in trained:
+        loss = [float(r["primary_loss"]) for r in csv.DictReader((work / "runs" / m / "log.csv").open())]
+        mean = [statistics.fmean(loss[max(0, i - window + 1):i + 1]) for i in range(len(loss))]
+        curves.plot(range(1, len(mean) + 1), mean, color=colours[m], lw=1.2, label=m)
+    curves.set(xlabel="meta-iteration", ylabel=f"outer loss (running mean over {window})", yscale="log",
+               title="training: the outer loss each candidate minimises")
+    curves.legend(fontsize=7, frameon=False)
+    models = [m for m in ["shipped meta", *trained] if ("val7", m) in scored]
+    for split, dx, marker in (("val7", -0.15, "o"), ("test", 0.15, "s")):
+        ref = scored[(split, "supervised")]
+        for i, m in enumerate(models):
+            mean, lo, hi = (100 * v / mean_rel(ref) for v in paired(scored[(split, m)], ref))
+            changes.errorbar([i + dx], [mean], yerr=[[mean - lo], [hi - mean]], fmt=marker, color=colours[m],
+                             ms=5, capsize=3, mfc="white" if split == "test" else colours[m])
+    changes.axhline(0, color="k", lw=0.8)
+    changes.axhline(-100 * SHIP_GAIN, color="k", lw=0.8, ls=":")
+    changes.set_xticks(range(len(models)), models, rotation=30, ha="right", fontsize=7)
+    changes.set(ylabel="mean rel vs the reference (%)", title="validation (filled) and test (open), 95 % interval")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def verdict(scored: dict, names: list[str]) -> tuple[str | None, bool, str]:
     """Rules 4 and 5 over candidates ``names`` (all trained and scored): ``(chosen, ships, one sentence)``."""
     chosen = choose({m: scored[("val7", m)] for m in names}, scored[("val7", "supervised")])
@@ -269,6 +308,12 @@ def write_page(work: Path, scored: dict, seconds: float, command: str) -> Path:
         lines += [row(m, scored[(split, m)], ref) for m in ["shipped meta", *trained] if (split, m) in scored]
         lines.append("")
     lines += ["## Verdict", ""]
+    try:
+        image = plot(work, scored, trained, ROOT / "docs" / "records" / "img" / "meta_study.png")
+        lines += [f"![training curves and changes against the reference](img/{image.name})", "",
+                  "The dotted line: the 5 % gain rule 5 asks for on test.", ""]
+    except ImportError:  # matplotlib: the bench extra
+        print("matplotlib missing (pip install matplotlib): no figure", file=sys.stderr)
     shipping = []
     for title, names in ROUNDS.items():
         missing = [m for m in names if m not in trained]
