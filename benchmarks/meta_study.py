@@ -209,16 +209,22 @@ def row(name: str, results: dict, reference: dict | None) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def training_log(work: Path, name: str) -> list[dict[str, str]]:
+    """The rows of candidate ``name``'s meta-training log, WORK/runs/NAME/log.csv (one per meta-iteration)."""
+    import csv
+
+    with (work / "runs" / name / "log.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
 def training_table(work: Path, trained: list[str], window: int = 100) -> list[str]:
     """Each trained candidate's outer loss (the primary loss after the inner steps, summed over the meta-batch)
     and inner loss before the first step, averaged over its first and last ``window`` meta-iterations
-    (WORK/runs/NAME/log.csv)."""
-    import csv
-
+    (`training_log`)."""
     lines = ["| candidate | outer loss, first / last 100 iterations | photometric loss at theta, first / last 100 |",
              "|---|---|---|"]
     for m in trained:
-        rows = list(csv.DictReader((work / "runs" / m / "log.csv").open()))
+        rows = training_log(work, m)
         first, last = rows[:window], rows[-window:]
         mean = lambda rs, k: statistics.fmean(float(r[k]) for r in rs)  # noqa: E731
         lines.append(f"| `{m}` | {mean(first, 'primary_loss'):.2f} / {mean(last, 'primary_loss'):.2f} | "
@@ -228,10 +234,8 @@ def training_table(work: Path, trained: list[str], window: int = 100) -> list[st
 
 def plot(work: Path, scored: dict, trained: list[str], path: Path, window: int = 50) -> Path:
     """The figure of the page: each trained candidate's outer loss over its meta-iterations (a running mean over
-    ``window``; WORK/runs/NAME/log.csv), and every scored model's change of mean rel against the reference on
+    ``window``; `training_log`), and every scored model's change of mean rel against the reference on
     validation and test with its 95 % paired interval."""
-    import csv
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -240,7 +244,7 @@ def plot(work: Path, scored: dict, trained: list[str], path: Path, window: int =
     fig, (curves, changes) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.2, 1]})
     colours = {m: plt.get_cmap("tab10")(i) for i, m in enumerate(["shipped meta", *trained])}
     for m in trained:
-        loss = [float(r["primary_loss"]) for r in csv.DictReader((work / "runs" / m / "log.csv").open())]
+        loss = [float(r["primary_loss"]) for r in training_log(work, m)]
         mean = [statistics.fmean(loss[max(0, i - window + 1):i + 1]) for i in range(len(loss))]
         curves.plot(range(1, len(mean) + 1), mean, color=colours[m], lw=1.2, label=m)
     curves.set(xlabel="meta-iteration", ylabel=f"outer loss (running mean over {window})", yscale="log",
