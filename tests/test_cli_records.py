@@ -34,7 +34,7 @@ def test_an_interrupted_eval_resumes_to_the_uninterrupted_result(data, ckpt, tmp
     expected = _summary(clean)
     assert expected["complete"] and len(expected["samples"]) == 4
     assert expected["data"] == {"layout": "FolderDataset", "interval_scale": 1.0, "num_depth": 32, "views": 3,
-                                "photo_views": 0}  # the values used, recorded
+                                "photo_views": 0, "ground_truth": True}  # the values used, recorded
 
     out = tmp_path / "killed"
     real, calls = evaluate_module._sample_or_error, []
@@ -193,4 +193,4 @@ def test_eval_on_the_dtu_test_scans_of_a_training_tree(tmp_path, capsys):  # noq
     assert {s["scene"] for s in res["samples"]} == set(DTU_SPLITS["test"])  # scan2 (training) stays out
     assert {s["ref_view"] for s in res["samples"]} == {0, 5} and len(res["samples"]) == 22 * 2  # two views a scan
     assert res["data"] == {"layout": "DTUTrainDataset", "interval_scale": 1.06, "num_depth": 32, "views": 5,
-                           "photo_views": 2}
+                           "photo_views": 2, "ground_truth": True}

@@ -52,8 +52,9 @@ def test_two_process_meta_training_equals_one_process_and_writes_one_checkpoint(
 
 def test_two_process_eval_merges_into_the_single_process_result(setup):
     ckpt = setup / "base" / "model.pt"
+    # no guard: its decision on a loss change at floating-point noise level can flip with the thread schedule
     args = ["--data", setup / "test", "--checkpoint", ckpt, "--num-depth", "32", "--views", "3", "--photo-views",
-            "1", "--tta-steps", "1", "--tta-lr", "0.01"]
+            "1", "--tta-steps", "1", "--tta-lr", "0.01", "--no-guard"]
     assert run("eval", *args, "--out", setup / "ev1") == 0
     res = torchrun("eval", *args, "--out", setup / "ev2")
     assert res.returncode == 0, res.stderr
@@ -69,7 +70,8 @@ def test_two_process_eval_merges_into_the_single_process_result(setup):
 def test_two_process_per_scene_eval_equals_one_process(setup):
     """--scene-samples deals whole scenes to the ranks: each scene's adaptation is the single process's."""
     args = ["--data", setup / "train", "--checkpoint", setup / "base" / "model.pt", "--num-depth", "32", "--views",
-            "3", "--photo-views", "1", "--tta-steps", "2", "--tta-lr", "0.01", "--scene-samples", "2", "--no-files"]
+            "3", "--photo-views", "1", "--tta-steps", "2", "--tta-lr", "0.01", "--scene-samples", "2", "--no-files",
+            "--no-guard"]  # as above
     assert run("eval", *args, "--out", setup / "sc1") == 0
     res = torchrun("eval", *args, "--out", setup / "sc2")
     assert res.returncode == 0, res.stderr

@@ -13,7 +13,7 @@ LAYERS = [
     {"_checks", "_nested", "_progress", "_checkpoint", "config", "_onednn_conv3d"},
     {"geometry"},
     {"data", "metrics"},
-    {"fusion"},
+    {"fusion", "colmap"},
     {"losses"},
     {"adapters"},
     {"_functional"},

@@ -1,4 +1,4 @@
-"""The ``mvstta`` command line: synth, train, meta-train, eval, fuse, tune, demo."""
+"""The ``mvstta`` command line: synth, train, meta-train, eval, fuse, tune, colmap, demo."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from ._dist import process_group
 
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
+    from .colmap import add_colmap_parser
     from .demo import add_demo_parser
     from .evaluate import add_eval_parser
     from .fuse import add_fuse_parser
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parser(sub)
     add_fuse_parser(sub)
     add_tune_parser(sub)
+    add_colmap_parser(sub)
     for command in sub.choices.values():
         command.formatter_class = _WithDefaults
     return p

@@ -131,10 +131,11 @@ def ground_truth(batch: dict) -> tuple[Tensor, Tensor]:
     return depth, mask
 
 
-def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_views: int | None = None,
+def dataset(args: argparse.Namespace, backbone: str, *, need_gt: str | None, extra_views: int | None = None,
             views: int | None = None):
     """The dataset of ``args.data`` in the backbone's camera layout (``views``/``extra_views``: in place of
-    ``--views``/``--photo-views``); errors as CLIError."""
+    ``--views``/``--photo-views``); errors as CLIError. ``need_gt``: why the command needs ground-truth depth
+    (refused, saying so, where the dataset has none), or ``None``."""
     root = Path(args.data)
     if not root.exists():
         raise CLIError(f"dataset folder not found: {root}")
@@ -154,7 +155,8 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: bool, extra_vie
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(option_names(str(e))) from None
     if need_gt and not ds.has_ground_truth:
-        raise CLIError(f"{root}: this command needs ground-truth depth, and the dataset has none")
+        raise CLIError(f"{root}: {need_gt}, and the dataset has none ({type(ds).__name__} expects it in "
+                       f"{ds.ground_truth_files}); mvstta eval predicts depth without it")
     check_memory(ds, root)
     return ds
 

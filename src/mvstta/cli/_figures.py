@@ -12,7 +12,7 @@ import numpy as np
 
 #: pixels without ground truth, and the background of rendered clouds
 NO_DATA = "#b8b8b8"
-DEPTH_MAP, ERROR_MAP = "turbo", "inferno"
+DEPTH_MAP, ERROR_MAP, CONFIDENCE_MAP = "turbo", "inferno", "viridis"
 
 
 def figure(rows: int, columns: int, panel: tuple[float, float]):
@@ -62,9 +62,10 @@ def relative_error(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.nd
         return np.where(valid & (gt > 0), 100.0 * np.abs(pred - gt) / gt, np.nan)
 
 
-def error_panel(ax, percent: np.ndarray, top: float, title: str):
-    """Errors in percent ``(H, W)`` from 0 to ``top`` (and above); NaN pixels grey. Returns the image."""
-    im = ax.imshow(np.ma.masked_invalid(percent), cmap=_cmap(ERROR_MAP), vmin=0.0, vmax=top,
+def error_panel(ax, percent: np.ndarray, top: float, title: str, cmap: str = ERROR_MAP):
+    """Errors in percent ``(H, W)`` (or any values from 0) from 0 to ``top`` (and above); NaN pixels grey. Returns
+    the image."""
+    im = ax.imshow(np.ma.masked_invalid(percent), cmap=_cmap(cmap), vmin=0.0, vmax=top,
                    interpolation="nearest")
     ax.set_title(title, fontsize=10)
     return im

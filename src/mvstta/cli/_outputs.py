@@ -75,9 +75,11 @@ def write_sample(out: Path, row: dict, pred: dict, batch: dict, backbone: str, p
     ``OUT/<scene>/vis``; returns whether a confidence was written."""
     view = view_output(pred, batch, backbone, int(row["ref_view"]))
     write_view(out / row["scene"], view)
-    if pictures:
+    if pictures and "depth" in batch:
         gt, mask = ground_truth(batch)
         _write_pictures(out, row, view, gt[0].float().cpu().numpy(), (mask[0] > 0.5).cpu().numpy())
+    elif pictures:
+        _write_pictures_without_gt(out, row, view)
     return view.confidence is not None
 
 
@@ -120,4 +122,25 @@ def _write_pictures(out: Path, row: dict, view: ViewOutput, gt: np.ndarray, vali
     metrics = (f": rel {row['rel']:.2f} %, tau 1.03 {row['tau_1.03']:.1f} %" if row.get("rel") == row.get("rel")
                else ": no ground truth")
     fig.suptitle(f"{row['scene']} view {row['ref_view']}{metrics}", fontsize=11)
+    return fig_.save(fig, out / row["scene"] / VIS / f"{row['ref_view']:08d}.png")
+
+
+def _write_pictures_without_gt(out: Path, row: dict, view: ViewOutput) -> Path:
+    """``OUT/<scene>/vis/<view>.png`` for a sample without ground truth: the reference image, the depth (between
+    its own 2nd and 98th percentiles, in the cam files' units) and, where the model gives one, the confidence."""
+    from . import _figures as fig_
+
+    depth = view.depth
+    finite = depth[np.isfinite(depth) & (depth > 0)]
+    lo, hi = (float(np.percentile(finite, 2)), float(np.percentile(finite, 98))) if finite.size else (0.0, 1.0)
+    h, w = depth.shape
+    panels = 2 if view.confidence is None else 3
+    fig, axes = fig_.figure(1, panels, (3.2, 3.2 * h / w + 0.4))
+    fig_.image_panel(axes[0][0], view.image, f"reference image (view {row['ref_view']})")
+    im = fig_.depth_panel(axes[0][1], depth, lo, hi if hi > lo else lo + 1.0, "depth")
+    fig_.colour_bar(fig, im, axes[0][1], "depth (cam-file units)")
+    if view.confidence is not None:
+        conf = fig_.error_panel(axes[0][2], view.confidence, 1.0, "confidence", cmap=fig_.CONFIDENCE_MAP)
+        fig_.colour_bar(fig, conf, axes[0][2], "confidence (0 to 1)")
+    fig.suptitle(f"{row['scene']} view {row['ref_view']}: no ground truth", fontsize=11)
     return fig_.save(fig, out / row["scene"] / VIS / f"{row['ref_view']:08d}.png")

@@ -50,13 +50,16 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         raise CLIError(_in_option_words(str(e), given)) from None
 
 
-def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str]):
+def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str],
+                need_gt: str | None = None):
     """The dataset with the views ``config`` asks for, and the config. Loss-only views (``photo_views``) that no
     option set and the scenes' ``pair.txt`` lack are lowered to the views every entry lists (they serve only the
-    loss), said once; ``--photo-views`` given is kept, and too many is an error."""
+    loss), said once; ``--photo-views`` given is kept, and too many is an error. ``need_gt``: the command that
+    needs ground truth (`dataset`), or ``None``."""
     if config.photo_views == 0 or sources.get("photo_views") in ("option", "given"):
-        return dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views), config
-    ds = dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=0)
+        return dataset(args, backbone, need_gt=need_gt, views=config.model_views,
+                       extra_views=config.photo_views), config
+    ds = dataset(args, backbone, need_gt=need_gt, views=config.model_views, extra_views=0)
     listed = min(len(src) for scene in ds.scenes for src in ds.pairs(scene).values())
     have = listed - (config.model_views - 1)
     if have < config.photo_views:
@@ -68,7 +71,7 @@ def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sour
         sources["photo_views"] = "the scenes' views"
     if config.photo_views == 0:
         return ds, config
-    return dataset(args, backbone, need_gt=True, views=config.model_views, extra_views=config.photo_views), config
+    return dataset(args, backbone, need_gt=need_gt, views=config.model_views, extra_views=config.photo_views), config
 
 
 def _in_option_words(message: str, given: dict) -> str:

@@ -17,6 +17,7 @@ import torch
 from .._checkpoint import ForeignCheckpoint, weights_hash
 from .._progress import Progress
 from ..config import TTAConfig
+from ..data.outputs import DEPTH
 from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
 from ..models.registry import get_backbone, load_checkpoint
@@ -40,6 +41,7 @@ from ._common import (
 )
 from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, check_writable
+from ._requires import require
 from ._settings import dataset_for, describe_settings, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
@@ -111,18 +113,21 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_eval)
 
 
-def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None) -> dict:
+def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | None = None,
+             need_gt: str | None = None) -> dict:
     """Run the evaluation described by ``args`` (the ``eval`` options); returns the metrics dict. ``config``: the
     adaptation to run in place of the one the options and the checkpoint give (``mvstta tune``'s candidates).
-    The output folder is locked for the run (`OutputLock`, rank 0 under torchrun)."""
+    Scenes without ground truth are predicted and written, without metrics, unless ``need_gt`` says why the
+    caller needs them (then they are refused before any work). The output folder is locked for the run
+    (`OutputLock`, rank 0 under torchrun)."""
     if _dist.is_main():
         check_writable(Path(args.out))
         with OutputLock(Path(args.out)):
-            return _evaluate(args, quiet, config)
-    return _evaluate(args, quiet, config)
+            return _evaluate(args, quiet, config, need_gt)
+    return _evaluate(args, quiet, config, need_gt)
 
 
-def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -> dict:
+def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, need_gt: str | None) -> dict:
     device = device_of(args.device)
     out = Path(args.out)
     main = _dist.is_main()  # under torchrun, rank 0 writes the record and the summaries
@@ -135,7 +140,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
         config, sources = tta_settings(args, ckpt, layout)
     else:
         sources = dict.fromkeys(config.to_dict(), "given")
-    ds, config = dataset_for(args, backbone, config, sources)
+    ds, config = dataset_for(args, backbone, config, sources, need_gt)
     torch.manual_seed(args.seed)
     tta = None
     if config.steps > 0:
@@ -186,7 +191,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
             finished += 1
             if "error" in row and not quiet:
                 sys.stderr.write(f"mvstta: sample {row['scene']} view {row['ref_view']} skipped: {row['error']}\n")
-            bar.update(finished, rel=row.get("rel", math.nan))
+            bar.update(finished, **({"rel": row.get("rel", math.nan)} if ds.has_ground_truth else {}))
         if failures:  # every rank stops after the same round, whose finished samples are recorded
             raise CLIError("; ".join(failures) + "; the samples finished before it are recorded in "
                            f"{out / 'samples.jsonl'}: --resume continues", quiet=not main)
@@ -198,12 +203,15 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
     samples = [r for r in rows if "error" not in r]
     errors = [r for r in rows if "error" in r]
     valid = [s for s in samples if s["rel"] == s["rel"]]
-    if not valid:
-        raise CLIError(f"no sample of {args.data} has valid ground truth" if not errors else
-                       f"every sample failed; the first: {errors[0]['scene']} view {errors[0]['ref_view']}: "
+    if not samples:
+        raise CLIError(f"every sample failed; the first: {errors[0]['scene']} view {errors[0]['ref_view']}: "
                        f"{errors[0]['error']}")
-    summary = {k: statistics.fmean(s[k] for s in valid) for k in ("rel", "tau_1.03", "tau_1.10")}
+    if not valid and ds.has_ground_truth:
+        raise CLIError(f"no sample of {args.data} has valid ground truth (a ground-truth pixel > 0 inside the "
+                       "depth range)")
+    summary = {k: statistics.fmean(s[k] for s in valid) for k in METRICS} if valid else {}
     summary["seconds_per_sample"] = statistics.fmean(s["seconds"] for s in samples)
+    summary["predicted"] = len(samples)
     summary["samples"] = len(valid)
     summary["failed"] = len(errors)
     summary["without_ground_truth"] = len(samples) - len(valid)
@@ -218,7 +226,8 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
     result = {"summary": summary, "samples": samples, "errors": errors, "complete": True,
               "config": {k: v for k, v in vars(args).items() if k != "func"},
               "data": {"layout": type(ds).__name__, "interval_scale": ds.interval_scale, "num_depth": ds.num_depth,
-                       "views": config.model_views, "photo_views": config.photo_views},
+                       "views": config.model_views, "photo_views": config.photo_views,
+                       "ground_truth": ds.has_ground_truth},
               "tta": {"settings": config.to_dict(), "sources": sources}}
     buf = io.StringIO()
     fields = list(dict.fromkeys(k for s in samples for k in s))
@@ -228,6 +237,10 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None) -
     write_text_atomic(out / "metrics.csv", buf.getvalue())
     write_json(out / "metrics.json", result)  # last: its presence means a finished run
     return result
+
+
+#: the depth metrics of a sample (`depth_metrics`), averaged in the summary
+METRICS = ("rel", "tau_1.03", "tau_1.10")
 
 
 def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:
@@ -297,9 +310,10 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         seconds = time.perf_counter() - t0
-        gt, mask = ground_truth(batch)
-        depth = pred["depth"].detach()
-        m = {k: float(v[0]) for k, v in depth_metrics(depth, gt, mask).items()}
+        m = dict.fromkeys(METRICS, math.nan)  # without ground truth: no metrics (NaN, as a sample without valid gt)
+        if "depth" in batch:
+            gt, mask = ground_truth(batch)
+            m = {k: float(v[0]) for k, v in depth_metrics(pred["depth"].detach(), gt, mask).items()}
     except (ValueError, OSError, RuntimeError) as e:  # MVSFormatError is a ValueError
         reraise(e)
         return {"scene": scene, "ref_view": int(ref), "error": f"{type(e).__name__}: {e}"}
@@ -318,16 +332,24 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
 def run_eval(args: argparse.Namespace) -> int:
     if args.fuse and args.no_files:
         raise CLIError("--fuse fuses the depth maps eval writes: drop --no-files")
+    if args.fuse:
+        require("mvstta eval --fuse", "fusion")
     options = fusion_options(args) if args.fuse else None
     res = evaluate(args)
     if not res:  # not rank 0 under torchrun
         return 0
     s = res["summary"]
-    print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
-    print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}{s['seconds_per_sample']:10.3f}")
-    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    if res["data"]["ground_truth"]:
+        print(f"{'samples':>8s}{'rel':>9s}{'tau_1.03':>10s}{'tau_1.10':>10s}{'s/sample':>10s}")
+        print(f"{s['samples']:8d}{s['rel']:9.3f}{s['tau_1.03']:10.2f}{s['tau_1.10']:10.2f}"
+              f"{s['seconds_per_sample']:10.3f}")
+    else:
+        print(f"{s['predicted']} samples predicted in {s['seconds_per_sample']:.3f} s each; {args.data} has no "
+              "ground-truth depth, so no depth metrics")
+    print(f"wrote {Path(args.out) / 'metrics.json'}" + ("" if args.no_files else
+                                                        f" and the depth maps in {Path(args.out)}/<scene>/{DEPTH}"))
     blind = [r for r in res["samples"] if r["rel"] != r["rel"]]
-    if blind:
+    if blind and res["data"]["ground_truth"]:
         warnings.warn(f"{len(blind)} sample(s) have no valid ground-truth pixel and are left out of the summary "
                       f"(the first: {blind[0]['scene']} view {blind[0]['ref_view']})", stacklevel=2)
     if options is not None:

@@ -9,9 +9,10 @@ import warnings
 from pathlib import Path
 
 from .._progress import Progress
-from ..data.outputs import DEPTH, PAIR
+from ..data.outputs import DEPTH, GT, PAIR
 from ..fusion import FusionOptions, fuse_scene, ground_truth_cloud, ply_name, warn_if_empty, write_ply
 from ._common import CLIError, write_json
+from ._requires import require
 
 #: metric distances, as shares of the scene's median ground-truth depth, where not given
 F_THRESHOLD_SHARE, MAX_DIST_SHARE = 0.01, 0.1
@@ -90,6 +91,7 @@ def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, sc
     folders = scene_folders(out, scenes)
     results = {}
     for folder in folders:
+        _warn_if_too_few_sources(folder, options)
         cloud = fuse_scene(folder, options, progress=_progress(f"fuse {folder.name}", enabled=not quiet))
         row = {"points": len(cloud.points), "views": len(cloud.views), "seconds": cloud.seconds,
                "seconds_per_view": cloud.seconds / max(len(cloud.views), 1), "per_view": cloud.views}
@@ -108,12 +110,26 @@ def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, sc
                      f"{m['fscore']:.1f} % at {m['threshold']:.4g}" if m else ""))
     summary = {}
     scored = [r["metrics"] for r in results.values() if "metrics" in r]
+    if not scored and not quiet:
+        print(f"no scene of {out} has ground truth ({GT}/): the clouds are not scored")
     if scored:
         summary = {k: statistics.fmean(m[k] for m in scored) for k in ("accuracy", "completeness", "overall",
                                                                        "precision", "recall", "fscore")}
     result = {"options": options.to_dict(), "scenes": results, "summary": summary}
     write_json(out / RESULT, result)
     return result
+
+
+def _warn_if_too_few_sources(folder: Path, options: FusionOptions) -> None:
+    """Warn before fusing when the standard filter asks for more agreeing views than ``pair.txt`` lists for any
+    reference view (no pixel could pass)."""
+    from ..data.outputs import read_scene_pairs
+
+    most = max((len(src) for src in read_scene_pairs(folder).values()), default=0)
+    if options.method == "standard" and most < options.min_views:
+        warnings.warn(f"{folder / PAIR}: each view has at most {most} source view(s), fewer than the "
+                      f"{options.min_views} agreeing ones --min-views asks for, so no pixel can pass; give "
+                      f"--min-views {max(most, 1)} or fewer (or evaluate more views per scene)", stacklevel=3)
 
 
 def draw_cloud(folder: Path, cloud, gt, metrics: dict | None) -> Path:
@@ -178,6 +194,7 @@ def run_fuse(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.is_dir():
         raise CLIError(f"eval output folder not found: {out}")
+    require("mvstta fuse", "fusion")
     options = fusion_options(args)
     print(f"fusion: {options.describe()}")
     fuse_outputs(out, options, args, args.scenes)

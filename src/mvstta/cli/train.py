@@ -188,7 +188,7 @@ def _train(args: argparse.Namespace) -> int:
               "num_depth": args.num_depth, "interval_scale": args.interval_scale,
               "image_size": list(args.image_size) if args.image_size else None, "scenes": args.scenes,
               "split": args.split, "seed": args.seed, "save_every": args.save_every}
-    ds = dataset(args, backbone, need_gt=True, extra_views=0)
+    ds = dataset(args, backbone, need_gt="mvstta train learns from ground-truth depth", extra_views=0)
     config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)
     model = build_model(backbone).to(device).train()
@@ -255,7 +255,7 @@ def _meta(args: argparse.Namespace) -> int:
               "views": args.views, "photo_views": args.photo_views, "num_depth": args.num_depth,
               "interval_scale": args.interval_scale, "image_size": list(args.image_size) if args.image_size else None,
               "scenes": args.scenes, "split": args.split, "seed": args.seed, "save_every": args.save_every}
-    ds = dataset(args, backbone, need_gt=True)
+    ds = dataset(args, backbone, need_gt="mvstta meta-train learns from ground-truth depth")
     config["interval_scale"] = ds.interval_scale  # the value used (the layout's default unless given)
     torch.manual_seed(args.seed)
     model = init_model.to(device)

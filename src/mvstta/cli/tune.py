@@ -31,6 +31,7 @@ from ._common import (
     add_common,
     add_data_options,
     data_layout,
+    dataset,
     device_of,
     positive_int,
     write_json,
@@ -48,6 +49,8 @@ CANDIDATES: dict[str, dict] = {
     "half-resolution steps": {"adapt_scale": 0.5},
 }
 PLAIN, STORED = "plain", "stored"
+#: why tune refuses scenes without ground truth: it chooses by the depth error against it
+NEEDS_GT = "mvstta tune chooses the recipe by the depth error against ground-truth depth"
 #: the most seconds per sample a chosen candidate may take, in units of plain inference's
 MAX_COST = 2.0
 
@@ -180,6 +183,7 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
     model, ckpt = _load(args, device_of(args.device))
     layout = data_layout(Path(args.data)) if Path(args.data).exists() else "folder"
     base, _ = tta_settings(args, ckpt, layout)
+    dataset(args, ckpt["backbone"], need_gt=NEEDS_GT, views=base.model_views, extra_views=0)  # before any pass
     stored = None if ckpt.get("tta") is None else base
     configs = candidates(stored, base)
     results = {}
@@ -189,7 +193,7 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
         run = argparse.Namespace(**{**vars(args), "out": str(folder), "no_files": True, "func": None,
                                     "resume": args.resume and folder.exists()})
         with contextlib.redirect_stdout(sys.stderr):  # each pass's settings and progress; the table on stdout
-            results[name] = evaluate(run, config=config)
+            results[name] = evaluate(run, config=config, need_gt=NEEDS_GT)
     rows = score(results, args.max_cost, args.every_scene)
     chosen = choose(rows)
     recipe = configs[chosen]

@@ -213,6 +213,11 @@ class MVSDataset(Dataset):
         """Whether the items hold ground-truth ``depth`` and ``mask`` (known without reading an item)."""
         return self._has_depth
 
+    @property
+    def ground_truth_files(self) -> str:
+        """Where the layout keeps ground-truth depth, for messages (``"root/{scene}/depths/{vid:08d}.pfm"``)."""
+        return f"{self.root}/{self._files.depth}" if self._files.depth else "no file (the layout has none)"
+
     def image_shape(self, index: int) -> tuple[int, int] | None:
         """``(H, W)`` of item ``index``'s reference image as stored, read from its header (the pixels are not
         decoded); ``None`` where the header cannot be read."""
