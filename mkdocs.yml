@@ -45,6 +45,7 @@ nav:
       - Data: data.md
       - Procedural scenes: synthetic.md
       - Point clouds: fusion.md
+      - Your own scene: photos.md
       - Many processes: distributed.md
       - Reliability: reliability.md
       - What we write ourselves: dependencies.md

@@ -52,6 +52,14 @@ def test_eval_on_a_converted_model_matches_eval_on_the_scene_laid_out_by_hand(sc
         a = read_pfm(tmp_path / "ev_own" / "s" / "depth_est" / f"{v:08d}.pfm")
         b = read_pfm(tmp_path / "ev_hand" / "s" / "depth_est" / f"{v:08d}.pfm")
         np.testing.assert_allclose(a, b, rtol=1e-4)
+    # and back into COLMAP: a dense workspace per scene, fused by COLMAP's own fusion
+    capsys.readouterr()
+    assert run("colmap", "--export", tmp_path / "ev_own", "--out", tmp_path / "dense", "--fuse") == 0
+    assert "COLMAP's fusion: " in capsys.readouterr().out and (tmp_path / "dense" / "s" / "fused.ply").is_file()
+    assert sorted(p.name for p in (tmp_path / "dense" / "s" / "stereo" / "depth_maps").iterdir()) == [
+        f"{v:08d}.jpg.geometric.bin" for v in range(5)]
+    assert run("colmap", "--export", tmp_path / "ev_own", "--out", tmp_path / "dense") == 2
+    assert "exist(s); give --overwrite" in capsys.readouterr().err
 
 
 def _rotation_angle(R):
@@ -160,6 +168,8 @@ def test_photos_that_do_not_register_are_refused_in_one_line(tmp_path, capsys):
      "--camera-params: camera model PINHOLE takes 4 parameters (fx, fy, cx, cy), got 3"),
     (["--photos", "{tmp}", "--camera-model", "NOPE"], "--camera-model: unknown COLMAP camera model 'NOPE'"),
     (["--photos", "{tmp}", "--depth-range", "5", "1"], "--depth-range must be (low, high) with 0 < low < high"),
+    (["--photos", "{tmp}", "--images", "{tmp}", "--fuse"], "--fuse, --images do(es) nothing with --photos"),
+    (["--export", "{tmp}", "--num-depth", "48"], "--num-depth do(es) nothing with --export"),
 ])
 def test_the_commands_refusals_are_one_line(tmp_path, capsys, argv, message):
     (tmp_path / "empty").mkdir()

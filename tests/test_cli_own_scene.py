@@ -105,3 +105,24 @@ def test_fusion_warns_when_no_view_has_the_sources_min_views_asks_for(own, ckpt,
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", "fusion of scene", UserWarning)  # the empty cloud's own warning
             assert run("fuse", out) == 0
+
+
+def test_the_quick_starts_own_scene_walkthrough_runs_as_written(tmp_path, monkeypatch):
+    """docs/quickstart.md's "Your own scene" commands, as written (the install line aside), in a fresh folder."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from mvstta.cli import main
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "quickstart.md").read_text()
+    block = re.search(r"## Your own scene\n.*?```bash\n(.*?)```", text, flags=re.S).group(1)
+    commands = [shlex.split(line, comments=True) for line in block.splitlines() if line.startswith("mvstta ")]
+    assert [c[1] for c in commands] == ["synth", "colmap", "eval", "eval"]
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # fusion's notes on a small scene are not what is tested
+        for argv in commands:
+            assert main(argv[1:]) == 0, argv
+    for out in ("MINE_PLAIN", "MINE_TTA"):
+        assert (tmp_path / out / "mine.ply").is_file() and (tmp_path / out / "mine" / "vis" / "cloud.png").is_file()

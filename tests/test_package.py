@@ -47,12 +47,12 @@ def test_wheel_installs_and_imports_outside_the_checkout(tmp_path):
     assert path.startswith(str(site)) and steps == "1"  # one step taken or, by the guard, skipped
 
 
-def test_importing_the_library_and_its_command_line_loads_no_plotting_or_fusion_library():
+def test_importing_the_library_and_its_command_line_loads_no_plotting_fusion_or_colmap_library():
     import subprocess
     import sys
 
     code = ("import sys, mvstta, mvstta.cli; mvstta.cli.build_parser(); "
-            "print(sorted(m for m in ('matplotlib', 'scipy', 'plyfile') if m in sys.modules))")
+            "print(sorted(m for m in ('matplotlib', 'scipy', 'plyfile', 'pycolmap') if m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "[]"

@@ -325,6 +325,12 @@ def test_mixed_ground_truth_warns_and_drops_it(tmp_path):
     assert "depth" not in ds[0] and "depth" not in ds[3]
 
 
+def test_hidden_folders_are_not_scenes(tmp_path):
+    """A work folder a conversion left (``.scene.partial``, holding images) is not read as a scene."""
+    make_folder(tmp_path, scenes=("a", ".a.partial"), n=3)
+    assert FolderDataset(tmp_path, num_views=2, divisible_by=8).scenes == ["a"]
+
+
 # ----------------------------------------------------------------------------------------------- DTU
 def test_dtu_train_cameras_depth_mask_and_lights(tmp_path):
     truth = make_dtu_train(tmp_path)

@@ -25,6 +25,10 @@ def add_colmap_parser(sub: argparse._SubParsersAction) -> None:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--model", help="a COLMAP sparse model folder (cameras, images, points3D; .bin or .txt)")
     source.add_argument("--photos", help="a folder of photos (jpg, png, tif): structure from motion first")
+    source.add_argument("--export", metavar="EVAL",
+                        help="the other way: eval's output folder EVAL as one COLMAP dense workspace per scene in "
+                             "OUT/SCENE (images, sparse, stereo/depth_maps and normal_maps, fusion.cfg), for COLMAP's "
+                             "own fusion (colmap stereo_fusion --workspace_path OUT/SCENE --input_type geometric)")
     p.add_argument("--images", help="with --model: the folder its image names are relative to")
     p.add_argument("--out", required=True, help="the dataset folder to write the scene into (eval's --data)")
     p.add_argument("--scene", help="the scene's name (default: the name of the image folder, or of its parent where "
@@ -48,6 +52,13 @@ def add_colmap_parser(sub: argparse._SubParsersAction) -> None:
                                            "kept fixed (default: estimated)")
     g.add_argument("--camera-per-photo", action="store_true",
                    help="estimate one camera per photo (several devices or zooms) instead of one for all")
+    g = p.add_argument_group("into COLMAP (--export)")
+    g.add_argument("--scenes", nargs="+", help="the scenes of EVAL to export (default: every scene folder)")
+    g.add_argument("--min-confidence", type=float, default=0.0,
+                   help="pixels of confidence at most this get no depth in the workspace (0: every pixel)")
+    g.add_argument("--fuse", action="store_true",
+                   help="then fuse each workspace with COLMAP's fusion (pycolmap.stereo_fusion) into "
+                        "OUT/SCENE/fused.ply")
     p.add_argument("--overwrite", action="store_true", help="replace OUT/SCENE (and start structure from motion "
                                                             "anew)")
     add_common(p)
@@ -58,10 +69,11 @@ def run_colmap(args: argparse.Namespace) -> int:
     require("mvstta colmap", "colmap")
     from ..colmap import ConversionOptions, SfMOptions, convert_model, reconstruct
 
+    _check_mode(args)
+    if args.export:
+        return _export(args)
     if args.model and not args.images:
         raise CLIError("--model needs --images, the folder its image names are relative to")
-    if args.photos and args.images:
-        raise CLIError("--images goes with --model; with --photos the photos are the images")
     images = Path(args.images or args.photos)
     scene = args.scene or (images.resolve().parent.name if images.name == "images" else images.resolve().name)
     out = Path(args.out)
@@ -103,10 +115,66 @@ def run_colmap(args: argparse.Namespace) -> int:
         if missing:
             log(f"{len(missing)} of {len(missing) + len(views)} photos did not register and are left out: "
                 + ", ".join(missing[:10]) + (", ..." if len(missing) > 10 else ""))
+    if len(views) < 3:
+        log(f"only {len(views)} views: eval's default of 3 views per sample needs 3; give eval --views {len(views)}")
     ranges = [v["depth_range"] for v in views]
     print(f"wrote {scene_dir}: {len(views)} views, depth {min(r[0] for r in ranges):.4g} to "
           f"{max(r[1] for r in ranges):.4g} ({sum(v['range_from'] == 'points' for v in views)} views' ranges from "
           f"their sparse points); next: mvstta eval --data {out} --checkpoint CKPT --out EVAL --fuse")
+    return 0
+
+
+#: the options of one way in (or out), with their defaults: given with another, they would do nothing
+_MODE_OPTIONS = {
+    "photos": {"matcher": "auto", "vocab_tree": None, "camera_model": "SIMPLE_RADIAL", "camera_params": None,
+               "camera_per_photo": False},
+    "model": {"images": None},
+    "export": {"scenes": None, "min_confidence": 0.0, "fuse": False},
+}
+_CONVERSION_OPTIONS = {"scene": None, "num_depth": 192, "depth_range": None, "views_per_ref": 10,
+                       "no_undistort": False}
+
+
+def _check_mode(args: argparse.Namespace) -> None:
+    """Refuse options that do nothing with the way chosen (--photos, --model or --export), naming them."""
+    mode = next(m for m in ("photos", "model", "export") if getattr(args, m))
+    idle = {k: v for m, opts in _MODE_OPTIONS.items() if m != mode for k, v in opts.items()}
+    if mode == "export":
+        idle.update(_CONVERSION_OPTIONS)
+    given = sorted("--" + k.replace("_", "-") for k, default in idle.items() if getattr(args, k) != default)
+    if given:
+        raise CLIError(f"{', '.join(given)} do(es) nothing with --{mode}")
+
+
+def _export(args: argparse.Namespace) -> int:
+    """``--export``: each scene folder of eval's output as a COLMAP dense workspace, and with ``--fuse`` COLMAP's
+    fusion of it."""
+    from ..colmap import export_workspace
+    from .fuse import scene_folders
+
+    evaluated, out = Path(args.export), Path(args.out)
+    if not evaluated.is_dir():
+        raise CLIError(f"--export {evaluated}: eval output folder not found")
+    if not args.min_confidence >= 0:
+        raise CLIError(f"--min-confidence must be >= 0, got {args.min_confidence}")
+    folders = scene_folders(evaluated, args.scenes)
+    busy = [str(out / f.name) for f in folders if (out / f.name).exists()] if not args.overwrite else []
+    if busy:
+        raise CLIError(f"{', '.join(busy)} exist(s); give --overwrite to replace, or another --out")
+    _quiet_colmap(args.debug)
+    for folder in folders:
+        try:
+            record = export_workspace(folder, out / folder.name, args.min_confidence, overwrite=args.overwrite)
+        except (ValueError, FileNotFoundError) as e:
+            raise CLIError(str(e)) from None
+        line = f"wrote {out / folder.name}: {record['views']} views"
+        if args.fuse:
+            import pycolmap
+
+            fused = pycolmap.stereo_fusion(str(out / folder.name / "fused.ply"), str(out / folder.name),
+                                           input_type="geometric", output_type="ply")
+            line += f"; COLMAP's fusion: {fused.num_points3D()} points in {out / folder.name / 'fused.ply'}"
+        print(line)
     return 0
 
 

@@ -3,6 +3,7 @@ maps back into a COLMAP dense workspace. Needs pycolmap (``pip install "mvstta[c
 model is read or written."""
 
 from .convert import ConversionOptions, convert_model
+from .export import export_workspace, normals_from_depth, read_colmap_array, write_colmap_array
 from .model import PINHOLE_MODELS, ColmapView, intrinsics, model_views, read_model, sparse_points
 from .selection import DepthRange, depth_range, pair_scores, select_sources
 from .sfm import MATCHERS, SfMOptions, photo_names, reconstruct
@@ -16,12 +17,16 @@ __all__ = [
     "SfMOptions",
     "convert_model",
     "depth_range",
+    "export_workspace",
     "intrinsics",
     "model_views",
+    "normals_from_depth",
     "pair_scores",
     "photo_names",
+    "read_colmap_array",
     "read_model",
     "reconstruct",
     "select_sources",
     "sparse_points",
+    "write_colmap_array",
 ]

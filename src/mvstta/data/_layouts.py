@@ -89,9 +89,11 @@ class FileLayout:
         return root / self.scene_dir.format(scene=self.scene_name(scene))
 
     def discover(self, root: Path) -> list[str]:
-        """The scene names found in ``root``, in natural order of their folders."""
+        """The scene names found in ``root``, in natural order of their folders; hidden folders (``.name``, such as
+        a conversion's work folder) are not scenes."""
         found = sorted_dirs(root, self.scene_dir.format(scene=self.scene_glob))
-        return [self.scene_name(p.name) for p in found if self.scene_marker is None or (p / self.scene_marker).is_dir()]
+        return [self.scene_name(p.name) for p in found if not p.name.startswith(".")
+                and (self.scene_marker is None or (p / self.scene_marker).is_dir())]
 
     def pair_path(self, root: Path, scene: str) -> Path:
         return root / self.pair.format(scene=self.scene_name(scene))
