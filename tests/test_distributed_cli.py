@@ -147,3 +147,9 @@ def test_a_write_that_fails_on_one_rank_stops_every_rank_with_its_message_and_ke
     assert not list(out.glob("*/depth_est/*1.pfm*"))  # no partial file
     assert run(*args, "--resume") == 0
     assert json.loads((out / "metrics.json").read_text())["summary"]["samples"] == 4
+
+
+def test_colmap_refuses_torchrun_in_one_line(tmp_path):
+    res = torchrun("colmap", "--photos", tmp_path, "--out", tmp_path / "out")
+    assert res.returncode != 0 and res.stderr.count("mvstta colmap runs in one process") == 1, res.stderr
+    assert not (tmp_path / "out").exists()

@@ -99,12 +99,15 @@ class SharedRegulariser(nn.Module):
 def test_a_model_without_a_coarsest_regulariser_adapts_everything_and_says_so():
     b = _cascade()
     proj = {k: b["proj_matrices"][k] for k in ("stage1", "stage2")}
-    tta = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2))
+    # guard=False: the guard's decisions at float-noise level can flip with the thread schedule, and its warning is
+    # not what this test is about
+    tta = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), guard=False)
     with pytest.warns(UserWarning, match="adapting all 2 parameter tensors of SharedRegulariser.*no coarsest"):
         tta(b["imgs"], proj, b["depth_values"])
     assert tta.config.params is None and tta.config.photo_stages is None
     assert tta.param_names == ["reg.weight", "reg.bias"]
-    asked = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), params="coarsest-regularizer")
+    asked = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), params="coarsest-regularizer",
+                       guard=False)
     with pytest.warns(UserWarning, match="no coarsest"):  # asked for by name: said as well
         asked(b["imgs"], proj, b["depth_values"])
     assert asked.param_names == ["reg.weight", "reg.bias"]
@@ -225,3 +228,25 @@ def test_a_familys_recipe_sets_the_fields_the_user_did_not_give():
     whole = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), TTAConfig(), adapter=_Recipe())
     whole(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert (whole.config.steps, whole.config.adapt_scale) == (3, 1.0)  # a whole config is taken as it is
+
+
+def test_the_recipe_is_resolved_once_per_model_not_once_per_wrapper(monkeypatch):
+    import mvstta._recipe as recipe
+
+    calls = []
+    real = recipe._find_coarsest_regularizer
+    monkeypatch.setattr(recipe, "_find_coarsest_regularizer", lambda *a: calls.append(1) or real(*a))
+    model, other = TinyMVSNet().eval(), TinyMVSNet().eval()
+    b = _cascade(32, 40)
+    first = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False)
+    first(b["imgs"], b["proj_matrices"], b["depth_values"])
+    second = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, steps=1)  # as tune's candidates
+    second(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert len(calls) == 1 and second.config.params == first.config.params == ["regularizers.0"]
+    TTAWrapper(other, PhotometricConsistencyLoss(top_k=2), guard=False)(b["imgs"], b["proj_matrices"],
+                                                                       b["depth_values"])
+    assert len(calls) == 2  # another model is searched anew
+    small = _cascade(16, 24)  # another input layout of the same model: searched anew too
+    TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False)(small["imgs"], small["proj_matrices"],
+                                                                       small["depth_values"])
+    assert len(calls) == 3

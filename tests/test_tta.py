@@ -2,6 +2,7 @@ import contextlib
 import copy
 import math
 import re
+import warnings
 
 import pytest
 import torch
@@ -363,3 +364,44 @@ def test_steps_zero_runs_in_the_models_own_mode():
     with torch.no_grad():
         own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
     assert torch.equal(out["depth"], own)
+
+
+def _zero_bias_model():
+    """TinyMVSNet whose last regulariser's biases are zero, as a freshly initialised public model's are."""
+    torch.manual_seed(0)
+    model = TinyMVSNet().eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.startswith("regularizers.2.") and name.endswith(".bias"):
+                p.zero_()
+    return model
+
+
+def test_a_step_that_moves_no_parameter_is_not_counted_and_says_why():
+    scene = textured_plane_scene(views=3)
+    model = _zero_bias_model()
+    with torch.no_grad():
+        plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    biases = r"^regularizers\.2\..*\.bias$"
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=biases, max_step=0.006)
+    with pytest.warns(UserWarning, match="moved no adapted parameter.*relative bound max_step"):
+        out = _run(tta, scene)
+    assert out["tta"]["steps"] == 0 and out["tta"]["no_change"] and out["tta"]["skipped"] == 3
+    assert torch.equal(out["depth"], plain)  # nothing moved: the plain prediction, to the bit
+    with warnings.catch_warnings(record=True) as caught:  # warned once per wrapper
+        warnings.simplefilter("always")
+        assert _run(tta, scene)["tta"]["steps"] == 0
+    assert not [w for w in caught if "moved no adapted parameter" in str(w.message)]
+    # without the relative bound the zero biases take steps of lr * g, and the prediction moves
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=biases, guard=False), scene)
+    assert out["tta"]["steps"] == 3 and not out["tta"]["no_change"]
+    assert not torch.equal(out["depth"], plain)
+
+
+def test_steps_below_the_parameters_resolution_are_not_counted():
+    scene = textured_plane_scene(views=3)
+    model = _zero_bias_model()
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-30, params=r"^regularizers\.2\..*\.weight$")
+    with pytest.warns(UserWarning, match="below the floating-point resolution"):
+        out = _run(tta, scene)
+    assert out["tta"]["steps"] == 0 and out["tta"]["no_change"]

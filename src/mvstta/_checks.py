@@ -190,6 +190,17 @@ def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> N
 
 
 #: what `TTAWrapper` warns of, each at most once per wrapper
+#: why adaptation moved nothing (`mvstta._inner_loop.UNMOVED`), in the "no_change" warning's words
+UNMOVED_WHY = {
+    "zero_gradient": "the photometric gradient of every adapted tensor is zero (a freshly initialised model at its "
+                     "initial normalisation statistics has near-zero activations: load trained weights, or "
+                     "calibrate the statistics on the scene)",
+    "zero_norm": "adapted tensors with a gradient have zero norm, and the relative bound max_step * |p| gives a "
+                 "tensor of zero norm no step (the other tensors' steps are below their floating-point resolution); "
+                 "a freshly initialised model's zero biases are such tensors: load trained weights, or give "
+                 "max_step=None for steps of lr * g",
+    "below_resolution": "each step is below the floating-point resolution of its tensor: raise lr (or max_step)",
+}
 ADAPTATION_WARNINGS = {
     "rejected": "test-time adaptation kept {kept} of the {asked} steps asked over {calls} call(s): the guard "
                 "rejected the others and each smaller retry of them (they raised the photometric loss or shrank the "
@@ -203,6 +214,8 @@ ADAPTATION_WARNINGS = {
     "nonfinite": "test-time adaptation met a non-finite photometric loss or gradient (NaN or inf in the model's "
                  "depth, or in the loss) and stopped there; the prediction comes from the last finite iterate "
                  "(out['tta']['nonfinite'] marks the samples). (Warned once per wrapper.)",
+    "no_change": "test-time adaptation moved no adapted parameter, so it took no step (out['tta']['steps'] is 0 and "
+                 "out['tta']['no_change'] marks the samples): {why}. (Warned once per wrapper.)",
     "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
                    "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
                    "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",

@@ -29,19 +29,25 @@ from ._objective import default_photo_loss, objective_cache, photometric_objecti
 from ._task import Task
 from .config import TTAConfig
 
-__all__ = ["NONFINITE", "NO_GRADIENT", "OK", "InnerLoop", "Status", "Steps", "all_finite", "default_photo_loss",
-           "leaves", "photometric_objective"]
+__all__ = ["NONFINITE", "NO_CHANGE", "NO_GRADIENT", "OK", "UNMOVED", "InnerLoop", "Status", "Steps", "all_finite",
+           "default_photo_loss", "leaves", "photometric_objective"]
 
 class Status(str, Enum):
     """How a step (or a run of steps) ended: taken; the loss or a gradient was non-finite; the loss does not depend
-    on the adapted parameters. Only ``OK`` gives new parameters."""
+    on the adapted parameters; the step would move no adapted parameter (not a step: `Steps.unmoved` says why).
+    Only ``OK`` gives new parameters."""
 
     OK = "ok"
     NONFINITE = "nonfinite"
     NO_GRADIENT = "no_gradient"
+    NO_CHANGE = "no_change"
 
 
-OK, NONFINITE, NO_GRADIENT = Status.OK, Status.NONFINITE, Status.NO_GRADIENT
+OK, NONFINITE, NO_GRADIENT, NO_CHANGE = Status.OK, Status.NONFINITE, Status.NO_GRADIENT, Status.NO_CHANGE
+#: why a step moved nothing (`Steps.unmoved`): every adapted tensor's gradient is zero; some tensors with a
+#: gradient have zero norm, which the relative bound ``max_step * |p|`` gives no step (and the others' steps are
+#: below their floating-point resolution); every step is below its tensor's floating-point resolution
+UNMOVED = ("zero_gradient", "zero_norm", "below_resolution")
 
 
 @dataclass
@@ -58,6 +64,8 @@ class Steps:
         scales: the step-size factor of each kept step.
         final: the loss at ``params[-1]`` where the run computed it, else ``None``.
         prediction: the model's output at ``params[-1]`` in its own modes where the run computed it, else ``None``.
+        unmoved: where the run ended because a step would move no adapted parameter (``status`` `NO_CHANGE`),
+            why (one of `UNMOVED`); such a step is not taken and not counted.
     """
 
     params: list[dict[str, Tensor]]
@@ -69,6 +77,7 @@ class Steps:
     scales: list[float] = field(default_factory=list)
     final: float | None = None
     prediction: dict | None = None
+    unmoved: str | None = None
 
     @property
     def taken(self) -> int:
@@ -289,6 +298,9 @@ class InnerLoop:
         for scale in (guard.scales() if guard is not None else (1.0,)):
             cand = self._candidate(params, grads, scale, evaluate=guard is not None or not last,
                                    modes=modes if guard is not None else None, graph=graph)
+            if cand.status == NO_CHANGE:  # not a step (a smaller one would move nothing either)
+                res.status, res.unmoved = NO_CHANGE, self._why_unmoved(params, grads)
+                return None
             kept = harmful = False
             if guard is None:
                 kept = True
@@ -312,6 +324,8 @@ class InnerLoop:
         new = self.update(params, grads, scale)
         if not graph:
             new = {n: t.detach() for n, t in new.items()}
+        if all(torch.equal(new[n], params[n]) for n in params):  # no forward for a step that moves nothing
+            return _Candidate(new, scale, status=NO_CHANGE)
         if not evaluate:
             return _Candidate(new, scale)
         if modes is not None:
@@ -324,6 +338,16 @@ class InnerLoop:
         at = new if graph else leaves(new)
         loss, value, status = self.evaluate(at)
         return _Candidate(new, scale, value=value, status=status, loss=loss, at=at)
+
+    def _why_unmoved(self, params: Mapping[str, Tensor], grads: Sequence[Tensor]) -> str:
+        """Which of `UNMOVED` explains a step from ``params`` along ``grads`` that moves nothing."""
+        with torch.no_grad():
+            moving = [p for p, g in zip(params.values(), grads) if bool(g.abs().max() > 0)]
+            if not moving:
+                return "zero_gradient"
+            if self.max_step is not None and any(bool(p.abs().max() == 0) for p in moving):
+                return "zero_norm"
+        return "below_resolution"
 
     def run_masked(self, start: dict[str, Tensor], steps: int, *, first_order: bool = False
                    ) -> tuple[dict[str, Tensor], list[Tensor], list[Tensor]]:

@@ -2,12 +2,14 @@
 
 `resolve` replaces a config's ``"auto"`` fields by the adapter's `recipe` and the
 structural ``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds: one
-forward pass with a graph and one backward pass, once per wrapper.
+forward pass with a graph and one backward pass, once per model and input layout (kept beside the model, so that
+a second wrapper around it, or `mvstta tune`'s candidates, do not pay it again).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -72,8 +74,34 @@ def coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, 
 
     Found by running the model once through ``adapter`` in adaptation mode (training mode, normalisation layers in
     eval mode) with every parameter replaced by a fresh leaf, so the module is not written to and parameters with
-    ``requires_grad=False`` count too; one backward pass from the coarsest depth.
+    ``requires_grad=False`` count too; one backward pass from the coarsest depth. Once per model and input layout:
+    the answer follows the model's structure, so later calls (another wrapper around the model) return it without
+    running the model.
     """
+    key = _layout(adapter, imgs, proj_matrices, depth_values)
+    found = _FOUND.setdefault(model, {})
+    if key not in found:
+        found[key] = _find_coarsest_regularizer(model, adapter, imgs, proj_matrices, depth_values, kwargs)
+    prefixes, stage = found[key]
+    return list(prefixes), stage
+
+
+#: per model, `coarsest_regularizer`'s answer for each input layout (`_layout`): it follows the model's structure,
+#: not its weights, so it is found once (a model that is garbage collected drops its entry)
+_FOUND: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _layout(adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> tuple:
+    """What `coarsest_regularizer`'s answer can depend on besides the model: the adapter (its class and the stages it
+    scores), the inputs' shapes, dtype and device, and the camera layout's stages."""
+    stages = tuple(stage_keys(proj_matrices)) if isinstance(proj_matrices, Mapping) else ()
+    return (type(adapter), repr(_own_stages(adapter)), tuple(imgs.shape), imgs.dtype, str(imgs.device),
+            tuple(depth_values.shape), stages)
+
+
+def _find_coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
+                               depth_values: Tensor, kwargs: Mapping[str, Any]) -> tuple[list[str], str | None]:
+    """`coarsest_regularizer`'s search, every time."""
     seen: dict[str, set[tuple[int, ...]]] = {}
     names = {m: n for n, m in model.named_modules() if n}
 

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import ADAPTATION_WARNINGS
+from ._checks import ADAPTATION_WARNINGS, UNMOVED_WHY
 from ._functional import (
     adaptation_mode,
     model_lock,
@@ -26,7 +26,7 @@ from ._functional import (
     substituted,
     theta_and_fixed,
 )
-from ._inner_loop import NO_GRADIENT, InnerLoop, Steps, all_finite, default_photo_loss, photometric_objective
+from ._inner_loop import NO_CHANGE, NO_GRADIENT, InnerLoop, Steps, all_finite, default_photo_loss, photometric_objective
 from ._onednn_conv3d import onednn_conv3d
 from ._recipe import pending, resolve
 from ._task import Task, at_scale, prepare, with_shared_prefix
@@ -58,7 +58,8 @@ class TTAWrapper(nn.Module):
     * ``"steps"``: steps taken; ``"skipped"``: steps not taken (adaptation stopped: a non-finite loss or gradient,
       or a step the guard rejected with all its backtracks; the prediction uses the last kept parameters);
     * ``"nonfinite"``: whether that happened; ``"no_gradient"``: the loss did not depend on the adapted
-      parameters (e.g. an argmax depth head: use `ExpectationDepth`);
+      parameters (e.g. an argmax depth head: use `ExpectationDepth`); ``"no_change"``: a step would have moved
+      no adapted parameter, so it was not taken (a warning says why, once);
     * ``"adapted"``: ``False`` for a call of per-scene adaptation (``scene_samples``) after the scene's
       adapting samples: it predicted with the carried parameters, took no step and computed no loss (``"loss"``
       is empty);
@@ -275,8 +276,8 @@ class TTAWrapper(nn.Module):
             _, fixed = theta_and_fixed(self.model, self.param_names, detached=True)
             with substituted(self.model, fixed) as tied, torch.no_grad():
                 out = self._loop(task, tied).outputs(self._state)
-        report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "rejected": 0,
-                  "step_scales": [], "adapted": False}
+        report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "no_change": False,
+                  "rejected": 0, "step_scales": [], "adapted": False}
         self._check_depth(out, task, report)
         return {**out, "tta": {**report, "seconds": time.perf_counter() - start}}
 
@@ -332,8 +333,8 @@ class TTAWrapper(nn.Module):
             with torch.no_grad():
                 loss = photometric_objective(self.photo_loss, task.adapter, out, task.imgs, task.proj_matrices)
             final = math.nan if loss is None else float(loss)
-        report = {"nonfinite": res.nonfinite, "no_gradient": res.status == NO_GRADIENT, "rejected": res.rejected,
-                  "step_scales": res.scales[:res.taken]}
+        report = {"nonfinite": res.nonfinite, "no_gradient": res.status == NO_GRADIENT,
+                  "no_change": res.status == NO_CHANGE, "rejected": res.rejected, "step_scales": res.scales[:res.taken]}
         if res.nonfinite:  # in the steps, or only in the prediction, which fell back a step
             self._warn_once("nonfinite")
         self._check_depth(out, task, report)
@@ -352,13 +353,15 @@ class TTAWrapper(nn.Module):
             self._warn_once("nonpositive_depth")
 
     def _warn_about(self, res: Steps) -> None:
-        if not (res.nonfinite or res.status == NO_GRADIENT):  # the steps the guard let through, so far
+        if not (res.nonfinite or res.status in (NO_GRADIENT, NO_CHANGE)):  # the steps the guard let through, so far
             calls, asked, kept = self._tally
             self._tally = (calls + 1, asked + self.config.steps, kept + res.taken)
             if res.harmful and 2 * self._tally[2] < self._tally[1]:
                 self._warn_once("rejected", **dict(zip(("calls", "asked", "kept"), self._tally)))
         if res.status == NO_GRADIENT:  # (a non-finite loss or prediction is warned of in _report, for both)
             self._warn_once("no_gradient")
+        if res.status == NO_CHANGE:
+            self._warn_once("no_change", why=UNMOVED_WHY[res.unmoved])
 
     @staticmethod
     def _predict(loop: InnerLoop, res: Steps, resumed: InnerLoop | None = None) -> dict:

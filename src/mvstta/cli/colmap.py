@@ -8,6 +8,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from . import _dist
 from ._common import CLIError, add_common, positive_int
 from ._requires import require
 
@@ -30,7 +31,8 @@ def add_colmap_parser(sub: argparse._SubParsersAction) -> None:
                              "OUT/SCENE (images, sparse, stereo/depth_maps and normal_maps, fusion.cfg), for COLMAP's "
                              "own fusion (colmap stereo_fusion --workspace_path OUT/SCENE --input_type geometric)")
     p.add_argument("--images", help="with --model: the folder its image names are relative to")
-    p.add_argument("--out", required=True, help="the dataset folder to write the scene into (eval's --data)")
+    p.add_argument("--out", required=True, help="where to write: the dataset folder of the scene (eval's --data) "
+                                                 "for --model and --photos, the workspaces' folder for --export")
     p.add_argument("--scene", help="the scene's name (default: the name of the image folder, or of its parent where "
                                    "it is called 'images')")
     p.add_argument("--num-depth", type=positive_int, default=192,
@@ -66,6 +68,9 @@ def add_colmap_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_colmap(args: argparse.Namespace) -> int:
+    if _dist.world() > 1:
+        raise CLIError("mvstta colmap runs in one process (COLMAP uses every core itself): run it without torchrun",
+                       quiet=not _dist.is_main())
     require("mvstta colmap", "colmap")
     from ..colmap import ConversionOptions, SfMOptions, convert_model, reconstruct
 
