@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from mvstta.cli.tune import interval  # noqa: E402
-from mvstta.data.io import read_cam, read_pair, read_pfm  # noqa: E402
+from mvstta.data import read_cam, read_pair, read_pfm  # noqa: E402
 from mvstta.fusion import read_ply  # noqa: E402
 from mvstta.metrics.pointcloud import cloud_metrics  # noqa: E402
 

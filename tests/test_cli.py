@@ -178,7 +178,7 @@ def test_resume_with_other_settings_is_refused(data, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["eval", "--data", "{test}", "--checkpoint", "{tmp}/missing.pt", "--out", "{tmp}/e"], "checkpoint not found"),
-    (["eval", "--data", "{tmp}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e"], "unknown MVS dataset layout"),
+    (["eval", "--data", "{tmp}", "--checkpoint", "{ckpt}", "--out", "{tmp}_e"], "unknown MVS dataset layout"),
     (["eval", "--data", "{test}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--views", "4", "--photo-views", "2"],
      "were asked for"),
     (["eval", "--data", "{test}", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--backbone", "casmvsnet"],

@@ -161,18 +161,18 @@ def test_photos_that_do_not_register_are_refused_in_one_line(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--model", "{tmp}/nope", "--images", "{tmp}"], "COLMAP model folder not found"),
+    (["--model", "{tmp}/nope", "--images", "{tmp}/empty"], "COLMAP model folder not found"),
     (["--model", "{tmp}"], "--model needs --images"),
     (["--photos", "{tmp}/empty"], "0 photo(s) found"),
-    (["--photos", "{tmp}", "--camera-model", "PINHOLE", "--camera-params", "500,500,32"],
+    (["--photos", "{tmp}/empty", "--camera-model", "PINHOLE", "--camera-params", "500,500,32"],
      "--camera-params: camera model PINHOLE takes 4 parameters (fx, fy, cx, cy), got 3"),
-    (["--photos", "{tmp}", "--camera-model", "NOPE"], "--camera-model: unknown COLMAP camera model 'NOPE'"),
-    (["--photos", "{tmp}", "--depth-range", "5", "1"], "--depth-range must be (low, high) with 0 < low < high"),
+    (["--photos", "{tmp}/empty", "--camera-model", "NOPE"], "--camera-model: unknown COLMAP camera model 'NOPE'"),
+    (["--photos", "{tmp}/empty", "--depth-range", "5", "1"], "--depth-range must be (low, high) with 0 < low < high"),
     (["--photos", "{tmp}", "--images", "{tmp}", "--fuse"], "--fuse, --images do(es) nothing with --photos"),
     (["--export", "{tmp}", "--num-depth", "48"], "--num-depth do(es) nothing with --export"),
 ])
 def test_the_commands_refusals_are_one_line(tmp_path, capsys, argv, message):
-    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty").mkdir()  # --out is tmp_path / "out", beside it
     filled = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     assert run("colmap", *filled, "--out", tmp_path / "out") == 2
     err = capsys.readouterr().err
@@ -184,3 +184,13 @@ def test_without_pycolmap_the_command_says_which_install_brings_it(tmp_path, mon
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pycolmap" else real(name, *a))
     assert run("colmap", "--photos", tmp_path, "--out", tmp_path / "out") == 2
     assert 'mvstta colmap needs pycolmap, not installed here: pip install "mvstta[colmap]"' in capsys.readouterr().err
+
+
+def test_a_scene_folder_over_its_photos_or_an_export_into_its_input_is_refused(tmp_path, capsys):
+    photos = tmp_path / "proj" / "images"
+    photos.mkdir(parents=True)
+    # the default scene name of proj/images is "proj": --out tmp_path would write proj/ over the photos' folder
+    assert run("colmap", "--photos", photos, "--out", tmp_path) == 2
+    assert "holds --photos" in capsys.readouterr().err
+    assert run("colmap", "--export", tmp_path, "--out", tmp_path / "dense") == 2
+    assert "lies inside --export" in capsys.readouterr().err

@@ -126,3 +126,20 @@ def test_the_quick_starts_own_scene_walkthrough_runs_as_written(tmp_path, monkey
             assert main(argv[1:]) == 0, argv
     for out in ("MINE_PLAIN", "MINE_TTA"):
         assert (tmp_path / out / "mine.ply").is_file() and (tmp_path / out / "mine" / "vis" / "cloud.png").is_file()
+
+
+@pytest.mark.parametrize("out_of", ["{data}", "{data}/inside", "{parent}"])
+def test_an_output_folder_that_overlaps_the_input_is_refused_before_any_work(own, ckpt, tmp_path, capsys,  # noqa: F811
+                                                                              out_of):
+    scenes = tmp_path / "scenes"
+    shutil.copytree(own, scenes)
+    before = sorted((p.relative_to(scenes), p.read_bytes()) for p in scenes.rglob("*") if p.is_file())
+    out = out_of.replace("{data}", str(scenes)).replace("{parent}", str(tmp_path))
+    for argv in (["eval", "--data", scenes, "--checkpoint", ckpt, "--out", out, *EVAL],
+                 ["tune", "--data", scenes, "--checkpoint", ckpt, "--out", out, *EVAL[:6]],
+                 ["train", "--data", scenes, "--backbone", "tiny", "--out", out, "--iters", "1"]):
+        assert run(*argv) == 2
+        err = capsys.readouterr().err
+        assert "the command would write over its input or read its own output" in err, err
+    after = sorted((p.relative_to(scenes), p.read_bytes()) for p in scenes.rglob("*") if p.is_file())
+    assert after == before  # nothing written, nothing changed

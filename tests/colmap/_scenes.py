@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from mvstta.data.io import read_cam, read_image, read_pair, read_pfm
+from mvstta.data import read_cam, read_image, read_pair, read_pfm
 
 
 def true_views(scene: Path) -> list[dict]:

@@ -9,8 +9,7 @@ import pycolmap
 import pytest
 
 from mvstta.colmap import ConversionOptions, convert_model, intrinsics, read_model
-from mvstta.data import FolderDataset
-from mvstta.data.io import read_cam, read_image, read_pair, read_pfm
+from mvstta.data import FolderDataset, read_cam, read_image, read_pair, read_pfm
 
 from ..test_cli import run
 from ._scenes import reconstruction_of, true_views, write_colmap_38_binary

@@ -9,8 +9,8 @@ from mvstta.data.synthetic import render_scene, write_scene
 
 @pytest.fixture()
 def scene(tmp_path):
-    write_scene(render_scene("train", seed=2, views=3, height=32, width=40), tmp_path, "s")
-    return tmp_path
+    write_scene(render_scene("train", seed=2, views=3, height=32, width=40), tmp_path / "data", "s")
+    return tmp_path / "data"
 
 
 @pytest.mark.parametrize("shape, message", [((1, 1), "is 1x1 \\(WxH\\) but its image is 40x32"),

@@ -1,4 +1,4 @@
-"""Readers and writers of the MVSNet file formats (mvstta.data.io)."""
+"""Readers and writers of the MVSNet file formats (mvstta.data.io, mvstta.data.pairs)."""
 
 import numpy as np
 import pytest
@@ -162,6 +162,15 @@ def test_pair_round_trip_keeps_file_order(tmp_path):
     write_pair(tmp_path / "pair.txt", pairs)
     assert (tmp_path / "pair.txt").read_text().splitlines()[:3] == ["3", "0", "2 2 10.5 1 3"]
     assert read_pair(tmp_path / "pair.txt") == pairs
+
+
+def test_pair_drops_the_reference_as_its_own_source_and_repeated_sources_naming_the_line(tmp_path):
+    # the public converters list the reference itself last, with score 0, in scenes of up to 10 views
+    path = _write(tmp_path / "pair.txt", "2\n0\n3 1 5.0 2 4.0 0 0.0\n1\n3 0 5.0 2 3.0 0 1.0\n")
+    with pytest.warns(UserWarning, match=r"line 3: reference view 0 lists itself among its source views; dropped "
+                                         r"\(1 of 3\), so it has 2"):
+        pairs = read_pair(path)
+    assert pairs == {0: [(1, 5.0), (2, 4.0)], 1: [(0, 5.0), (2, 3.0)]}  # repeats keep their first place
 
 
 def test_pair_unknown_view_names_the_line(tmp_path):

@@ -14,6 +14,16 @@ from ._common import CLIError, remove_orphans
 RECORD = "samples.jsonl"
 
 
+def check_apart(given: Path, out: Path, given_option: str = "--data", out_option: str = "--out") -> None:
+    """Before any work: refuse an output folder that is the input folder, lies inside it or holds it (a command
+    would write over its input, or read its own output as input), naming both options."""
+    a, b = given.resolve(), out.resolve()
+    how = ("is" if a == b else "lies inside" if a in b.parents else "holds" if b in a.parents else None)
+    if how is not None:
+        raise CLIError(f"{out_option} {out} {how} {given_option} {given}: the command would write over its input "
+                       f"or read its own output; give an {out_option} outside {given}")
+
+
 def check_writable(out: Path, option: str = "--out") -> None:
     """Create ``out`` and write a probe file into it, before any work; a clear error when it cannot."""
     if out.exists() and not out.is_dir():

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from . import _dist
 from ._common import CLIError, add_common, positive_int
+from ._records import check_apart
 from ._requires import require
 
 
@@ -83,6 +84,9 @@ def run_colmap(args: argparse.Namespace) -> int:
     scene = args.scene or (images.resolve().parent.name if images.name == "images" else images.resolve().name)
     out = Path(args.out)
     scene_dir = out / scene
+    check_apart(images, scene_dir, "--images" if args.model else "--photos", "the scene folder (--out/--scene)")
+    if args.model:
+        check_apart(Path(args.model), scene_dir, "--model", "the scene folder (--out/--scene)")
     if scene_dir.exists() and not args.overwrite:
         raise CLIError(f"{scene_dir} exists; give --overwrite to replace it, or another --scene or --out")
     try:
@@ -160,6 +164,7 @@ def _export(args: argparse.Namespace) -> int:
     evaluated, out = Path(args.export), Path(args.out)
     if not evaluated.is_dir():
         raise CLIError(f"--export {evaluated}: eval output folder not found")
+    check_apart(evaluated, out, "--export")
     if not args.min_confidence >= 0:
         raise CLIError(f"--min-confidence must be >= 0, got {args.min_confidence}")
     folders = scene_folders(evaluated, args.scenes)

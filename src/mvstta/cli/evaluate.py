@@ -40,7 +40,7 @@ from ._common import (
     write_text_atomic,
 )
 from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
-from ._records import OutputLock, SampleRecord, check_writable
+from ._records import OutputLock, SampleRecord, check_apart, check_writable
 from ._requires import require
 from ._settings import dataset_for, describe_settings, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
@@ -120,6 +120,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     Scenes without ground truth are predicted and written, without metrics, unless ``need_gt`` says why the
     caller needs them (then they are refused before any work). The output folder is locked for the run
     (`OutputLock`, rank 0 under torchrun)."""
+    check_apart(Path(args.data), Path(args.out))
     if _dist.is_main():
         check_writable(Path(args.out))
         with OutputLock(Path(args.out)):

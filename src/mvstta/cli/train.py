@@ -26,7 +26,7 @@ from ._common import (
     rng_state,
     training_loop,
 )
-from ._records import OutputLock, check_writable
+from ._records import OutputLock, check_apart, check_writable
 
 LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
           "cross-entropy": HypothesisCrossEntropyLoss}
@@ -162,10 +162,12 @@ def _keep_schedule(sched, milestones: list[int], start: int, saved_iters: int | 
 
 
 def run_train(args: argparse.Namespace) -> int:
+    check_apart(Path(args.data), Path(args.out))
     return _locked(Path(args.out), _train, args)
 
 
 def run_meta(args: argparse.Namespace) -> int:
+    check_apart(Path(args.data), Path(args.out))
     return _locked(Path(args.out), _meta, args)
 
 

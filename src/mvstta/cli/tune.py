@@ -37,7 +37,7 @@ from ._common import (
     write_json,
     write_text_atomic,
 )
-from ._records import OutputLock, check_writable
+from ._records import OutputLock, check_apart, check_writable
 
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults
 CANDIDATES: dict[str, dict] = {
@@ -167,6 +167,7 @@ def table(rows: list[dict], chosen: str) -> list[str]:
 
 def run_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
+    check_apart(Path(args.data), out)
     check_writable(out)
     with OutputLock(out):  # one run per folder
         return _tune(args, out)

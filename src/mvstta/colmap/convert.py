@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.io import Camera, PathLike, write_atomic, write_cam, write_pair
+from ..data.io import Camera, PathLike, write_atomic, write_cam
+from ..data.pairs import write_pair
 from .model import ColmapView, model_views, read_model, sparse_points
 from .selection import MIN_POINTS, DepthRange, depth_range, pair_scores, select_sources
 

@@ -15,14 +15,13 @@ from .io import (
     MVSFormatError,
     read_cam,
     read_image,
-    read_pair,
     read_pfm,
     read_pfm_shape,
     write_cam,
     write_image,
-    write_pair,
     write_pfm,
 )
+from .pairs import read_pair, write_pair
 
 __all__ = [
     "BlendedMVSDataset",

@@ -36,7 +36,8 @@ from torch.utils.data import Dataset
 
 from . import _items
 from ._layouts import BLENDEDMVS, DTU_TEST, DTU_TRAIN, FOLDER, FileLayout, Sample, sorted_dirs
-from .io import MVSFormatError, PathLike, read_pair
+from .io import MVSFormatError, PathLike
+from .pairs import read_pair
 from .splits import split_scenes
 
 __all__ = [

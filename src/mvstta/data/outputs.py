@@ -25,13 +25,12 @@ from .io import (
     PathLike,
     read_cam,
     read_image,
-    read_pair,
     read_pfm,
     write_cam,
     write_image,
-    write_pair,
     write_pfm,
 )
+from .pairs import read_pair, write_pair
 
 __all__ = ["ViewOutput", "read_scene_pairs", "read_view", "view_paths", "write_scene_pairs", "write_view",
            "written_views"]

@@ -16,7 +16,8 @@ from kornia.filters import gaussian_blur2d
 from torch import Tensor
 
 from ..._progress import Progress
-from ..io import Camera, write_cam, write_image, write_pair, write_pfm
+from ..io import Camera, write_cam, write_image, write_pfm
+from ..pairs import write_pair
 from ._primitives import camera_rays, cast, intersect
 from ._scenes import SceneObject, camera_rig, object_scene, outdoor_scene
 from .presets import DomainPreset, get_preset
