@@ -95,3 +95,13 @@ def test_tune_scores_every_candidate_stores_the_chosen_recipe_and_resumes(traine
     assert run(*argv, "--resume") == 0
     again = json.loads((out / "tune.json").read_text())
     assert again["rows"] == res["rows"] and again["chosen"] == chosen
+
+
+def test_tune_on_one_scene_is_refused_before_any_pass(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "val"), "--presets", "lighting", "--scenes", "1", "--views", "4",
+                 "--size", "32", "40", "--seed", "50"]) == 0
+    assert main(["tune", "--data", str(tmp_path / "val"), "--checkpoint", "casmvsnet-cpu-baseline", "--out",
+                 str(tmp_path / "t"), "--views", "3", "--num-depth", "32"]) == 2
+    err = capsys.readouterr().err
+    assert "holds 1 scene(s) (lighting_00050): tune's rule reads the spread" in err and "tune: [" not in err
+    assert not (tmp_path / "t" / "model.pt").exists()

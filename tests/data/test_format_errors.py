@@ -24,7 +24,10 @@ PFM = [
     (b"Pf\ntwo 2\n-1\n", "line 3: expected integer width and height and a float scale, got ['two', '2', '-1']"),
     (b"Pf\n0 2\n-1\n", "line 3: expected positive width/height and a nonzero scale, got ['0', '2', '-1']"),
     (b"Pf\n2 2\n0\n", "expected positive width/height and a nonzero scale"),
+]
+PFM_BODY = [  # what only read_pfm, which reads the body, refuses
     (b"Pf\n2 2\n-1\n" + b"\0" * 12, "truncated PFM data: 12 bytes, expected 16 for 2x2x1 float32"),
+    (b"Pf\n2 2\n-1\n" + b"\0" * 16 + b"junk", "4 bytes after the 2x2 float32 data: not one PFM image"),
 ]
 
 CAMS = [
@@ -41,7 +44,13 @@ CAMS = [
     (_cam("425 2.5 192 905", "425 2.5 192 inf"), "line 12: the depth line holds a non-finite number"),
     (_cam("0 0 0 1\n", "0 0 1 1\n"), "line 5: extrinsic's last row must be 0 0 0 1"),
     (_cam("1 0 0 0.5", "2 0 0 0.5"), "line 2: extrinsic's rotation has determinant 2"),
-    (_cam("0 110 16\n0 0 1", "0 0 16\n0 0 1"), "line 8: intrinsic is singular"),
+    (_cam("0 110 16\n0 0 1", "0 0 16\n0 0 1"), "line 8: intrinsic's focal lengths must be > 0, got fx 100 and fy 0"),
+    (_cam("100 0 20", "-100 0 20"), "line 8: intrinsic's focal lengths must be > 0, got fx -100 and fy 110"),
+    (_cam("0 110 16\n0 0 1", "0 110 16\n0 0.5 1"), "line 10: intrinsic's last row must be 0 0 1, got [0.0, 0.5, 1.0]"),
+    (_cam("100 0 20\n0 110 16", "100 110 20\n100 110 16"), "line 8: intrinsic is singular"),
+    (_cam("1 0 0 0.5\n0 1 0 -0.25", "1 0.5 0 0.5\n0 1 0 -0.25"),
+     "line 2: extrinsic's rotation is not orthonormal: R R^T differs from the identity by 0.5"),
+    (CAM + "0 0 1\n", "line 13: unexpected text after the depth line: '0 0 1'"),
     (_cam("0 0 1 2\n", "0 0 1 nan\n"), "line 4: extrinsic row 3 holds a non-finite number"),
     (_cam("425 2.5 192 905", "0 2.5"), "line 12: depth_min must be > 0, got 0.0"),
     (_cam("425 2.5 192 905", "425 0"), "line 12: depth_interval must be > 0, got 0.0"),
@@ -70,12 +79,12 @@ def _check(reader, tmp_path, name, data, message):
     assert str(e.value).startswith(str(path))
 
 
-@pytest.mark.parametrize("data,message", PFM, ids=[m[:40] for _, m in PFM])
+@pytest.mark.parametrize("data,message", PFM + PFM_BODY, ids=[m[:40] for _, m in PFM + PFM_BODY])
 def test_pfm(tmp_path, data, message):
     _check(read_pfm, tmp_path, "d.pfm", data, message)
 
 
-@pytest.mark.parametrize("data,message", PFM[:-1], ids=[m[:40] for _, m in PFM[:-1]])
+@pytest.mark.parametrize("data,message", PFM, ids=[m[:40] for _, m in PFM])
 def test_pfm_shape_gives_the_readers_header_errors(tmp_path, data, message):
     _check(read_pfm_shape, tmp_path, "d.pfm", data, message)
 

@@ -127,3 +127,18 @@ def test_missing_and_mismatched_files_are_named(scene, tmp_path):
     view_paths(root, 5)["depth"].unlink()
     with pytest.raises(FileNotFoundError, match=r"depth_est/00000005\.pfm \(source view 5 of reference view \d"):
         fuse_scene(root, FusionOptions(min_confidence=0.0))
+
+
+def test_a_camera_for_another_size_than_its_depth_map_is_named(scene, tmp_path):
+    """A cam whose K is for 4x the depth map's size (its principal point far outside the map) is refused naming the
+    cam file, before any pixel is fused with the wrong geometry."""
+    from mvstta.data.io import read_cam, write_cam
+
+    root = _write(tmp_path / "s", scene)
+    path = view_paths(root, 2)["cam"]
+    cam = read_cam(path)
+    K = cam.intrinsic.copy()
+    K[:2] *= 4
+    write_cam(path, Camera(cam.extrinsic, K, cam.depth_min, cam.depth_interval, cam.num_depth, cam.depth_max))
+    with pytest.raises(ValueError, match=r"00000002_cam\.txt.*principal point .* lies outside the 64x48 depth map"):
+        fuse_scene(root, FusionOptions(min_confidence=0.0))

@@ -51,6 +51,8 @@ CANDIDATES: dict[str, dict] = {
 PLAIN, STORED = "plain", "stored"
 #: why tune refuses scenes without ground truth: it chooses by the depth error against it
 NEEDS_GT = "mvstta tune chooses the recipe by the depth error against ground-truth depth"
+#: the fewest scenes tune's rule can be applied to (with one, the interval over scenes is a single point)
+MIN_SCENES = 2
 #: the most seconds per sample a chosen candidate may take, in units of plain inference's
 MAX_COST = 2.0
 
@@ -184,7 +186,10 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
     model, ckpt = _load(args, device_of(args.device))
     layout = data_layout(Path(args.data)) if Path(args.data).exists() else "folder"
     base, _ = tta_settings(args, ckpt, layout)
-    dataset(args, ckpt["backbone"], need_gt=NEEDS_GT, views=base.model_views, extra_views=0)  # before any pass
+    scenes = dataset(args, ckpt["backbone"], need_gt=NEEDS_GT, views=base.model_views, extra_views=0).scenes
+    if len(scenes) < MIN_SCENES:  # before any pass
+        raise CLIError(f"{args.data} holds {len(scenes)} scene(s) ({', '.join(scenes)}): tune's rule reads the spread "
+                       f"of the change over scenes, which needs at least {MIN_SCENES} validation scenes")
     stored = None if ckpt.get("tta") is None else base
     configs = candidates(stored, base)
     results = {}

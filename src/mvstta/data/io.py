@@ -109,6 +109,9 @@ def read_pfm(path: PathLike) -> np.ndarray:
         channels = shape[2] if len(shape) == 3 else 1
         raise MVSFormatError(p, f"truncated PFM data: {len(body)} bytes, expected {4 * count} for "
                                 f"{shape[1]}x{shape[0]}x{channels} float32")
+    extra = body[4 * count:]
+    if extra.strip(b" \t\r\n\0"):
+        raise MVSFormatError(p, f"{len(extra)} bytes after the {shape[1]}x{shape[0]} float32 data: not one PFM image")
     dtype = "<f4" if scale < 0 else ">f4"
     arr = np.frombuffer(body, dtype=dtype, count=count).astype(np.float32)
     return np.ascontiguousarray(np.flipud(arr.reshape(shape)))
@@ -168,6 +171,11 @@ def _numbers(p: Path, line_no: int, text: str, n: int, what: str) -> list[float]
         raise MVSFormatError(p, f"expected numbers ({what}), got {text.strip()!r}", line_no) from None
 
 
+#: how far a cam file's rotation may be from orthonormal (largest entry of ``R R^T - I``): files printed with 4
+#: decimals are within 1e-3; a skew or a scale in the extrinsic is far beyond
+ORTHONORMAL_TOLERANCE = 0.01
+
+
 def read_cam(path: PathLike) -> Camera:
     """Read a cam file: ``extrinsic`` + 4 rows of 4, ``intrinsic`` + 3 rows of 3, then
     ``depth_min depth_interval [num_depth [depth_max]]`` (blank lines between blocks are optional)."""
@@ -221,7 +229,16 @@ def read_cam(path: PathLike) -> Camera:
     if abs(det_r - 1.0) > 0.05:
         raise MVSFormatError(p, f"extrinsic's rotation has determinant {det_r:.6g}, expected 1 (a rotation)",
                              lines[1][0])
+    orthogonality = float(np.abs(E[:3, :3] @ E[:3, :3].T - np.eye(3)).max())
+    if orthogonality > ORTHONORMAL_TOLERANCE:
+        raise MVSFormatError(p, f"extrinsic's rotation is not orthonormal: R R^T differs from the identity by "
+                                f"{orthogonality:.3g} (a skew or scale in it?)", lines[1][0])
     Km = np.array(K, dtype=np.float64)
+    if not np.allclose(Km[2], [0, 0, 1], atol=1e-9):
+        raise MVSFormatError(p, f"intrinsic's last row must be 0 0 1, got {Km[2].tolist()}", lines[8][0])
+    if not (Km[0, 0] > 0 and Km[1, 1] > 0):
+        raise MVSFormatError(p, f"intrinsic's focal lengths must be > 0, got fx {Km[0, 0]:g} and fy {Km[1, 1]:g}",
+                             lines[6][0])
     if abs(np.linalg.det(Km)) < 1e-12:
         raise MVSFormatError(p, f"intrinsic is singular: {Km.tolist()}", lines[6][0])
     if not vals[0] > 0:
@@ -230,6 +247,8 @@ def read_cam(path: PathLike) -> Camera:
         raise MVSFormatError(p, f"depth_interval must be > 0, got {vals[1]}", line_no)
     if len(vals) > 2 and not (vals[2] >= 2 and float(vals[2]).is_integer()):
         raise MVSFormatError(p, f"num_depth must be an integer >= 2, got {parts[2]!r}", line_no)
+    if len(lines) > 10:
+        raise MVSFormatError(p, f"unexpected text after the depth line: {lines[10][1].strip()[:60]!r}", lines[10][0])
     num_depth = int(vals[2]) if len(vals) > 2 else None
     depth_max = vals[3] if len(vals) > 3 else None
     if depth_max is not None and depth_max <= vals[0]:

@@ -109,6 +109,11 @@ def read_view(scene_dir: PathLike, view: int, *, confidence: bool = True, gt: bo
                      read_cam(paths["cam"]), read_image(paths["image"]), read_pfm(paths["gt"]) if gt else None)
     if out.depth.ndim != 2:
         raise MVSFormatError(paths["depth"], f"a depth map must have one channel, got shape {out.depth.shape}")
+    (h, w), (cx, cy) = out.depth.shape, out.camera.intrinsic[:2, 2]
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        raise MVSFormatError(paths["cam"], f"the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} depth map "
+                                           f"{paths['depth']}: its K is for another size (K must be at the depth "
+                                           "map's size, as eval writes it)")
     for key, arr in (("confidence", out.confidence), ("image", out.image), ("gt", out.gt_depth)):
         if arr is not None and arr.shape[:2] != out.depth.shape:
             raise MVSFormatError(paths[key], f"{key} is {arr.shape[1]}x{arr.shape[0]} but the depth map "
