@@ -87,4 +87,4 @@ def test_fuse_names_bad_input_and_never_writes_an_empty_cloud(evaluated, tmp_pat
     assert "confidence/00000002.pfm" in capsys.readouterr().err
     assert run("fuse", out, "--min-confidence", "0", "--min-views", "2") == 0 and (out / f"{scene}.ply").is_file()
     assert run("fuse", out, "--min-confidence", "1.5") == 2
-    assert "min_confidence" in capsys.readouterr().err
+    assert "--min-confidence must be in [0, 1), got 1.5" in capsys.readouterr().err

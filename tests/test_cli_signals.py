@@ -112,6 +112,23 @@ def test_the_command_line_names_its_options_not_the_librarys_arguments(data, tmp
         assert run("eval", "--data", data / "test", "--checkpoint", ckpt / "model.pt", "--out", tmp_path / "e",
                    option, value, "--num-depth", "32") == 2
         assert f"mvstta: error: {option}: {words}" in capsys.readouterr().err
+    # the datasets', the wrapper's and fusion's messages, and settings every sample would fail on, before any sample
+    ev = ["eval", "--data", data / "test", "--checkpoint", ckpt / "model.pt", "--out", tmp_path / "e2"]
+    for argv, words in (([*ev, "--num-depth", "1"], "--num-depth must be an int >= 2, got 1"),
+                        ([*ev, "--interval-scale", "nan"], "--interval-scale must be > 0, got nan"),
+                        ([*ev, "--params", "x", "--num-depth", "32"], "--params 'x' matches no parameter of"),
+                        ([*ev, "--image-size", "30", "30", "--num-depth", "32"],
+                         "--image-size 30 30: smaller than 32, the multiple the images are cropped to"),
+                        ([*ev, "--photo-stages", "stage9", "--num-depth", "32"],
+                         "--photo-stages stage9: the backbone's cameras have stages stage1, stage2, stage3"),
+                        (["fuse", tmp_path, "--min-views", "0"], "--min-views must be an int >= 1, got 0"),
+                        (["fuse", tmp_path, "--f-threshold", "-1"], "--f-threshold must be a distance > 0"),
+                        (["fuse", tmp_path, "--max-dist", "0"], "--max-dist must be a distance > 0"),
+                        (["fuse", tmp_path, "--density", "-1"], "--density must be a distance > 0")):
+        assert run(*argv) == 2
+        err = capsys.readouterr().err
+        assert f"mvstta: error: {words}" in err, err
+        assert "samples" not in err and not (tmp_path / "e2" / "samples.jsonl").exists()
 
 
 def test_a_large_reduction_averages_blocks_first_and_keeps_the_sampling_positions():

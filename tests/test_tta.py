@@ -405,3 +405,9 @@ def test_steps_below_the_parameters_resolution_are_not_counted():
     with pytest.warns(UserWarning, match="below the floating-point resolution"):
         out = _run(tta, scene)
     assert out["tta"]["steps"] == 0 and out["tta"]["no_change"]
+
+
+def test_a_wrapper_around_a_wrapper_is_refused_naming_the_remedy():
+    tta = wrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss())
+    with pytest.raises(ValueError, match=r"model is already a TTAWrapper: wrap the model itself"):
+        wrapper(tta, PhotometricConsistencyLoss())

@@ -120,6 +120,9 @@ class TTAWrapper(nn.Module):
                  adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
                  onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"], **fields: Any) -> None:
         super().__init__()
+        if isinstance(model, TTAWrapper):  # its own steps would run inside every step of this one
+            raise ValueError("model is already a TTAWrapper: wrap the model itself (TTAWrapper(tta.model, ...)), "
+                             "and give the settings to that one wrapper")
         if config is not None and not isinstance(config, TTAConfig):
             raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
         for name, value in (("onednn_backward", onednn_backward), ("onednn_forward", onednn_forward)):

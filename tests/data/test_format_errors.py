@@ -19,6 +19,7 @@ def _cam(old, new):
 
 
 PFM = [
+    (b"", "empty PFM file: expected the header 'Pf'/'PF', width height, and scale"),
     (b"PX\n2 2\n-1\n", "line 1: expected 'PF' or 'Pf' as the PFM header, got 'PX'"),
     (b"Pf\n2 2\n", "line 2: truncated PFM header: expected 'Pf'/'PF', width height, and scale"),
     (b"Pf\ntwo 2\n-1\n", "line 3: expected integer width and height and a float scale, got ['two', '2', '-1']"),

@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import os
+import re
 import sys
 import time
 import warnings
@@ -154,6 +155,9 @@ def dataset(args: argparse.Namespace, backbone: str, *, need_gt: str | None, ext
                           split=getattr(args, "split", None))
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(option_names(str(e))) from None
+    if ds.image_size is not None and min(ds.image_size) < ds.divisible_by:  # else every sample would fail
+        raise CLIError(f"--image-size {ds.image_size[0]} {ds.image_size[1]}: smaller than {ds.divisible_by}, the "
+                       "multiple the images are cropped to")
     if need_gt and not ds.has_ground_truth:
         raise CLIError(f"{root}: {need_gt}, and the dataset has none ({type(ds).__name__} expects it in "
                        f"{ds.ground_truth_files}); mvstta eval predicts depth without it")
@@ -197,11 +201,15 @@ _OPTION_NAMES = {"num_views=": "--views ", "extra_views=": "--photo-views ", "lo
                  "num_depth=": "--num-depth ", "image_size=": "--image-size "}
 
 
+#: the datasets' arguments that are named without "=" in their messages (``num_depth must be ...``)
+_BARE_NAMES = {"num_depth": "--num-depth", "interval_scale": "--interval-scale", "image_size": "--image-size"}
+
+
 def option_names(message: str) -> str:
     """A library message in the command line's words: its argument names as the options that set them."""
     for name, option in _OPTION_NAMES.items():
         message = message.replace(name, option)
-    return message
+    return re.sub(r"\b(" + "|".join(_BARE_NAMES) + r")\b(?!=)", lambda m: _BARE_NAMES[m.group(1)], message)
 
 
 def data_layout(root: Path) -> str:

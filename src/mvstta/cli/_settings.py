@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import warnings
 
 from ..config import RUNTIME_OPTIONS, TTAConfig
@@ -47,7 +48,7 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     try:
         return TTAConfig.from_dict(base, **given), sources
     except ValueError as e:
-        raise CLIError(_in_option_words(str(e), given)) from None
+        raise CLIError(in_option_words(str(e), given)) from None
 
 
 def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str],
@@ -74,16 +75,19 @@ def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sour
     return dataset(args, backbone, need_gt=need_gt, views=config.model_views, extra_views=config.photo_views), config
 
 
-def _in_option_words(message: str, given: dict) -> str:
-    """A TTAConfig error in the command line's words: the field it names as the option that set it (or as the
-    checkpoint's stored value, where no option did)."""
-    field = message.split(" ", 1)[0]
+def in_option_words(message: str, given) -> str:
+    """A TTAConfig (or wrapper) error in the command line's words: the field it starts with (``"params must ..."``,
+    ``"params='x' matches ..."``) as the option that set it (or as the checkpoint's stored value, where no option
+    did). ``given``: the fields options set."""
+    field = re.match(r"[a-z_]*", message).group()
     options = {f: "--" + o.replace("_", "-") for o, f in _TTA_OPTIONS.items()}
     if field not in options:
         return message
+    rest = message[len(field):]
+    rest = rest[1:] if rest.startswith("=") else rest.removeprefix(" ")
     if field in given:
-        return f"{options[field]}: {message.removeprefix(field + ' ')}"
-    return f"the checkpoint's stored {field} (set it with {options[field]}): {message.removeprefix(field + ' ')}"
+        return f"{options[field]}: {rest}" if not message[len(field):].startswith("=") else f"{options[field]} {rest}"
+    return f"the checkpoint's stored {field} (set it with {options[field]}): {rest}"
 
 
 def runtime_options(args: argparse.Namespace) -> dict[str, bool]:

@@ -42,7 +42,7 @@ from ._common import (
 from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, check_apart, check_writable
 from ._requires import require
-from ._settings import dataset_for, describe_settings, runtime_options, tta_settings
+from ._settings import dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
 
@@ -142,6 +142,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
     else:
         sources = dict.fromkeys(config.to_dict(), "given")
     ds, config = dataset_for(args, backbone, config, sources, need_gt)
+    _check_stages(config, ds, sources)
     torch.manual_seed(args.seed)
     tta = None
     if config.steps > 0:
@@ -149,7 +150,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
             tta = TTAWrapper.from_config(model, config, adapter=get_backbone(backbone).adapter(),
                                          **runtime_options(args))
         except ValueError as e:
-            raise CLIError(str(e)) from None
+            raise CLIError(in_option_words(str(e), [k for k, v in sources.items() if v == "option"])) from None
     if not quiet:
         print(describe_settings(config, sources, runtime_options(args)))
     order = list(range(len(ds)))
@@ -242,6 +243,19 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
 
 #: the depth metrics of a sample (`depth_metrics`), averaged in the summary
 METRICS = ("rel", "tau_1.03", "tau_1.10")
+
+
+def _check_stages(config: TTAConfig, ds, sources: dict[str, str]) -> None:
+    """Before the first sample: stages the loss is asked to score must be the data's (every sample would fail)."""
+    stages = config.photo_stages
+    if not isinstance(stages, list):
+        return
+    have = [f"stage{k}" for k in range(1, ds.stages + 1)] if ds.layout == "cascade" else []
+    unknown = [s for s in stages if s not in have]
+    if unknown:
+        where = "--photo-stages" if sources.get("photo_stages") == "option" else "the checkpoint's photo_stages"
+        got = f"stages {', '.join(have)}" if have else "no stages (a single-stage backbone)"
+        raise CLIError(f"{where} {' '.join(stages)}: the backbone's cameras have {got}")
 
 
 def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:

@@ -4,6 +4,7 @@ scored against the ground truth where the layout has it."""
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import warnings
 from pathlib import Path
@@ -47,13 +48,27 @@ def add_fusion_options(p: argparse.ArgumentParser) -> None:
                    help="reduce both clouds to this point spacing before scoring (default: not reduced)")
 
 
+#: FusionOptions field -> the option that sets it
+_FUSION_OPTIONS = {"method": "--fusion", "min_confidence": "--min-confidence", "min_views": "--min-views",
+                   "max_pixel_error": "--pixel-error", "max_depth_error": "--depth-error", "dist_base": "--dist-base",
+                   "rel_diff_base": "--rel-diff-base"}
+
+
 def fusion_options(args: argparse.Namespace) -> FusionOptions:
+    """The filter's options of ``args``, and its metric distances checked, before any work; errors name the
+    option."""
+    for option in ("f_threshold", "max_dist", "density"):
+        value = getattr(args, option, None)
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            raise CLIError(f"--{option.replace('_', '-')} must be a distance > 0 in the scene's units, got {value}")
     try:
         return FusionOptions(method=args.fusion, min_confidence=args.min_confidence, min_views=args.min_views,
                              max_pixel_error=args.pixel_error, max_depth_error=args.depth_error,
                              dist_base=args.dist_base, rel_diff_base=args.rel_diff_base)
     except ValueError as e:
-        raise CLIError(f"fusion options: {e}") from None
+        field = str(e).split(" ", 1)[0]
+        raise CLIError(f"{_FUSION_OPTIONS[field]}{str(e)[len(field):]}" if field in _FUSION_OPTIONS
+                       else f"fusion options: {e}") from None
 
 
 def add_fuse_parser(sub: argparse._SubParsersAction) -> None:

@@ -82,6 +82,8 @@ def _pfm_header(p: Path, f: BinaryIO) -> tuple[tuple[int, ...], float, int]:
         header.extend(text.split())
         if header and header[0] not in ("PF", "Pf"):
             raise MVSFormatError(p, f"expected 'PF' or 'Pf' as the PFM header, got {header[0]!r}", 1)
+    if not line_no:
+        raise MVSFormatError(p, "empty PFM file: expected the header 'Pf'/'PF', width height, and scale")
     if len(header) < 4:
         raise MVSFormatError(p, "truncated PFM header: expected 'Pf'/'PF', width height, and scale", line_no)
     try:
