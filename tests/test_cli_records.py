@@ -1,6 +1,7 @@
 """eval keeps what it computed: per-sample record, --resume, stale folders, bad samples, unusable --out."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -194,3 +195,57 @@ def test_eval_on_the_dtu_test_scans_of_a_training_tree(tmp_path, capsys):  # noq
     assert {s["ref_view"] for s in res["samples"]} == {0, 5} and len(res["samples"]) == 22 * 2  # two views a scan
     assert res["data"] == {"layout": "DTUTrainDataset", "interval_scale": 1.06, "num_depth": 32, "views": 5,
                            "photo_views": 2, "ground_truth": True}
+
+
+def test_temporary_files_a_kill_left_in_scene_folders_are_removed_by_resume_and_fuse(data, ckpt, tmp_path):  # noqa: F811
+    out = tmp_path / "e"
+    assert _eval(data, ckpt, out) == 0
+    scene = next(p for p in out.iterdir() if p.is_dir())
+    kept = sorted(p for p in out.rglob("*") if p.is_file())
+    orphans = [scene / "depth_est" / ".00000002.pfm.4242.tmp", scene / "vis" / ".00000001.png.4242.tmp",
+               scene / ".pair.txt.4242.tmp", out / f".{scene.name}.ply.4242.tmp"]
+    for p in orphans:
+        p.write_bytes(b"half")
+    assert _eval(data, ckpt, out, "--resume") == 0
+    assert not any(p.exists() for p in orphans)
+    for p in orphans:
+        p.write_bytes(b"half")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # a one-iteration model's small cloud is not what is tested
+        assert run("fuse", out, "--min-views", "1", "--min-confidence", "0") == 0
+    assert not any(p.exists() for p in orphans)
+    assert all(p.is_file() for p in kept)  # no finished file removed
+
+
+def test_a_recorded_depth_map_deleted_before_resume_is_written_again(data, ckpt, tmp_path, capsys):  # noqa: F811
+    out = tmp_path / "e"
+    assert _eval(data, ckpt, out) == 0
+    scene = next(p.name for p in out.iterdir() if p.is_dir())
+    lost = out / scene / "depth_est" / "00000002.pfm"
+    before = lost.read_bytes()
+    lost.unlink()
+    capsys.readouterr()
+    assert _eval(data, ckpt, out, "--resume") == 0
+    assert "1 recorded sample(s) lack their depth map" in capsys.readouterr().err
+    from mvstta.data.outputs import read_scene_pairs
+
+    assert lost.read_bytes() == before and 2 in read_scene_pairs(out / scene)  # written again, and listed
+
+
+def test_an_output_folder_removed_during_the_run_is_never_called_complete(data, ckpt, tmp_path, monkeypatch,  # noqa: F811
+                                                                          capsys):
+    import shutil
+
+    out = tmp_path / "e"
+    real, calls = evaluate_module._sample_or_error, []
+
+    def removing(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            shutil.rmtree(out)  # someone removes OUT while the run goes on
+        return real(*a, **k)
+
+    monkeypatch.setattr(evaluate_module, "_sample_or_error", removing)
+    assert _eval(data, ckpt, out) == 2
+    assert "is missing although its sample is recorded" in capsys.readouterr().err
+    assert not (out / "metrics.json").exists()

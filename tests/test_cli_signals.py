@@ -39,6 +39,24 @@ def test_sigterm_ends_a_run_with_one_line_and_the_run_resumes(data, tmp_path):  
     assert "Traceback" not in err and not (out / ".mvstta.lock").exists()
 
 
+@pytest.mark.parametrize("command, words", [("eval", "run the same command with --resume added to resume"),
+                                            ("tune", "run the same command with --resume added to resume")])
+def test_an_interrupted_eval_or_tune_says_to_resume_with_the_flag(data, tmp_path, monkeypatch, capsys,  # noqa: F811
+                                                                  command, words):
+    import mvstta.cli.evaluate as evaluate_module
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate_module, "_sample_or_error", interrupted)
+    argv = [command, "--data", data / "test", "--checkpoint", "casmvsnet-cpu-baseline", "--out", tmp_path / "o",
+            "--views", "3", "--num-depth", "48"]
+    if command == "tune":  # tune needs two scenes
+        argv[2] = data / "train"
+    assert run(*argv) == 2
+    assert words in capsys.readouterr().err
+
+
 def test_a_cut_short_or_foreign_file_given_as_checkpoint_says_which(tmp_path):
     from mvstta.models.registry import shipped_checkpoint
 

@@ -109,6 +109,10 @@ def test_pair_with_a_bound(tmp_path):
 
 def test_images(tmp_path):
     _check(read_image, tmp_path, "x.png", b"not a png", "cannot decode image")
+    _check(read_image, tmp_path, "zero.png", b"", "empty image file (0 bytes)")
+    with pytest.raises(MVSFormatError) as e:
+        read_image(tmp_path / "x.png")
+    assert "\n" not in str(e.value) and "pip install" not in str(e.value)  # one line, none of imageio's advice
     from PIL import Image
 
     Image.fromarray(np.zeros((4, 4, 2), np.uint8), "LA").save(tmp_path / "la.png")  # converted, not refused

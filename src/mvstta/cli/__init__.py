@@ -47,6 +47,10 @@ class _WithDefaults(argparse.HelpFormatter):
         return f"{text} (default: {str(value).replace('%', '%%')})"
 
 
+#: the commands that continue an interrupted run only when asked (the others continue from what they find)
+_RESUMED_BY_FLAG = ("eval", "tune")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -61,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     except CLIError as e:
         return 2 if e.quiet else fail(str(e))
     except KeyboardInterrupt:
-        return fail("interrupted; what was saved is consistent: run the same command again to resume (eval: with "
-                    "--resume)")
+        again = "with --resume added" if args.command in _RESUMED_BY_FLAG else "again"
+        return fail(f"interrupted; what was saved is consistent: run the same command {again} to resume")
     except (ValueError, OSError, RuntimeError) as e:  # a file or input the command could not use
         from ._common import reraise
 

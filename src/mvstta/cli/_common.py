@@ -252,15 +252,20 @@ def write_json(path: Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-#: temporary files of the atomic writes (checkpoints, JSON, CSV) that a killed run can leave behind (the last two:
-#: those of older versions)
-_ORPHANS = ("*.pt.*.tmp", ".*.json.*.tmp", ".*.csv.*.tmp", "*.json.tmp", "*.csv.tmp")
-
+#: temporary files of the atomic writes (`write_atomic`: ``.NAME.PID.tmp``; checkpoints: ``NAME.pt.XXXXXX.tmp``,
+#: mkstemp's) that a killed run can leave behind, in ``out`` and its scene folders and their sub-folders (the last
+#: two: those of older versions, in ``out`` only)
+_ORPHAN = re.compile(r"^(\..+\.\d+|.+\.pt\.[^.]+)\.tmp$")
+_OLD_ORPHANS = ("*.json.tmp", "*.csv.tmp")
 
 
 def remove_orphans(out: Path) -> list[Path]:
-    """Delete the temporary files an interrupted run left in ``out`` (never a finished file)."""
-    gone = [p for pattern in _ORPHANS for p in out.glob(pattern) if p.is_file()]
+    """Delete the temporary files an interrupted run left in ``out``, its scene folders and their sub-folders
+    (never a finished file)."""
+    folders = [out, *(d for d in out.iterdir() if d.is_dir())] if out.is_dir() else []
+    folders += [d for f in folders[1:] for d in f.iterdir() if d.is_dir()]
+    gone = [p for f in folders for p in f.iterdir() if p.is_file() and _ORPHAN.match(p.name)]
+    gone += [p for pattern in _OLD_ORPHANS for p in out.glob(pattern) if p.is_file()]
     for p in gone:
         p.unlink()
     return gone

@@ -18,7 +18,7 @@ from ..data.outputs import CAMS, CONFIDENCE, DEPTH, GT, IMAGES, PAIR, ViewOutput
 from ..geometry.cameras import resize_images
 from ..models._common import photometric_confidence
 from ..models.registry import get_backbone
-from ._common import ground_truth
+from ._common import CLIError, ground_truth
 
 VIS = "vis"
 #: the per-sample files under OUT and what fusion made of them (what --overwrite removes)
@@ -144,3 +144,21 @@ def _write_pictures_without_gt(out: Path, row: dict, view: ViewOutput) -> Path:
         fig_.colour_bar(fig, conf, axes[0][2], "confidence (0 to 1)")
     fig.suptitle(f"{row['scene']} view {row['ref_view']}: no ground truth", fontsize=11)
     return fig_.save(fig, out / row["scene"] / VIS / f"{row['ref_view']:08d}.png")
+
+
+def depth_file(out: Path, scene: str, ref: int) -> Path:
+    """Where eval writes the depth map of ``scene``'s reference view ``ref``."""
+    return out / scene / DEPTH / f"{int(ref):08d}.pfm"
+
+
+def check_complete(out: Path, record, samples: list[dict], no_files: bool) -> None:
+    """Before the summaries that call the run complete: every sample's depth map and the record's header are there
+    (a folder changed or removed during the run is said, not written over with "complete")."""
+    lost = [] if no_files else [s for s in samples if not depth_file(out, s["scene"], s["ref_view"]).is_file()]
+    if lost:
+        raise CLIError(f"{depth_file(out, lost[0]['scene'], lost[0]['ref_view'])} is missing although its sample "
+                       f"is recorded ({len(lost)} of {len(samples)} samples): was {out} changed during the run? "
+                       "--resume runs them again")
+    if not record.intact():
+        raise CLIError(f"{record.path} lost its header during the run (was {out} removed while it ran?); the results "
+                       "cannot be trusted: start again with --overwrite")

@@ -113,6 +113,14 @@ class SampleRecord:
         self._append(row)
         self.done[(row["scene"], int(row["ref_view"]))] = row
 
+    def intact(self) -> bool:
+        """Whether the record on disk still starts with its header (a folder removed during the run loses it)."""
+        try:
+            with open(self.path) as f:
+                return "header" in json.loads(f.readline() or "{}")
+        except (OSError, json.JSONDecodeError):
+            return False
+
     @property
     def finished(self) -> set[tuple[str, int]]:
         """The samples with a result; a failed sample is not one (a resumed run tries it again)."""

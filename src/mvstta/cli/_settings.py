@@ -107,3 +107,16 @@ def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: dict[
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
     return "adaptation: " + ", ".join(parts)
+
+
+def check_stages(config: TTAConfig, ds, sources: dict[str, str]) -> None:
+    """Before the first sample: stages the loss is asked to score must be the data's (every sample would fail)."""
+    stages = config.photo_stages
+    if not isinstance(stages, list):
+        return
+    have = [f"stage{k}" for k in range(1, ds.stages + 1)] if ds.layout == "cascade" else []
+    unknown = [s for s in stages if s not in have]
+    if unknown:
+        where = "--photo-stages" if sources.get("photo_stages") == "option" else "the checkpoint's photo_stages"
+        got = f"stages {', '.join(have)}" if have else "no stages (a single-stage backbone)"
+        raise CLIError(f"{where} {' '.join(stages)}: the backbone's cameras have {got}")

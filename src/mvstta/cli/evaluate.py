@@ -39,10 +39,10 @@ from ._common import (
     write_json,
     write_text_atomic,
 )
-from ._outputs import PER_SAMPLE, warn_without_confidence, write_pairs, write_sample
+from ._outputs import PER_SAMPLE, check_complete, depth_file, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, check_apart, check_writable
 from ._requires import require
-from ._settings import dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
+from ._settings import check_stages, dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
 
@@ -142,7 +142,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
     else:
         sources = dict.fromkeys(config.to_dict(), "given")
     ds, config = dataset_for(args, backbone, config, sources, need_gt)
-    _check_stages(config, ds, sources)
+    check_stages(config, ds, sources)
     torch.manual_seed(args.seed)
     tta = None
     if config.steps > 0:
@@ -166,6 +166,13 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
         record = SampleRecord(out, {"settings": settings, "tta": config.to_dict()}, resume=args.resume,
                               overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
                               per_sample=PER_SAMPLE)
+    if record is not None and not args.no_files:  # a recorded sample whose depth map is gone runs again
+        lost = sorted(k for k in record.finished if not depth_file(out, *k).is_file())
+        for k in lost:
+            del record.done[k]
+        if lost and not quiet:
+            sys.stderr.write(f"mvstta: {len(lost)} recorded sample(s) lack their depth map (the first: "
+                             f"{depth_file(out, *lost[0])}): they run again\n")
     done = _dist.broadcast(record.finished if record else None)
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
@@ -211,6 +218,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
     if not valid and ds.has_ground_truth:
         raise CLIError(f"no sample of {args.data} has valid ground truth (a ground-truth pixel > 0 inside the "
                        "depth range)")
+    check_complete(out, record, samples, args.no_files)
     summary = {k: statistics.fmean(s[k] for s in valid) for k in METRICS} if valid else {}
     summary["seconds_per_sample"] = statistics.fmean(s["seconds"] for s in samples)
     summary["predicted"] = len(samples)
@@ -243,19 +251,6 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
 
 #: the depth metrics of a sample (`depth_metrics`), averaged in the summary
 METRICS = ("rel", "tau_1.03", "tau_1.10")
-
-
-def _check_stages(config: TTAConfig, ds, sources: dict[str, str]) -> None:
-    """Before the first sample: stages the loss is asked to score must be the data's (every sample would fail)."""
-    stages = config.photo_stages
-    if not isinstance(stages, list):
-        return
-    have = [f"stage{k}" for k in range(1, ds.stages + 1)] if ds.layout == "cascade" else []
-    unknown = [s for s in stages if s not in have]
-    if unknown:
-        where = "--photo-stages" if sources.get("photo_stages") == "option" else "the checkpoint's photo_stages"
-        got = f"stages {', '.join(have)}" if have else "no stages (a single-stage backbone)"
-        raise CLIError(f"{where} {' '.join(stages)}: the backbone's cameras have {got}")
 
 
 def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:

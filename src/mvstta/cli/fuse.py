@@ -12,7 +12,7 @@ from pathlib import Path
 from .._progress import Progress
 from ..data.outputs import DEPTH, GT, PAIR
 from ..fusion import FusionOptions, fuse_scene, ground_truth_cloud, ply_name, warn_if_empty, write_ply
-from ._common import CLIError, write_json
+from ._common import CLIError, remove_orphans, write_json
 from ._requires import require
 
 #: metric distances, as shares of the scene's median ground-truth depth, where not given
@@ -211,6 +211,7 @@ def run_fuse(args: argparse.Namespace) -> int:
         raise CLIError(f"eval output folder not found: {out}")
     require("mvstta fuse", "fusion")
     options = fusion_options(args)
+    remove_orphans(out)  # what a killed fuse or eval left (temporary PLY, depth and picture files)
     print(f"fusion: {options.describe()}")
     fuse_outputs(out, options, args, args.scenes)
     return 0

@@ -284,6 +284,8 @@ def read_image(path: PathLike) -> np.ndarray:
     import imageio.v3 as iio
 
     p = _require_file(path, "image")
+    if p.stat().st_size == 0:
+        raise MVSFormatError(p, "empty image file (0 bytes)")
     mode = _pil_mode(p)
     try:
         if mode in ("1", "P", "PA", "LA", "La", "CMYK", "YCbCr", "LAB", "HSV"):
@@ -293,8 +295,9 @@ def read_image(path: PathLike) -> np.ndarray:
                 arr = np.asarray(im.convert("RGB"))
         else:
             arr = np.asarray(iio.imread(p))
-    except Exception as e:  # imageio and PIL raise many types
-        raise MVSFormatError(p, f"cannot decode image: {e}") from None
+    except Exception as e:  # imageio and PIL raise many types; their advice on plugins is not ours: one line
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise MVSFormatError(p, f"cannot decode image: {first}") from None
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=2)
     if arr.ndim != 3 or arr.shape[2] not in (3, 4):
