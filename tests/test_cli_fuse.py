@@ -88,3 +88,29 @@ def test_fuse_names_bad_input_and_never_writes_an_empty_cloud(evaluated, tmp_pat
     assert run("fuse", out, "--min-confidence", "0", "--min-views", "2") == 0 and (out / f"{scene}.ply").is_file()
     assert run("fuse", out, "--min-confidence", "1.5") == 2
     assert "--min-confidence must be in [0, 1), got 1.5" in capsys.readouterr().err
+
+
+def test_fuse_retracts_its_summary_when_it_starts_and_takes_the_folders_lock(evaluated, tmp_path, monkeypatch):
+    import os
+    import shutil
+    import socket
+
+    import mvstta.cli.fuse as fuse_module
+
+    root, scene = evaluated
+    out = tmp_path / "ev"
+    shutil.copytree(root / "ev", out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        assert run("fuse", out, "--min-views", "1", "--min-confidence", "0.5") == 0
+    assert json.loads((out / "fusion.json").read_text())["options"]["min_views"] == 1
+
+    def stopped(*a, **k):  # killed while it writes its first PLY
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fuse_module, "write_ply", stopped)
+    assert run("fuse", out, "--min-views", "2", "--min-confidence", "0.5") == 2
+    assert not (out / "fusion.json").exists()  # never the first run's summary beside the second run's files
+    (out / ".mvstta.lock").write_text(f"{os.getpid()} {socket.gethostname()}")  # another run holds the folder
+    assert run("fuse", out) == 2
+    assert (out / ".mvstta.lock").exists() and not (out / "fusion.json").exists()

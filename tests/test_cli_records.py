@@ -53,6 +53,9 @@ def test_an_interrupted_eval_resumes_to_the_uninterrupted_result(data, ckpt, tmp
     assert not (out / "metrics.json").exists()  # a partial folder never looks finished
     record = (out / "samples.jsonl").read_text().splitlines()
     assert len(record) == 1 + 2 and "header" in json.loads(record[0])
+    moved = tmp_path / "elsewhere" / "killed"  # moved (the remedy of a full disk): the place changes no result
+    moved.parent.mkdir()
+    out = out.rename(moved)
     with open(out / "samples.jsonl", "a") as f:
         f.write('{"scene": "cut sh')  # a line the kill cut short
     assert _eval(data, ckpt, out) == 2  # not without --resume

@@ -153,3 +153,12 @@ def test_colmap_refuses_torchrun_in_one_line(tmp_path):
     res = torchrun("colmap", "--photos", tmp_path, "--out", tmp_path / "out")
     assert res.returncode != 0 and res.stderr.count("mvstta colmap runs in one process") == 1, res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_fuse_under_torchrun_fuses_once(setup, tmp_path):
+    out = tmp_path / "ev"
+    assert run("eval", "--data", setup / "test", "--checkpoint", setup / "base" / "model.pt", "--out", out,
+               "--num-depth", "32", "--views", "3", "--photo-views", "0", "--tta-steps", "0", "--no-pictures") == 0
+    res = torchrun("fuse", out, "--min-views", "1", "--min-confidence", "0")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("fusion: standard") == 1 and (out / "fusion.json").is_file()

@@ -212,6 +212,14 @@ def option_names(message: str) -> str:
     return re.sub(r"\b(" + "|".join(_BARE_NAMES) + r")\b(?!=)", lambda m: _BARE_NAMES[m.group(1)], message)
 
 
+def leading_option(message: str, options: dict[str, str]) -> str | None:
+    """An options object's error (``"min_views must be ..."``, ``"camera_model: unknown ..."``) with the field it
+    starts with written as the option that sets it (``options``: field -> option); ``None`` where it starts with
+    none of them."""
+    field = re.match(r"[a-z_]*", message).group()
+    return options[field] + message[len(field):] if field in options else None
+
+
 def data_layout(root: Path) -> str:
     """`detect_layout` with errors as CLIError."""
     try:

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from . import _dist
-from ._common import CLIError, add_common, positive_int
+from ._common import CLIError, add_common, leading_option, positive_int
 from ._records import check_apart
 from ._requires import require
 
@@ -100,7 +100,7 @@ def run_colmap(args: argparse.Namespace) -> int:
                              single_camera=not args.camera_per_photo, vocab_tree=args.vocab_tree, seed=args.seed)
             sfm.check_camera()
     except (ValueError, FileNotFoundError) as e:
-        raise CLIError(_option_words(str(e))) from None
+        raise CLIError(leading_option(str(e), _OPTIONS) or str(e)) from None
     _quiet_colmap(args.debug)
     log = _log
     model, work = Path(args.model) if args.model else None, out / f".{scene}.sfm"
@@ -197,12 +197,9 @@ def _camera_params(text: str | None) -> tuple[float, ...] | None:
         raise CLIError(f"--camera-params {text!r}: expected comma-separated numbers, e.g. 500,500,320,240") from None
 
 
-def _option_words(message: str) -> str:
-    for name, option in (("num_depth", "--num-depth"), ("views_per_ref", "--views-per-ref"),
-                         ("depth_range", "--depth-range"), ("vocab_tree", "--vocab-tree"), ("matcher", "--matcher"),
-                         ("camera_model", "--camera-model"), ("camera_params", "--camera-params")):
-        message = message.replace(name, option)
-    return message
+#: ConversionOptions' and SfMOptions' fields -> the options that set them
+_OPTIONS = {f: "--" + f.replace("_", "-") for f in ("num_depth", "views_per_ref", "depth_range", "vocab_tree",
+                                                    "matcher", "camera_model", "camera_params")}
 
 
 def _log(line: str) -> None:

@@ -256,9 +256,10 @@ METRICS = ("rel", "tau_1.03", "tau_1.10")
 def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:
     """What a resumed eval must share with the record it continues: the options that change a result, with the
     paths made absolute (``--data ./d`` and ``--data d`` are one folder) and the weights' hash (a checkpoint file
-    replaced by another model is another run)."""
+    replaced by another model is another run). Not the output folder's place: an interrupted OUT moved or copied
+    elsewhere continues there."""
     settings = {k: v for k, v in vars(args).items() if k not in _NOT_SETTINGS}
-    for key in ("data", "out", "checkpoint"):
+    for key in ("data", "checkpoint"):
         if settings.get(key) is not None and Path(settings[key]).exists():
             settings[key] = str(Path(settings[key]).resolve())
     settings["weights_sha256"] = ckpt.get("model_sha256") or weights_hash(model.state_dict())
@@ -283,7 +284,7 @@ def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Modu
 
 
 #: eval options that do not change a sample's result (a resumed run may differ in them)
-_NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug", "no_pictures")
+_NOT_SETTINGS = ("func", "resume", "overwrite", "max_samples", "device", "debug", "no_pictures", "out")
 
 
 def _work_lists(ds, order: list[int], done, scene_samples: int | None, n: int) -> list[list[tuple[int, bool]]]:
@@ -364,7 +365,8 @@ def run_eval(args: argparse.Namespace) -> int:
                       f"(the first: {blind[0]['scene']} view {blind[0]['ref_view']})", stacklevel=2)
     if options is not None:
         print(f"fusion: {options.describe()}")
-        fuse_outputs(Path(args.out), options, args)
+        with OutputLock(Path(args.out)):
+            fuse_outputs(Path(args.out), options, args)
     if res["errors"]:
         return fail(f"{len(res['errors'])} sample(s) failed and are left out of the summary (listed under "
                     f"'errors' in {Path(args.out) / 'metrics.json'}); --resume tries them again", code=1)

@@ -12,7 +12,9 @@ from pathlib import Path
 from .._progress import Progress
 from ..data.outputs import DEPTH, GT, PAIR
 from ..fusion import FusionOptions, fuse_scene, ground_truth_cloud, ply_name, warn_if_empty, write_ply
-from ._common import CLIError, remove_orphans, write_json
+from . import _dist
+from ._common import CLIError, leading_option, remove_orphans, write_json
+from ._records import OutputLock
 from ._requires import require
 
 #: metric distances, as shares of the scene's median ground-truth depth, where not given
@@ -66,9 +68,7 @@ def fusion_options(args: argparse.Namespace) -> FusionOptions:
                              max_pixel_error=args.pixel_error, max_depth_error=args.depth_error,
                              dist_base=args.dist_base, rel_diff_base=args.rel_diff_base)
     except ValueError as e:
-        field = str(e).split(" ", 1)[0]
-        raise CLIError(f"{_FUSION_OPTIONS[field]}{str(e)[len(field):]}" if field in _FUSION_OPTIONS
-                       else f"fusion options: {e}") from None
+        raise CLIError(leading_option(str(e), _FUSION_OPTIONS) or f"fusion options: {e}") from None
 
 
 def add_fuse_parser(sub: argparse._SubParsersAction) -> None:
@@ -104,6 +104,7 @@ def fuse_outputs(out: Path, options: FusionOptions, args: argparse.Namespace, sc
     from ..metrics.pointcloud import cloud_metrics
 
     folders = scene_folders(out, scenes)
+    (out / RESULT).unlink(missing_ok=True)  # retracted: a run stopped part way leaves no summary of another run
     results = {}
     for folder in folders:
         _warn_if_too_few_sources(folder, options)
@@ -211,7 +212,10 @@ def run_fuse(args: argparse.Namespace) -> int:
         raise CLIError(f"eval output folder not found: {out}")
     require("mvstta fuse", "fusion")
     options = fusion_options(args)
-    remove_orphans(out)  # what a killed fuse or eval left (temporary PLY, depth and picture files)
-    print(f"fusion: {options.describe()}")
-    fuse_outputs(out, options, args, args.scenes)
+    if not _dist.is_main():  # under torchrun one process fuses (the scenes' files are shared)
+        return 0
+    with OutputLock(out):  # one run writes a folder at a time
+        remove_orphans(out)  # what a killed fuse or eval left (temporary PLY, depth and picture files)
+        print(f"fusion: {options.describe()}")
+        fuse_outputs(out, options, args, args.scenes)
     return 0

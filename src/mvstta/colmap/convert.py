@@ -93,7 +93,7 @@ def convert_model(model: PathLike, images: PathLike, scene_dir: PathLike, option
     try:
         rec, pinhole_images, undistorted = _pinhole(rec, model, images, partial, options, log)
         record = {"model": str(model.resolve()), "images": str(images.resolve()), "undistorted": undistorted,
-                  **_write_scene(rec, pinhole_images, partial, options, log)}
+                  **_write_scene(rec, model, pinhole_images, partial, options, log)}
         shutil.rmtree(partial / "undistorted", ignore_errors=True)
         write_atomic(partial / RECORD, (json.dumps(record, indent=2) + "\n").encode())
         if scene_dir.exists():
@@ -141,11 +141,13 @@ def _check_images(views: list[ColmapView], images: Path, model: Path) -> None:
                              f"{v.size[1]}x{v.size[0]}: the model was made from other images")
 
 
-def _write_scene(rec, images: Path, out: Path, options: ConversionOptions, log) -> dict:
+def _write_scene(rec, model: Path, images: Path, out: Path, options: ConversionOptions, log) -> dict:
+    """The scene's files in ``out`` from the pinhole reconstruction ``rec`` (of ``model``) and its ``images``; the
+    record's per-view part."""
     views = model_views(rec)
     if len(views) < 2:
-        raise ValueError(f"the model has {len(views)} registered image(s); a scene needs at least 2 views")
-    _check_images(views, images, Path("the model"))
+        raise ValueError(f"{model}: the model has {len(views)} registered image(s); a scene needs at least 2 views")
+    _check_images(views, images, model)
     points, tracks = sparse_points(rec, views)
     centres = np.stack([v.centre for v in views])
     log(f"{len(views)} views, {len(points)} sparse points: scoring view pairs")

@@ -54,9 +54,9 @@ class SfMOptions:
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         if self.matcher == "vocabtree" and not self.vocab_tree:
-            raise ValueError("matcher 'vocabtree' needs a vocabulary tree file (vocab_tree)")
+            raise ValueError("vocab_tree: matcher 'vocabtree' needs a vocabulary tree file")
         if self.vocab_tree and not Path(self.vocab_tree).is_file():
-            raise FileNotFoundError(f"vocabulary tree file not found: {self.vocab_tree}")
+            raise FileNotFoundError(f"vocab_tree: vocabulary tree file not found: {self.vocab_tree}")
 
     def check_camera(self) -> None:
         """Raise ValueError where the camera model is unknown or the parameters do not fit it (COLMAP's check)."""
