@@ -147,6 +147,24 @@ def test_a_folder_another_run_is_writing_is_refused_and_a_stale_lock_taken_over(
     assert not (out / ".mvstta.lock").exists()  # released at the end
 
 
+def test_two_runs_taking_over_one_stale_lock_cannot_both_hold_it(tmp_path, monkeypatch):
+    """Both see the lock file as stale (its owner gone) at once: the kernel's lock lets only one of them hold it."""
+    from mvstta.cli._common import CLIError
+    from mvstta.cli._records import OutputLock
+
+    (tmp_path / OutputLock.NAME).write_text("999999999 nohost")  # a stale lock file
+    monkeypatch.setattr(OutputLock, "_owner", lambda self: None)  # every reading says stale, as in the race
+    first = OutputLock(tmp_path).__enter__()
+    try:
+        with pytest.raises(CLIError, match="being written by another mvstta run"):
+            OutputLock(tmp_path).__enter__()
+    finally:
+        first.__exit__(None, None, None)
+    with OutputLock(tmp_path):  # released: taken again
+        pass
+    assert not (tmp_path / OutputLock.NAME).exists()
+
+
 def test_a_full_disk_names_the_file_leaves_no_partial_file_and_resume_finishes(data, ckpt, tmp_path):
     out = tmp_path / "e"
     args = ["eval", "--data", data / "test", "--checkpoint", ckpt, "--out", out, "--num-depth", "32", "--views",

@@ -138,8 +138,10 @@ def differences(recorded: Any, given: Any, where: str = "") -> str:
 
 class OutputLock:
     """``OUT/.mvstta.lock`` for the duration of a run, so that two runs never write one folder: it holds the
-    process id and host of its owner; a lock whose owner on this host is no longer running is stale and taken
-    over. Released on any exit of the ``with`` block (a killed run leaves a stale lock, which the next run takes).
+    process id and host of its owner. Where the system has ``flock`` the file is also locked by the kernel while
+    held, so two processes taking over one stale lock at once cannot both hold it, and a killed owner's lock is
+    released with it; a lock file whose named owner on this host is no longer running is stale and taken over.
+    Released on any exit of the ``with`` block (a killed run leaves a stale file, which the next run takes).
     """
 
     NAME = ".mvstta.lock"
@@ -147,26 +149,61 @@ class OutputLock:
     def __init__(self, out: Path) -> None:
         self.path = out / self.NAME
         self.held = False
+        self._fd: int | None = None
 
     def __enter__(self) -> OutputLock:
         import socket
 
         mine = f"{os.getpid()} {socket.gethostname()}"
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
+        try:
+            import fcntl
+        except ImportError:  # not on this system (Windows): the owner's process id alone decides
+            fcntl = None
+        for _ in range(3):
+            if fcntl is None:
+                fd = self._create_exclusive()
+                if fd is None:
+                    continue
+            else:
+                fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:  # a live run holds it
+                    os.close(fd)
+                    self._refuse(self._owner() or "a process that holds it")
+                if not self._still_the_file(fd):  # its owner removed it as it ended: take the new one
+                    os.close(fd)
+                    continue
                 owner = self._owner()
-                if owner is not None:
-                    raise CLIError(f"{self.path.parent} is being written by another mvstta run ({owner}); wait for "
-                                   f"it, or remove {self.path} if that run is gone") from None
-                self.path.unlink(missing_ok=True)  # stale: its owner is not running
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(mine)
-            self.held = True
+                if owner is not None:  # named by a live run that does not hold the kernel's lock (an older version)
+                    os.close(fd)
+                    self._refuse(owner)
+                os.ftruncate(fd, 0)
+            os.write(fd, mine.encode())
+            self._fd, self.held = fd, True
             return self
         raise CLIError(f"cannot take {self.path}")
+
+    def _create_exclusive(self) -> int | None:
+        """The lock file created anew (``None`` where a stale one was removed, to try again)."""
+        try:
+            return os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = self._owner()
+            if owner is not None:
+                self._refuse(owner)
+            self.path.unlink(missing_ok=True)  # stale: its owner is not running
+            return None
+
+    def _still_the_file(self, fd: int) -> bool:
+        try:
+            return os.fstat(fd).st_ino == os.stat(self.path).st_ino
+        except FileNotFoundError:
+            return False
+
+    def _refuse(self, owner: str) -> None:
+        raise CLIError(f"{self.path.parent} is being written by another mvstta run ({owner}); wait for it, or remove "
+                       f"{self.path} if that run is gone")
 
     def _owner(self) -> str | None:
         """The live owner of the lock (``"pid P on host H"``), or ``None`` when it is stale."""
@@ -190,4 +227,5 @@ class OutputLock:
     def __exit__(self, *exc: object) -> None:
         if self.held:
             self.path.unlink(missing_ok=True)
-            self.held = False
+            os.close(self._fd)
+            self._fd, self.held = None, False
