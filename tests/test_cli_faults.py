@@ -147,6 +147,29 @@ def test_a_folder_another_run_is_writing_is_refused_and_a_stale_lock_taken_over(
     assert not (out / ".mvstta.lock").exists()  # released at the end
 
 
+def test_a_full_disk_at_the_record_names_it_and_leaves_neither_a_blocking_record_nor_an_empty_lock(
+        data, ckpt, tmp_path, monkeypatch):  # noqa: F811
+    import errno
+
+    from mvstta.cli import _records
+
+    out = tmp_path / "e"
+    args = ["eval", "--data", data / "test", "--checkpoint", ckpt, "--out", out, "--num-depth", "32", "--views",
+            "3", "--photo-views", "0"]
+    res = run_faulty("full", "samples.jsonl", 0, *args)  # not even the header fits
+    assert res.returncode == 2 and "cannot write" in res.stderr and "samples.jsonl" in res.stderr
+    assert "No space left" in res.stderr
+    assert run(*args, "--resume") == 0 and _summary(out)["summary"]["samples"] == 4  # the empty record blocks nothing
+
+    def full(fd, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_records.os, "write", full)
+    with pytest.raises(OSError, match=r"cannot write .*\.mvstta\.lock: No space left"):
+        _records.OutputLock(tmp_path).__enter__()
+    assert not (tmp_path / _records.OutputLock.NAME).exists()
+
+
 def test_two_runs_taking_over_one_stale_lock_cannot_both_hold_it(tmp_path, monkeypatch):
     """Both see the lock file as stale (its owner gone) at once: the kernel's lock lets only one of them hold it."""
     from mvstta.cli._common import CLIError

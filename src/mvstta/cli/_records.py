@@ -57,11 +57,12 @@ class SampleRecord:
         self.summaries = [out / s for s in summaries]
         self.done: dict[tuple[str, int], dict] = {}
         remove_orphans(out)
-        earlier = self.path.exists() or any(p.exists() for p in self.summaries)
+        started = self.path.exists() and self.path.stat().st_size > 0  # an empty record holds nothing (a full disk)
+        earlier = started or any(p.exists() for p in self.summaries)
         if earlier and not (resume or overwrite):
             raise CLIError(f"{out} holds the results of an earlier run; use --resume to continue it, --overwrite "
                            "to start anew, or another --out")
-        if resume and self.path.exists():
+        if resume and started:
             self._read(header)
         else:
             self.path.unlink(missing_ok=True)
@@ -103,10 +104,13 @@ class SampleRecord:
                 f.truncate(good)
 
     def _append(self, entry: dict[str, Any]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(entry) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(entry) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:  # a full disk: the file named (the finished samples before it stay recorded)
+            raise OSError(e.errno, f"cannot write {self.path}: {e.strerror or e}") from None
 
     def add(self, row: dict[str, Any]) -> None:
         """Record one finished (or failed) sample; a later row of the same sample replaces an earlier one."""
@@ -179,7 +183,12 @@ class OutputLock:
                     os.close(fd)
                     self._refuse(owner)
                 os.ftruncate(fd, 0)
-            os.write(fd, mine.encode())
+            try:
+                os.write(fd, mine.encode())
+            except OSError as e:  # a full disk: no empty lock file left behind
+                os.close(fd)
+                self.path.unlink(missing_ok=True)
+                raise OSError(e.errno, f"cannot write {self.path}: {e.strerror or e}") from None
             self._fd, self.held = fd, True
             return self
         raise CLIError(f"cannot take {self.path}")
