@@ -14,7 +14,18 @@ from torch import Tensor
 
 from ..adapters.base import auto_adapter
 from ..data.io import Camera
-from ..data.outputs import CAMS, CONFIDENCE, DEPTH, GT, IMAGES, PAIR, ViewOutput, write_scene_pairs, write_view
+from ..data.outputs import (
+    CAMS,
+    CONFIDENCE,
+    DEPTH,
+    GT,
+    IMAGES,
+    PAIR,
+    ViewOutput,
+    view_paths,
+    write_scene_pairs,
+    write_view,
+)
 from ..geometry.cameras import resize_images
 from ..models._common import photometric_confidence
 from ..models.registry import get_backbone
@@ -96,7 +107,7 @@ def write_pairs(out: Path, ds, rows: list[dict]) -> None:
     """Each scene's ``pair.txt``: the reference views written, each with the dataset's source views among them."""
     scenes: dict[str, list[int]] = {}
     for r in rows:
-        if "error" not in r and (out / r["scene"] / DEPTH / f"{int(r['ref_view']):08d}.pfm").is_file():
+        if "error" not in r and depth_file(out, r["scene"], r["ref_view"]).is_file():
             scenes.setdefault(r["scene"], []).append(int(r["ref_view"]))
     for scene, views in scenes.items():
         write_scene_pairs(out / scene, ds.pairs(scene), views)
@@ -147,8 +158,8 @@ def _write_pictures_without_gt(out: Path, row: dict, view: ViewOutput) -> Path:
 
 
 def depth_file(out: Path, scene: str, ref: int) -> Path:
-    """Where eval writes the depth map of ``scene``'s reference view ``ref``."""
-    return out / scene / DEPTH / f"{int(ref):08d}.pfm"
+    """Where eval writes the depth map of ``scene``'s reference view ``ref`` (the layout's `view_paths`)."""
+    return view_paths(out / scene, int(ref))["depth"]
 
 
 def check_complete(out: Path, record, samples: list[dict], no_files: bool) -> None:
