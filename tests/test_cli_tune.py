@@ -49,6 +49,13 @@ def test_the_rule_by_hand():
     assert choose([rows[PLAIN], rows["y"], rows["z"]]) == PLAIN  # none qualifies: no adaptation
 
 
+def test_a_candidate_costing_exactly_the_bound_qualifies():
+    """"At most max_cost times plain inference": 2.0x with max_cost 2 is admitted, 2.0x with 1.99 is not."""
+    results = {PLAIN: _result({"a": [0.10], "b": [0.20]}, 1.0), "x": _result({"a": [0.05], "b": [0.15]}, 2.0)}
+    assert {r["name"]: r for r in score(results, max_cost=2.0)}["x"]["qualifies"]
+    assert not {r["name"]: r for r in score(results, max_cost=1.99)}["x"]["qualifies"]
+
+
 def test_the_candidates_are_the_documented_set_with_the_data_views():
     base = TTAConfig(model_views=3, photo_views=1, top_k=2)
     got = candidates(None, base)

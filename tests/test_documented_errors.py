@@ -94,3 +94,42 @@ def test_meta_training_errors(tmp_path):
     torch.save(state, path)
     with pytest.raises(ValueError, match="meta-training state lacks 'optimizer'"):
         ok.load(path)
+
+
+class _ReadsStage2(TinyMVSNet):
+    def forward(self, imgs, proj_matrices, depth_values):
+        proj_matrices["stage2"]  # the public cascade code looks its stages up by name
+        return super().forward(imgs, proj_matrices, depth_values)
+
+
+def test_a_stage_the_model_reads_and_the_cameras_lack_is_named():
+    s = _scene()
+    P = {"stage1": s["proj_matrices"]["stage1"]}
+    with pytest.raises(ValueError, match=re.escape("the model reads proj_matrices['stage2'], which the input lacks "
+                                                   "(it holds ['stage1'])")):
+        TTAWrapper(_ReadsStage2().eval(), PhotometricConsistencyLoss(), steps=1, params=None)(s["imgs"], P,
+                                                                                               s["depth_values"])
+
+
+def test_inputs_that_require_grad_adapt_without_a_warning():
+    import warnings
+
+    s = _scene()
+    imgs = s["imgs"].clone().requires_grad_(True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2))(imgs, s["proj_matrices"],
+                                                                                     s["depth_values"])
+    assert [str(w.message) for w in caught] == []
+    assert not out["depth"].requires_grad
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_inputs_are_named_before_any_work(dtype):
+    s = _scene()
+    msg = _call(s["imgs"].to(dtype), s["proj_matrices"], s["depth_values"])
+    assert msg.startswith(f"imgs (1, 3, 3, 32, 40) is {dtype}: the photometric loss and the camera algebra need "
+                          "float32 or float64")
+    P = {k: v.to(dtype) for k, v in s["proj_matrices"].items()}
+    assert f"is {dtype}" in _call(s["imgs"], P, s["depth_values"]) and "proj_matrices['stage1']" in _call(
+        s["imgs"], P, s["depth_values"])

@@ -17,7 +17,7 @@ LAYERS = [
     {"losses"},
     {"adapters"},
     {"_functional"},
-    {"_recipe", "_task", "_guard", "_objective"},
+    {"_recipe", "_task", "_guard", "_objective", "_shortcuts"},
     {"_inner_loop", "models"},
     {"_vectorized"},
     {"tta", "meta"},

@@ -411,3 +411,21 @@ def test_a_wrapper_around_a_wrapper_is_refused_naming_the_remedy():
     tta = wrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss())
     with pytest.raises(ValueError, match=r"model is already a TTAWrapper: wrap the model itself"):
         wrapper(tta, PhotometricConsistencyLoss())
+
+
+def test_a_batch_adapts_as_one_with_the_mean_loss_and_says_so_once():
+    """Two copies of one sample in a batch: the loss is their mean, so it equals the sample's own, and the steps
+    are those of the sample alone; the wrapper warns once that a batch shares its adaptation."""
+    model, scene = _toy()
+    pair = {k: (v.expand(2, *v.shape[1:]) if torch.is_tensor(v) else {s: t.expand(2, *t.shape[1:])
+                                                                       for s, t in v.items()})
+            for k, v in scene.items() if k in ("imgs", "proj_matrices", "depth_values")}
+    alone = _run(wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3), scene)
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3)
+    with pytest.warns(UserWarning, match="adapts a batch of 2 samples as one"):
+        both = _run(tta, pair)
+    assert both["tta"]["loss"] == pytest.approx(alone["tta"]["loss"], rel=1e-9)
+    torch.testing.assert_close(both["depth"][1], alone["depth"][0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _run(tta, pair)  # once per wrapper

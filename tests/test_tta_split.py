@@ -19,11 +19,15 @@ from .test_tta import _run
 
 
 class _NoSplit(CascadeAdapter):
+    shortcuts = False  # nor the shortcuts found from the model's calls: every step runs the whole model
+
     def split(self, model, adapted):
         return None
 
 
 class _NoSplitProjection(ProjectionAdapter):
+    shortcuts = False
+
     def split(self, model, adapted):
         return None
 

@@ -72,6 +72,14 @@ def check_tensor(x: object, name: str) -> Tensor:
     return x
 
 
+def check_precision(x: Tensor, name: str) -> None:
+    """A library input in float32 or float64: the photometric loss and the camera algebra need them."""
+    if x.dtype in (torch.float16, torch.bfloat16):
+        raise ValueError(f"{name} {_shape(x)} is {x.dtype}: the photometric loss and the camera algebra need "
+                         f"float32 or float64 (torch.linalg does not invert {x.dtype}); give the inputs as float32 "
+                         "(a model that runs in lower precision can cast them inside, or run under torch.autocast)")
+
+
 def check_rank(x: Tensor, name: str, rank: int, layout: str) -> None:
     check_tensor(x, name)
     if x.dim() != rank:
@@ -100,6 +108,7 @@ def check_dim_equal(a: Tensor, a_name: str, a_dim: int, b: Tensor, b_name: str, 
 def check_images(imgs: Tensor, name: str = "imgs") -> None:
     """imgs: (B, V, 3, H, W) in [0, 1]."""
     check_rank(imgs, name, 5, "(B, V, 3, H, W)")
+    check_precision(imgs, name)
     if imgs.shape[2] != 3:
         raise ValueError(f"{name} must have shape (B, V, 3, H, W) with 3 colour channels, got {_shape(imgs)}")
     if imgs.shape[1] < 2:
@@ -107,7 +116,7 @@ def check_images(imgs: Tensor, name: str = "imgs") -> None:
     if imgs.shape[-1] < 2 or imgs.shape[-2] < 2:
         raise ValueError(f"{name} {_shape(imgs)} is smaller than 2x2 pixels")
     check_finite(imgs, name)
-    lo, hi = float(imgs.min()), float(imgs.max())
+    lo, hi = float(imgs.detach().min()), float(imgs.detach().max())
     if lo < -1e-3 or hi > 1.0 + 1e-3:
         raise ValueError(
             f"{name} {_shape(imgs)} has values in [{lo:.4g}, {hi:.4g}]; expected raw colours in [0, 1] "
@@ -121,6 +130,7 @@ def check_intrinsics(K: Tensor, name: str = "intrinsics") -> None:
     if K.dim() < 2:
         raise ValueError(f"{name} must end in (3, 3), got {_shape(K)}")
     check_trailing(K, name, (3, 3), "(..., 3, 3)")
+    check_precision(K, name)
     check_finite(K, name)
     det = torch.linalg.det(K.double())
     scale = K.double().abs().amax(dim=(-2, -1)).clamp_min(1e-300) ** 3
@@ -136,6 +146,7 @@ def check_extrinsics(E: Tensor, name: str = "extrinsics") -> None:
     if E.dim() < 2:
         raise ValueError(f"{name} must end in (4, 4), got {_shape(E)}")
     check_trailing(E, name, (4, 4), "(..., 4, 4)")
+    check_precision(E, name)
     check_finite(E, name)
     last = E[..., 3, :]
     want = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=E.dtype, device=E.device)
@@ -158,7 +169,7 @@ def check_depth_values(depth_values: Tensor, batch: int, name: str = "depth_valu
     check_finite(depth_values, name)
     if bool((depth_values <= 0).any()):
         raise ValueError(
-            f"{name} {_shape(depth_values)} holds non-positive depths (min {float(depth_values.min()):.4g})"
+            f"{name} {_shape(depth_values)} holds non-positive depths (min {float(depth_values.detach().min()):.4g})"
         )
     steps = depth_values[:, 1:] - depth_values[:, :-1]
     if bool((steps <= 0).any()):
@@ -216,6 +227,10 @@ ADAPTATION_WARNINGS = {
                  "(out['tta']['nonfinite'] marks the samples). (Warned once per wrapper.)",
     "no_change": "test-time adaptation moved no adapted parameter, so it took no step (out['tta']['steps'] is 0 and "
                  "out['tta']['no_change'] marks the samples): {why}. (Warned once per wrapper.)",
+    "batch": "test-time adaptation adapts a batch of {samples} samples as one: one photometric loss over the batch, "
+             "one guard decision per step and one set of adapted parameters for all of them, so each sample's "
+             "prediction depends on the others in its batch; call the wrapper with one sample at a time (B = 1) for "
+             "each to adapt on its own. (Warned once per wrapper.)",
     "no_gradient": "the photometric loss does not depend on the adapted parameters, so TTA changes nothing. "
                    "Winner-take-all (argmax) depth heads have no gradient: wrap the adapter in "
                    "mvstta.ExpectationDepth; or check params= selects parameters upstream of the depth.",

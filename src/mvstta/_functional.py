@@ -71,13 +71,20 @@ def select_parameter_names(model: nn.Module, params: ParamSpec) -> list[str]:
     return names
 
 
+#: the keyword arguments with which `call_with` runs the model with its steps' shortcuts (`mvstta._shortcuts`): the
+#: sample's `Shortcuts`, and whether to end the pass after the scored stages; the model never sees them
+SHORTCUTS, STOP = "mvstta_shortcuts", "mvstta_stop"
+
+
 def call_with(model: nn.Module, adapter: ModelAdapter, tensors: Mapping[str, Tensor], imgs: Tensor,
               proj_matrices: Any, depth_values: Tensor, kwargs: Mapping[str, Any], tie_weights: bool = True) -> dict:
     """Run the model through the adapter with ``tensors`` (parameters and buffers) substituted (``tie_weights``:
     also under the other names of tied tensors, as `functional_call`)."""
 
     def model_fn(*args: Any, **kw: Any) -> Any:
-        return functional_call(model, dict(tensors), args, kw, strict=False, tie_weights=tie_weights)
+        shortcuts, stop = kw.pop(SHORTCUTS, None), bool(kw.pop(STOP, False))
+        call = lambda: functional_call(model, dict(tensors), args, kw, strict=False, tie_weights=tie_weights)  # noqa: E731
+        return call() if shortcuts is None else shortcuts.run(call, stop)
 
     return adapter.call(model_fn, imgs, proj_matrices, depth_values, **kwargs)
 

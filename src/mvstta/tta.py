@@ -29,6 +29,7 @@ from ._functional import (
 from ._inner_loop import NO_CHANGE, NO_GRADIENT, InnerLoop, Steps, all_finite, default_photo_loss, photometric_objective
 from ._onednn_conv3d import onednn_conv3d
 from ._recipe import pending, resolve
+from ._shortcuts import offer
 from ._task import Task, at_scale, prepare, with_shared_prefix
 from .adapters.base import ModelAdapter
 from .adapters.staging import with_photo_stages
@@ -252,6 +253,8 @@ class TTAWrapper(nn.Module):
                        model=self.model)
         if self._pending:  # the first call: what the config leaves to the adapter
             task = self._resolve(task)
+        if task.imgs.shape[0] > 1 and self.config.steps:
+            self._warn_once("batch", samples=task.imgs.shape[0])
         self._calls += 1
         if self.config.scene_samples is not None and self._calls > self.config.scene_samples:
             return self._carried(task, start)
@@ -293,10 +296,10 @@ class TTAWrapper(nn.Module):
         with _autograd_copies(), torch.enable_grad(), adaptation_mode(self.model, task.adapter.adapt_in_own_mode) \
                 as modes, onednn_conv3d(self.model, any(on.values()), "graph" if on["onednn_forward"] else "pytorch"):
             small = at_scale(task, c.adapt_scale)
-            split = task.adapter.split(self.model, self.param_names)
+            base = small.for_autograd()
+            split, stop, resume = offer(task.adapter, self.model, self.param_names, base, modes)
             with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
-                adapting = with_shared_prefix(small.for_autograd(), split)
-            stop = task.adapter.truncation(self.model)  # the steps compute only what the loss scores
+                adapting = with_shared_prefix(base, split)
             stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
             loop = InnerLoop.from_config(self.model, self.photo_loss, stepping, c, tie_weights=tied)
             res = loop.run(phi, c.steps, modes=modes)
@@ -310,7 +313,7 @@ class TTAWrapper(nn.Module):
             elif stop and res.taken:  # a truncated candidate is no prediction: the whole model, with the prefix,
                 resumed = None  # or continuing after the kept candidate's stages
                 if res.prediction is not None and split is not None:
-                    prefix = task.adapter.resume(self.model, adapting.kwargs[split.keyword], res.prediction)
+                    prefix = resume(adapting.kwargs[split.keyword], res.prediction)
                     if prefix is not None:
                         resumed = self._loop(dataclasses.replace(
                             adapting, kwargs={**adapting.kwargs, split.keyword: prefix}), tied)

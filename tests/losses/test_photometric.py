@@ -58,7 +58,8 @@ def test_ssim_term_zero_for_identical_views_and_positive_otherwise():
 def test_top_k_ignores_a_corrupted_view():
     imgs, depth, K, E = _scene(views=4)
     bad = imgs.clone()
-    bad[:, 2] = torch.rand_like(bad[:, 2])  # one source view is wrong everywhere
+    seeded = torch.Generator().manual_seed(0)  # the same corruption alone or in any order of the suite
+    bad[:, 2] = torch.rand(bad[:, 2].shape, dtype=bad.dtype, generator=seeded)  # one source view is wrong everywhere
     keep = [0, 1, 3]
     k1 = PhotometricConsistencyLoss(top_k=1, ssim_weight=0.0)
     kall = PhotometricConsistencyLoss(top_k=3, ssim_weight=0.0)
@@ -177,7 +178,7 @@ def test_top_k_chooses_per_pixel_not_per_image():
     h, w = depth.shape[-2:]
     same = imgs[:, :1].expand_as(imgs).clone()
     K, E = K[:, :1].expand_as(K).clone(), E[:, :1].expand_as(E).clone()
-    noise = torch.rand_like(same[:, 1])
+    noise = torch.rand(same[:, 1].shape, dtype=same.dtype, generator=torch.Generator().manual_seed(0))
     same[:, 1, ..., : w // 2] = noise[..., : w // 2]  # source 1 wrong on the left
     same[:, 2, ..., w // 2:] = noise[..., w // 2:]  # source 2 wrong on the right
     k1 = PhotometricConsistencyLoss(top_k=1, ssim_weight=0.0, grad_weight=0.0)

@@ -92,7 +92,8 @@ def test_backbone_with_its_adapter(name, scene_root):
     # this step, the later stages' hypotheses following the earlier depth, which the gradient does not see)
     tta = TTAWrapper.from_config(model, config(steps=1, lr=lr, model_views=n, sufficient_decrease=0.0),
                                  adapter=adapter)
-    res = tta(imgs, proj, dv)
+    with pytest.warns(UserWarning, match="adapts a batch of 2 samples as one"):  # the joint loss is what is tested
+        res = tta(imgs, proj, dv)
     assert res["tta"]["steps"] == 1
     assert res["tta"]["loss"][0] == pytest.approx(loss0, rel=1e-4)
     assert res["tta"]["loss"][1] < res["tta"]["loss"][0]

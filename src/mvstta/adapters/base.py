@@ -71,17 +71,35 @@ class ModelAdapter:
             the prediction score the same function), instead of in training mode with normalisation and dropout
             in eval mode (``False``, the default: public CasMVSNet-style code has eval-mode paths that break
             autograd or give a different depth head).
+        shortcuts: where neither the adapter nor the model offers a `split`, the steps find the model's own
+            shortcuts from its module calls at the first call (``True``, the default): the calls that finish
+            before the first adapted module runs once per sample, the steps end after the scored stages, the
+            prediction continues from the kept candidate's; each kept only where it gives the model's own
+            outputs. ``False``: every step runs the whole model.
     """
 
     size_multiple: int = 32
     adapt_in_own_mode: bool = False
+    shortcuts: bool = True
 
     def call(self, model: ModelFn, imgs: Tensor, proj_matrices: Any, depth_values: Tensor, **kwargs: Any) -> dict:
         """Run ``model`` (the user's module, or a functional stand-in with the same signature) on the inputs.
 
         Returns the model's output dict, possibly post-processed (see `ExpectationDepth`).
+
+        Raises:
+            ValueError: the model looked up a stage ``"stageK"`` that the cascade cameras lack (naming it and the
+                stages given), or returned no dict.
         """
-        out = model(imgs, proj_matrices, depth_values, **kwargs)
+        try:
+            out = model(imgs, proj_matrices, depth_values, **kwargs)
+        except KeyError as e:
+            key = e.args[0] if e.args else None
+            if isinstance(proj_matrices, Mapping) and isinstance(key, str) and key.startswith("stage") \
+                    and key not in proj_matrices:
+                raise ValueError(f"the model reads proj_matrices[{key!r}], which the input lacks (it holds "
+                                 f"{list(proj_matrices)}): give the cameras of every stage the model has") from e
+            raise
         if not isinstance(out, Mapping):
             raise ValueError(f"the model must return a dict of outputs, got {type(out).__name__}")
         return out

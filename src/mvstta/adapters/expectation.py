@@ -99,6 +99,10 @@ class ExpectationDepth(ModelAdapter):
         return self.inner.adapt_in_own_mode if self.inner is not None else ModelAdapter.adapt_in_own_mode
 
     @property
+    def shortcuts(self) -> bool:  # type: ignore[override]
+        return self.inner.shortcuts if self.inner is not None else ModelAdapter.shortcuts
+
+    @property
     def size_multiple(self) -> int:  # type: ignore[override]
         return self.inner.size_multiple if self.inner is not None else ModelAdapter.size_multiple
 
