@@ -56,7 +56,7 @@ def _run(tta, s):
     return tta(s["imgs"], s["proj_matrices"], s["depth_values"])
 
 
-SETTINGS = dict(steps=3, lr=0.05, max_step=0.05)  # steps large enough to move these small models
+SETTINGS = dict(steps=3, lr=0.05, max_step=0.02)  # steps large enough to move these small models
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -240,6 +240,7 @@ def test_no_search_where_every_parameter_adapts_on_the_final_depth():
     for shortcuts in (True, False):
         model, adapter, s = _family("casmvsnet")
         a = adapter() if shortcuts else _without_shortcuts(adapter())
-        _run(TTAWrapper(model, PhotometricConsistencyLoss(), adapter=a, params=None, photo_stages=None, **SETTINGS), s)
+        _run(TTAWrapper(model, PhotometricConsistencyLoss(), adapter=a, params=None, photo_stages=None, guard=False,
+                        **SETTINGS), s)  # (plain steps: the guard's decisions are beside the point)
         calls.append(model.feature.calls)
     assert calls[0] == calls[1]

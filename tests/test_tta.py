@@ -7,7 +7,7 @@ import warnings
 import pytest
 import torch
 
-from mvstta import ExpectationDepth, PhotometricConsistencyLoss
+from mvstta import ExpectationDepth, PhotometricConsistencyLoss, TTAWrapper
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
@@ -366,25 +366,53 @@ def test_steps_zero_runs_in_the_models_own_mode():
     assert torch.equal(out["depth"], own)
 
 
-def _zero_bias_model():
-    """TinyMVSNet whose last regulariser's biases are zero, as a freshly initialised public model's are."""
+def _zero_bias_model(zero_weights=False):
+    """TinyMVSNet whose last regulariser's biases are zero, as a freshly initialised public model's are (and,
+    with ``zero_weights``, its weights too)."""
     torch.manual_seed(0)
     model = TinyMVSNet().eval()
     with torch.no_grad():
         for name, p in model.named_parameters():
-            if name.startswith("regularizers.2.") and name.endswith(".bias"):
+            if name.startswith("regularizers.2.") and (name.endswith(".bias") or zero_weights):
                 p.zero_()
     return model
 
 
-def test_a_step_that_moves_no_parameter_is_not_counted_and_says_why():
+BIASES = r"^regularizers\.2\..*\.bias$"
+
+
+def test_a_zero_bias_steps_within_its_modules_weight_scale():
+    """The relative bound max_step * |p| would give a tensor of zero norm no step: for one, the bound is relative
+    to its module's weight scale instead, the RMS of the module's other parameters times sqrt(its size). One
+    plain step of lr 1e6 (far beyond the bound) moves each bias by exactly that bound."""
     scene = textured_plane_scene(views=3)
     model = _zero_bias_model()
     with torch.no_grad():
         plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
-    biases = r"^regularizers\.2\..*\.bias$"
-    tta = wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=biases, max_step=0.006)
-    with pytest.warns(UserWarning, match="moved no adapted parameter.*relative bound max_step"):
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=1, lr=1e6, params=BIASES, max_step=0.006, guard=False,
+                  episodic=False)
+    out = _run(tta, scene)
+    assert out["tta"]["steps"] == 1 and not out["tta"]["no_change"]
+    assert not torch.equal(out["depth"], plain)
+    own = dict(model.named_parameters())
+    moved = tta.adapted_parameters()
+    for name, b in moved.items():
+        module = name.rpartition(".")[0]
+        weights = torch.cat([t.detach().reshape(-1) for k, t in own.items()
+                             if k != name and k.rpartition(".")[0] == module])
+        bound = 0.006 * float(weights.pow(2).mean().sqrt()) * b.numel() ** 0.5
+        assert float(b.norm()) == pytest.approx(bound, rel=1e-5), name
+
+
+def test_a_step_that_moves_no_parameter_is_not_counted_and_says_why():
+    """Biases whose modules are all zero: the bound gives them no step, so no step is taken, and one warning per
+    wrapper says why; without the bound (max_step=None) they take steps of lr * g."""
+    scene = textured_plane_scene(views=3)
+    model = _zero_bias_model(zero_weights=True)
+    with torch.no_grad():
+        plain = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])["depth"]
+    tta = wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=BIASES, max_step=0.006)
+    with pytest.warns(UserWarning, match="moved no adapted parameter.*zero norm"):
         out = _run(tta, scene)
     assert out["tta"]["steps"] == 0 and out["tta"]["no_change"] and out["tta"]["skipped"] == 3
     assert torch.equal(out["depth"], plain)  # nothing moved: the plain prediction, to the bit
@@ -392,10 +420,9 @@ def test_a_step_that_moves_no_parameter_is_not_counted_and_says_why():
         warnings.simplefilter("always")
         assert _run(tta, scene)["tta"]["steps"] == 0
     assert not [w for w in caught if "moved no adapted parameter" in str(w.message)]
-    # without the relative bound the zero biases take steps of lr * g, and the prediction moves
-    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=biases, guard=False), scene)
-    assert out["tta"]["steps"] == 3 and not out["tta"]["no_change"]
-    assert not torch.equal(out["depth"], plain)
+    out = _run(wrapper(model, PhotometricConsistencyLoss(), steps=3, lr=1.0, params=BIASES, guard=False), scene)
+    assert out["tta"]["steps"] == 3 and not out["tta"]["no_change"]  # the biases moved (the zero weights after
+    # them keep the depth where it was)
 
 
 def test_steps_below_the_parameters_resolution_are_not_counted():
@@ -429,3 +456,14 @@ def test_a_batch_adapts_as_one_with_the_mean_loss_and_says_so_once():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _run(tta, pair)  # once per wrapper
+
+
+@pytest.mark.parametrize("name", ["casmvsnet-cpu-meta", "casmvsnet-cpu-baseline"])
+def test_no_tensor_the_shipped_checkpoints_adapt_has_zero_norm(name):
+    """The bound relative to a module's weight scale applies only to tensors of zero norm: none of the shipped
+    checkpoints' adapted tensors is one, so their results (and every record measured with them) are unchanged."""
+    scene = textured_plane_scene(views=3, height=64, width=96)
+    tta = TTAWrapper.from_checkpoint(name)
+    _run(tta, scene)  # the first call resolves what adapts
+    named = dict(tta.model.named_parameters())
+    assert tta.param_names and all(float(named[n].norm()) > 0 for n in tta.param_names)

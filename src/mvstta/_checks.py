@@ -206,10 +206,9 @@ UNMOVED_WHY = {
     "zero_gradient": "the photometric gradient of every adapted tensor is zero (a freshly initialised model at its "
                      "initial normalisation statistics has near-zero activations: load trained weights, or "
                      "calibrate the statistics on the scene)",
-    "zero_norm": "adapted tensors with a gradient have zero norm, and the relative bound max_step * |p| gives a "
-                 "tensor of zero norm no step (the other tensors' steps are below their floating-point resolution); "
-                 "a freshly initialised model's zero biases are such tensors: load trained weights, or give "
-                 "max_step=None for steps of lr * g",
+    "zero_norm": "adapted tensors with a gradient have zero norm, as do the other parameters of their modules, so "
+                 "the relative bound max_step gives them no step (the other tensors' steps are below their "
+                 "floating-point resolution): load trained weights, or give max_step=None for steps of lr * g",
     "below_resolution": "each step is below the floating-point resolution of its tensor: raise lr (or max_step)",
 }
 ADAPTATION_WARNINGS = {

@@ -162,6 +162,7 @@ class InnerLoop:
         self.guard, self.check_finite = guard, check_finite
         self.track_coverage = guard is not None and guard.needs_coverage
         self._cache = objective_cache(photo_loss)
+        self._siblings: dict[str, list[str]] = {}  # per adapted tensor, the other parameters of its module
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
     @classmethod
@@ -230,9 +231,25 @@ class InnerLoop:
                 g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(tiny)), g)
             step = self.step_sizes.get(name, self.lr) * g
             if self.max_step is not None:  # a trust region relative to the tensor: differentiable, no branch
-                step = step * (self.max_step * p.norm() / step.norm().clamp_min(tiny)).clamp(max=1.0)
+                ref = self._bound_norms(params, [p.norm()], [name])[0]
+                step = step * (self.max_step * ref / step.norm().clamp_min(tiny)).clamp(max=1.0)
             new[name] = p - scale * step
         return new
+
+    def _bound_norms(self, params: Mapping[str, Tensor], norms: list[Tensor], names: Sequence[str]
+                     ) -> list[Tensor]:
+        """The norms the bound ``max_step`` is relative to: each tensor's own, or where that is zero (a
+        zero-initialised bias) its module's weight scale, the RMS of the module's other parameters times the
+        square root of the tensor's size (zero where they are zero too). Tensor operations only (no branch on a
+        value), so it runs under ``vmap`` and keeps the graph of a nonzero norm."""
+        own, out = dict(self.model.named_parameters()), list(norms)
+        for name in set(names) - set(self._siblings):
+            self._siblings[name] = [k for k in own if k != name and k.rpartition(".")[0] == name.rpartition(".")[0]]
+        for i, (name, norm) in enumerate(zip(names, norms)):
+            if values := [params[k] if k in params else own[k] for k in self._siblings[name]]:
+                rms = torch.sqrt(sum((v.detach() ** 2).sum() for v in values) / sum(v.numel() for v in values))
+                out[i] = torch.where(norm > 0, norm, (rms * params[name].numel() ** 0.5).to(norm.dtype))
+        return out
 
     def _update_foreach(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float
                         ) -> dict[str, Tensor]:
@@ -241,7 +258,10 @@ class InnerLoop:
         p, step = list(params.values()), torch._foreach_mul(list(grads), self.lr)
         if self.max_step is not None:
             tiny = torch.finfo(step[0].dtype).tiny
-            norms = torch.stack(torch._foreach_norm(p)), torch.stack(torch._foreach_norm(step))
+            own = list(torch._foreach_norm(p))
+            if bool(torch.stack(own).eq(0).any()):  # a zero-initialised tensor: its module's weight scale
+                own = self._bound_norms(params, own, list(params))
+            norms = torch.stack(own), torch.stack(torch._foreach_norm(step))
             step = torch._foreach_mul(step, (self.max_step * norms[0] / norms[1].clamp_min(tiny)).clamp(max=1.0)
                                       .tolist())
         return dict(zip(params, torch._foreach_sub(p, torch._foreach_mul(step, scale))))
@@ -342,10 +362,11 @@ class InnerLoop:
     def _why_unmoved(self, params: Mapping[str, Tensor], grads: Sequence[Tensor]) -> str:
         """Which of `UNMOVED` explains a step from ``params`` along ``grads`` that moves nothing."""
         with torch.no_grad():
-            moving = [p for p, g in zip(params.values(), grads) if bool(g.abs().max() > 0)]
+            moving = [n for (n, p), g in zip(params.items(), grads) if bool(g.abs().max() > 0)]
             if not moving:
                 return "zero_gradient"
-            if self.max_step is not None and any(bool(p.abs().max() == 0) for p in moving):
+            if self.max_step is not None and any(
+                    bool(self._bound_norms(params, [params[n].norm()], [n])[0] == 0) for n in moving):
                 return "zero_norm"
         return "below_resolution"
 

@@ -73,7 +73,9 @@ class TTAConfig:
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
         max_step: a trust region relative to each adapted tensor: a step longer than ``max_step * |phi|``
             (norms per tensor) is shortened to that length (the guard's backtracking then shortens it further).
-            ``None``: steps are not shortened. A tensor whose norm is zero does not move.
+            ``None``: steps are not shortened. For a tensor of zero norm (a zero-initialised bias) the bound is
+            relative to its module's weight scale: ``max_step`` times the RMS of the module's other parameters
+            times the square root of the tensor's size (no step where those are zero too).
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own

@@ -311,8 +311,9 @@ def test_batch_runs_through_the_core(tmp_path):
     torch.manual_seed(0)
     with warnings.catch_warnings():  # the fixture's images do not fit its cameras: the step may well be rejected
         warnings.filterwarnings("ignore", "test-time adaptation kept", UserWarning)
-        out = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(), steps=1, lr=1e-3)(
-            batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+        with pytest.warns(UserWarning, match="adapts a batch of 2 samples as one"):  # said for a batch
+            out = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(), steps=1, lr=1e-3)(
+                batch["imgs"], batch["proj_matrices"], batch["depth_values"])
     assert out["depth"].shape == (2, H, W) and bool(torch.isfinite(out["depth"]).all())
     assert torch.isfinite(CascadeDepthLoss()(out, batch))
 
