@@ -252,3 +252,30 @@ def test_an_output_folder_removed_during_the_run_is_never_called_complete(data, 
     assert _eval(data, ckpt, out) == 2
     assert "is missing although its sample is recorded" in capsys.readouterr().err
     assert not (out / "metrics.json").exists()
+
+
+def test_inputs_changed_before_resume_run_again_and_match_a_fresh_run(data, ckpt, tmp_path, capsys):  # noqa: F811
+    """A cam file edited after the run (its depth_min lowered by a tenth): `--resume` computes the samples that read it
+    again, says so, and ends with the metrics a fresh run on the edited data gives; the others are kept."""
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(data / "test", copy / "test")
+    out = tmp_path / "e"
+    assert _eval(copy, ckpt, out) == 0
+    scene = next(p for p in (copy / "test").iterdir() if p.is_dir())
+    cam = scene / "cams" / "00000000_cam.txt"
+    lines = cam.read_text().splitlines()
+    last = next(i for i in range(len(lines) - 1, -1, -1) if lines[i].strip())
+    numbers = lines[last].split()
+    lines[last] = " ".join([f"{float(numbers[0]) * 0.9:g}", *numbers[1:]])
+    cam.write_text("\n".join(lines) + "\n")
+    capsys.readouterr()
+    assert _eval(copy, ckpt, out, "--resume") == 0
+    err = capsys.readouterr().err
+    assert "recorded sample(s) read input files that changed since (the first: " in err and str(cam) in err
+    fresh = tmp_path / "fresh"
+    assert _eval(copy, ckpt, fresh) == 0
+    got = {(s["scene"], s["ref_view"]): s["rel"] for s in _summary(out)["samples"]}
+    want = {(s["scene"], s["ref_view"]): s["rel"] for s in _summary(fresh)["samples"]}
+    assert got == pytest.approx(want, rel=1e-6) and "inputs" not in _summary(out)["samples"][0]

@@ -3,6 +3,7 @@ per-sample record that a restarted command continues from, and summaries written
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -35,6 +36,30 @@ def check_writable(out: Path, option: str = "--out") -> None:
         probe.unlink()
     except OSError as e:
         raise CLIError(f"{option} {out} is not writable: {e.strerror or e}") from None
+
+
+def input_fingerprint(paths: Iterable[Path], root: Path) -> dict[str, str]:
+    """Each input file's signature by its path under ``root``: text files (cams, pair files) by a hash of their
+    bytes, the others (images, depth maps) by size and modification time; a missing one as ``"missing"``."""
+    out = {}
+    for p in paths:
+        try:
+            if p.suffix == ".txt":
+                out[os.path.relpath(p, root)] = hashlib.sha1(p.read_bytes()).hexdigest()[:16]
+            else:
+                st = p.stat()
+                out[os.path.relpath(p, root)] = f"{st.st_size}:{st.st_mtime_ns}"
+        except OSError:
+            out[os.path.relpath(p, root)] = "missing"
+    return out
+
+
+def changed_input(recorded: dict[str, str] | None, now: dict[str, str]) -> str | None:
+    """The first input file (by path under the data folder) whose signature differs from the record's, or
+    ``None`` (also for a record written before inputs were recorded)."""
+    if recorded is None:
+        return None
+    return next((k for k in sorted(set(recorded) | set(now)) if recorded.get(k) != now.get(k)), None)
 
 
 class SampleRecord:

@@ -40,7 +40,7 @@ from ._common import (
     write_text_atomic,
 )
 from ._outputs import PER_SAMPLE, check_complete, depth_file, warn_without_confidence, write_pairs, write_sample
-from ._records import OutputLock, SampleRecord, check_apart, check_writable
+from ._records import OutputLock, SampleRecord, changed_input, check_apart, check_writable, input_fingerprint
 from ._requires import require
 from ._settings import check_stages, dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
@@ -173,6 +173,8 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
         if lost and not quiet:
             sys.stderr.write(f"mvstta: {len(lost)} recorded sample(s) lack their depth map (the first: "
                              f"{depth_file(out, *lost[0])}): they run again\n")
+    if record is not None:  # a recorded sample whose input files changed since runs again
+        _rerun_changed(record, ds, out, quiet)
     done = _dist.broadcast(record.finished if record else None)
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
@@ -206,7 +208,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
                            f"{out / 'samples.jsonl'}: --resume continues", quiet=not main)
     if record is None:  # another rank: rank 0 writes the results
         return {}
-    rows = [record.done[ds.samples[i]] for i in order]
+    rows = [{k: v for k, v in record.done[ds.samples[i]].items() if k != INPUTS} for i in order]
     if not args.no_files:
         write_pairs(out, ds, rows)
     samples = [r for r in rows if "error" not in r]
@@ -251,6 +253,8 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
 
 #: the depth metrics of a sample (`depth_metrics`), averaged in the summary
 METRICS = ("rel", "tau_1.03", "tau_1.10")
+#: the record's key of a sample's input files' signatures (`input_fingerprint`), kept out of metrics.json
+INPUTS = "inputs"
 
 
 def record_settings(args: argparse.Namespace, ckpt: dict, model: torch.nn.Module) -> dict:
@@ -303,6 +307,19 @@ def _work_lists(ds, order: list[int], done, scene_samples: int | None, n: int) -
     return [[item for run in runs[r::n] for item in run] for r in range(n)]
 
 
+def _rerun_changed(record: SampleRecord, ds, out: Path, quiet: bool) -> None:
+    """Forget the recorded samples whose input files (images, cams, pair file, ground truth) changed since they
+    were recorded, saying so on stderr: a resumed run computes them again instead of mixing old and new inputs."""
+    index = {k: i for i, k in enumerate(ds.samples)}
+    changed = [(k, f) for k in sorted(record.finished) if k in index and (f := changed_input(
+        record.done[k].get(INPUTS), input_fingerprint(ds.input_files(index[k]), ds.root)))]
+    for k, _ in changed:
+        del record.done[k]
+    if changed and not quiet:
+        sys.stderr.write(f"mvstta: {len(changed)} recorded sample(s) read input files that changed since (the first: "
+                         f"{ds.root / changed[0][1]}): they run again\n")
+
+
 def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=True) -> dict:
     """One sample's row, or ``{scene, ref_view, error}`` when it cannot be read or run."""
     scene, ref = ds.samples[i]
@@ -328,7 +345,8 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
     except (ValueError, OSError, RuntimeError) as e:  # MVSFormatError is a ValueError
         reraise(e)
         return {"scene": scene, "ref_view": int(ref), "error": f"{type(e).__name__}: {e}"}
-    row = {"scene": scene, "ref_view": int(ref), **m, "seconds": seconds}
+    row = {"scene": scene, "ref_view": int(ref), **m, "seconds": seconds,
+           INPUTS: input_fingerprint(ds.input_files(i), ds.root)}
     if info:
         losses = info["loss"] or [math.nan]  # a sample predicted with a scene's carried parameters has none
         row.update(tta_steps=info["steps"], tta_loss_first=losses[0], tta_loss_last=losses[-1],

@@ -95,6 +95,27 @@ def read_views(files: FileLayout, root: Path, sample: Sample) -> Item:
                 E=torch.from_numpy(np.stack(Es).astype(np.float64)), ref_cam=cams[0], ref_path=ref_path)
 
 
+def input_files(files: FileLayout, root: Path, sample: Sample, ground_truth: bool) -> list[Path]:
+    """The files a sample reads: each view's image and cam, the scene's pair file and, with ``ground_truth``,
+    the reference view's depth and mask files that exist."""
+    paths = [files.pair_path(root, sample.scene)]
+    for vid in (sample.ref, *sample.sources):
+        paths += [files.image_path(root, sample, vid), files.path(root, files.cam, sample, vid)]
+    templates = (files.depth_raw, files.mask_raw, files.depth, files.mask) if ground_truth else ()
+    return paths + [p for p in (files.path(root, t, sample) for t in templates if t) if p.is_file()]
+
+
+def header_shape(path: Path) -> tuple[int, int] | None:
+    """``(H, W)`` of an image from its header (the pixels are not decoded); ``None`` where it cannot be read."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.height, im.width
+    except Exception:  # noqa: BLE001 (an unreadable header: the reader names the file later)
+        return None
+
+
 def read_ground_truth(files: FileLayout, root: Path, sample: Sample, item: Item) -> Item:
     """``item`` with the reference view's depth and mask at the image size: the full-resolution files where the
     layout has them and they exist (subsampled and centre-cropped, `FileLayout`), otherwise the depth

@@ -224,18 +224,18 @@ class MVSDataset(Dataset):
         decoded); ``None`` where the header cannot be read."""
         sample = self._samples[index]
         try:
-            from PIL import Image
-
-            with Image.open(self._files.image_path(self.root, sample, sample.ref)) as im:
-                return im.height, im.width
-        except Exception:
+            return _items.header_shape(self._files.image_path(self.root, sample, sample.ref))
+        except FileNotFoundError:
             return None
+
+    def input_files(self, index: int) -> list[Path]:
+        """The files item ``index`` reads (`_items.input_files`)."""
+        return _items.input_files(self._files, self.root, self._samples[index], self._has_depth)
 
     def pairs(self, scene: str) -> dict[int, list[tuple[int, float]]]:
         """The scene's ``pair.txt``: ``{ref: [(src, score), ...]}``, best first."""
         return read_pair(self._files.pair_path(self.root, scene))
 
-    # ---- Dataset -----------------------------------------------------------------------------------------
     @property
     def samples(self) -> list[tuple[str, int]]:
         """``(scene, reference view)`` of every item, in item order (to select items without reading them)."""
