@@ -133,3 +133,13 @@ def test_low_precision_inputs_are_named_before_any_work(dtype):
     P = {k: v.to(dtype) for k, v in s["proj_matrices"].items()}
     assert f"is {dtype}" in _call(s["imgs"], P, s["depth_values"]) and "proj_matrices['stage1']" in _call(
         s["imgs"], P, s["depth_values"])
+
+
+def test_a_near_singular_intrinsic_says_against_what_its_det_is_small():
+    """A skew of 1e6 leaves det(K) at fx * fy (not small in itself, and K is invertible): the message says it is
+    ill-conditioned, its det small against the matrix's largest entry cubed."""
+    s = _scene()
+    P = _replace(s["proj_matrices"], "stage1", lambda P: P[:, 1, 1, 0, 1].fill_(1e6))
+    msg = _call(s["imgs"], P, s["depth_values"])
+    assert "is singular or ill-conditioned at index (0, 1): its det" in msg
+    assert "below 1e-12 of its largest entry cubed (1e+06^3)" in msg

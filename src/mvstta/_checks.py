@@ -137,7 +137,9 @@ def check_intrinsics(K: Tensor, name: str = "intrinsics") -> None:
     singular = det.abs() <= 1e-12 * scale
     if bool(singular.any()):
         idx = tuple(int(i) for i in torch.nonzero(singular)[0])
-        raise ValueError(f"{name} {_shape(K)} is singular at index {idx} (det = {float(det[idx]):.3g})")
+        raise ValueError(f"{name} {_shape(K)} is singular or ill-conditioned at index {idx}: its det "
+                         f"{float(det[idx]):.3g} is below 1e-12 of its largest entry cubed "
+                         f"({float(scale[idx]) ** (1 / 3):.3g}^3)")
 
 
 def check_extrinsics(E: Tensor, name: str = "extrinsics") -> None:

@@ -614,3 +614,19 @@ def test_dtu_training_ground_truth_at_full_resolution_from_depths_raw(tmp_path):
     write_pfm(d / "depth_map_0000.pfm", raw[: DTU_H, : DTU_W])
     with pytest.raises(ValueError, match="full-resolution ground truth is smaller than the images"):
         DTUTrainDataset(tmp_path, lights=[0], num_views=2, divisible_by=16)[0]
+
+
+def test_a_reference_without_source_views_is_named_without_advising_fewer_views(tmp_path):
+    """With the fewest views a sample can have (2: one source), lowering the views cannot help a reference that
+    lists none: the message says what is wrong instead."""
+    make_folder(tmp_path, scenes=("s",), n=3)
+    pairs = _pairs(3)
+    pairs[1] = []
+    write_pair(tmp_path / "s" / "pair.txt", pairs)
+    with pytest.raises(ValueError, match=r"reference view 1 has 0 source view\(s\), but 1 were asked for .*"
+                                         r"a view without sources cannot be a reference"):
+        FolderDataset(tmp_path, num_views=2, divisible_by=8)
+    pairs[1] = [(0, 1.0)]
+    write_pair(tmp_path / "s" / "pair.txt", pairs)
+    with pytest.raises(ValueError, match=r"has 1 source view\(s\), but 2 were asked for .*lower num_views"):
+        FolderDataset(tmp_path, num_views=3, divisible_by=8)

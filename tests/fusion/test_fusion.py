@@ -106,8 +106,13 @@ def test_an_interrupted_write_leaves_no_file_and_an_empty_cloud_is_refused(tmp_p
         write_ply(tmp_path / "c.ply", np.zeros((0, 3)), np.zeros((0, 3)))
     from mvstta.fusion import FusedCloud
 
-    with pytest.warns(UserWarning, match=r"scene 'scan9' kept no point \(standard: confidence > 0.9"):
+    with pytest.warns(UserWarning, match=r"scene 'scan9' kept no point \(standard: confidence > 0.9.*no "
+                                         r"reference view with source views"):  # nothing to fuse at all
         assert not warn_if_empty(FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)), "scan9",
+                                 FusionOptions())
+    counts = {0: {"pixels": 20, "confident": 0, "kept": 0}}
+    with pytest.warns(UserWarning, match=r"kept no point .*Lower --min-confidence or --min-views"):
+        assert not warn_if_empty(FusedCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), counts), "scan9",
                                  FusionOptions())
 
 

@@ -193,8 +193,8 @@ class MVSDataset(Dataset):
             if len(src) < need:
                 raise ValueError(
                     f"{pair_path}: reference view {ref} has {len(src)} source view(s), but {need} were asked "
-                    f"for (num_views={self.num_views} + extra_views={self.extra_views} - 1 reference); "
-                    "lower num_views or extra_views")
+                    f"for (num_views={self.num_views} + extra_views={self.extra_views} - 1 reference); " + (
+                        "lower num_views or extra_views" if src else "a view without sources cannot be a reference"))
             entries.append((ref, tuple(v for v, _ in src[:need])))
         if self._files.per_light:  # images per light (DTU training): a missing one is named when it is read
             return entries

@@ -188,6 +188,8 @@ def warn_if_empty(cloud: FusedCloud, scene: str, options: FusionOptions) -> bool
     """Warn (naming the scene and the thresholds) when the filter kept no point; returns whether it kept any."""
     if len(cloud.points):
         return True
-    warnings.warn(f"fusion of scene {scene!r} kept no point ({options.describe()}); no PLY written for it. "
-                  "Lower --min-confidence or --min-views, or check the cameras", stacklevel=2)
+    why = ("It has no reference view with source views to fuse (check its pair.txt and depth maps)" if not cloud.views
+           else "Lower --min-confidence or --min-views, or check the cameras")
+    warnings.warn(f"fusion of scene {scene!r} kept no point ({options.describe()}); no PLY written for it. {why}",
+                  stacklevel=2)
     return False
