@@ -65,7 +65,8 @@ _PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any) -> Plan | None:
     stages = _scored(adapter)
-    key = (type(adapter), repr(stages), bool(adapter.adapt_in_own_mode), tuple(adapted),
+    key = (type(adapter), type(getattr(adapter, "inner", None)), repr(stages), bool(adapter.adapt_in_own_mode),
+           tuple(adapted),
            tuple(task.model_imgs.shape), task.model_imgs.dtype, str(task.model_imgs.device),
            tuple(task.depth_values.shape), tuple(stage_keys(task.model_proj)) if isinstance(task.model_proj, Mapping)
            else (), tuple(sorted(task.kwargs)))
