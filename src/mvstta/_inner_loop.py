@@ -224,15 +224,16 @@ class InnerLoop:
         if self.rule == "sgd" and not self.step_sizes and _plain([*params.values(), *grads]):
             return self._update_foreach(params, grads, scale)
         new = {}
-        for (name, p), g in zip(params.items(), grads):
+        refs = (self._bound_norms(params, [p.norm() for p in params.values()], list(params))
+                if self.max_step is not None else [])
+        for i, ((name, p), g) in enumerate(zip(params.items(), grads)):
             tiny = torch.finfo(g.dtype).tiny
             if self.rule == "relative":
                 g_norm = g.norm()
                 g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(tiny)), g)
             step = self.step_sizes.get(name, self.lr) * g
             if self.max_step is not None:  # a trust region relative to the tensor: differentiable, no branch
-                ref = self._bound_norms(params, [p.norm()], [name])[0]
-                step = step * (self.max_step * ref / step.norm().clamp_min(tiny)).clamp(max=1.0)
+                step = step * (self.max_step * refs[i] / step.norm().clamp_min(tiny)).clamp(max=1.0)
             new[name] = p - scale * step
         return new
 

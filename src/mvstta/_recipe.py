@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from ._functional import adaptation_mode, call_with
 from .adapters.base import ModelAdapter
+from .adapters.staging import scored_stages
 from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
 from .geometry.cameras import stage_keys
 
@@ -48,7 +49,7 @@ def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Te
         params = found or None
     if stages == AUTO:
         stages = recipe["photo_stages"] if "photo_stages" in recipe else (
-            [coarsest] if coarsest and params is not None and not _own_stages(adapter) else None)
+            [coarsest] if coarsest and params is not None and not scored_stages(adapter) else None)
     note = None
     if config.params in (AUTO, COARSEST_REGULARIZER) and params is None:
         n = sum(1 for p in model.parameters() if p.requires_grad)
@@ -56,12 +57,6 @@ def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Te
                 f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
                 "regulariser in it); pass params= to choose")
     return dataclasses.replace(config, params=params, photo_stages=stages), note
-
-
-def _own_stages(adapter: ModelAdapter) -> list[str] | None:
-    """The stages an adapter (or the one an `ExpectationDepth` wraps) already scores."""
-    inner = getattr(adapter, "inner", None)
-    return getattr(adapter, "stages", None) or (getattr(inner, "stages", None) if inner is not None else None)
 
 
 def coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
@@ -95,7 +90,7 @@ def _layout(adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any, depth_value
     """What `coarsest_regularizer`'s answer can depend on besides the model: the adapter (its class and the stages it
     scores), the inputs' shapes, dtype and device, and the camera layout's stages."""
     stages = tuple(stage_keys(proj_matrices)) if isinstance(proj_matrices, Mapping) else ()
-    return (type(adapter), repr(_own_stages(adapter)), tuple(imgs.shape), imgs.dtype, str(imgs.device),
+    return (type(adapter), repr(scored_stages(adapter)), tuple(imgs.shape), imgs.dtype, str(imgs.device),
             tuple(depth_values.shape), stages)
 
 

@@ -27,6 +27,7 @@ from torch import nn
 
 from .._functional import SHORTCUTS, STOP
 from ..adapters.base import ModelAdapter, ModelSplit
+from ..adapters.staging import scored_stages
 from ..geometry.cameras import stage_keys
 from .calls import Plan, prefix
 from .search import find_plan
@@ -64,7 +65,7 @@ _PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any) -> Plan | None:
-    stages = _scored(adapter)
+    stages = scored_stages(adapter)
     key = (type(adapter), type(getattr(adapter, "inner", None)), repr(stages), bool(adapter.adapt_in_own_mode),
            tuple(adapted),
            tuple(task.model_imgs.shape), task.model_imgs.dtype, str(task.model_imgs.device),
@@ -75,10 +76,3 @@ def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any
         fixed = any(n not in set(adapted) for n, _ in model.named_parameters())
         plans[key] = find_plan(model, adapter, adapted, task, modes, stages) if fixed or stages else None
     return plans[key]
-
-
-def _scored(adapter: ModelAdapter) -> list[str] | None:
-    inner = getattr(adapter, "inner", None)
-    return getattr(adapter, "stages", None) or (getattr(inner, "stages", None) if inner is not None else None)
-
-

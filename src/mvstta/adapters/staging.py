@@ -7,7 +7,7 @@ import copy
 from .base import CascadeAdapter, ModelAdapter
 from .expectation import ExpectationDepth
 
-__all__ = ["with_photo_stages"]
+__all__ = ["scored_stages", "with_photo_stages"]
 
 
 def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) -> ModelAdapter | None:
@@ -27,3 +27,9 @@ def with_photo_stages(adapter: ModelAdapter | None, stages: list[str] | None) ->
     have = f"scores {adapter.stages}" if getattr(adapter, "stages", None) else "has no stages"
     raise ValueError(f"photo_stages={stages}: the adapter ({type(adapter).__name__}) {have}; set the stages on it "
                      "and leave photo_stages None")
+
+
+def scored_stages(adapter: ModelAdapter) -> list[str] | None:
+    """The stages an adapter (or the one an `ExpectationDepth` wraps) scores; ``None``: the final depth."""
+    inner = getattr(adapter, "inner", None)
+    return getattr(adapter, "stages", None) or (getattr(inner, "stages", None) if inner is not None else None)
