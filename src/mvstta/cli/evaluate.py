@@ -167,14 +167,10 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
                               overwrite=args.overwrite, summaries=("metrics.json", "metrics.csv"),
                               per_sample=PER_SAMPLE)
     if record is not None and not args.no_files:  # a recorded sample whose depth map is gone runs again
-        lost = sorted(k for k in record.finished if not depth_file(out, *k).is_file())
-        for k in lost:
-            del record.done[k]
-        if lost and not quiet:
-            sys.stderr.write(f"mvstta: {len(lost)} recorded sample(s) lack their depth map (the first: "
-                             f"{depth_file(out, *lost[0])}): they run again\n")
+        _run_again(record, [(k, depth_file(out, *k)) for k in sorted(record.finished)
+                            if not depth_file(out, *k).is_file()], "lack their depth map", quiet)
     if record is not None:  # a recorded sample whose input files changed since runs again
-        _rerun_changed(record, ds, out, quiet)
+        _run_again(record, _changed_inputs(record, ds), "read input files that changed since", quiet)
     done = _dist.broadcast(record.finished if record else None)
     bar = Progress(len(order), "eval", enabled=main and not quiet, every=20)
     if device.type == "cuda":
@@ -307,17 +303,22 @@ def _work_lists(ds, order: list[int], done, scene_samples: int | None, n: int) -
     return [[item for run in runs[r::n] for item in run] for r in range(n)]
 
 
-def _rerun_changed(record: SampleRecord, ds, out: Path, quiet: bool) -> None:
-    """Forget the recorded samples whose input files (images, cams, pair file, ground truth) changed since they
-    were recorded, saying so on stderr: a resumed run computes them again instead of mixing old and new inputs."""
+def _changed_inputs(record: SampleRecord, ds) -> list[tuple[tuple[str, int], Path]]:
+    """The recorded samples whose input files (images, cams, pair file, ground truth) changed since they were
+    recorded, each with the first changed file: a resumed run computes them again instead of mixing old and new
+    inputs."""
     index = {k: i for i, k in enumerate(ds.samples)}
-    changed = [(k, f) for k in sorted(record.finished) if k in index and (f := changed_input(
+    return [(k, ds.root / f) for k in sorted(record.finished) if k in index and (f := changed_input(
         record.done[k].get(INPUTS), input_fingerprint(ds.input_files(index[k]), ds.root)))]
-    for k, _ in changed:
+
+
+def _run_again(record: SampleRecord, stale: list[tuple[tuple[str, int], Path]], why: str, quiet: bool) -> None:
+    """Forget the recorded samples of ``stale`` (each with the file that makes it stale), saying so on stderr."""
+    for k, _ in stale:
         del record.done[k]
-    if changed and not quiet:
-        sys.stderr.write(f"mvstta: {len(changed)} recorded sample(s) read input files that changed since (the first: "
-                         f"{ds.root / changed[0][1]}): they run again\n")
+    if stale and not quiet:
+        sys.stderr.write(f"mvstta: {len(stale)} recorded sample(s) {why} (the first: {stale[0][1]}): they run "
+                         "again\n")
 
 
 def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, write=True) -> dict:
