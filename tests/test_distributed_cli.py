@@ -149,9 +149,96 @@ def test_a_write_that_fails_on_one_rank_stops_every_rank_with_its_message_and_ke
     assert json.loads((out / "metrics.json").read_text())["summary"]["samples"] == 4
 
 
-def test_colmap_refuses_torchrun_in_one_line(tmp_path):
-    res = torchrun("colmap", "--photos", tmp_path, "--out", tmp_path / "out")
-    assert res.returncode != 0 and res.stderr.count("mvstta colmap runs in one process") == 1, res.stderr
+def test_a_sample_that_cannot_be_read_on_one_rank_stops_training_on_every_rank_in_one_line(setup, tmp_path):
+    """Rank 1's first sample has a corrupt ground-truth depth map: rank 0 says so once, naming the rank, the
+    iteration and the file, instead of waiting in the gradients' all-reduce for a rank that is gone."""
+    import shutil
+
+    from mvstta.cli import build_parser
+    from mvstta.cli._common import dataset
+    from mvstta.cli._training import step_indices
+
+    copy = tmp_path / "train"
+    shutil.copytree(setup / "train", copy)
+    args = build_parser().parse_args(["train", "--data", str(copy), "--out", str(tmp_path / "run"), "--iters", "2",
+                                      *TRAIN])
+    ds = dataset(args, "tiny", need_gt=None, extra_views=0)
+    first = step_indices(len(ds), 0, 2, args.seed)  # rank 0 takes the global batch's first sample, rank 1 the 2nd
+    scene, ref = ds.samples[first[1]][:2]
+    assert ds.samples[first[0]][:2] != (scene, ref)
+    bad = copy / scene / "depths" / f"{ref:08d}.pfm"
+    bad.write_bytes(b"PF\n")
+    res = torchrun("train", "--data", copy, "--out", tmp_path / "run", "--iters", "2", *TRAIN)
+    assert res.returncode != 0
+    said = [line for line in res.stderr.splitlines() if line.startswith("mvstta: error:")]
+    assert len(said) == 1, res.stderr
+    assert said[0].startswith("mvstta: error: stopped at iteration 1: rank 1: ") and str(bad) in said[0], said[0]
+    assert "rank 0" not in said[0] and "Connection closed" not in res.stderr and "interrupted" not in res.stderr
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
+def test_a_process_that_lost_its_peer_says_so_in_one_line_without_gloos_words(monkeypatch, capsys):
+    """gloo's error in a rank whose peer stopped first names the cause, not the socket."""
+    import torch.distributed as dist
+
+    from mvstta.cli import synth
+
+    def lost(args):
+        raise dist.DistBackendError("[../third_party/gloo/gloo/transport/tcp/pair.cc:534] Connection closed by peer "
+                                    "[127.0.0.1]:29500")
+
+    monkeypatch.setattr(synth, "run_synth", lost)
+    assert run("synth", "--out", "unused") == 2
+    err = capsys.readouterr().err
+    assert err.count("mvstta: error:") == 1 and "another process of this torchrun run stopped first" in err
+    assert "gloo" not in err and "Connection closed" not in err
+
+
+def test_two_process_synth_writes_each_scene_once_and_what_one_process_writes(tmp_path):
+    synth = ["synth", "--presets", "train", "noisy", "--scenes", "2", "--views", "3", "--size", "24", "32",
+             "--seed", "40"]
+    assert run(*synth, "--out", tmp_path / "one") == 0
+    res = torchrun(*synth, "--out", tmp_path / "two")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("wrote 4 scenes to") == 1, res.stdout
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    one, two = files(tmp_path / "one"), files(tmp_path / "two")
+    assert sorted(one) == sorted(two) and len({p.parts[0] for p in two}) == 4  # no .partial folder left
+    assert all(one[k] == two[k] for k in one)
+    again = torchrun(*synth, "--out", tmp_path / "two")
+    assert again.returncode != 0 and again.stderr.count("4 scene folder(s) already exist") == 1, again.stderr
+    assert files(tmp_path / "two") == two
+
+
+def test_two_process_tune_scores_what_one_process_scores_and_writes_once(setup, tmp_path):
+    """Each candidate's pass is split over the ranks as eval's; rank 0 scores them: the same rel, change and
+    interval for every candidate (the costs are timings, which differ), one table, one stored recipe."""
+    assert run("synth", "--out", tmp_path / "val", "--presets", "lighting", "--scenes", "3", "--views", "4",
+               "--size", "32", "40", "--seed", "30") == 0
+    args = ["tune", "--data", tmp_path / "val", "--checkpoint", setup / "base" / "model.pt", "--num-depth", "32",
+            "--views", "3"]
+    assert run(*args, "--out", tmp_path / "one") == 0
+    res = torchrun(*args, "--out", tmp_path / "two")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("| candidate |") == 1 and res.stderr.count("tune: [1/") == 1, res.stdout + res.stderr
+
+    def scored(folder):
+        rows = json.loads((tmp_path / folder / "tune.json").read_text())["rows"]
+        return [r["name"] for r in rows], [[r["rel"], r["delta"], *r["interval"]] for r in rows]
+
+    (names_one, one), (names_two, two) = scored("one"), scored("two")
+    assert names_two == names_one
+    torch.testing.assert_close(torch.tensor(two), torch.tensor(one), rtol=1e-6, atol=1e-7)
+    assert (tmp_path / "two" / "model.pt").is_file() and not list((tmp_path / "two").glob("*.partial*"))
+
+
+@pytest.mark.parametrize("command", [["colmap", "--photos", "."], ["demo"]])
+def test_the_one_process_commands_refuse_torchrun_in_one_line(tmp_path, command):
+    res = torchrun(*command, "--out", tmp_path / "out")
+    assert res.returncode != 0 and res.stderr.count(f"mvstta {command[0]} runs in one process") == 1, res.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -17,11 +17,20 @@ def _guard(**fields):
     return Guard.of(TTAConfig(guard=True, **fields))
 
 
-def test_a_candidate_at_exactly_the_same_loss_is_kept():
+def test_a_candidate_at_the_same_loss_within_float_noise_is_kept_and_a_rise_beyond_it_rejected():
     """The guard promises never to raise the loss: an equal loss is not a rise (a step that moved parameters but
-    not the loss at float resolution is kept; the honest report counts it as a step because it moved them)."""
+    not the loss at float resolution is kept; the honest report counts it as a step because it moved them), nor
+    is a rise of a few float32 units in the last place, which another order of a reduction gives; a rise beyond
+    NOISE of the loss is."""
+    from mvstta._guard import NOISE
+
     assert _guard().judge(1.0, 1.0, coverage=(None, None), needed=0.0) == (True, False)
-    assert _guard().judge(1.0, math.nextafter(1.0, 2.0), coverage=(None, None), needed=0.0) == (False, True)
+    ulp = math.ulp(1.0) * 2 ** 29  # one float32 unit in the last place at 1.0
+    assert _guard().judge(1.0, 1.0 + 8 * ulp, coverage=(None, None), needed=0.0) == (True, False)
+    assert _guard().judge(2.5, 2.5 * (1 + 0.9 * NOISE), coverage=(None, None), needed=0.0) == (True, False)
+    assert _guard().judge(2.5, 2.5 * (1 + 1.1 * NOISE), coverage=(None, None), needed=0.0) == (False, True)
+    # sufficient decrease: a fall short of what is needed by more than the noise is rejected, but not harmful
+    assert _guard().judge(1.0, 0.99, coverage=(None, None), needed=0.02) == (False, False)
 
 
 def test_the_coverage_rule_is_an_absolute_drop_of_the_covered_share():

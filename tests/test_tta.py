@@ -466,4 +466,4 @@ def test_no_tensor_the_shipped_checkpoints_adapt_has_zero_norm(name):
     tta = TTAWrapper.from_checkpoint(name)
     _run(tta, scene)  # the first call resolves what adapts
     named = dict(tta.model.named_parameters())
-    assert tta.param_names and all(float(named[n].norm()) > 0 for n in tta.param_names)
+    assert tta.param_names and all(float(named[n].detach().norm()) > 0 for n in tta.param_names)

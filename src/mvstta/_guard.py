@@ -2,6 +2,9 @@
 not raise the photometric loss (``TTAConfig.guard``).
 
 A rejected candidate is retried at a smaller step size (backtracking). The guard decides; the loop computes.
+A change of the loss within `NOISE` of its magnitude is no change: the same step's loss can differ by a few
+float32 units in the last place with the order of a reduction (another thread schedule, another process count),
+so a decision there would follow the schedule, not the step.
 """
 
 from __future__ import annotations
@@ -13,6 +16,9 @@ import torch
 from torch import Tensor
 
 from .config import TTAConfig
+
+#: the relative change of the loss the guard treats as no change (about 8 float32 units in the last place)
+NOISE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -35,6 +41,8 @@ class Guard:
         (True, False)
         >>> guard.judge(1.0, 1.1, coverage=(0.8, 0.8), needed=0.0)  # the loss rose: rejected, harmful
         (False, True)
+        >>> guard.judge(1.0, 1.0000005, coverage=(0.8, 0.8), needed=0.0)  # within NOISE: no change, kept
+        (True, False)
     """
 
     backtracks: int
@@ -69,12 +77,13 @@ class Guard:
               needed: float) -> tuple[bool, bool]:
         """``(kept, harmful)`` for a candidate with a finite loss ``cand_value`` from an iterate at ``value``;
         ``coverage`` the covered shares ``(at the iterate, at the candidate)`` where measured. Harmful: the loss
-        rose or the covered area shrank (not: the loss fell too little)."""
+        rose by more than `NOISE` of its magnitude or the covered area shrank (not: the loss fell too little)."""
         before, after = coverage
         shrank = not (self.max_coverage_drop is None or before is None or after is None
                       or after >= before - self.max_coverage_drop)
-        harmful = cand_value > value or shrank
-        return cand_value <= value - needed and not harmful, harmful
+        noise = NOISE * max(abs(value), abs(cand_value))
+        harmful = cand_value > value + noise or shrank
+        return cand_value <= value - needed + noise and not harmful, harmful
 
 
 def predicted_decrease(params: Mapping[str, Tensor], cand: Mapping[str, Tensor], grads: Sequence[Tensor]) -> float:

@@ -6,7 +6,7 @@ import torch
 
 from mvstta import PhotometricConsistencyLoss, inverse_warp, relative_pose
 from mvstta.data import read_cam, read_pair, read_pfm
-from mvstta.data.synthetic import PRESETS, generate_dataset, render_scene, write_scene
+from mvstta.data.synthetic import PRESETS, generate_dataset, render_scene, scene_folders, write_scene
 
 
 def _tensors(scene, ids):
@@ -75,6 +75,17 @@ def test_same_seed_gives_byte_identical_files_and_another_seed_differs(tmp_path)
         assert digest(pa) == digest(pb)
     c = generate_dataset(tmp_path / "c", presets=["train"], scenes=1, views=3, height=32, width=40, seed=8)
     assert digest(c[0])["images/00000000.png"] != digest(a[0])["images/00000000.png"]
+
+
+def test_shares_write_every_scene_once_in_scene_folders_order(tmp_path):
+    kw = dict(presets=["train", "noisy"], scenes=2, views=2, height=16, width=20, seed=5)
+    parts = [generate_dataset(tmp_path, **kw, share=(k, 3)) for k in range(3)]
+    assert [[p.name for p in part] for part in parts] == [["train_00005", "noisy_00006"], ["noisy_00005"],
+                                                          ["train_00006"]]
+    assert [path for _, _, path in scene_folders(tmp_path, **{k: kw[k] for k in ("presets", "scenes", "seed")})] == [
+        tmp_path / n for n in ("train_00005", "noisy_00005", "train_00006", "noisy_00006")]
+    with pytest.raises(ValueError, match=r"share \(3, 3\)"):
+        generate_dataset(tmp_path / "x", **kw, share=(3, 3))
 
 
 def test_written_files_round_trip(tmp_path):

@@ -1,4 +1,5 @@
-"""Every backbone x its adapter: contract, TTA lowers the loss, model untouched, a meta step works."""
+"""Every backbone x its adapter: contract, a guarded step that does not raise the loss, model untouched, a meta
+step works."""
 
 import pytest
 import torch
@@ -14,6 +15,7 @@ from mvstta import (
     auto_adapter,
 )
 from mvstta._functional import adaptation_mode
+from mvstta._guard import NOISE
 from mvstta._inner_loop import photometric_objective
 from mvstta.data import FolderDataset
 from mvstta.data.synthetic import render_scene, write_scene
@@ -83,7 +85,9 @@ def test_backbone_with_its_adapter(name, scene_root):
             assert out[k]["depth"].shape == (B, H // s, W // s)
         assert torch.equal(out["depth"], out["stage3"]["depth"])
 
-    # TTA lowers the photometric loss (one small step along the negative gradient).
+    # TTA takes a guarded step along the negative gradient, which does not raise the photometric loss. On these
+    # untrained models the step's change of the loss is about 1e-6 of it (float noise for some: NOISE), so the
+    # test asks for what the guard promises, not for a decrease that another thread schedule could undo.
     loss0, g2 = _grad_sq_norm(model, adapter, batch, n)
     assert g2 > 0
     lr = 1e-5 * loss0 / g2  # untrained models are rough: a step the first-order term dominates
@@ -96,7 +100,7 @@ def test_backbone_with_its_adapter(name, scene_root):
         res = tta(imgs, proj, dv)
     assert res["tta"]["steps"] == 1
     assert res["tta"]["loss"][0] == pytest.approx(loss0, rel=1e-4)
-    assert res["tta"]["loss"][1] < res["tta"]["loss"][0]
+    assert res["tta"]["loss"][1] <= res["tta"]["loss"][0] * (1 + NOISE)
     assert_same_snapshot(before, snapshot(model))
 
     # One meta-training step changes the parameters and keeps them finite.

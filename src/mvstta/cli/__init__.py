@@ -71,10 +71,20 @@ def main(argv: list[str] | None = None) -> int:
         from ._common import reraise
 
         reraise(e)
+        if _lost_peer(e):  # under torchrun: another process stopped first and printed why
+            return fail("another process of this torchrun run stopped first (its message says why); this one lost "
+                        f"its connection to it ({type(e).__name__})")
         return fail(f"{type(e).__name__}: {e} (--debug shows the traceback)")
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _lost_peer(error: BaseException) -> bool:
+    """Whether ``error`` is a collective failing because another process of the group is gone."""
+    import torch.distributed as dist
+
+    return isinstance(error, getattr(dist, "DistError", ())) or "Connection closed by peer" in str(error)
 
 
 def _terminate_as_interrupt():

@@ -73,6 +73,25 @@ def gather(obj: Any) -> list[Any]:
     return out
 
 
+def failures(failure: str | None) -> list[str]:
+    """What went wrong on any rank this round, in rank order, each named by its rank under torchrun (``[]``:
+    nothing). Every rank calls it at the same point, so all of them stop together, before a collective that a
+    stopped rank would leave the others waiting in (one ``all_reduce`` of a flag when nothing failed)."""
+    if world() == 1:
+        return [failure] if failure is not None else []
+    flag = torch.tensor([float(failure is not None)])
+    dist.all_reduce(flag)
+    if not flag.item():
+        return []
+    return [f"rank {k}: {f}" for k, f in enumerate(gather(failure)) if f is not None]
+
+
+def barrier() -> None:
+    """Wait until every rank gets here (nothing for one process)."""
+    if world() > 1:
+        dist.barrier()
+
+
 def broadcast(obj: Any) -> Any:
     """Rank 0's ``obj`` on every rank."""
     if world() == 1:

@@ -3,14 +3,18 @@ per-sample record that a restarted command continues from, and summaries written
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from . import _dist
 from ._common import CLIError, remove_orphans
+
+T = TypeVar("T")
 
 RECORD = "samples.jsonl"
 
@@ -163,6 +167,23 @@ def differences(recorded: Any, given: Any, where: str = "") -> str:
                  for k in sorted(set(recorded) | set(given), key=str) if recorded.get(k) != given.get(k)]
         return "; ".join(p for p in parts if p)
     return f"{where.removeprefix('settings.')}: {recorded!r} -> {given!r}"
+
+
+def run_locked(out: Path, run: Callable[[], T]) -> T:
+    """``run()`` with ``out`` checked writable and locked (`OutputLock`) for it by the process that writes (rank 0
+    under torchrun). When rank 0 cannot take it, every rank stops with its message before any work."""
+    with contextlib.ExitStack() as held:
+        failure = None
+        if _dist.is_main():
+            try:
+                check_writable(out)
+                held.enter_context(OutputLock(out))
+            except CLIError as e:
+                failure = str(e)
+        said = _dist.failures(failure)
+        if said:
+            raise CLIError("; ".join(said), quiet=not _dist.is_main())
+        return run()
 
 
 class OutputLock:

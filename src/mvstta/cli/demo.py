@@ -40,10 +40,14 @@ def run_demo(args: argparse.Namespace) -> int:
     from ..metrics import DepthMetricAccumulator
     from ..models.registry import load_checkpoint, tta_config
     from ..tta import TTAWrapper
+    from . import _dist
     from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
     from ._outputs import view_output
     from ._records import check_writable
 
+    if _dist.world() > 1:
+        raise CLIError("mvstta demo runs in one process (one scene, three models in turn): run it without torchrun",
+                       quiet=not _dist.is_main())
     if args.preset not in PRESETS:
         raise CLIError(f"unknown preset {args.preset!r}; choose from {', '.join(PRESETS)}")
     check_writable(Path(args.out))

@@ -40,7 +40,7 @@ from ._common import (
     write_text_atomic,
 )
 from ._outputs import PER_SAMPLE, check_complete, depth_file, warn_without_confidence, write_pairs, write_sample
-from ._records import OutputLock, SampleRecord, changed_input, check_apart, check_writable, input_fingerprint
+from ._records import OutputLock, SampleRecord, changed_input, check_apart, input_fingerprint, run_locked
 from ._requires import require
 from ._settings import check_stages, dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
@@ -121,11 +121,7 @@ def evaluate(args: argparse.Namespace, quiet: bool = False, config: TTAConfig | 
     caller needs them (then they are refused before any work). The output folder is locked for the run
     (`OutputLock`, rank 0 under torchrun)."""
     check_apart(Path(args.data), Path(args.out))
-    if _dist.is_main():
-        check_writable(Path(args.out))
-        with OutputLock(Path(args.out)):
-            return _evaluate(args, quiet, config, need_gt)
-    return _evaluate(args, quiet, config, need_gt)
+    return run_locked(Path(args.out), lambda: _evaluate(args, quiet, config, need_gt))
 
 
 def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, need_gt: str | None) -> dict:
@@ -151,7 +147,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
                                          **runtime_options(args))
         except ValueError as e:
             raise CLIError(in_option_words(str(e), [k for k, v in sources.items() if v == "option"])) from None
-    if not quiet:
+    if main and not quiet:
         print(describe_settings(config, sources, runtime_options(args)))
     order = list(range(len(ds)))
     if getattr(args, "refs", None):

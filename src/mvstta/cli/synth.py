@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from ..data.synthetic import PRESETS, generate_dataset
+from ..data.synthetic import PRESETS, generate_dataset, scene_folders
+from . import _dist
 from ._common import CLIError, add_common
 
 
@@ -24,14 +25,29 @@ def add_synth_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    """Under torchrun each process writes its share of the scenes (every n-th); rank 0 reports."""
     unknown = [n for n in args.presets if n not in PRESETS]
     if unknown:
         raise CLIError(f"unknown preset(s) {unknown}; choose from {', '.join(PRESETS)}")
+    n, main = _dist.world(), _dist.is_main()
+    if n > 1 and not args.overwrite:  # every rank looks at every folder before any rank writes one
+        clash = [path for _, _, path in scene_folders(args.out, args.presets, args.scenes, args.seed)
+                 if path.exists()]
+        _dist.barrier()
+        if clash:
+            raise CLIError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass --overwrite to "
+                           "replace them", quiet=not main)
+    failure, paths = None, []
     try:
         paths = generate_dataset(args.out, presets=args.presets, scenes=args.scenes, views=args.views,
                                  height=args.size[0], width=args.size[1], seed=args.seed, overwrite=args.overwrite,
-                                 progress=True)
+                                 progress=main, share=(_dist.rank(), n))
     except (FileExistsError, ValueError) as e:
-        raise CLIError(str(e)) from None
-    print(f"wrote {len(paths)} scenes to {args.out}")
+        failure = str(e)
+    said = _dist.failures(failure)
+    if said:
+        raise CLIError("; ".join(said), quiet=not main)
+    written = sum(_dist.gather(len(paths)))
+    if main:
+        print(f"wrote {written} scenes to {args.out}" + (f" ({n} processes)" if n > 1 else ""))
     return 0

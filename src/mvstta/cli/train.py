@@ -15,18 +15,9 @@ from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntr
 from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
 from . import _dist
-from ._common import (
-    CLIError,
-    add_common,
-    add_data_options,
-    check_backbone,
-    dataset,
-    device_of,
-    resume_state,
-    rng_state,
-    training_loop,
-)
-from ._records import OutputLock, check_apart, check_writable
+from ._common import CLIError, add_common, add_data_options, check_backbone, dataset, device_of, reraise
+from ._records import check_apart, run_locked
+from ._training import resume_state, rng_state, stop_together, training_loop
 
 LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
           "cross-entropy": HypothesisCrossEntropyLoss}
@@ -163,21 +154,12 @@ def _keep_schedule(sched, milestones: list[int], start: int, saved_iters: int | 
 
 def run_train(args: argparse.Namespace) -> int:
     check_apart(Path(args.data), Path(args.out))
-    return _locked(Path(args.out), _train, args)
+    return run_locked(Path(args.out), lambda: _train(args))
 
 
 def run_meta(args: argparse.Namespace) -> int:
     check_apart(Path(args.data), Path(args.out))
-    return _locked(Path(args.out), _meta, args)
-
-
-def _locked(out: Path, run, args: argparse.Namespace) -> int:
-    """``run(args)`` with ``out`` locked for it (rank 0 under torchrun: the one that writes)."""
-    if not _dist.is_main():
-        return run(args)
-    check_writable(out)
-    with OutputLock(out):
-        return run(args)
+    return run_locked(Path(args.out), lambda: _meta(args))
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -214,9 +196,15 @@ def _train(args: argparse.Namespace) -> int:
     net = torch.nn.parallel.DistributedDataParallel(model) if _dist.world() > 1 else model
 
     def train_step(batch: dict) -> dict[str, float]:
-        loss = loss_fn(net(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
-        if not torch.isfinite(loss):
-            raise CLIError(f"non-finite training loss at iteration {sched.last_epoch}; lower --lr")
+        failure = None
+        try:  # a rank that fails here stops the others before the gradients' all-reduce would leave them waiting
+            loss = loss_fn(net(batch["imgs"], batch["proj_matrices"], batch["depth_values"]), batch)
+            if not torch.isfinite(loss):
+                failure = "non-finite training loss; lower --lr"
+        except (ValueError, RuntimeError) as e:
+            reraise(e)
+            failure = f"{type(e).__name__}: {e}"
+        stop_together(failure, f"iteration {sched.last_epoch + 1}", out)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

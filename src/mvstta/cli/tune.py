@@ -26,6 +26,7 @@ import torch
 
 from .._checkpoint import write_checkpoint
 from ..config import TTAConfig
+from . import _dist
 from ._common import (
     CLIError,
     add_common,
@@ -37,7 +38,7 @@ from ._common import (
     write_json,
     write_text_atomic,
 )
-from ._records import OutputLock, check_apart, check_writable
+from ._records import check_apart, run_locked
 
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults
 CANDIDATES: dict[str, dict] = {
@@ -170,9 +171,7 @@ def table(rows: list[dict], chosen: str) -> list[str]:
 def run_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_apart(Path(args.data), out)
-    check_writable(out)
-    with OutputLock(out):  # one run per folder
-        return _tune(args, out)
+    return run_locked(out, lambda: _tune(args, out))  # one run per folder
 
 
 def _tune(args: argparse.Namespace, out: Path) -> int:
@@ -193,13 +192,18 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
     stored = None if ckpt.get("tta") is None else base
     configs = candidates(stored, base)
     results = {}
+    main = _dist.is_main()  # under torchrun each pass is split over the processes as eval's; rank 0 scores
     for k, (name, config) in enumerate(configs.items(), 1):
-        sys.stderr.write(f"tune: [{k}/{len(configs)}] {name}\n")
+        if main:
+            sys.stderr.write(f"tune: [{k}/{len(configs)}] {name}\n")
         folder = out / "candidates" / name.replace(" ", "-")
+        resume = _dist.broadcast(args.resume and folder.exists())  # seen before rank 0 makes the folder
         run = argparse.Namespace(**{**vars(args), "out": str(folder), "no_files": True, "func": None,
-                                    "resume": args.resume and folder.exists()})
+                                    "resume": resume})
         with contextlib.redirect_stdout(sys.stderr):  # each pass's settings and progress; the table on stdout
             results[name] = evaluate(run, config=config, need_gt=NEEDS_GT)
+    if not main:
+        return 0
     rows = score(results, args.max_cost, args.every_scene)
     chosen = choose(rows)
     recipe = configs[chosen]

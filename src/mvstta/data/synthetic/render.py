@@ -22,7 +22,7 @@ from ._primitives import camera_rays, cast, intersect
 from ._scenes import SceneObject, camera_rig, object_scene, outdoor_scene
 from .presets import DomainPreset, get_preset
 
-__all__ = ["SyntheticScene", "generate_dataset", "render_scene", "write_scene"]
+__all__ = ["SyntheticScene", "generate_dataset", "render_scene", "scene_folders", "write_scene"]
 
 GENERATOR_VERSION = 1
 NUM_DEPTH = 192
@@ -262,6 +262,14 @@ def write_scene(scene: SyntheticScene, root: str | Path, name: str, overwrite: b
     return out
 
 
+def scene_folders(out_dir: str | Path, presets: Sequence[str] | str = ("train",), scenes: int = 10,
+                  seed: int = 0) -> list[tuple[str, int, Path]]:
+    """The ``(preset, seed, folder)`` of each scene `generate_dataset` writes with these arguments, in the order it
+    writes them (the presets in turn)."""
+    names = [presets] if isinstance(presets, str) else list(presets)
+    return [(n, seed + i, Path(out_dir) / f"{n}_{seed + i:05d}") for i in range(scenes) for n in names]
+
+
 def generate_dataset(
     out_dir: str | Path,
     presets: Sequence[str] | str = ("train",),
@@ -272,36 +280,42 @@ def generate_dataset(
     seed: int = 0,
     overwrite: bool = False,
     progress: bool = False,
+    share: tuple[int, int] = (0, 1),
 ) -> list[Path]:
     """Write ``scenes`` procedural scenes per preset to ``out_dir/{preset}_{seed + i:05d}``.
 
     Seeds ``seed, seed + 1, ...`` are used for each preset; use disjoint seed ranges for training, validation
-    and test sets. Existing scenes are kept and skipped only with ``overwrite=False`` raising instead.
+    and test sets. Existing scenes raise unless ``overwrite`` is given. ``share=(k, n)`` writes only the k-th of
+    every n scenes (`scene_folders`' order): one process's part when n processes write one dataset; the check for
+    existing scenes then covers that part only.
 
     Returns:
-        the written scene folders.
+        the written scene folders, preset by preset.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = [presets] if isinstance(presets, str) else list(presets)
     for n in names:
         get_preset(n)
-    jobs = [(n, seed + i) for i in range(scenes) for n in names]  # presets in turn: each one is timed early
+    k, parts = share
+    if not 0 <= k < parts:
+        raise ValueError(f"share {share}: expected (k, n) with 0 <= k < n")
+    jobs = scene_folders(out, names, scenes, seed)[k::parts]  # presets in turn: each one is timed early
     if not overwrite:
-        clash = [out / f"{n}_{s:05d}" for n, s in jobs if (out / f"{n}_{s:05d}").exists()]
+        clash = [path for _, _, path in jobs if path.exists()]
         if clash:
             raise FileExistsError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass overwrite=True "
                                   "(--overwrite) to replace them")
     paths = {}
     bar = Progress(len(jobs), "synth", enabled=progress, every=1)
     took: dict[str, list[float]] = {}
-    for i, (n, s) in enumerate(jobs):
+    for i, (n, s, path) in enumerate(jobs):
         t0 = time.perf_counter()
         scene = render_scene(n, seed=s, views=views, height=height, width=width)
-        paths[n, s] = write_scene(scene, out, f"{n}_{s:05d}", overwrite=overwrite)
+        paths[n, s] = write_scene(scene, out, path.name, overwrite=overwrite)
         took.setdefault(n, []).append(time.perf_counter() - t0)
-        bar.update(i + 1, left=_time_left(took, [m for m, _ in jobs[i + 1:]]))
-    return [paths[n, seed + i] for n in names for i in range(scenes)]
+        bar.update(i + 1, left=_time_left(took, [m for m, _, _ in jobs[i + 1:]]))
+    return [paths[n, seed + i] for n in names for i in range(scenes) if (n, seed + i) in paths]
 
 
 def _time_left(took: dict[str, list[float]], pending: list[str]) -> float:
