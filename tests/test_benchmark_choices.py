@@ -145,3 +145,33 @@ def test_meta_study_chooses_the_clear_best_candidate_and_ships_only_a_gain_of_fi
     one_worse = _domains([8.0] * 3, [8.0] * 3, [8.0] * 3, [10.1] * 3)
     ok, why = study.ship(one_worse, reference)
     assert not ok and why.startswith("worse in mean on ") and why.endswith(study.SHIFTED[3])
+
+
+def test_mvsnet_rule_wants_the_cost_bound_90_percent_of_the_larger_reference_gain_and_no_domain_clearly_worse():
+    rule = benchmark_module("mvsnet_recipe")
+
+    def s(gain, cost, noisy=None):
+        """A (row, split, size)'s summary: mean rel falls by ``gain``; ``noisy``: that domain's (mean, lo, hi)."""
+        domains = {d: (-gain, -gain - 0.1, -gain + 0.1) for d in DOMAINS}
+        return {"change": (-gain, -gain - 0.2, -gain + 0.2), "time_ratio": cost,
+                "domains": {**domains, **({"noisy": noisy} if noisy else {})}}
+
+    sizes = ["96x128", "192x256"]
+    rows = {"mvs-default": s(1.0, 5.0), "mvs-all": s(1.2, 6.0),  # the larger reference gain: 1.2, so 1.08 needed
+            "mvs-decoder": s(1.1, 2.0),
+            "mvs-decoder-2": s(1.15, 1.8, noisy=(0.1, -0.1, 0.3)),  # worse in mean, inside the spread: passes
+            "mvs-tail": s(1.1, 1.5, noisy=(0.1, 0.05, 0.2)),  # clearly worse on one domain
+            "mvs-1": s(1.0, 1.3),  # 83 % of the larger gain
+            "mvs-half": s(1.2, 2.6)}  # above 2.5x
+    summaries = {(r, "val3", z): v for r, v in rows.items() for z in sizes}
+    summaries["mvs-decoder-half", "val3", "96x128"] = s(1.2, 1.2)  # not measured at the other size
+    choice, lines = rule.choose(summaries, sizes)
+    assert choice == "mvs-decoder-2"
+    said = {line.split("`")[1]: line for line in lines}
+    assert "passes" in said["mvs-decoder"] and "passes" in said["mvs-decoder-2"]
+    assert "noisy worse beyond the spread" in said["mvs-tail"] and "83% of the larger reference gain" in said["mvs-1"]
+    assert "2.60× plain" in said["mvs-half"] and "not measured" in said["mvs-decoder-half"]
+    assert "6.00× plain" in said["mvs-all"]
+    # where neither reference gains, a candidate must not raise mean rel
+    flat = {k: ({**v, "change": (0.0, -0.1, 0.1)} if k[0] in rule.REFERENCES else v) for k, v in summaries.items()}
+    assert rule.choose(flat, sizes)[0] == "mvs-1"

@@ -184,6 +184,52 @@ def test_adapting_the_regularisers_last_layers_computes_its_first_ones_once(laye
     assert (fast["stage1"]["depth"] - own["stage1"]["depth"]).abs().max() > 0  # the steps changed stage 1
 
 
+def test_mvsnets_prefix_with_its_cost_volume_and_any_regulariser_layers_gives_the_whole_models_output():
+    from mvstta.models import build_model
+    from mvstta.models._common import CostRegNet
+
+    torch.manual_seed(0)
+    mvs = build_model("mvsnet-cpu").eval()
+    scene = textured_plane_scene(views=3, height=64, width=96, num_depth=48, layout="projection")
+    args = scene["imgs"], scene["proj_matrices"], scene["depth_values"]
+    with torch.no_grad():
+        whole = mvs(*args)
+        for layers in (None, *range(len(CostRegNet.LAYERS) + 1)):
+            pre = mvs.compute_prefix(*args, layers=layers)
+            assert ("cost" in pre) == (layers is not None) and sorted(pre.get("regulariser", {})) == sorted(
+                CostRegNet.LAYERS[:layers or 0])
+            part = mvs(*args, prefix=pre)
+            assert all(torch.equal(part[k], whole[k]) for k in whole), layers
+
+
+@pytest.mark.parametrize("layers", ["prob", "conv11|prob", "conv7|conv9|conv11|prob", "conv0"])
+def test_mvsnet_adapting_its_regularisers_later_layers_computes_the_cost_volume_and_earlier_layers_once(layers):
+    """The features, the cost volume and the regulariser's layers before the first adapted one run once per
+    sample (in the prefix); the steps' losses and the prediction equal those of the whole model every step."""
+    from mvstta.models import build_model
+    from mvstta.models._common import CostRegNet
+
+    torch.manual_seed(0)
+    model = build_model("mvsnet-cpu").eval()
+    scene = textured_plane_scene(views=4, height=64, width=96, seed=2, layout="projection", num_depth=48)
+    cfg = config(steps=2, lr=0.05, params=rf"^cost_regularization\.({layers})\.", photo_stages=None, guard=False)
+    first = CostRegNet.LAYERS.index(layers.split("|")[0])
+    before = [_counting(getattr(model.cost_regularization, n)) for n in CostRegNet.LAYERS[:first]]
+    at = _counting(getattr(model.cost_regularization, CostRegNet.LAYERS[first]))
+    features = _counting(model.feature)
+    fast = _run(TTAWrapper.from_config(model, cfg), scene)
+    # the prefix, then the prediction (the whole model at the adapted parameters); the steps resume after it
+    assert all(len(c) == 2 for c in before) and len(features) == 2 * 4
+    assert len(at) == 2 + 1  # each step's forward and the prediction's
+    slow = _run(TTAWrapper.from_config(model, cfg, adapter=_NoSplitProjection()), scene)
+    assert fast["tta"]["steps"] == slow["tta"]["steps"] == 2
+    torch.testing.assert_close(fast["depth"], slow["depth"], rtol=1e-5, atol=1e-5)
+    assert fast["tta"]["loss"] == pytest.approx(slow["tta"]["loss"], rel=1e-5)
+    with torch.no_grad():
+        own = model(scene["imgs"], scene["proj_matrices"], scene["depth_values"])
+    assert (fast["depth"] - own["depth"]).abs().max() > 0  # the steps changed the depth
+
+
 def test_truncation_is_offered_only_for_early_stages_of_a_model_that_can_stop():
     from mvstta.models import build_model
 

@@ -101,9 +101,9 @@ class MVSNet(nn.Module):
             self.refine_network = _RefineNet()
 
     def forward(self, imgs: Tensor, proj_matrices: Tensor, depth_values: Tensor,
-                prefix: list[Tensor] | None = None) -> dict[str, Any]:
-        """See the class docstring; ``prefix`` (from `compute_prefix` on the same images) are the
-        features of every view."""
+                prefix: dict[str, Any] | None = None) -> dict[str, Any]:
+        """See the class docstring; ``prefix`` (from `compute_prefix` on the same inputs) skips what it holds:
+        the features of every view, and with them the cost volume and the regulariser's first layers."""
         B, V, _, H, W = imgs.shape
         if H % 32 or W % 32:
             raise ValueError(f"MVSNet needs H and W divisible by 32, got imgs {tuple(imgs.shape)}")
@@ -111,27 +111,49 @@ class MVSNet(nn.Module):
             raise ValueError(f"MVSNet needs proj_matrices (B, V, 4, 4), got {tuple(proj_matrices.shape)}")
         if depth_values.shape[1] % 8:
             raise ValueError(f"MVSNet needs a number of depth hypotheses divisible by 8, got {depth_values.shape[1]}")
-        feats = list(prefix) if prefix is not None else self.compute_prefix(imgs)
-        h, w = feats[0].shape[-2:]
-        hyp = depth_values[:, :, None, None].expand(B, depth_values.shape[1], h, w)
-        warped = [homography_warp(f, proj_matrices[:, v], proj_matrices[:, 0], hyp, self.warp_align_corners)
-                  for v, f in enumerate(feats[1:], 1)]
-        prob = F.softmax(self.cost_regularization(variance_volume(feats[0], warped)), dim=1)
+        prefix = prefix if prefix is not None else self.compute_prefix(imgs)
+        feats = prefix["features"]
+        hyp, cost = prefix["cost"] if "cost" in prefix else self._cost_volume(feats, proj_matrices, depth_values)
+        prob = F.softmax(self.cost_regularization(cost, prefix.get("regulariser")), dim=1)
         depth = regress_depth(prob, hyp, self.head)
         out = {"depth": depth, "photometric_confidence": photometric_confidence(prob), "prob_volume": prob,
                "depth_values": hyp}
         if self.refine:
+            h, w = feats[0].shape[-2:]
             ref = F.interpolate(imgs[:, 0], size=(h, w), mode="bilinear", align_corners=False)
             out["refined_depth"] = self.refine_network(ref, depth)
         return out
 
-    def compute_prefix(self, imgs: Tensor, proj_matrices: Any = None, depth_values: Any = None) -> list[Tensor]:
-        """The features of every view, for ``forward(..., prefix=)``."""
-        return [self.feature(imgs[:, v]) for v in range(imgs.shape[1])]
+    def _cost_volume(self, feats: list[Tensor], proj_matrices: Tensor, depth_values: Tensor) -> tuple[Tensor, Tensor]:
+        """The hypotheses ``(B, D, h, w)`` and the variance cost volume of the warped features."""
+        B, D = depth_values.shape
+        h, w = feats[0].shape[-2:]
+        hyp = depth_values[:, :, None, None].expand(B, D, h, w)
+        warped = [homography_warp(f, proj_matrices[:, v], proj_matrices[:, 0], hyp, self.warp_align_corners)
+                  for v, f in enumerate(feats[1:], 1)]
+        return hyp, variance_volume(feats[0], warped)
+
+    def compute_prefix(self, imgs: Tensor, proj_matrices: Tensor | None = None, depth_values: Tensor | None = None,
+                       layers: int | None = None) -> dict[str, Any]:
+        """The features of every view, for ``forward(..., prefix=)``; with ``layers`` (and the cameras), also the
+        hypotheses and cost volume (``prefix["cost"]``) and the outputs of the regulariser's first ``layers``
+        layers (``CostRegNet.LAYERS``; ``prefix["regulariser"]``)."""
+        prefix: dict[str, Any] = {"features": [self.feature(imgs[:, v]) for v in range(imgs.shape[1])]}
+        if layers is not None:
+            prefix["cost"] = self._cost_volume(prefix["features"], proj_matrices, depth_values)
+            if layers:
+                prefix["regulariser"] = self.cost_regularization.state(prefix["cost"][1], layers)
+        return prefix
 
     def adaptation_split(self, adapted: Sequence[str]) -> ModelSplit | None:
-        """What adaptation may compute once per sample (`split`): the features,
-        when no feature parameter adapts."""
+        """What adaptation may compute once per sample (`split`): the features, the cost volume and the
+        regulariser's layers before the first that adapts, when no feature parameter adapts (all of the
+        regulariser where only the refinement network does)."""
         if any(not n.startswith(("cost_regularization.", "refine_network.")) for n in adapted):
             return None
-        return ModelSplit(self.compute_prefix)
+        regs = [n.split(".")[1] for n in adapted if n.startswith("cost_regularization.")]
+        layers = len(CostRegNet.LAYERS) if not regs else min(
+            (CostRegNet.LAYERS.index(r) for r in regs if r in CostRegNet.LAYERS), default=0)
+        if any(r not in CostRegNet.LAYERS for r in regs):
+            layers = 0  # a regulariser parameter this split does not know: its layers are run every step
+        return ModelSplit(lambda imgs, proj, dv: self.compute_prefix(imgs, proj, dv, layers=layers))

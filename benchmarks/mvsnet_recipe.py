@@ -1,0 +1,190 @@
+"""The MVSNet family's recipe, second round: candidates that adapt fewer of the regulariser's layers (its first ones,
+the cost volume and the features computed once per sample by the reference MVSNet's split), fewer steps or
+reduced-resolution steps, against the two lines' default and full adaptation, on a supervised MVSNet-cpu; writes
+docs/records/mvsnet_recipe.md.
+
+    python benchmarks/mvsnet_recipe.py --mvsnet CKPT [--work /tmp/mvstta_recipe] [--rows ...] [--splits val3 test]
+        [--sizes 96x128 192x256] [--scenes 6] [--refs 0 2 4 6] [--views 3] [--page-only]
+
+CKPT: a supervised MVSNet-cpu as docs/records/recipe.md trains it (``mvstta synth --out DATA --presets train
+--scenes 40 --views 8 --size 96 128 --seed 1000``; ``mvstta train --data DATA --out RUN --backbone mvsnet-cpu
+--iters 1000 --batch-size 2 --lr 1e-3 --save-every 100 --views 3 --num-depth 48 --interval-scale 4``). Every cell
+is measured as benchmarks/recipe.py measures it (its ``cell``: plain inference and the wrapper side by side, the
+order swapped from sample to sample, cached in WORK under the setting, so a killed run resumes).
+
+RULE (fixed on 2026-12-24, before any cell of this page was measured; the first round, docs/records/recipe.md,
+asked for at most 2x plain with no domain worse in mean, and no candidate passed, full adaptation included): on the
+fresh validation scenes (``val3``), at every size of ``--sizes``, a candidate must
+
+1. cost at most ``COST`` (2.5) times plain inference (time / plain, sums of seconds);
+2. keep at least ``GAIN`` (90 %) of the larger of the two reference gains, the two lines' default (``mvs-default``)
+   and full adaptation (``mvs-all``), the gain being the decrease of mean rel against plain inference;
+3. leave no shifted domain significantly worse: no domain whose 95 % interval of the paired per-scene change lies
+   above zero.
+
+Among those, the cheapest (mean time / plain over the sizes). The test scenes are measured for the chosen candidate
+and the two references afterwards and reported whatever they show; they choose nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from mvstta import TTAConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from adaptation_page import SHIFTED, describe, setting_key  # noqa: E402
+from recipe import (  # noqa: E402
+    COMMANDS,
+    SPLITS,
+    cell,
+    make_data,
+    parse_size,
+    size_name,
+    summary,
+    table,
+    weights_id,
+    wrapper,
+)
+
+COST, GAIN = 2.5, 0.9
+REFERENCES = ("mvs-default", "mvs-all")
+DECODER = r"^cost_regularization\.(conv7|conv9|conv11|prob)\."
+#: row -> (the two lines' fields, title); fixed with the rule
+CANDIDATES = {
+    "mvs-default": ({}, "the two lines (the regulariser adapts; the features and the cost volume once per sample)"),
+    "mvs-all": ({"params": None}, "every parameter adapting (`params=None`): full adaptation"),
+    "mvs-decoder": ({"params": DECODER}, "the regulariser's decoder adapting (`conv7`, `conv9`, `conv11`, `prob`); "
+                    "its encoder once per sample"),
+    "mvs-tail": ({"params": r"^cost_regularization\.(conv11|prob)\."},
+                 "the regulariser's last two layers adapting (`conv11`, `prob`)"),
+    "mvs-decoder-2": ({"params": DECODER, "steps": 2}, "the decoder, 2 steps"),
+    "mvs-decoder-half": ({"params": DECODER, "adapt_scale": 0.5}, "the decoder, steps at half resolution"),
+    "mvs-half": ({"adapt_scale": 0.5}, "the two lines' parameters, steps at half resolution (`adapt_scale=0.5`)"),
+    "mvs-1": ({"steps": 1}, "the two lines' parameters, 1 step"),
+}
+
+
+def choose(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str | None, list[str]]:
+    """The RULE of the module docstring on ``summaries[(row, split, size)]``: the choice (``None`` when none
+    passes or a cell is missing) and a line per candidate."""
+    lines, passed = [], {}
+    refs = {z: [summaries.get((r, split, z)) for r in REFERENCES] for z in sizes}
+    for row in CANDIDATES:
+        cells = {z: summaries.get((row, split, z)) for z in sizes}
+        if any(c is None for c in cells.values()) or any(r is None for z in sizes for r in refs[z]):
+            lines.append(f"`{row}`: not measured at every size on {split} (or a reference is not).")
+            continue
+        failed, shares = [], []
+        for z, c in cells.items():
+            gain, best = -c["change"][0], max(-r["change"][0] for r in refs[z])
+            shares.append(f"{gain / best:.0%}" if best > 0 else "n/a")
+            if c["time_ratio"] > COST:
+                failed.append(f"{c['time_ratio']:.2f}× plain at {z}")
+            if (best > 0 and gain < GAIN * best) or (best <= 0 and gain < 0):
+                failed.append(f"{gain / best:.0%} of the larger reference gain at {z}" if best > 0
+                              else f"mean rel raised at {z}")
+            worse = [d for d in SHIFTED if c["domains"][d][1] > 0]
+            if worse:
+                failed.append(f"{', '.join(worse)} worse beyond the spread at {z}")
+        cost = ", ".join(f"{cells[z]['time_ratio']:.2f}×" for z in sizes)
+        lines.append(f"`{row}`: {cost} plain, {', '.join(shares)} of the larger reference gain "
+                     f"({' / '.join(sizes)}): " + ("passes" if not failed else "fails: " + "; ".join(failed)) + ".")
+        if not failed:
+            passed[row] = statistics.fmean(cells[z]["time_ratio"] for z in sizes)
+    return (min(passed, key=passed.get) if passed else None), lines
+
+
+def write_page(args, results: dict, seconds: float) -> None:
+    sizes = [size_name(s) for s in args.sizes]
+    summaries = {k: summary(v) for k, v in results.items()}
+    rows = [r for r in CANDIDATES if any(k[0] == r for k in summaries)]
+    timed = sum(r[n]["seconds"] for cells in results.values() for c in cells.values() for r in c["samples"]
+                for n in ("plain", "adapted")) / 60
+    command = "python benchmarks/mvsnet_recipe.py " + shlex.join(a for a in sys.argv[1:] if a != "--page-only")
+    choice, lines = choose(summaries, sizes)
+    rule = __doc__[__doc__.index("RULE"):].strip()
+    L = ["# The MVSNet family's recipe: fewer layers, steps or pixels", "",
+         f"Generated by `{command.strip()}` on {datetime.date.today().isoformat()}, {platform.machine()}, "
+         f"{os.cpu_count()} CPU cores (`torch.set_num_threads(2)`), torch {torch.__version__}, Python "
+         f"{platform.python_version()} ({timed:.0f} min of timed calls; {seconds / 60:.0f} min in this run, cached "
+         "cells are reused). A supervised MVSNet-cpu (not shipped; trained as the module docstring says) in "
+         "`TTAWrapper(model, PhotometricConsistencyLoss(), **fields)`, each row's fields below, against plain "
+         f"inference, measured as docs/records/recipe.md measures (its columns): {args.views} views per sample, the "
+         f"four shifted domains, {args.scenes} scenes per domain and split, reference views "
+         f"{', '.join(map(str, args.refs))}.", ""]
+    for split in args.splits:
+        if any(k[1] == split for k in summaries):
+            L += [f"## {SPLITS[split][1]}", "", *table(split, summaries, rows, sizes), ""]
+    L += ["## The rule", "", rule, "", *[f"* {x}" for x in lines], "",
+          (f"Chosen: `{choice}`." if choice else "No candidate passes the rule."), "", "## The rows", ""]
+    for r in rows:
+        first = next(c for k, cells in results.items() if k[0] == r for c in cells.values())
+        L.append(f"* `{r}`: {CANDIDATES[r][1]}; {describe(TTAConfig(**first['config']), first['runtime'])}.")
+    L += ["", "Commands run for the data (WORK is `--work`):", "", "```",
+          *dict.fromkeys(c.replace(str(args.work), "WORK") for c in COMMANDS), "```", ""]
+    args.out.write_text("\n".join(L))
+    print(f"wrote {args.out}", file=sys.stderr)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mvsnet", required=True, metavar="CKPT", help="a supervised MVSNet-cpu checkpoint")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_recipe"))
+    ap.add_argument("--rows", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
+    ap.add_argument("--splits", nargs="+", default=["val3"], choices=list(SPLITS))
+    ap.add_argument("--sizes", nargs="+", type=parse_size, default=[(96, 128), (192, 256)], metavar="HxW")
+    ap.add_argument("--scenes", type=int, default=6, help="scenes per domain and split")
+    ap.add_argument("--refs", nargs="+", type=int, default=[0, 2, 4, 6], help="reference views of each scene")
+    ap.add_argument("--views", type=int, default=3, help="views the wrapper is given per sample")
+    ap.add_argument("--page-only", action="store_true", help="write the page from the cache, run nothing new")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "mvsnet_recipe.md")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    ckpt = str(Path(args.mvsnet).resolve())
+    keys = {r: f"{setting_key(w.config, w.runtime)}-{weights_id(ckpt)}-s{args.scenes}-"
+               f"r{'.'.join(map(str, args.refs))}-v{args.views}"
+            for r in CANDIDATES for w in [wrapper(ckpt, False, CANDIDATES[r][0])[0]]}
+    results: dict = {}
+    todo = [(r, sp, sz) for sp in ["val3", "test"] for sz in args.sizes for r in CANDIDATES]
+    for i, (r, split, size) in enumerate(todo, 1):
+        wanted = split in args.splits and r in args.rows
+        data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
+        if wanted and not args.page_only:
+            data = make_data(args.work, size, split, args.scenes)
+        cells = {}
+        for d in SHIFTED:
+            path = args.work / "runs" / r / keys[r] / f"{split}_{size_name(size)}" / f"{d}.json"
+            if not path.is_file() and (args.page_only or not wanted):
+                continue
+            t0, cached = time.perf_counter(), path.is_file()
+            cells[d] = cell(path, ckpt, False, CANDIDATES[r][0], data, d, args.views, args.refs)
+            s = cells[d]["samples"]
+            print(f"[{i}/{len(todo)}] {r} {split} {size_name(size)} {d}: rel plain "
+                  f"{statistics.fmean(x['plain']['rel'] for x in s):.3f}, adapted "
+                  f"{statistics.fmean(x['adapted']['rel'] for x in s):.3f}, time / plain "
+                  f"{sum(x['adapted']['seconds'] for x in s) / sum(x['plain']['seconds'] for x in s):.2f} "
+                  + ("(cached)" if cached else f"({time.perf_counter() - t0:.0f} s)"), file=sys.stderr, flush=True)
+        if len(cells) == len(SHIFTED):
+            results[(r, split, size_name(size))] = cells
+    sizes = [size_name(s) for s in args.sizes]
+    print("\n".join(choose({k: summary(v) for k, v in results.items()}, sizes)[1]), file=sys.stderr)
+    write_page(args, results, time.perf_counter() - started)
+
+
+if __name__ == "__main__":
+    main()
