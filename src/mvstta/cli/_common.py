@@ -268,6 +268,3 @@ def remove_orphans(out: Path) -> list[Path]:
 def fail(message: str, code: int = 2) -> int:
     sys.stderr.write(f"mvstta: error: {message}\n")
     return code
-
-
-# ------------------------------------------------------------------------------------------ training runs

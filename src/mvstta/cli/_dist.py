@@ -74,7 +74,7 @@ def gather(obj: Any) -> list[Any]:
 
 
 def failures(failure: str | None) -> list[str]:
-    """What went wrong on any rank this round, in rank order, each named by its rank under torchrun (``[]``:
+    """What went wrong on any rank this round, in rank order, each named by its ranks under torchrun (``[]``:
     nothing). Every rank calls it at the same point, so all of them stop together, before a collective that a
     stopped rank would leave the others waiting in (one ``all_reduce`` of a flag when nothing failed)."""
     if world() == 1:
@@ -83,7 +83,11 @@ def failures(failure: str | None) -> list[str]:
     dist.all_reduce(flag)
     if not flag.item():
         return []
-    return [f"rank {k}: {f}" for k, f in enumerate(gather(failure)) if f is not None]
+    ranks: dict[str, list[str]] = {}  # the same message from several ranks is said once, naming them all
+    for k, f in enumerate(gather(failure)):
+        if f is not None:
+            ranks.setdefault(f, []).append(str(k))
+    return [f"rank{'s' * (len(r) > 1)} {', '.join(r)}: {f}" for f, r in ranks.items()]
 
 
 def barrier() -> None:

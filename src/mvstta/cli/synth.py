@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..data.synthetic import PRESETS, generate_dataset, scene_folders
+from ..data.synthetic import PRESETS, check_new, generate_dataset, scene_folders
 from . import _dist
 from ._common import CLIError, add_common
 
@@ -30,15 +30,13 @@ def run_synth(args: argparse.Namespace) -> int:
     if unknown:
         raise CLIError(f"unknown preset(s) {unknown}; choose from {', '.join(PRESETS)}")
     n, main = _dist.world(), _dist.is_main()
-    if n > 1 and not args.overwrite:  # every rank looks at every folder before any rank writes one
-        clash = [path for _, _, path in scene_folders(args.out, args.presets, args.scenes, args.seed)
-                 if path.exists()]
-        _dist.barrier()
-        if clash:
-            raise CLIError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass --overwrite to "
-                           "replace them", quiet=not main)
     failure, paths = None, []
     try:
+        if n > 1 and not args.overwrite:  # every rank looks at every folder before any rank writes one
+            try:
+                check_new([path for _, _, path in scene_folders(args.out, args.presets, args.scenes, args.seed)])
+            finally:
+                _dist.barrier()
         paths = generate_dataset(args.out, presets=args.presets, scenes=args.scenes, views=args.views,
                                  height=args.size[0], width=args.size[1], seed=args.seed, overwrite=args.overwrite,
                                  progress=main, share=(_dist.rank(), n))

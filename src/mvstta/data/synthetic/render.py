@@ -22,7 +22,7 @@ from ._primitives import camera_rays, cast, intersect
 from ._scenes import SceneObject, camera_rig, object_scene, outdoor_scene
 from .presets import DomainPreset, get_preset
 
-__all__ = ["SyntheticScene", "generate_dataset", "render_scene", "scene_folders", "write_scene"]
+__all__ = ["SyntheticScene", "check_new", "generate_dataset", "render_scene", "scene_folders", "write_scene"]
 
 GENERATOR_VERSION = 1
 NUM_DEPTH = 192
@@ -270,6 +270,15 @@ def scene_folders(out_dir: str | Path, presets: Sequence[str] | str = ("train",)
     return [(n, seed + i, Path(out_dir) / f"{n}_{seed + i:05d}") for i in range(scenes) for n in names]
 
 
+def check_new(folders: Sequence[Path]) -> None:
+    """Raise `FileExistsError` naming how many of ``folders`` exist and the first (`generate_dataset` without
+    ``overwrite``)."""
+    clash = [path for path in folders if path.exists()]
+    if clash:
+        raise FileExistsError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass overwrite=True "
+                              "(--overwrite) to replace them")
+
+
 def generate_dataset(
     out_dir: str | Path,
     presets: Sequence[str] | str = ("train",),
@@ -302,10 +311,7 @@ def generate_dataset(
         raise ValueError(f"share {share}: expected (k, n) with 0 <= k < n")
     jobs = scene_folders(out, names, scenes, seed)[k::parts]  # presets in turn: each one is timed early
     if not overwrite:
-        clash = [path for _, _, path in jobs if path.exists()]
-        if clash:
-            raise FileExistsError(f"{len(clash)} scene folder(s) already exist, e.g. {clash[0]}; pass overwrite=True "
-                                  "(--overwrite) to replace them")
+        check_new([path for _, _, path in jobs])
     paths = {}
     bar = Progress(len(jobs), "synth", enabled=progress, every=1)
     took: dict[str, list[float]] = {}
