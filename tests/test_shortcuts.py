@@ -146,6 +146,51 @@ def test_a_call_from_another_thread_during_the_steps_is_not_answered_from_the_ca
     assert sum(t == me for t in ran_in) == 4  # this one: the cache, once
 
 
+def test_two_threads_patching_one_module_end_in_either_order_and_leave_it_as_it_was():
+    """Thread A patches, thread B patches, A ends first: B's calls still go through B's patch, and once both
+    have ended the module is its own again (no stale patch left, which a later thread given A's identity would
+    run into); each thread sees only its own patch, a third thread neither."""
+    from mvstta._shortcuts.calls import patched
+
+    module = torch.nn.Linear(2, 2)
+    x = torch.ones(1, 2)
+    want = module(x)
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+    seen = {}
+
+    def tagged(tag):
+        return lambda original, args, kwargs: (tag, original(*args, **kwargs))
+
+    def a():
+        with patched({module: tagged("a")}):
+            a_in.set()
+            b_in.wait()
+            seen["a"] = module(x)[0]
+        a_out.set()
+
+    def b():
+        a_in.wait()
+        with patched({module: tagged("b")}):
+            b_in.set()
+            a_out.wait()
+            seen["b"] = module(x)[0]  # after A has ended
+            t = threading.Thread(target=lambda: seen.setdefault("third", module(x)))
+            t.start()
+            t.join()
+
+    threads = [threading.Thread(target=a), threading.Thread(target=b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert seen["a"] == "a" and seen["b"] == "b" and torch.equal(seen["third"], want)
+    assert "forward" not in module.__dict__ and torch.equal(module(x), want)
+    with patched({module: tagged("outer")}), patched({module: tagged("inner")}):  # nested in one thread
+        tag, (inner_tag, out) = module(x)
+    assert (tag, inner_tag) == ("inner", "outer") and torch.equal(out, want)
+    assert "forward" not in module.__dict__
+
+
 class _Failing(ps.Regulariser):
     fail = False
 

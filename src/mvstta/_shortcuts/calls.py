@@ -154,29 +154,61 @@ def prefix(plan: Plan, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, pr
     return sc
 
 
+#: per module whose ``forward`` is replaced: each thread's stack of patches (innermost last); the lock guards it
+_ACTIVE: dict[nn.Module, dict[int, list[Callable]]] = {}
+_LOCK = threading.Lock()
+
+
 @contextmanager
 def patched(patches: Mapping[nn.Module, Callable[[Callable, tuple, dict], Any]]) -> Iterator[None]:
-    """Inside: each module's ``forward`` is ``fn(original_forward, args, kwargs)`` for calls from this thread."""
-    me, saved = threading.get_ident(), []
+    """Inside: each module's ``forward`` is ``fn(original_forward, args, kwargs)`` for calls from this thread
+    (patches of one thread nest: the inner one's ``original_forward`` is the outer one). One dispatcher per module
+    serves every thread's patches and is removed when the last of them ends, whatever order the threads end in."""
+    me, mine = threading.get_ident(), list(patches.items())
+    with _LOCK:
+        for module, fn in mine:
+            if module not in _ACTIVE:
+                _install(module)
+            _ACTIVE[module].setdefault(me, []).append(fn)
     try:
-        for module, fn in patches.items():
-            had = module.__dict__.get("forward")
-            original = module.forward
-
-            def patched(*args: Any, _fn: Callable = fn, _original: Callable = original, **kwargs: Any) -> Any:
-                if threading.get_ident() != me:
-                    return _original(*args, **kwargs)
-                return _fn(_original, args, kwargs)
-
-            saved.append((module, had))
-            module.forward = patched
         yield
     finally:
-        for module, had in reversed(saved):
-            if had is None:
-                del module.forward
-            else:
-                module.forward = had
+        with _LOCK:
+            for module, _ in reversed(mine):
+                stacks = _ACTIVE[module]
+                stacks[me].pop()
+                if not stacks[me]:
+                    del stacks[me]
+                if not stacks:
+                    del _ACTIVE[module]
+                    _uninstall(module)
+
+
+def _install(module: nn.Module) -> None:
+    """Put the dispatcher in front of ``module.forward`` (its own attribute, kept to be put back)."""
+    had, original = module.__dict__.get("forward"), module.forward
+
+    def forward(*args: Any, **kwargs: Any) -> Any:
+        stack = _ACTIVE.get(module, {}).get(threading.get_ident())
+        return _through(stack, len(stack) - 1, original, args, kwargs) if stack else original(*args, **kwargs)
+
+    forward._mvstta_had = had  # type: ignore[attr-defined]
+    _ACTIVE[module] = {}
+    module.forward = forward
+
+
+def _uninstall(module: nn.Module) -> None:
+    had = module.__dict__["forward"]._mvstta_had
+    if had is None:
+        del module.forward
+    else:
+        module.forward = had
+
+
+def _through(stack: list[Callable], i: int, original: Callable, args: tuple, kwargs: dict) -> Any:
+    """The ``i``-th patch of ``stack`` called with the ones below it (the original last) as its forward."""
+    inner = original if i == 0 else (lambda *a, **k: _through(stack, i - 1, original, a, k))
+    return stack[i](inner, args, kwargs)
 
 
 def _tensors(x: Any) -> Iterator[Tensor]:
