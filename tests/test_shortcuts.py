@@ -29,13 +29,22 @@ FAMILIES = {  # structure, its adapter, image size, camera layout
     "mvsformerpp": (ps.FormerStructure, lambda: MVSFormerPPAdapter(), (64, 64), "cascade"),
     "mvsnet": (ps.MVSNetStructure, lambda: ProjectionAdapter(), (64, 80), "projection"),
 }
-#: what the shortcuts must find in each: the modules computed once, and the module whose call returns stage 1
+def _fn(*names):
+    """The labels of the stand-ins' module-level functions (`mvstta._shortcuts.calls.Function`)."""
+    return tuple(f"tests._public_structure.{n}()" for n in names)
+
+
+#: what each family's plan computes once (its modules, then the module-level functions called before the first
+#: adapted module: the hypotheses, the projections, the warping, the variance) and where its steps stop
 PLANS = {
-    "casmvsnet": (("feature",), ("DepthNet", 0, ())),
-    "transmvsnet": (("feature", "FMT_with_pathway"), ("DepthNet", 0, (0,))),  # (stage dict, view weights)
-    "geomvsnet": (("FeatureNet", "CoarestFeatureNet"), ("StageNet", 0, ())),
-    "mvsformerpp": (("encoder", "decoder"), ("fusions.0", 0, ())),  # decoder.forward(...) called directly
-    "mvsnet": (("feature",), None),  # one stage: nothing after it to skip
+    "casmvsnet": (("feature", *_fn("_hypotheses", "_combined", "homography_warp", "_variance")), ("DepthNet", 0, ())),
+    "transmvsnet": (("feature", "FMT_with_pathway", *_fn("_hypotheses", "_combined", "homography_warp", "_variance")),
+                    ("DepthNet", 0, (0,))),  # (stage dict, view weights)
+    "geomvsnet": (("FeatureNet", "CoarestFeatureNet", *_fn("_combined", "homography_warp", "_variance")),
+                  ("StageNet", 0, ())),
+    "mvsformerpp": (("encoder", "decoder"), ("fusions.0", 0, ())),  # decoder.forward(...) called directly; the
+    # warping inside fusions.0, which adapts
+    "mvsnet": (("feature", *_fn("homography_warp", "_variance")), None),  # one stage: nothing after it to skip
 }
 
 
@@ -110,6 +119,33 @@ def test_features_run_once_per_sample_and_later_stages_once_for_the_prediction()
     assert whole == (4 * forwards, forwards, forwards, forwards)
     assert info["steps"] == 2 and forwards == 1 + 2 + info["rejected"]  # the last candidate is the prediction
     assert (features, first, second, third) == (4, forwards, 1, 1)
+
+
+def test_stage_ones_warping_runs_once_per_sample_and_the_module_functions_are_restored(monkeypatch):
+    """The public code warps with a module-level function (``homo_warping``), not a module: stage 1's warps of
+    the 3 source views run once per sample (the cache), where the whole model runs them in every forward pass;
+    stages 2-3 warp once, for the prediction. Afterwards the module's functions are its own again."""
+    warps = []
+    original = ps.homography_warp
+
+    def counting(*args, **kwargs):
+        warps.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(ps, "homography_warp", counting)
+    functions = {n: getattr(ps, n) for n in ("homography_warp", "_variance", "_combined", "_hypotheses")}
+    counts, settings = [], {**SETTINGS, "steps": 2}
+    for shortcuts in (True, False):
+        model, adapter, s = _family("casmvsnet")
+        tta = TTAWrapper(model, PhotometricConsistencyLoss(),
+                         adapter=adapter() if shortcuts else _without_shortcuts(adapter()), **settings)
+        _run(tta, s)
+        warps.clear()
+        info = _run(tta, s)["tta"]
+        counts.append(len(warps))
+    forwards = 1 + 2 + info["rejected"]
+    assert info["steps"] == 2 and counts == [3 + 3 + 3, 9 * forwards]
+    assert {n: getattr(ps, n) for n in functions} == functions
 
 
 def test_a_call_from_another_thread_during_the_steps_is_not_answered_from_the_cache():
@@ -240,8 +276,9 @@ class _CopiedStages(ps.CascadeStructure):
         return {k: dict(v) if k.startswith("stage") else v for k, v in out.items()}
 
 
-@pytest.mark.parametrize("variant,cached,stops", [("tied", (), True), ("mode", None, None),
-                                                  ("copied", ("feature",), False)])
+@pytest.mark.parametrize("variant,cached,stops", [
+    ("tied", (), True), ("mode", None, None),
+    ("copied", ("feature", *_fn("_hypotheses", "_combined", "homography_warp", "_variance")), False)])
 def test_a_shortcut_that_would_change_the_result_is_not_taken(variant, cached, stops):
     """A feature module reading an adapted parameter is not cached (the stops remain); features that differ in
     the model's own mode give no shortcuts at all; stage outputs that no module call returns give no stops. The

@@ -4,17 +4,19 @@
 A `Plan` is found once per model and input layout (`offer`), from the model's own calls in one recorded forward
 pass, and is kept only where it reproduces the model's outputs:
 
-* **cached**: the outermost module calls that finish before the first call of a module owning an adapted
-  parameter (the public models' feature extractors) run once per sample; every step gets their outputs back for
-  the same inputs (the same tensors, or equal values) instead of running them;
+* **cached**: the outermost calls that finish before the first call of a module owning an adapted parameter (the
+  public models' feature extractors, and the module-level functions their ``forward`` methods call by name, such
+  as stage 1's ``homo_warping``) run once per sample; every step gets their outputs back for the same inputs (the
+  same tensors, or equal values) instead of running them;
 * **stops**: where a scored stage's output dict comes from (the module call that returns it, e.g. the public
   CasMVSNet's ``DepthNet``'s first call, GeoMVSNet's ``StageNet``, MVSFormer++'s ``fusions[0]``): the steps end
   the forward pass there, once every scored stage exists;
 * **resume**: the prediction gets the kept candidate's stage outputs back from those calls instead of computing
   them again.
 
-Each module's ``forward`` is replaced on the instance while a call needs it (also a ``module.forward(...)`` that
-bypasses hooks), only for the thread that adapts, and restored afterwards, also on error.
+Each module's ``forward`` (each function's name in its module) is replaced while a call needs it (also a
+``module.forward(...)`` that bypasses hooks), only for the thread that adapts, and restored afterwards, also on
+error.
 """
 
 from __future__ import annotations

@@ -1,10 +1,12 @@
-"""Running a model with its shortcuts (private): module calls answered from a cache, stage outputs given back,
-a forward pass ended after the scored stages; each module's ``forward`` replaced on the instance for the
-adapting thread only while a call needs it."""
+"""Running a model with its shortcuts (private): calls answered from a cache, stage outputs given back, a forward
+pass ended after the scored stages. The calls are the model's modules' and those of the module-level functions its
+``forward`` methods call by name (the public code's ``homo_warping``); each module's ``forward`` (each function's
+name in its module) is replaced for the adapting thread only, while a call needs it."""
 
 from __future__ import annotations
 
 import threading
+import types
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -16,7 +18,48 @@ from torch import Tensor, nn
 from .._functional import SHORTCUTS
 from ..adapters.base import ModelAdapter
 
-__all__ = ["Plan", "Shortcuts", "patched", "prefix"]
+__all__ = ["Function", "Plan", "Shortcuts", "patched", "prefix", "targets"]
+
+
+@dataclass(frozen=True)
+class Function:
+    """A module-level function that forward methods call by name: ``namespace[name]`` (the module's globals)."""
+
+    namespace: dict = field(compare=False, hash=False, repr=False)
+    module: str
+    name: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.module}.{self.name}()"
+
+
+#: what a call's patch stands in front of: a module (its ``forward``) or a module-level function
+Target = nn.Module | Function
+
+
+def targets(model: nn.Module) -> dict[str, Target]:
+    """The model's modules by name, and the module-level Python functions their classes' ``forward`` methods
+    (their base classes' too, with the comprehensions and closures inside them) call by name, outside torch, by
+    ``Function.label``."""
+    out: dict[str, Target] = dict(model.named_modules())
+    seen: set[tuple[int, str]] = set()
+    forwards = {cls.__dict__["forward"] for m in model.modules() for cls in type(m).__mro__
+                if cls is not nn.Module and "forward" in cls.__dict__}  # a subclass's super().forward(...) too
+    for forward in forwards:
+        code, namespace = getattr(forward, "__code__", None), getattr(forward, "__globals__", None)
+        codes = [code] if code is not None else []
+        while codes:
+            c = codes.pop()
+            codes += [k for k in c.co_consts if isinstance(k, types.CodeType)]
+            for name in c.co_names:
+                f = namespace.get(name)
+                if (isinstance(f, types.FunctionType) and not (f.__module__ or "").startswith("torch")
+                        and (id(namespace), name) not in seen):
+                    seen.add((id(namespace), name))
+                    fn = Function(namespace, str(namespace.get("__name__")), name)
+                    out[fn.label] = fn
+    return out
 
 
 @dataclass(frozen=True)
@@ -24,10 +67,11 @@ class Plan:
     """The shortcuts one model allows on one input layout.
 
     Attributes:
-        cached: names of the modules whose calls before ``boundary`` are computed once per sample.
+        cached: names (`targets`) of the modules and functions whose calls before ``boundary`` are computed once
+            per sample.
         boundary: names of the outermost modules holding adapted parameters: entering one ends the
             once-per-sample part.
-        calls: how many outermost calls of the cached modules that part makes: after the last, it ends.
+        calls: how many outermost calls of the cached ones that part makes: after the last, it ends.
         stops: ``(stage, module name, call index, path)`` of each scored stage's output, coarse to fine.
         resume: whether the prediction may take the stage outputs of the kept candidate.
     """
@@ -69,7 +113,7 @@ class Shortcuts:
     for the prediction, the stage outputs to give back."""
 
     plan: Plan
-    modules: dict[str, nn.Module]
+    modules: dict[str, Target]
     cache: dict[str, list[_Entry]] = field(default_factory=dict)
     given: dict[tuple[str, int], Any] | None = None
 
@@ -121,8 +165,8 @@ class Shortcuts:
 def prefix(plan: Plan, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj: Any, dv: Tensor,
             kwargs: Mapping[str, Any], call: Callable | None = None) -> Shortcuts:
     """The sample's cache: the model run through ``adapter`` (``call``: a function standing for the model) until it
-    enters a module owning an adapted parameter, keeping the outermost calls of the cached modules."""
-    modules = dict(model.named_modules())
+    enters a module owning an adapted parameter, keeping the outermost calls of the cached modules and functions."""
+    modules = targets(model)
     sc = Shortcuts(plan, modules)
     depth = [0]
 
@@ -154,55 +198,69 @@ def prefix(plan: Plan, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, pr
     return sc
 
 
-#: per module whose ``forward`` is replaced: each thread's stack of patches (innermost last); the lock guards it
-_ACTIVE: dict[nn.Module, dict[int, list[Callable]]] = {}
+#: per module whose ``forward`` is replaced (per function whose name is): each thread's stack of patches (innermost
+#: last), and what the dispatcher stands in front of; the lock guards them
+_ACTIVE: dict[Any, dict[int, list[Callable]]] = {}
+_HAD: dict[Any, Any] = {}
 _LOCK = threading.Lock()
 
 
+def _key(target: Target) -> Any:
+    return ("function", id(target.namespace), target.name) if isinstance(target, Function) else target
+
+
 @contextmanager
-def patched(patches: Mapping[nn.Module, Callable[[Callable, tuple, dict], Any]]) -> Iterator[None]:
-    """Inside: each module's ``forward`` is ``fn(original_forward, args, kwargs)`` for calls from this thread
-    (patches of one thread nest: the inner one's ``original_forward`` is the outer one). One dispatcher per module
+def patched(patches: Mapping[Target, Callable[[Callable, tuple, dict], Any]]) -> Iterator[None]:
+    """Inside: each module's ``forward`` (each function) is ``fn(original, args, kwargs)`` for calls from this
+    thread (patches of one thread nest: the inner one's ``original`` is the outer one). One dispatcher per target
     serves every thread's patches and is removed when the last of them ends, whatever order the threads end in."""
-    me, mine = threading.get_ident(), list(patches.items())
+    me, mine = threading.get_ident(), [(_key(t), t, fn) for t, fn in patches.items()]
     with _LOCK:
-        for module, fn in mine:
-            if module not in _ACTIVE:
-                _install(module)
-            _ACTIVE[module].setdefault(me, []).append(fn)
+        for key, target, fn in mine:
+            if key not in _ACTIVE:
+                _install(key, target)
+            _ACTIVE[key].setdefault(me, []).append(fn)
     try:
         yield
     finally:
         with _LOCK:
-            for module, _ in reversed(mine):
-                stacks = _ACTIVE[module]
+            for key, target, _ in reversed(mine):
+                stacks = _ACTIVE[key]
                 stacks[me].pop()
                 if not stacks[me]:
                     del stacks[me]
                 if not stacks:
-                    del _ACTIVE[module]
-                    _uninstall(module)
+                    del _ACTIVE[key]
+                    _uninstall(key, target)
 
 
-def _install(module: nn.Module) -> None:
-    """Put the dispatcher in front of ``module.forward`` (its own attribute, kept to be put back)."""
-    had, original = module.__dict__.get("forward"), module.forward
+def _install(key: Any, target: Target) -> None:
+    """Put the dispatcher in front of the target (a module's own ``forward`` attribute, or the function's name,
+    kept to be put back)."""
+    if isinstance(target, Function):
+        original = had = target.namespace[target.name]
+    else:
+        had, original = target.__dict__.get("forward"), target.forward
 
-    def forward(*args: Any, **kwargs: Any) -> Any:
-        stack = _ACTIVE.get(module, {}).get(threading.get_ident())
+    def dispatch(*args: Any, **kwargs: Any) -> Any:
+        stack = _ACTIVE.get(key, {}).get(threading.get_ident())
         return _through(stack, len(stack) - 1, original, args, kwargs) if stack else original(*args, **kwargs)
 
-    forward._mvstta_had = had  # type: ignore[attr-defined]
-    _ACTIVE[module] = {}
-    module.forward = forward
-
-
-def _uninstall(module: nn.Module) -> None:
-    had = module.__dict__["forward"]._mvstta_had
-    if had is None:
-        del module.forward
+    _ACTIVE[key], _HAD[key] = {}, had
+    if isinstance(target, Function):
+        target.namespace[target.name] = dispatch
     else:
-        module.forward = had
+        target.forward = dispatch
+
+
+def _uninstall(key: Any, target: Target) -> None:
+    had = _HAD.pop(key)
+    if isinstance(target, Function):
+        target.namespace[target.name] = had
+    elif had is None:
+        del target.forward
+    else:
+        target.forward = had
 
 
 def _through(stack: list[Callable], i: int, original: Callable, args: tuple, kwargs: dict) -> Any:

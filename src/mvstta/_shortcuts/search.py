@@ -24,7 +24,7 @@ from torch.func import functional_call
 from .._functional import SHORTCUTS
 from ..adapters.base import ModelAdapter
 from ..geometry.cameras import stage_keys
-from .calls import Plan, Shortcuts, _tensors, patched, prefix
+from .calls import Plan, Shortcuts, Target, _tensors, patched, prefix, targets
 
 __all__ = ["find_plan"]
 
@@ -52,7 +52,7 @@ def find_plan(model: nn.Module, adapter: ModelAdapter, adapted: Sequence[str], t
 
 def _search(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any,
             stages: Sequence[str] | None) -> Plan | None:
-    modules = dict(model.named_modules())
+    modules = targets(model)
     owners = _entered_first(model, adapted)
     args = (task.model_imgs, task.model_proj, task.depth_values)
     calls, full = _recorded(model, adapter, args, task.kwargs, modules)
@@ -111,8 +111,9 @@ def _entered_first(model: nn.Module, adapted: list[str]) -> set[str]:
 
 
 def _recorded(model: nn.Module, adapter: ModelAdapter, args: tuple, kwargs: Mapping[str, Any],
-              modules: Mapping[str, nn.Module]) -> tuple[list[_Call], dict]:
-    """Every module call of one pass through ``adapter`` (outermost first), and the adapter's output."""
+              modules: Mapping[str, Target]) -> tuple[list[_Call], dict]:
+    """Every call of ``modules`` (`targets`) in one pass through ``adapter`` (outermost first), and the adapter's
+    output."""
     calls: list[_Call] = []
     stack: list[int] = []
     clock = [0]
