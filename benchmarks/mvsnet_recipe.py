@@ -3,12 +3,11 @@ the cost volume and the features computed once per sample by the reference MVSNe
 reduced-resolution steps, against the two lines' default and full adaptation, on a supervised MVSNet-cpu; writes
 docs/records/mvsnet_recipe.md.
 
-    python benchmarks/mvsnet_recipe.py --mvsnet CKPT [--work /tmp/mvstta_recipe] [--rows ...] [--splits val3 test]
+    python benchmarks/mvsnet_recipe.py [--mvsnet CKPT] [--work /tmp/mvstta_recipe] [--rows ...] [--splits val3 test]
         [--sizes 96x128 192x256] [--scenes 6] [--refs 0 2 4 6] [--views 3] [--page-only]
 
-CKPT: a supervised MVSNet-cpu as docs/records/recipe.md trains it (``mvstta synth --out DATA --presets train
---scenes 40 --views 8 --size 96 128 --seed 1000``; ``mvstta train --data DATA --out RUN --backbone mvsnet-cpu
---iters 1000 --batch-size 2 --lr 1e-3 --save-every 100 --views 3 --num-depth 48 --interval-scale 4``). Every cell
+CKPT: a supervised MVSNet-cpu, by default benchmarks/checkpoints/mvsnet-cpu-supervised.pt (trained as
+benchmarks/checkpoints/README.md says, as docs/records/recipe.md trains it). Every cell
 is measured as benchmarks/recipe.py measures it (its ``cell``: plain inference and the wrapper side by side, the
 order swapped from sample to sample, cached in WORK under the setting, so a killed run resumes).
 
@@ -44,7 +43,8 @@ import torch
 from mvstta import TTAConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+HERE = ROOT / "benchmarks"
+sys.path.insert(0, str(HERE))
 from adaptation_page import SHIFTED, describe, setting_key  # noqa: E402
 from recipe import (  # noqa: E402
     COMMANDS,
@@ -141,7 +141,8 @@ def write_page(args, results: dict, seconds: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mvsnet", required=True, metavar="CKPT", help="a supervised MVSNet-cpu checkpoint")
+    ap.add_argument("--mvsnet", metavar="CKPT", default=str(HERE / "checkpoints" / "mvsnet-cpu-supervised.pt"),
+                    help="a supervised MVSNet-cpu checkpoint")
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_recipe"))
     ap.add_argument("--rows", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
     ap.add_argument("--splits", nargs="+", default=["val3"], choices=list(SPLITS))
