@@ -213,9 +213,10 @@ def record(rows: list[dict], argv: list[str], skipped: dict[str, str], date: str
     if little:
         lines += ["", "Where the shortcuts save less than a tenth of the whole model's cost: " + "; ".join(
             f"{r['family']} at {r['size'][0]}x{r['size'][1]} ({r['ratio']['shortcuts']:.2f}x against "
-            f"{r['ratio']['whole']:.2f}x)" for r in little) + ". What they cannot skip is computed inside the "
-            "model's own `forward`, not returned by a module call"
-            + (" (the public MVSNet builds its cost volume there)." if any(r["family"] == "mvsnet" for r in little)
+            f"{r['ratio']['whole']:.2f}x)" for r in little) + ". What they cannot skip is the adapted regulariser "
+            "itself, forward and backward in every step, and what the model's own `forward` computes inline"
+            + (" (the public MVSNet's one 3-D U-Net over all hypotheses is most of its plain inference; the "
+               "variance of the warped features is inline)." if any(r["family"] == "mvsnet" for r in little)
                else ".")]
     if skipped:
         lines += ["", "Not measured: " + "; ".join(f"{k} ({v})" for k, v in skipped.items()) + "."]
