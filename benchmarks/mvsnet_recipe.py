@@ -52,6 +52,7 @@ from recipe import (  # noqa: E402
     cell,
     make_data,
     parse_size,
+    rule_failures,
     size_name,
     summary,
     table,
@@ -89,16 +90,9 @@ def choose(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str 
             continue
         failed, shares = [], []
         for z, c in cells.items():
-            gain, best = -c["change"][0], max(-r["change"][0] for r in refs[z])
-            shares.append(f"{gain / best:.0%}" if best > 0 else "n/a")
-            if c["time_ratio"] > COST:
-                failed.append(f"{c['time_ratio']:.2f}× plain at {z}")
-            if (best > 0 and gain < GAIN * best) or (best <= 0 and gain < 0):
-                failed.append(f"{gain / best:.0%} of the larger reference gain at {z}" if best > 0
-                              else f"mean rel raised at {z}")
-            worse = [d for d in SHIFTED if c["domains"][d][1] > 0]
-            if worse:
-                failed.append(f"{', '.join(worse)} worse beyond the spread at {z}")
+            best = max(-r["change"][0] for r in refs[z])
+            shares.append(f"{-c['change'][0] / best:.0%}" if best > 0 else "n/a")
+            failed += rule_failures(c, best, z, COST, GAIN, "the larger reference gain", 1, "worse beyond the spread")
         cost = ", ".join(f"{cells[z]['time_ratio']:.2f}×" for z in sizes)
         lines.append(f"`{row}`: {cost} plain, {', '.join(shares)} of the larger reference gain "
                      f"({' / '.join(sizes)}): " + ("passes" if not failed else "fails: " + "; ".join(failed)) + ".")

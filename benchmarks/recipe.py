@@ -268,6 +268,23 @@ def verdicts(summaries: dict[tuple[str, str, str], dict]) -> list[str]:
 SINGLE_STAGE_COST, SINGLE_STAGE_GAIN = 2.0, 0.9
 
 
+def rule_failures(c: dict, ref: float, size: str, cost: float, share: float, ref_words: str, bound: int,
+                  worse_words: str) -> list[str]:
+    """Why the summary ``c`` of a candidate at ``size`` fails a single-stage rule: it costs more than ``cost``
+    times plain inference; it keeps less than ``share`` of the reference gain ``ref`` (``ref_words`` names it; where
+    ``ref`` is not a gain, it raises mean rel); a shifted domain's change has its ``bound`` (0: the mean, 1: the
+    interval's lower end) above zero (``worse_words``)."""
+    gain, failed = -c["change"][0], []
+    if c["time_ratio"] > cost:
+        failed.append(f"{c['time_ratio']:.2f}× plain at {size}")
+    if (ref > 0 and gain < share * ref) or (ref <= 0 and gain < 0):
+        failed.append(f"{gain / ref:.0%} of {ref_words} at {size}" if ref > 0 else f"mean rel raised at {size}")
+    worse = [d for d in SHIFTED if c["domains"][d][bound] > 0]
+    if worse:
+        failed.append(f"{', '.join(worse)} {worse_words} at {size}")
+    return failed
+
+
 def choose_single_stage(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str | None, list[str]]:
     """The MVSNet family's default among MVSNET_CANDIDATES, by a rule fixed before any MVSNet cell was measured
     (2026-12-19, committed with this function): on the fresh validation scenes of ``split``, at every size of
@@ -284,17 +301,9 @@ def choose_single_stage(summaries: dict, sizes: list[str], split: str = "val3") 
         if any(c is None for c in cells.values()) or any(f is None for f in full.values()):
             lines.append(f"`{row}`: not measured at every size on {split}.")
             continue
-        failed = []
-        for z, c in cells.items():
-            gain, ref = -c["change"][0], -full[z]["change"][0]
-            if c["time_ratio"] > SINGLE_STAGE_COST:
-                failed.append(f"{c['time_ratio']:.2f}× plain at {z}")
-            if (ref > 0 and gain < SINGLE_STAGE_GAIN * ref) or (ref <= 0 and gain < 0):
-                failed.append(f"{gain / ref:.0%} of full adaptation's gain at {z}" if ref > 0
-                              else f"mean rel raised at {z}")
-            worse = [d for d in SHIFTED if c["domains"][d][0] > 0]
-            if worse:
-                failed.append(f"{', '.join(worse)} worse in mean at {z}")
+        failed = [f for z, c in cells.items()
+                  for f in rule_failures(c, -full[z]["change"][0], z, SINGLE_STAGE_COST, SINGLE_STAGE_GAIN,
+                                         "full adaptation's gain", 0, "worse in mean")]
         share = ", ".join(f"{-cells[z]['change'][0] / -full[z]['change'][0]:.0%}" if full[z]["change"][0] < 0
                           else "n/a" for z in sizes)
         cost = ", ".join(f"{cells[z]['time_ratio']:.2f}×" for z in sizes)
