@@ -36,8 +36,8 @@ SETTINGS = {"shipped": {}, "shipped, onednn_backward=False": {"onednn_backward":
 def _instrument(seconds: dict[str, float], calls: dict[str, int], clock=time.perf_counter) -> list:
     """Wrap the wrapper's pieces so that each outermost call adds its seconds (read from ``clock``) to
     ``seconds[key]``; returns what to restore."""
-    import mvstta._inner_loop as inner
-    import mvstta.tta as tta
+    import mvstta.adaptation.call as call
+    import mvstta.adaptation.steps as inner
 
     active = []
 
@@ -59,14 +59,14 @@ def _instrument(seconds: dict[str, float], calls: dict[str, int], clock=time.per
                  (inner.InnerLoop, "backward", inner.InnerLoop.backward),
                  (inner.InnerLoop, "update", inner.InnerLoop.update),
                  (inner, "photometric_objective", inner.photometric_objective),
-                 (tta, "with_shared_prefix", tta.with_shared_prefix),
-                 (tta.TTAWrapper, "_predict", tta.TTAWrapper.__dict__["_predict"])]
+                 (call, "with_shared_prefix", call.with_shared_prefix),
+                 (call, "_predict", call._predict)]
     inner.InnerLoop.outputs = timed("forward", inner.InnerLoop.outputs)
     inner.InnerLoop.backward = timed("backward", inner.InnerLoop.backward)
     inner.InnerLoop.update = timed("update", inner.InnerLoop.update)
     inner.photometric_objective = timed("loss", inner.photometric_objective)
-    tta.with_shared_prefix = timed("prefix", tta.with_shared_prefix)
-    tta.TTAWrapper._predict = staticmethod(timed("predict", tta.TTAWrapper._predict))
+    call.with_shared_prefix = timed("prefix", call.with_shared_prefix)
+    call._predict = timed("predict", call._predict)
     return originals
 
 

@@ -38,13 +38,13 @@ def _prefix_levers(on: bool) -> None:
     CasMVSNet.adaptation_resume = resume if on else None
 
 
-_SCORED: list = []  # mvstta._objective.scored, before _coverage_warp replaced it
+_SCORED: list = []  # mvstta.adaptation.objective.scored, before _coverage_warp replaced it
 
 
 def _coverage_warp(on: bool) -> None:
     """The guard's covered share from a warp of its own at every evaluation (``on``: the code before
     2026-12-18) or read from the photometric loss's visibility mask (the default), switched in this process."""
-    import mvstta._objective as objective
+    import mvstta.adaptation.objective as objective
 
     if not _SCORED:
         _SCORED.append(objective.scored)
@@ -61,13 +61,13 @@ def _levers_off(what: str) -> None:
     """Switch off, in this child process, the levers of the meta-iteration named in ``what`` (``LEVERS_OFF``)."""
     _kornia_filters("kornia filters" in what)
     if "no shared prefix" in what:
-        import mvstta._vectorized as vectorized
+        import mvstta.adaptation.vectorized as vectorized
         import mvstta.meta as meta
 
         meta.shared_split = vectorized.shared_split = lambda *args: None
 
 
-_SMALL: list = []  # mvstta._inner_loop._plain and Modes.adapt, before _small_op_levers replaced them
+_SMALL: list = []  # mvstta.adaptation.update.plain and Modes.adapt, before _small_op_levers replaced them
 
 
 def _small_op_levers(on: bool) -> None:
@@ -75,17 +75,18 @@ def _small_op_levers(on: bool) -> None:
     all adapted tensors as ``torch._foreach`` operations, the finiteness check as one reduction per tensor, the
     adaptation mode set again from the flags it set first; or tensor by tensor and module by module (the code
     before 2026-12-18), switched in this process. Either gives the same numbers to the last bit."""
-    import mvstta._functional as functional
-    import mvstta._inner_loop as inner
+    import mvstta.adaptation.modes as modes
+    import mvstta.adaptation.steps as steps
+    import mvstta.adaptation.update as update
 
     if not _SMALL:
-        _SMALL.extend([inner._plain, functional.Modes.adapt])
+        _SMALL.extend([update.plain, modes.Modes.adapt])
     plain, adapt = _SMALL
-    inner._plain = plain if on else (lambda tensors: False)
-    functional.Modes.adapt = adapt if on else (lambda self: functional.set_adaptation_mode(self.model))
+    update.plain = steps.plain = plain if on else (lambda tensors: False)  # the step and the finiteness check
+    modes.Modes.adapt = adapt if on else (lambda self: modes.set_adaptation_mode(self.model))
 
 
-_ONCE: list = []  # mvstta.tta.substituted, InnerLoop.outputs, _objective._keeps_parts before _once_levers
+_ONCE: list = []  # mvstta.adaptation.call.substituted, InnerLoop.outputs, objective._keeps_parts before _once_levers
 _PER_PASS: list[dict] = []  # the tensors that do not adapt, for every forward pass (the lever off)
 
 
@@ -104,18 +105,18 @@ def _once_levers(on: bool) -> None:
     depth cannot change computed once per sample (``on``: the default), or both at every forward pass and every
     evaluation (the code before 2026-12-18), switched in this process. Either gives the same numbers to the last
     bit."""
-    import mvstta._inner_loop as inner
-    import mvstta._objective as objective
-    import mvstta.tta as tta
+    import mvstta.adaptation.call as call
+    import mvstta.adaptation.objective as objective
+    import mvstta.adaptation.steps as inner
 
     if not _ONCE:
-        _ONCE.extend([tta.substituted, inner.InnerLoop.outputs, objective._keeps_parts])
+        _ONCE.extend([call.substituted, inner.InnerLoop.outputs, objective._keeps_parts])
     substituted, outputs, keeps = _ONCE
 
     def every_pass(self, params):
         return outputs(self, {**_PER_PASS[-1], **params} if _PER_PASS else params)
 
-    tta.substituted = substituted if on else _per_pass
+    call.substituted = substituted if on else _per_pass
     inner.InnerLoop.outputs = outputs if on else every_pass
     objective._keeps_parts = keeps if on else (lambda photo_loss, target: False)
 

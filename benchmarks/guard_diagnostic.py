@@ -31,9 +31,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_sweep import SHIFTED, make_data  # noqa: E402
 
 from mvstta import TTAWrapper  # noqa: E402
-from mvstta._functional import adaptation_mode  # noqa: E402
-from mvstta._inner_loop import photometric_objective  # noqa: E402
 from mvstta._nested import map_nested  # noqa: E402
+from mvstta.adaptation import adaptation_mode, photometric_objective  # noqa: E402
 from mvstta.cli._common import ground_truth, to_device  # noqa: E402
 from mvstta.data import open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402

@@ -17,7 +17,7 @@ import warnings
 import torch
 
 from mvstta import PhotometricConsistencyLoss, TTAWrapper
-from mvstta._inner_loop import photometric_objective
+from mvstta.adaptation import photometric_objective
 from mvstta.cli._common import ground_truth
 from mvstta.data import open_dataset
 from mvstta.metrics import depth_metrics

@@ -30,7 +30,7 @@ from torch.utils.data import default_collate
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig  # noqa: E402
-from mvstta._functional import set_adaptation_mode  # noqa: E402
+from mvstta.adaptation import set_adaptation_mode  # noqa: E402
 from mvstta.cli.train import primary_loss  # noqa: E402
 from mvstta.data import open_dataset  # noqa: E402
 from mvstta.models import get_backbone, load_checkpoint  # noqa: E402

@@ -106,13 +106,12 @@ def calibrate(work: Path, samples: int = 16, bound: float = 0.006) -> Path:
     supervised weights, over ``samples`` training samples evenly spaced over the training set."""
     import json
 
+    from mvstta.adapters.staging import with_photo_stages
     from torch.utils.data import default_collate
 
     from mvstta import PhotometricConsistencyLoss
-    from mvstta._functional import select_parameter_names, set_adaptation_mode
-    from mvstta._inner_loop import OK, InnerLoop
-    from mvstta._task import prepare
-    from mvstta.adapters.staging import with_photo_stages
+    from mvstta.adaptation import prepare, select_parameter_names, set_adaptation_mode
+    from mvstta.adaptation.steps import OK, InnerLoop
     from mvstta.data import open_dataset
     from mvstta.models import get_backbone, load_checkpoint
 

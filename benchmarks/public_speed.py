@@ -115,7 +115,7 @@ def calibrate(model: torch.nn.Module, call) -> None:
 
 def child(family: str, repo: Path, size: tuple[int, int], reps: int) -> dict:
     from mvstta import PhotometricConsistencyLoss, TTAWrapper
-    from mvstta._shortcuts import _PLANS
+    from mvstta.adaptation.shortcuts import _PLANS
     from mvstta.data.synthetic import textured_plane_scene
 
     warnings.simplefilter("ignore")
@@ -164,7 +164,7 @@ def child(family: str, repo: Path, size: tuple[int, int], reps: int) -> dict:
         "depth_equal": bool(torch.equal(a["depth"], b["depth"])),
         "plan": None if plan is None else {"cached": list(plan.cached), "stops": [list(x[:3]) for x in plan.stops],
                                            "resume": plan.resume},
-        "params": fast.config.params,
+        "params": fast.plan.config.params,
     }
 
 

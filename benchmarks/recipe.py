@@ -20,7 +20,7 @@ to equal the wrapper's output at ``steps=0`` to the bit (recorded). Data: the fo
 used by no other benchmark; ``test``: the standard test scenes, seeds 3000+), reference views ``--refs`` of each.
 Every sample runs plain inference and the wrapper one after the other, the order swapped from sample to sample,
 so *time / plain* is measured side by side in one process; each cell (row, split, size, domain) first runs both
-once untimed on its first sample (that call resolves the defaults: ``tta.config.to_dict()`` after it is
+once untimed on its first sample (that call resolves the defaults: ``tta.plan.config.to_dict()`` after it is
 recorded). Cells are cached in WORK under the row's setting before its first call (``setting_key``) and the
 counts, so a killed run resumes and a changed default is measured anew; ``--page-only`` writes the page from the
 cache.
@@ -194,7 +194,7 @@ def measure(tta: TTAWrapper, backbone: str, batches: list[tuple], adapter=None) 
             if name == "adapted":
                 row[name].update({k: int(out["tta"][k]) for k in ("steps", "rejected", "skipped")})
         rows.append(row)
-    return {"config_before_call": before, "config": tta.config.to_dict(), "runtime": tta.runtime,
+    return {"config_before_call": before, "config": tta.plan.config.to_dict(), "runtime": tta.runtime,
             "plain_is_steps0": same,
             "views": int(first["imgs"].shape[1]), "samples": rows}
 

@@ -14,7 +14,7 @@ import torch
 from adaptation_page import SHIFTED, describe, scene_means
 from run_experiments import bootstrap, fmt
 
-from mvstta._task import adaptation_size
+from mvstta.adaptation.task import adaptation_size
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -200,8 +200,8 @@ def child_memory(job: dict) -> dict:
 
 def child_meta(job: dict) -> dict:
     from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
-    from mvstta._functional import set_adaptation_mode
     from mvstta._onednn_conv3d import onednn_conv3d
+    from mvstta.adaptation import set_adaptation_mode
     from mvstta.cli._common import to_device
     from mvstta.data import open_dataset
     from mvstta.losses import CascadeDepthLoss

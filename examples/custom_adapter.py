@@ -65,7 +65,7 @@ def main():
     tta = TTAWrapper(GeoLikeModel().eval(), PhotometricConsistencyLoss(), adapter=GeoLikeAdapter(),
                      model_views=3)  # not the default: the model sees 3 views, the loss all 4
     out = tta(scene["imgs"], cams, scene["depth_values"])
-    print(out["depth"].shape, out["tta"]["steps"], tta.config.params)
+    print(out["depth"].shape, out["tta"]["steps"], tta.plan.config.params)
 
 
 if __name__ == "__main__":

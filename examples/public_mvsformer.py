@@ -107,7 +107,7 @@ def main() -> None:
                           + (f" (before the steps {out['tta']['loss'][0]:.5f}; steps {out['tta']['steps']}, "
                              f"rejected {out['tta']['rejected']})" if name != "plain" else ""))
     p, a = statistics.median(seconds["plain"]), statistics.median(seconds["two lines"])
-    print(f"adapted: {tta.config.params} on {tta.config.photo_stages}'s loss")
+    print(f"adapted: {tta.plan.config.params} on {tta.plan.config.photo_stages}'s loss")
     print(f"seconds per sample: plain {p:.2f}, two lines {a:.2f} ({a / p:.2f}x; medians of {len(seconds['plain'])})")
     print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     if args.meta_step:
@@ -116,7 +116,7 @@ def main() -> None:
         trainable = [p for p in model.parameters() if p.requires_grad]
         trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
                                  torch.optim.SGD(trainable, lr=1e-3), inner_steps=1, inner_lr=0.5,
-                                 adapter=ExpectationDepth(adapter), params=tta.config.params)
+                                 adapter=ExpectationDepth(adapter), params=tta.plan.config.params)
         b = batches[0]
         logs = trainer.step({**b, "depth": b["depth"]["stage3"], "mask": b["mask"]["stage3"]})
         changed = sum(not torch.equal(start[k], v) for k, v in model.state_dict().items())

@@ -1,5 +1,5 @@
 """Stand-ins with the module structure and call patterns of the five public MVS repositories (no public code here),
-small enough for the tests: what the steps' shortcuts for unmodified code (`mvstta._shortcuts`) must find.
+small enough for the tests: what the steps' shortcuts for unmodified code (`mvstta.adaptation.shortcuts`) must find.
 
 * `CascadeStructure`: cascade-stereo's ``CascadeMVSNet``: ``self.feature(img)`` per view, one parameter-free
   ``DepthNet`` module called once per stage with that stage's regulariser passed as an argument (and an in-place

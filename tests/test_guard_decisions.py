@@ -7,7 +7,7 @@ import warnings
 import torch
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig
-from mvstta._guard import Guard
+from mvstta.adaptation import Guard
 
 from ._toys import ScaledDepthToy, wrapper
 from .test_tta import _run, _toy
@@ -22,7 +22,7 @@ def test_a_candidate_at_the_same_loss_within_float_noise_is_kept_and_a_rise_beyo
     not the loss at float resolution is kept; the honest report counts it as a step because it moved them), nor
     is a rise of a few float32 units in the last place, which another order of a reduction gives; a rise beyond
     NOISE of the loss is."""
-    from mvstta._guard import NOISE
+    from mvstta.adaptation.guard import NOISE
 
     assert _guard().judge(1.0, 1.0, coverage=(None, None), needed=0.0) == (True, False)
     ulp = math.ulp(1.0) * 2 ** 29  # one float32 unit in the last place at 1.0

@@ -337,7 +337,7 @@ def test_data_parallel_gradients_sum_over_ranks(tmp_path):
 def test_casmvsnet_meta_gradient_of_the_last_regulariser_recipe_matches_higher(first_order):
     """The shipped recipe's inner loop (the last regulariser adapts) on the reference CasMVSNet: the meta-gradient
     of every parameter, the features' included, equals `higher`'s."""
-    from mvstta._functional import set_adaptation_mode
+    from mvstta.adaptation import set_adaptation_mode
     from mvstta.models import CasMVSNet
 
     from .test_meta_vectorized import LAST, _batch

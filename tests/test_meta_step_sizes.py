@@ -7,7 +7,7 @@ import torch
 from torch.func import functional_call
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss, TTAWrapper
-from mvstta._functional import set_adaptation_mode
+from mvstta.adaptation import set_adaptation_mode
 
 from .test_meta import _cascade_cams, _slice, _SmoothPhotoStandIn, _toy_batch
 

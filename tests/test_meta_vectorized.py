@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
-from mvstta._functional import set_adaptation_mode
+from mvstta.adaptation import set_adaptation_mode
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
 

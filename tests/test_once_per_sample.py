@@ -8,10 +8,10 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-import mvstta.tta as tta_module
+import mvstta.adaptation.call as tta_module
 from mvstta import PhotometricConsistencyLoss
-from mvstta._functional import call_with, substituted
-from mvstta._inner_loop import photometric_objective
+from mvstta.adaptation import photometric_objective
+from mvstta.adaptation.parameters import call_with, substituted
 from mvstta.adapters.base import CascadeAdapter, PhotoTarget
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
@@ -177,8 +177,8 @@ def test_the_objectives_cache_is_filled_once_and_left_alone_when_the_images_need
 def test_the_cost_benchmarks_once_per_sample_switch_adapts_to_the_same_bits_and_leaves_the_library_as_it_was():
     """benchmarks/tta_cost.py times the substitution at every pass and the loss's parts at every evaluation beside
     the default: both must adapt to the same numbers, and the switch must put the library back."""
-    import mvstta._inner_loop as inner
-    import mvstta._objective as objective
+    import mvstta.adaptation.objective as objective
+    import mvstta.adaptation.steps as inner
 
     from ._toys import benchmark_module
 

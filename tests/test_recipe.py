@@ -9,8 +9,7 @@ import torch
 from torch import nn
 
 from mvstta import CascadeAdapter, ExpectationDepth, PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._functional import select_parameter_names
-from mvstta._recipe import coarsest_regularizer
+from mvstta.adaptation import coarsest_regularizer, select_parameter_names
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet, build_model, load_checkpoint, tta_config
 from mvstta.models.registry import read_checkpoint, shipped_checkpoint
@@ -70,7 +69,7 @@ def test_the_probe_runs_inside_the_callers_no_grad_and_inference_mode():
         tta = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2))
         with mode():
             tta(b["imgs"], b["proj_matrices"], b["depth_values"])
-        assert tta.config.params == ["regularizers.0"]
+        assert tta.plan.config.params == ["regularizers.0"]
 
 
 def test_the_probe_counts_frozen_parameters():
@@ -104,30 +103,33 @@ def test_a_model_without_a_coarsest_regulariser_adapts_everything_and_says_so():
     tta = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), guard=False)
     with pytest.warns(UserWarning, match="adapting all 2 parameter tensors of SharedRegulariser.*no coarsest"):
         tta(b["imgs"], proj, b["depth_values"])
-    assert tta.config.params is None and tta.config.photo_stages is None
-    assert tta.param_names == ["reg.weight", "reg.bias"]
+    assert tta.plan.config.params is None and tta.plan.config.photo_stages is None
+    assert tta.plan.param_names == ("reg.weight", "reg.bias")
     asked = TTAWrapper(SharedRegulariser(), PhotometricConsistencyLoss(top_k=2), params="coarsest-regularizer",
                        guard=False)
     with pytest.warns(UserWarning, match="no coarsest"):  # asked for by name: said as well
         asked(b["imgs"], proj, b["depth_values"])
-    assert asked.param_names == ["reg.weight", "reg.bias"]
+    assert asked.plan.param_names == ("reg.weight", "reg.bias")
 
 
-def test_two_lines_resolve_once_and_keep_the_choice_in_the_config():
+def test_two_lines_make_their_plan_once_and_leave_the_config_as_given():
     model = TinyMVSNet().eval()
     b = _cascade(32, 40)
     tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2))
-    assert tta.config.params == "auto" and tta.param_names is None
+    given = tta.config
+    assert given.params == "auto" and tta.plan is None
     out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
-    assert tta.config.params == ["regularizers.0"] and tta.config.photo_stages == ["stage1"]
+    assert tta.config == given and tta.config.params == "auto"  # as the user gave it
+    plan = tta.plan
+    assert plan.config.params == ["regularizers.0"] and plan.config.photo_stages == ["stage1"]
+    assert plan.param_names == tuple(n for n, _ in model.named_parameters() if n.startswith("regularizers.0."))
     assert isinstance(tta.adapter, CascadeAdapter) and tta.adapter.stages == ["stage1"]
-    assert tta.config.steps == 3 and out["tta"]["steps"] >= 1  # the defaults' steps, some of them taken
-    names = tta.param_names
+    assert plan.config.steps == 3 and out["tta"]["steps"] >= 1  # the defaults' steps, some of them taken
     tta(b["imgs"], b["proj_matrices"], b["depth_values"])
-    assert tta.param_names == names
-    # the resolved config, saved and read back, adapts the same parameters without a probe
-    again = TTAWrapper.from_config(model, TTAConfig.from_dict(tta.config.to_dict()))
-    assert again.param_names == names
+    assert tta.plan is plan and tta.config == given  # made once; a call changes neither
+    # the plan's config, saved and read back, adapts the same parameters without a probe
+    again = TTAWrapper.from_config(model, TTAConfig.from_dict(plan.config.to_dict()))
+    assert again.plan.param_names == plan.param_names and again.config == plan.config
 
 
 def test_any_argument_overrides_one_field():
@@ -155,9 +157,9 @@ def test_the_defaults_reproduce_the_shipped_meta_checkpoints_settings():
     tta = TTAWrapper(model, PhotometricConsistencyLoss())
     tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     stored = tta_config(read_checkpoint(shipped_checkpoint("casmvsnet-cpu-meta")))
-    assert set(select_parameter_names(model, stored.params)) == set(tta.param_names)
+    assert set(select_parameter_names(model, stored.params)) == set(tta.plan.param_names)
     data_fields = {"model_views", "photo_views", "params"}
-    mine = {k: v for k, v in tta.config.to_dict().items() if k not in data_fields}
+    mine = {k: v for k, v in tta.plan.config.to_dict().items() if k not in data_fields}
     theirs = {k: v for k, v in stored.to_dict().items() if k not in data_fields}
     assert mine == theirs
 
@@ -223,15 +225,16 @@ def test_a_familys_recipe_sets_the_fields_the_user_did_not_give():
     b = _cascade(64, 64)
     tta = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), adapter=_Recipe(), steps=2)
     out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
-    assert (tta.config.steps, tta.config.adapt_scale, tta.config.params) == (2, 0.5, ["regularizers.0"])
+    assert (tta.plan.config.steps, tta.plan.config.adapt_scale, tta.plan.config.params) == (2, 0.5, ["regularizers.0"])
+    assert (tta.config.steps, tta.config.adapt_scale, tta.config.params) == (2, 1.0, "auto")  # as given
     assert len(out["tta"]["loss"]) == out["tta"]["steps"] + 1 and out["tta"]["steps"] >= 1
     whole = TTAWrapper(TinyMVSNet().eval(), PhotometricConsistencyLoss(top_k=2), TTAConfig(), adapter=_Recipe())
     whole(b["imgs"], b["proj_matrices"], b["depth_values"])
-    assert (whole.config.steps, whole.config.adapt_scale) == (3, 1.0)  # a whole config is taken as it is
+    assert (whole.plan.config.steps, whole.plan.config.adapt_scale) == (3, 1.0)  # a whole config: taken as it is
 
 
 def test_the_recipe_is_resolved_once_per_model_not_once_per_wrapper(monkeypatch):
-    import mvstta._recipe as recipe
+    import mvstta.adaptation.structure as recipe
 
     calls = []
     real = recipe._find_coarsest_regularizer
@@ -242,7 +245,7 @@ def test_the_recipe_is_resolved_once_per_model_not_once_per_wrapper(monkeypatch)
     first(b["imgs"], b["proj_matrices"], b["depth_values"])
     second = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, steps=1)  # as tune's candidates
     second(b["imgs"], b["proj_matrices"], b["depth_values"])
-    assert len(calls) == 1 and second.config.params == first.config.params == ["regularizers.0"]
+    assert len(calls) == 1 and second.plan.config.params == first.plan.config.params == ["regularizers.0"]
     TTAWrapper(other, PhotometricConsistencyLoss(top_k=2), guard=False)(b["imgs"], b["proj_matrices"],
                                                                        b["depth_values"])
     assert len(calls) == 2  # another model is searched anew

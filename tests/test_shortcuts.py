@@ -1,5 +1,5 @@
-"""The steps' shortcuts for code that cannot be changed (`mvstta._shortcuts`), against stand-ins with the module
-structure of the five public repositories (`tests/_public_structure.py`): what each computes once per sample,
+"""The steps' shortcuts for code that cannot be changed (`mvstta.adaptation.shortcuts`), against stand-ins with the
+module structure of the five public repositories (`tests/_public_structure.py`): what each computes once per sample,
 where its steps stop, where its prediction continues, and always the result of running the whole model."""
 
 import threading
@@ -16,7 +16,7 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta._shortcuts import _PLANS
+from mvstta.adaptation.shortcuts import _PLANS
 from mvstta.data.synthetic import textured_plane_scene
 
 from . import _public_structure as ps
@@ -30,7 +30,7 @@ FAMILIES = {  # structure, its adapter, image size, camera layout
     "mvsnet": (ps.MVSNetStructure, lambda: ProjectionAdapter(), (64, 80), "projection"),
 }
 def _fn(*names):
-    """The labels of the stand-ins' module-level functions (`mvstta._shortcuts.calls.Function`)."""
+    """The labels of the stand-ins' module-level functions (`mvstta.adaptation.shortcuts.calls.Function`)."""
     return tuple(f"tests._public_structure.{n}()" for n in names)
 
 
@@ -186,7 +186,7 @@ def test_two_threads_patching_one_module_end_in_either_order_and_leave_it_as_it_
     """Thread A patches, thread B patches, A ends first: B's calls still go through B's patch, and once both
     have ended the module is its own again (no stale patch left, which a later thread given A's identity would
     run into); each thread sees only its own patch, a third thread neither."""
-    from mvstta._shortcuts.calls import patched
+    from mvstta.adaptation.shortcuts.calls import patched
 
     module = torch.nn.Linear(2, 2)
     x = torch.ones(1, 2)

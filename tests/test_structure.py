@@ -16,10 +16,7 @@ LAYERS = [
     {"fusion", "colmap"},
     {"losses"},
     {"adapters"},
-    {"_functional"},
-    {"_recipe", "_task", "_guard", "_objective", "_shortcuts"},
-    {"_inner_loop", "models"},
-    {"_vectorized"},
+    {"adaptation", "models"},
     {"tta", "meta"},
     {"cli"},
     {"__main__"},  # python -m mvstta: the command line
@@ -111,40 +108,63 @@ def test_no_source_file_is_too_long(path):
     assert len(path.read_text().splitlines()) <= MAX_LINES
 
 
+def test_the_house_drawn_from_the_imports_has_at_most_ten_floors():
+    """Each unit's floor is one above the highest unit it imports (the ground floor imports none): the longest
+    chain of imports between units, whatever LAYERS says."""
+    modules = _modules()
+    needs: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        unit = _unit(name)
+        if unit is not None:
+            needs.setdefault(unit, set()).update(
+                u for u in (_unit(t) for t in _imports(name, path, False)) if u not in (None, unit))
+    floors: dict[str, int] = {}
+
+    def floor(unit: str) -> int:
+        if unit not in floors:
+            floors[unit] = 1 + max((floor(u) for u in needs.get(unit, ())), default=0)
+        return floors[unit]
+
+    assert max(map(floor, needs)) <= 10, floors
+
+
 def test_one_inner_loop_and_a_short_forward():
-    tta, meta = (SRC / "tta.py").read_text(), (SRC / "meta.py").read_text()
-    for text in (tta, meta):
-        assert "autograd.grad" not in text and "functional_call" not in text  # both go through _inner_loop
+    tta, meta, call = ((SRC / f).read_text() for f in ("tta.py", "meta.py", "adaptation/call.py"))
+    for text in (tta, meta, call):
+        assert "autograd.grad" not in text and "functional_call" not in text  # all go through the steps loop
     cls = next(n for n in ast.parse(tta).body if isinstance(n, ast.ClassDef) and n.name == "TTAWrapper")
     forward = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "forward")
     assert forward.end_lineno - forward.lineno + 1 <= 40
 
 
 def test_one_arrow_from_the_wrappers_to_the_loop_and_from_the_loop_to_the_loss():
-    """The wrapper and the trainer reach the steps, the guard and the loss only through the inner loop; the guard
-    is a policy the loop applies (it imports no loop); the loop reaches the loss through its objective."""
+    """The wrapper, the trainer and the adapting call reach the steps, the guard and the loss only through the
+    steps loop; the guard is a policy the loop applies (it imports no loop); the loop reaches the loss through its
+    objective."""
     modules = _modules()
-    for name in ("mvstta.tta", "mvstta.meta", "mvstta._vectorized"):
+    for name in ("mvstta.tta", "mvstta.meta", "mvstta.adaptation.vectorized", "mvstta.adaptation.call"):
         reached = _imports(name, modules[name], top_level_only=False)
-        assert "mvstta._inner_loop" in reached, name
-        assert not {m for m in reached if m == "mvstta._guard" or m.startswith("mvstta.losses")}, name
-    guard = _imports("mvstta._guard", modules["mvstta._guard"], top_level_only=False)
-    assert "mvstta._inner_loop" not in guard
-    loop = _imports("mvstta._inner_loop", modules["mvstta._inner_loop"], top_level_only=False)
-    assert {"mvstta._guard", "mvstta._objective"} <= loop and not {m for m in loop if m.startswith("mvstta.losses")}
-    assert "mvstta.losses.photometric" in _imports("mvstta._objective", modules["mvstta._objective"], False)
+        assert "mvstta.adaptation.steps" in reached, name
+        assert not {m for m in reached if m == "mvstta.adaptation.guard" or m.startswith("mvstta.losses")}, name
+    guard = _imports("mvstta.adaptation.guard", modules["mvstta.adaptation.guard"], top_level_only=False)
+    assert "mvstta.adaptation.steps" not in guard
+    loop = _imports("mvstta.adaptation.steps", modules["mvstta.adaptation.steps"], top_level_only=False)
+    assert {"mvstta.adaptation.guard", "mvstta.adaptation.objective"} <= loop
+    assert not {m for m in loop if m.startswith("mvstta.losses")}
+    objective = "mvstta.adaptation.objective"
+    assert "mvstta.losses.photometric" in _imports(objective, modules[objective], False)
 
 
 def test_one_steps_loop():
     """Only InnerLoop.run (and run_masked, its branch-free form for vmap) takes steps: no other module of the
     adaptation calls a loop's gradient, evaluation, backward pass or update."""
     primitives = {"gradient", "evaluate", "backward", "update", "step"}
-    for name in ("tta.py", "meta.py", "_vectorized.py", "_guard.py"):
+    for name in ("tta.py", "meta.py", "adaptation/vectorized.py", "adaptation/guard.py", "adaptation/call.py"):
         calls = [(node.func.value.id, node.func.attr) for node in ast.walk(ast.parse((SRC / name).read_text()))
                  if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                  and isinstance(node.func.value, ast.Name) and "loop" in node.func.value.id.lower()]
         assert not [c for c in calls if c[1] in primitives], (name, calls)
-    loop = next(n for n in ast.parse((SRC / "_inner_loop.py").read_text()).body
+    loop = next(n for n in ast.parse((SRC / "adaptation" / "steps.py").read_text()).body
                 if isinstance(n, ast.ClassDef) and n.name == "InnerLoop")
     assert {"run", "run_masked"} <= {n.name for n in loop.body if isinstance(n, ast.FunctionDef)}
 
@@ -167,10 +187,8 @@ def test_no_module_outside_the_losses_reaches_into_a_loss():
 
 
 def test_the_adapting_calls_functions_are_short():
-    """TTAWrapper._forward reads as prepare -> adapt -> predict -> report; no function of the adaptation's
-    modules is over 60 lines."""
-    for name in ("tta.py", "meta.py", "_inner_loop.py", "_guard.py", "_objective.py"):
-        tree = ast.parse((SRC / name).read_text())
+    """No function of the wrapper, the trainer or the adaptation's modules is over 60 lines."""
+    for path in [SRC / "tta.py", SRC / "meta.py", *sorted((SRC / "adaptation").rglob("*.py"))]:
+        tree = ast.parse(path.read_text())
         for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
-            limit = 25 if (name, fn.name) == ("tta.py", "_forward") else 60
-            assert fn.end_lineno - fn.lineno + 1 <= limit, f"{name}:{fn.name} has {fn.end_lineno - fn.lineno + 1}"
+            assert fn.end_lineno - fn.lineno + 1 <= 60, f"{path.name}:{fn.name} has {fn.end_lineno - fn.lineno + 1}"

@@ -164,7 +164,9 @@ def test_params_selects_what_adapts():
                                                            scene["depth_values"])["depth"])
     assert not torch.allclose(only_conv["depth"], scale_only["depth"])
     assert not torch.allclose(everything["depth"], scale_only["depth"])
-    assert wrapper(model, loss_fn, params=["bn"]).param_names == ["bn.weight", "bn.bias"]
+    bn = wrapper(model, loss_fn, params=["bn"])
+    bn(scene["imgs"], scene["proj_matrices"], scene["depth_values"])  # the plan: at the first call
+    assert bn.plan.param_names == ("bn.weight", "bn.bias")
     with pytest.raises(ValueError, match="matches no parameter"):
         wrapper(model, loss_fn, params="nothing_like_this")
     with pytest.raises(ValueError, match="names no parameter"):
@@ -466,4 +468,4 @@ def test_no_tensor_the_shipped_checkpoints_adapt_has_zero_norm(name):
     tta = TTAWrapper.from_checkpoint(name)
     _run(tta, scene)  # the first call resolves what adapts
     named = dict(tta.model.named_parameters())
-    assert tta.param_names and all(float(named[n].detach().norm()) > 0 for n in tta.param_names)
+    assert tta.plan.param_names and all(float(named[n].detach().norm()) > 0 for n in tta.plan.param_names)

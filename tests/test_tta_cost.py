@@ -10,8 +10,7 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta._inner_loop import photometric_objective
-from mvstta._task import at_scale, prepare
+from mvstta.adaptation import at_scale, photometric_objective, prepare
 from mvstta.adapters import ModelAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
@@ -227,12 +226,11 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
     import warnings
     from collections import defaultdict
 
-    import mvstta._inner_loop as inner
-    import mvstta.tta as tta_module
+    import mvstta.adaptation.call as call
+    import mvstta.adaptation.steps as inner
 
     parts = benchmark_module("_cost_parts")
-    before = (inner.InnerLoop.outputs, inner.photometric_objective, tta_module.with_shared_prefix,
-              tta_module.TTAWrapper.__dict__["_predict"])
+    before = (inner.InnerLoop.outputs, inner.photometric_objective, call.with_shared_prefix, call._predict)
     model, scene = _toy(init=0.97)
     seconds, calls = defaultdict(float), defaultdict(int)
     with parts.instrumented(seconds, calls), warnings.catch_warnings():
@@ -245,8 +243,7 @@ def test_the_cost_benchmarks_parts_count_each_pass_where_the_guard_runs_it():
     assert calls["backward"] == 3  # the first gradient and the two kept candidates before the last
     assert "predict" not in calls  # the last candidate, kept, is the prediction
     assert all(seconds[k] > 0 for k in calls)
-    assert before == (inner.InnerLoop.outputs, inner.photometric_objective, tta_module.with_shared_prefix,
-                      tta_module.TTAWrapper.__dict__["_predict"])
+    assert before == (inner.InnerLoop.outputs, inner.photometric_objective, call.with_shared_prefix, call._predict)
 
 
 def test_the_cost_benchmarks_pieces_of_single_samples_average_to_the_pieces_per_sample():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._functional import adaptation_mode
+from mvstta.adaptation import adaptation_mode
 from mvstta.models import TinyMVSNet, save_checkpoint
 
 from ._toys import assert_same_snapshot, benchmark_module, config, snapshot, wrapper
@@ -103,7 +103,7 @@ def test_relative_step_moves_each_tensor_by_lr_times_its_norm():
 
 
 def test_max_step_shortens_a_step_to_that_share_of_its_tensors_norm_before_backtracking():
-    from mvstta._inner_loop import InnerLoop
+    from mvstta.adaptation import InnerLoop
 
     loop = InnerLoop(torch.nn.Identity(), PhotometricConsistencyLoss(), None, lr=10.0, max_step=0.1)
     params = {"a": torch.tensor([3.0, 4.0]), "b": torch.tensor([1.0, 0.0]), "zero": torch.zeros(2)}
@@ -205,7 +205,8 @@ def test_step_sizes_naming_unknown_parameters_raise_when_the_wrapper_is_built():
 def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
     model, scene = _toy()
     direct = TTAWrapper.from_config(model, config(steps=3, lr=1e-3, params=["scale"], top_k=2))
-    assert direct.photo_loss.top_k == 2 and direct.param_names == ["scale"] and _run(direct, scene)["tta"]["steps"] == 3
+    assert direct.photo_loss.top_k == 2 and direct.plan.param_names == ("scale",)
+    assert _run(direct, scene)["tta"]["steps"] == 3
     save_checkpoint(tmp_path / "t.pt", TinyMVSNet(), "tiny", {}, tta=config(steps=1, lr=1e-3, guard=False))
     tta = TTAWrapper.from_checkpoint(tmp_path / "t.pt", steps=2)
     assert tta.config.steps == 2 and tta.config.lr == 1e-3 and not tta.config.guard and not tta.model.training
@@ -286,7 +287,7 @@ def test_coverage_read_from_the_loss_equals_the_separate_visibility_warp():
     """The guard's covered share comes from the loss's own visibility mask; it must equal covered_share (which
     warps again), and the loss must be the one computed without it, for depths that leave part of the scene out
     of the source views and in a batch of two."""
-    from mvstta._inner_loop import photometric_objective
+    from mvstta.adaptation import photometric_objective
     from mvstta.adapters import CascadeAdapter
     from mvstta.adapters.base import PhotoTarget
     from mvstta.geometry.warp import covered_share
@@ -318,7 +319,7 @@ def test_coverage_read_from_the_loss_equals_the_separate_visibility_warp():
 def test_the_cost_benchmarks_separate_coverage_warp_gives_the_same_adaptation(monkeypatch):
     """benchmarks/tta_cost.py times the guard with the covered share from a warp of its own beside the default;
     both must adapt identically (the lever changes the cost, not the result), and the switch must take effect."""
-    import mvstta._objective as objective
+    import mvstta.adaptation.objective as objective
 
     switches = benchmark_module("_cost_switches")
     calls = []
@@ -356,7 +357,7 @@ def test_backtracking_follows_the_configured_factor_and_count():
     """Each try of a step is the last one's size times backtrack_factor, backtracks times at most."""
     import math
 
-    from mvstta._guard import Guard
+    from mvstta.adaptation import Guard
 
     assert list(Guard.of(TTAConfig(backtracks=2, backtrack_factor=0.3)).scales()) == pytest.approx([1, 0.3, 0.09])
     assert Guard.of(TTAConfig(guard=False)) is None

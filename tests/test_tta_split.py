@@ -286,5 +286,5 @@ def test_a_split_wrapper_called_on_two_scenes_predicts_the_second_as_a_fresh_wra
         outs = [tta(s["imgs"], s["proj_matrices"], s["depth_values"]) for s in scenes]
         fresh = TTAWrapper(model, PhotometricConsistencyLoss())(scenes[1]["imgs"], scenes[1]["proj_matrices"],
                                                                  scenes[1]["depth_values"])
-    assert tta.adapter.split(model, tta.param_names) is not None  # the split path ran
+    assert tta.adapter.split(model, tta.plan.param_names) is not None  # the split path ran
     assert torch.equal(outs[1]["depth"], fresh["depth"]) and not torch.equal(outs[0]["depth"], outs[1]["depth"])

@@ -203,7 +203,7 @@ def check_model_inputs(model: Any, imgs: Tensor, size_multiple: int | None) -> N
 
 
 #: what `TTAWrapper` warns of, each at most once per wrapper
-#: why adaptation moved nothing (`mvstta._inner_loop.UNMOVED`), in the "no_change" warning's words
+#: why adaptation moved nothing (`mvstta.adaptation.update.UNMOVED`), in the "no_change" warning's words
 UNMOVED_WHY = {
     "zero_gradient": "the photometric gradient of every adapted tensor is zero (a freshly initialised model at its "
                      "initial normalisation statistics has near-zero activations: load trained weights, or "

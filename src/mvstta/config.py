@@ -22,9 +22,14 @@ BEFORE_THE_FIELD: dict[str, Any] = {
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
     "scene_samples": None,
 }
-#: how `TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the
-#: wrapper, not part of the recipe a config holds and a checkpoint prescribes (a config saved while they were
-#: TTAConfig fields reads back without them, `TTAConfig.from_dict`)
+#: how `TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the wrapper, not part of
+#: the recipe a config holds and a checkpoint prescribes (a config saved while they were TTAConfig fields reads back
+#: without them, `TTAConfig.from_dict`). ``onednn_backward``: on the CPU, the steps' backward passes through
+#: one-sample, stride-1 ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every
+#: forward pass stays PyTorch's own (plain inference and the prediction equal to the bit), the gradients equal to
+#: float rounding; nothing changes on other devices. ``onednn_forward``: the forward passes that build the steps'
+#: graphs run those convolutions on oneDNN too (the passes without a graph stay PyTorch's); the steps' losses and
+#: gradients then differ from PyTorch's at float rounding, which can move a guard decision
 RUNTIME_OPTIONS: dict[str, bool] = {"onednn_backward": True, "onednn_forward": False}
 
 

@@ -24,15 +24,16 @@ from torch import Tensor, nn
 
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
-from ._functional import ParamSpec, plain_checkpoints, select_parameter_names
-from ._inner_loop import NONFINITE, InnerLoop
 from ._nested import sample_of
 from ._onednn_conv3d import onednn_conv3d
-from ._recipe import pending
-from ._task import prepare, with_shared_prefix
-from ._vectorized import meta_losses, shared_split
+from .adaptation.exclusive import plain_checkpoints
+from .adaptation.parameters import ParamSpec, select_parameter_names
+from .adaptation.plan import leaves_choice
+from .adaptation.stages import with_photo_stages
+from .adaptation.steps import NONFINITE, InnerLoop
+from .adaptation.task import prepare, with_shared_prefix
+from .adaptation.vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
-from .adapters.staging import with_photo_stages
 from .config import TTAConfig, loss_top_k
 
 __all__ = ["MetaAuxTrainer"]
@@ -136,10 +137,10 @@ class MetaAuxTrainer:
         if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
                                                       and math.isfinite(primary_at_start) and primary_at_start >= 0):
             raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
-        if pending(inner):
+        if leaves_choice(inner):
             raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
                              "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
-                             "tta.config after one call, or names")
+                             "tta.plan.config after one call, or names")
         if not isinstance(onednn, bool):
             raise ValueError(f"onednn must be True or False, got {onednn!r}")
         self.model, self.photo_loss, self.primary_loss, self.optimizer = model, photo_loss, primary_loss, optimizer
@@ -236,8 +237,8 @@ class MetaAuxTrainer:
                 task = prepare(adapter, sample["imgs"], sample["proj_matrices"], sample["depth_values"],
                                sample.get("model_kwargs"), self.inner.model_views)
                 task = with_shared_prefix(task, split)
-            loop = InnerLoop(self.model, self.photo_loss, task, self.inner.lr, step_sizes=self._step_sizes(),
-                             rule=self.inner.step_rule, max_step=self.inner.max_step)
+            loop = InnerLoop.from_config(self.model, self.photo_loss, task, self.inner, guarded=False,
+                                         step_sizes=self._step_sizes())
             run = loop.run(theta, steps, create_graph=not self.first_order, graph=True)
             for k, loss in enumerate(run.losses):
                 if not math.isnan(loss):
@@ -264,7 +265,7 @@ class MetaAuxTrainer:
         return logs
 
     def _vectorized(self, adapter: ModelAdapter, batch: Mapping) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
-        """The meta-batch's losses from one vectorised computation (`mvstta._vectorized`), or ``None``
+        """The meta-batch's losses from one vectorised computation (`mvstta.adaptation.vectorized`), or ``None``
         when ``torch.func.vmap`` cannot run this model, adapter or loss: then (with one warning) the trainer
         runs its samples one after another from now on."""
         try:

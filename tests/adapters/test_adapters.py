@@ -12,8 +12,7 @@ from mvstta import (
     compose_projection,
     decompose_projection,
 )
-from mvstta._functional import adaptation_mode
-from mvstta._inner_loop import photometric_objective
+from mvstta.adaptation import adaptation_mode, photometric_objective
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 

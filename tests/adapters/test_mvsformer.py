@@ -153,7 +153,7 @@ def test_the_two_lines_adapt_in_eval_mode_and_the_last_loss_is_the_predictions()
     tta = TTAWrapper(model, loss, adapter=MVSFormerPPAdapter())  # the defaults: the recipe
     out = _run(tta, s)
     info = out["tta"]
-    assert tta.config.params == ["regs.0"] and tta.config.photo_stages == ["stage1"]
+    assert tta.plan.config.params == ["regs.0"] and tta.plan.config.photo_stages == ["stage1"]
     assert info["steps"] >= 1 and info["loss"][-1] < info["loss"][0]
     # the last reported loss is that of the returned prediction, recomputed here from its stage 1
     cams = _cameras_and_depths(s)[0]["stage1"]  # (B, V, 2, 4, 4): extrinsics, intrinsics at stage 1's size

@@ -14,9 +14,8 @@ from mvstta import (
     TTAWrapper,
     auto_adapter,
 )
-from mvstta._functional import adaptation_mode
-from mvstta._guard import NOISE
-from mvstta._inner_loop import photometric_objective
+from mvstta.adaptation import adaptation_mode, photometric_objective
+from mvstta.adaptation.guard import NOISE
 from mvstta.data import FolderDataset
 from mvstta.data.synthetic import render_scene, write_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet

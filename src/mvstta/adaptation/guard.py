@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import TTAConfig
+from ..config import TTAConfig
 
 #: the relative change of the loss the guard treats as no change (about 8 float32 units in the last place)
 NOISE = 1e-6

@@ -1,7 +1,7 @@
 """The photometric objective of a model output (private): what the adaptation's steps minimise.
 
 `photometric_objective` scores the depth(s) an adapter names over *all* views of a task (of
-`mvstta._task`), through the loss's public protocol (`PhotometricConsistencyLoss`'s
+`mvstta.adaptation.task`), through the loss's public protocol (`PhotometricConsistencyLoss`'s
 ``fixed_parts`` / ``evaluate_parts``) where the loss offers it, and measures the covered share the guard checks.
 """
 
@@ -13,11 +13,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import input_checks
-from .adapters.base import ModelAdapter, PhotoTarget
-from .geometry.cameras import resize_images
-from .geometry.warp import covered_share
-from .losses.photometric import PhotometricConsistencyLoss
+from .._checks import input_checks
+from ..adapters.base import ModelAdapter, PhotoTarget
+from ..geometry.cameras import resize_images
+from ..geometry.warp import covered_share
+from ..losses.photometric import PhotometricConsistencyLoss
 
 
 def default_photo_loss(top_k: int) -> nn.Module:

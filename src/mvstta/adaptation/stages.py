@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import copy
 
-from .base import CascadeAdapter, ModelAdapter
-from .expectation import ExpectationDepth
+from ..adapters.base import CascadeAdapter, ModelAdapter
+from ..adapters.expectation import ExpectationDepth
 
 __all__ = ["scored_stages", "with_photo_stages"]
 

@@ -1,4 +1,4 @@
-"""The adaptation inner loop (private): the one place for what test-time adaptation and meta-training share.
+"""The adaptation inner loop: the one place for what test-time adaptation and meta-training share.
 
 * `photometric_objective` (re-exported): the auxiliary loss of a model output over *all*
   views;
@@ -23,11 +23,13 @@ import torch
 from torch import Tensor, nn
 from torch.func import grad as func_grad
 
-from ._functional import Modes, call_with
-from ._guard import Guard
-from ._objective import default_photo_loss, objective_cache, photometric_objective
-from ._task import Task
-from .config import TTAConfig
+from ..config import TTAConfig
+from .guard import Guard
+from .modes import Modes
+from .objective import default_photo_loss, objective_cache, photometric_objective
+from .parameters import call_with
+from .task import Task
+from .update import UNMOVED, StepRule, plain
 
 __all__ = ["NONFINITE", "NO_CHANGE", "NO_GRADIENT", "OK", "UNMOVED", "InnerLoop", "Status", "Steps", "all_finite",
            "default_photo_loss", "leaves", "photometric_objective"]
@@ -44,12 +46,6 @@ class Status(str, Enum):
 
 
 OK, NONFINITE, NO_GRADIENT, NO_CHANGE = Status.OK, Status.NONFINITE, Status.NO_GRADIENT, Status.NO_CHANGE
-#: why a step moved nothing (`Steps.unmoved`): every adapted tensor's gradient is zero; some tensors with a
-#: gradient have zero norm, which the relative bound ``max_step * |p|`` gives no step (and the others' steps are
-#: below their floating-point resolution); every step is below its tensor's floating-point resolution
-UNMOVED = ("zero_gradient", "zero_norm", "below_resolution")
-
-
 @dataclass
 class Steps:
     """What a run of adaptation steps did (`InnerLoop.run`).
@@ -110,16 +106,9 @@ def all_finite(tensors: Sequence[Tensor]) -> bool:
     NaN or infinite exactly when some element is)."""
     if not tensors:
         return True
-    if not _plain(tensors) or any(t.is_complex() or not t.is_floating_point() or t.numel() == 0 for t in tensors):
+    if not plain(tensors) or any(t.is_complex() or not t.is_floating_point() or t.numel() == 0 for t in tensors):
         return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
     return bool(torch.isfinite(torch.stack(torch._foreach_norm(list(tensors), math.inf))).all())
-
-
-def _plain(tensors: Sequence[Tensor]) -> bool:
-    """Tensors of one dtype on one device, none ``vmap``-batched nor needing a graph: what ``torch._foreach`` ops
-    take at once (they have no batching rule, and their results are stacked)."""
-    return len({(t.dtype, t.device) for t in tensors}) == 1 and not any(
-        t.requires_grad or torch._C._functorch.is_batchedtensor(t) for t in tensors)
 
 
 class InnerLoop:
@@ -153,25 +142,24 @@ class InnerLoop:
                  fixed: Mapping[str, Tensor] | None = None, step_sizes: Mapping[str, Any] | None = None,
                  rule: str = "sgd", max_step: float | None = None, tie_weights: bool = True,
                  guard: Guard | None = None, check_finite: bool = True) -> None:
-        self.model, self.photo_loss, self.task, self.lr = model, photo_loss, task, float(lr)
-        self.tie_weights = tie_weights
-        self.max_step = max_step
+        self.model, self.photo_loss, self.task, self.tie_weights = model, photo_loss, task, tie_weights
+        self.step_rule = StepRule(model, lr, step_sizes, rule, max_step)
         self.fixed = dict(fixed or {})
-        self.step_sizes = dict(step_sizes or {})
-        self.rule = rule
         self.guard, self.check_finite = guard, check_finite
         self.track_coverage = guard is not None and guard.needs_coverage
         self._cache = objective_cache(photo_loss)
-        self._siblings: dict[str, list[str]] = {}  # per adapted tensor, the other parameters of its module
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
     @classmethod
-    def from_config(cls, model: nn.Module, photo_loss: nn.Module, task: Task, config: TTAConfig, **kwargs: Any
-                    ) -> InnerLoop:
-        """The loop of ``config``'s test-time steps: its step size, step rule, bound, per-tensor step sizes and
-        guard (``kwargs``: the other arguments)."""
-        return cls(model, photo_loss, task, config.lr, step_sizes=config.step_sizes, rule=config.step_rule,
-                   max_step=config.max_step, guard=Guard.of(config), **kwargs)
+    def from_config(cls, model: nn.Module, photo_loss: nn.Module, task: Task, config: TTAConfig, *,
+                    guarded: bool = True, step_sizes: Mapping[str, Any] | None = None, **kwargs: Any) -> InnerLoop:
+        """The loop of ``config``'s steps, the one constructor of test-time adaptation and meta-training: its step
+        size, step rule, bound, per-tensor step sizes (``step_sizes``: in place of the config's, e.g. the
+        trainer's learned ones) and, with ``guarded``, its guard (meta-training's inner steps are plain);
+        ``kwargs``: the other arguments."""
+        return cls(model, photo_loss, task, config.lr, step_sizes=config.step_sizes if step_sizes is None
+                   else step_sizes, rule=config.step_rule, max_step=config.max_step,
+                   guard=Guard.of(config) if guarded else None, **kwargs)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
@@ -219,53 +207,8 @@ class InnerLoop:
 
     def update(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float = 1.0
                ) -> dict[str, Tensor]:
-        """``params`` moved against ``grads`` by the step rule (each step at most ``max_step`` of its tensor's
-        norm), times ``scale``."""
-        if self.rule == "sgd" and not self.step_sizes and _plain([*params.values(), *grads]):
-            return self._update_foreach(params, grads, scale)
-        new = {}
-        refs = (self._bound_norms(params, [p.norm() for p in params.values()], list(params))
-                if self.max_step is not None else [])
-        for i, ((name, p), g) in enumerate(zip(params.items(), grads)):
-            tiny = torch.finfo(g.dtype).tiny
-            if self.rule == "relative":
-                g_norm = g.norm()
-                g = torch.where(g_norm > 0, g * (p.norm() / g_norm.clamp_min(tiny)), g)
-            step = self.step_sizes.get(name, self.lr) * g
-            if self.max_step is not None:  # a trust region relative to the tensor: differentiable, no branch
-                step = step * (self.max_step * refs[i] / step.norm().clamp_min(tiny)).clamp(max=1.0)
-            new[name] = p - scale * step
-        return new
-
-    def _bound_norms(self, params: Mapping[str, Tensor], norms: list[Tensor], names: Sequence[str]
-                     ) -> list[Tensor]:
-        """The norms the bound ``max_step`` is relative to: each tensor's own, or where that is zero (a
-        zero-initialised bias) its module's weight scale, the RMS of the module's other parameters times the
-        square root of the tensor's size (zero where they are zero too). Tensor operations only (no branch on a
-        value), so it runs under ``vmap`` and keeps the graph of a nonzero norm."""
-        own, out = dict(self.model.named_parameters()), list(norms)
-        for name in set(names) - set(self._siblings):
-            self._siblings[name] = [k for k in own if k != name and k.rpartition(".")[0] == name.rpartition(".")[0]]
-        for i, (name, norm) in enumerate(zip(names, norms)):
-            if values := [params[k] if k in params else own[k] for k in self._siblings[name]]:
-                rms = torch.sqrt(sum((v.detach() ** 2).sum() for v in values) / sum(v.numel() for v in values))
-                out[i] = torch.where(norm > 0, norm, (rms * params[name].numel() ** 0.5).to(norm.dtype))
-        return out
-
-    def _update_foreach(self, params: Mapping[str, Tensor], grads: Sequence[Tensor], scale: float
-                        ) -> dict[str, Tensor]:
-        """`update`'s plain steps as the same operations on every tensor at once (equal to the last bit):
-        for test-time steps, where nothing needs a graph."""
-        p, step = list(params.values()), torch._foreach_mul(list(grads), self.lr)
-        if self.max_step is not None:
-            tiny = torch.finfo(step[0].dtype).tiny
-            own = list(torch._foreach_norm(p))
-            if bool(torch.stack(own).eq(0).any()):  # a zero-initialised tensor: its module's weight scale
-                own = self._bound_norms(params, own, list(params))
-            norms = torch.stack(own), torch.stack(torch._foreach_norm(step))
-            step = torch._foreach_mul(step, (self.max_step * norms[0] / norms[1].clamp_min(tiny)).clamp(max=1.0)
-                                      .tolist())
-        return dict(zip(params, torch._foreach_sub(p, torch._foreach_mul(step, scale))))
+        """``params`` moved against ``grads`` by the loop's `StepRule`, times ``scale``."""
+        return self.step_rule.update(params, grads, scale)
 
     def run(self, start: dict[str, Tensor], steps: int, *, modes: Modes | None = None, create_graph: bool = False,
             graph: bool = False) -> Steps:
@@ -320,7 +263,7 @@ class InnerLoop:
             cand = self._candidate(params, grads, scale, evaluate=guard is not None or not last,
                                    modes=modes if guard is not None else None, graph=graph)
             if cand.status == NO_CHANGE:  # not a step (a smaller one would move nothing either)
-                res.status, res.unmoved = NO_CHANGE, self._why_unmoved(params, grads)
+                res.status, res.unmoved = NO_CHANGE, self.step_rule.why_unmoved(params, grads)
                 return None
             kept = harmful = False
             if guard is None:
@@ -359,17 +302,6 @@ class InnerLoop:
         at = new if graph else leaves(new)
         loss, value, status = self.evaluate(at)
         return _Candidate(new, scale, value=value, status=status, loss=loss, at=at)
-
-    def _why_unmoved(self, params: Mapping[str, Tensor], grads: Sequence[Tensor]) -> str:
-        """Which of `UNMOVED` explains a step from ``params`` along ``grads`` that moves nothing."""
-        with torch.no_grad():
-            moving = [n for (n, p), g in zip(params.items(), grads) if bool(g.abs().max() > 0)]
-            if not moving:
-                return "zero_gradient"
-            if self.max_step is not None and any(
-                    bool(self._bound_norms(params, [params[n].norm()], [n])[0] == 0) for n in moving):
-                return "zero_norm"
-        return "below_resolution"
 
     def run_masked(self, start: dict[str, Tensor], steps: int, *, first_order: bool = False
                    ) -> tuple[dict[str, Tensor], list[Tensor], list[Tensor]]:

@@ -1,14 +1,10 @@
-"""A model's default adaptation (private): the adapter's recipe made concrete on the first inputs.
-
-`resolve` replaces a config's ``"auto"`` fields by the adapter's `recipe` and the
-structural ``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds: one
-forward pass with a graph and one backward pass, once per model and input layout (kept beside the model, so that
-a second wrapper around it, or `mvstta tune`'s candidates, do not pay it again).
+"""The coarsest stage's cost regulariser of a model, found from its structure: the modules that receive that
+stage's cost volumes and hold parameters its depth reaches (one forward pass with a graph and one backward pass,
+once per model and input layout, kept beside the model).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import weakref
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -16,47 +12,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._functional import adaptation_mode, call_with
-from .adapters.base import ModelAdapter
-from .adapters.staging import scored_stages
-from .config import AUTO, COARSEST_REGULARIZER, TTAConfig
-from .geometry.cameras import stage_keys
-
-
-def pending(config: TTAConfig) -> bool:
-    """Whether ``config`` leaves a choice to the model's adapter, made at the first call (`resolve`)."""
-    return AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
-
-
-def resolve(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,
-            depth_values: Tensor, kwargs: Mapping[str, Any], free: set[str] | None = None
-            ) -> tuple[TTAConfig, str | None]:
-    """``config`` with ``params`` and ``photo_stages`` concrete for ``model`` on these inputs (the model's views),
-    and, where ``"auto"`` gave the generic default (every parameter, the final depth), one line saying so.
-
-    ``photo_stages="auto"`` is the adapter's recipe's where it names one; else the coarsest stage where the
-    coarsest stage's regulariser adapts (and the adapter scores no stages of its own); else ``None``, the final
-    depth (or the adapter's own stages). ``free``: for a config of TTAConfig's defaults, the fields the user did
-    not give: the recipe's other fields (e.g. a family's step count) replace those."""
-    recipe = adapter.recipe(model, proj_matrices) if free is not None or pending(config) else {}
-    extra = {k: v for k, v in recipe.items() if k not in ("params", "photo_stages") and free is not None
-             and k not in free}
-    config = TTAConfig.from_dict(config.to_dict(), **extra)
-    params = recipe.get("params") if config.params == AUTO else config.params
-    stages, coarsest = config.photo_stages, None
-    if params == COARSEST_REGULARIZER:
-        found, coarsest = coarsest_regularizer(model, adapter, imgs, proj_matrices, depth_values, kwargs)
-        params = found or None
-    if stages == AUTO:
-        stages = recipe["photo_stages"] if "photo_stages" in recipe else (
-            [coarsest] if coarsest and params is not None and not scored_stages(adapter) else None)
-    note = None
-    if config.params in (AUTO, COARSEST_REGULARIZER) and params is None:
-        n = sum(1 for p in model.parameters() if p.requires_grad)
-        note = (f"mvstta: adapting all {n} parameter tensors of {type(model).__name__} on the final depth's "
-                f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
-                "regulariser in it); pass params= to choose")
-    return dataclasses.replace(config, params=params, photo_stages=stages), note
+from ..adapters.base import ModelAdapter
+from ..geometry.cameras import stage_keys
+from .modes import adaptation_mode
+from .parameters import call_with
+from .stages import scored_stages
 
 
 def coarsest_regularizer(model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj_matrices: Any,

@@ -1,4 +1,4 @@
-"""One adaptation task (private): a batch's validated inputs, the views the model and the loss see, at full or
+"""One adaptation task: a batch's validated inputs, the views the model and the loss see, at full or
 reduced resolution, with what the adapted parameters cannot change computed once.
 
 * `prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
@@ -10,18 +10,20 @@ reduced resolution, with what the adapted parameters cannot change computed once
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
-from ._checks import check_model_inputs, checks_enabled
-from ._nested import map_nested
-from .adapters.base import ModelAdapter, ModelSplit, auto_adapter
-from .geometry.cameras import resize_images
+from .._checks import check_model_inputs, checks_enabled
+from .._nested import map_nested
+from ..adapters.base import ModelAdapter, ModelSplit, auto_adapter
+from ..geometry.cameras import resize_images
 
-__all__ = ["Task", "adaptation_size", "at_scale", "prepare", "with_shared_prefix"]
+__all__ = ["Task", "adaptation_size", "at_scale", "autograd_copies", "prepare", "with_shared_prefix"]
 
 
 @dataclass
@@ -107,3 +109,8 @@ def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:
         return task
     prefix = split.prefix(task.model_imgs, task.model_proj, task.depth_values)
     return replace(task, kwargs={**task.kwargs, split.keyword: prefix})
+
+
+def autograd_copies() -> contextlib.AbstractContextManager:
+    """Leave inference mode if the caller is in it, so that copies made inside are ordinary tensors."""
+    return torch.inference_mode(False) if torch.is_inference_mode_enabled() else contextlib.nullcontext()

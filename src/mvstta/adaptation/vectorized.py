@@ -1,4 +1,4 @@
-"""Vectorised meta-iterations (private): the per-sample inner loops of a meta-batch as one batched computation.
+"""Vectorised meta-iterations: the per-sample inner loops of a meta-batch as one batched computation.
 
 `MetaAuxTrainer` (``vectorize=True``) runs the same functional steps as its per-sample loop,
 `InnerLoop`'s ``outputs``, ``loss`` and ``update``, inside ``torch.func.vmap`` over
@@ -16,13 +16,14 @@ import torch
 from torch import Tensor, nn
 from torch.func import vmap
 
-from ._checks import input_checks
-from ._functional import _FROZEN_MODE_TYPES, theta_and_fixed
-from ._inner_loop import InnerLoop
-from ._nested import map_nested
-from ._task import prepare, with_shared_prefix
-from .adapters.base import ModelAdapter, ModelSplit
-from .config import TTAConfig
+from .._checks import input_checks
+from .._nested import map_nested
+from ..adapters.base import ModelAdapter, ModelSplit
+from ..config import TTAConfig
+from .modes import FROZEN_MODE_TYPES
+from .parameters import theta_and_fixed
+from .steps import InnerLoop
+from .task import prepare, with_shared_prefix
 
 
 def batched_tensors(batch: Mapping, size: int) -> dict[str, Any]:
@@ -42,7 +43,7 @@ def shared_split(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str]
     share between the inner and the outer forward passes, or ``None``. Not while a normalisation or dropout layer
     is in training mode: each forward pass would update running statistics or draw a mask, and sharing would
     change how many."""
-    if any(m.training for m in model.modules() if isinstance(m, _FROZEN_MODE_TYPES)):
+    if any(m.training for m in model.modules() if isinstance(m, FROZEN_MODE_TYPES)):
         return None
     return adapter.split(model, list(adapted))
 
@@ -69,8 +70,8 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
                            sample.get("model_kwargs"), inner.model_views)
             task = with_shared_prefix(task, split)
         # no data-dependent finiteness check: non-finite steps are masked below instead
-        loop = InnerLoop(model, photo_loss, task, inner.lr, fixed, step_sizes, inner.step_rule, inner.max_step,
-                         check_finite=False)
+        loop = InnerLoop.from_config(model, photo_loss, task, inner, guarded=False, step_sizes=step_sizes,
+                                     fixed=fixed, check_finite=False)
 
         phi, values, taken = loop.run_masked(theta, inner.steps, first_order=first_order)
         primary = primary_loss(loop.outputs(phi), sample)

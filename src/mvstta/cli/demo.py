@@ -116,8 +116,8 @@ def run_demo(args: argparse.Namespace) -> int:
              if tta_cfg.scene_samples is not None else " per view")
     what = "all parameters" if tta_cfg.params is None else f"the parameters matching {tta_cfg.params!r}"
     print("\nbaseline: supervised CasMVSNet (CPU size); baseline + TTA: the same model in the two lines, "
-          f"TTAWrapper(model, PhotometricConsistencyLoss()), adapting {two_lines.config.params} on "
-          f"{two_lines.config.photo_stages}'s loss ({views} views, as the baseline); MVS-TTA: meta-trained, "
+          f"TTAWrapper(model, PhotometricConsistencyLoss()), adapting {two_lines.plan.config.params} on "
+          f"{two_lines.plan.config.photo_stages}'s loss ({views} views, as the baseline); MVS-TTA: meta-trained, "
           f"{tta_cfg.steps} adaptation "
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
@@ -135,7 +135,7 @@ def run_demo(args: argparse.Namespace) -> int:
                       "of the true depth" for n in names))
     _figure(out / "demo.png", first, rows, clouds, names, args.preset)
     write_json(out / "demo.json", {"preset": args.preset, "seed": DEMO_SEED, "rows": rows, "tta": tta_cfg.to_dict(),
-                                   "two_lines": two_lines.config.to_dict()})
+                                   "two_lines": two_lines.plan.config.to_dict()})
     print(f"wrote {out / 'demo.png'}")
     return 0
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from .._functional import set_adaptation_mode
+from ..adaptation.modes import set_adaptation_mode
 from ..config import TTAConfig
 from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
 from ..meta import MetaAuxTrainer

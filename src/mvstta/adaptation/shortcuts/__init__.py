@@ -1,7 +1,7 @@
 """The steps' shortcuts for a model that offers none (private): what the reference models' ``adaptation_split``,
 ``adaptation_stop`` and ``adaptation_resume`` give, for code that cannot be changed, through its modules' calls.
 
-A `Plan` is found once per model and input layout (`offer`), from the model's own calls in one recorded forward
+A `Route` is found once per model and input layout (`offer`), from the model's own calls in one recorded forward
 pass, and is kept only where it reproduces the model's outputs:
 
 * **cached**: the outermost calls that finish before the first call of a module owning an adapted parameter (the
@@ -27,14 +27,14 @@ from typing import Any, NamedTuple
 
 from torch import nn
 
-from .._functional import SHORTCUTS, STOP
-from ..adapters.base import ModelAdapter, ModelSplit
-from ..adapters.staging import scored_stages
-from ..geometry.cameras import stage_keys
-from .calls import Plan, prefix
+from ...adapters.base import ModelAdapter, ModelSplit
+from ...geometry.cameras import stage_keys
+from ..parameters import SHORTCUTS, STOP
+from ..stages import scored_stages
+from .calls import Route, prefix
 from .search import find_plan
 
-__all__ = ["Offer", "Plan", "offer"]
+__all__ = ["Offer", "Route", "offer"]
 
 
 class Offer(NamedTuple):
@@ -49,7 +49,7 @@ class Offer(NamedTuple):
 def offer(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str], task: Any, modes: Any) -> Offer:
     """The adapter's own split, truncation and resume where it offers a split or the model has its own
     (``adaptation_split``, as the reference models); else, where the adapter allows it
-    (``ModelAdapter.shortcuts``), the `Plan` found for this model and layout."""
+    (``ModelAdapter.shortcuts``), the `Route` found for this model and layout."""
     split = adapter.split(model, adapted)
     own = split is not None or callable(getattr(model, "adaptation_split", None))
     if own or not getattr(adapter, "shortcuts", False):
@@ -62,11 +62,11 @@ def offer(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str], task:
                  lambda cache, out: cache.resumed(out) if plan.resume else None)
 
 
-#: per model, the `Plan` (or ``None``) of each input layout: it follows the model's structure, found once
+#: per model, the `Route` (or ``None``) of each input layout: it follows the model's structure, found once
 _PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any) -> Plan | None:
+def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any) -> Route | None:
     stages = scored_stages(adapter)
     key = (type(adapter), type(getattr(adapter, "inner", None)), repr(stages), bool(adapter.adapt_in_own_mode),
            tuple(adapted),

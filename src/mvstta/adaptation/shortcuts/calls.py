@@ -15,10 +15,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .._functional import SHORTCUTS
-from ..adapters.base import ModelAdapter
+from ...adapters.base import ModelAdapter
+from ..parameters import SHORTCUTS
 
-__all__ = ["Function", "Plan", "Shortcuts", "patched", "prefix", "targets"]
+__all__ = ["Function", "Route", "Shortcuts", "patched", "prefix", "targets"]
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def targets(model: nn.Module) -> dict[str, Target]:
 
 
 @dataclass(frozen=True)
-class Plan:
+class Route:
     """The shortcuts one model allows on one input layout.
 
     Attributes:
@@ -112,7 +112,7 @@ class Shortcuts:
     """A sample's shortcuts, passed to the model's calls under the keyword `SHORTCUTS`: the cached calls and,
     for the prediction, the stage outputs to give back."""
 
-    plan: Plan
+    plan: Route
     modules: dict[str, Target]
     cache: dict[str, list[_Entry]] = field(default_factory=dict)
     given: dict[tuple[str, int], Any] | None = None
@@ -162,7 +162,7 @@ class Shortcuts:
                 return e.output
 
 
-def prefix(plan: Plan, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj: Any, dv: Tensor,
+def prefix(plan: Route, model: nn.Module, adapter: ModelAdapter, imgs: Tensor, proj: Any, dv: Tensor,
             kwargs: Mapping[str, Any], call: Callable | None = None) -> Shortcuts:
     """The sample's cache: the model run through ``adapter`` (``call``: a function standing for the model) until it
     enters a module owning an adapted parameter, keeping the outermost calls of the cached modules and functions."""

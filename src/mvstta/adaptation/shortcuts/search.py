@@ -1,4 +1,4 @@
-"""Finding a model's `Plan` (private): one forward pass with every module's calls recorded, then each shortcut
+"""Finding a model's `Route` (private): one forward pass with every module's calls recorded, then each shortcut
 kept only where it gives the model's own outputs (within 1e-5 of their scale):
 
 1. the cached calls: the once-per-sample part computed with the adapted parameters moved gives the same outputs
@@ -21,10 +21,10 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from .._functional import SHORTCUTS
-from ..adapters.base import ModelAdapter
-from ..geometry.cameras import stage_keys
-from .calls import Plan, Shortcuts, Target, _tensors, patched, prefix, targets
+from ...adapters.base import ModelAdapter
+from ...geometry.cameras import stage_keys
+from ..parameters import SHORTCUTS
+from .calls import Route, Shortcuts, Target, _tensors, patched, prefix, targets
 
 __all__ = ["find_plan"]
 
@@ -40,7 +40,7 @@ class _Call:
 
 
 def find_plan(model: nn.Module, adapter: ModelAdapter, adapted: Sequence[str], task: Any, modes: Any,
-              stages: Sequence[str] | None) -> Plan | None:
+              stages: Sequence[str] | None) -> Route | None:
     """The shortcuts ``model`` allows on ``task``'s inputs when ``adapted`` adapt and ``stages`` are scored
     (``None``: the final depth), or ``None`` where there are none (or the model fails with them)."""
     try:
@@ -51,7 +51,7 @@ def find_plan(model: nn.Module, adapter: ModelAdapter, adapted: Sequence[str], t
 
 
 def _search(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any,
-            stages: Sequence[str] | None) -> Plan | None:
+            stages: Sequence[str] | None) -> Route | None:
     modules = targets(model)
     owners = _entered_first(model, adapted)
     args = (task.model_imgs, task.model_proj, task.depth_values)
@@ -62,7 +62,7 @@ def _search(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: A
     before = [c.end < boundary and c.end >= 0 for c in calls]
     outermost = [c for i, c in enumerate(calls) if before[i] and (c.parent is None or not before[c.parent])]
     cached = tuple(dict.fromkeys(c.name for c in outermost if c.name))
-    plan = Plan(cached, tuple(sorted(owners)), sum(c.name in cached for c in outermost), _stops(calls, stages))
+    plan = Route(cached, tuple(sorted(owners)), sum(c.name in cached for c in outermost), _stops(calls, stages))
     if not plan.cached and not plan.stops:
         return None
 
@@ -173,7 +173,7 @@ def _paths(x: Any, target: Any, depth: int = 2) -> Iterator[tuple]:
             yield (k, *p)
 
 
-def _independent(plan: Plan, model: nn.Module, adapter: ModelAdapter, args: tuple, kwargs: Mapping[str, Any],
+def _independent(plan: Route, model: nn.Module, adapter: ModelAdapter, args: tuple, kwargs: Mapping[str, Any],
                  outermost: list[_Call], adapted: list[str]) -> bool:
     """Whether the cached calls give the same outputs with the adapted parameters moved."""
     named = dict(model.named_parameters())

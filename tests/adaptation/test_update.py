@@ -1,4 +1,4 @@
-"""The inner loop's small operations at test time: the update of every tensor at once and the one-reduction
+"""The steps' small operations at test time: the update of every tensor at once (`StepRule`) and the one-reduction
 finiteness check give exactly what the per-tensor code gives; the adaptation mode is set again from its flags."""
 
 import math
@@ -7,16 +7,16 @@ import pytest
 import torch
 from torch import nn
 
-from mvstta._functional import adaptation_mode, set_adaptation_mode
-from mvstta._inner_loop import InnerLoop, all_finite
+from mvstta.adaptation import StepRule, adaptation_mode, set_adaptation_mode
+from mvstta.adaptation.steps import all_finite
 
 
-def _loop(**kw) -> InnerLoop:
-    return InnerLoop(nn.Identity(), nn.Identity(), task=None, lr=kw.pop("lr", 0.7), **kw)
+def _loop(**kw) -> StepRule:
+    return StepRule(nn.Identity(), kw.pop("lr", 0.7), **kw)
 
 
-def _per_tensor(loop: InnerLoop, params, grads, scale):
-    """The per-tensor path of InnerLoop.update (the one meta-training differentiates and vmap batches)."""
+def _per_tensor(loop: StepRule, params, grads, scale):
+    """The per-tensor path of StepRule.update (the one meta-training differentiates and vmap batches)."""
     leaves = {k: v.clone().requires_grad_(True) for k, v in params.items()}
     return {k: v.detach() for k, v in loop.update(leaves, grads, scale).items()}
 
@@ -75,16 +75,17 @@ def test_the_adaptation_mode_set_again_from_its_flags_is_set_adaptation_modes():
 def test_the_cost_benchmarks_small_op_switch_adapts_to_the_same_bits(max_step):
     """benchmarks/tta_cost.py times the small operations tensor by tensor beside the default: both must adapt to the
     same numbers, bit for bit, and the switch must leave the library as it was."""
-    import mvstta._functional as functional
-    import mvstta._inner_loop as inner
+    import mvstta.adaptation.modes as functional
+    import mvstta.adaptation.steps as inner
+    import mvstta.adaptation.update as update
     from mvstta import TTAConfig, TTAWrapper
     from mvstta.data.synthetic import textured_plane_scene
     from mvstta.models import TinyMVSNet
 
-    from ._toys import benchmark_module
+    from .._toys import benchmark_module
 
     switches = benchmark_module("_cost_switches")
-    before = (inner._plain, functional.Modes.adapt)
+    before = (update.plain, inner.plain, functional.Modes.adapt)
     torch.manual_seed(0)
     scene = textured_plane_scene(views=3)
     tta = TTAWrapper.from_config(TinyMVSNet().eval(), TTAConfig(steps=3, lr=1e-2, max_step=max_step))
@@ -98,4 +99,4 @@ def test_the_cost_benchmarks_small_op_switch_adapts_to_the_same_bits(max_step):
     assert outs[0]["tta"]["steps"] == outs[1]["tta"]["steps"] >= 2 and outs[0]["tta"]["loss"] == outs[1]["tta"]["loss"]
     assert outs[0]["tta"]["rejected"] == outs[1]["tta"]["rejected"]
     assert torch.equal(outs[0]["depth"], outs[1]["depth"])
-    assert (inner._plain, functional.Modes.adapt) == before
+    assert (update.plain, inner.plain, functional.Modes.adapt) == before
