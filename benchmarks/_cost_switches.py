@@ -12,8 +12,8 @@ def _kornia_filters(on: bool) -> None:
     from kornia.filters import spatial_gradient
     from kornia.metrics import ssim
 
-    import mvstta.losses._stencils as stencils
     import mvstta.losses.photometric as photometric
+    import mvstta.losses.stencils as stencils
 
     photometric.ssim_map = (lambda a, b, window, first=None: ssim(a, b, window, max_val=1.0)) if on else \
         stencils.ssim_map

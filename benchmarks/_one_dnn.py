@@ -5,7 +5,7 @@ unchanged, to the bit), the backward pass of the stride-1 convolutions as in *on
 what adaptation alone could use, since plain inference has no backward pass. *oneDNN forward*: the forward pass
 through ``torch.mkldnn_convolution``, the backward pass as PyTorch dispatches it (``aten::convolution_backward``).
 *oneDNN forward and backward*: besides, the convolutions of stride 1 (dilation 1, one group) differentiate through
-oneDNN convolutions too (``mvstta._onednn_conv3d``): the input's gradient is the output's gradient convolved with the
+oneDNN convolutions too (``mvstta.onednn_conv3d``): the input's gradient is the output's gradient convolved with the
 flipped, transposed kernel, and the kernel's gradient is the input convolved with the output's gradient, the input's
 channels taken as a batch, so that PyTorch sends it to oneDNN. Both are ordinary differentiable operations, so
 second derivatives follow. Strided convolutions keep PyTorch's backward pass there; other devices, dtypes, padding
@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from mvstta._onednn_conv3d import conv_forward, one_sample, stride1, stride1_conv3d
+from mvstta.onednn_conv3d import conv_forward, one_sample, stride1, stride1_conv3d
 
 BACKENDS = ["default", "oneDNN backward", "oneDNN forward", "oneDNN forward and backward"]
 _DEFAULT: list = []  # nn.Conv3d._conv_forward before use_backend replaced it

@@ -26,21 +26,13 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import (  # noqa: E402
-    FAMILIES,
-    PRESETS,
-    SHIFTED,
-    choose,
-    mean_over,
-    write_page,
-)
+from adaptation_page import FAMILIES, PRESETS, SHIFTED, choose, mean_over, write_page  # noqa: E402
 from run_experiments import BEFORE_RECIPE, BEFORE_RECIPE_RUNTIME  # noqa: E402
 
 from mvstta import TTAConfig, TTAWrapper  # noqa: E402
-from mvstta.cli._common import ground_truth, predict, to_device  # noqa: E402
-from mvstta.data import open_dataset  # noqa: E402
+from mvstta.data import ground_truth, open_dataset, to_device  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
-from mvstta.models import get_backbone, load_checkpoint, shipped_checkpoint  # noqa: E402
+from mvstta.models import get_backbone, load_checkpoint, predict, shipped_checkpoint  # noqa: E402
 
 SGD_GRID = [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0]
 REL_GRID = [1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1]

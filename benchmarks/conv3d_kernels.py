@@ -1,5 +1,5 @@
 """What one 3-D convolution of a cost-volume regulariser costs, forward and backward, for two samples, as PyTorch
-dispatches it and on oneDNN (``mvstta._onednn_conv3d``). Writes benchmarks/outputs/conv3d_kernels.txt.
+dispatches it and on oneDNN (``mvstta.onednn_conv3d``). Writes benchmarks/outputs/conv3d_kernels.txt.
 
     python benchmarks/conv3d_kernels.py [--reps 15]
 
@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch.func import vmap
 
-from mvstta._onednn_conv3d import Stride1Conv3d
+from mvstta.onednn_conv3d import Stride1Conv3d
 
 OUT = Path(__file__).resolve().parent / "outputs" / "conv3d_kernels.txt"
 #: (in channels, out channels, depth, height, width)

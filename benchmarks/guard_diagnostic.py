@@ -31,19 +31,22 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_sweep import SHIFTED, make_data  # noqa: E402
 
 from mvstta import TTAWrapper  # noqa: E402
-from mvstta._nested import map_nested  # noqa: E402
 from mvstta.adaptation import adaptation_mode, photometric_objective  # noqa: E402
-from mvstta.cli._common import ground_truth, to_device  # noqa: E402
-from mvstta.data import open_dataset  # noqa: E402
+from mvstta.data import ground_truth, open_dataset, to_device  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
 from mvstta.models import build_model  # noqa: E402
 
 LRS = (1e-5, 1e-4, 1e-3)
 
 
+def each(fn, proj):
+    """``fn`` on every stage's cameras (a dict per stage, or one tensor)."""
+    return {k: fn(v) for k, v in proj.items()} if isinstance(proj, dict) else fn(proj)
+
+
 def first_order_ratios(model, adapter, loss_fn, batch) -> list[float]:
     imgs, dv = batch["imgs"].double(), batch["depth_values"].double()
-    proj = map_nested(lambda t: t.double(), batch["proj_matrices"])
+    proj = each(lambda t: t.double(), batch["proj_matrices"])
 
     def loss():
         with adaptation_mode(model):
@@ -68,7 +71,7 @@ def first_order_ratios(model, adapter, loss_fn, batch) -> list[float]:
 
 
 def views(batch, idx):
-    return batch["imgs"][:, idx], map_nested(lambda t: t[:, idx], batch["proj_matrices"])
+    return batch["imgs"][:, idx], each(lambda t: t[:, idx], batch["proj_matrices"])
 
 
 def record(tta, out, batch, gt, mask) -> tuple[float, float, float]:

@@ -18,8 +18,7 @@ import torch
 
 from mvstta import PhotometricConsistencyLoss, TTAWrapper
 from mvstta.adaptation import photometric_objective
-from mvstta.cli._common import ground_truth
-from mvstta.data import open_dataset
+from mvstta.data import ground_truth, open_dataset
 from mvstta.metrics import depth_metrics
 
 

@@ -115,7 +115,7 @@ def calibrate(model: torch.nn.Module, call) -> None:
 
 def child(family: str, repo: Path, size: tuple[int, int], reps: int) -> dict:
     from mvstta import PhotometricConsistencyLoss, TTAWrapper
-    from mvstta.adaptation.shortcuts import _PLANS
+    from mvstta.adaptation.shortcuts import routes
     from mvstta.data.synthetic import textured_plane_scene
 
     warnings.simplefilter("ignore")
@@ -151,7 +151,7 @@ def child(family: str, repo: Path, size: tuple[int, int], reps: int) -> dict:
             outs[k] = fn()
             seconds[k].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in seconds.items()}
-    plan = next(iter(_PLANS.get(model, {}).values()), None)
+    plan = next(iter(routes(model)), None)
     a, b = outs["shortcuts"], outs["whole"]
     return {
         "family": family, "size": list(size), "reps": reps,

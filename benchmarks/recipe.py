@@ -14,7 +14,7 @@ runs; ``meta-stored``, the meta checkpoint with the settings stored in it (``TTA
 cam interval, as ``adaptation_sweep.mvsnet_models`` trains it) with the two lines. The two lines are given
 ``--views`` views of each sample, which the model and the loss both see (the defaults' ``model_views=None``); a
 stored setting is given its ``model_views + photo_views``. Plain inference is the model's own call on the views
-the wrapper's model sees, under ``no_grad`` (``cli._common.predict``); on each cell's first sample it is checked
+the wrapper's model sees, under ``no_grad`` (``mvstta.models.predict``); on each cell's first sample it is checked
 to equal the wrapper's output at ``steps=0`` to the bit (recorded). Data: the four shifted domains (SHIFTED),
 ``--scenes`` scenes per domain and split rendered at each size (``val3``: fresh validation scenes, seeds 5000+,
 used by no other benchmark; ``test``: the standard test scenes, seeds 3000+), reference views ``--refs`` of each.
@@ -55,10 +55,9 @@ from run_experiments import fmt  # noqa: E402
 from speed_page import flat, mean_rel, time_ratio  # noqa: E402
 
 from mvstta import PhotometricConsistencyLoss, TTAWrapper  # noqa: E402
-from mvstta.cli._common import ground_truth, predict  # noqa: E402
-from mvstta.data import open_dataset  # noqa: E402
+from mvstta.data import ground_truth, open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
-from mvstta.models import get_backbone, load_checkpoint, shipped_checkpoint  # noqa: E402
+from mvstta.models import get_backbone, load_checkpoint, predict, shipped_checkpoint  # noqa: E402
 from mvstta.models.registry import read_checkpoint  # noqa: E402
 
 #: row -> (checkpoint, whether it adapts with the checkpoint's stored settings instead of the two lines, title)

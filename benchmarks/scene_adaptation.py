@@ -36,10 +36,9 @@ from adaptation_page import describe, setting_key  # noqa: E402
 from run_experiments import bootstrap, fmt  # noqa: E402
 
 from mvstta import TTAWrapper  # noqa: E402
-from mvstta.cli._common import ground_truth, predict, to_device  # noqa: E402
-from mvstta.data import open_dataset  # noqa: E402
+from mvstta.data import ground_truth, open_dataset, to_device  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
-from mvstta.models import load_checkpoint  # noqa: E402
+from mvstta.models import load_checkpoint, predict  # noqa: E402
 
 CHECKPOINT = "casmvsnet-cpu-meta"
 SHIFTED = ["weak_texture", "lighting", "outdoor", "noisy"]

@@ -40,9 +40,9 @@ from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from speed_page import gain, overrides, time_ratio, write_page  # noqa: E402
 
 from mvstta import CascadeAdapter, TTAWrapper  # noqa: E402
-from mvstta.cli._common import ground_truth, predict  # noqa: E402
-from mvstta.data import open_dataset  # noqa: E402
+from mvstta.data import ground_truth, open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
+from mvstta.models import predict  # noqa: E402
 
 CHECKPOINT = "casmvsnet-cpu-meta"
 SPLITS = {"val": (2000, 5), "test": (3000, 10)}

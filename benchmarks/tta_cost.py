@@ -134,8 +134,7 @@ def _now(device: torch.device) -> float:
 
 def _setup(job: dict):
     from mvstta import TTAConfig, TTAWrapper
-    from mvstta.cli._common import to_device
-    from mvstta.data import open_dataset
+    from mvstta.data import open_dataset, to_device
     from mvstta.models import build_model, load_checkpoint
 
     if job["backbone"] == "casmvsnet-cpu":
@@ -157,7 +156,7 @@ def _setup(job: dict):
 
 
 def _call(mode: str, model, tta, b: dict, views: int):
-    from mvstta.cli._common import predict
+    from mvstta.models import predict
 
     if mode == "plain":
         return predict(model, "casmvsnet" if isinstance(b["proj_matrices"], dict) else "mvsnet", b, views)
@@ -200,12 +199,11 @@ def child_memory(job: dict) -> dict:
 
 def child_meta(job: dict) -> dict:
     from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
-    from mvstta._onednn_conv3d import onednn_conv3d
     from mvstta.adaptation import set_adaptation_mode
-    from mvstta.cli._common import to_device
-    from mvstta.data import open_dataset
+    from mvstta.data import open_dataset, to_device
     from mvstta.losses import CascadeDepthLoss
     from mvstta.models import load_checkpoint
+    from mvstta.onednn_conv3d import onednn_conv3d
 
     ds = open_dataset(job["data"], num_views=3, extra_views=2, num_depth=192)
     idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]

@@ -20,11 +20,10 @@ import tempfile
 
 import torch
 
-from mvstta.cli._common import ground_truth, predict
-from mvstta.data import FolderDataset
+from mvstta.data import FolderDataset, ground_truth
 from mvstta.data.synthetic import PRESETS, render_scene, write_scene
 from mvstta.metrics import depth_metrics
-from mvstta.models import load_checkpoint
+from mvstta.models import load_checkpoint, predict
 
 
 def main() -> None:

@@ -59,8 +59,7 @@ def samples(args) -> list[dict]:
         from mvstta.data.synthetic import textured_plane_scene
 
         return [textured_plane_scene(views=args.views, height=args.size[0], width=args.size[1], seed=3)]
-    from mvstta.cli._common import to_device
-    from mvstta.data import open_dataset
+    from mvstta.data import open_dataset, to_device
 
     ds = open_dataset(args.data, num_views=args.views, num_depth=args.num_depth, divisible_by=64)
     return [to_device(torch.utils.data.default_collate([ds[i]]), torch.device("cpu"))

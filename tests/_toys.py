@@ -102,7 +102,8 @@ def assert_same_snapshot(a: dict, b: dict) -> None:
 
 #: The settings the tests of adaptation's mechanics (guard, step rules, costs) were written for: unbounded steps of
 #: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition (and, for
-#: :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested in tests/test_recipe.py.
+#: :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested in
+#: tests/adaptation/test_plan.py.
 MECHANICS = dict(params=None, photo_stages=None, max_step=None, backtracks=6, sufficient_decrease=0.5)
 
 

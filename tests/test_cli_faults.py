@@ -172,7 +172,7 @@ def test_a_full_disk_at_the_record_names_it_and_leaves_neither_a_blocking_record
 
 def test_two_runs_taking_over_one_stale_lock_cannot_both_hold_it(tmp_path, monkeypatch):
     """Both see the lock file as stale (its owner gone) at once: the kernel's lock lets only one of them hold it."""
-    from mvstta.cli._common import CLIError
+    from mvstta.cli._errors import CLIError
     from mvstta.cli._records import OutputLock
 
     (tmp_path / OutputLock.NAME).write_text("999999999 nohost")  # a stale lock file

@@ -162,7 +162,7 @@ def test_a_large_reduction_averages_blocks_first_and_keeps_the_sampling_position
 
 
 def test_images_too_large_for_this_machine_are_refused_before_any_work(data, tmp_path, monkeypatch, capsys):  # noqa: F811
-    import mvstta.cli._common as common
+    import mvstta.cli._data as common
 
     monkeypatch.setattr(common, "_physical_memory", lambda: 32 * 40 * 3 * 4 * 2.5 * 3 / 0.5)  # 3 views: half of it
     with pytest.warns(UserWarning, match=r"its 40x32 images take about 0\.0 GiB per sample to read \(3 views\)"):

@@ -155,7 +155,7 @@ def test_a_sample_that_cannot_be_read_on_one_rank_stops_training_on_every_rank_i
     import shutil
 
     from mvstta.cli import build_parser
-    from mvstta.cli._common import dataset
+    from mvstta.cli._data import dataset
     from mvstta.cli._training import step_indices
 
     copy = tmp_path / "train"

@@ -340,7 +340,7 @@ def test_casmvsnet_meta_gradient_of_the_last_regulariser_recipe_matches_higher(f
     from mvstta.adaptation import set_adaptation_mode
     from mvstta.models import CasMVSNet
 
-    from .test_meta_vectorized import LAST, _batch
+    from .adaptation.test_vectorized import LAST, _batch
 
     torch.manual_seed(0)
     model = set_adaptation_mode(CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).double())

@@ -10,10 +10,10 @@ from torch.func import grad, vmap
 from torch.profiler import profile, record_function
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
-from mvstta._onednn_conv3d import Stride1Conv3d, onednn_conv3d
+from mvstta.onednn_conv3d import Stride1Conv3d, onednn_conv3d
 
 from ._toys import op_counts
-from .test_meta_vectorized import LAST, _batch, _grads, _model
+from .adaptation.test_vectorized import LAST, _batch, _grads, _model
 
 
 def _meta_loss(conv, x, w, b, per_sample_kernels: bool):
@@ -117,7 +117,7 @@ def test_meta_train_onednn_option_is_recorded_and_a_run_resumes_with_the_other_s
 
     from mvstta.cli import main
 
-    from .test_meta_vectorized import cli_base
+    from .adaptation.test_vectorized import cli_base
 
     common, base = cli_base(tmp_path)
     out = tmp_path / "meta"

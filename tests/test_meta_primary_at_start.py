@@ -9,7 +9,7 @@ import torch
 
 from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
 
-from .test_meta_vectorized import LAST, _batch, _model, cli_base
+from .adaptation.test_vectorized import LAST, _batch, _model, cli_base
 
 
 def _grads(model, batch, vectorize, w, **kw):

@@ -11,7 +11,7 @@ from mvstta.cli.train import task_shifts
 from mvstta.data.augment import photometric_shift
 from mvstta.models import load_checkpoint
 
-from .test_meta_vectorized import LAST, cli_base
+from .adaptation.test_vectorized import LAST, cli_base
 
 
 @pytest.fixture(scope="module")

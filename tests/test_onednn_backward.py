@@ -7,10 +7,10 @@ import torch
 from torch import nn
 
 from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
-from mvstta._onednn_conv3d import onednn_conv3d
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
+from mvstta.onednn_conv3d import onednn_conv3d
 
 from ._toys import config, op_counts
 

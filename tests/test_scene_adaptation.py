@@ -29,7 +29,7 @@ class _CountingLoss(PhotometricConsistencyLoss):
         return super().forward(*args, **kwargs)
 
 
-# the toy has no cost regulariser: the generic default, whose warning test_recipe.py asserts
+# the toy has no cost regulariser: the generic default, whose warning tests/adaptation/test_plan.py asserts
 @pytest.mark.filterwarnings("ignore:mvstta. adapting all 5 parameter tensors of ScaledDepthToy:UserWarning")
 def test_first_calls_adapt_as_continual_then_the_rest_predict_with_their_parameters():
     model, scene = _toy()
@@ -58,7 +58,7 @@ def test_first_calls_adapt_as_continual_then_the_rest_predict_with_their_paramet
     assert_same_snapshot(before, snapshot(model))
 
 
-# the toy has no cost regulariser: the generic default, whose warning test_recipe.py asserts
+# the toy has no cost regulariser: the generic default, whose warning tests/adaptation/test_plan.py asserts
 @pytest.mark.filterwarnings("ignore:mvstta. adapting all 5 parameter tensors of ScaledDepthToy:UserWarning")
 def test_a_carried_call_costs_one_forward_and_no_loss():
     model, scene = _toy()

@@ -10,7 +10,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "mvstta"
 #: Each unit (a top-level module or folder of the package) may import units of lower layers only, besides its
 #: own modules. Listed from the bottom up.
 LAYERS = [
-    {"_checks", "_nested", "_progress", "_checkpoint", "config", "_onednn_conv3d"},
+    {"_checks", "_nested", "_progress", "_checkpoint", "config", "onednn_conv3d"},
     {"geometry"},
     {"data", "metrics"},
     {"fusion", "colmap"},
@@ -192,3 +192,17 @@ def test_the_adapting_calls_functions_are_short():
         tree = ast.parse(path.read_text())
         for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
             assert fn.end_lineno - fn.lineno + 1 <= 60, f"{path.name}:{fn.name} has {fn.end_lineno - fn.lineno + 1}"
+
+
+@pytest.mark.parametrize("folder", ["benchmarks", "examples"])
+def test_benchmarks_and_examples_use_only_public_modules(folder):
+    """A benchmark or example imports mvstta's public modules only (no path part starting with ``_``): what they
+    need is the library's API, or stays in the script."""
+    private = []
+    for path in sorted((SRC.parents[1] / folder).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            private += [f"{path.name}: {n}" for n in names if n.split(".")[0] == "mvstta"
+                        and any(p.startswith("_") and not p.startswith("__") for p in n.split("."))]
+    assert not private, private

@@ -25,7 +25,6 @@ from torch import Tensor, nn
 from ._checkpoint import read_checkpoint, write_checkpoint
 from ._checks import input_checks
 from ._nested import sample_of
-from ._onednn_conv3d import onednn_conv3d
 from .adaptation.exclusive import plain_checkpoints
 from .adaptation.parameters import ParamSpec, select_parameter_names
 from .adaptation.plan import leaves_choice
@@ -35,6 +34,7 @@ from .adaptation.task import prepare, with_shared_prefix
 from .adaptation.vectorized import meta_losses, shared_split
 from .adapters.base import ModelAdapter, auto_adapter
 from .config import TTAConfig, loss_top_k
+from .onednn_conv3d import onednn_conv3d
 
 __all__ = ["MetaAuxTrainer"]
 

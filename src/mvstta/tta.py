@@ -98,23 +98,19 @@ class TTAWrapper(nn.Module):
         if isinstance(model, TTAWrapper):  # its own steps would run inside every step of this one
             raise ValueError("model is already a TTAWrapper: wrap the model itself (TTAWrapper(tta.model, ...)), "
                              "and give the settings to that one wrapper")
-        if config is not None and not isinstance(config, TTAConfig):
-            raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
         for name, value in (("onednn_backward", onednn_backward), ("onednn_forward", onednn_forward)):
             if not isinstance(value, bool):
                 raise ValueError(f"TTAWrapper: {name} must be True or False, got {value!r}")
         #: how the steps run on this machine (`RUNTIME_OPTIONS`), beside the recipe ``self.config``
         self.runtime = {"onednn_backward": onednn_backward, "onednn_forward": onednn_forward}
-        config, given = requested(config, fields, photo_loss)
+        config, given = requested(_checked(config), fields, photo_loss)
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
         self.model, self._adapter = model, adapter
         self.photo_loss = photo_loss if photo_loss is not None else default_photo_loss(config.top_k)
         self._take(config, given)
-        self._state: dict[str, Tensor] | None = None
-        self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
-        self._scene: Hashable | None = None  # of the last call, with scene_samples
         self._warnings = Warnings()
+        self.reset()
 
     @classmethod
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
@@ -129,9 +125,7 @@ class TTAWrapper(nn.Module):
             >>> tta.config.steps, tta.photo_loss.top_k
             (1, 3)
         """
-        if not isinstance(config, TTAConfig):
-            raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
-        return cls(model, photo_loss, config, adapter=adapter, onednn_backward=onednn_backward,
+        return cls(model, photo_loss, _checked(config, none=False), adapter=adapter, onednn_backward=onednn_backward,
                    onednn_forward=onednn_forward)
 
     @classmethod
@@ -158,9 +152,7 @@ class TTAWrapper(nn.Module):
 
     @config.setter
     def config(self, config: TTAConfig) -> None:
-        if not isinstance(config, TTAConfig):
-            raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
-        self._take(config, None)
+        self._take(_checked(config, none=False), None)
 
     @property
     def plan(self) -> Plan | None:
@@ -192,9 +184,9 @@ class TTAWrapper(nn.Module):
     def reset(self) -> None:
         """Forget the carried-over adaptation (continual and per-scene modes): the next sample starts from
         ``theta`` (and, with ``scene_samples``, adapts again; a call naming a new scene does this itself)."""
-        self._state = None
-        self._calls = 0
-        self._scene: Hashable | None = None
+        self._state: dict[str, Tensor] | None = None  # continual and per-scene modes: the carried parameters
+        self._calls = 0  # since reset(): per-scene adaptation adapts only the first config.scene_samples
+        self._scene: Hashable | None = None  # of the last call, with scene_samples
 
     def adapted_parameters(self) -> dict[str, Tensor] | None:
         """In continual mode, the current adapted parameters (copies); ``None`` before the first sample."""
@@ -241,3 +233,11 @@ class TTAWrapper(nn.Module):
         c, plan = self._recipe, self._plan
         adapted = "auto" if plan is None else f"{len(plan.param_names)} tensors"
         return f"steps={c.steps}, lr={c.lr}, params={adapted}, model_views={c.model_views}, episodic={c.episodic}"
+
+
+def _checked(config: Any, none: bool = True) -> Any:
+    """``config`` where it is a `TTAConfig` (or, with ``none``, ``None``: the defaults), else a ``ValueError``
+    naming its type."""
+    if not (isinstance(config, TTAConfig) or (none and config is None)):
+        raise ValueError(f"config must be a TTAConfig, got {type(config).__name__}")
+    return config

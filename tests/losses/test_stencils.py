@@ -5,7 +5,7 @@ import torch
 from kornia.filters import spatial_gradient
 from kornia.metrics import ssim as kornia_ssim
 
-from mvstta.losses._stencils import central_differences, gaussian_window, ssim_map
+from mvstta.losses.stencils import central_differences, gaussian_window, ssim_map
 
 
 def test_central_differences_of_a_ramp_by_hand():
@@ -82,7 +82,7 @@ def test_a_window_wider_than_the_image_falls_back_to_kornia():
 
 
 def test_ssim_map_with_the_first_images_moments_given_is_the_same_to_the_bit():
-    from mvstta.losses._stencils import first_moments
+    from mvstta.losses.stencils import first_moments
 
     torch.manual_seed(1)
     a, b = torch.rand(2, 3, 9, 12), torch.rand(2, 3, 9, 12)

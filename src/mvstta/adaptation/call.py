@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .._onednn_conv3d import onednn_conv3d
+from ..onednn_conv3d import onednn_conv3d
 from .modes import adaptation_mode
 from .parameters import substituted, theta_and_fixed
 from .plan import Plan

@@ -6,8 +6,8 @@ import argparse
 import signal
 import sys
 
-from ._common import CLIError, fail, set_debug
 from ._dist import process_group
+from ._errors import CLIError, fail, set_debug
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         again = "with --resume added" if args.command in _RESUMED_BY_FLAG else "again"
         return fail(f"interrupted; what was saved is consistent: run the same command {again} to resume")
     except (ValueError, OSError, RuntimeError) as e:  # a file or input the command could not use
-        from ._common import reraise
+        from ._errors import reraise
 
         reraise(e)
         if _lost_peer(e):  # under torchrun: another process stopped first and printed why

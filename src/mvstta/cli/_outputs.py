@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..adapters.base import auto_adapter
+from ..data import ground_truth
 from ..data.io import Camera
 from ..data.outputs import (
     CAMS,
@@ -29,7 +30,7 @@ from ..data.outputs import (
 from ..geometry.cameras import resize_images
 from ..models._common import photometric_confidence
 from ..models.registry import get_backbone
-from ._common import CLIError, ground_truth
+from ._errors import CLIError
 
 VIS = "vis"
 #: the per-sample files under OUT and what fusion made of them (what --overwrite removes)

@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from . import _dist
-from ._common import CLIError, remove_orphans
+from ._errors import CLIError
+from ._files import remove_orphans
 
 T = TypeVar("T")
 

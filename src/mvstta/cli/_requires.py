@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 
-from ._common import CLIError
+from ._errors import CLIError
 
 #: per extra of the package, the modules it brings and their PyPI packages
 EXTRAS = {"fusion": {"plyfile": "plyfile", "scipy": "scipy"}, "colmap": {"pycolmap": "pycolmap"}}

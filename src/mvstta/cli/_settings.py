@@ -10,7 +10,8 @@ import warnings
 
 from ..config import RUNTIME_OPTIONS, TTAConfig
 from ..models.registry import tta_config
-from ._common import CLIError, dataset
+from ._data import dataset
+from ._errors import CLIError
 
 #: eval option -> TTAConfig field; an option left unset takes the checkpoint's stored value.
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",

@@ -17,7 +17,10 @@ import torch
 from .._checkpoint import read_checkpoint
 from .._progress import Progress
 from . import _dist
-from ._common import CLIError, batch_of, device_of, remove_orphans, reraise, write_json, write_text_atomic
+from ._data import batch_of
+from ._errors import CLIError, reraise
+from ._files import remove_orphans, write_json, write_text_atomic
+from ._options import device_of
 
 
 def step_indices(n: int, step: int, batch_size: int, seed: int) -> list[int]:

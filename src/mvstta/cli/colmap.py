@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 from . import _dist
-from ._common import CLIError, add_common, leading_option, positive_int
+from ._errors import CLIError, leading_option
+from ._options import add_common, positive_int
 from ._records import check_apart
 from ._requires import require
 

@@ -17,7 +17,7 @@ DEMO_MIN_VIEWS = 3
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:
-    from ._common import add_common
+    from ._options import add_common
 
     p = sub.add_parser("demo", help="baseline vs MVS-TTA on a shifted-domain scene (no arguments needed)",
                        description="Runs the shipped supervised CasMVSNet (baseline), the same model wrapped in the "
@@ -34,14 +34,16 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
 def run_demo(args: argparse.Namespace) -> int:
     from torch.utils.data import default_collate
 
-    from ..data import FolderDataset
+    from ..data import FolderDataset, ground_truth, to_device
     from ..data.synthetic import PRESETS, render_scene, write_scene
     from ..losses import PhotometricConsistencyLoss
     from ..metrics import DepthMetricAccumulator
-    from ..models.registry import load_checkpoint, tta_config
+    from ..models.registry import load_checkpoint, predict, tta_config
     from ..tta import TTAWrapper
     from . import _dist
-    from ._common import CLIError, device_of, ground_truth, predict, to_device, write_json
+    from ._errors import CLIError
+    from ._files import write_json
+    from ._options import device_of
     from ._outputs import view_output
     from ._records import check_writable
 

@@ -17,28 +17,17 @@ import torch
 from .._checkpoint import ForeignCheckpoint, weights_hash
 from .._progress import Progress
 from ..config import TTAConfig
+from ..data import ground_truth
 from ..data.outputs import DEPTH
 from ..metrics import depth_metrics
 from ..models.public import load_public_checkpoint
-from ..models.registry import get_backbone, load_checkpoint
+from ..models.registry import get_backbone, load_checkpoint, predict
 from ..tta import TTAWrapper
 from . import _dist
-from ._common import (
-    CLIError,
-    add_common,
-    add_data_options,
-    batch_of,
-    data_layout,
-    device_of,
-    fail,
-    ground_truth,
-    non_negative_int,
-    positive_int,
-    predict,
-    reraise,
-    write_json,
-    write_text_atomic,
-)
+from ._data import batch_of, data_layout
+from ._errors import CLIError, fail, reraise
+from ._files import write_json, write_text_atomic
+from ._options import add_common, add_data_options, device_of, non_negative_int, positive_int
 from ._outputs import PER_SAMPLE, check_complete, depth_file, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, changed_input, check_apart, input_fingerprint, run_locked
 from ._requires import require

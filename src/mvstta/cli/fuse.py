@@ -13,7 +13,8 @@ from .._progress import Progress
 from ..data.outputs import DEPTH, GT, PAIR
 from ..fusion import FusionOptions, fuse_scene, ground_truth_cloud, ply_name, warn_if_empty, write_ply
 from . import _dist
-from ._common import CLIError, leading_option, remove_orphans, write_json
+from ._errors import CLIError, leading_option
+from ._files import remove_orphans, write_json
 from ._records import OutputLock
 from ._requires import require
 

@@ -6,7 +6,8 @@ import argparse
 
 from ..data.synthetic import PRESETS, check_new, generate_dataset, scene_folders
 from . import _dist
-from ._common import CLIError, add_common
+from ._errors import CLIError
+from ._options import add_common
 
 
 def add_synth_parser(sub: argparse._SubParsersAction) -> None:

@@ -15,7 +15,9 @@ from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntr
 from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
 from . import _dist
-from ._common import CLIError, add_common, add_data_options, check_backbone, dataset, device_of, reraise
+from ._data import dataset
+from ._errors import CLIError, reraise
+from ._options import add_common, add_data_options, check_backbone, device_of
 from ._records import check_apart, run_locked
 from ._training import resume_state, rng_state, stop_together, training_loop
 

@@ -27,17 +27,10 @@ import torch
 from .._checkpoint import write_checkpoint
 from ..config import TTAConfig
 from . import _dist
-from ._common import (
-    CLIError,
-    add_common,
-    add_data_options,
-    data_layout,
-    dataset,
-    device_of,
-    positive_int,
-    write_json,
-    write_text_atomic,
-)
+from ._data import data_layout, dataset
+from ._errors import CLIError
+from ._files import write_json, write_text_atomic
+from ._options import add_common, add_data_options, device_of, positive_int
 from ._records import check_apart, run_locked
 
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults

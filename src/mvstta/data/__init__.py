@@ -1,6 +1,7 @@
 """Data: readers for the MVSNet-family formats and datasets over them (DTU, BlendedMVS, plain folders);
 procedural scenes in `mvstta.data.synthetic`."""
 
+from .batches import ground_truth, to_device
 from .datasets import (
     BlendedMVSDataset,
     DTUTestDataset,
@@ -32,12 +33,14 @@ __all__ = [
     "MVSDataset",
     "MVSFormatError",
     "detect_layout",
+    "ground_truth",
     "open_dataset",
     "read_cam",
     "read_image",
     "read_pair",
     "read_pfm",
     "read_pfm_shape",
+    "to_device",
     "write_cam",
     "write_image",
     "write_pair",

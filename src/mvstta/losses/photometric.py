@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from .. import _checks
 from ..geometry.cameras import resize_images
 from ..geometry.warp import _inverse_warp, relative_pose
-from ._stencils import central_differences, first_moments, ssim_map
+from .stencils import central_differences, first_moments, ssim_map
 
 __all__ = ["PhotometricConsistencyLoss", "PhotometricMaps"]
 

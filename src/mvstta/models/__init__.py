@@ -15,6 +15,7 @@ from .registry import (
     build_model,
     get_backbone,
     load_checkpoint,
+    predict,
     read_checkpoint,
     save_checkpoint,
     shipped_checkpoint,
@@ -23,5 +24,5 @@ from .registry import (
 from .tiny import TinyMVSNet
 
 __all__ = ["BACKBONES", "Backbone", "CasMVSNet", "MVSNet", "TinyMVSNet", "build_model", "from_public_state_dict",
-           "get_backbone", "load_checkpoint", "load_public_checkpoint", "read_checkpoint", "save_checkpoint",
+           "get_backbone", "load_checkpoint", "load_public_checkpoint", "predict", "read_checkpoint", "save_checkpoint",
            "shipped_checkpoint", "tta_config"]

@@ -12,13 +12,13 @@ import torch
 from torch import nn
 
 from .._checkpoint import read_checkpoint, write_checkpoint
-from ..adapters import ExpectationDepth, ModelAdapter
+from ..adapters import ExpectationDepth, ModelAdapter, auto_adapter
 from ..config import TTAConfig
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
 from .tiny import TinyMVSNet
 
-__all__ = ["BACKBONES", "Backbone", "build_model", "get_backbone", "load_checkpoint", "read_checkpoint",
+__all__ = ["BACKBONES", "Backbone", "build_model", "get_backbone", "load_checkpoint", "predict", "read_checkpoint",
            "save_checkpoint", "shipped_checkpoint", "tta_config"]
 
 
@@ -144,3 +144,12 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
     except RuntimeError as e:
         raise ValueError(f"{path}: weights do not fit backbone {name!r}: {str(e).splitlines()[0]}") from None
     return model.to(map_location).eval(), ckpt
+
+
+def predict(model: nn.Module, backbone: str, batch: Mapping, views: int) -> dict:
+    """The plain model's output (no adaptation, no gradient) on the first ``views`` views of a dataset's
+    ``batch``, called through the backbone's adapter (or the one the camera layout picks)."""
+    proj = batch["proj_matrices"]
+    adapter = get_backbone(backbone).adapter() or auto_adapter(proj)
+    with torch.no_grad():
+        return adapter.call(model, batch["imgs"][:, :views], adapter.select_views(proj, views), batch["depth_values"])

@@ -34,7 +34,7 @@ from ..stages import scored_stages
 from .calls import Route, prefix
 from .search import find_plan
 
-__all__ = ["Offer", "Route", "offer"]
+__all__ = ["Offer", "Route", "offer", "routes"]
 
 
 class Offer(NamedTuple):
@@ -64,6 +64,12 @@ def offer(adapter: ModelAdapter, model: nn.Module, adapted: Sequence[str], task:
 
 #: per model, the `Route` (or ``None``) of each input layout: it follows the model's structure, found once
 _PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def routes(model: nn.Module) -> list[Route | None]:
+    """The routes found for ``model`` so far, one per input layout (``None`` where none was kept): what the steps
+    compute once and where they stop."""
+    return list(_PLANS.get(model, {}).values())
 
 
 def _plan(model: nn.Module, adapter: ModelAdapter, adapted: list[str], task: Any, modes: Any) -> Route | None:

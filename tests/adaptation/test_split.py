@@ -14,8 +14,8 @@ from mvstta import (
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
-from ._toys import config, wrapper
-from .test_tta import _run
+from .._toys import config, wrapper
+from ..test_tta import _run
 
 
 class _NoSplit(CascadeAdapter):

@@ -9,8 +9,8 @@ import torch
 from mvstta import PhotometricConsistencyLoss, TTAConfig
 from mvstta.adaptation import Guard
 
-from ._toys import ScaledDepthToy, wrapper
-from .test_tta import _run, _toy
+from .._toys import ScaledDepthToy, wrapper
+from ..test_tta import _run, _toy
 
 
 def _guard(**fields):

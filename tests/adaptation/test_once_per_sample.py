@@ -16,7 +16,7 @@ from mvstta.adapters.base import CascadeAdapter, PhotoTarget
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 
-from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot, wrapper
+from .._toys import ScaledDepthToy, assert_same_snapshot, snapshot, wrapper
 
 
 class _Counting(nn.Module):
@@ -180,7 +180,7 @@ def test_the_cost_benchmarks_once_per_sample_switch_adapts_to_the_same_bits_and_
     import mvstta.adaptation.objective as objective
     import mvstta.adaptation.steps as inner
 
-    from ._toys import benchmark_module
+    from .._toys import benchmark_module
 
     switches = benchmark_module("_cost_switches")
     before = (tta_module.substituted, inner.InnerLoop.outputs, objective._keeps_parts)

@@ -1,10 +1,10 @@
-"""Small-stencil image filters as sums of shifted slices (private).
+"""Small-stencil image filters as sums of shifted slices.
 
 The photometric loss filters every warped source view with 3-tap stencils (image gradients, SSIM's Gaussian
 window). As depthwise convolutions they cost more on the CPU than the model's own convolutions, above all in
 the double backward pass of second-order meta-training; as sums of shifted slices they are elementwise work.
 They equal `kornia.filters.spatial_gradient` (``mode="diff"``) and `kornia.metrics.ssim`
-(``padding="same"``) up to float rounding (``tests/losses/test_stencils.py``).
+(``padding="same"``) up to float rounding (``tests/losses/teststencils.py``).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet, build_model, load_checkpoint, tta_config
 from mvstta.models.registry import read_checkpoint, shipped_checkpoint
 
-from ._toys import ScaledDepthToy, assert_same_snapshot, snapshot
+from .._toys import ScaledDepthToy, assert_same_snapshot, snapshot
 
 
 def _cascade(h=64, w=64, views=3, dtype=torch.float32):

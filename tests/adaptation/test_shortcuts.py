@@ -16,11 +16,11 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta.adaptation.shortcuts import _PLANS
+from mvstta.adaptation.shortcuts import routes
 from mvstta.data.synthetic import textured_plane_scene
 
-from . import _public_structure as ps
-from ._toys import assert_same_snapshot, snapshot
+from .. import _public_structure as ps
+from .._toys import assert_same_snapshot, snapshot
 
 FAMILIES = {  # structure, its adapter, image size, camera layout
     "casmvsnet": (ps.CascadeStructure, lambda: CascadeAdapter(), (64, 80), "cascade"),
@@ -92,7 +92,7 @@ def test_the_two_lines_give_the_whole_models_result_to_the_bit(family):
 def test_the_plan_names_what_is_computed_once_and_where_the_steps_stop(family):
     model, adapter, s = _family(family)
     _run(TTAWrapper(model, PhotometricConsistencyLoss(), adapter=adapter(), **SETTINGS), s)
-    (plan,) = _PLANS[model].values()
+    (plan,) = routes(model)
     cached, stop = PLANS[family]
     assert plan.cached == cached
     assert [(name, n, path) for _, name, n, path in plan.stops] == ([stop] if stop else [])
@@ -296,7 +296,7 @@ def test_a_shortcut_that_would_change_the_result_is_not_taken(variant, cached, s
     slow = TTAWrapper(model, PhotometricConsistencyLoss(), adapter=_without_shortcuts(CascadeAdapter()),
                       **SETTINGS)
     a, b = _run(fast, s), _run(slow, s)
-    (plan,) = _PLANS[model].values()
+    (plan,) = routes(model)
     if cached is None:
         assert plan is None
     else:
@@ -313,7 +313,7 @@ def test_a_model_with_its_own_split_keeps_it():
     model = CasMVSNet(ndepths=(16, 8, 8), interval_ratios=(8, 4, 2), base_channels=4).eval()
     s = textured_plane_scene(views=4, height=64, width=96, seed=2, num_depth=48)
     _run(TTAWrapper(model, PhotometricConsistencyLoss(), max_step=None, lr=1e-3), s)
-    assert model not in _PLANS
+    assert routes(model) == []
 
 
 def test_no_search_where_every_parameter_adapts_on_the_final_depth():

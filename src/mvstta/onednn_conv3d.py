@@ -1,4 +1,4 @@
-"""3-D convolutions on oneDNN with backward passes of their own (private; ``TTAWrapper(onednn_backward=True)`` at test
+"""3-D convolutions on oneDNN with backward passes of their own (``TTAWrapper(onednn_backward=True)`` at test
 time, ``MetaAuxTrainer(onednn=True)`` in meta-training).
 
 For one sample on the CPU, PyTorch sends most 3-D convolutions of a cost-volume regulariser with few channels to
