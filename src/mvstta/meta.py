@@ -32,7 +32,7 @@ from .adaptation.stages import with_photo_stages
 from .adaptation.steps import NONFINITE, InnerLoop
 from .adaptation.task import prepare, with_shared_prefix
 from .adaptation.vectorized import meta_losses, shared_split
-from .adapters.base import ModelAdapter, auto_adapter
+from .adapters import ModelAdapter, auto_adapter
 from .config import TTAConfig, loss_top_k
 from .onednn_conv3d import onednn_conv3d
 

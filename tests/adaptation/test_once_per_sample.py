@@ -12,7 +12,7 @@ import mvstta.adaptation.call as tta_module
 from mvstta import PhotometricConsistencyLoss
 from mvstta.adaptation import photometric_objective
 from mvstta.adaptation.parameters import call_with, substituted
-from mvstta.adapters.base import CascadeAdapter, PhotoTarget
+from mvstta.adapters import CascadeAdapter, PhotoTarget
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import TinyMVSNet
 

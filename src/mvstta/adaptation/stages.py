@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 
-from ..adapters.base import CascadeAdapter, ModelAdapter
+from ..adapters import CascadeAdapter, ModelAdapter
 from ..adapters.expectation import ExpectationDepth
 
 __all__ = ["scored_stages", "with_photo_stages"]

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from .._checks import check_model_inputs, checks_enabled
 from .._nested import map_nested
-from ..adapters.base import ModelAdapter, ModelSplit, auto_adapter
+from ..adapters import ModelAdapter, ModelSplit, auto_adapter
 from ..geometry.cameras import resize_images
 
 __all__ = ["Task", "adaptation_size", "at_scale", "autograd_copies", "prepare", "with_shared_prefix"]

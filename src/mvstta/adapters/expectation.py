@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -10,9 +10,27 @@ from torch import Tensor
 
 from ..geometry.cameras import stage_keys
 from ..losses.primary import expectation_depth
-from .base import ModelAdapter, ModelFn, PhotoTarget, auto_adapter
+from .auto import auto_adapter
+from .base import ModelAdapter, ModelFn
 
 __all__ = ["ExpectationDepth"]
+
+
+def _inner_call(name: str, at: int) -> Callable[..., Any]:
+    """The contract's call ``name`` of the wrapped adapter (the one the camera layout picks where none was given;
+    ``at``: where ``proj_matrices`` is among the call's arguments)."""
+
+    def call(self: ExpectationDepth, *args: Any, **kwargs: Any) -> Any:
+        return getattr(self._inner(args[at]), name)(*args, **kwargs)
+
+    call.__name__, call.__doc__ = name, f"The wrapped adapter's `{name}` (`ModelAdapter.{name}`)."
+    return call
+
+
+def _inner_attribute(name: str) -> property:
+    """The contract's attribute ``name`` of the wrapped adapter (the base class's where none was given)."""
+    return property(lambda self: getattr(self.inner if self.inner is not None else ModelAdapter, name),
+                    doc=f"The wrapped adapter's ``{name}`` (`ModelAdapter`'s where none was given).")
 
 
 class ExpectationDepth(ModelAdapter):
@@ -70,11 +88,16 @@ class ExpectationDepth(ModelAdapter):
             )
         return out
 
-    def select_views(self, proj_matrices: Any, n: int) -> Any:
-        return self._inner(proj_matrices).select_views(proj_matrices, n)
-
-    def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
-        return self._inner(proj_matrices).recipe(model, proj_matrices)
+    # the contract's calls that follow the camera layout, and its attributes: the inner adapter's
+    select_views = _inner_call("select_views", 0)
+    camera_sets = _inner_call("camera_sets", 0)
+    photo_targets = _inner_call("photo_targets", 1)
+    validate = _inner_call("validate", 1)
+    rescale = _inner_call("rescale", 0)
+    recipe = _inner_call("recipe", 1)
+    size_multiple = _inner_attribute("size_multiple")
+    adapt_in_own_mode = _inner_attribute("adapt_in_own_mode")
+    shortcuts = _inner_attribute("shortcuts")
 
     def split(self, model: Any, adapted: Any) -> Any:
         return self.inner.split(model, adapted) if self.inner is not None else super().split(model, adapted)
@@ -90,30 +113,6 @@ class ExpectationDepth(ModelAdapter):
         raw = {k: ({**{n: t for n, t in v.items() if n != "depth_argmax"}, "depth": v["depth_argmax"]}
                    if isinstance(v, Mapping) and "depth_argmax" in v else v) for k, v in outputs.items()}
         return self.inner.resume(model, prefix, raw)
-
-    def rescale(self, proj_matrices: Any, sx: float, sy: float) -> Any:
-        return self._inner(proj_matrices).rescale(proj_matrices, sx, sy)
-
-    @property
-    def adapt_in_own_mode(self) -> bool:  # type: ignore[override]
-        return self.inner.adapt_in_own_mode if self.inner is not None else ModelAdapter.adapt_in_own_mode
-
-    @property
-    def shortcuts(self) -> bool:  # type: ignore[override]
-        return self.inner.shortcuts if self.inner is not None else ModelAdapter.shortcuts
-
-    @property
-    def size_multiple(self) -> int:  # type: ignore[override]
-        return self.inner.size_multiple if self.inner is not None else ModelAdapter.size_multiple
-
-    def camera_sets(self, proj_matrices: Any) -> list:
-        return self._inner(proj_matrices).camera_sets(proj_matrices)
-
-    def photo_targets(self, outputs: Mapping, proj_matrices: Any) -> list[PhotoTarget]:
-        return self._inner(proj_matrices).photo_targets(outputs, proj_matrices)
-
-    def validate(self, imgs: Tensor, proj_matrices: Any, depth_values: Tensor) -> None:
-        self._inner(proj_matrices).validate(imgs, proj_matrices, depth_values)
 
 
 def _expectation(level: Mapping, temperature: float) -> Tensor:

@@ -9,7 +9,8 @@ import torch
 from torch import Tensor
 
 from ..geometry.cameras import finest_stage, scale_intrinsics, split_cascade, stage_keys
-from .base import CascadeAdapter, ModelFn, PhotoTarget
+from .base import ModelFn, PhotoTarget
+from .cascade import CascadeAdapter
 
 __all__ = ["GeoMVSNetAdapter"]
 

@@ -9,7 +9,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .base import CascadeAdapter, ModelFn, PhotoTarget
+from .base import ModelFn, PhotoTarget
+from .cascade import CascadeAdapter
 from .geomvsnet import four_stage_cameras
 
 __all__ = ["MVSFormerPPAdapter"]

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..adapters.base import auto_adapter
+from ..adapters import auto_adapter
 from ..data import ground_truth
 from ..data.io import Camera
 from ..data.outputs import (
