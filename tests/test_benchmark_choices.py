@@ -175,3 +175,37 @@ def test_mvsnet_rule_wants_the_cost_bound_90_percent_of_the_larger_reference_gai
     # where neither reference gains, a candidate must not raise mean rel
     flat = {k: ({**v, "change": (0.0, -0.1, 0.1)} if k[0] in rule.REFERENCES else v) for k, v in summaries.items()}
     assert rule.choose(flat, sizes)[0] == "mvs-1"
+
+
+def test_size_recipe_rule_wants_every_model_of_a_family_clear_at_every_size():
+    rule = benchmark_module("size_recipe")
+
+    def s(gain, cost, hi=None, noisy=None):
+        """A cell's summary: mean rel falls by ``gain`` (ratio 1 - gain / 10), the interval's upper end ``hi``;
+        ``noisy``: that domain's (mean, lo, hi)."""
+        domains = {d: (-gain, -gain - 0.1, -gain + 0.1) for d in DOMAINS}
+        return {"change": (-gain, -gain - 0.2, -gain + 0.2 if hi is None else hi), "time_ratio": cost,
+                "ratio": 1 - gain / 10, "domains": {**domains, **({"noisy": noisy} if noisy else {})}}
+
+    sizes, models = ["96x128", "576x768"], ["supervised", "meta", "mvsnet"]
+    cells = {"default": s(1.0, 1.8), "train-size": s(1.5, 1.5), "bound-down": s(2.0, 1.9),
+             "bound-up": s(2.5, 1.9), "steps-6": s(3.0, 2.4), "two-stages": s(1.2, 1.9)}
+    summaries = {(m, r, "val3", z): v for m in models for r, v in cells.items() for z in sizes
+                 if r in rule.rows_of(m)}
+    summaries["meta", "bound-up", "val3", "576x768"] = s(2.5, 1.9, hi=0.05)  # one model's interval reaches zero
+    summaries["supervised", "bound-down", "val3", "96x128"] = s(2.0, 1.9, noisy=(0.02, -0.1, 0.1))  # worse in mean
+    for z in sizes:  # MVSNet: its default costs 5x; at most 1.1 times that
+        summaries["mvsnet", "default", "val3", z] = s(1.0, 5.0)
+        summaries["mvsnet", "steps-6", "val3", z] = s(3.0, 5.4)
+        summaries["mvsnet", "bound-up", "val3", z] = s(2.5, 5.6)
+    chosen = rule.choose(summaries, models, sizes)
+    assert chosen["CasMVSNet"][0] == "train-size"  # bound-up, bound-down fail; steps-6 costs 2.4x; 1.5 > 1.2
+    assert chosen["MVSNet"][0] == "steps-6" and "two-stages" not in rule.rows_of("mvsnet")
+    said = {line.split("`")[1]: line for line in chosen["CasMVSNet"][1]}
+    assert "meta at 576x768: interval of the change" in said["bound-up"]
+    assert "supervised at 96x128: noisy worse in mean" in said["bound-down"]
+    assert "2.40x plain (at most 2.00x)" in said["steps-6"] and "passes" in said["two-stages"]
+    assert "5.60x plain (at most 5.50x)" in {line.split("`")[1]: line for line in chosen["MVSNet"][1]}["bound-up"]
+    del summaries["meta", "train-size", "val3", "96x128"]  # a missing cell: not judged
+    again = rule.choose(summaries, models, sizes)["CasMVSNet"]
+    assert again[0] == "two-stages" and any("train-size" in x and "not measured" in x for x in again[1])

@@ -1,0 +1,239 @@
+"""The two lines' recipe across image sizes: candidates whose fields follow the image size, against the two lines'
+default, for the shipped CasMVSNet-cpu checkpoints and the committed supervised MVSNet-cpu, from 96x128 (the size
+they were trained at) to 576x768; writes docs/records/size_recipe.md.
+
+    python benchmarks/size_recipe.py [--work /tmp/mvstta_sizes] [--models supervised meta mvsnet] [--rows ...]
+        [--splits val3 test] [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4] [--views 3]
+        [--page-only]
+
+Every cell (model, row, split, size, domain) is measured as benchmarks/recipe.py measures it (its ``cell``: plain
+inference and the wrapper side by side, the order swapped from sample to sample, cached in WORK under the model's
+weights and the row's setting at that size, so a killed run resumes; at 576x768 a cell takes minutes on 2 cores).
+The page reports each size's plain rel too: a model trained at 96x128 may itself be poor at another size, which is
+the model's gap, not the recipe's.
+
+MODELS: ``supervised`` (``casmvsnet-cpu-baseline``) and ``meta`` (``casmvsnet-cpu-meta``), both in the two lines, and
+``mvsnet`` (benchmarks/checkpoints/mvsnet-cpu-supervised.pt). CANDIDATES: each row's fields at image height ``H``
+(fixed with the rule; ``TRAINED`` = 96, the models' training height):
+
+* ``default``: the two lines;
+* ``train-size``: the steps at the training size, ``adapt_scale = min(1, 96 / H)``, the prediction at full size;
+* ``bound-down`` / ``bound-up``: the step bound scaled with size, ``max_step = 0.006 * sqrt(96 / H)`` /
+  ``0.006 * sqrt(H / 96)``;
+* ``steps-6``: 6 steps;
+* ``two-stages`` (cascade models only): stage 1's and stage 2's regularisers adapting on both stages' loss.
+
+RULE (fixed on 2026-12-24, before any cell of this page was measured): on the fresh validation scenes (``val3``),
+a candidate passes for a family where, for each of the family's models (the CasMVSNet family: ``supervised`` and
+``meta``; the MVSNet family: ``mvsnet``) at every size of ``--sizes``,
+
+1. the 95 % interval of the paired per-scene change of mean rel lies below zero;
+2. no shifted domain is worse in mean;
+3. the CasMVSNet family costs at most ``COST`` (2.0) times plain inference (time / plain, sums of seconds); the
+   MVSNet family, whose default costs about 5.5x (docs/records/mvsnet_recipe.md), at most ``MVSNET_COST`` (1.1)
+   times the default's own cost at that size.
+
+Among a family's passing candidates, the one with the lowest mean of adapted / plain rel over its models and the
+sizes; where none passes, the default stays and the page says at which sizes and why each fails. The test scenes
+are measured afterwards for the chosen candidates and the default, and reported whatever they show; they choose
+nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+HERE = ROOT / "benchmarks"
+sys.path.insert(0, str(HERE))
+from adaptation_page import SHIFTED, setting_key  # noqa: E402
+from recipe import (  # noqa: E402
+    COMMANDS,
+    SPLITS,
+    cell,
+    make_data,
+    parse_size,
+    size_name,
+    summary,
+    table,
+    verdicts,
+    weights_id,
+    wrapper,
+)
+
+COST, MVSNET_COST, TRAINED = 2.0, 1.1, 96
+#: model -> (checkpoint, family)
+MODELS = {"supervised": ("casmvsnet-cpu-baseline", "CasMVSNet"), "meta": ("casmvsnet-cpu-meta", "CasMVSNet"),
+          "mvsnet": (str(HERE / "checkpoints" / "mvsnet-cpu-supervised.pt"), "MVSNet")}
+#: row -> (the two lines' fields at image height H, title, whether only cascade models have it)
+CANDIDATES: dict[str, tuple[Callable[[int], dict], str, bool]] = {
+    "default": (lambda h: {}, "the two lines", False),
+    "train-size": (lambda h: {"adapt_scale": min(1.0, TRAINED / h)},
+                   "the steps at the training size (`adapt_scale = min(1, 96 / H)`), the prediction at full size",
+                   False),
+    "bound-down": (lambda h: {"max_step": 0.006 * (TRAINED / h) ** 0.5},
+                   "the step bound shrinking with size (`max_step = 0.006 sqrt(96 / H)`)", False),
+    "bound-up": (lambda h: {"max_step": 0.006 * (h / TRAINED) ** 0.5},
+                 "the step bound growing with size (`max_step = 0.006 sqrt(H / 96)`)", False),
+    "steps-6": (lambda h: {"steps": 6}, "6 steps", False),
+    "two-stages": (lambda h: {"params": ["cost_regularization.0", "cost_regularization.1"],
+                              "photo_stages": ["stage1", "stage2"]},
+                   "stage 1's and stage 2's regularisers adapting, on both stages' photometric loss", True),
+}
+
+
+def rows_of(model: str) -> list[str]:
+    """The candidates a model is measured with (the cascade-only ones for the cascade models)."""
+    return [r for r, (_, _, cascade) in CANDIDATES.items() if not cascade or MODELS[model][1] == "CasMVSNet"]
+
+
+def family_failures(summaries: dict, row: str, models: list[str], sizes: list[str], split: str = "val3"
+                    ) -> list[str] | None:
+    """Why ``row`` fails the RULE for the family of ``models`` (``summaries[(model, row, split, size)]``); ``None``
+    where a cell (or the MVSNet family's default, its cost reference) is missing."""
+    failed = []
+    for m in models:
+        for z in sizes:
+            c, ref = summaries.get((m, row, split, z)), summaries.get((m, "default", split, z))
+            if c is None or ref is None:
+                return None
+            if c["change"][2] >= 0:
+                failed.append(f"{m} at {z}: interval of the change {c['change'][1]:+.3f} to {c['change'][2]:+.3f} "
+                              "reaches zero")
+            worse = [d for d in SHIFTED if c["domains"][d][0] > 0]
+            if worse:
+                failed.append(f"{m} at {z}: {', '.join(worse)} worse in mean")
+            bound = COST if MODELS[m][1] == "CasMVSNet" else MVSNET_COST * ref["time_ratio"]
+            if c["time_ratio"] > bound:
+                failed.append(f"{m} at {z}: {c['time_ratio']:.2f}x plain (at most {bound:.2f}x)")
+    return failed
+
+
+def choose(summaries: dict, models: list[str], sizes: list[str], split: str = "val3"
+           ) -> dict[str, tuple[str | None, list[str]]]:
+    """The RULE of the module docstring, per family: ``{family: (choice or None, a line per candidate)}``."""
+    out = {}
+    for family in dict.fromkeys(MODELS[m][1] for m in models):
+        members = [m for m in models if MODELS[m][1] == family]
+        lines, passed = [], {}
+        for row in rows_of(members[0]):
+            failed = family_failures(summaries, row, members, sizes, split)
+            if failed is None:
+                lines.append(f"`{row}`: not measured for every model and size on {split}.")
+                continue
+            ratio = statistics.fmean(summaries[m, row, split, z]["ratio"] for m in members for z in sizes)
+            lines.append(f"`{row}`: adapted / plain rel {ratio:.3f} on average; "
+                         + ("passes" if not failed else "fails: " + "; ".join(failed)) + ".")
+            if not failed:
+                passed[row] = ratio
+        out[family] = (min(passed, key=passed.get) if passed else None), lines
+    return out
+
+
+def write_page(args, results: dict, seconds: float) -> None:
+    sizes = [size_name(s) for s in args.sizes]
+    summaries = {k: summary(v) for k, v in results.items()}
+    timed = sum(r[n]["seconds"] for cells in results.values() for c in cells.values() for r in c["samples"]
+                for n in ("plain", "adapted")) / 60
+    command = "python benchmarks/size_recipe.py " + shlex.join(a for a in sys.argv[1:] if a != "--page-only")
+    chosen = choose(summaries, args.models, sizes)
+    rule = __doc__[__doc__.index("RULE"):].strip()
+    L = ["# The recipe across image sizes", "",
+         f"Generated by `{command.strip()}` on {datetime.date.today().isoformat()}, {platform.machine()}, "
+         f"{os.cpu_count()} CPU cores (`torch.set_num_threads(2)`), torch {torch.__version__}, Python "
+         f"{platform.python_version()} ({timed:.0f} min of timed calls; {seconds / 60:.0f} min in this run, cached "
+         "cells are reused). Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)`, each row's "
+         "fields at that size below, against plain inference, measured as docs/records/recipe.md measures (its "
+         f"columns): {args.views} views per sample, the four shifted domains, {args.scenes} scenes per domain and "
+         f"split, reference views {', '.join(map(str, args.refs))}. The models were trained at 96×128: the plain "
+         "rel column says how good each is at the other sizes before any adaptation.", ""]
+    for model in args.models:
+        mine = {(r, sp, z): s for (m, r, sp, z), s in summaries.items() if m == model}
+        if not mine:
+            continue
+        L += [f"## {model} ({MODELS[model][0]})", ""]
+        for split in args.splits:
+            if any(k[1] == split for k in mine):
+                L += [f"### {SPLITS[split][1]}", "", *table(split, mine, rows_of(model), sizes), ""]
+        L += [f"* {v}" for v in verdicts(mine)] + [""]
+    L += ["## The rule", "", rule, ""]
+    for family, (choice, lines) in chosen.items():
+        L += [f"{family} family:", "", *[f"* {x}" for x in lines], "",
+              (f"Chosen: `{choice}`." if choice else "No candidate passes the rule; the default stays."), ""]
+    L += ["## The rows", ""]
+    L.append("Each row is `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)`, the library's defaults but for "
+             "these fields at each size:")
+    L.append("")
+    for r, (fields, title, cascade) in CANDIDATES.items():
+        said = "; ".join(f"{z} `{fields(parse_size(z)[0]) or 'none'}`" for z in sizes)
+        L.append(f"* `{r}`: {title}{' (cascade models only)' if cascade else ''}: {said}.")
+    L += ["", "Commands run for the data (WORK is `--work`):", "", "```",
+          *dict.fromkeys(c.replace(str(args.work), "WORK") for c in COMMANDS), "```", ""]
+    args.out.write_text("\n".join(L))
+    print(f"wrote {args.out}", file=sys.stderr)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--rows", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
+    ap.add_argument("--splits", nargs="+", default=["val3"], choices=list(SPLITS))
+    ap.add_argument("--sizes", nargs="+", type=parse_size, metavar="HxW",
+                    default=[(96, 128), (192, 256), (384, 512), (576, 768)])
+    ap.add_argument("--scenes", type=int, default=6, help="scenes per domain and split")
+    ap.add_argument("--refs", nargs="+", type=int, default=[0, 4], help="reference views of each scene")
+    ap.add_argument("--views", type=int, default=3, help="views the wrapper is given per sample")
+    ap.add_argument("--page-only", action="store_true", help="write the page from the cache, run nothing new")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "records" / "size_recipe.md")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    results: dict = {}
+    todo = [(m, r, sp, sz) for sp in ["val3", "test"] for sz in args.sizes for m in MODELS for r in rows_of(m)]
+    for i, (m, r, split, size) in enumerate(todo, 1):
+        wanted = split in args.splits and r in args.rows and m in args.models
+        ckpt = str(Path(MODELS[m][0]).resolve()) if Path(MODELS[m][0]).exists() else MODELS[m][0]
+        fields = CANDIDATES[r][0](size[0])
+        data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
+        if wanted and not args.page_only:
+            data = make_data(args.work, size, split, args.scenes)
+        w = wrapper(ckpt, False, fields)[0]
+        key = (f"{setting_key(w.config, w.runtime)}-{weights_id(ckpt)}-s{args.scenes}-"
+               f"r{'.'.join(map(str, args.refs))}-v{args.views}")
+        cells = {}
+        for d in SHIFTED:
+            path = args.work / "runs" / m / r / key / f"{split}_{size_name(size)}" / f"{d}.json"
+            if not path.is_file() and (args.page_only or not wanted):
+                continue
+            t0, cached = time.perf_counter(), path.is_file()
+            cells[d] = cell(path, ckpt, False, fields, data, d, args.views, args.refs)
+            s = cells[d]["samples"]
+            print(f"[{i}/{len(todo)}] {m} {r} {split} {size_name(size)} {d}: rel plain "
+                  f"{statistics.fmean(x['plain']['rel'] for x in s):.3f}, adapted "
+                  f"{statistics.fmean(x['adapted']['rel'] for x in s):.3f}, time / plain "
+                  f"{sum(x['adapted']['seconds'] for x in s) / sum(x['plain']['seconds'] for x in s):.2f} "
+                  + ("(cached)" if cached else f"({time.perf_counter() - t0:.0f} s)"), file=sys.stderr, flush=True)
+        if len(cells) == len(SHIFTED):
+            results[(m, r, split, size_name(size))] = cells
+    sizes = [size_name(s) for s in args.sizes]
+    for family, (_, lines) in choose({k: summary(v) for k, v in results.items()}, args.models, sizes).items():
+        print(f"{family}:\n" + "\n".join(lines), file=sys.stderr)
+    write_page(args, results, time.perf_counter() - started)
+
+
+if __name__ == "__main__":
+    main()
