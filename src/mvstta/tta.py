@@ -172,9 +172,10 @@ class TTAWrapper(nn.Module):
     def _take(self, config: TTAConfig, given: set[str] | None) -> None:
         """Adapt as ``config`` says: its plan now where it needs no inputs, else at the next call (the parameters
         it names are checked now in any case)."""
-        adapted_names(self.model, config)
-        self._config, self._given = config, given
-        self._plan = None if needs_inputs(config, given) else resolve_plan(config, self.model, self._adapter)
+        plan = None if needs_inputs(config, given) else resolve_plan(config, self.model, self._adapter)
+        if plan is None:
+            adapted_names(self.model, config)  # resolve_plan checks them where it runs now
+        self._config, self._given, self._plan = config, given, plan
 
     steps = _config_field("steps", "Adaptation steps per sample.")
     lr = _config_field("lr", "Step size alpha.")
