@@ -83,13 +83,15 @@ def instrumented(seconds: dict[str, float], calls: dict[str, int], clock=time.pe
 
 def variant(model, tta, fields: dict):
     """A wrapper around ``model`` with ``tta``'s settings and runtime options but for ``fields`` (of either)."""
+    import dataclasses
+
     from adaptation_page import split_runtime
 
     from mvstta import TTAConfig, TTAWrapper
 
     recipe, runtime = split_runtime(fields)
     return TTAWrapper.from_config(model, TTAConfig.from_dict({**tta.config.to_dict(), **recipe}),
-                                  **{**tta.runtime, **runtime})
+                                  runtime=dataclasses.replace(tta.runtime, **runtime))
 
 
 def time_parts(adapt: Callable, plain: Callable, batches: list, reps: int, clock=time.perf_counter) -> dict:

@@ -21,7 +21,7 @@ def describe(cfg, runtime: dict | None = None) -> str:
     """A TTAConfig's adaptation in words, for a page: ``2 guarded steps, lr 0.01, all parameters, per-stage
     photometric loss over 3 + 2 views`` (and, by the wrapper's ``runtime`` options, whether the backward passes
     run on oneDNN; ``None``: PyTorch's)."""
-    runtime = runtime or {}
+    runtime = runtime_dict(runtime)
     params = "all parameters" if cfg.params is None else f"parameters `{cfg.params}`"
     stages = cfg.photo_stages or []
     loss = ("per-stage photometric loss" if len(stages) > 1 else f"photometric loss of {stages[0]}'s depth"
@@ -41,7 +41,7 @@ def setting_key(config, runtime: dict | None = None) -> str:
     import hashlib
     import json
 
-    merged = {**config.to_dict(), "onednn_backward": False, "onednn_forward": False, **(runtime or {})}
+    merged = {**flat_config(config), "onednn_backward": False, "onednn_forward": False, **runtime_dict(runtime)}
     fields = {k: v for k, v in merged.items() if k not in LATER_FIELDS or LATER_FIELDS[k] != v}
     return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
@@ -50,12 +50,58 @@ def setting_key(config, runtime: dict | None = None) -> str:
 LATER_FIELDS = {"onednn_forward": False}
 
 
-def split_runtime(fields: dict) -> tuple[dict, dict]:
-    """``fields`` as (the TTAConfig fields, the wrapper's runtime options ``mvstta.RUNTIME_OPTIONS``)."""
-    from mvstta import RUNTIME_OPTIONS
+def flat_config(config) -> dict:
+    """A ``TTAConfig``'s dict in the flat form the benchmarks' caches were written in, before the guard's fields
+    were nested in one setting: ``guard`` a bool, its fields beside it (a config without a guard holds
+    ``Guard()``'s there, as ``TTAConfig(guard=False)`` did)."""
+    from dataclasses import asdict
 
-    return ({k: v for k, v in fields.items() if k not in RUNTIME_OPTIONS},
-            {k: v for k, v in fields.items() if k in RUNTIME_OPTIONS})
+    from mvstta import Guard
+
+    d = config.to_dict()
+    return {**{k: v for k, v in d.items() if k != "guard"}, "guard": config.guard is not None,
+            **asdict(config.guard or Guard())}
+
+
+def config_of(fields: dict):
+    """The ``TTAConfig`` of a setting named in that flat form (the guard's fields beside ``guard``, today's defaults
+    for the fields it does not name), as the benchmarks name settings."""
+    from mvstta import TTAConfig
+    from mvstta.config import GUARD_FIELDS
+
+    rest = {k: v for k, v in fields.items() if k not in GUARD_FIELDS}
+    if isinstance(rest.get("guard", True), bool):
+        own = {k: fields[k] for k in GUARD_FIELDS if k in fields}
+        rest["guard"] = own if rest.get("guard", True) else None
+    return TTAConfig(**rest)
+
+
+def split_runtime(fields: dict) -> tuple[dict, dict]:
+    """``fields`` as (the TTAConfig fields, the wrapper's runtime options: ``mvstta.Runtime``'s fields)."""
+    from mvstta import Runtime
+
+    names = Runtime().to_dict()
+    return ({k: v for k, v in fields.items() if k not in names}, {k: v for k, v in fields.items() if k in names})
+
+
+def runtime_dict(runtime) -> dict:
+    """The wrapper's runtime options as the benchmarks' caches hold them: a dict (from an ``mvstta.Runtime``, a
+    dict, or ``None``: none given)."""
+    return runtime.to_dict() if hasattr(runtime, "to_dict") else dict(runtime or {})
+
+
+def as_runtime(runtime: dict):
+    """The ``mvstta.Runtime`` of runtime options held as a dict (the options it does not name at the defaults)."""
+    from mvstta import Runtime
+
+    return Runtime(**runtime)
+
+
+def wrapper_kwargs(fields: dict) -> dict:
+    """``TTAWrapper`` keywords for a setting named as the benchmarks name it, TTAConfig fields and runtime options
+    in one dict: the fields, and ``runtime=Runtime(...)`` where it names runtime options."""
+    recipe, runtime = split_runtime(fields)
+    return {**recipe, **({"runtime": as_runtime(runtime)} if runtime else {})}
 
 
 def scene_means(rows: list[dict], key: str = "rel") -> dict[str, float]:

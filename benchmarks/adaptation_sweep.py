@@ -26,7 +26,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import FAMILIES, PRESETS, SHIFTED, choose, mean_over, write_page  # noqa: E402
+from adaptation_page import FAMILIES, PRESETS, SHIFTED, as_runtime, choose, config_of, mean_over, write_page  # noqa: E402
 from run_experiments import BEFORE_RECIPE, BEFORE_RECIPE_RUNTIME  # noqa: E402
 
 from mvstta import TTAConfig, TTAWrapper  # noqa: E402
@@ -118,7 +118,7 @@ def evaluate(work: Path, name: str, ckpt: Path | str, split: str, preset: str, c
     tta = None
     if config is not None and config.steps > 0:
         tta = TTAWrapper.from_config(model, config, adapter=get_backbone(ck["backbone"]).adapter(),
-                                     **(BEFORE_RECIPE_RUNTIME if runtime is None else runtime))
+                                     runtime=as_runtime(BEFORE_RECIPE_RUNTIME if runtime is None else runtime))
     rows = []
     for i in order:
         batch = to_device(torch.utils.data.default_collate([ds[i]]), torch.device("cpu"))
@@ -166,8 +166,8 @@ def cfg(**kw) -> TTAConfig:
     """2 steps, N = 3, 2 extra source views; the loss-only guard unless ``max_coverage_drop`` is given and no
     sufficient-decrease condition unless ``sufficient_decrease`` is (the families measured before these checks
     existed keep their meaning)."""
-    return TTAConfig(**{**BEFORE_RECIPE, "steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None,
-                        "sufficient_decrease": 0.0, **kw})
+    return config_of({**BEFORE_RECIPE, "steps": 2, "model_views": 3, "photo_views": 2, "max_coverage_drop": None,
+                      "sufficient_decrease": 0.0, **kw})
 
 
 def meta_stages_variants() -> dict[str, tuple]:

@@ -14,7 +14,7 @@ from adaptation_page import SHIFTED, TITLES, mean_over, paired, split_runtime  #
 from adaptation_sweep import ARMIJO, COARSE, STAGES, cfg  # noqa: E402
 from run_experiments import BEFORE_RECIPE_RUNTIME  # noqa: E402
 
-from mvstta import RUNTIME_OPTIONS, TTAConfig  # noqa: E402
+from mvstta import Runtime, TTAConfig  # noqa: E402
 from mvstta.models import shipped_checkpoint, tta_config  # noqa: E402
 from mvstta.models.registry import read_checkpoint  # noqa: E402
 
@@ -92,7 +92,7 @@ def shipped_is(family: str, alpha: float) -> bool:
     """Whether the shipped meta checkpoint adapts, per sample, as ``config(family, alpha)`` does."""
     ours = tta_config(read_checkpoint(shipped_checkpoint(MODELS["meta"])))  # run with the wrapper's defaults
     return (dataclasses.replace(ours, scene_samples=None, episodic=True) == config(family, alpha)
-            and {**RUNTIME_OPTIONS, **runtime(family)} == RUNTIME_OPTIONS)
+            and {**Runtime().to_dict(), **runtime(family)} == Runtime().to_dict())
 
 
 def shipped_among(cells: list[tuple[str, float]]) -> tuple[str, float] | None:

@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_page import SHIFTED, paired, scene_means  # noqa: E402
 from adaptation_sweep import COMMANDS, evaluate, run_cli  # noqa: E402
 
-from mvstta import RUNTIME_OPTIONS, TTAConfig  # noqa: E402
+from mvstta import Runtime, TTAConfig  # noqa: E402
 from mvstta.models import shipped_checkpoint  # noqa: E402
 
 RULE = """\
@@ -69,7 +69,7 @@ __doc__ += "\n" + RULE + "\n\n" + RULE_2 + "\n"
 
 #: the test-time recipe with the views eval gives it (the shipped meta checkpoint's stored setting)
 RECIPE = TTAConfig(model_views=3, photo_views=2)
-RUNTIME = dict(RUNTIME_OPTIONS)
+RUNTIME = Runtime().to_dict()
 #: split -> (first seed, scenes per domain, domains)
 SPLITS = {"train": (1000, 40, ["train"]), "val7": (7000, 6, SHIFTED), "test": (3000, 10, SHIFTED)}
 REFS = (0, 2, 4, 6)

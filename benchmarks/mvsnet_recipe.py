@@ -36,13 +36,11 @@ from pathlib import Path
 
 import torch
 
-from mvstta import TTAConfig
-
 ROOT = Path(__file__).resolve().parents[1]
 HERE = ROOT / "benchmarks"
 sys.path.insert(0, str(HERE))
 import recipe  # noqa: E402
-from adaptation_page import SHIFTED, describe  # noqa: E402
+from adaptation_page import SHIFTED, config_of, describe  # noqa: E402
 from recipe import (  # noqa: E402
     SPLITS,
     candidate_cells,
@@ -113,7 +111,7 @@ def write_page(args, results: dict, seconds: float) -> None:
           (f"Chosen: `{choice}`." if choice else "No candidate passes the rule."), "", "## The rows", ""]
     for r in rows:
         first = next(c for k, cells in results.items() if k[0] == r for c in cells.values())
-        L.append(f"* `{r}`: {CANDIDATES[r][1]}; {describe(TTAConfig(**first['config']), first['runtime'])}.")
+        L.append(f"* `{r}`: {CANDIDATES[r][1]}; {describe(config_of(first['config']), first['runtime'])}.")
     recipe.finish_page(args.out, [*L, ""], args.work)
 
 

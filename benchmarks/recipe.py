@@ -48,7 +48,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import SHIFTED, describe, paired, setting_key  # noqa: E402
+from adaptation_page import SHIFTED, describe, flat_config, paired, setting_key  # noqa: E402
 from adaptation_sweep import DATA  # noqa: E402
 from domain_page import DOMAIN_COLOURS  # noqa: E402
 from run_experiments import fmt  # noqa: E402
@@ -173,7 +173,7 @@ def measure(tta: TTAWrapper, backbone: str, batches: list[tuple], adapter=None) 
     def plain(b: dict) -> dict:
         return predict(tta.model, backbone, b, tta.config.model_views or b["imgs"].shape[1])
 
-    before = tta.config.to_dict()
+    before = flat_config(tta.config)  # the caches' form
     first = batches[0][0]
     zero = TTAWrapper.from_config(tta.model, dataclasses.replace(tta.config, steps=0), tta.photo_loss,
                                   adapter=adapter)
@@ -193,7 +193,7 @@ def measure(tta: TTAWrapper, backbone: str, batches: list[tuple], adapter=None) 
             if name == "adapted":
                 row[name].update({k: int(out["tta"][k]) for k in ("steps", "rejected", "skipped")})
         rows.append(row)
-    return {"config_before_call": before, "config": tta.plan.config.to_dict(), "runtime": tta.runtime,
+    return {"config_before_call": before, "config": flat_config(tta.plan.config), "runtime": tta.runtime.to_dict(),
             "plain_is_steps0": same,
             "views": int(first["imgs"].shape[1]), "samples": rows}
 

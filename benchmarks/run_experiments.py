@@ -245,7 +245,8 @@ def main() -> None:
 
 
 def ship(base: Path, meta: Path, full_sel: dict) -> None:
-    from mvstta import TTAConfig
+    from adaptation_page import config_of
+
     from mvstta.models.registry import build_model, read_checkpoint, save_checkpoint
 
     dest = ROOT / "src" / "mvstta" / "checkpoints"
@@ -257,8 +258,8 @@ def ship(base: Path, meta: Path, full_sel: dict) -> None:
         cfg = dict(ck["config"])
         run = src.parent.name
         cfg["made_by"] = [c for c in COMMANDS if f"/runs/{run} " in c + " " and c.split()[1] in ("train", "meta-train")]
-        tta_cfg = None if not tta else TTAConfig(**{**BEFORE_RECIPE, "lr": tta["lr"], "params": tta["params"],
-                                                    "top_k": 3, "photo_views": 2, "model_views": cfg["views"]})
+        tta_cfg = None if not tta else config_of({**BEFORE_RECIPE, "lr": tta["lr"], "params": tta["params"],
+                                                  "top_k": 3, "photo_views": 2, "model_views": cfg["views"]})
         save_checkpoint(dest / f"{name}.pt", model.float(), ck["backbone"], cfg, tta=tta_cfg, step=ck.get("step"))
     print(f"shipped checkpoints to {dest}")
 

@@ -115,7 +115,7 @@ def wrapper(mode: str) -> TTAWrapper:
     k = int(name.split()[1]) if name.startswith("scene") else None
     tta = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=k, episodic=k is None)
     if mode.startswith(SUPERVISED):
-        tta = TTAWrapper.from_config(load_checkpoint("casmvsnet-cpu-baseline")[0], tta.config, **tta.runtime)
+        tta = TTAWrapper.from_config(load_checkpoint("casmvsnet-cpu-baseline")[0], tta.config, runtime=tta.runtime)
     return tta
 
 

@@ -35,7 +35,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from adaptation_page import LATER_FIELDS, SHIFTED, setting_key, split_runtime  # noqa: E402
+from adaptation_page import LATER_FIELDS, SHIFTED, flat_config, setting_key, split_runtime, wrapper_kwargs  # noqa: E402
 from adaptation_sweep import COARSE, run_cli, ship  # noqa: E402
 from speed_page import gain, overrides, time_ratio, write_page  # noqa: E402
 
@@ -82,7 +82,7 @@ class _NoStop(CascadeAdapter):
 
 def reference() -> TTAWrapper:
     """The shipped meta checkpoint adapting every sample with FULL."""
-    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **FULL)
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **wrapper_kwargs(FULL))
 
 
 def setting(name: str) -> dict:
@@ -96,18 +96,18 @@ def wrappers(scales: list[float], coarse_steps: list[int]) -> tuple[TTAWrapper, 
     base = reference()
     run = base.runtime  # FULL's
     out = {f"{s:g}": TTAWrapper.from_config(base.model, dataclasses.replace(base.config, **setting(f"{s:g}")),
-                                            **run) for s in scales}
+                                            runtime=run) for s in scales}
     last = dataclasses.replace(base.config, **LAST)
-    out["last"] = TTAWrapper.from_config(base.model, last, **run)
-    out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel(), **run)
+    out["last"] = TTAWrapper.from_config(base.model, last, runtime=run)
+    out["last, no split"] = TTAWrapper.from_config(base.model, last, adapter=_WholeModel(), runtime=run)
     for k in coarse_steps:
-        out[f"coarse {k}"] = TTAWrapper.from_config(base.model, dataclasses.replace(base.config,
-                                                                                    **setting(f"coarse {k}")), **run)
+        out[f"coarse {k}"] = TTAWrapper.from_config(
+            base.model, dataclasses.replace(base.config, **setting(f"coarse {k}")), runtime=run)
     if coarse_steps:
         k = max(coarse_steps)
         out[f"coarse {k}, no stop"] = TTAWrapper.from_config(
             base.model, dataclasses.replace(base.config, **{**COARSE, "photo_stages": None}, steps=k),
-            adapter=_NoStop(stages=COARSE["photo_stages"]), **run)
+            adapter=_NoStop(stages=COARSE["photo_stages"]), runtime=run)
     return base, out
 
 
@@ -153,9 +153,11 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
     ``"shipped"``) or a variant of it (``"shipped, steps=4"``: :func:`~speed_page.overrides`), one after the
     other (a pass of its own, so that a setting shipped after the main pass is timed side by side too; cached
     under the setting, so a pass run under another name of the same setting is read back under ``name``)."""
-    shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
+    shipped = TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True,
+                                         **wrapper_kwargs(overrides(name)))
     if cache.is_file():
-        return renamed(json.loads(cache.read_text()), name, {**shipped.config.to_dict(), **shipped.runtime})
+        measured = {**flat_config(shipped.config), **shipped.runtime.to_dict()}
+        return renamed(json.loads(cache.read_text()), name, measured)
     rows = []
     for batch, gt, mask in reference_views(root / split, preset, shipped.config.photo_views):
         t0 = time.perf_counter()
@@ -168,7 +170,7 @@ def run_shipped(root: Path, cache: Path, split: str, preset: str, name: str = "s
         rows.append({"scene": batch["scene"][0], name: {
             "rel": float(m["rel"][0]), "tau_1.03": float(m["tau_1.03"][0]), "seconds": seconds,
             "plain_seconds": plain, "rejected": out["tta"]["rejected"],
-            "config": {**shipped.config.to_dict(), **shipped.runtime}}})
+            "config": {**flat_config(shipped.config), **shipped.runtime.to_dict()}}})
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(rows))
     print(f"  {cache.parents[2].name} {split} {preset} {name}: "
@@ -191,7 +193,8 @@ def renamed(rows: list[dict], name: str, config: dict) -> list[dict]:
 
 def shipped_wrapper(name: str = "shipped") -> TTAWrapper:
     """The shipped checkpoint adapting per sample with its setting, or its variant ``name``."""
-    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True, **overrides(name))
+    return TTAWrapper.from_checkpoint(CHECKPOINT, scene_samples=None, episodic=True,
+                                         **wrapper_kwargs(overrides(name)))
 
 
 def shipped_config(name: str = "shipped"):
@@ -206,7 +209,7 @@ def compile_check(root: Path, cache: Path, rounds: int = 2) -> dict:
     if cache.is_file():
         return json.loads(cache.read_text())
     base = reference()
-    compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config, **base.runtime)
+    compiled = TTAWrapper.from_config(torch.compile(base.model, dynamic=False), base.config, runtime=base.runtime)
     scenes = sorted(p.name for p in (root / "test").iterdir() if p.name.startswith("lighting_"))
     ds = open_dataset(root / "test", num_views=3, extra_views=base.config.photo_views, num_depth=192, scenes=scenes)
     batches = [torch.utils.data.default_collate([ds[i]]) for i, (_, ref) in enumerate(ds.samples) if ref == 0]

@@ -50,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cost_parts  # noqa: E402
 from _cost_parts import SETTINGS, child_parts, parts_table  # noqa: E402
 from _cost_switches import _levers_off, _test_levers  # noqa: E402
+from adaptation_page import as_runtime, config_of  # noqa: E402
 from run_experiments import BEFORE_RECIPE, BEFORE_RECIPE_RUNTIME  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,8 +147,8 @@ def _setup(job: dict):
     else:
         torch.manual_seed(0)
         model = build_model("mvsnet-cpu").eval().to(_device(job))
-        cfg = TTAConfig(**{**BEFORE_RECIPE, **MVSNET_TTA})
-        tta = TTAWrapper.from_config(model, cfg, **BEFORE_RECIPE_RUNTIME)
+        cfg = config_of({**BEFORE_RECIPE, **MVSNET_TTA})
+        tta = TTAWrapper.from_config(model, cfg, runtime=as_runtime(BEFORE_RECIPE_RUNTIME))
         data = {"num_depth": 48, "interval_scale": 4.0, "layout": "projection"}
     ds = open_dataset(job["data"], num_views=job["views"], extra_views=cfg.photo_views, **data)
     idx = [i for i, (_, ref) in enumerate(ds.samples) if ref == 0]
@@ -198,7 +199,7 @@ def child_memory(job: dict) -> dict:
 
 
 def child_meta(job: dict) -> dict:
-    from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig
+    from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss
     from mvstta.adaptation import set_adaptation_mode
     from mvstta.data import open_dataset, to_device
     from mvstta.losses import CascadeDepthLoss
@@ -234,9 +235,9 @@ def child_meta(job: dict) -> dict:
         model = set_adaptation_mode(load_checkpoint("casmvsnet-cpu-baseline", map_location=_device(job))[0])
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
         stages = "per-stage" in mode
-        inner = TTAConfig(**{**BEFORE_RECIPE, "steps": 1, "lr": 0.003 if stages else 0.03, "model_views": 3,
-                             "photo_views": 2, "params": None if stages else r"^cost_regularization\.2\.",
-                             "photo_stages": ["stage1", "stage2", "stage3"] if stages else None})
+        inner = config_of({**BEFORE_RECIPE, "steps": 1, "lr": 0.003 if stages else 0.03, "model_views": 3,
+                           "photo_views": 2, "params": None if stages else r"^cost_regularization\.2\.",
+                           "photo_stages": ["stage1", "stage2", "stage3"] if stages else None})
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
                                              first_order=mode.startswith("first"), vectorize="vectorized" in mode,
                                              onednn="onednn" in mode)
@@ -271,7 +272,7 @@ def run_child(job: dict, cache: Path, script: str = __file__) -> dict:
 
 def shipped_config():
     """The shipped meta checkpoint's per-sample setting (a ``TTAConfig``): what the CasMVSNet-cpu rows adapt with,
-    with the wrapper's default runtime options (``mvstta.RUNTIME_OPTIONS``)."""
+    with the wrapper's default runtime options (``mvstta.Runtime()``)."""
     from mvstta import TTAWrapper
 
     return TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", scene_samples=None, episodic=True).config
@@ -282,9 +283,9 @@ def shipped_key() -> str:
     another."""
     from adaptation_page import setting_key
 
-    from mvstta import RUNTIME_OPTIONS
+    from mvstta import Runtime
 
-    return setting_key(shipped_config(), RUNTIME_OPTIONS)
+    return setting_key(shipped_config(), Runtime())
 
 
 def parts_cache(size: tuple[int, int], setting: str, key: str | None = None) -> str:
@@ -356,10 +357,10 @@ def main() -> None:
 def write_page(args, rows, meta, parts) -> None:
     from adaptation_page import describe
 
-    from mvstta import RUNTIME_OPTIONS
+    from mvstta import Runtime
 
     cfg = shipped_config()
-    words = describe(cfg, RUNTIME_OPTIONS)
+    words = describe(cfg, Runtime())
     threads = {r["threads"] for r in [r[3] for r in rows] + list(parts.values())}
     results = [r[3] for r in rows] + list(parts.values()) + list(meta.values())
     card = next((r["card"] for r in results if r.get("card")), None)

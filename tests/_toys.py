@@ -104,19 +104,33 @@ def assert_same_snapshot(a: dict, b: dict) -> None:
 #: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition (and, for
 #: :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested in
 #: tests/adaptation/test_plan.py.
-MECHANICS = dict(params=None, photo_stages=None, max_step=None, backtracks=6, sufficient_decrease=0.5)
+MECHANICS = dict(params=None, photo_stages=None, max_step=None, guard={"backtracks": 6, "sufficient_decrease": 0.5})
+
+
+def _mechanics(fields: dict) -> dict:
+    """:data:`MECHANICS` with ``fields`` in place of its own; a field of the guard given on its own (``backtracks=2``)
+    changes that field of MECHANICS's guard (``guard=False`` turns it off)."""
+    from mvstta.config import GUARD_FIELDS
+
+    flat = {k: fields.pop(k) for k in GUARD_FIELDS if k in fields}
+    if fields.get("guard") is True:  # on: MECHANICS's guard
+        fields["guard"] = MECHANICS["guard"]
+    out = {**MECHANICS, **fields}
+    if flat and out["guard"] not in (None, False):  # without a guard its fields mean nothing
+        out["guard"] = {**(vars(out["guard"]) if not isinstance(out["guard"], dict) else out["guard"]), **flat}
+    return out
 
 
 def wrapper(model, photo_loss=None, **fields):
-    """``TTAWrapper(model, photo_loss, **fields)`` with :data:`MECHANICS` and PyTorch's backward passes where
-    ``fields`` do not say otherwise."""
-    from mvstta import TTAWrapper
+    """``TTAWrapper(model, photo_loss, **fields)`` with :data:`MECHANICS` (`_mechanics`) and PyTorch's backward passes
+    where ``fields`` do not say otherwise."""
+    from mvstta import PYTORCH_RUNTIME, TTAWrapper
 
-    return TTAWrapper(model, photo_loss, **{**MECHANICS, "onednn_backward": False, **fields})
+    return TTAWrapper(model, photo_loss, **{"runtime": PYTORCH_RUNTIME, **_mechanics(fields)})
 
 
 def config(**fields):
-    """``TTAConfig(**fields)`` with :data:`MECHANICS` where ``fields`` do not say otherwise."""
+    """``TTAConfig(**fields)`` with :data:`MECHANICS` (`_mechanics`) where ``fields`` do not say otherwise."""
     from mvstta import TTAConfig
 
-    return TTAConfig(**{**MECHANICS, **fields})
+    return TTAConfig(**_mechanics(fields))

@@ -85,12 +85,14 @@ def test_speed_variant_names_give_the_fields_they_change_with_their_types():
     from mvstta import TTAWrapper
     from mvstta.models import CasMVSNet
 
-    tta = TTAWrapper(CasMVSNet(), **page.overrides("shipped, steps=2, onednn_backward=False"))
-    assert tta.runtime["onednn_backward"] is False and tta.config.steps == 2
+    variant = page.overrides("shipped, steps=2, onednn_backward=False")
+    kwargs = benchmark_module("adaptation_page").wrapper_kwargs(variant)
+    tta = TTAWrapper(CasMVSNet(), **kwargs)
+    assert tta.runtime.onednn_backward is False and tta.config.steps == 2
 
 
 def test_a_settings_words_say_where_its_backward_passes_run():
-    from mvstta import TTAConfig
+    from mvstta import Runtime, TTAConfig
 
     page = benchmark_module("adaptation_page")
     cfg = TTAConfig(steps=3, lr=1.0, max_step=0.006, params=r"^cost_regularization\.0\.", photo_stages=["stage1"],
@@ -100,6 +102,8 @@ def test_a_settings_words_say_where_its_backward_passes_run():
     assert page.describe(cfg) == words
     assert page.describe(cfg, {"onednn_backward": False}) == words
     assert page.describe(cfg, {"onednn_backward": True}) == words + ", the 3-D convolutions' backward passes on oneDNN"
+    assert page.describe(cfg, Runtime()) == page.describe(cfg, {"onednn_backward": True})  # a Runtime as its dict
+    assert page.setting_key(cfg, Runtime()) == page.setting_key(cfg, {"onednn_backward": True, "onednn_forward": False})
 
 
 def test_a_cached_shipped_pass_is_read_back_under_the_name_asked_for_and_only_for_its_own_setting():

@@ -115,27 +115,34 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     assert res["tta"]["settings"]["adapt_scale"] == 1.0
     for option, field, good, bad, refused in (
             ("--tta-adapt-scale", "adapt_scale", 0.5, 2, "--tta-adapt-scale: must be a float in (0, 1]"),
-            ("--sufficient-decrease", "sufficient_decrease", 0.5, 1,
+            ("--sufficient-decrease", "guard.sufficient_decrease", 0.5, 1,
              "--sufficient-decrease: must be a float in [0, 1)"),
             ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0")):
         assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                    "--num-depth", "32", "--no-files", option, str(good)) == 0
         assert f"{field}={good} (option)" in capsys.readouterr().out
-        assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"][field] == good
+        settings = json.loads((ev / "metrics.json").read_text())["tta"]["settings"]
+        assert settings[field] == good if "." not in field else settings["guard"][field[6:]] == good
         assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                    "--num-depth", "32", "--no-files", option, str(bad)) == 2  # out of range: a one-line error
         assert refused in capsys.readouterr().err
-    stored_backtracks = read_checkpoint(meta / "model.pt")["tta"]["backtracks"]
+    stored_guard = read_checkpoint(meta / "model.pt")["tta"]["guard"]  # the guard as one setting
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files") == 0
-    assert f"backtracks={stored_backtracks} (checkpoint)" in capsys.readouterr().out
+    assert f"guard.backtracks={stored_guard['backtracks']} (checkpoint)" in capsys.readouterr().out
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--backtracks", "2") == 0
-    assert "backtracks=2 (option)" in capsys.readouterr().out
-    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["backtracks"] == 2
+    printed = capsys.readouterr().out  # the option changes one field of the stored guard, the others stay
+    assert "guard.backtracks=2 (option)" in printed
+    assert f"guard.max_coverage_drop={stored_guard['max_coverage_drop']!r} (checkpoint)" in printed
+    assert json.loads((ev / "metrics.json").read_text())["tta"]["settings"]["guard"] == {**stored_guard,
+                                                                                          "backtracks": 2}
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--backtracks", "0") == 2  # the guard needs a retry
-    assert "--backtracks: must be an int >= 1 with guard=True" in capsys.readouterr().err
+    assert "--backtracks: must be an int >= 1, got 0" in capsys.readouterr().err
+    assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
+               "--num-depth", "32", "--no-files", "--backtracks", "2", "--no-guard") == 2
+    assert "--backtracks: a setting of the guard, which is off (--no-guard)" in capsys.readouterr().err
     assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                "--num-depth", "32", "--no-files", "--tta-steps", "0") == 0
     assert "adaptation: none (steps=0, from option)" in capsys.readouterr().out

@@ -1,6 +1,7 @@
-"""MetaAuxTrainer(onednn=True): the stride-1 3-D convolutions forward and backward on oneDNN, inside torch.func.vmap
-sample by sample, give the meta-gradient of PyTorch's own convolutions (second order included); the convolutions'
-calculus is checked in float64 (where the same code runs PyTorch's convolution), the kernels in float32."""
+"""MetaAuxTrainer(runtime=Runtime(onednn_forward=True)): the stride-1 3-D convolutions forward and backward on oneDNN,
+inside torch.func.vmap sample by sample, give the meta-gradient of PyTorch's own convolutions (second order
+included); the convolutions' calculus is checked in float64 (where the same autograd functions run PyTorch's
+convolution inside), the kernels in float32."""
 
 import pytest
 import torch
@@ -9,7 +10,8 @@ from torch import nn
 from torch.func import grad, vmap
 from torch.profiler import profile, record_function
 
-from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss
+from mvstta import PYTORCH_RUNTIME, CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss, Runtime
+from mvstta import onednn_conv3d as module
 from mvstta.onednn_conv3d import Stride1Conv3d, onednn_conv3d
 
 from ._toys import op_counts
@@ -64,12 +66,26 @@ def test_float32_runs_on_onednn_sample_by_sample_without_grouped_or_pytorch_back
     assert all(e.input_shapes[0][0] in (1, 4) and e.input_shapes[0][1] in (1, 4) for e in onednn)
 
 
-def test_trainer_meta_gradient_equals_pytorchs_convolutions_float64_loop_and_vectorised():
+@pytest.mark.parametrize("runtime", [Runtime(onednn_forward=True), Runtime(onednn_backward=True)],
+                         ids=["forward-and-backward", "backward-only"])
+def test_trainer_meta_gradient_equals_pytorchs_convolutions_float64_loop_and_vectorised(runtime, monkeypatch):
+    # in float64 the convolutions are not eligible (float32 only): made eligible here, so that the trainer's
+    # patched layers run the autograd functions (PyTorch's convolution inside them in float64) and their calculus
+    # is what differs from the reference
+    float32_only = module._on_cpu
+    monkeypatch.setattr(module, "_on_cpu", lambda conv, x: float32_only(conv, x.float()))
+    applied = []
+    for fn in (module.Stride1Conv3d, module.BackwardOnly):
+        monkeypatch.setattr(fn, "apply", (lambda a: lambda *args: applied.append(1) or a(*args))(fn.apply))
     batch = _batch()
     for vectorize in (False, True):
         ref, ref_logs, _ = _grads(_model(), batch, vectorize)
-        ours, logs, trainer = _grads(_model(), batch, vectorize, onednn=True)
-        assert trainer.onednn and trainer.vectorize == vectorize
+        assert not applied  # PyTorch's own convolutions by default
+        ours, logs, trainer = _grads(_model(), batch, vectorize, runtime=runtime)
+        assert trainer.runtime == runtime and trainer.vectorize == vectorize
+        # backward-only: one-sample convolutions outside vmap only (in the loop, every inner and outer pass's)
+        assert applied or (vectorize and not runtime.onednn_forward)
+        applied.clear()
         assert sorted(ours) == sorted(ref) and len(ref) > 10
         for k in ref:
             torch.testing.assert_close(ours[k], ref[k], rtol=1e-9, atol=1e-12)
@@ -86,7 +102,8 @@ def test_trainer_in_float32_runs_its_3d_convolutions_on_onednn_and_restores_the_
         model = _model().float()
         trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
                                  torch.optim.SGD(model.parameters(), lr=0.0), inner_steps=1, inner_lr=0.03,
-                                 model_views=3, params=LAST, vectorize=vectorize, onednn=flag)
+                                 model_views=3, params=LAST, vectorize=vectorize,
+                                 runtime=Runtime(onednn_forward=True) if flag else PYTORCH_RUNTIME)
         counts[flag] = op_counts(lambda t=trainer: t.compute_gradients(batch))
         grads[flag] = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
         assert not any("_conv_forward" in vars(m) for m in model.modules())
@@ -100,11 +117,11 @@ def test_trainer_in_float32_runs_its_3d_convolutions_on_onednn_and_restores_the_
     assert float((grads[True] - grads[False]).norm() / grads[False].norm()) < 1e-2
 
 
-def test_onednn_flag_is_checked_and_an_error_restores_every_layer():
+def test_runtime_is_checked_and_an_error_restores_every_layer():
     model = _model()
-    with pytest.raises(ValueError, match="onednn must be True or False, got 'yes'"):
+    with pytest.raises(ValueError, match="runtime must be a Runtime, got bool"):
         MetaAuxTrainer(model, PhotometricConsistencyLoss(), CascadeDepthLoss(),
-                       torch.optim.SGD(model.parameters(), lr=0.0), onednn="yes")
+                       torch.optim.SGD(model.parameters(), lr=0.0), runtime=True)
     conv = nn.Conv3d(2, 2, 3, padding=1)
     with pytest.raises(RuntimeError, match="boom"), onednn_conv3d(conv, forward="onednn"):
         assert "_conv_forward" in vars(conv)
@@ -123,8 +140,9 @@ def test_meta_train_onednn_option_is_recorded_and_a_run_resumes_with_the_other_s
     out = tmp_path / "meta"
     args = ["meta-train", *common, "--init", str(base / "model.pt"), "--out", str(out), "--photo-views", "1",
             "--alpha", "0.03", "--params", LAST, "--vectorize", "--save-every", "1"]
-    assert main([*args, "--iters", "1", "--onednn"]) == 0
-    assert json.loads((out / "config.json").read_text())["onednn"] is True
+    assert main([*args, "--iters", "1", "--onednn"]) == 0  # the older spelling of --onednn-forward
+    assert json.loads((out / "config.json").read_text())["runtime"] == {"onednn_backward": False,
+                                                                         "onednn_forward": True}
     assert main([*args, "--iters", "2"]) == 0  # the kernels a run uses are no setting of its result
     assert len((out / "log.csv").read_text().splitlines()) == 3
 

@@ -2,11 +2,13 @@
 pass to the bit and differentiate through oneDNN convolutions, with the gradients of PyTorch's own path; outside
 it (and after an error) every layer is as it was."""
 
+import re
+
 import pytest
 import torch
 from torch import nn
 
-from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta import PhotometricConsistencyLoss, Runtime, TTAConfig, TTAWrapper
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
@@ -76,7 +78,7 @@ def toy_runs(cfg: TTAConfig, **runtimes: dict):
     outs, counts = {}, {}
     for name, runtime in runtimes.items():
         tta = TTAWrapper.from_config(model, cfg, PhotometricConsistencyLoss(top_k=2), adapter=CascadeAdapter(),
-                                     **runtime)
+                                     runtime=Runtime(**runtime))
         counts[name] = _counts(lambda t=tta, n=name: outs.__setitem__(n, t(*args)))
         assert not any("_conv_forward" in vars(m) for m in model.modules())
     return model, s, outs, counts
@@ -102,14 +104,21 @@ def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_roundin
 def test_a_runtime_option_of_the_wrapper_not_a_field_of_the_recipe():
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     # the defaults; nothing changes off the CPU
-    assert TTAWrapper(model).runtime == {"onednn_backward": True, "onednn_forward": False}
-    assert TTAWrapper(model, onednn_backward=False).runtime["onednn_backward"] is False
-    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", onednn_backward=False).runtime["onednn_backward"] is False
+    assert TTAWrapper(model).runtime == Runtime(onednn_backward=True, onednn_forward=False)
+    off = Runtime(onednn_backward=False)
+    assert TTAWrapper(model, runtime=off).runtime.onednn_backward is False
+    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", runtime=off).runtime.onednn_backward is False
     assert "onednn_backward" not in TTAConfig().to_dict()
-    with pytest.raises(ValueError, match="onednn_backward must be True or False, got 1"):
-        TTAWrapper(model, onednn_backward=1)
-    with pytest.raises(ValueError, match="onednn_backward: how the wrapper runs, not part of the recipe"):
-        TTAConfig.from_dict({}, onednn_backward=True)
+    with pytest.raises(ValueError, match="Runtime: onednn_backward must be True or False, got 1"):
+        Runtime(onednn_backward=1)
+    with pytest.raises(ValueError, match="runtime must be a Runtime, got dict"):
+        TTAWrapper(model, runtime={"onednn_backward": False})
+    # given where the recipe's fields go, a runtime option is named with where it belongs
+    for where in (lambda: TTAConfig.from_dict({}, onednn_backward=True),
+                  lambda: TTAWrapper(model, onednn_backward=False)):
+        with pytest.raises(ValueError, match=re.escape("onednn_backward: how the steps run, not part of the recipe "
+                                                       "a TTAConfig holds; pass runtime=Runtime(onednn_backward=")):
+            where()
     # a config saved while it was a field (the shipped meta checkpoint's) reads back without it
     stored = {**TTAConfig(steps=2).to_dict(), "onednn_backward": True, "onednn_forward": False}
     assert TTAConfig.from_dict(stored) == TTAConfig(steps=2)
@@ -122,9 +131,9 @@ def test_eval_option_sets_the_wrappers_runtime_option():
     ckpt = {"tta": config(steps=2).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
     args = build_parser().parse_args(argv)
-    assert runtime_options(args) == {"onednn_backward": True, "onednn_forward": False}
+    assert runtime_options(args) == Runtime(onednn_backward=True, onednn_forward=False)
     off = build_parser().parse_args([*argv, "--no-onednn-backward"])
-    assert runtime_options(off) == {"onednn_backward": False, "onednn_forward": False}
+    assert runtime_options(off) == Runtime(onednn_backward=False, onednn_forward=False)
     stored, sources = tta_settings(off, ckpt)
     assert stored == TTAConfig.from_dict(ckpt["tta"])  # the recipe is the checkpoint's
     assert "onednn_backward=False (runtime)" in describe_settings(stored, sources, runtime_options(off))

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from mvstta import PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta import PhotometricConsistencyLoss, Runtime, TTAConfig, TTAWrapper
 from mvstta.adapters import CascadeAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet
@@ -71,7 +71,7 @@ def test_steps_zero_predicts_as_plain_inference_to_the_bit():
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     s = textured_plane_scene(views=4, height=32, width=64, seed=3)
     tta = TTAWrapper.from_config(model, TTAConfig(steps=0, model_views=3), PhotometricConsistencyLoss(top_k=2),
-                                 adapter=CascadeAdapter(), onednn_forward=True)
+                                 adapter=CascadeAdapter(), runtime=Runtime(onednn_forward=True))
     out = tta(s["imgs"], s["proj_matrices"], s["depth_values"])
     with torch.no_grad():
         plain = model(s["imgs"][:, :3], {k: v[:, :3] for k, v in s["proj_matrices"].items()}, s["depth_values"])
@@ -84,11 +84,11 @@ def test_eval_option():
 
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O", "--onednn-forward"]
     args = build_parser().parse_args(argv)
-    assert runtime_options(args) == {"onednn_backward": True, "onednn_forward": True}
+    assert runtime_options(args) == Runtime(onednn_backward=True, onednn_forward=True)
     cfg, sources = tta_settings(args, {"tta": TTAConfig(steps=2).to_dict()})
     assert "onednn_forward=True (runtime)" in describe_settings(cfg, sources, runtime_options(args))
     with pytest.raises(ValueError, match="onednn_forward must be True or False, got 'no'"):
-        TTAWrapper(CasMVSNet(), onednn_forward="no")
+        Runtime(onednn_forward="no")
 
 
 def test_a_settings_cache_key_is_the_same_as_before_the_options_left_the_config():
@@ -99,11 +99,28 @@ def test_a_settings_cache_key_is_the_same_as_before_the_options_left_the_config(
 
     page = benchmark_module("adaptation_page")
     cfg = TTAConfig(steps=3, max_step=0.006)
-    # the key of a setting cached while onednn_backward was a field and before onednn_forward existed
-    older = {**cfg.to_dict(), "onednn_backward": True}
+    # the key of a setting cached while onednn_backward was a field, before onednn_forward existed and while the
+    # guard's fields were fields of the config
+    older = {**{k: v for k, v in cfg.to_dict().items() if k != "guard"}, "guard": True, "backtracks": 3,
+             "backtrack_factor": 0.5, "max_coverage_drop": 0.01, "sufficient_decrease": 0.0, "onednn_backward": True}
     key = hashlib.sha1(json.dumps(older, sort_keys=True).encode()).hexdigest()[:10]
     assert page.setting_key(cfg, {"onednn_backward": True}) == key
     assert page.setting_key(cfg, {"onednn_backward": True, "onednn_forward": True}) != key
     assert page.setting_key(cfg) != key  # no runtime options: PyTorch's backward passes
     assert page.describe(cfg, {"onednn_backward": True, "onednn_forward": True}).endswith(
         "the 3-D convolutions' backward passes on oneDNN, the steps' forward passes on oneDNN")
+
+
+def test_the_benchmarks_flat_form_of_a_config_reads_back_as_the_config():
+    from mvstta import Guard
+
+    from ._toys import benchmark_module
+
+    page = benchmark_module("adaptation_page")
+    for cfg in (TTAConfig(), TTAConfig(steps=2, guard=None),
+                TTAConfig(guard=Guard(backtracks=6, max_coverage_drop=None))):
+        assert page.config_of(page.flat_config(cfg)) == cfg
+    assert page.flat_config(TTAConfig(guard=None))["guard"] is False
+    # a setting named flat, today's defaults for what it does not name
+    assert page.config_of({"steps": 2, "backtracks": 6}) == TTAConfig(steps=2, guard=Guard(backtracks=6))
+    assert page.config_of({"guard": False, "backtracks": 6}).guard is None

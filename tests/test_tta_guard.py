@@ -142,14 +142,14 @@ def test_per_tensor_step_sizes_replace_lr_for_the_tensors_they_name():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"backtracks": 0}, "backtracks must be an int >= 1 with guard=True"),
-    ({"backtracks": -1, "guard": False}, "backtracks must be an int >= 0"),
+    ({"backtracks": 0}, "backtracks must be an int >= 1, got 0"),
+    ({"guard": {"backtracks": 2, "retries": 1}}, r"guard: unknown field\(s\) \['retries'\]; known: \['backtracks', "),
     ({"backtrack_factor": 1.0}, "backtrack_factor"),
     ({"backtrack_factor": -0.5}, "backtrack_factor"),
     ({"step_rule": "adam"}, "step_rule"),
     ({"step_sizes": {"scale": 0.0}}, "step_sizes must be finite and > 0"),
     ({"step_sizes": {"scale": float("nan")}}, "step_sizes must be finite and > 0"),
-    ({"guard": "yes"}, "guard must be True or False"),
+    ({"guard": "yes"}, r"guard must be a Guard \(or a dict of its fields\), True \(Guard\(\)\) or None / False"),
     ({"sufficient_decrease": -0.1}, "sufficient_decrease must be a float in \\[0, 1\\)"),
     ({"sufficient_decrease": 1.0}, "sufficient_decrease must be a float in \\[0, 1\\)"),
     ({"sufficient_decrease": float("nan")}, "sufficient_decrease"),
@@ -209,7 +209,7 @@ def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
     assert _run(direct, scene)["tta"]["steps"] == 3
     save_checkpoint(tmp_path / "t.pt", TinyMVSNet(), "tiny", {}, tta=config(steps=1, lr=1e-3, guard=False))
     tta = TTAWrapper.from_checkpoint(tmp_path / "t.pt", steps=2)
-    assert tta.config.steps == 2 and tta.config.lr == 1e-3 and not tta.config.guard and not tta.model.training
+    assert tta.config.steps == 2 and tta.config.lr == 1e-3 and tta.config.guard is None and not tta.model.training
     save_checkpoint(tmp_path / "bare.pt", TinyMVSNet(), "tiny", {})
     assert TTAWrapper.from_checkpoint(tmp_path / "bare.pt").config == TTAConfig()  # no settings: the defaults
 
@@ -217,13 +217,15 @@ def test_from_config_and_from_checkpoint_use_the_stored_settings(tmp_path):
 def test_sufficient_decrease_is_off_by_default_and_settings_saved_without_it_read_back_off():
     from mvstta.models import tta_config
 
-    assert TTAConfig().sufficient_decrease == 0.0 and config().sufficient_decrease == 0.5
+    assert TTAConfig().guard.sufficient_decrease == 0.0 and config().guard.sufficient_decrease == 0.5
     new = config(steps=2, lr=0.03).to_dict()
-    assert tta_config({"tta": new}).sufficient_decrease == 0.5
-    old = {k: v for k, v in new.items() if k != "sufficient_decrease"}  # as mvstta wrote it before the field
+    assert tta_config({"tta": new}).guard.sufficient_decrease == 0.5
+    # as mvstta wrote it before the field, and before the guard's fields were nested in one setting
+    old = {**{k: v for k, v in new.items() if k != "guard"}, "guard": True,
+           **{k: v for k, v in new["guard"].items() if k != "sufficient_decrease"}}
     assert tta_config({"tta": old}) == config(steps=2, lr=0.03, sufficient_decrease=0.0)
     # the shipped meta checkpoint was validated with the plain guard and reads back with it
-    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.sufficient_decrease == 0.0
+    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.guard.sufficient_decrease == 0.0
 
 
 def test_photo_stages_score_every_stage_so_every_stage_adapts():
@@ -357,10 +359,11 @@ def test_backtracking_follows_the_configured_factor_and_count():
     """Each try of a step is the last one's size times backtrack_factor, backtracks times at most."""
     import math
 
-    from mvstta.adaptation import Guard
+    from mvstta import Guard
 
-    assert list(Guard.of(TTAConfig(backtracks=2, backtrack_factor=0.3)).scales()) == pytest.approx([1, 0.3, 0.09])
-    assert Guard.of(TTAConfig(guard=False)) is None
+    assert list(TTAConfig(guard=Guard(backtracks=2, backtrack_factor=0.3)).guard.scales()) == pytest.approx(
+        [1, 0.3, 0.09])
+    assert TTAConfig(guard=False).guard is None
     model, scene = _toy(init=0.97)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

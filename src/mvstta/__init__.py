@@ -19,7 +19,7 @@ from .adapters import (
     ProjectionAdapter,
     auto_adapter,
 )
-from .config import AUTO, COARSEST_REGULARIZER, RUNTIME_OPTIONS, TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, PYTORCH_RUNTIME, Guard, Runtime, TTAConfig
 from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
@@ -42,6 +42,7 @@ __all__ = [
     "DepthMetricAccumulator",
     "ExpectationDepth",
     "GeoMVSNetAdapter",
+    "Guard",
     "MVSFormerPPAdapter",
     "ExpectationDepthLoss",
     "HypothesisCrossEntropyLoss",
@@ -52,7 +53,8 @@ __all__ = [
     "PhotometricConsistencyLoss",
     "PhotometricMaps",
     "ProjectionAdapter",
-    "RUNTIME_OPTIONS",
+    "PYTORCH_RUNTIME",
+    "Runtime",
     "TTAConfig",
     "TTAWrapper",
     "__version__",

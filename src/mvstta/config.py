@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["AUTO", "COARSEST_REGULARIZER", "RUNTIME_OPTIONS", "TTAConfig"]
+__all__ = ["AUTO", "COARSEST_REGULARIZER", "PYTORCH_RUNTIME", "Guard", "Runtime", "TTAConfig"]
 
 #: ``params`` / ``photo_stages``: the adapter's choice for the model (`recipe`), resolved
 #: at the wrapper's first call
@@ -16,21 +16,129 @@ AUTO = "auto"
 #: for single-stage models), found at the first call from the model's outputs and gradients
 COARSEST_REGULARIZER = "coarsest-regularizer"
 #: the value each field added to TTAConfig after its first version had before it existed: a stored config without
-#: the field adapts as it did when it was saved (`TTAConfig.from_dict`, the one migration)
+#: the field adapts as it did when it was saved (`TTAConfig.from_dict`, the one migration); the guard's fields as
+#: they were stored before they were nested in ``guard`` (`GUARD_FIELDS`)
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
     "scene_samples": None,
 }
-#: how `TTAWrapper` runs the steps on this machine, with its defaults: keyword arguments of the wrapper, not part of
-#: the recipe a config holds and a checkpoint prescribes (a config saved while they were TTAConfig fields reads back
-#: without them, `TTAConfig.from_dict`). ``onednn_backward``: on the CPU, the steps' backward passes through
-#: one-sample, stride-1 ``nn.Conv3d`` layers run as oneDNN convolutions instead of PyTorch's slow unfold path; every
-#: forward pass stays PyTorch's own (plain inference and the prediction equal to the bit), the gradients equal to
-#: float rounding; nothing changes on other devices. ``onednn_forward``: the forward passes that build the steps'
-#: graphs run those convolutions on oneDNN too (the passes without a graph stay PyTorch's); the steps' losses and
-#: gradients then differ from PyTorch's at float rounding, which can move a guard decision
-RUNTIME_OPTIONS: dict[str, bool] = {"onednn_backward": True, "onednn_forward": False}
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class Guard:
+    """Which steps `TTAConfig`'s ``guard`` keeps: a step is kept only if it does not raise the photometric loss; a
+    rejected step is retried at ``backtrack_factor`` times the step size, at most ``backtracks`` times, after which
+    adaptation stops (`mvstta.adaptation.guard` judges with these settings; test-time only: meta-training's inner
+    loop is plain).
+
+    Attributes:
+        backtracks: retries of a rejected step (>= 1).
+        backtrack_factor: step-size factor per retry, in (0, 1).
+        max_coverage_drop: a step is also rejected when the share of reference pixels that some source view sees
+            drops by more than this (absolute, per step): the masked photometric loss can fall by pushing depth out
+            of the other images, which the loss alone does not catch. ``None``: the loss alone decides.
+        sufficient_decrease: a step must also lower the loss by at least this share of the decrease its gradient
+            predicts (Armijo's condition, ``L(phi') <= L(phi) - c <g, phi - phi'>``). ``0``: any step that does
+            not raise the loss is kept.
+
+    Examples:
+        >>> Guard(), list(Guard(backtracks=2, backtrack_factor=0.3).scales())
+        (Guard(backtracks=3, backtrack_factor=0.5, max_coverage_drop=0.01, sufficient_decrease=0.0), [1.0, 0.3, 0.09])
+        >>> Guard(backtracks=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: backtracks must be an int >= 1, got 0
+    """
+
+    backtracks: int = 3
+    backtrack_factor: float = 0.5
+    max_coverage_drop: float | None = 0.01
+    sufficient_decrease: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not _is_int(self.backtracks) or self.backtracks < 1:
+            raise ValueError(f"backtracks must be an int >= 1, got {self.backtracks!r}")
+        if not (_is_number(self.backtrack_factor) and 0 < self.backtrack_factor < 1):
+            raise ValueError(f"backtrack_factor must be a float in (0, 1), got {self.backtrack_factor!r}")
+        if self.max_coverage_drop is not None and not (_is_number(self.max_coverage_drop)
+                                                       and 0 <= self.max_coverage_drop <= 1):
+            raise ValueError(f"max_coverage_drop must be None or a float in [0, 1], got {self.max_coverage_drop!r}")
+        if not (_is_number(self.sufficient_decrease) and 0 <= self.sufficient_decrease < 1):
+            raise ValueError(f"sufficient_decrease must be a float in [0, 1), got {self.sufficient_decrease!r}")
+        for name in ("backtrack_factor", "max_coverage_drop", "sufficient_decrease"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, float(getattr(self, name)))
+
+    def scales(self) -> Iterator[float]:
+        """The step-size factor of each try of one step: 1, then each backtrack's."""
+        scale = 1.0
+        for _ in range(self.backtracks + 1):
+            yield scale
+            scale *= self.backtrack_factor
+
+
+#: the fields of `Guard`, each a field of TTAConfig of its own before they were nested in ``guard``
+GUARD_FIELDS = tuple(f.name for f in fields(Guard))
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """How the steps run on this machine: beside the recipe a `TTAConfig` holds, not part of it (a checkpoint
+    does not prescribe it; a config saved while these were its fields reads back without them,
+    `TTAConfig.from_dict`). ``TTAWrapper(..., runtime=Runtime(...))`` and ``MetaAuxTrainer(..., runtime=...)``
+    take it; both change nothing on other devices than the CPU.
+
+    Attributes:
+        onednn_backward: on the CPU, the backward passes through one-sample, stride-1 ``nn.Conv3d`` layers run as
+            oneDNN convolutions instead of PyTorch's slow unfold path; every forward pass stays PyTorch's own
+            (plain inference and the prediction equal to the bit), the gradients equal to float rounding.
+        onednn_forward: the forward passes that build a graph run those convolutions on oneDNN too (and so their
+            backward passes, whatever ``onednn_backward`` says): at test time the steps' passes (those without a
+            graph, plain inference and the prediction, stay PyTorch's), whose losses and gradients then differ
+            from PyTorch's at float rounding, which can move a guard decision; in meta-training every pass, for
+            any batch and inside ``vmap``.
+
+    The wrapper's default is ``Runtime()`` (backward passes on oneDNN); the trainer's `PYTORCH_RUNTIME`
+    (PyTorch's own convolutions everywhere).
+
+    Examples:
+        >>> Runtime(), Runtime().onednn
+        (Runtime(onednn_backward=True, onednn_forward=False), True)
+        >>> Runtime(onednn_forward="yes")
+        Traceback (most recent call last):
+        ...
+        ValueError: Runtime: onednn_forward must be True or False, got 'yes'
+    """
+
+    onednn_backward: bool = True
+    onednn_forward: bool = False
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if not isinstance(getattr(self, f.name), bool):
+                raise ValueError(f"Runtime: {f.name} must be True or False, got {getattr(self, f.name)!r}")
+
+    @property
+    def onednn(self) -> bool:
+        """Whether any convolution runs on oneDNN."""
+        return self.onednn_backward or self.onednn_forward
+
+    def to_dict(self) -> dict[str, bool]:
+        return asdict(self)
+
+
+#: PyTorch's own convolutions everywhere (`MetaAuxTrainer`'s default)
+PYTORCH_RUNTIME = Runtime(onednn_backward=False)
+_RUNTIME_FIELDS = frozenset(f.name for f in fields(Runtime))
 
 
 @dataclass
@@ -61,18 +169,10 @@ class TTAConfig:
         top_k: source views summed per pixel by the photometric loss built from this config.
         photo_views: source views beyond ``model_views`` that readers load for the loss only (the wrapper
             itself scores every view it is given).
-        guard: keep a step only if it does not raise the photometric loss; a rejected step is retried at
-            ``backtrack_factor`` times the step size, at most ``backtracks`` times, after which adaptation
-            stops. ``False``: the paper's plain steps. (Test-time only: meta-training's inner loop is plain.)
-        backtracks: retries of a rejected step (>= 1 with ``guard``).
-        backtrack_factor: step-size factor per retry, in (0, 1).
-        max_coverage_drop: with ``guard``, a step is also rejected when the share of reference pixels that
-            some source view sees drops by more than this (absolute, per step): the masked photometric loss
-            can fall by pushing depth out of the other images, which the loss alone does not catch. ``None``:
-            the loss alone decides.
-        sufficient_decrease: with ``guard``, a step must also lower the loss by at least this share of the
-            decrease its gradient predicts (Armijo's condition, ``L(phi') <= L(phi) - c <g, phi - phi'>``).
-            ``0``: any step that does not raise the loss is kept.
+        guard: which steps are kept (a `Guard`: one that does not raise the photometric loss, with backtracking,
+            a coverage check and a sufficient-decrease condition); ``None``: every step is taken, the paper's
+            plain steps. Also given as a dict of `Guard`'s fields, ``True`` (``Guard()``) or ``False``
+            (``None``); read back as a `Guard` or ``None``.
         step_rule: ``"sgd"``: ``phi <- phi - alpha * g``; ``"relative"``: ``phi <- phi - alpha * |phi| g / |g|``
             per parameter tensor (norms over the tensor), so that ``alpha`` is the relative change of each
             tensor, whatever the loss's scale (image content, resolution, pixel mean or sum) or the model's.
@@ -99,14 +199,16 @@ class TTAConfig:
             every call adapts. (Test-time only.)
 
     How the steps run on this machine (oneDNN convolutions on the CPU) is not part of the recipe: see
-    `RUNTIME_OPTIONS` and `TTAWrapper`'s keyword arguments.
+    `Runtime`.
 
     Examples:
         >>> cfg = TTAConfig(steps=2, params="^cost_regularization\\\\.2\\\\.", model_views=3)
         >>> TTAConfig.from_dict(cfg.to_dict()) == cfg
         True
-        >>> TTAConfig().steps, TTAConfig().max_step, TTAConfig().params
-        (3, 0.006, 'auto')
+        >>> TTAConfig().steps, TTAConfig().max_step, TTAConfig().params, TTAConfig().guard.backtracks
+        (3, 0.006, 'auto', 3)
+        >>> TTAConfig(guard={"backtracks": 6}).guard == Guard(backtracks=6), TTAConfig(guard=False).guard
+        (True, None)
         >>> TTAConfig(steps=-1)
         Traceback (most recent call last):
         ...
@@ -120,11 +222,7 @@ class TTAConfig:
     episodic: bool = True
     top_k: int = 3
     photo_views: int = 0
-    guard: bool = True
-    backtracks: int = 3
-    backtrack_factor: float = 0.5
-    max_coverage_drop: float | None = 0.01
-    sufficient_decrease: float = 0.0
+    guard: Guard | None = Guard()
     step_rule: str = "sgd"
     max_step: float | None = 0.006
     step_sizes: dict[str, float] | None = None
@@ -151,21 +249,7 @@ class TTAConfig:
             raise ValueError(f"top_k must be a positive int, got {self.top_k!r}")
         if not _is_int(self.photo_views) or self.photo_views < 0:
             raise ValueError(f"photo_views must be an int >= 0, got {self.photo_views!r}")
-        if not isinstance(self.guard, bool):
-            raise ValueError(f"guard must be True or False, got {self.guard!r}")
-        if not _is_int(self.backtracks) or self.backtracks < (1 if self.guard else 0):
-            raise ValueError(f"backtracks must be an int >= {1 if self.guard else 0}"
-                             f"{' with guard=True' if self.guard else ''}, got {self.backtracks!r}")
-        if not (_is_number(self.backtrack_factor) and 0 < self.backtrack_factor < 1):
-            raise ValueError(f"backtrack_factor must be a float in (0, 1), got {self.backtrack_factor!r}")
-        self.backtrack_factor = float(self.backtrack_factor)
-        if self.max_coverage_drop is not None:
-            if not (_is_number(self.max_coverage_drop) and 0 <= self.max_coverage_drop <= 1):
-                raise ValueError(f"max_coverage_drop must be None or a float in [0, 1], got {self.max_coverage_drop!r}")
-            self.max_coverage_drop = float(self.max_coverage_drop)
-        if not (_is_number(self.sufficient_decrease) and 0 <= self.sufficient_decrease < 1):
-            raise ValueError(f"sufficient_decrease must be a float in [0, 1), got {self.sufficient_decrease!r}")
-        self.sufficient_decrease = float(self.sufficient_decrease)
+        self.guard = _guard(self.guard)
         if self.step_rule not in ("sgd", "relative"):
             raise ValueError(f"step_rule must be 'sgd' or 'relative', got {self.step_rule!r}")
         if self.max_step is not None:
@@ -206,7 +290,8 @@ class TTAConfig:
         """The config saved by `to_dict`, with ``overrides`` applied. A field that ``data`` lacks because it
         was saved before the field existed takes the value it had then (`BEFORE_THE_FIELD`: e.g. no
         ``max_step`` means steps that were not shortened), any other missing field today's default; the runtime
-        options a config saved while they were fields holds (`RUNTIME_OPTIONS`) are not read.
+        options a config saved while they were fields holds (`Runtime`'s) are not read, and the guard's fields
+        stored each on its own (``guard`` a bool, `GUARD_FIELDS` beside it) are nested in its `Guard`.
 
         Raises:
             ValueError: an unknown key (naming it and the known ones), a runtime option among ``overrides``, or an
@@ -214,16 +299,54 @@ class TTAConfig:
         """
         if not isinstance(data, Mapping):
             raise ValueError(f"a TTA config must be a dict, got {type(data).__name__}")
-        runtime = sorted(set(overrides) & set(RUNTIME_OPTIONS))
+        runtime = sorted(set(overrides) & _RUNTIME_FIELDS)
         if runtime:
-            raise ValueError(f"{', '.join(runtime)}: how the wrapper runs, not part of the recipe a TTAConfig holds; "
-                             f"pass it to TTAWrapper(..., {runtime[0]}=...)")
+            raise ValueError(runtime_not_a_field(runtime))
+        flat = sorted(set(overrides) & set(GUARD_FIELDS))
+        if flat:
+            raise ValueError(f"{', '.join(flat)}: a field of the guard; give guard=Guard({flat[0]}=...)")
         known = {f.name for f in fields(cls)}
-        data = {k: v for k, v in data.items() if k not in RUNTIME_OPTIONS}
+        data = _nested_guard({k: v for k, v in data.items() if k not in _RUNTIME_FIELDS})
         unknown = sorted(set(data) - known) + sorted(set(overrides) - known)
         if unknown:
             raise ValueError(f"unknown TTA config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**{**BEFORE_THE_FIELD, **data, **overrides})
+        before = {k: v for k, v in BEFORE_THE_FIELD.items() if k not in GUARD_FIELDS}
+        return cls(**{**before, **data, **overrides})
+
+
+def _guard(guard: Any) -> Guard | None:
+    """``TTAConfig.guard`` as given (a `Guard`, its fields as a dict, a bool or ``None``) as a `Guard` or ``None``."""
+    if guard is None or isinstance(guard, Guard):
+        return guard
+    if isinstance(guard, bool):
+        return Guard() if guard else None
+    if isinstance(guard, Mapping):
+        unknown = sorted(set(guard) - set(GUARD_FIELDS))
+        if unknown:
+            raise ValueError(f"guard: unknown field(s) {unknown}; known: {list(GUARD_FIELDS)}")
+        return Guard(**guard)
+    raise ValueError(f"guard must be a Guard (or a dict of its fields), True (Guard()) or None / False (plain "
+                     f"steps), got {guard!r}")
+
+
+def _nested_guard(data: dict[str, Any]) -> dict[str, Any]:
+    """A stored config's guard as one setting: where it was stored flat (``guard`` a bool or missing, the fields of
+    `GUARD_FIELDS` beside it), those fields (each as before it existed where missing) in a `Guard`, or ``None``
+    for plain steps; a nested one as it is."""
+    if not (isinstance(data.get("guard"), bool) or "guard" not in data or set(data) & set(GUARD_FIELDS)):
+        return data
+    if not isinstance(data.get("guard", False), bool):
+        raise ValueError(f"a TTA config holds its guard either as one setting or as its fields "
+                         f"{list(GUARD_FIELDS)} beside guard=True/False, not both: {data}")
+    flat = {k: data.get(k, BEFORE_THE_FIELD[k]) for k in GUARD_FIELDS}
+    rest = {k: v for k, v in data.items() if k not in GUARD_FIELDS}
+    return {**rest, "guard": Guard(**flat) if data.get("guard", BEFORE_THE_FIELD["guard"]) else None}
+
+
+def runtime_not_a_field(names: list[str]) -> str:
+    """The error for runtime options given where recipe fields go."""
+    return (f"{', '.join(names)}: how the steps run, not part of the recipe a TTAConfig holds; pass "
+            f"runtime=Runtime({names[0]}=...) to TTAWrapper / MetaAuxTrainer")
 
 
 def loss_top_k(photo_loss: object) -> int | None:
@@ -231,11 +354,3 @@ def loss_top_k(photo_loss: object) -> int | None:
     around the loss takes for its own ``top_k``."""
     top_k = getattr(photo_loss, "top_k", None)
     return top_k if _is_int(top_k) else None
-
-
-def _is_int(x: object) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _is_number(x: object) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)

@@ -33,7 +33,7 @@ from .adaptation.steps import NONFINITE, InnerLoop
 from .adaptation.task import prepare, with_shared_prefix
 from .adaptation.vectorized import meta_losses, shared_split
 from .adapters import ModelAdapter, auto_adapter
-from .config import TTAConfig, loss_top_k
+from .config import PYTORCH_RUNTIME, Runtime, TTAConfig, loss_top_k
 from .onednn_conv3d import onednn_conv3d
 
 __all__ = ["MetaAuxTrainer"]
@@ -66,11 +66,14 @@ class MetaAuxTrainer:
             the same meta-gradient up to float rounding. Models, adapters or losses that ``vmap`` cannot run
             (data-dependent Python branches, batch norm updating its statistics) fall back to the loop with
             one warning.
-        onednn: on the CPU, the model's stride-1 ``nn.Conv3d`` layers run forward and backward as oneDNN
-            convolutions (inside ``vmap`` sample by sample where the kernels differ per sample, as one batch where
-            they are shared) instead of as PyTorch dispatches them: slow kernels for 3-D convolutions with few
-            channels, and a grouped convolution for ``vmap``'s per-sample kernels. The same meta-gradient up to
-            float rounding; other devices, dtypes and convolutions keep PyTorch's dispatch.
+        runtime: how the 3-D convolutions run on the CPU (`Runtime`); default `PYTORCH_RUNTIME`, as PyTorch
+            dispatches them. ``Runtime(onednn_forward=True)``: the model's stride-1 ``nn.Conv3d`` layers run
+            forward and backward as oneDNN convolutions (inside ``vmap`` sample by sample where the kernels differ
+            per sample, as one batch where they are shared) instead of PyTorch's slow kernels for 3-D convolutions
+            with few channels and its grouped convolution for ``vmap``'s per-sample kernels;
+            ``Runtime(onednn_backward=True)`` alone: only the backward passes of one-sample convolutions outside
+            ``vmap``. The same meta-gradient up to float rounding; other devices, dtypes and convolutions keep
+            PyTorch's dispatch.
         primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner
             steps) added to each sample's outer loss; ``0`` (default) is the paper's outer loss alone. It costs
             one more forward and backward pass per sample.
@@ -118,7 +121,7 @@ class MetaAuxTrainer:
         step_size_lr: float | None = None,
         vectorize: bool = False,
         primary_at_start: float = 0.0,
-        onednn: bool = False,
+        runtime: Runtime = PYTORCH_RUNTIME,
         inner: TTAConfig | None = None,
     ) -> None:
         if inner is None:
@@ -141,8 +144,8 @@ class MetaAuxTrainer:
             raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
                              "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
                              "tta.plan.config after one call, or names")
-        if not isinstance(onednn, bool):
-            raise ValueError(f"onednn must be True or False, got {onednn!r}")
+        if not isinstance(runtime, Runtime):
+            raise ValueError(f"runtime must be a Runtime, got {type(runtime).__name__}")
         self.model, self.photo_loss, self.primary_loss, self.optimizer = model, photo_loss, primary_loss, optimizer
         self.primary_at_start, self.inner, self.first_order = float(primary_at_start), inner, bool(first_order)
         self.adapter = with_photo_stages(adapter, inner.photo_stages)
@@ -151,7 +154,7 @@ class MetaAuxTrainer:
         if unknown:
             raise ValueError(f"step_sizes names {len(unknown)} tensors that the inner loop does not adapt "
                              f"(params={inner.params!r} selects {len(self.param_names)}): {', '.join(unknown[:5])}")
-        self.step_count, self.vectorize, self.onednn = 0, bool(vectorize), onednn
+        self.step_count, self.vectorize, self.runtime = 0, bool(vectorize), runtime
         self.log_step_sizes: dict[str, nn.Parameter] = {}
         if learn_step_sizes:
             self._learn_step_sizes(step_size_lr)
@@ -161,12 +164,12 @@ class MetaAuxTrainer:
                     optimizer: torch.optim.Optimizer, inner: TTAConfig, *, first_order: bool = False,
                     adapter: ModelAdapter | None = None, learn_step_sizes: bool = False,
                     step_size_lr: float | None = None, vectorize: bool = False,
-                    primary_at_start: float = 0.0, onednn: bool = False) -> MetaAuxTrainer:
+                    primary_at_start: float = 0.0, runtime: Runtime = PYTORCH_RUNTIME) -> MetaAuxTrainer:
         """The trainer whose inner loop a `TTAConfig` describes (``steps``, ``lr``, ``params``,
         ``model_views``; every sample starts from ``theta``): ``MetaAuxTrainer(..., inner=inner)``."""
         return cls(model, photo_loss, primary_loss, optimizer, first_order=first_order, adapter=adapter,
                    learn_step_sizes=learn_step_sizes, step_size_lr=step_size_lr, vectorize=vectorize,
-                   primary_at_start=primary_at_start, onednn=onednn, inner=inner)
+                   primary_at_start=primary_at_start, runtime=runtime, inner=inner)
 
     def _learn_step_sizes(self, step_size_lr: float | None) -> None:
         """Meta-SGD (Li et al. 2017): one inner step size per adapted tensor, ``exp(log_alpha)`` (positive),
@@ -199,7 +202,8 @@ class MetaAuxTrainer:
     def compute_gradients(self, batch: Mapping) -> dict[str, float]:
         """Accumulate the meta-gradient of ``batch`` into the parameters' ``.grad`` (no optimizer step)."""
         start = time.perf_counter()
-        with onednn_conv3d(self.model, self.onednn, forward="onednn"), plain_checkpoints(self.model):
+        forward = "onednn" if self.runtime.onednn_forward else "pytorch"
+        with onednn_conv3d(self.model, self.runtime.onednn, forward), plain_checkpoints(self.model):
             logs = self._meta_gradients(batch)
         self._sync_gradients()
         logs["seconds"] = time.perf_counter() - start

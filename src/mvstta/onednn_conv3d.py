@@ -1,5 +1,5 @@
-"""3-D convolutions on oneDNN with backward passes of their own (``TTAWrapper(onednn_backward=True)`` at test
-time, ``MetaAuxTrainer(onednn=True)`` in meta-training).
+"""3-D convolutions on oneDNN with backward passes of their own (``Runtime(onednn_backward=True)``, the wrapper's
+default at test time; ``MetaAuxTrainer(runtime=Runtime(onednn_forward=True))`` in meta-training).
 
 For one sample on the CPU, PyTorch sends most 3-D convolutions of a cost-volume regulariser with few channels to
 its slow unfold path, forward (``aten::slow_conv3d_forward``) and backward (``aten::convolution_backward``); a
@@ -14,7 +14,7 @@ shared.
 
 Test time (`onednn_conv3d`): plain inference has no backward pass, so inside an adapting call each
 eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
-differentiates through oneDNN (`BackwardOnly`); with ``forward="graph"`` (``TTAWrapper(onednn_forward=True)``)
+differentiates through oneDNN (`BackwardOnly`); with ``forward="graph"`` (``Runtime(onednn_forward=True)``)
 the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
 guard's last candidate, the prediction) stay PyTorch's. Meta-training (``forward="onednn"``): forward and
 backward on oneDNN, for any batch and inside ``vmap``.

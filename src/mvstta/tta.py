@@ -22,7 +22,7 @@ from .adaptation.report import Warnings
 from .adaptation.steps import default_photo_loss
 from .adaptation.task import prepare
 from .adapters.base import ModelAdapter
-from .config import RUNTIME_OPTIONS, TTAConfig
+from .config import Runtime, TTAConfig
 
 __all__ = ["TTAWrapper"]
 
@@ -62,9 +62,8 @@ class TTAWrapper(nn.Module):
             the config's ``top_k``).
         config: a whole `TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
-        onednn_backward: the steps' backward passes through 3-D convolutions on oneDNN, on the CPU
-            (`RUNTIME_OPTIONS`: how the steps run, not part of the recipe).
-        onednn_forward: the steps' forward passes with a graph on oneDNN too (`RUNTIME_OPTIONS`).
+        runtime: how the steps run on this machine (`Runtime`; ``None``: ``Runtime()``, the backward passes
+            through 3-D convolutions on oneDNN on the CPU).
         **fields: any `TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
             config's. ``top_k`` defaults to the loss's.
 
@@ -92,17 +91,15 @@ class TTAWrapper(nn.Module):
     """
 
     def __init__(self, model: nn.Module, photo_loss: nn.Module | None = None, config: TTAConfig | None = None, *,
-                 adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
-                 onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"], **fields: Any) -> None:
+                 adapter: ModelAdapter | None = None, runtime: Runtime | None = None, **fields: Any) -> None:
         super().__init__()
         if isinstance(model, TTAWrapper):  # its own steps would run inside every step of this one
             raise ValueError("model is already a TTAWrapper: wrap the model itself (TTAWrapper(tta.model, ...)), "
                              "and give the settings to that one wrapper")
-        for name, value in (("onednn_backward", onednn_backward), ("onednn_forward", onednn_forward)):
-            if not isinstance(value, bool):
-                raise ValueError(f"TTAWrapper: {name} must be True or False, got {value!r}")
-        #: how the steps run on this machine (`RUNTIME_OPTIONS`), beside the recipe ``self.config``
-        self.runtime = {"onednn_backward": onednn_backward, "onednn_forward": onednn_forward}
+        if not isinstance(runtime, (Runtime, type(None))):
+            raise ValueError(f"runtime must be a Runtime, got {type(runtime).__name__}")
+        #: how the steps run on this machine (`Runtime`), beside the recipe ``self.config``
+        self.runtime = runtime if runtime is not None else Runtime()
         config, given = requested(_checked(config), fields, photo_loss)
         if not isinstance(model, nn.Module):
             raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
@@ -114,8 +111,7 @@ class TTAWrapper(nn.Module):
 
     @classmethod
     def from_config(cls, model: nn.Module, config: TTAConfig, photo_loss: nn.Module | None = None, *,
-                    adapter: ModelAdapter | None = None, onednn_backward: bool = RUNTIME_OPTIONS["onednn_backward"],
-                    onednn_forward: bool = RUNTIME_OPTIONS["onednn_forward"]) -> TTAWrapper:
+                    adapter: ModelAdapter | None = None, runtime: Runtime | None = None) -> TTAWrapper:
         """The wrapper a `TTAConfig` describes (e.g. read from a checkpoint's ``"tta"``); the
         photometric loss defaults to ``PhotometricConsistencyLoss(top_k=config.top_k)``.
 
@@ -125,20 +121,19 @@ class TTAWrapper(nn.Module):
             >>> tta.config.steps, tta.photo_loss.top_k
             (1, 3)
         """
-        return cls(model, photo_loss, _checked(config, none=False), adapter=adapter, onednn_backward=onednn_backward,
-                   onednn_forward=onednn_forward)
+        return cls(model, photo_loss, _checked(config, none=False), adapter=adapter, runtime=runtime)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> TTAWrapper:
         """The model of an mvstta checkpoint (a path, or a shipped name such as ``"casmvsnet-cpu-meta"``)
         wrapped with the adaptation settings stored in it (``overrides``: `TTAConfig` fields to change, or
-        the wrapper's runtime options); a checkpoint without them adapts with the defaults.
+        ``runtime``); a checkpoint without them adapts with the defaults.
 
         Examples:
             >>> tta = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta")
-            >>> tta.config.steps, tta.config.guard
-            (3, True)
+            >>> tta.config.steps, tta.config.guard.max_coverage_drop
+            (3, 0.01)
         """
         from .models.registry import get_backbone, load_checkpoint, tta_config
 

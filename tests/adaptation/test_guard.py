@@ -6,15 +6,11 @@ import warnings
 
 import torch
 
-from mvstta import PhotometricConsistencyLoss, TTAConfig
-from mvstta.adaptation import Guard
+from mvstta import Guard, PhotometricConsistencyLoss
+from mvstta.adaptation.guard import judge
 
 from .._toys import ScaledDepthToy, wrapper
 from ..test_tta import _run, _toy
-
-
-def _guard(**fields):
-    return Guard.of(TTAConfig(guard=True, **fields))
 
 
 def test_a_candidate_at_the_same_loss_within_float_noise_is_kept_and_a_rise_beyond_it_rejected():
@@ -24,20 +20,20 @@ def test_a_candidate_at_the_same_loss_within_float_noise_is_kept_and_a_rise_beyo
     NOISE of the loss is."""
     from mvstta.adaptation.guard import NOISE
 
-    assert _guard().judge(1.0, 1.0, coverage=(None, None), needed=0.0) == (True, False)
+    assert judge(Guard(), 1.0, 1.0, coverage=(None, None), needed=0.0) == (True, False)
     ulp = math.ulp(1.0) * 2 ** 29  # one float32 unit in the last place at 1.0
-    assert _guard().judge(1.0, 1.0 + 8 * ulp, coverage=(None, None), needed=0.0) == (True, False)
-    assert _guard().judge(2.5, 2.5 * (1 + 0.9 * NOISE), coverage=(None, None), needed=0.0) == (True, False)
-    assert _guard().judge(2.5, 2.5 * (1 + 1.1 * NOISE), coverage=(None, None), needed=0.0) == (False, True)
+    assert judge(Guard(), 1.0, 1.0 + 8 * ulp, coverage=(None, None), needed=0.0) == (True, False)
+    assert judge(Guard(), 2.5, 2.5 * (1 + 0.9 * NOISE), coverage=(None, None), needed=0.0) == (True, False)
+    assert judge(Guard(), 2.5, 2.5 * (1 + 1.1 * NOISE), coverage=(None, None), needed=0.0) == (False, True)
     # sufficient decrease: a fall short of what is needed by more than the noise is rejected, but not harmful
-    assert _guard().judge(1.0, 0.99, coverage=(None, None), needed=0.02) == (False, False)
+    assert judge(Guard(), 1.0, 0.99, coverage=(None, None), needed=0.02) == (False, False)
 
 
 def test_the_coverage_rule_is_an_absolute_drop_of_the_covered_share():
     """max_coverage_drop 0.01: 0.5 -> 0.492 (a drop of 0.008, 1.6 % of it) is kept; 0.5 -> 0.489 is rejected."""
-    guard = _guard(max_coverage_drop=0.01)
-    assert guard.judge(1.0, 0.9, coverage=(0.5, 0.492), needed=0.0) == (True, False)
-    assert guard.judge(1.0, 0.9, coverage=(0.5, 0.489), needed=0.0) == (False, True)
+    guard = Guard(max_coverage_drop=0.01)
+    assert judge(guard, 1.0, 0.9, coverage=(0.5, 0.492), needed=0.0) == (True, False)
+    assert judge(guard, 1.0, 0.9, coverage=(0.5, 0.489), needed=0.0) == (False, True)
 
 
 class _NanGradient(torch.autograd.Function):
@@ -76,7 +72,7 @@ def test_the_guard_does_not_keep_a_candidate_whose_gradient_is_not_finite():
         guarded = _run(tta, scene)
         plain = _run(wrapper(model, PhotometricConsistencyLoss(), steps=2, lr=1e-3, params=["scale"],
                              max_step=None, guard=False), scene)
-    tries = tta.config.backtracks + 1
+    tries = tta.config.guard.backtracks + 1
     assert guarded["tta"]["steps"] == 0 and guarded["tta"]["rejected"] == tries and guarded["tta"]["nonfinite"]
     assert plain["tta"]["steps"] == 1 and plain["tta"]["nonfinite"]
 

@@ -2,13 +2,14 @@
 migration of stored configs, and the checks made before any forward pass."""
 
 import dataclasses
+import re
 import warnings
 
 import pytest
 import torch
 from torch import nn
 
-from mvstta import CascadeAdapter, ExpectationDepth, PhotometricConsistencyLoss, TTAConfig, TTAWrapper
+from mvstta import CascadeAdapter, ExpectationDepth, Guard, PhotometricConsistencyLoss, TTAConfig, TTAWrapper
 from mvstta.adaptation import coarsest_regularizer, select_parameter_names
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.models import CasMVSNet, MVSNet, TinyMVSNet, build_model, load_checkpoint, tta_config
@@ -29,8 +30,9 @@ def _probe(model, batch, adapter=None):
 
 def test_defaults_are_the_shipped_recipe():
     c = TTAConfig()
-    assert (c.steps, c.lr, c.max_step, c.guard, c.backtracks, c.sufficient_decrease, c.max_coverage_drop) == \
-        (3, 1.0, 0.006, True, 3, 0.0, 0.01)
+    assert (c.steps, c.lr, c.max_step) == (3, 1.0, 0.006)
+    assert (c.guard.backtracks, c.guard.backtrack_factor, c.guard.sufficient_decrease, c.guard.max_coverage_drop) == \
+        (3, 0.5, 0.0, 0.01)
     assert (c.params, c.photo_stages) == ("auto", "auto")
 
 
@@ -169,10 +171,24 @@ def test_one_migration_for_stored_configs():
     old = {"steps": 2, "lr": 0.01, "params": None, "model_views": 3, "episodic": True, "top_k": 3, "photo_views": 1,
            "guard": True, "backtracks": 6, "backtrack_factor": 0.5, "max_coverage_drop": 0.01}
     for config in (TTAConfig.from_dict(old), tta_config({"tta": old})):
-        assert (config.sufficient_decrease, config.max_step, config.photo_stages) == (0.0, None, None)
+        # the guard's fields, stored flat then, nested in one setting
+        assert config.guard == Guard(backtracks=6, max_coverage_drop=0.01, sufficient_decrease=0.0)
+        assert (config.max_step, config.photo_stages) == (None, None)
         assert config.params is None  # all parameters, as when it was saved
-    assert TTAConfig.from_dict({"steps": 2}).guard is False  # saved before the guard existed: plain steps
+    assert TTAConfig.from_dict({"steps": 2}).guard is None  # saved before the guard existed: plain steps
+    # stored flat without a guard (its fields then held values that did nothing): plain steps
+    assert TTAConfig.from_dict({**old, "guard": False, "backtracks": 0}).guard is None
+    # saved before max_coverage_drop existed: the loss alone decided
+    older = {k: v for k, v in old.items() if k != "max_coverage_drop"}
+    assert TTAConfig.from_dict(older).guard.max_coverage_drop is None
     assert TTAConfig.from_dict(TTAConfig().to_dict()) == TTAConfig()
+    assert TTAConfig().to_dict()["guard"] == {"backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": 0.01,
+                                              "sufficient_decrease": 0.0}
+    assert TTAConfig.from_dict(TTAConfig(guard=None).to_dict()).guard is None
+    with pytest.raises(ValueError, match="either as one setting or as its fields"):
+        TTAConfig.from_dict({**TTAConfig().to_dict(), "backtracks": 6})
+    with pytest.raises(ValueError, match=re.escape("backtracks: a field of the guard; give guard=Guard(backtracks")):
+        TTAConfig.from_dict({}, backtracks=6)
 
 
 def test_image_sizes_are_checked_before_any_forward_pass():
@@ -204,14 +220,14 @@ class _Rising(nn.Module):
 def test_a_step_rejected_with_all_its_backtracks_ends_the_adaptation():
     prior = torch.full((1, 16, 16), 2.0)
     loss = _Rising()
-    tta = TTAWrapper(ScaledDepthToy(prior), loss, params=None, photo_stages=None, max_coverage_drop=None)
+    tta = TTAWrapper(ScaledDepthToy(prior), loss, params=None, photo_stages=None, guard=Guard(max_coverage_drop=None))
     b = _cascade(16, 16)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     c = tta.config
-    assert out["tta"]["steps"] == 0 and out["tta"]["rejected"] == c.backtracks + 1
-    assert loss.calls == 1 + (c.backtracks + 1)  # the first gradient, then one step's candidates: no second step
+    assert out["tta"]["steps"] == 0 and out["tta"]["rejected"] == c.guard.backtracks + 1
+    assert loss.calls == 1 + (c.guard.backtracks + 1)  # the first gradient, then one step's candidates: no second step
 
 
 class _Recipe(CascadeAdapter):

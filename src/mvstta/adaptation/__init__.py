@@ -5,7 +5,7 @@
 * `task`: one batch's validated inputs (`prepare`), at reduced resolution (`at_scale`), with what the adapted
   parameters cannot change computed once (`with_shared_prefix`);
 * `steps`: the one steps loop (`InnerLoop.run` -> `Steps`), with `update` (`StepRule`: the bounded step),
-  `guard` (`Guard`: which steps are kept) and `objective` (`photometric_objective`: the loss over all views);
+  `guard` (`judge`: which steps a `Guard` keeps) and `objective` (`photometric_objective`: the loss over all views);
 * `parameters`: which parameters adapt and how they are substituted for a call; `modes`: the modules' modes
   while they adapt; `exclusive`: the model's lock and its checkpointed sections during a call;
 * `shortcuts`: what the steps compute once, and where they stop, for code that offers no split;
@@ -15,7 +15,6 @@
 """
 
 from .call import Adapted, adapt, carried
-from .guard import Guard
 from .modes import adaptation_mode, set_adaptation_mode
 from .parameters import select_parameter_names
 from .plan import Plan, resolve_plan
@@ -24,6 +23,6 @@ from .structure import coarsest_regularizer
 from .task import Task, at_scale, prepare, with_shared_prefix
 from .update import StepRule
 
-__all__ = ["Adapted", "Guard", "InnerLoop", "Plan", "StepRule", "Steps", "Task", "adapt", "adaptation_mode",
+__all__ = ["Adapted", "InnerLoop", "Plan", "StepRule", "Steps", "Task", "adapt", "adaptation_mode",
            "at_scale", "carried", "coarsest_regularizer", "photometric_objective", "prepare", "resolve_plan",
            "select_parameter_names", "set_adaptation_mode", "with_shared_prefix"]

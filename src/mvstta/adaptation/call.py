@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ..config import Runtime
 from ..onednn_conv3d import onednn_conv3d
 from .modes import adaptation_mode
 from .parameters import substituted, theta_and_fixed
@@ -44,13 +45,13 @@ class Adapted:
     fell_back: bool = False
 
 
-def adapt(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Mapping[str, bool], task: Task,
+def adapt(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
           start: Mapping[str, Tensor] | None, started: float) -> Adapted:
     """One adapting call on ``task``: ``plan.config.steps`` steps from ``start`` (``None``: the model's own
     parameters), then the model's output at the kept parameters in its own modes, and the report.
 
     Args:
-        runtime: the wrapper's runtime options (`RUNTIME_OPTIONS`).
+        runtime: how the steps run (`Runtime`).
         started: ``time.perf_counter()`` at the call's start (the report's ``"seconds"``).
     """
     with autograd_copies():
@@ -108,7 +109,7 @@ def _loop(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, tied:
     return InnerLoop.from_config(model, photo_loss, task, plan.config, tie_weights=tied)
 
 
-def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Mapping[str, bool], task: Task,
+def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
            tied: bool, phi: dict[str, Tensor]) -> tuple[Steps, dict | None, int, float | None]:
     """The steps from ``phi`` (at ``adapt_scale``; guarded or plain) and, where they come for free from the last
     step (or from continuing after its truncated pass), the prediction, the index of the iterate it is at and its
@@ -117,7 +118,7 @@ def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Mapping
     if not c.steps:
         return Steps([phi]), None, 0, None
     with autograd_copies(), torch.enable_grad(), adaptation_mode(model, task.adapter.adapt_in_own_mode) as modes, \
-            onednn_conv3d(model, any(runtime.values()), "graph" if runtime["onednn_forward"] else "pytorch"):
+            onednn_conv3d(model, runtime.onednn, "graph" if runtime.onednn_forward else "pytorch"):
         small = at_scale(task, c.adapt_scale)
         base = small.for_autograd()
         split, stop, resume = offer(task.adapter, model, plan.param_names, base, modes)

@@ -4,7 +4,7 @@
   views;
 * `InnerLoop`: the model called with substituted parameters and the one steps loop
   ``run(start, steps) -> Steps``, ``phi <- phi - lr * grad L_photo(phi)``, plain or under a
-  `Guard` (the policy that keeps a step only if it does not raise the loss).
+  `Guard` (its settings; `guard.judge` keeps a step only if it does not raise the loss).
 
 `TTAWrapper` (detached steps from a copy of ``theta``) and `MetaAuxTrainer`
 (steps that keep the graph back to ``theta``) are siblings over these pieces, in the manner of functorch's
@@ -23,8 +23,8 @@ import torch
 from torch import Tensor, nn
 from torch.func import grad as func_grad
 
-from ..config import TTAConfig
-from .guard import Guard
+from ..config import Guard, TTAConfig
+from .guard import judge, needed
 from .modes import Modes
 from .objective import default_photo_loss, objective_cache, photometric_objective
 from .parameters import call_with
@@ -128,9 +128,9 @@ class InnerLoop:
             scale (``None``: not shortened).
         tie_weights: substitute a tied tensor under all its names (``False`` only for a model known to tie
             none: `substituted`).
-        guard: the policy by which `run` keeps or rejects a step (``None``: every step is taken). Where it
-            checks coverage, each `loss` also sets ``coverage``, the share of the scored reference pixels some
-            source view sees.
+        guard: the settings by which `run` keeps or rejects a step (a `Guard`, judged by `guard.judge`;
+            ``None``: every step is taken). Where it checks coverage, each `loss` also sets ``coverage``, the
+            share of the scored reference pixels some source view sees.
         check_finite: ``False`` skips the finiteness check of the scored depth (a data-dependent branch, which
             ``torch.func.vmap`` cannot take; `photometric_objective`).
 
@@ -146,7 +146,7 @@ class InnerLoop:
         self.step_rule = StepRule(model, lr, step_sizes, rule, max_step)
         self.fixed = dict(fixed or {})
         self.guard, self.check_finite = guard, check_finite
-        self.track_coverage = guard is not None and guard.needs_coverage
+        self.track_coverage = guard is not None and guard.max_coverage_drop is not None
         self._cache = objective_cache(photo_loss)
         self.coverage: float | None = None  # of the last evaluation, with track_coverage (see photometric_objective)
 
@@ -159,7 +159,7 @@ class InnerLoop:
         ``kwargs``: the other arguments."""
         return cls(model, photo_loss, task, config.lr, step_sizes=config.step_sizes if step_sizes is None
                    else step_sizes, rule=config.step_rule, max_step=config.max_step,
-                   guard=Guard.of(config) if guarded else None, **kwargs)
+                   guard=config.guard if guarded else None, **kwargs)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:
         """The model's output on the task's first ``N`` views with ``params`` substituted."""
@@ -269,8 +269,8 @@ class InnerLoop:
             if guard is None:
                 kept = True
             elif cand.status == OK:
-                kept, harmful = guard.judge(value, cand.value, coverage=(coverage, self.coverage),
-                                            needed=guard.needed(params, cand.params, grads))
+                kept, harmful = judge(guard, value, cand.value, coverage=(coverage, self.coverage),
+                                      needed=needed(guard, params, cand.params, grads))
             if kept and not last and cand.loss is not None:  # the backward only for a candidate kept
                 cand.grads, cand.status = self.backward(cand.loss, cand.at, create_graph=create_graph)
                 kept = guard is None or cand.status == OK

@@ -8,7 +8,7 @@ import dataclasses
 import re
 import warnings
 
-from ..config import RUNTIME_OPTIONS, TTAConfig
+from ..config import GUARD_FIELDS, Runtime, TTAConfig
 from ..models.registry import tta_config
 from ._data import dataset
 from ._errors import CLIError
@@ -19,6 +19,8 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
                 "tta_max_step": "max_step"}
+#: eval options that set a field of the guard (`Guard`), not of the config itself
+_GUARD_OPTIONS = {"sufficient_decrease", "backtracks"}
 #: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
 #: TTAConfig's defaults, the recipe; --tta-steps 0 gives the plain model)
 _FALLBACK = {"model_views": 3, "photo_views": 1}
@@ -36,6 +38,13 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     fallback = _FALLBACK_DTU if layout.startswith("dtu") else _FALLBACK
     base = stored.to_dict() if stored is not None else {**TTAConfig().to_dict(), **fallback}
     given = {field: getattr(args, opt) for opt, field in _TTA_OPTIONS.items() if getattr(args, opt, None) is not None}
+    in_guard = {f: given.pop(f) for f in _GUARD_OPTIONS & set(given)}
+    if "guard" in given or in_guard:  # --guard keeps the stored guard's fields; its options change them
+        on = given.get("guard", base["guard"] is not None)
+        if in_guard and not on:
+            raise CLIError(f"--{min(in_guard).replace('_', '-')}: a setting of the guard, which is off "
+                           f"({'--no-guard' if 'guard' in given else 'the checkpoint stores guard=None'})")
+        given["guard"] = {**(base["guard"] or {}), **in_guard} if on else None
     if getattr(args, "continual", False):
         given["episodic"] = False
     if given.get("photo_stages") == ["auto"]:  # the adapter's choice, as TTAConfig's default
@@ -46,10 +55,12 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
     if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
         given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
     sources = {k: "option" if k in given else ("checkpoint" if stored is not None else "default") for k in base}
+    held = "checkpoint" if stored is not None and stored.guard is not None else "default"  # the guard's fields
+    sources.update({k: "option" if k in in_guard else held for k in GUARD_FIELDS})
     try:
         return TTAConfig.from_dict(base, **given), sources
     except ValueError as e:
-        raise CLIError(in_option_words(str(e), given)) from None
+        raise CLIError(in_option_words(str(e), {**given, **in_guard})) from None
 
 
 def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str],
@@ -91,20 +102,23 @@ def in_option_words(message: str, given) -> str:
     return f"the checkpoint's stored {field} (set it with {options[field]}): {rest}"
 
 
-def runtime_options(args: argparse.Namespace) -> dict[str, bool]:
-    """The wrapper's runtime options (`RUNTIME_OPTIONS`) with eval's options applied."""
-    return {k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in RUNTIME_OPTIONS.items()}
+def runtime_options(args: argparse.Namespace) -> Runtime:
+    """The wrapper's `Runtime` with eval's options applied."""
+    return Runtime(**{k: v if getattr(args, k, None) is None else getattr(args, k)
+                      for k, v in Runtime().to_dict().items()})
 
 
-def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: dict[str, bool] | None = None) -> str:
+def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: Runtime | None = None) -> str:
     """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "max_step", "guard", "max_coverage_drop", "sufficient_decrease",
-             "backtracks", "params", "photo_stages", "adapt_scale", "top_k", "model_views", "photo_views", "episodic",
-             "scene_samples")
-    parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown]
-    parts += [f"{k}={v!r} (runtime)" for k, v in (runtime or {}).items()]
+    shown = ("steps", "lr", "step_rule", "max_step", "guard", "params", "photo_stages", "adapt_scale", "top_k",
+             "model_views", "photo_views", "episodic", "scene_samples")
+    parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown if k != "guard" or config.guard is None]
+    if config.guard is not None:  # the guard's fields each with where it came from
+        parts[4:4] = [f"guard.{k}={getattr(config.guard, k)!r} ({sources.get(k, sources['guard'])})"
+                      for k in GUARD_FIELDS]
+    parts += [f"{k}={v!r} (runtime)" for k, v in (runtime.to_dict() if runtime else {}).items()]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")
     return "adaptation: " + ", ".join(parts)

@@ -32,7 +32,8 @@ def step_indices(n: int, step: int, batch_size: int, seed: int) -> list[int]:
     return [perm[(k * batch_size + j) % n] for j in range(batch_size)]
 
 
-def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device", "onednn")) -> dict | None:
+def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every", "device", "onednn",
+                                                                     "runtime")) -> dict | None:
     """The state in ``out/last.pt`` when its configuration matches ``config`` (``ignore`` aside: how long, where
     and on which kernels it runs)."""
     last = out / "last.pt"

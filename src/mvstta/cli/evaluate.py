@@ -133,7 +133,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
     if config.steps > 0:
         try:
             tta = TTAWrapper.from_config(model, config, adapter=get_backbone(backbone).adapter(),
-                                         **runtime_options(args))
+                                         runtime=runtime_options(args))
         except ValueError as e:
             raise CLIError(in_option_words(str(e), [k for k, v in sources.items() if v == "option"])) from None
     if main and not quiet:

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from ..adaptation.modes import set_adaptation_mode
-from ..config import TTAConfig
+from ..config import Runtime, TTAConfig
 from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
 from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
@@ -45,6 +45,11 @@ def read_step_sizes(path: str | None) -> dict[str, float] | None:
         raise CLIError(f"--step-sizes {path}: must hold a JSON object {{parameter name: step size}}, "
                        f"got a {type(sizes).__name__}")
     return sizes  # its values are checked by TTAConfig
+
+
+def runtime_of(args: argparse.Namespace) -> Runtime:
+    """How meta-training's convolutions run, from ``--onednn-forward`` / ``--onednn-backward``."""
+    return Runtime(onednn_backward=args.onednn_backward, onednn_forward=args.onednn_forward)
 
 
 def task_shifts(strength: float, seed: int):
@@ -95,9 +100,13 @@ def add_meta_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vectorize", action="store_true",
                    help="run a meta-batch's inner loops as one torch.func.vmap computation (same meta-gradient up "
                         "to float rounding; falls back to one sample after another where vmap cannot run)")
-    p.add_argument("--onednn", action="store_true",
+    p.add_argument("--onednn-forward", "--onednn", action=argparse.BooleanOptionalAction, default=False,
                    help="on the CPU, run the stride-1 3-D convolutions forward and backward as oneDNN convolutions "
-                        "(same meta-gradient up to float rounding; faster for cost volumes with few channels)")
+                        "(same meta-gradient up to float rounding; faster for cost volumes with few channels; off "
+                        "by default)")
+    p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=False,
+                   help="on the CPU, run only the backward passes of one-sample 3-D convolutions outside vmap on "
+                        "oneDNN (off by default)")
     p.add_argument("--params", help="regex of the parameters the inner loop adapts (default: all)")
     p.add_argument("--primary-at-start", type=float, metavar="W",
                    help="add W times the primary loss of the model before its inner steps to each sample's outer "
@@ -237,7 +246,8 @@ def _meta(args: argparse.Namespace) -> int:
     config = {"command": "meta-train", "backbone": backbone, "init": str(Path(args.init).resolve()),
               "data": str(Path(args.data).resolve()), "iters": args.iters, "batch_size": args.batch_size,
               "inner_steps": args.inner_steps, "alpha": args.alpha, "beta": args.beta,
-              "first_order": args.first_order, "vectorize": args.vectorize, "onednn": args.onednn,
+              "first_order": args.first_order, "vectorize": args.vectorize,
+              "runtime": runtime_of(args).to_dict(),
               "params": args.params,
               "primary_at_start": args.primary_at_start, "top_k": args.top_k, "loss": loss_name,
               "bn": args.bn, "step_rule": args.step_rule, "learn_step_sizes": args.learn_step_sizes,
@@ -262,7 +272,7 @@ def _meta(args: argparse.Namespace) -> int:
                           photo_stages=args.photo_stages, max_step=args.max_step, step_sizes=config["step_sizes"])
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
-                                             onednn=args.onednn,
+                                             runtime=runtime_of(args),
                                              adapter=get_backbone(backbone).adapter(),
                                              learn_step_sizes=args.learn_step_sizes, step_size_lr=args.step_size_lr,
                                              primary_at_start=args.primary_at_start or 0.0)
