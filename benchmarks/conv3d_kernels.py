@@ -8,8 +8,9 @@ two shapes, stage 2's and stage 1's). Rows, each the forward pass and the gradie
 fixed output gradient): *vmap, a kernel per sample*: ``torch.func.vmap`` over the two samples with their own
 kernels, as meta-training's vectorised inner steps run them (PyTorch turns it into one grouped convolution); *batch
 of two, one kernel*: a supervised iteration's convolution; *one sample at a time*: the loop's (twice); *oneDNN,
-vmap, a kernel per sample*: the same ``vmap`` through ``Stride1Conv3d`` (``MetaAuxTrainer(onednn=True)``: one oneDNN
-convolution per sample). Median and min-max of ``--reps`` runs after a warm-up, one process, 2 threads.
+vmap, a kernel per sample*: the same ``vmap`` through ``Stride1Conv3d`` (``Runtime(onednn_forward=True)`` in
+meta-training: one oneDNN convolution per sample). Median and min-max of ``--reps`` runs after a warm-up, one
+process, 2 threads.
 """
 
 from __future__ import annotations

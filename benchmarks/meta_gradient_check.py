@@ -29,7 +29,7 @@ from torch.utils.data import default_collate
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss, TTAConfig  # noqa: E402
+from mvstta import CascadeDepthLoss, MetaAuxTrainer, PhotometricConsistencyLoss, Runtime, TTAConfig  # noqa: E402
 from mvstta.adaptation import set_adaptation_mode  # noqa: E402
 from mvstta.cli.train import primary_loss  # noqa: E402
 from mvstta.data import open_dataset  # noqa: E402
@@ -65,7 +65,8 @@ def check(ds, indices: list[int], fields: dict) -> list[str]:
     inner = TTAConfig(model_views=3, photo_views=2, **fields)
     opt = torch.optim.SGD(model.parameters(), lr=0.0)
     trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=inner.top_k), loss_fn, opt, inner,
-                                         vectorize=True, onednn=True, adapter=get_backbone(ck["backbone"]).adapter())
+                                         vectorize=True, runtime=Runtime(onednn_forward=True),
+                                         adapter=get_backbone(ck["backbone"]).adapter())
     batch = default_collate([ds[i] for i in indices])
     opt.zero_grad()
     base = trainer.compute_gradients(batch)["primary_loss"]

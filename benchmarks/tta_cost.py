@@ -16,8 +16,9 @@ shipped supervised checkpoint, batch 2, the shipped meta-training recipe (1 inne
 regulariser) and the per-stage one (all parameters, every stage scored), second and first order, the samples
 one after another and vectorised (`MetaAuxTrainer(vectorize=True)`), each in its own process alternating with a
 supervised iteration of the same batch; the shipped recipe vectorised also with each lever off (`LEVERS_OFF`); and
-each again with the model's stride-1 3-D convolutions forward and backward on oneDNN (`MetaAuxTrainer(onednn=True)`),
-alternating also with a supervised iteration whose 3-D convolutions run on oneDNN too. The
+each again with the model's stride-1 3-D convolutions forward and backward on oneDNN
+(`MetaAuxTrainer(runtime=Runtime(onednn_forward=True))`), alternating also with a supervised iteration whose 3-D
+convolutions run on oneDNN too. The
 N = 3 CasMVSNet-cpu rows also time adaptation with kornia's convolutions as the loss's filters, with the cascade's
 prefix levers off (`_prefix_levers`), with the guard's covered share from a warp of its own (`_coverage_warp`) and
 with the inner loop's small operations tensor by tensor (`_small_op_levers`), alternating. Where the time goes:
@@ -90,7 +91,7 @@ TEST_LEVERS = {
 META_MODES += [f"{order} order, last regulariser, vectorized, {off}" for order in ("second", "first")
                for off in LEVERS_OFF]
 #: every meta-iteration again with the 3-D convolutions forward and backward on oneDNN
-#: (``MetaAuxTrainer(onednn=True)``), alternating also with a supervised iteration on oneDNN's convolutions; CPU
+#: (``Runtime(onednn_forward=True)``), alternating also with a supervised iteration on oneDNN's convolutions; CPU
 #: only (on another device the option changes nothing)
 META_MODES += [f"{m}, onednn" for m in META_MODES
                if m != "supervised" and not any(m.endswith(f", {off}") for off in LEVERS_OFF)]
@@ -199,7 +200,7 @@ def child_memory(job: dict) -> dict:
 
 
 def child_meta(job: dict) -> dict:
-    from mvstta import MetaAuxTrainer, PhotometricConsistencyLoss
+    from mvstta import PYTORCH_RUNTIME, MetaAuxTrainer, PhotometricConsistencyLoss, Runtime
     from mvstta.adaptation import set_adaptation_mode
     from mvstta.data import open_dataset, to_device
     from mvstta.losses import CascadeDepthLoss
@@ -240,7 +241,8 @@ def child_meta(job: dict) -> dict:
                            "photo_stages": ["stage1", "stage2", "stage3"] if stages else None})
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(), loss_fn, opt, inner,
                                              first_order=mode.startswith("first"), vectorize="vectorized" in mode,
-                                             onednn="onednn" in mode)
+                                             runtime=Runtime(onednn_forward=True) if "onednn" in mode
+                                             else PYTORCH_RUNTIME)
         steps[mode] = lambda: trainer.step(batch)
     secs: dict[str, list[float]] = {k: [] for k in steps}
     for step in steps.values():
@@ -415,7 +417,7 @@ def write_page(args, rows, meta, parts) -> None:
     lines += ["", "## A meta-iteration against a supervised iteration (CasMVSNet-cpu, batch 2, 96×128)", "",
               "Each mode runs in its own process, alternating with a supervised iteration of the same batch (a model "
               "of its own): the ratio is of the two medians in that process. *onednn*: the model's stride-1 3-D "
-              "convolutions forward and backward on oneDNN (`MetaAuxTrainer(onednn=True)`); those processes also "
+              "convolutions forward and backward on oneDNN (`Runtime(onednn_forward=True)`); those processes also "
               "time, alternating, the supervised iteration with its 3-D convolutions on oneDNN too (the last two "
               "columns).", "",
               "| iteration | s / iteration | supervised s / iteration, same process | ratio to supervised | "
