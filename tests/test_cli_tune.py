@@ -96,6 +96,10 @@ def test_tune_scores_every_candidate_stores_the_chosen_recipe_and_resumes(traine
     assert tta_config(ck) == TTAConfig.from_dict(res["candidates"][chosen])
     assert TTAWrapper.from_checkpoint(out / "model.pt").config.steps == tta_config(ck).steps
     assert (out / "tune.md").read_text().count("\n| ") == 1 + len(res["rows"])
+    # the size of the validation images is stored with the recipe (as the model saw them: the synthetic 32x40
+    # cropped to a multiple of 32)
+    assert ck["tuned_on"] == res["tuned_on"] == {"data": str((trained / "val").resolve()), "image_sizes": [[32, 32]]}
+    assert "32x32" in (out / "tune.md").read_text()
     # a second run needs --resume or --overwrite; with --resume every candidate is read back, not run again
     assert run(*argv) == 2
     assert "--resume" in capsys.readouterr().err
@@ -112,3 +116,27 @@ def test_tune_on_one_scene_is_refused_before_any_pass(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "holds 1 scene(s) (lighting_00050): tune's rule reads the spread" in err and "tune: [" not in err
     assert not (tmp_path / "t" / "model.pt").exists()
+
+
+def test_eval_says_once_when_it_serves_images_of_another_size_than_tune_chose_on(trained, tmp_path):
+    import warnings
+
+    from mvstta._checkpoint import write_checkpoint
+
+    ck = read_checkpoint(trained / "run" / "model.pt")
+    state = {k: v for k, v in ck.items() if k not in ("format", "model_sha256")}
+    argv = ["eval", "--data", trained / "val", "--views", "3", "--photo-views", "1", "--num-depth", "32",
+            "--no-files", "--tta-steps", "0"]
+    said = {}
+    for name, sizes in (("same", [[32, 32]]), ("other", [[96, 128], [64, 80]]), ("crop", [[32, 36]])):
+        write_checkpoint(tmp_path / f"{name}.pt", {**state, "tuned_on": {"data": "VAL", "image_sizes": sizes}})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert run(*argv, "--checkpoint", tmp_path / f"{name}.pt", "--out", tmp_path / name) == 0
+        said[name] = [str(w.message) for w in caught if "mvstta tune" in str(w.message)]
+    # 32x32 within 20 % of 32x36 on each side; 4 samples served at another size, one warning
+    assert said["same"] == said["crop"] == []
+    assert len(said["other"]) == 1 and "validation images of 64x80, 96x128 (VAL)" in said["other"][0]
+    assert "is 32x32: the choice may not hold at another size" in said["other"][0]
+    rows = json.loads((tmp_path / "same" / "metrics.json").read_text())["samples"]
+    assert {(r["height"], r["width"]) for r in rows} == {(32, 32)}

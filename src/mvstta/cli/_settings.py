@@ -124,6 +124,33 @@ def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: Runti
     return "adaptation: " + ", ".join(parts)
 
 
+class TunedSizes:
+    """Says once when a sample's images differ in size from the validation images ``mvstta tune`` chose the
+    checkpoint's recipe on (``tuned_on``, which tune stores in the checkpoint): by more than `SIZE_TOLERANCE`
+    on a side from every one of them."""
+
+    def __init__(self, checkpoint: str, tuned_on: dict | None, enabled: bool = True) -> None:
+        self.checkpoint, self.tuned_on = checkpoint, tuned_on if enabled else None
+
+    def check(self, row: dict) -> None:
+        if not self.tuned_on or "height" not in row:
+            return
+        size = (row["height"], row["width"])
+        sizes = sorted(tuple(s) for s in self.tuned_on["image_sizes"])
+        if any(all(abs(a / b - 1) <= SIZE_TOLERANCE for a, b in zip(size, s)) for s in sizes):
+            return
+        warnings.warn(f"{self.checkpoint}: its recipe was chosen by mvstta tune on validation images of "
+                      f"{', '.join(f'{h}x{w}' for h, w in sizes)} ({self.tuned_on.get('data', '?')}); "
+                      f"{row['scene']} view {row['ref_view']} is {size[0]}x{size[1]}: the choice may not hold at "
+                      "another size (docs/settings.md); run mvstta tune on validation scenes of this size",
+                      stacklevel=2)
+        self.tuned_on = None  # once
+
+
+#: how much a side may differ from a tuned size before eval says so
+SIZE_TOLERANCE = 0.2
+
+
 def check_stages(config: TTAConfig, ds, sources: dict[str, str]) -> None:
     """Before the first sample: stages the loss is asked to score must be the data's (every sample would fail)."""
     stages = config.photo_stages

@@ -31,7 +31,15 @@ from ._options import add_common, add_data_options, device_of, non_negative_int,
 from ._outputs import PER_SAMPLE, check_complete, depth_file, warn_without_confidence, write_pairs, write_sample
 from ._records import OutputLock, SampleRecord, changed_input, check_apart, input_fingerprint, run_locked
 from ._requires import require
-from ._settings import check_stages, dataset_for, describe_settings, in_option_words, runtime_options, tta_settings
+from ._settings import (
+    TunedSizes,
+    check_stages,
+    dataset_for,
+    describe_settings,
+    in_option_words,
+    runtime_options,
+    tta_settings,
+)
 from .fuse import add_fusion_options, fuse_outputs, fusion_options
 
 
@@ -164,6 +172,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
     work = _work_lists(ds, order, done, config.scene_samples, n)
     finished = len(order) - sum(record for items in work for _, record in items)
     mine = work[rank]
+    sizes = TunedSizes(args.checkpoint, ckpt.get("tuned_on"), enabled=not quiet)
     for j in range(max(map(len, work))):  # a round: one sample per rank, gathered by rank 0 as it finishes
         result, failure = None, None
         if j < len(mine):
@@ -180,6 +189,7 @@ def _evaluate(args: argparse.Namespace, quiet: bool, config: TTAConfig | None, n
             if row is None or record is None:
                 continue
             record.add(row)
+            sizes.check(row)
             finished += 1
             if "error" in row and not quiet:
                 sys.stderr.write(f"mvstta: sample {row['scene']} view {row['ref_view']} skipped: {row['error']}\n")
@@ -332,6 +342,7 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
         reraise(e)
         return {"scene": scene, "ref_view": int(ref), "error": f"{type(e).__name__}: {e}"}
     row = {"scene": scene, "ref_view": int(ref), **m, "seconds": seconds,
+           "height": int(batch["imgs"].shape[-2]), "width": int(batch["imgs"].shape[-1]),
            INPUTS: input_fingerprint(ds.input_files(i), ds.root)}
     if info:
         losses = info["loss"] or [math.nan]  # a sample predicted with a scene's carried parameters has none

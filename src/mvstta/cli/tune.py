@@ -135,6 +135,11 @@ def score(results: dict[str, dict], max_cost: float = MAX_COST, every_scene: boo
     return rows
 
 
+def image_sizes(samples: list[dict]) -> list[list[int]]:
+    """The distinct ``[height, width]`` of the images the samples were predicted at."""
+    return [list(s) for s in sorted({(s["height"], s["width"]) for s in samples if "height" in s})]
+
+
 def _median_seconds(result: dict) -> float:
     """The median of a pass's seconds per sample (the first call's one-time work, e.g. reading the model's
     recipe, does not decide the cost)."""
@@ -200,9 +205,10 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
     rows = score(results, args.max_cost, args.every_scene)
     chosen = choose(rows)
     recipe = configs[chosen]
-    state = {k: v for k, v in ckpt.items() if k not in ("format", "model_sha256", "model", "tta")}
+    tuned_on = {"data": str(Path(args.data).resolve()), "image_sizes": image_sizes(results[PLAIN]["samples"])}
+    state = {k: v for k, v in ckpt.items() if k not in ("format", "model_sha256", "model", "tta", "tuned_on")}
     write_checkpoint(out / "model.pt", {**state, "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                                        "tta": recipe.to_dict()})
+                                        "tta": recipe.to_dict(), "tuned_on": tuned_on})
     said = (f"chosen: {chosen!r}" if chosen != PLAIN else
             "no candidate qualifies: the model is best used without adaptation on these scenes (steps=0)")
     lines = [f"# mvstta tune: {args.checkpoint} on {args.data}", "",
@@ -210,12 +216,14 @@ def _tune(args: argparse.Namespace, out: Path) -> int:
              "interval over scenes below zero" + (", that make no scene worse in mean" if args.every_scene else "")
              + f" and that take at most {args.max_cost:g}× its median seconds per sample, the lowest mean rel over "
              "scenes. Each candidate in its own pass over every sample, after the plain pass, in this process.", "",
-             *table(rows, chosen), "", said + f"; stored in {out / 'model.pt'}", ""]
+             *table(rows, chosen), "", said + f"; stored in {out / 'model.pt'}, with the validation images' size ("
+             + ", ".join(f"{h}x{w}" for h, w in tuned_on["image_sizes"]) + "): mvstta eval says when it serves "
+             "images of another size.", ""]
     print("\n".join(lines[4:]))
     write_text_atomic(out / "tune.md", "\n".join(lines))
     write_json(out / "tune.json", {"rule": {"interval_below_zero": True, "no_scene_worse": args.every_scene,
                                             "max_cost": args.max_cost}, "rows": rows,
-                                   "chosen": chosen, "recipe": recipe.to_dict(),
+                                   "chosen": chosen, "recipe": recipe.to_dict(), "tuned_on": tuned_on,
                                    "candidates": {n: c.to_dict() for n, c in configs.items()},
                                    "torch": torch.__version__})
     return 0
