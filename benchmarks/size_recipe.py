@@ -2,13 +2,16 @@
 default, for the shipped CasMVSNet-cpu checkpoints and the committed supervised MVSNet-cpu, from 96x128 (the size
 they were trained at) to 576x768; writes docs/records/size_recipe.md.
 
-    python benchmarks/size_recipe.py [--work /tmp/mvstta_sizes] [--models supervised meta mvsnet] [--rows ...]
-        [--splits val3 test] [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4] [--views 3]
-        [--page-only]
+    python benchmarks/size_recipe.py [--work /tmp/mvstta_sizes] [--cells DIR] [--models supervised meta mvsnet]
+        [--rows ...] [--splits val3 test] [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4]
+        [--views 3] [--page-only]
 
 Every cell (model, row, split, size, domain) is measured as benchmarks/recipe.py measures it (its ``cell``: plain
-inference and the wrapper side by side, the order swapped from sample to sample, cached in WORK under the model's
-weights and the row's setting at that size, so a killed run resumes; at 576x768 a cell takes minutes on 2 cores).
+inference and the wrapper side by side, the order swapped from sample to sample). Cells are cached in CELLS
+(default benchmarks/outputs/size_recipe_cells, committed) under the model's weights and the setting at that size, so a
+killed run resumes, a later session goes on from the committed cells, and ``--page-only`` makes the page again from
+them; rows whose fields are the same at a size share their cells (at 96x128 the size-aware rows are the default).
+WORK holds the rendered scenes only. At 576x768 a cell takes minutes on 2 cores.
 The page reports each size's plain rel too: a model trained at 96x128 may itself be poor at another size, which is
 the model's gap, not the recipe's.
 
@@ -21,7 +24,12 @@ MODELS: ``supervised`` (``casmvsnet-cpu-baseline``) and ``meta`` (``casmvsnet-cp
 * ``bound-down`` / ``bound-up``: the step bound scaled with size, ``max_step = 0.006 * sqrt(96 / H)`` /
   ``0.006 * sqrt(H / 96)``;
 * ``steps-6``: 6 steps;
-* ``two-stages`` (cascade models only): stage 1's and stage 2's regularisers adapting on both stages' loss.
+* ``two-stages`` (cascade models only): stage 1's and stage 2's regularisers adapting on both stages' loss;
+* ``armijo``: the guard's sufficient-decrease condition, ``Guard(sufficient_decrease=0.5, backtracks=6)`` (a step
+  must lower the loss by half of what its gradient predicts; docs/records/adaptation.md found it safer per domain,
+  ``noisy`` included, on an earlier recipe). Added on 2026-12-24 after the first rows' 96x128 and 192x256 cells
+  had shown ``noisy`` worse in mean for the default at 96x128 and before any ``armijo`` cell was measured; the rule
+  below is unchanged.
 
 RULE (fixed on 2026-12-24, before any cell of this page was measured): on the fresh validation scenes (``val3``),
 a candidate passes for a family where, for each of the family's models (the CasMVSNet family: ``supervised`` and
@@ -51,6 +59,8 @@ from pathlib import Path
 
 import torch
 
+from mvstta import Guard
+
 ROOT = Path(__file__).resolve().parents[1]
 HERE = ROOT / "benchmarks"
 sys.path.insert(0, str(HERE))
@@ -75,6 +85,8 @@ CANDIDATES: dict[str, tuple[Callable[[int], dict], str, bool]] = {
     "two-stages": (lambda h: {"params": ["cost_regularization.0", "cost_regularization.1"],
                               "photo_stages": ["stage1", "stage2"]},
                    "stage 1's and stage 2's regularisers adapting, on both stages' photometric loss", True),
+    "armijo": (lambda h: {"guard": Guard(sufficient_decrease=0.5, backtracks=6)},
+               "the guard's sufficient-decrease condition (`Guard(sufficient_decrease=0.5, backtracks=6)`)", False),
 }
 
 
@@ -162,6 +174,8 @@ def write_page(args, results: dict, seconds: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
+    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
+                    help="where the measured cells are cached (committed, so the page is made again from them)")
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--rows", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
     recipe.add_cell_options(ap, [(96, 128), (192, 256), (384, 512), (576, 768)], [0, 4],
@@ -181,7 +195,7 @@ def main() -> None:
             data = recipe.make_data(args.work, size, split, args.scenes)
         key = recipe.candidate_key(ckpt, fields, args.scenes, args.refs, args.views)
         where = f"{split}_{recipe.size_name(size)}"
-        cells = recipe.candidate_cells(args.work / "runs" / m / r / key / where,
+        cells = recipe.candidate_cells(args.cells / m / key / where,
                                        f"[{i}/{len(todo)}] {m} {r} {split} {recipe.size_name(size)}", ckpt, fields,
                                        data, args.views, args.refs, wanted and not args.page_only)
         if len(cells) == len(SHIFTED):
