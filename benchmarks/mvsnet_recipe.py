@@ -45,6 +45,7 @@ from recipe import (  # noqa: E402
     SPLITS,
     candidate_cells,
     candidate_key,
+    data_command,
     make_data,
     rule_failures,
     size_name,
@@ -133,8 +134,9 @@ def main() -> None:
     for i, (r, split, size) in enumerate(todo, 1):
         wanted = split in args.splits and r in args.rows
         data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
-        if wanted and not args.page_only:
-            data = make_data(args.work, size, split, args.scenes)
+        if wanted:  # rendered now, or with --page-only only recorded for the page
+            data = (data_command(args.work, size, split, args.scenes)[0] if args.page_only
+                    else make_data(args.work, size, split, args.scenes))
         cells = candidate_cells(args.work / "runs" / r / keys[r] / f"{split}_{size_name(size)}",
                                 f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, CANDIDATES[r][0], data,
                                 args.views, args.refs, wanted and not args.page_only)

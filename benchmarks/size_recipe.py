@@ -127,7 +127,10 @@ def choose(summaries: dict, models: list[str], sizes: list[str], split: str = "v
         for row in rows_of(members[0]):
             failed = family_failures(summaries, row, members, sizes, split)
             if failed is None:
-                lines.append(f"`{row}`: not measured for every model and size on {split}.")
+                missing = [f"{m} at {z}" for m in members for z in sizes
+                           if (m, row, split, z) not in summaries or (m, "default", split, z) not in summaries]
+                lines.append(f"`{row}`: not measured for every model and size on {split} (not: "
+                             f"{', '.join(missing)}); not judged.")
                 continue
             ratio = statistics.fmean(summaries[m, row, split, z]["ratio"] for m in members for z in sizes)
             lines.append(f"`{row}`: adapted / plain rel {ratio:.3f} on average; "
@@ -191,8 +194,9 @@ def main() -> None:
         ckpt = str(Path(MODELS[m][0]).resolve()) if Path(MODELS[m][0]).exists() else MODELS[m][0]
         fields = CANDIDATES[r][0](size[0])
         data = args.work / "data" / recipe.size_name(size) / f"{split}-{args.scenes}"
-        if wanted and not args.page_only:
-            data = recipe.make_data(args.work, size, split, args.scenes)
+        if wanted:  # rendered now, or with --page-only only recorded for the page
+            data = (recipe.data_command(args.work, size, split, args.scenes)[0] if args.page_only
+                    else recipe.make_data(args.work, size, split, args.scenes))
         key = recipe.candidate_key(ckpt, fields, args.scenes, args.refs, args.views)
         where = f"{split}_{recipe.size_name(size)}"
         cells = recipe.candidate_cells(args.cells / m / key / where,

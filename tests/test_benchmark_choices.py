@@ -212,4 +212,5 @@ def test_size_recipe_rule_wants_every_model_of_a_family_clear_at_every_size():
     assert "5.60x plain (at most 5.50x)" in {line.split("`")[1]: line for line in chosen["MVSNet"][1]}["bound-up"]
     del summaries["meta", "train-size", "val3", "96x128"]  # a missing cell: not judged
     again = rule.choose(summaries, models, sizes)["CasMVSNet"]
-    assert again[0] == "two-stages" and any("train-size" in x and "not measured" in x for x in again[1])
+    assert again[0] == "two-stages" and any("train-size" in x and "not measured" in x and "(not: meta at 96x128)"
+                                            in x for x in again[1])
