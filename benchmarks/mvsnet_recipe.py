@@ -71,12 +71,13 @@ CANDIDATES = {
 }
 
 
-def choose(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str | None, list[str]]:
-    """The RULE of the module docstring on ``summaries[(row, split, size)]``: the choice (``None`` when none
-    passes or a cell is missing) and a line per candidate."""
+def choose(summaries: dict, sizes: list[str], split: str = "val3", candidates: dict = CANDIDATES
+           ) -> tuple[str | None, list[str]]:
+    """The RULE of the module docstring on ``summaries[(row, split, size)]``: the choice among ``candidates``
+    (``None`` when none passes or a cell is missing) and a line per candidate."""
     lines, passed = [], {}
     refs = {z: [summaries.get((r, split, z)) for r in REFERENCES] for z in sizes}
-    for row in CANDIDATES:
+    for row in candidates:
         cells = {z: summaries.get((row, split, z)) for z in sizes}
         if any(c is None for c in cells.values()) or any(r is None for z in sizes for r in refs[z]):
             lines.append(f"`{row}`: not measured at every size on {split} (or a reference is not).")
@@ -94,14 +95,19 @@ def choose(summaries: dict, sizes: list[str], split: str = "val3") -> tuple[str 
     return (min(passed, key=passed.get) if passed else None), lines
 
 
-def write_page(args, results: dict, seconds: float) -> None:
+#: this round's page: its script, title, rule (its docstring from "RULE" on) and candidates
+ROUND = ("mvsnet_recipe.py", "The MVSNet family's recipe: fewer layers, steps or pixels", __doc__, CANDIDATES)
+
+
+def write_page(args, results: dict, seconds: float, round_: tuple = ROUND) -> None:
+    script, title, doc, candidates = round_
     sizes = [size_name(s) for s in args.sizes]
     summaries = {k: summary(v) for k, v in results.items()}
-    rows = [r for r in CANDIDATES if any(k[0] == r for k in summaries)]
-    choice, lines = choose(summaries, sizes)
-    rule = __doc__[__doc__.index("RULE"):].strip()
-    L = ["# The MVSNet family's recipe: fewer layers, steps or pixels", "",
-         recipe.generated("mvsnet_recipe.py", results, seconds)
+    rows = [r for r in candidates if any(k[0] == r for k in summaries)]
+    choice, lines = choose(summaries, sizes, candidates=candidates)
+    rule = doc[doc.index("RULE"):].strip()
+    L = [f"# {title}", "",
+         recipe.generated(script, results, seconds)
          + " A supervised MVSNet-cpu (not shipped; trained as the module docstring says) in "
          "`TTAWrapper(model, PhotometricConsistencyLoss(), **fields)`, each row's fields below, against plain "
          f"inference, {recipe.measured_as(args)}.", ""]
@@ -112,39 +118,45 @@ def write_page(args, results: dict, seconds: float) -> None:
           (f"Chosen: `{choice}`." if choice else "No candidate passes the rule."), "", "## The rows", ""]
     for r in rows:
         first = next(c for k, cells in results.items() if k[0] == r for c in cells.values())
-        L.append(f"* `{r}`: {CANDIDATES[r][1]}; {describe(config_of(first['config']), first['runtime'])}.")
+        L.append(f"* `{r}`: {candidates[r][1]}; {describe(config_of(first['config']), first['runtime'])}.")
     recipe.finish_page(args.out, [*L, ""], args.work)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_recipe.md",
+         cells: Path | None = None) -> None:
+    """Measure ``round_``'s candidates (cached in ``cells``, default WORK/runs) and write its page ``out``."""
+    _, _, doc, candidates = round_
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mvsnet", metavar="CKPT", default=str(HERE / "checkpoints" / "mvsnet-cpu-supervised.pt"),
                     help="a supervised MVSNet-cpu checkpoint")
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_recipe"))
-    ap.add_argument("--rows", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
-    recipe.add_cell_options(ap, [(96, 128), (192, 256)], [0, 2, 4, 6], ROOT / "docs" / "records" / "mvsnet_recipe.md")
+    ap.add_argument("--rows", nargs="+", default=list(candidates), choices=list(candidates))
+    ap.add_argument("--cells", type=Path, default=cells, help="where the cells are cached (default WORK/runs)")
+    recipe.add_cell_options(ap, [(96, 128), (192, 256)], [0, 2, 4, 6], out)
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
     started = time.perf_counter()
     ckpt = str(Path(args.mvsnet).resolve())
-    keys = {r: candidate_key(ckpt, CANDIDATES[r][0], args.scenes, args.refs, args.views) for r in CANDIDATES}
+    keys = {r: candidate_key(ckpt, candidates[r][0], args.scenes, args.refs, args.views) for r in candidates}
+    runs = args.cells or args.work / "runs"
     results: dict = {}
-    todo = [(r, sp, sz) for sp in ["val3", "test"] for sz in args.sizes for r in CANDIDATES]
+    todo = [(r, sp, sz) for sp in ["val3", "test"] for sz in args.sizes for r in candidates]
     for i, (r, split, size) in enumerate(todo, 1):
         wanted = split in args.splits and r in args.rows
         data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
         if wanted:  # rendered now, or with --page-only only recorded for the page
             data = (data_command(args.work, size, split, args.scenes)[0] if args.page_only
                     else make_data(args.work, size, split, args.scenes))
-        cells = candidate_cells(args.work / "runs" / r / keys[r] / f"{split}_{size_name(size)}",
-                                f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, CANDIDATES[r][0], data,
+        cells = candidate_cells(runs / r / keys[r] / f"{split}_{size_name(size)}",
+                                f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, candidates[r][0], data,
                                 args.views, args.refs, wanted and not args.page_only)
         if len(cells) == len(SHIFTED):
             results[(r, split, size_name(size))] = cells
     sizes = [size_name(s) for s in args.sizes]
-    print("\n".join(choose({k: summary(v) for k, v in results.items()}, sizes)[1]), file=sys.stderr)
-    write_page(args, results, time.perf_counter() - started)
+    print("\n".join(choose({k: summary(v) for k, v in results.items()}, sizes, candidates=candidates)[1]),
+          file=sys.stderr)
+    write_page(args, results, time.perf_counter() - started, round_)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""What adaptation costs: reduced-resolution steps (``adapt_scale``) and no repeated passes."""
+"""What adaptation costs: reduced-resolution steps (``adapt_scale``), fewer hypotheses (``adapt_depths``) and no
+repeated passes."""
 
 import pytest
 import torch
@@ -10,11 +11,11 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta.adaptation import at_scale, photometric_objective, prepare
+from mvstta.adaptation import at_depths, at_scale, photometric_objective, prepare
 from mvstta.adapters import ModelAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
-from mvstta.models import TinyMVSNet
+from mvstta.models import MVSNet, TinyMVSNet
 
 from ._toys import ResampledPriorToy, assert_same_snapshot, benchmark_module, config, snapshot, wrapper
 from .test_tta import _run, _toy
@@ -301,3 +302,29 @@ def test_the_cost_benchmarks_cache_the_shipped_settings_rows_under_that_setting(
                             classmethod(lambda cls, *a, s=steps, **k: type("W", (), {"config": config(steps=s)})))
         names.append(tc.parts_cache((96, 128), "shipped"))
     assert names[0] != names[1] and all(n.startswith("parts_96x128_") and n.endswith("_shipped.json") for n in names)
+
+
+def test_fewer_depth_hypotheses_in_the_steps_and_the_prediction_with_all_of_them():
+    """``adapt_depths``: every call of the steps sees the subsampled hypotheses (the first and the last kept), the
+    prediction all of them, and the prediction is the model's own output at the adapted parameters."""
+    torch.manual_seed(0)
+    scene = textured_plane_scene(views=3, height=32, width=64, seed=2, layout="projection", num_depth=32)
+    model = MVSNet(base_channels=4, cr_base_channels=4).eval()
+    seen = []
+    model.register_forward_pre_hook(lambda m, args: seen.append(args[2]))
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), adapt_depths=0.25, episodic=False, lr=1e-3,
+                     max_step=None, params=r"^cost_regularization\.")
+    out = _run(tta, scene)
+    assert out["tta"]["steps"] >= 1
+    full = scene["depth_values"]
+    assert torch.equal(seen[-1], full)  # the prediction
+    assert all(torch.equal(d, full[:, [0, 4, 9, 13, 18, 22, 27, 31]]) for d in seen[:-1]), [d.shape for d in seen]
+    with torch.no_grad():  # the same model, its regulariser at the adapted parameters, every hypothesis
+        own = torch.func.functional_call(model, {**dict(model.named_parameters()), **tta.adapted_parameters()},
+                                         (scene["imgs"], scene["proj_matrices"], full))
+    torch.testing.assert_close(out["depth"], own["depth"], rtol=1e-6, atol=1e-6)
+    task = prepare(ProjectionAdapter(), scene["imgs"], scene["proj_matrices"], full, None, None)
+    assert at_depths(task, 1.0) is task and at_depths(task, 0.99) is task  # 31.7 rounds back to 32
+    for bad in (0, -0.5, 1.5, float("nan"), "0.5"):
+        with pytest.raises(ValueError, match="adapt_depths"):
+            config(adapt_depths=bad)

@@ -21,7 +21,7 @@ COARSEST_REGULARIZER = "coarsest-regularizer"
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
-    "scene_samples": None,
+    "scene_samples": None, "adapt_depths": 1.0,
 }
 
 
@@ -192,6 +192,11 @@ class TTAConfig:
             resolution with the adapted parameters: convolution weights do not depend on the image size, and a
             step at half resolution costs about a quarter. The losses in ``out["tta"]`` are then those at the
             adaptation resolution. ``1.0``: adapt at full resolution. (Test-time only.)
+        adapt_depths: the adaptation steps use about this share of the depth hypotheses ``depth_values``
+            (evenly spaced by index, the first and the last kept: the same depth range, coarser), the prediction
+            all of them: a step of a model whose cost volume has one slice per given hypothesis (the MVSNet family)
+            costs about this share; a cascade, which places its own hypotheses within the given range, gains
+            nothing from it. ``1.0``: every hypothesis. (Test-time only.)
         scene_samples: per-scene adaptation (needs ``episodic=False``): each call names its scene
             (``tta(..., scene=id)``); only a scene's first ``scene_samples`` calls take steps, each continuing
             from the parameters the previous one left; its later calls predict with those parameters at the
@@ -229,6 +234,7 @@ class TTAConfig:
     photo_stages: str | list[str] | None = AUTO
     adapt_scale: float = 1.0
     scene_samples: int | None = None
+    adapt_depths: float = 1.0
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -274,6 +280,9 @@ class TTAConfig:
         if not (_is_number(self.adapt_scale) and 0 < self.adapt_scale <= 1):
             raise ValueError(f"adapt_scale must be a float in (0, 1], got {self.adapt_scale!r}")
         self.adapt_scale = float(self.adapt_scale)
+        if not (_is_number(self.adapt_depths) and 0 < self.adapt_depths <= 1):
+            raise ValueError(f"adapt_depths must be a float in (0, 1], got {self.adapt_depths!r}")
+        self.adapt_depths = float(self.adapt_depths)
         if self.scene_samples is not None:
             if not _is_int(self.scene_samples) or self.scene_samples < 1:
                 raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")

@@ -21,7 +21,7 @@ from .parameters import substituted, theta_and_fixed
 from .plan import Plan
 from .shortcuts import offer
 from .steps import NO_CHANGE, NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
-from .task import Task, at_scale, autograd_copies, with_shared_prefix
+from .task import Task, at_depths, at_scale, autograd_copies, with_shared_prefix
 
 __all__ = ["Adapted", "adapt", "carried"]
 
@@ -111,7 +111,7 @@ def _loop(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, tied:
 
 def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
            tied: bool, phi: dict[str, Tensor]) -> tuple[Steps, dict | None, int, float | None]:
-    """The steps from ``phi`` (at ``adapt_scale``; guarded or plain) and, where they come for free from the last
+    """The steps from ``phi`` (at ``adapt_scale`` and ``adapt_depths``; guarded or plain) and, where they come for free from the last
     step (or from continuing after its truncated pass), the prediction, the index of the iterate it is at and its
     loss: ``(run, prediction or None, index, loss or None)``."""
     c = plan.config
@@ -119,7 +119,7 @@ def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime
         return Steps([phi]), None, 0, None
     with autograd_copies(), torch.enable_grad(), adaptation_mode(model, task.adapter.adapt_in_own_mode) as modes, \
             onednn_conv3d(model, runtime.onednn, "graph" if runtime.onednn_forward else "pytorch"):
-        small = at_scale(task, c.adapt_scale)
+        small = at_depths(at_scale(task, c.adapt_scale), c.adapt_depths)
         base = small.for_autograd()
         split, stop, resume = offer(task.adapter, model, plan.param_names, base, modes)
         with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph
@@ -127,7 +127,7 @@ def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime
         stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
         loop = InnerLoop.from_config(model, photo_loss, stepping, c, tie_weights=tied)
         res = loop.run(phi, c.steps, modes=modes)
-        if small is not task:  # the prediction is at full resolution; the objective at the adaptation's
+        if small is not task:  # the prediction with the whole task; the objective at the adaptation's
             final = res.final
             if final is None and res.taken:
                 with torch.no_grad():

@@ -2,7 +2,7 @@
 reduced resolution, with what the adapted parameters cannot change computed once.
 
 * `prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
-* `at_scale`: the same task at a reduced resolution;
+* `at_scale`: the same task at a reduced resolution; `at_depths`: with fewer depth hypotheses;
 * `with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
   computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
   that the inner and the outer forwards share it).
@@ -11,6 +11,7 @@ reduced resolution, with what the adapted parameters cannot change computed once
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
@@ -23,7 +24,7 @@ from .._nested import map_nested
 from ..adapters import ModelAdapter, ModelSplit, auto_adapter
 from ..geometry.cameras import resize_images
 
-__all__ = ["Task", "adaptation_size", "at_scale", "autograd_copies", "prepare", "with_shared_prefix"]
+__all__ = ["Task", "adaptation_size", "at_depths", "at_scale", "autograd_copies", "prepare", "with_shared_prefix"]
 
 
 @dataclass
@@ -98,6 +99,32 @@ def at_scale(task: Task, scale: float) -> Task:
     n = task.model_imgs.shape[1]
     return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
                 task.adapter.select_views(proj, n))
+
+
+def at_depths(task: Task, share: float) -> Task:
+    """The task with about ``share`` of its ``D`` depth hypotheses (``depth_values``' dim 1): ``share * D``
+    rounded to a multiple of ``gcd(D, 8)`` (a 3-D U-Net halves the hypotheses up to three times, so a ``D`` the
+    model takes stays one it takes; at least one multiple, and at least 2), evenly spaced by index with the first
+    and the last kept: the same range, a coarser spacing. ``share == 1``, or a count that rounds back to ``D``,
+    gives the task itself.
+
+    Examples:
+        >>> import torch
+        >>> from mvstta.adapters import ProjectionAdapter
+        >>> t = Task(ProjectionAdapter(), None, None, torch.arange(10.).view(1, 10), {}, None, None)
+        >>> at_depths(t, 0.5).depth_values  # gcd(10, 8) = 2: 5 rounds to 4
+        tensor([[0., 3., 6., 9.]])
+        >>> t = Task(ProjectionAdapter(), None, None, torch.arange(48.).view(1, 48), {}, None, None)
+        >>> at_depths(t, 0.25).depth_values.shape[1], at_depths(t, 0.5).depth_values.shape[1]
+        (16, 24)
+    """
+    D = task.depth_values.shape[1]
+    multiple = math.gcd(D, 8)
+    n = max(2, multiple, int(round(share * D / multiple)) * multiple)
+    if share >= 1 or n >= D:
+        return task
+    index = torch.linspace(0, D - 1, n, device=task.depth_values.device).round().long()
+    return replace(task, depth_values=task.depth_values.index_select(1, index))
 
 
 def with_shared_prefix(task: Task, split: ModelSplit | None) -> Task:

@@ -82,6 +82,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tta-adapt-scale", type=float, metavar="S",
                    help="adapt on images resized by about S in (0, 1], predict at full resolution (checkpoint's; "
                         "1 without one)")
+    p.add_argument("--tta-adapt-depths", type=float, metavar="F",
+                   help="adapt with about F in (0, 1] of the depth hypotheses (evenly spaced, the range kept), "
+                        "predict with all of them: cheaper steps for the MVSNet family (checkpoint's; 1 without one)")
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
                         "(forward passes unchanged; how this machine runs, not a setting of the checkpoint; on by "
