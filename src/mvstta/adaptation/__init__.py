@@ -24,5 +24,5 @@ from .task import Task, at_depths, at_scale, prepare, with_shared_prefix
 from .update import StepRule
 
 __all__ = ["Adapted", "InnerLoop", "Plan", "StepRule", "Steps", "Task", "adapt", "adaptation_mode",
-           "at_depths", "at_scale", "carried", "coarsest_regularizer", "photometric_objective", "prepare", "resolve_plan",
-           "select_parameter_names", "set_adaptation_mode", "with_shared_prefix"]
+           "at_depths", "at_scale", "carried", "coarsest_regularizer", "photometric_objective", "prepare",
+           "resolve_plan", "select_parameter_names", "set_adaptation_mode", "with_shared_prefix"]

@@ -111,9 +111,9 @@ def _loop(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, tied:
 
 def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
            tied: bool, phi: dict[str, Tensor]) -> tuple[Steps, dict | None, int, float | None]:
-    """The steps from ``phi`` (at ``adapt_scale`` and ``adapt_depths``; guarded or plain) and, where they come for free from the last
-    step (or from continuing after its truncated pass), the prediction, the index of the iterate it is at and its
-    loss: ``(run, prediction or None, index, loss or None)``."""
+    """The steps from ``phi`` (at ``adapt_scale`` and ``adapt_depths``; guarded or plain) and, where they come for
+    free from the last step (or from continuing after its truncated pass), the prediction, the index of the iterate
+    it is at and its loss: ``(run, prediction or None, index, loss or None)``."""
     c = plan.config
     if not c.steps:
         return Steps([phi]), None, 0, None
