@@ -84,7 +84,8 @@ def test_tune_scores_every_candidate_stores_the_chosen_recipe_and_resumes(traine
             "--views", "3", "--photo-views", "1", "--num-depth", "32", "--refs", "0", "1"]
     assert run(*argv) == 0
     captured = capsys.readouterr()
-    assert "| candidate | mean rel |" in captured.out and "tune: [7/7]" in captured.err
+    n = 1 + len(CANDIDATES)  # plain inference and each candidate
+    assert "| candidate | mean rel |" in captured.out and f"tune: [{n}/{n}]" in captured.err
     res = json.loads((out / "tune.json").read_text())
     assert [r["name"] for r in res["rows"]] == [PLAIN, *CANDIDATES]
     assert all(r["scenes"] == 2 for r in res["rows"])  # one scene per domain, every one scored

@@ -34,12 +34,15 @@ from ._options import add_common, add_data_options, device_of, positive_int
 from ._records import check_apart, run_locked
 
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults
+#: (bound 0.024: for images well above the model's training size, where a larger bound gained more,
+#: docs/records/size_recipe.md)
 CANDIDATES: dict[str, dict] = {
     "default": {},
     "2 steps": {"steps": 2},
     "1 step": {"steps": 1},
     "bound 0.003": {"max_step": 0.003},
     "bound 0.012": {"max_step": 0.012},
+    "bound 0.024": {"max_step": 0.024},
     "half-resolution steps": {"adapt_scale": 0.5},
 }
 PLAIN, STORED = "plain", "stored"
@@ -54,13 +57,13 @@ MAX_COST = 2.0
 def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tune", help="choose the adaptation recipe for a model on validation scenes with ground truth",
-        description="Scores a fixed set of candidate recipes (the defaults, 2 and 1 steps, step bounds 0.003 and "
-                    "0.012, half-resolution steps, and the checkpoint's stored settings) against plain inference "
-                    "on every sample of --data, and chooses the one with the lowest mean rel among those whose gain "
-                    "over plain inference is beyond the scene-to-scene spread (95 % bootstrap interval over scenes "
-                    "below zero) and that cost at most --max-cost times plain inference (none: no adaptation). "
-                    "Writes OUT/tune.md, OUT/tune.json and OUT/model.pt, the checkpoint with the chosen recipe "
-                    "stored in it.")
+        description="Scores a fixed set of candidate recipes (the defaults, 2 and 1 steps, step bounds 0.003, "
+                    "0.012 and 0.024, half-resolution steps, and the checkpoint's stored settings) against plain "
+                    "inference on every sample of --data, and chooses the one with the lowest mean rel among those "
+                    "whose gain over plain inference is beyond the scene-to-scene spread (95 % bootstrap interval "
+                    "over scenes below zero) and that cost at most --max-cost times plain inference (none: no "
+                    "adaptation). Writes OUT/tune.md, OUT/tune.json and OUT/model.pt, the checkpoint with the chosen "
+                    "recipe stored in it.")
     p.add_argument("--data", required=True, help="validation scenes with ground truth (any layout the readers "
                                                  "support); not the scenes you will report on")
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, a shipped name, or "
