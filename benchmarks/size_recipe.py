@@ -45,6 +45,13 @@ Among a family's passing candidates, the one with the lowest mean of adapted / p
 sizes; where none passes, the default stays and the page says at which sizes and why each fails. The test scenes
 are measured afterwards for the chosen candidates and the default, and reported whatever they show; they choose
 nothing.
+
+WHICH CELLS (2026-12-24, after the first 96x128 and 192x256 cells): ``steps-6``, ``two-stages`` and ``armijo`` are
+measured at 96x128 and 192x256 only: each cost more than the rule allows at both sizes for every model (2.3x to
+3.3x plain for the CasMVSNet family, 1.8x to 1.9x the default's cost for MVSNet), and the rule asks every size, so
+cells at larger sizes cannot change their verdict. At 576x768 the rows run one at a time, the default first, then
+``bound-up``, ``train-size``, ``bound-down``, as far as the time allows; a row without cells at a size is not
+judged.
 """
 
 from __future__ import annotations
@@ -170,7 +177,9 @@ def write_page(args, results: dict, seconds: float) -> None:
     L.append("")
     for r, (fields, title, cascade) in CANDIDATES.items():
         said = "; ".join(f"{z} `{fields(recipe.parse_size(z)[0]) or 'none'}`" for z in sizes)
-        L.append(f"* `{r}`: {title}{' (cascade models only)' if cascade else ''}: {said}.")
+        measured = [z for z in sizes if any(k[1:] == (r, "val3", z) for k in results)]
+        L.append(f"* `{r}`: {title}{' (cascade models only)' if cascade else ''}: {said}; measured on the "
+                 f"validation scenes at {', '.join(measured) or 'no size'}.")
     recipe.finish_page(args.out, [*L, ""], args.work)
 
 
