@@ -45,7 +45,6 @@ from recipe import (  # noqa: E402
     SPLITS,
     candidate_cells,
     candidate_key,
-    data_command,
     make_data,
     rule_failures,
     size_name,
@@ -146,8 +145,7 @@ def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_
         wanted = split in args.splits and r in args.rows
         data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
         if wanted:  # rendered now, or with --page-only only recorded for the page
-            data = (data_command(args.work, size, split, args.scenes)[0] if args.page_only
-                    else make_data(args.work, size, split, args.scenes))
+            data = make_data(args.work, size, split, args.scenes, render=not args.page_only)
         cells = candidate_cells(runs / r / keys[r] / f"{split}_{size_name(size)}",
                                 f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, candidates[r][0], data,
                                 args.views, args.refs, wanted and not args.page_only)

@@ -135,20 +135,15 @@ def given_views(config, stored: bool, views: int) -> tuple[int, int]:
     return ((config.model_views or views), config.photo_views) if stored else (views, 0)
 
 
-def data_command(work: Path, size: tuple[int, int], split: str, scenes: int) -> tuple[Path, list[str]]:
-    """The folder of the split's scenes at ``size`` and the ``mvstta synth`` arguments that render it, the command
-    recorded for the page (`finish_page`) whether or not it runs now."""
+def make_data(work: Path, size: tuple[int, int], split: str, scenes: int, render: bool = True) -> Path:
+    """``mvstta synth`` of the split's scenes at ``size`` (rendered into a partial folder, renamed when done); the
+    command is recorded for the page (`finish_page`) also with ``render=False``, which only returns the folder
+    (``--page-only``)."""
     root = work / "data" / size_name(size) / f"{split}-{scenes}"
     args = ["synth", "--presets", *SHIFTED, "--scenes", str(scenes), "--views", "8", "--size", *map(str, size),
             "--seed", str(SPLITS[split][0])]
     COMMANDS.append(shlex.join(["mvstta", args[0], "--out", str(root), *args[1:]]))
-    return root, args
-
-
-def make_data(work: Path, size: tuple[int, int], split: str, scenes: int) -> Path:
-    """``mvstta synth`` of the split's scenes at ``size`` (rendered into a partial folder, renamed when done)."""
-    root, args = data_command(work, size, split, scenes)
-    if not root.is_dir():
+    if render and not root.is_dir():
         partial = root.with_name(root.name + ".partial")
         print("$ " + COMMANDS[-1], file=sys.stderr, flush=True)
         cmd = [sys.executable, "-m", "mvstta.cli", args[0], "--out", str(partial), "--overwrite", *args[1:]]
@@ -574,10 +569,7 @@ def main() -> None:
     results: dict = {}
     todo = [(r, sp, sz) for sp in args.splits for sz in args.sizes for r in rows]
     for i, (r, split, size) in enumerate(todo, 1):
-        if args.page_only:
-            data = data_command(args.work, size, split, args.scenes)[0]  # recorded for the page, not run
-        else:
-            data = make_data(args.work, size, split, args.scenes)
+        data = make_data(args.work, size, split, args.scenes, render=not args.page_only)
         cells = {}
         for d in SHIFTED:
             path = args.work / "runs" / r / keys[r] / f"{split}_{size_name(size)}" / f"{d}.json"

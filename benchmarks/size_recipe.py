@@ -204,8 +204,7 @@ def main() -> None:
         fields = CANDIDATES[r][0](size[0])
         data = args.work / "data" / recipe.size_name(size) / f"{split}-{args.scenes}"
         if wanted:  # rendered now, or with --page-only only recorded for the page
-            data = (recipe.data_command(args.work, size, split, args.scenes)[0] if args.page_only
-                    else recipe.make_data(args.work, size, split, args.scenes))
+            data = recipe.make_data(args.work, size, split, args.scenes, render=not args.page_only)
         key = recipe.candidate_key(ckpt, fields, args.scenes, args.refs, args.views)
         where = f"{split}_{recipe.size_name(size)}"
         cells = recipe.candidate_cells(args.cells / m / key / where,
