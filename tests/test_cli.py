@@ -116,6 +116,7 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
     for option, field, good, bad, refused in (
             ("--tta-adapt-scale", "adapt_scale", 0.5, 2, "--tta-adapt-scale: must be a float in (0, 1]"),
             ("--tta-adapt-depths", "adapt_depths", 0.5, 2, "--tta-adapt-depths: must be a float in (0, 1]"),
+            ("--tta-adapt-crop", "adapt_crop", 0.5, 2, "--tta-adapt-crop: must be a float in (0, 1]"),
             ("--sufficient-decrease", "guard.sufficient_decrease", 0.5, 1,
              "--sufficient-decrease: must be a float in [0, 1)"),
             ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0")):

@@ -1,5 +1,5 @@
-"""What adaptation costs: reduced-resolution steps (``adapt_scale``), fewer hypotheses (``adapt_depths``) and no
-repeated passes."""
+"""What adaptation costs: reduced-resolution steps (``adapt_scale``), a window of the images (``adapt_crop``), fewer
+hypotheses (``adapt_depths``) and no repeated passes."""
 
 import pytest
 import torch
@@ -11,7 +11,7 @@ from mvstta import (
     ProjectionAdapter,
     TTAWrapper,
 )
-from mvstta.adaptation import at_depths, at_scale, photometric_objective, prepare
+from mvstta.adaptation import at_crop, at_depths, at_scale, photometric_objective, prepare
 from mvstta.adapters import ModelAdapter
 from mvstta.data.synthetic import textured_plane_scene
 from mvstta.geometry import compose_projection, decompose_projection, scale_intrinsics
@@ -27,6 +27,20 @@ def _adapter(layout, multiple=8):
     return adapter
 
 
+def _assert_the_photometric_minimum(adapter, task, depth):
+    """``depth`` scaled by 1 has the lowest photometric loss on ``task`` of the factors 0.94 .. 1.06, clearly."""
+    loss_fn = PhotometricConsistencyLoss()
+
+    def loss_at(factor):
+        return float(photometric_objective(loss_fn, adapter, {"depth": depth * factor}, task.imgs,
+                                           task.proj_matrices))
+
+    factors = [0.94, 0.96, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04, 1.06]
+    losses = [loss_at(f) for f in factors]
+    assert min(range(len(factors)), key=losses.__getitem__) == factors.index(1.0), losses
+    assert losses[factors.index(1.0)] < 0.8 * min(losses[0], losses[-1]), losses
+
+
 @pytest.mark.parametrize("layout", ["cascade", "projection"])
 def test_half_resolution_task_warps_with_the_true_depth(layout):
     """At half resolution pixel (x, y) is full-resolution pixel (2x, 2y) (the MVSNet convention for scaling K),
@@ -40,16 +54,7 @@ def test_half_resolution_task_warps_with_the_true_depth(layout):
     assert small.imgs.shape[-2:] == (H // 2, W // 2) and small.model_imgs.shape == small.imgs.shape
     gt = scene["depth"]["stage3"] if layout == "cascade" else scene["depth"]
     gt_small = gt[..., ::2, ::2]
-    loss_fn = PhotometricConsistencyLoss()
-
-    def loss_at(factor):
-        return float(photometric_objective(loss_fn, adapter, {"depth": gt_small * factor}, small.imgs,
-                                           small.proj_matrices))
-
-    factors = [0.94, 0.96, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04, 1.06]
-    losses = [loss_at(f) for f in factors]
-    assert min(range(len(factors)), key=losses.__getitem__) == factors.index(1.0), losses
-    assert losses[factors.index(1.0)] < 0.8 * min(losses[0], losses[-1]), losses
+    _assert_the_photometric_minimum(adapter, small, gt_small)
     if layout == "projection":  # the projection's rows scale as K's: the same as composing a scaled K
         K, E = decompose_projection(scene["proj_matrices"])
         torch.testing.assert_close(small.proj_matrices, compose_projection(scale_intrinsics(K, 0.5), E))
@@ -328,3 +333,46 @@ def test_fewer_depth_hypotheses_in_the_steps_and_the_prediction_with_all_of_them
     for bad in (0, -0.5, 1.5, float("nan"), "0.5"):
         with pytest.raises(ValueError, match="adapt_depths"):
             config(adapt_depths=bad)
+
+
+@pytest.mark.parametrize("layout", ["cascade", "projection"])
+def test_the_top_left_window_warps_with_the_true_depth_and_the_cameras_unchanged(layout):
+    """A window that starts at pixel (0, 0) is the same pixels at every resolution, so the true depth cut to it is
+    the photometric minimum of the cut task with the cameras as given."""
+    H, W = (64, 96) if layout == "cascade" else (128, 192)  # the single layout's depth is at 1/4
+    scene = textured_plane_scene(views=3, height=H, width=W, seed=3, layout=layout, dtype=torch.float64)
+    adapter = _adapter(layout)
+    task = prepare(adapter, scene["imgs"], scene["proj_matrices"], scene["depth_values"], None, None)
+    small = at_crop(task, 0.5)
+    h, w = H // 2, W // 2
+    assert small.imgs.shape[-2:] == (h, w) and small.model_imgs.shape == small.imgs.shape
+    assert torch.equal(small.imgs, scene["imgs"][..., :h, :w]) and small.proj_matrices is task.proj_matrices
+    gt = scene["depth"]["stage3"] if layout == "cascade" else scene["depth"]
+    stride = 1 if layout == "cascade" else 4  # image pixels per depth pixel
+    gt_small = gt[..., : h // stride, : w // stride]
+    _assert_the_photometric_minimum(adapter, small, gt_small)
+    assert at_crop(task, 1.0) is task and at_crop(task, 0.99) is task  # rounds back to the whole image
+
+
+def test_steps_on_a_window_and_the_prediction_on_the_whole_images():
+    """``adapt_crop``: every call of the steps sees the images' top-left window, the prediction the whole images,
+    and the prediction is the model's own output at the adapted parameters."""
+    torch.manual_seed(0)
+    scene = textured_plane_scene(views=3, height=64, width=128, seed=2, layout="projection", num_depth=32)
+    model = MVSNet(base_channels=4, cr_base_channels=4).eval()
+    seen = []
+    model.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[-2:]))
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(), adapt_crop=0.5, episodic=False, lr=1e-3,
+                     max_step=None, params=r"^cost_regularization\.")
+    out = _run(tta, scene)
+    assert out["tta"]["steps"] >= 1 and out["depth"].shape[-2:] == (16, 32)
+    assert seen[-1] == (64, 128) and all(s == (32, 64) for s in seen[:-1]), seen
+    with torch.no_grad():  # the same model, its regulariser at the adapted parameters, on the whole images
+        own = torch.func.functional_call(model, {**dict(model.named_parameters()), **tta.adapted_parameters()},
+                                         (scene["imgs"], scene["proj_matrices"], scene["depth_values"]))
+    torch.testing.assert_close(out["depth"], own["depth"], rtol=1e-6, atol=1e-6)
+    assert tta.adapted_parameters() and any(not torch.equal(p, dict(model.named_parameters())[n])
+                                            for n, p in tta.adapted_parameters().items())
+    for bad in (0, -0.5, 1.5, float("nan"), "0.5"):
+        with pytest.raises(ValueError, match="adapt_crop"):
+            config(adapt_crop=bad)

@@ -21,7 +21,7 @@ COARSEST_REGULARIZER = "coarsest-regularizer"
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
-    "scene_samples": None, "adapt_depths": 1.0,
+    "scene_samples": None, "adapt_depths": 1.0, "adapt_crop": 1.0,
 }
 
 
@@ -197,6 +197,12 @@ class TTAConfig:
             all of them: a step of a model whose cost volume has one slice per given hypothesis (the MVSNet family)
             costs about this share; a cascade, which places its own hypotheses within the given range, gains
             nothing from it. ``1.0``: every hypothesis. (Test-time only.)
+        adapt_crop: the adaptation steps run on the images' top-left window of about this share of each side
+            (rounded to a multiple of the adapter's ``size_multiple``; a window that starts at pixel (0, 0)
+            needs no change of the cameras), the prediction on the whole images with the adapted parameters: the
+            model sees the scene at its own scale, and a window of half of each side costs about a quarter.
+            The losses in ``out["tta"]`` are then those of the window. ``1.0``: the whole images. (Test-time
+            only.)
         scene_samples: per-scene adaptation (needs ``episodic=False``): each call names its scene
             (``tta(..., scene=id)``); only a scene's first ``scene_samples`` calls take steps, each continuing
             from the parameters the previous one left; its later calls predict with those parameters at the
@@ -235,6 +241,7 @@ class TTAConfig:
     adapt_scale: float = 1.0
     scene_samples: int | None = None
     adapt_depths: float = 1.0
+    adapt_crop: float = 1.0
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -283,6 +290,9 @@ class TTAConfig:
         if not (_is_number(self.adapt_depths) and 0 < self.adapt_depths <= 1):
             raise ValueError(f"adapt_depths must be a float in (0, 1], got {self.adapt_depths!r}")
         self.adapt_depths = float(self.adapt_depths)
+        if not (_is_number(self.adapt_crop) and 0 < self.adapt_crop <= 1):
+            raise ValueError(f"adapt_crop must be a float in (0, 1], got {self.adapt_crop!r}")
+        self.adapt_crop = float(self.adapt_crop)
         if self.scene_samples is not None:
             if not _is_int(self.scene_samples) or self.scene_samples < 1:
                 raise ValueError(f"scene_samples must be None or an int >= 1, got {self.scene_samples!r}")

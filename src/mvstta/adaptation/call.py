@@ -21,7 +21,7 @@ from .parameters import substituted, theta_and_fixed
 from .plan import Plan
 from .shortcuts import offer
 from .steps import NO_CHANGE, NO_GRADIENT, InnerLoop, Steps, all_finite, photometric_objective
-from .task import Task, at_depths, at_scale, autograd_copies, with_shared_prefix
+from .task import Task, at_crop, at_depths, at_scale, autograd_copies, with_shared_prefix
 
 __all__ = ["Adapted", "adapt", "carried"]
 
@@ -111,15 +111,15 @@ def _loop(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, tied:
 
 def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
            tied: bool, phi: dict[str, Tensor]) -> tuple[Steps, dict | None, int, float | None]:
-    """The steps from ``phi`` (at ``adapt_scale`` and ``adapt_depths``; guarded or plain) and, where they come for
-    free from the last step (or from continuing after its truncated pass), the prediction, the index of the iterate
-    it is at and its loss: ``(run, prediction or None, index, loss or None)``."""
+    """The steps from ``phi`` (at ``adapt_scale``, ``adapt_crop`` and ``adapt_depths``; guarded or plain) and,
+    where they come for free from the last step (or from continuing after its truncated pass), the prediction, the
+    index of the iterate it is at and its loss: ``(run, prediction or None, index, loss or None)``."""
     c = plan.config
     if not c.steps:
         return Steps([phi]), None, 0, None
     with autograd_copies(), torch.enable_grad(), adaptation_mode(model, task.adapter.adapt_in_own_mode) as modes, \
             onednn_conv3d(model, runtime.onednn, "graph" if runtime.onednn_forward else "pytorch"):
-        small = at_depths(at_scale(task, c.adapt_scale), c.adapt_depths)
+        small = at_depths(at_crop(at_scale(task, c.adapt_scale), c.adapt_crop), c.adapt_depths)
         base = small.for_autograd()
         split, stop, resume = offer(task.adapter, model, plan.param_names, base, modes)
         with torch.no_grad():  # what the adapted parameters cannot change: once, without a graph

@@ -2,7 +2,8 @@
 reduced resolution, with what the adapted parameters cannot change computed once.
 
 * `prepare`: the input prologue: the adapter, one validation of the inputs, the model's first ``N`` views;
-* `at_scale`: the same task at a reduced resolution; `at_depths`: with fewer depth hypotheses;
+* `at_scale`: the same task at a reduced resolution; `at_crop`: on a window of the images; `at_depths`: with fewer
+  depth hypotheses;
 * `with_shared_prefix`: the task with the part of the model that the adapted parameters cannot change
   computed once and passed to every forward pass (test-time steps: without a graph; meta-training: with it, so
   that the inner and the outer forwards share it).
@@ -24,7 +25,8 @@ from .._nested import map_nested
 from ..adapters import ModelAdapter, ModelSplit, auto_adapter
 from ..geometry.cameras import resize_images
 
-__all__ = ["Task", "adaptation_size", "at_depths", "at_scale", "autograd_copies", "prepare", "with_shared_prefix"]
+__all__ = ["Task", "adaptation_size", "at_crop", "at_depths", "at_scale", "autograd_copies", "prepare",
+           "with_shared_prefix"]
 
 
 @dataclass
@@ -99,6 +101,33 @@ def at_scale(task: Task, scale: float) -> Task:
     n = task.model_imgs.shape[1]
     return Task(task.adapter, imgs, proj, task.depth_values, task.kwargs, imgs[:, :n],
                 task.adapter.select_views(proj, n))
+
+
+def at_crop(task: Task, share: float) -> Task:
+    """The task on the images' top-left window of about ``share`` of each side (`adaptation_size` with the
+    adapter's ``size_multiple``): every view cut to ``[:h, :w]``, the cameras as they are (a pixel of the window is
+    the same pixel of the image, at every resolution a camera is given at), ``depth_values`` cut too where it is
+    per pixel at the images' size. ``share == 1``, or a size that rounds back to the original, gives the task
+    itself.
+
+    Examples:
+        >>> import torch
+        >>> from mvstta.adapters import ProjectionAdapter
+        >>> imgs = torch.rand(1, 3, 3, 96, 128)
+        >>> t = Task(ProjectionAdapter(), imgs, None, torch.ones(1, 8), {}, imgs[:, :2], None)
+        >>> tuple(at_crop(t, 0.5).imgs.shape), tuple(at_crop(t, 0.5).model_imgs.shape)
+        ((1, 3, 3, 64, 64), (1, 2, 3, 64, 64))
+    """
+    H, W = task.imgs.shape[-2:]
+    h, w = adaptation_size((H, W), share, int(task.adapter.size_multiple))
+    if share >= 1 or (h, w) == (H, W):
+        return task
+    dv = task.depth_values
+    if dv.dim() == 4 and tuple(dv.shape[-2:]) == (H, W):
+        dv = dv[..., :h, :w]
+    n = task.model_imgs.shape[1]
+    imgs = task.imgs[..., :h, :w]
+    return Task(task.adapter, imgs, task.proj_matrices, dv, task.kwargs, imgs[:, :n], task.model_proj)
 
 
 def at_depths(task: Task, share: float) -> Task:

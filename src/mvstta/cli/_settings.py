@@ -17,7 +17,7 @@ from ._errors import CLIError
 _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k": "top_k", "views": "model_views",
                 "photo_views": "photo_views", "guard": "guard", "step_rule": "step_rule",
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
-                "tta_adapt_depths": "adapt_depths",
+                "tta_adapt_depths": "adapt_depths", "tta_adapt_crop": "adapt_crop",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
                 "tta_max_step": "max_step"}
 #: eval options that set a field of the guard (`Guard`), not of the config itself
@@ -114,7 +114,7 @@ def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: Runti
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
     shown = ("steps", "lr", "step_rule", "max_step", "guard", "params", "photo_stages", "adapt_scale", "adapt_depths",
-             "top_k", "model_views", "photo_views", "episodic", "scene_samples")
+             "adapt_crop", "top_k", "model_views", "photo_views", "episodic", "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown if k != "guard" or config.guard is None]
     if config.guard is not None:  # the guard's fields each with where it came from
         parts[4:4] = [f"guard.{k}={getattr(config.guard, k)!r} ({sources.get(k, sources['guard'])})"

@@ -85,6 +85,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tta-adapt-depths", type=float, metavar="F",
                    help="adapt with about F in (0, 1] of the depth hypotheses (evenly spaced, the range kept), "
                         "predict with all of them: cheaper steps for the MVSNet family (checkpoint's; 1 without one)")
+    p.add_argument("--tta-adapt-crop", type=float, metavar="C",
+                   help="adapt on the images' top-left window of about C in (0, 1] of each side, predict on the "
+                        "whole images (checkpoint's; 1 without one)")
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
                         "(forward passes unchanged; how this machine runs, not a setting of the checkpoint; on by "
