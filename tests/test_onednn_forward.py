@@ -99,9 +99,10 @@ def test_a_settings_cache_key_is_the_same_as_before_the_options_left_the_config(
 
     page = benchmark_module("adaptation_page")
     cfg = TTAConfig(steps=3, max_step=0.006)
-    # the key of a setting cached while onednn_backward was a field, before onednn_forward and adapt_depths existed
-    # and while the guard's fields were fields of the config
-    older = {**{k: v for k, v in cfg.to_dict().items() if k not in ("guard", "adapt_depths")}, "guard": True,
+    # the key of a setting cached while onednn_backward was a field, before onednn_forward, adapt_depths and
+    # adapt_crop existed and while the guard's fields were fields of the config
+    older = {**{k: v for k, v in cfg.to_dict().items() if k not in ("guard", "adapt_depths", "adapt_crop")},
+             "guard": True,
              "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": 0.01, "sufficient_decrease": 0.0,
              "onednn_backward": True}
     key = hashlib.sha1(json.dumps(older, sort_keys=True).encode()).hexdigest()[:10]
