@@ -76,9 +76,11 @@ MVSNET_TITLES = {"mvs-supervised": "supervised MVSNet-cpu (`--mvsnet`), the two 
                  "mvs-1": "the same, 1 step (`steps=1`)"}
 #: split -> (first seed, title); val3: fresh validation scenes, seeds no other benchmark renders (theirs: training
 #: 1000+, validation 2000+, test 3000+, long scenes 3100+, fresh validation 4000+, the demo 4242, tests below 1000,
-#: tune's validation 6000+ and 7000+, the own-scene page 9100); val4: fresh again, for a round chosen after val3
+#: tune's validation 6000+ and 7000+, the own-scene page 9100); val4: fresh again, for a round chosen after val3;
+#: val5: fresh again, for a round chosen after val4
 SPLITS = {"val3": (5000, "Fresh validation scenes (seeds 5000+)"), "test": (3000, "Test scenes (seeds 3000+)"),
-          "val4": (8000, "Fresh validation scenes of a later round (seeds 8000+)")}
+          "val4": (8000, "Fresh validation scenes of a later round (seeds 8000+)"),
+          "val5": (8500, "Fresh validation scenes of a third size round (seeds 8500+)")}
 #: seconds per sample on 2 cores of the shipped meta checkpoint, plain and with its 3 coarse steps
 #: (docs/records/speed.md)
 NOMINAL = {(96, 128): (0.14, 0.25), (192, 256): (0.60, 1.05)}

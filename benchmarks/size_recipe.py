@@ -183,15 +183,15 @@ def write_page(args, results: dict, seconds: float) -> None:
     recipe.finish_page(args.out, [*L, ""], args.work)
 
 
-def collect(args, todo: list[tuple[str, str, str, tuple[int, int]]]) -> dict:
-    """The cells of each ``(model, row, split, size)`` of ``todo``: measured (after rendering the scenes into
-    ``args.work``) where wanted by ``args`` and not cached in ``args.cells``, else what the cache holds;
-    ``{(model, row, split, "HxW"): {domain: cell}}`` for those with every shifted domain."""
+def collect(args, todo: list[tuple[str, str, str, tuple[int, int]]], candidates: dict = CANDIDATES) -> dict:
+    """The cells of each ``(model, row, split, size)`` of ``todo`` (``row`` a key of ``candidates``): measured
+    (after rendering the scenes into ``args.work``) where wanted by ``args`` and not cached in ``args.cells``, else
+    what the cache holds; ``{(model, row, split, "HxW"): {domain: cell}}`` for those with every shifted domain."""
     results: dict = {}
     for i, (m, r, split, size) in enumerate(todo, 1):
         wanted = split in args.splits and r in args.rows and m in args.models
         ckpt = str(Path(MODELS[m][0]).resolve()) if Path(MODELS[m][0]).exists() else MODELS[m][0]
-        fields = CANDIDATES[r][0](size[0])
+        fields = candidates[r][0](size[0])
         measure = wanted and not args.page_only
         data = args.work / "data" / recipe.size_name(size) / f"{split}-{args.scenes}"
         if measure:

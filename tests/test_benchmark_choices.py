@@ -254,3 +254,42 @@ def test_size_bound_rule_pairs_bound_up_with_the_default_sample_by_sample():
     assert "reaches zero" in rule.failures({("meta", "384x512"): wide}, ["meta"], ["384x512"])[0]
     del bad["supervised", "192x256"]
     assert rule.verdict(bad, models, sizes)["CasMVSNet"] is None
+
+
+def test_size_anchor_rule_keeps_every_done_when_the_default_meets_and_wants_a_lower_mean_above_384():
+    rule = benchmark_module("size_anchor")
+
+    def s(hi=-0.1, cost=1.5, noisy=-0.2):
+        """A cell's summary against plain: the change's interval up to ``hi``, ``noisy``'s mean, ``cost`` x plain."""
+        return {"change": (-0.5, -0.9, hi), "time_ratio": cost,
+                "domains": {**{d: (-0.5, -0.9, -0.1) for d in DOMAINS}, "noisy": (noisy, -0.5, 0.3)}}
+
+    def paired(mean):
+        return {"change": (mean, mean - 0.1, mean + 0.1)}
+
+    sizes, models = ["96x128", "192x256", "384x512"], ["supervised"]
+    summaries = {("supervised", r, "val5", z): s() for r in rule.ROWS for z in sizes}
+    summaries["supervised", "default", "val5", "96x128"] = s(noisy=0.05)  # the default misses the done-when at 96
+    comparisons = {("supervised", "96x128"): paired(0.1), ("supervised", "192x256"): paired(0.0),
+                   ("supervised", "384x512"): paired(-0.2)}
+    # at 96 the candidate meets it where the default does not, though worse in mean: passes
+    assert rule.failures(summaries, comparisons, models, sizes) == []
+    # at 192 (the same setting) nothing is judged, even where neither meets the done-when
+    summaries["supervised", "default", "val5", "192x256"] = summaries["supervised", "bound-192", "val5",
+                                                                       "192x256"] = s(hi=0.1)
+    assert rule.failures(summaries, comparisons, models, sizes) == []
+    worse = {**comparisons, ("supervised", "384x512"): paired(0.01)}
+    assert rule.failures(summaries, worse, models, sizes) == ["supervised at 384x512: mean change +0.010 against "
+                                                              "the default"]
+    summaries["supervised", "bound-192", "val5", "384x512"] = s(cost=2.1)  # the default meets it there, this not
+    said = rule.failures(summaries, comparisons, models, sizes)
+    assert said == ["supervised at 384x512: the default meets the done-when, bound-192 not (2.10x plain (at most "
+                    "2.00x))"]
+    summaries["supervised", "bound-192", "val5", "96x128"] = s(noisy=0.01)  # neither meets it at 96, and worse
+    assert "neither meets the done-when" in rule.failures(summaries, comparisons, models, sizes)[0]
+    comparisons["supervised", "96x128"] = paired(-0.05)  # neither, but better in mean: allowed
+    assert not any("96x128" in x for x in rule.failures(summaries, comparisons, models, sizes))
+    assert rule.CANDIDATES["bound-192"][0](192) == {} and rule.CANDIDATES["bound-192"][0](384)["max_step"] == \
+        pytest.approx(0.006 * 2 ** 0.5)
+    del comparisons["supervised", "384x512"]
+    assert rule.failures(summaries, comparisons, models, sizes) is None

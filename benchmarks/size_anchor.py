@@ -1,0 +1,157 @@
+"""The recipe across image sizes, third round: the step bound scaled with the image height from twice the training
+height (``bound-192``: ``max_step = 0.006 sqrt(H / 192)``, the default itself at 192x256), against the two lines'
+default, on fresh validation scenes from 96x128 to 576x768; writes docs/records/size_anchor.md.
+
+    python benchmarks/size_anchor.py [--work /tmp/mvstta_sizes] [--cells DIR] [--models supervised meta mvsnet]
+        [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4] [--views 3] [--page-only]
+
+Why this candidate: in the second round (docs/records/size_bound.md, ``val4``) the bound growing from the training
+height (``max_step = 0.006 sqrt(H / 96)``) lowered the mean rel against the default at every size for every model,
+most at 384x512 and 576x768, and failed where it was already larger than the default at 192x256 (a domain worse
+in mean than the default for each model there); on the first round's scenes and the test scenes the default fails
+the done-when only at 96x128, the training size, where ``noisy`` gets worse (docs/records/size_recipe.md), that is
+where the default's steps are too long for the noisiest images. One bound anchored at 192 rows is smaller than the
+default at 96x128, the default at 192x256 and larger above (0.0085 at 384, 0.0104 at 576). Measured as the first
+round measures (benchmarks/size_recipe.py's models and cells, cached in the same CELLS, default
+benchmarks/outputs/size_recipe_cells) on scenes no benchmark has rendered (``val5``, seeds 8500+).
+
+RULE (fixed on 2026-12-24, before any ``val5`` cell was measured): the done-when of each cell is the issue's, against
+plain inference on the same samples: the 95 % interval of the paired per-scene change of rel below zero, no shifted
+domain worse in mean, and at most ``COST`` (2) times plain inference for the CasMVSNet family (for the MVSNet family
+at most ``MVSNET_COST`` (1.1) times the default's own cost at that size, as in the first round). ``bound-192``
+becomes the recipe of a family where, for each of its models (``supervised`` and ``meta``; ``mvsnet``),
+
+1. at every size of ``--sizes`` where the default meets the done-when, ``bound-192`` meets it too;
+2. at every size where the default does not, ``bound-192`` meets it, or its paired per-scene change of rel against
+   the default has a mean below zero;
+3. at every height of ``ABOVE`` (384) rows and more, its paired per-scene change of rel against the default has a
+   mean below zero.
+
+At 192x256 the two are the same setting (the same cells), which the rule does not judge. If it passes, the
+family's adapter scales the bound with the image height ``H``: ``max_step = 0.006 sqrt(H / 192)`` for the
+checkpoints trained at 96 rows, and docs/settings.md says so. Otherwise the default stays and the page says where
+and why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import recipe  # noqa: E402
+import size_bound  # noqa: E402
+import size_recipe  # noqa: E402
+from adaptation_page import SHIFTED  # noqa: E402
+
+SPLIT, ABOVE, ANCHOR = "val5", 384, 192
+COST, MVSNET_COST = size_recipe.COST, size_recipe.MVSNET_COST
+#: row -> (the two lines' fields at image height H, title, whether only cascade models have it)
+CANDIDATES = {
+    "default": size_recipe.CANDIDATES["default"],
+    "bound-192": (lambda h: {"max_step": 0.006 * (h / ANCHOR) ** 0.5} if h != ANCHOR else {},
+                  "the step bound scaled from twice the training height (`max_step = 0.006 sqrt(H / 192)`)", False),
+}
+ROWS = list(CANDIDATES)
+
+
+def meets(cell: dict, default: dict, model: str) -> list[str]:
+    """Why a row's summary ``cell`` misses the done-when (empty: it meets it); ``default``: the default's summary at
+    the same size (the MVSNet family's cost reference)."""
+    missed = []
+    if cell["change"][2] >= 0:
+        missed.append(f"interval {cell['change'][1]:+.3f} to {cell['change'][2]:+.3f} reaches zero")
+    worse = [d for d in SHIFTED if cell["domains"][d][0] > 0]
+    if worse:
+        missed.append(f"{', '.join(worse)} worse in mean than plain")
+    bound = COST if size_recipe.MODELS[model][1] == "CasMVSNet" else MVSNET_COST * default["time_ratio"]
+    if cell["time_ratio"] > bound:
+        missed.append(f"{cell['time_ratio']:.2f}x plain (at most {bound:.2f}x)")
+    return missed
+
+
+def failures(summaries: dict, comparisons: dict, models: list[str], sizes: list[str]) -> list[str] | None:
+    """Why ``bound-192`` fails the RULE for ``models`` (``summaries[(model, row, split, size)]``, ``comparisons
+    [(model, size)]`` from `size_bound.against_default`); ``None`` where a cell is missing."""
+    failed = []
+    for m in models:
+        for z in sizes:
+            if recipe.parse_size(z)[0] == ANCHOR:  # the same setting as the default
+                continue
+            cand, ref = summaries.get((m, "bound-192", SPLIT, z)), summaries.get((m, "default", SPLIT, z))
+            if cand is None or ref is None or (m, z) not in comparisons:
+                return None
+            mine, theirs, mean = meets(cand, ref, m), meets(ref, ref, m), comparisons[m, z]["change"][0]
+            if not theirs and mine:
+                failed.append(f"{m} at {z}: the default meets the done-when, bound-192 not ({'; '.join(mine)})")
+            elif theirs and mine and mean >= 0:
+                failed.append(f"{m} at {z}: neither meets the done-when and bound-192 is not better in mean "
+                              f"({mean:+.3f})")
+            if recipe.parse_size(z)[0] >= ABOVE and mean >= 0:
+                failed.append(f"{m} at {z}: mean change {mean:+.3f} against the default")
+    return failed
+
+
+def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
+    sizes = [recipe.size_name(s) for s in args.sizes]
+    summaries = {k: recipe.summary(v) for k, v in results.items()}
+    L = ["# The recipe across image sizes: the step bound scaled from twice the training height", "",
+         recipe.generated("size_anchor.py", results, seconds)
+         + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "
+         "(none) and `bound-192`'s (`max_step = 0.006 sqrt(H / 192)`), against plain inference, "
+         f"{recipe.measured_as(args)}, on {recipe.SPLITS[SPLIT][1].lower()}. The models were trained at 96×128.", "",
+         "## bound-192 against the default, sample by sample", "",
+         "Paired per-scene change of mean rel (negative: `bound-192` better), its 95 % bootstrap interval over the "
+         "scenes, each domain's (bold: worse in mean), and `bound-192`'s time / plain over the default's.", "",
+         *size_bound.comparison_table(comparisons, args.models, sizes), ""]
+    for model in args.models:
+        mine = {(r, sp, z): s for (m, r, sp, z), s in summaries.items() if m == model}
+        if mine:
+            L += [f"## {model} ({size_recipe.MODELS[model][0]}) against plain inference", "",
+                  *recipe.table(SPLIT, mine, ROWS, sizes), "", *[f"* {v}" for v in recipe.verdicts(mine)], ""]
+    L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
+    families = dict.fromkeys(size_recipe.MODELS[m][1] for m in args.models)
+    for family in families:
+        failed = failures(summaries, comparisons, [m for m in args.models if size_recipe.MODELS[m][1] == family],
+                          sizes)
+        L += [f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
+                                      else "`bound-192` passes." if not failed
+                                      else "`bound-192` fails: " + "; ".join(failed) + ". The default stays."), ""]
+    recipe.finish_page(args.out, L, args.work)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
+    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
+                    help="where the measured cells are cached (committed, so the page is made again from them)")
+    ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
+    recipe.add_cell_options(ap, [(96, 128), (192, 256), (384, 512), (576, 768)], [0, 4],
+                            HERE.parent / "docs" / "records" / "size_anchor.md", splits=False)
+    args = ap.parse_args()
+    args.splits, args.rows = [SPLIT], ROWS
+    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    todo = [(m, r, SPLIT, sz) for sz in args.sizes for m in args.models for r in ROWS]
+    results = size_recipe.collect(args, todo, CANDIDATES)
+    sizes = [recipe.size_name(s) for s in args.sizes]
+    comparisons = {(m, z): size_bound.against_default(results[m, "bound-192", SPLIT, z],
+                                                      results[m, "default", SPLIT, z])
+                   for m in args.models for z in sizes
+                   if (m, "bound-192", SPLIT, z) in results and (m, "default", SPLIT, z) in results}
+    summaries = {k: recipe.summary(v) for k, v in results.items()}
+    for family in dict.fromkeys(size_recipe.MODELS[m][1] for m in args.models):
+        members = [m for m in args.models if size_recipe.MODELS[m][1] == family]
+        print(f"{family}: {failures(summaries, comparisons, members, sizes)}", file=sys.stderr)
+    write_page(args, results, comparisons, time.perf_counter() - started)
+
+
+if __name__ == "__main__":
+    main()
