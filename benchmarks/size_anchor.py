@@ -35,13 +35,9 @@ and why.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
-import warnings
 from pathlib import Path
-
-import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -98,59 +94,31 @@ def failures(summaries: dict, comparisons: dict, models: list[str], sizes: list[
     return failed
 
 
-def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
-    sizes = [recipe.size_name(s) for s in args.sizes]
+def verdict(results: dict, comparisons: dict, models: list[str], sizes: list[str]) -> dict[str, list[str] | None]:
+    """The RULE per family: ``{family: failures}`` (empty: ``bound-192`` passes; ``None``: not measured in full)."""
     summaries = {k: recipe.summary(v) for k, v in results.items()}
-    L = ["# The recipe across image sizes: the step bound scaled from twice the training height", "",
-         recipe.generated("size_anchor.py", results, seconds)
-         + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "
-         "(none) and `bound-192`'s (`max_step = 0.006 sqrt(H / 192)`), against plain inference, "
-         f"{recipe.measured_as(args)}, on {recipe.SPLITS[SPLIT][1].lower()}. The models were trained at 96×128.", "",
-         "## bound-192 against the default, sample by sample", "",
-         "Paired per-scene change of mean rel (negative: `bound-192` better), its 95 % bootstrap interval over the "
-         "scenes, each domain's (bold: worse in mean), and `bound-192`'s time / plain over the default's.", "",
-         *size_bound.comparison_table(comparisons, args.models, sizes), ""]
-    for model in args.models:
-        mine = {(r, sp, z): s for (m, r, sp, z), s in summaries.items() if m == model}
-        if mine:
-            L += [f"## {model} ({size_recipe.MODELS[model][0]}) against plain inference", "",
-                  *recipe.table(SPLIT, mine, ROWS, sizes), "", *[f"* {v}" for v in recipe.verdicts(mine)], ""]
+    families = dict.fromkeys(size_recipe.MODELS[m][1] for m in models)
+    return {f: failures(summaries, comparisons, [m for m in models if size_recipe.MODELS[m][1] == f], sizes)
+            for f in families}
+
+
+def main() -> None:
+    args, results, comparisons, started = size_bound.measure(
+        __doc__, [(96, 128), (192, 256), (384, 512), (576, 768)], HERE.parent / "docs" / "records" / "size_anchor.md",
+        "bound-192", SPLIT, CANDIDATES)
+    sizes = [recipe.size_name(s) for s in args.sizes]
+    said = verdict(results, comparisons, args.models, sizes)
+    for family, failed in said.items():
+        print(f"{family}: {failed}", file=sys.stderr)
+    L = size_bound.page_lines(args, results, comparisons, time.perf_counter() - started, "size_anchor.py",
+                              "The recipe across image sizes: the step bound scaled from twice the training height",
+                              "bound-192", "max_step = 0.006 sqrt(H / 192)", SPLIT)
     L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
-    families = dict.fromkeys(size_recipe.MODELS[m][1] for m in args.models)
-    for family in families:
-        failed = failures(summaries, comparisons, [m for m in args.models if size_recipe.MODELS[m][1] == family],
-                          sizes)
+    for family, failed in said.items():
         L += [f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
                                       else "`bound-192` passes." if not failed
                                       else "`bound-192` fails: " + "; ".join(failed) + ". The default stays."), ""]
     recipe.finish_page(args.out, L, args.work)
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
-    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
-                    help="where the measured cells are cached (committed, so the page is made again from them)")
-    ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
-    recipe.add_cell_options(ap, [(96, 128), (192, 256), (384, 512), (576, 768)], [0, 4],
-                            HERE.parent / "docs" / "records" / "size_anchor.md", splits=False)
-    args = ap.parse_args()
-    args.splits, args.rows = [SPLIT], ROWS
-    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
-    torch.set_num_threads(2)
-    started = time.perf_counter()
-    todo = [(m, r, SPLIT, sz) for sz in args.sizes for m in args.models for r in ROWS]
-    results = size_recipe.collect(args, todo, CANDIDATES)
-    sizes = [recipe.size_name(s) for s in args.sizes]
-    comparisons = {(m, z): size_bound.against_default(results[m, "bound-192", SPLIT, z],
-                                                      results[m, "default", SPLIT, z])
-                   for m in args.models for z in sizes
-                   if (m, "bound-192", SPLIT, z) in results and (m, "default", SPLIT, z) in results}
-    summaries = {k: recipe.summary(v) for k, v in results.items()}
-    for family in dict.fromkeys(size_recipe.MODELS[m][1] for m in args.models):
-        members = [m for m in args.models if size_recipe.MODELS[m][1] == family]
-        print(f"{family}: {failures(summaries, comparisons, members, sizes)}", file=sys.stderr)
-    write_page(args, results, comparisons, time.perf_counter() - started)
 
 
 if __name__ == "__main__":

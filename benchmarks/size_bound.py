@@ -86,8 +86,8 @@ def verdict(comparisons: dict, models: list[str], sizes: list[str]) -> dict[str,
     return {f: failures(comparisons, [m for m in models if size_recipe.MODELS[m][1] == f], sizes) for f in families}
 
 
-def comparison_table(comparisons: dict, models: list[str], sizes: list[str]) -> list[str]:
-    lines = ["| model | size | Δ rel, bound-up − default | " + " | ".join(f"Δ {d}" for d in SHIFTED)
+def comparison_table(comparisons: dict, models: list[str], sizes: list[str], row: str = "bound-up") -> list[str]:
+    lines = [f"| model | size | Δ rel, {row} − default | " + " | ".join(f"Δ {d}" for d in SHIFTED)
              + " | cost / the default's |", "|---" * (4 + len(SHIFTED)) + "|"]
     for m in models:
         for z in sizes:
@@ -99,23 +99,59 @@ def comparison_table(comparisons: dict, models: list[str], sizes: list[str]) -> 
     return lines
 
 
-def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
+def page_lines(args, results: dict, comparisons: dict, seconds: float, script: str, title: str, row: str,
+               formula: str, split: str) -> list[str]:
+    """A size round's page up to its rule: ``row`` (its fields ``formula``) against the default on ``split``,
+    sample by sample, then each model against plain inference."""
     sizes = [recipe.size_name(s) for s in args.sizes]
     summaries = {k: recipe.summary(v) for k, v in results.items()}
-    L = ["# The recipe across image sizes: the growing step bound on fresh scenes", "",
-         recipe.generated("size_bound.py", results, seconds)
+    L = [f"# {title}", "",
+         recipe.generated(script, results, seconds)
          + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "
-         "(none) and `bound-up`'s (`max_step = 0.006 sqrt(H / 96)`), against plain inference, "
-         f"{recipe.measured_as(args)}, on {recipe.SPLITS[SPLIT][1].lower()}. The models were trained at 96×128.", "",
-         "## bound-up against the default, sample by sample", "",
-         "Paired per-scene change of mean rel (negative: `bound-up` better), its 95 % bootstrap interval over the "
-         "scenes, each domain's (bold: worse in mean), and `bound-up`'s time / plain over the default's.", "",
-         *comparison_table(comparisons, args.models, sizes), ""]
+         f"(none) and `{row}`'s (`{formula}`), against plain inference, "
+         f"{recipe.measured_as(args)}, on {recipe.SPLITS[split][1].lower()}. The models were trained at 96×128.", "",
+         f"## {row} against the default, sample by sample", "",
+         f"Paired per-scene change of mean rel (negative: `{row}` better), its 95 % bootstrap interval over the "
+         f"scenes, each domain's (bold: worse in mean), and `{row}`'s time / plain over the default's.", "",
+         *comparison_table(comparisons, args.models, sizes, row), ""]
     for model in args.models:
         mine = {(r, sp, z): s for (m, r, sp, z), s in summaries.items() if m == model}
         if mine:
             L += [f"## {model} ({size_recipe.MODELS[model][0]}) against plain inference", "",
-                  *recipe.table(SPLIT, mine, ROWS, sizes), "", *[f"* {v}" for v in recipe.verdicts(mine)], ""]
+                  *recipe.table(split, mine, ["default", row], sizes), "",
+                  *[f"* {v}" for v in recipe.verdicts(mine)], ""]
+    return L
+
+
+def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: str,
+            candidates: dict = size_recipe.CANDIDATES) -> tuple[argparse.Namespace, dict, dict, float]:
+    """A size round's command line and cells: ``(args, results, comparisons, started)``, the comparisons of
+    ``row`` with the default (`against_default`) per ``(model, size)`` measured in full."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
+    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
+                    help="where the measured cells are cached (committed, so the page is made again from them)")
+    ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
+    recipe.add_cell_options(ap, sizes, [0, 4], out, splits=False)
+    args = ap.parse_args()
+    args.splits, args.rows = [split], ["default", row]
+    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    todo = [(m, r, split, sz) for sz in args.sizes for m in args.models for r in args.rows]
+    results = size_recipe.collect(args, todo, candidates)
+    names = [recipe.size_name(s) for s in args.sizes]
+    comparisons = {(m, z): against_default(results[m, row, split, z], results[m, "default", split, z])
+                   for m in args.models for z in names
+                   if (m, row, split, z) in results and (m, "default", split, z) in results}
+    return args, results, comparisons, started
+
+
+def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
+    sizes = [recipe.size_name(s) for s in args.sizes]
+    L = page_lines(args, results, comparisons, seconds, "size_bound.py",
+                   "The recipe across image sizes: the growing step bound on fresh scenes", "bound-up",
+                   "max_step = 0.006 sqrt(H / 96)", SPLIT)
     L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
     for family, failed in verdict(comparisons, args.models, sizes).items():
         L.append(f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
@@ -126,25 +162,10 @@ def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
-    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
-                    help="where the measured cells are cached (committed, so the page is made again from them)")
-    ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
-    recipe.add_cell_options(ap, [(192, 256), (384, 512), (576, 768)], [0, 4],
-                            HERE.parent / "docs" / "records" / "size_bound.md", splits=False)
-    args = ap.parse_args()
-    args.splits, args.rows = [SPLIT], ROWS
-    warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
-    torch.set_num_threads(2)
-    started = time.perf_counter()
-    todo = [(m, r, SPLIT, sz) for sz in args.sizes for m in args.models for r in ROWS]
-    results = size_recipe.collect(args, todo)
-    sizes = [recipe.size_name(s) for s in args.sizes]
-    comparisons = {(m, z): against_default(results[m, "bound-up", SPLIT, z], results[m, "default", SPLIT, z])
-                   for m in args.models for z in sizes
-                   if (m, "bound-up", SPLIT, z) in results and (m, "default", SPLIT, z) in results}
-    for family, failed in verdict(comparisons, args.models, sizes).items():
+    args, results, comparisons, started = measure(__doc__, [(192, 256), (384, 512), (576, 768)],
+                                                  HERE.parent / "docs" / "records" / "size_bound.md", "bound-up",
+                                                  SPLIT)
+    for family, failed in verdict(comparisons, args.models, [recipe.size_name(s) for s in args.sizes]).items():
         print(f"{family}: {failed}", file=sys.stderr)
     write_page(args, results, comparisons, time.perf_counter() - started)
 
