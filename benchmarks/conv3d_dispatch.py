@@ -78,7 +78,7 @@ def main() -> None:
         batches += [b for b, _, _ in found[:2 * args.scenes]]
     rows = {name: measure(fields, forward, batches) for name, (fields, forward) in SETTINGS.items()}
     L = ["# Where the MVSNet-cpu's 3-D convolutions run", "",
-         recipe.generated("conv3d_dispatch.py", {}, 0).split(" (")[0]
+         recipe.generated("conv3d_dispatch.py", {}, 0, minutes=False)
          + f". The supervised MVSNet-cpu (48 hypotheses) in the two lines at {recipe.size_name(args.size)}, "
          f"{len(batches)} samples ({', '.join(args.domains)}; {args.scenes} scenes each, reference views 0 and 4; "
          "3 views). Time / plain: sums of seconds, plain inference and the wrapper one after the other on each "
