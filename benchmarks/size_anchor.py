@@ -3,7 +3,8 @@ height (``bound-192``: ``max_step = 0.006 sqrt(H / 192)``, the default itself at
 default, on fresh validation scenes from 96x128 to 576x768; writes docs/records/size_anchor.md.
 
     python benchmarks/size_anchor.py [--work /tmp/mvstta_sizes] [--cells DIR] [--models supervised meta mvsnet]
-        [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4] [--views 3] [--page-only]
+        [--sizes 96x128 192x256 384x512 576x768] [--scenes 6] [--refs 0 4] [--views 3] [--report test]
+        [--page-only]
 
 Why this candidate: in the second round (docs/records/size_bound.md, ``val4``) the bound growing from the training
 height (``max_step = 0.006 sqrt(H / 96)``) lowered the mean rel against the default at every size for every model,
@@ -107,7 +108,7 @@ def main() -> None:
         __doc__, [(96, 128), (192, 256), (384, 512), (576, 768)], HERE.parent / "docs" / "records" / "size_anchor.md",
         "bound-192", SPLIT, CANDIDATES)
     sizes = [recipe.size_name(s) for s in args.sizes]
-    said = verdict(results, comparisons, args.models, sizes)
+    said = verdict({k: v for k, v in results.items() if k[2] == SPLIT}, comparisons[SPLIT], args.models, sizes)
     for family, failed in said.items():
         print(f"{family}: {failed}", file=sys.stderr)
     L = size_bound.page_lines(args, results, comparisons, time.perf_counter() - started, "size_anchor.py",

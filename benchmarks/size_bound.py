@@ -102,22 +102,31 @@ def comparison_table(comparisons: dict, models: list[str], sizes: list[str], row
 def page_lines(args, results: dict, comparisons: dict, seconds: float, script: str, title: str, row: str,
                formula: str, split: str) -> list[str]:
     """A size round's page up to its rule: ``row`` (its fields ``formula``) against the default on ``split``,
-    sample by sample, then each model against plain inference."""
-    sizes = [recipe.size_name(s) for s in args.sizes]
-    summaries = {k: recipe.summary(v) for k, v in results.items()}
+    sample by sample, then each model against plain inference; then the same on each split of ``args.report``
+    (``comparisons[split]``), reported."""
     L = [f"# {title}", "",
          recipe.generated(script, results, seconds)
          + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "
          f"(none) and `{row}`'s (`{formula}`), against plain inference, "
          f"{recipe.measured_as(args)}, on {recipe.SPLITS[split][1].lower()}. The models were trained at 96×128.", "",
-         f"## {row} against the default, sample by sample", "",
+         *_split_lines(args, results, comparisons[split], row, split, "##")]
+    for other in getattr(args, "report", []):
+        L += [f"## {recipe.SPLITS[other][1]}: reported, they choose nothing", "",
+              *_split_lines(args, results, comparisons.get(other, {}), row, other, "###")]
+    return L
+
+
+def _split_lines(args, results: dict, comparisons: dict, row: str, split: str, level: str) -> list[str]:
+    sizes = [recipe.size_name(s) for s in args.sizes]
+    summaries = {k: recipe.summary(v) for k, v in results.items() if k[2] == split}
+    L = [f"{level} {row} against the default, sample by sample", "",
          f"Paired per-scene change of mean rel (negative: `{row}` better), its 95 % bootstrap interval over the "
          f"scenes, each domain's (bold: worse in mean), and `{row}`'s time / plain over the default's.", "",
          *comparison_table(comparisons, args.models, sizes, row), ""]
     for model in args.models:
         mine = {(r, sp, z): s for (m, r, sp, z), s in summaries.items() if m == model}
         if mine:
-            L += [f"## {model} ({size_recipe.MODELS[model][0]}) against plain inference", "",
+            L += [f"{level} {model} ({size_recipe.MODELS[model][0]}) against plain inference", "",
                   *recipe.table(split, mine, ["default", row], sizes), "",
                   *[f"* {v}" for v in recipe.verdicts(mine)], ""]
     return L
@@ -126,24 +135,27 @@ def page_lines(args, results: dict, comparisons: dict, seconds: float, script: s
 def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: str,
             candidates: dict = size_recipe.CANDIDATES) -> tuple[argparse.Namespace, dict, dict, float]:
     """A size round's command line and cells: ``(args, results, comparisons, started)``, the comparisons of
-    ``row`` with the default (`against_default`) per ``(model, size)`` measured in full."""
+    ``row`` with the default (`against_default`) per split, then ``(model, size)``, measured in full: ``split``
+    (the rule's) and those of ``--report``."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
     ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
                     help="where the measured cells are cached (committed, so the page is made again from them)")
     ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
+    ap.add_argument("--report", nargs="*", default=[], choices=["test"],
+                    help="splits measured and reported after the rule's (they choose nothing)")
     recipe.add_cell_options(ap, sizes, [0, 4], out, splits=False)
     args = ap.parse_args()
-    args.splits, args.rows = [split], ["default", row]
+    args.splits, args.rows = [split, *args.report], ["default", row]
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
     started = time.perf_counter()
-    todo = [(m, r, split, sz) for sz in args.sizes for m in args.models for r in args.rows]
+    todo = [(m, r, sp, sz) for sp in args.splits for sz in args.sizes for m in args.models for r in args.rows]
     results = size_recipe.collect(args, todo, candidates)
     names = [recipe.size_name(s) for s in args.sizes]
-    comparisons = {(m, z): against_default(results[m, row, split, z], results[m, "default", split, z])
-                   for m in args.models for z in names
-                   if (m, row, split, z) in results and (m, "default", split, z) in results}
+    comparisons = {sp: {(m, z): against_default(results[m, row, sp, z], results[m, "default", sp, z])
+                        for m in args.models for z in names
+                        if (m, row, sp, z) in results and (m, "default", sp, z) in results} for sp in args.splits}
     return args, results, comparisons, started
 
 
@@ -153,7 +165,7 @@ def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
                    "The recipe across image sizes: the growing step bound on fresh scenes", "bound-up",
                    "max_step = 0.006 sqrt(H / 96)", SPLIT)
     L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
-    for family, failed in verdict(comparisons, args.models, sizes).items():
+    for family, failed in verdict(comparisons[SPLIT], args.models, sizes).items():
         L.append(f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
                                          else "`bound-up` passes." if not failed
                                          else "`bound-up` fails: " + "; ".join(failed) + ". The default stays."))
@@ -165,7 +177,8 @@ def main() -> None:
     args, results, comparisons, started = measure(__doc__, [(192, 256), (384, 512), (576, 768)],
                                                   HERE.parent / "docs" / "records" / "size_bound.md", "bound-up",
                                                   SPLIT)
-    for family, failed in verdict(comparisons, args.models, [recipe.size_name(s) for s in args.sizes]).items():
+    for family, failed in verdict(comparisons[SPLIT], args.models,
+                                  [recipe.size_name(s) for s in args.sizes]).items():
         print(f"{family}: {failed}", file=sys.stderr)
     write_page(args, results, comparisons, time.perf_counter() - started)
 
