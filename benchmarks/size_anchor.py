@@ -45,10 +45,9 @@ sys.path.insert(0, str(HERE))
 import recipe  # noqa: E402
 import size_bound  # noqa: E402
 import size_recipe  # noqa: E402
-from adaptation_page import SHIFTED  # noqa: E402
 
 SPLIT, ABOVE, ANCHOR = "val5", 384, 192
-COST, MVSNET_COST = size_recipe.COST, size_recipe.MVSNET_COST
+COST, MVSNET_COST = size_recipe.COST, size_recipe.MVSNET_COST  # the rule's bounds, applied by size_recipe.misses
 #: row -> (the two lines' fields at image height H, title, whether only cascade models have it)
 CANDIDATES = {
     "default": size_recipe.CANDIDATES["default"],
@@ -56,21 +55,6 @@ CANDIDATES = {
                   "the step bound scaled from twice the training height (`max_step = 0.006 sqrt(H / 192)`)", False),
 }
 ROWS = list(CANDIDATES)
-
-
-def meets(cell: dict, default: dict, model: str) -> list[str]:
-    """Why a row's summary ``cell`` misses the done-when (empty: it meets it); ``default``: the default's summary at
-    the same size (the MVSNet family's cost reference)."""
-    missed = []
-    if cell["change"][2] >= 0:
-        missed.append(f"interval {cell['change'][1]:+.3f} to {cell['change'][2]:+.3f} reaches zero")
-    worse = [d for d in SHIFTED if cell["domains"][d][0] > 0]
-    if worse:
-        missed.append(f"{', '.join(worse)} worse in mean than plain")
-    bound = COST if size_recipe.MODELS[model][1] == "CasMVSNet" else MVSNET_COST * default["time_ratio"]
-    if cell["time_ratio"] > bound:
-        missed.append(f"{cell['time_ratio']:.2f}x plain (at most {bound:.2f}x)")
-    return missed
 
 
 def failures(summaries: dict, comparisons: dict, models: list[str], sizes: list[str]) -> list[str] | None:
@@ -84,7 +68,8 @@ def failures(summaries: dict, comparisons: dict, models: list[str], sizes: list[
             cand, ref = summaries.get((m, "bound-192", SPLIT, z)), summaries.get((m, "default", SPLIT, z))
             if cand is None or ref is None or (m, z) not in comparisons:
                 return None
-            mine, theirs, mean = meets(cand, ref, m), meets(ref, ref, m), comparisons[m, z]["change"][0]
+            mine, theirs = size_recipe.misses(cand, ref, m), size_recipe.misses(ref, ref, m)
+            mean = comparisons[m, z]["change"][0]
             if not theirs and mine:
                 failed.append(f"{m} at {z}: the default meets the done-when, bound-192 not ({'; '.join(mine)})")
             elif theirs and mine and mean >= 0:
@@ -115,10 +100,7 @@ def main() -> None:
                               "The recipe across image sizes: the step bound scaled from twice the training height",
                               "bound-192", "max_step = 0.006 sqrt(H / 192)", SPLIT)
     L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
-    for family, failed in said.items():
-        L += [f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
-                                      else "`bound-192` passes." if not failed
-                                      else "`bound-192` fails: " + "; ".join(failed) + ". The default stays."), ""]
+    L += size_bound.verdict_lines("bound-192", said)
     recipe.finish_page(args.out, L, args.work)
 
 

@@ -110,7 +110,7 @@ def page_lines(args, results: dict, comparisons: dict, seconds: float, script: s
          f"(none) and `{row}`'s (`{formula}`), against plain inference, "
          f"{recipe.measured_as(args)}, on {recipe.SPLITS[split][1].lower()}. The models were trained at 96×128.", "",
          *_split_lines(args, results, comparisons[split], row, split, "##")]
-    for other in getattr(args, "report", []):
+    for other in args.report:
         L += [f"## {recipe.SPLITS[other][1]}: reported, they choose nothing", "",
               *_split_lines(args, results, comparisons.get(other, {}), row, other, "###")]
     return L
@@ -130,6 +130,14 @@ def _split_lines(args, results: dict, comparisons: dict, row: str, split: str, l
                   *recipe.table(split, mine, ["default", row], sizes), "",
                   *[f"* {v}" for v in recipe.verdicts(mine)], ""]
     return L
+
+
+def verdict_lines(row: str, said: dict[str, list[str] | None]) -> list[str]:
+    """The page's verdict per family (``said``: ``{family: failures}``, ``None`` where not measured in full)."""
+    return [line for family, failed in said.items() for line in (
+        f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
+                                else f"`{row}` passes." if not failed
+                                else f"`{row}` fails: " + "; ".join(failed) + ". The default stays."), "")]
 
 
 def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: str,
@@ -165,11 +173,7 @@ def write_page(args, results: dict, comparisons: dict, seconds: float) -> None:
                    "The recipe across image sizes: the growing step bound on fresh scenes", "bound-up",
                    "max_step = 0.006 sqrt(H / 96)", SPLIT)
     L += ["## The rule", "", __doc__[__doc__.index("RULE"):].strip(), ""]
-    for family, failed in verdict(comparisons[SPLIT], args.models, sizes).items():
-        L.append(f"{family} family: " + ("not measured for every model and size; not judged." if failed is None
-                                         else "`bound-up` passes." if not failed
-                                         else "`bound-up` fails: " + "; ".join(failed) + ". The default stays."))
-        L.append("")
+    L += verdict_lines("bound-up", verdict(comparisons[SPLIT], args.models, sizes))
     recipe.finish_page(args.out, L, args.work)
 
 

@@ -112,16 +112,24 @@ def family_failures(summaries: dict, row: str, models: list[str], sizes: list[st
             c, ref = summaries.get((m, row, split, z)), summaries.get((m, "default", split, z))
             if c is None or ref is None:
                 return None
-            if c["change"][2] >= 0:
-                failed.append(f"{m} at {z}: interval of the change {c['change'][1]:+.3f} to {c['change'][2]:+.3f} "
-                              "reaches zero")
-            worse = [d for d in SHIFTED if c["domains"][d][0] > 0]
-            if worse:
-                failed.append(f"{m} at {z}: {', '.join(worse)} worse in mean")
-            bound = COST if MODELS[m][1] == "CasMVSNet" else MVSNET_COST * ref["time_ratio"]
-            if c["time_ratio"] > bound:
-                failed.append(f"{m} at {z}: {c['time_ratio']:.2f}x plain (at most {bound:.2f}x)")
+            failed += [f"{m} at {z}: {x}" for x in misses(c, ref, m)]
     return failed
+
+
+def misses(cell: dict, default: dict, model: str) -> list[str]:
+    """Why a row's summary ``cell`` of ``model`` misses the done-when against plain inference (empty: it meets
+    it): the change's interval reaching zero, a domain worse in mean, the cost above the family's bound
+    (``default``: the default's summary at that size, the MVSNet family's cost reference)."""
+    missed = []
+    if cell["change"][2] >= 0:
+        missed.append(f"interval of the change {cell['change'][1]:+.3f} to {cell['change'][2]:+.3f} reaches zero")
+    worse = [d for d in SHIFTED if cell["domains"][d][0] > 0]
+    if worse:
+        missed.append(f"{', '.join(worse)} worse in mean")
+    bound = COST if MODELS[model][1] == "CasMVSNet" else MVSNET_COST * default["time_ratio"]
+    if cell["time_ratio"] > bound:
+        missed.append(f"{cell['time_ratio']:.2f}x plain (at most {bound:.2f}x)")
+    return missed
 
 
 def choose(summaries: dict, models: list[str], sizes: list[str], split: str = "val3"
