@@ -3,9 +3,10 @@ PhotometricConsistencyLoss())`` - no other argument - gains and costs on the shi
 CasMVSNet-cpu checkpoint, on fresh validation and on test scenes, at two image sizes; writes docs/records/recipe.md and
 docs/records/img/recipe.png.
 
-    python benchmarks/recipe.py [--work /tmp/mvstta_recipe] [--rows supervised meta meta-stored] [--mvsnet CKPT]
-        [--splits val3 test] [--sizes 96x128 192x256] [--scenes 6] [--refs 0 1 2 3 4 5 6 7] [--views 3] [--page-only]
-        [--out docs/records/recipe.md] [--discussion benchmarks/discussions/recipe_discussion.md] [--title TITLE]
+    python benchmarks/recipe.py [--work /tmp/mvstta_recipe] [--cells CELLS] [--rows supervised meta meta-stored]
+        [--mvsnet CKPT] [--splits val3 test] [--sizes 96x128 192x256] [--scenes 6] [--refs 0 1 2 3 4 5 6 7]
+        [--views 3] [--page-only] [--out docs/records/recipe.md]
+        [--discussion benchmarks/discussions/recipe_discussion.md] [--title TITLE]
 
 Rows (``ROWS``): ``supervised`` and ``meta``, the shipped supervised and meta-trained checkpoints, each
 ``load_checkpoint`` and then the two lines, so that they adapt with whatever the library's defaults are when this
@@ -21,9 +22,9 @@ used by no other benchmark; ``test``: the standard test scenes, seeds 3000+), re
 Every sample runs plain inference and the wrapper one after the other, the order swapped from sample to sample,
 so *time / plain* is measured side by side in one process; each cell (row, split, size, domain) first runs both
 once untimed on its first sample (that call resolves the defaults: ``tta.plan.config.to_dict()`` after it is
-recorded). Cells are cached in WORK under the row's setting before its first call (``setting_key``) and the
-counts, so a killed run resumes and a changed default is measured anew; ``--page-only`` writes the page from the
-cache.
+recorded). Cells are cached in CELLS (default benchmarks/outputs/recipe_cells, committed) under the row's setting
+before its first call (``setting_key``, `keyed`) and the counts, so a killed run resumes and a changed default is
+measured anew; ``--page-only`` writes the page from the cache.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+HERE = ROOT / "benchmarks"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from adaptation_page import SHIFTED, describe, flat_config, paired, setting_key  # noqa: E402
 from adaptation_sweep import DATA  # noqa: E402
@@ -54,7 +56,8 @@ from domain_page import DOMAIN_COLOURS  # noqa: E402
 from run_experiments import fmt  # noqa: E402
 from speed_page import flat, mean_rel, time_ratio  # noqa: E402
 
-from mvstta import PhotometricConsistencyLoss, TTAWrapper  # noqa: E402
+from mvstta import AUTO, PhotometricConsistencyLoss, TTAConfig, TTAWrapper  # noqa: E402
+from mvstta.adapters import CascadeAdapter, ProjectionAdapter  # noqa: E402
 from mvstta.data import ground_truth, open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
 from mvstta.models import get_backbone, load_checkpoint, predict, shipped_checkpoint  # noqa: E402
@@ -119,9 +122,28 @@ def checkpoint_file(ckpt: str) -> Path:
     return Path(ckpt) if Path(ckpt).exists() else shipped_checkpoint(ckpt)
 
 
+#: the shipped checkpoints re-saved on 2026-12-24 with their training size added (benchmarks/ship_training_size.py,
+#: the weights unchanged) -> their earlier files' ids: a cell measured before keeps its key where its setting does
+#: not read the training size (a setting with ``max_step_rows="auto"`` has a key of its own, `setting_key`)
+RESAVED = {"7721f7cb": "4e3b1a09", "ea1de626": "9d664ed6"}
+
+
 def weights_id(ckpt: str) -> str:
-    """A short hash of the checkpoint's file, for the cache key: a re-shipped or other checkpoint is measured anew."""
-    return hashlib.sha1(checkpoint_file(ckpt).read_bytes()).hexdigest()[:8]
+    """A short hash of the checkpoint's file, for the cache key: a re-shipped or other checkpoint is measured anew
+    (but for `RESAVED`)."""
+    digest = hashlib.sha1(checkpoint_file(ckpt).read_bytes()).hexdigest()[:8]
+    return RESAVED.get(digest, digest)
+
+
+def keyed(tta: TTAWrapper, backbone: str) -> TTAConfig:
+    """The setting a cell's key names: the wrapper's config before its first call, with ``max_step_rows="auto"``
+    as the backbone's adapter resolves it (its recipe reads the model alone: `CascadeAdapter.recipe`), so that a
+    setting whose bound does not scale with the size keeps the key it had before the field existed."""
+    if tta.config.max_step_rows != AUTO:
+        return tta.config
+    b = get_backbone(backbone)
+    adapter = tta.adapter or b.adapter() or (CascadeAdapter() if b.layout == "cascade" else ProjectionAdapter())
+    return dataclasses.replace(tta.config, max_step_rows=adapter.recipe(tta.model, None).get("max_step_rows"))
 
 
 def wrapper(ckpt: str, stored: bool, fields: dict | None = None) -> tuple[TTAWrapper, str]:
@@ -238,8 +260,8 @@ def add_cell_options(ap: argparse.ArgumentParser, sizes: list[tuple[int, int]], 
 def candidate_key(ckpt: str, fields: dict, scenes: int, refs: list[int], views: int) -> str:
     """The cache folder's name of a candidate's cells: its setting (the two lines with ``fields``), the checkpoint's
     weights and the counts (`setting_key`, `weights_id`)."""
-    w = wrapper(ckpt, False, fields)[0]
-    return (f"{setting_key(w.config, w.runtime)}-{weights_id(ckpt)}-s{scenes}-r{'.'.join(map(str, refs))}"
+    w, backbone = wrapper(ckpt, False, fields)
+    return (f"{setting_key(keyed(w, backbone), w.runtime)}-{weights_id(ckpt)}-s{scenes}-r{'.'.join(map(str, refs))}"
             f"-v{views}")
 
 
@@ -535,6 +557,8 @@ def write_page(args, titles: dict, results: dict, seconds: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_recipe"))
+    ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "recipe_cells",
+                    help="where the measured cells are cached (committed: the page is written again from them)")
     ap.add_argument("--rows", nargs="*", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--mvsnet", metavar="CKPT", help="also a supervised MVSNet-cpu checkpoint with the two lines "
                     "(e.g. WORK/runs/mvs_baseline/model.pt of benchmarks/adaptation_sweep.py --mvsnet)")
@@ -571,16 +595,16 @@ def main() -> None:
               "calls on 2 cores (docs/records/speed.md's times), plus rendering", file=sys.stderr, flush=True)
     # the cache key: each row's setting before its first call (a changed default is measured anew), its checkpoint's
     # file and the counts
-    keys = {r: f"{setting_key(w.config, w.runtime)}-{weights_id(c)}-s{args.scenes}-"
+    keys = {r: f"{setting_key(keyed(w, b), w.runtime)}-{weights_id(c)}-s{args.scenes}-"
                f"r{'.'.join(map(str, args.refs))}-v{args.views}"
-            for r, (c, s, f) in rows.items() for w in [wrapper(c, s, f)[0]]}
+            for r, (c, s, f) in rows.items() for w, b in [wrapper(c, s, f)]}
     results: dict = {}
     todo = [(r, sp, sz) for sp in args.splits for sz in args.sizes for r in rows]
     for i, (r, split, size) in enumerate(todo, 1):
         data = make_data(args.work, size, split, args.scenes, render=not args.page_only)
         cells = {}
         for d in SHIFTED:
-            path = args.work / "runs" / r / keys[r] / f"{split}_{size_name(size)}" / f"{d}.json"
+            path = args.cells / r / keys[r] / f"{split}_{size_name(size)}" / f"{d}.json"
             if args.page_only and not path.is_file():
                 continue
             t0, cached = time.perf_counter(), path.is_file()

@@ -39,6 +39,7 @@ def test_train_eval_and_outputs(data, tmp_path, capsys):
     assert run("train", "--data", data / "train", "--out", out, "--iters", "4", "--save-every", "2", *TRAIN) == 0
     ck = read_checkpoint(out / "model.pt")
     assert ck["backbone"] == "tiny" and ck["config"]["iters"] == 4
+    assert ck["training_size"] == [32, 32]  # the images it was trained at (40 cropped to a multiple of 32)
     assert json.loads((out / "config.json").read_text())["backbone"] == "tiny"
     assert len((out / "log.csv").read_text().splitlines()) == 5
     ev = tmp_path / "eval"
@@ -67,6 +68,7 @@ def test_meta_train_runs_and_changes_the_model(data, tmp_path):
     saved = read_checkpoint(meta / "model.pt")
     assert saved["config"]["command"] == "meta-train" and saved["config"]["max_step"] == 0.01
     assert saved["tta"]["max_step"] == 0.01  # the inner loop's bound is the one test time uses
+    assert saved["tta"]["max_step_rows"] is None and saved["training_size"] == [32, 32]  # at every size, as trained
     assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", tmp_path / "bad",
                "--iters", "1", "--max-step", "-1") == 2
 
@@ -119,7 +121,8 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
             ("--tta-adapt-crop", "adapt_crop", 0.5, 2, "--tta-adapt-crop: must be a float in (0, 1]"),
             ("--sufficient-decrease", "guard.sufficient_decrease", 0.5, 1,
              "--sufficient-decrease: must be a float in [0, 1)"),
-            ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0")):
+            ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0"),
+            ("--tta-max-step-rows", "max_step_rows", 64, -1, "--tta-max-step-rows: expected an int of image rows")):
         assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                    "--num-depth", "32", "--no-files", option, str(good)) == 0
         assert f"{field}={good} (option)" in capsys.readouterr().out

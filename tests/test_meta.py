@@ -1,4 +1,5 @@
 import copy
+import dataclasses
 
 import higher
 import pytest
@@ -360,9 +361,13 @@ def test_the_inner_loop_as_a_config_is_the_same_call_and_not_mixed_with_its_keyw
 
     model = TinyMVSNet()
     args = (model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(), torch.optim.SGD(model.parameters(), 0.1))
-    inner = TTAConfig(steps=2, lr=0.5, params=None, photo_stages=None, max_step=None, top_k=2)
+    inner = TTAConfig(steps=2, lr=0.5, params=None, photo_stages=None, max_step=None, max_step_rows=None, top_k=2)
     a, b = MetaAuxTrainer(*args, inner=inner), MetaAuxTrainer.from_config(*args, inner)
     assert a.inner == b.inner == inner and a.param_names == b.param_names
+    # without a bound its scaling is moot; with one it is the adapter's choice, which a trainer does not make
+    assert MetaAuxTrainer(*args, inner=dataclasses.replace(inner, max_step_rows="auto")).inner.max_step_rows == "auto"
+    with pytest.raises(ValueError, match="max_step_rows='auto' leave"):
+        MetaAuxTrainer(*args, inner=dataclasses.replace(inner, max_step=0.01, max_step_rows="auto"))
     assert MetaAuxTrainer(*args, inner_steps=2, inner_lr=0.5).inner == inner  # top_k read from the loss
     with pytest.raises(ValueError, match="not both"):
         MetaAuxTrainer(*args, inner=inner, inner_steps=3)

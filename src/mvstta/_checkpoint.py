@@ -6,6 +6,7 @@ wrote it, always under the same keys:
 * ``"backbone"``, ``"config"``: the named backbone and the command-line configuration that made it
   (``mvstta train`` / ``meta-train``, `mvstta.models.save_checkpoint`);
 * ``"tta"``: a `TTAConfig` as a dict: the adaptation the weights were made for;
+* ``"training_size"``: ``[H, W]``, the image size the weights were trained at (``mvstta train`` / ``meta-train``);
 * ``"optimizer"``, ``"scheduler"``, ``"step"``, ``"rng"``, ``"first_order"``: training state to resume from
   (`mvstta.MetaAuxTrainer.save`, the CLI's ``last.pt``).
 """

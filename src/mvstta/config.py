@@ -9,7 +9,7 @@ from typing import Any
 
 __all__ = ["AUTO", "COARSEST_REGULARIZER", "PYTORCH_RUNTIME", "Guard", "Runtime", "TTAConfig"]
 
-#: ``params`` / ``photo_stages``: the adapter's choice for the model (`recipe`), resolved
+#: ``params`` / ``photo_stages`` / ``max_step_rows``: the adapter's choice for the model (`recipe`), resolved
 #: at the wrapper's first call
 AUTO = "auto"
 #: ``params``: the modules that turn the coarsest stage's cost volume into its probability volume (the only stage's,
@@ -21,7 +21,7 @@ COARSEST_REGULARIZER = "coarsest-regularizer"
 BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
-    "scene_samples": None, "adapt_depths": 1.0, "adapt_crop": 1.0,
+    "scene_samples": None, "adapt_depths": 1.0, "adapt_crop": 1.0, "max_step_rows": None,
 }
 
 
@@ -146,12 +146,12 @@ class TTAConfig:
     """How a model adapts to a test sample, in the manner of peft's ``LoraConfig``: saved with the weights and
     read back (`to_dict` / `from_dict`).
 
-    The defaults are the recipe validated on the shifted domains (``docs/records/recipe.md``): 3 guarded steps, each at
-    most 0.006 of each adapted tensor's norm, of the parameters the model's adapter chooses (``params="auto"``: for
-    the cascade and MVSNet families the cost regulariser of the coarsest stage) on the photometric loss of the
-    stage the adapter chooses (``photo_stages="auto"``: the coarsest). `TTAWrapper` adapts with it,
-    `MetaAuxTrainer` runs its inner loop with it (``episodic`` aside: every meta-training sample
-    starts from ``theta``), a checkpoint stores the settings it was made for under ``"tta"``, and ``mvstta eval``
+    The defaults are the recipe validated on the shifted domains (``docs/settings.md``): 3 guarded steps, each at most
+    0.006 of each adapted tensor's norm (scaled with the image height where the adapter says, ``max_step_rows``), of
+    the parameters the model's adapter chooses (``params="auto"``: for the cascade and MVSNet families the cost
+    regulariser of the coarsest stage) on the photometric loss of the stage the adapter chooses
+    (``photo_stages="auto"``: the coarsest). `TTAWrapper` adapts with it, `MetaAuxTrainer` runs its inner loop with
+    it (``episodic`` aside), a checkpoint stores the settings it was made for under ``"tta"``, and ``mvstta eval``
     / ``mvstta demo`` read them from there.
 
     Attributes:
@@ -181,6 +181,11 @@ class TTAConfig:
             ``None``: steps are not shortened. For a tensor of zero norm (a zero-initialised bias) the bound is
             relative to its module's weight scale: ``max_step`` times the RMS of the module's other parameters
             times the square root of the tensor's size (no step where those are zero too).
+        max_step_rows: the image height at which ``max_step`` is the bound: on images of ``H`` rows (those the
+            steps score) each step is at most ``max_step * sqrt(H / max_step_rows)`` of its tensor's norm
+            (`bound`). ``None``: ``max_step`` at every size; ``"auto"``: the adapter's choice (`recipe`): for the
+            cascade family twice the height a model declares it was trained at (``model.training_size``, set by
+            `mvstta.models.load_checkpoint`), else ``None``.
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
@@ -242,6 +247,7 @@ class TTAConfig:
     scene_samples: int | None = None
     adapt_depths: float = 1.0
     adapt_crop: float = 1.0
+    max_step_rows: int | str | None = AUTO
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -269,6 +275,9 @@ class TTAConfig:
             if not (_is_number(self.max_step) and self.max_step > 0):
                 raise ValueError(f"max_step must be None or a finite float > 0, got {self.max_step!r}")
             self.max_step = float(self.max_step)
+        if self.max_step_rows not in (None, AUTO) and not (_is_int(self.max_step_rows) and self.max_step_rows >= 1):
+            raise ValueError(f"max_step_rows must be None, 'auto' or an int >= 1 (image rows), got "
+                             f"{self.max_step_rows!r}")
         if self.step_sizes is not None:
             if not isinstance(self.step_sizes, Mapping) or not all(isinstance(k, str) for k in self.step_sizes):
                 raise ValueError(f"step_sizes must be a dict of parameter name -> step size, got {self.step_sizes!r}")
@@ -299,6 +308,21 @@ class TTAConfig:
             if self.episodic:
                 raise ValueError(f"scene_samples={self.scene_samples} carries the adaptation of a scene's first "
                                  "samples to the rest: it needs episodic=False")
+
+    def bound(self, height: int) -> float | None:
+        """The step bound on images of ``height`` rows, ``max_step * sqrt(height / max_step_rows)`` (``max_step``
+        where ``max_step_rows`` is ``None``; a ``ValueError`` where it is ``"auto"``, which the plan resolves).
+
+        Examples:
+            >>> TTAConfig(max_step_rows=192).bound(96), TTAConfig(max_step_rows=None).bound(576)
+            (0.004242640687119286, 0.006)
+        """
+        if self.max_step is None or self.max_step_rows is None:
+            return self.max_step
+        if self.max_step_rows == AUTO:
+            raise ValueError("max_step_rows='auto' is the adapter's choice, made at the wrapper's first call: take "
+                             "the bound from the plan's config (tta.plan.config)")
+        return self.max_step * math.sqrt(height / self.max_step_rows)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""

@@ -126,9 +126,10 @@ class MetaAuxTrainer:
     ) -> None:
         if inner is None:
             try:
+                # the paper's inner loop: plain steps on the final depth
                 inner = TTAConfig(steps=inner_steps, lr=inner_lr, params=params, model_views=model_views,
                                   top_k=loss_top_k(photo_loss) or TTAConfig.top_k, max_step=None,
-                                  photo_stages=None)  # the paper's inner loop: plain steps on the final depth
+                                  photo_stages=None, max_step_rows=None)
             except ValueError as e:  # name the trainer's keywords, not the config's fields
                 field, _, rest = str(e).partition(" ")
                 raise ValueError(f"{_INNER_NAMES.get(field, field)} {rest}") from None
@@ -141,7 +142,8 @@ class MetaAuxTrainer:
                                                       and math.isfinite(primary_at_start) and primary_at_start >= 0):
             raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
         if leaves_choice(inner):
-            raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} leave "
+            raise ValueError(f"the inner loop's params={inner.params!r} / photo_stages={inner.photo_stages!r} / "
+                             f"max_step_rows={inner.max_step_rows!r} leave "
                              "the choice to the adapter, which a TTAWrapper makes at its first call: pass its "
                              "tta.plan.config after one call, or names")
         if not isinstance(runtime, Runtime):

@@ -68,8 +68,9 @@ class TTAWrapper(nn.Module):
             config's. ``top_k`` defaults to the loss's.
 
     With nothing given, the wrapper adapts as `TTAConfig` says by default: 3 guarded steps, each at most 0.006 of
-    each adapted tensor's norm, of the parameters the adapter's ``recipe`` chooses (cascade and MVSNet families:
-    the coarsest stage's cost regulariser) on the photometric loss of the stage it chooses (the coarsest).
+    each adapted tensor's norm (scaled with the image height where the adapter says), of the parameters the
+    adapter's ``recipe`` chooses (cascade and MVSNet families: the coarsest stage's cost regulariser) on the
+    photometric loss of the stage it chooses (the coarsest).
     ``tta.config`` stays as given; what it leaves to the adapter is chosen at the first call, from the model and
     its inputs, and shown in ``tta.plan`` (a `Plan`); a model the adapter cannot read adapts every parameter on
     the final depth's loss, said in one warning. `from_checkpoint` builds the wrapper from a checkpoint.

@@ -269,3 +269,69 @@ def test_the_recipe_is_resolved_once_per_model_not_once_per_wrapper(monkeypatch)
     TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False)(small["imgs"], small["proj_matrices"],
                                                                        small["depth_values"])
     assert len(calls) == 3
+
+
+def _relative_steps(model, batch, **fields):
+    """``(plan's max_step_rows, {tensor: |step| / |tensor|})`` of one unguarded step long enough for every bound to
+    bind (``lr=1e6``), for the tensors it moved."""
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, steps=1, lr=1e6, episodic=False,
+                     **fields)
+    tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+    theta = dict(model.named_parameters())
+    theta = {k: v.detach() for k, v in theta.items()}
+    moved = {k: float((v - theta[k]).norm() / theta[k].norm()) for k, v in tta.adapted_parameters().items()
+             if float(theta[k].norm()) > 0 and not torch.equal(v, theta[k])}
+    assert moved
+    return tta.plan.config.max_step_rows, moved
+
+
+@pytest.mark.parametrize("trained, rows, bound", [
+    (None, None, 0.006),  # no training size declared: the bound at every size
+    ((64, 80), 128, 0.006 * (32 / 128) ** 0.5),  # 32-row images, below twice the training height: shorter
+    ((8, 10), 16, 0.006 * 2 ** 0.5),  # above it: longer
+])
+def test_the_cascade_recipe_scales_the_bound_from_twice_the_training_height(trained, rows, bound):
+    torch.manual_seed(0)
+    model = TinyMVSNet().eval()
+    if trained:
+        model.training_size = trained
+    got, moved = _relative_steps(model, _cascade(32, 40))
+    assert got == rows
+    assert max(moved.values()) == pytest.approx(bound, rel=1e-4)  # the tensors whose step the bound shortened
+    assert all(r <= bound * (1 + 1e-4) for r in moved.values())
+    assert TTAConfig(max_step_rows=rows).bound(32) == pytest.approx(bound, rel=1e-12)
+
+
+def test_the_bound_stays_fixed_where_the_user_says_or_the_family_does_not_scale():
+    torch.manual_seed(0)
+    model = TinyMVSNet().eval()
+    model.training_size = (64, 80)
+    rows, moved = _relative_steps(model, _cascade(32, 40), max_step_rows=None)  # given: taken as it is
+    assert rows is None and max(moved.values()) == pytest.approx(0.006, rel=1e-4)
+    flat = TinyMVSNet(layout="projection").eval()  # the MVSNet family's recipe does not scale it
+    flat.training_size = (64, 80)
+    b = {**_cascade(32, 40), "proj_matrices": textured_plane_scene(views=3, height=32, width=40, seed=1,
+                                                                   layout="projection")["proj_matrices"]}
+    tta = TTAWrapper(flat, PhotometricConsistencyLoss(top_k=2), adapter=_projection_adapter())
+    tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert tta.plan.config.max_step_rows is None
+    model.training_size = (64, 0)
+    with pytest.raises(ValueError, match=r"TinyMVSNet.training_size must be \(H, W\), two ints >= 1"):
+        TTAWrapper(model, PhotometricConsistencyLoss(top_k=2))(b["imgs"], _cascade(32, 40)["proj_matrices"],
+                                                              b["depth_values"])
+    with pytest.raises(ValueError, match="max_step_rows must be None, 'auto' or an int >= 1"):
+        TTAConfig(max_step_rows=0)
+    with pytest.raises(ValueError, match="max_step_rows='auto' is the adapter's choice"):
+        TTAConfig().bound(96)
+
+
+def test_the_shipped_models_scale_their_bound_from_192_rows():
+    """Trained at 96x128 and saying so: the two lines and the meta checkpoint's stored settings both give 192."""
+    model, ckpt = load_checkpoint("casmvsnet-cpu-baseline")
+    assert model.training_size == (96, 128) and ckpt["training_size"] == [96, 128]
+    b = textured_plane_scene(views=3, height=64, width=64, seed=2)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss())
+    tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert tta.plan.config.max_step_rows == 192 and tta.config.max_step_rows == "auto"
+    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.max_step_rows == 192
+    assert TTAConfig.from_dict({"steps": 3}).max_step_rows is None  # stored before the field: the bound fixed

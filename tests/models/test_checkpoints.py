@@ -74,3 +74,15 @@ def test_a_missing_checkpoint_lists_the_shipped_names(tmp_path):
 def test_write_checkpoint_needs_the_weights(tmp_path):
     with pytest.raises(ValueError, match="needs 'model'"):
         write_checkpoint(tmp_path / "x.pt", {"step": 1})
+
+
+def test_a_recorded_training_size_is_put_on_the_model_and_checked(tmp_path):
+    save_checkpoint(tmp_path / "none.pt", TinyMVSNet(), "tiny", {})
+    assert not hasattr(load_checkpoint(tmp_path / "none.pt")[0], "training_size")  # none recorded: none declared
+    save_checkpoint(tmp_path / "a.pt", TinyMVSNet(), "tiny", {}, training_size=[32, 40])
+    assert load_checkpoint(tmp_path / "a.pt")[0].training_size == (32, 40)
+    save_checkpoint(tmp_path / "b.pt", TinyMVSNet(), "tiny", {}, training_size=[32, 0])
+    with pytest.raises(ValueError, match=r"b\.pt: the checkpoint's training_size: TinyMVSNet\.training_size must be"):
+        load_checkpoint(tmp_path / "b.pt")
+    for name in ("casmvsnet-cpu-baseline", "casmvsnet-cpu-meta"):  # trained at 96x128, recorded since 2026-12-24
+        assert read_checkpoint(shipped_checkpoint(name))["training_size"] == [96, 128]

@@ -1,6 +1,7 @@
 """The plan of adaptation: the recipe a `TTAConfig` describes, made concrete for one model and its inputs.
 
-`resolve_plan` replaces a config's ``"auto"`` fields by the adapter's recipe (``ModelAdapter.recipe``) and the
+`resolve_plan` replaces a config's ``"auto"`` fields (``params``, ``photo_stages``, ``max_step_rows``) by the adapter's
+recipe (``ModelAdapter.recipe``) and the
 structural ``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds, selects the
 adapted parameters and picks the adapter that scores the chosen stages: a frozen `Plan`. The config itself is left
 as it was given.
@@ -66,8 +67,10 @@ def requested(config: TTAConfig | None, fields: Mapping[str, Any], photo_loss: A
 
 
 def leaves_choice(config: TTAConfig) -> bool:
-    """Whether ``config`` leaves a choice to the model's adapter (``"auto"``, ``"coarsest-regularizer"``)."""
-    return AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
+    """Whether ``config`` leaves a choice to the model's adapter (``"auto"``, ``"coarsest-regularizer"``; the bound's
+    scaling only where there is a bound)."""
+    return (AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
+            or (config.max_step_rows == AUTO and config.max_step is not None))
 
 
 def needs_inputs(config: TTAConfig, given: set[str] | None) -> bool:
@@ -127,10 +130,10 @@ def _concrete(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: 
 
     ``photo_stages="auto"`` is the adapter's recipe's where it names one; else the coarsest stage where the
     coarsest stage's regulariser adapts (and the adapter scores no stages of its own); else ``None``, the final
-    depth (or the adapter's own stages)."""
+    depth (or the adapter's own stages). ``max_step_rows="auto"`` is the recipe's where it names one, else
+    ``None`` (the bound at every size)."""
     recipe = adapter.recipe(model, proj_matrices)
-    extra = {k: v for k, v in recipe.items() if k not in ("params", "photo_stages") and given is not None
-             and k not in given}
+    extra = {k: v for k, v in recipe.items() if k not in _AUTO_FIELDS and given is not None and k not in given}
     config = TTAConfig.from_dict(config.to_dict(), **extra)
     params = recipe.get("params") if config.params == AUTO else config.params
     stages, coarsest = config.photo_stages, None
@@ -146,4 +149,9 @@ def _concrete(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: 
         note = (f"mvstta: adapting all {n} parameter tensors of {type(model).__name__} on the final depth's "
                 f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
                 "regulariser in it); pass params= to choose")
-    return dataclasses.replace(config, params=params, photo_stages=stages), note
+    rows = recipe.get("max_step_rows") if config.max_step_rows == AUTO else config.max_step_rows
+    return dataclasses.replace(config, params=params, photo_stages=stages, max_step_rows=rows), note
+
+
+#: the recipe's fields that a config's ``"auto"`` takes (the others a config of defaults takes where not given)
+_AUTO_FIELDS = ("params", "photo_stages", "max_step_rows")

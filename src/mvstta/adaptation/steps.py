@@ -156,9 +156,10 @@ class InnerLoop:
         """The loop of ``config``'s steps, the one constructor of test-time adaptation and meta-training: its step
         size, step rule, bound, per-tensor step sizes (``step_sizes``: in place of the config's, e.g. the
         trainer's learned ones) and, with ``guarded``, its guard (meta-training's inner steps are plain);
-        ``kwargs``: the other arguments."""
+        ``kwargs``: the other arguments. The bound is the config's at the height of the task's images
+        (`TTAConfig.bound`)."""
         return cls(model, photo_loss, task, config.lr, step_sizes=config.step_sizes if step_sizes is None
-                   else step_sizes, rule=config.step_rule, max_step=config.max_step,
+                   else step_sizes, rule=config.step_rule, max_step=config.bound(task.imgs.shape[-2]),
                    guard=config.guard if guarded else None, **kwargs)
 
     def outputs(self, params: Mapping[str, Tensor]) -> dict:

@@ -12,7 +12,8 @@ The contract has three parts:
    resolution (`rescale`), what the steps compute once per sample (`split`), where they stop (`truncation`),
    where the prediction continues (`resume`), and whether the steps may find those shortcuts from the model's own
    calls where no split is offered (`shortcuts`);
-3. **the recipe**, data: what adapts by default (`recipe`), the image-size multiple (`size_multiple`) and the
+3. **the recipe**, data: what adapts by default (`recipe`, which may read the model's `training_size`), the
+   image-size multiple (`size_multiple`) and the
    modes the steps run in (`adapt_in_own_mode`).
 
 The families' adapters are one file each: `cascade` (CasMVSNet and the cascade layout), `projection` (MVSNet),
@@ -29,9 +30,27 @@ from torch import Tensor
 
 from .. import _checks
 
-__all__ = ["ModelAdapter", "ModelSplit", "PhotoTarget"]
+__all__ = ["ModelAdapter", "ModelSplit", "PhotoTarget", "training_size"]
 
 ModelFn = Callable[..., dict]
+
+
+def training_size(model: Any) -> tuple[int, int] | None:
+    """The image size ``(H, W)`` a model declares it was trained at (its attribute ``training_size``, which
+    `mvstta.models.load_checkpoint` sets from an mvstta checkpoint that records it), or ``None``: a recipe may
+    depend on it (`CascadeAdapter.recipe`).
+
+    Raises:
+        ValueError: the attribute is set but not two positive ints.
+    """
+    size = getattr(model, "training_size", None)
+    if size is None:
+        return None
+    if not (isinstance(size, (tuple, list)) and len(size) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in size)):
+        raise ValueError(f"{type(model).__name__}.training_size must be (H, W), two ints >= 1 (the image size it "
+                         f"was trained at), or None; got {size!r}")
+    return int(size[0]), int(size[1])
 
 
 class PhotoTarget(NamedTuple):

@@ -10,7 +10,7 @@ from torch import Tensor
 from .. import _checks
 from ..config import COARSEST_REGULARIZER
 from ..geometry.cameras import scale_intrinsics, split_cascade, stage_keys
-from .base import ModelAdapter, PhotoTarget
+from .base import ModelAdapter, PhotoTarget, training_size
 
 __all__ = ["CascadeAdapter"]
 
@@ -73,8 +73,11 @@ class CascadeAdapter(ModelAdapter):
 
     def recipe(self, model: Any, proj_matrices: Any) -> dict[str, Any]:
         """The coarsest stage's cost regulariser, on the photometric loss of that stage's depth (or of the stages
-        set on the adapter)."""
-        return {"params": COARSEST_REGULARIZER}
+        set on the adapter); for a model that declares the image size it was trained at (``model.training_size =
+        (H, W)``), the step bound scaled with the image height from twice the training height
+        (``max_step_rows = 2 H``: on the shipped models, trained at 96 rows, ``0.006 sqrt(H / 192)``)."""
+        size = training_size(model)
+        return {"params": COARSEST_REGULARIZER, **({"max_step_rows": 2 * size[0]} if size else {})}
 
     def truncation(self, model: Any) -> Mapping[str, Any] | None:
         """With ``stages`` set, the model's own ``adaptation_stop(stages)`` (the reference CasMVSNet stops after

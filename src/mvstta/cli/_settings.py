@@ -19,7 +19,7 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
                 "tta_adapt_depths": "adapt_depths", "tta_adapt_crop": "adapt_crop",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
-                "tta_max_step": "max_step"}
+                "tta_max_step": "max_step", "tta_max_step_rows": "max_step_rows"}
 #: eval options that set a field of the guard (`Guard`), not of the config itself
 _GUARD_OPTIONS = {"sufficient_decrease", "backtracks"}
 #: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
@@ -52,6 +52,8 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         given["photo_stages"] = "auto"
     if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
         given["max_step"] = None
+    if "max_step_rows" in given:  # 0: the bound at every size; auto: the adapter's choice
+        given["max_step_rows"] = rows_option(given["max_step_rows"])
     k = getattr(args, "scene_samples", None)
     if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
         given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
@@ -62,6 +64,19 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         return TTAConfig.from_dict(base, **given), sources
     except ValueError as e:
         raise CLIError(in_option_words(str(e), {**given, **in_guard})) from None
+
+
+def rows_option(value: str) -> int | str | None:
+    """``--tta-max-step-rows`` as the field: ``"auto"``, ``None`` for 0, else the int of rows."""
+    if value == "auto":
+        return value
+    try:
+        rows = int(value)
+    except ValueError:
+        raise CLIError(f"--tta-max-step-rows: expected an int of image rows >= 0 or auto, got {value!r}") from None
+    if rows < 0:
+        raise CLIError(f"--tta-max-step-rows: expected an int of image rows >= 0 or auto, got {value!r}")
+    return rows or None
 
 
 def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str],
@@ -113,12 +128,13 @@ def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: Runti
     """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "max_step", "guard", "params", "photo_stages", "adapt_scale", "adapt_depths",
-             "adapt_crop", "top_k", "model_views", "photo_views", "episodic", "scene_samples")
+    shown = ("steps", "lr", "step_rule", "max_step", "max_step_rows", "guard", "params", "photo_stages", "adapt_scale",
+             "adapt_depths", "adapt_crop", "top_k", "model_views", "photo_views", "episodic", "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown if k != "guard" or config.guard is None]
     if config.guard is not None:  # the guard's fields each with where it came from
-        parts[4:4] = [f"guard.{k}={getattr(config.guard, k)!r} ({sources.get(k, sources['guard'])})"
-                      for k in GUARD_FIELDS]
+        at = shown.index("guard")
+        parts[at:at] = [f"guard.{k}={getattr(config.guard, k)!r} ({sources.get(k, sources['guard'])})"
+                        for k in GUARD_FIELDS]
     parts += [f"{k}={v!r} (runtime)" for k, v in (runtime.to_dict() if runtime else {}).items()]
     if config.step_sizes:
         parts.append(f"learned step sizes for {len(config.step_sizes)} tensors ({sources['step_sizes']})")

@@ -51,6 +51,12 @@ def resume_state(out: Path, config: dict[str, Any], ignore=("iters", "save_every
     return state
 
 
+def first_size(ds) -> list[int]:
+    """``[H, W]`` of the dataset's first sample: the image size a training run records in the checkpoint it writes
+    (``"training_size"``, which `mvstta.models.load_checkpoint` puts on the model for the adapter's recipe)."""
+    return [int(x) for x in ds[0]["imgs"].shape[-2:]]
+
+
 def rng_state() -> dict:
     return {"torch": torch.get_rng_state()}
 

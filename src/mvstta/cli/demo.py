@@ -122,7 +122,8 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{two_lines.plan.config.photo_stages}'s loss ({views} views, as the baseline); MVS-TTA: meta-trained, "
           f"{tta_cfg.steps} adaptation "
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
-          + (f", each at most {tta_cfg.max_step:g} of its tensor's norm" if tta_cfg.max_step is not None else "")
+          + (f", each at most {tta.plan.config.bound(h):.4f} of its tensor's norm at {h} rows"
+             if tta_cfg.max_step is not None else "")
           + (", backward passes on oneDNN" if tta.runtime.onednn_backward else "")
           + ". One scene: docs/settings.md says what to expect, docs/records/ has the measurements with their "
           "spread.")

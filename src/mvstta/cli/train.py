@@ -19,7 +19,7 @@ from ._data import dataset
 from ._errors import CLIError, reraise
 from ._options import add_common, add_data_options, check_backbone, device_of
 from ._records import check_apart, run_locked
-from ._training import resume_state, rng_state, stop_together, training_loop
+from ._training import first_size, resume_state, rng_state, stop_together, training_loop
 
 LOSSES = {"smooth-l1": CascadeDepthLoss, "expectation-l1": ExpectationDepthLoss,
           "cross-entropy": HypothesisCrossEntropyLoss}
@@ -229,7 +229,7 @@ def _train(args: argparse.Namespace) -> int:
     training_loop(args, ds, out, config, start, f"train {backbone}", train_step, save_last,
                   lambda logs: {"loss": logs["loss"]}, history=state.get("log") if state else None)
     if _dist.is_main():
-        save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters)
+        save_checkpoint(out / "model.pt", model, backbone, config, step=args.iters, training_size=first_size(ds))
         print(f"wrote {out / 'model.pt'}")
     return 0
 
@@ -269,7 +269,8 @@ def _meta(args: argparse.Namespace) -> int:
     try:
         inner = TTAConfig(steps=args.inner_steps, lr=args.alpha, params=args.params, model_views=args.views,
                           top_k=args.top_k, photo_views=args.photo_views, step_rule=args.step_rule,
-                          photo_stages=args.photo_stages, max_step=args.max_step, step_sizes=config["step_sizes"])
+                          photo_stages=args.photo_stages, max_step=args.max_step, max_step_rows=None,
+                          step_sizes=config["step_sizes"])
         trainer = MetaAuxTrainer.from_config(model, PhotometricConsistencyLoss(top_k=args.top_k), loss_fn, opt,
                                              inner, first_order=args.first_order, vectorize=args.vectorize,
                                              runtime=runtime_of(args),
@@ -301,6 +302,7 @@ def _meta(args: argparse.Namespace) -> int:
                   augment=augment)
     tta = dataclasses.replace(trainer.adapted_config(), steps=args.tta_steps)  # what eval and the demo use
     if _dist.is_main():
-        save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters)
+        save_checkpoint(out / "model.pt", model, backbone, config, tta=tta, step=args.iters,
+                        training_size=first_size(ds))
         print(f"wrote {out / 'model.pt'}")
     return 0

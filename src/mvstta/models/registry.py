@@ -13,6 +13,7 @@ from torch import nn
 
 from .._checkpoint import read_checkpoint, write_checkpoint
 from ..adapters import ExpectationDepth, ModelAdapter, auto_adapter
+from ..adapters import training_size as adapter_training_size
 from ..config import TTAConfig
 from .casmvsnet import CasMVSNet
 from .mvsnet import MVSNet
@@ -117,7 +118,9 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
         backbone: when given, the checkpoint must be of this backbone.
 
     Returns:
-        ``(model, checkpoint dict)``; the model is on ``map_location``, in eval mode.
+        ``(model, checkpoint dict)``; the model is on ``map_location``, in eval mode, with the image size it was
+        trained at as its ``training_size`` ``(H, W)`` where the checkpoint records it (``"training_size"``: the
+        adapter's recipe reads it, `mvstta.adapters.training_size`).
     """
     if not Path(path).exists():
         name = str(path)[:-3] if str(path).endswith(".pt") else str(path)
@@ -143,6 +146,12 @@ def load_checkpoint(path: str | os.PathLike, backbone: str | None = None,
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:
         raise ValueError(f"{path}: weights do not fit backbone {name!r}: {str(e).splitlines()[0]}") from None
+    if ckpt.get("training_size") is not None:
+        model.training_size = tuple(ckpt["training_size"])
+        try:
+            adapter_training_size(model)
+        except ValueError as e:
+            raise ValueError(f"{path}: the checkpoint's training_size: {e}") from None
     return model.to(map_location).eval(), ckpt
 
 
