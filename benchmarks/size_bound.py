@@ -33,6 +33,7 @@ import argparse
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -100,14 +101,15 @@ def comparison_table(comparisons: dict, models: list[str], sizes: list[str], row
 
 
 def page_lines(args, results: dict, comparisons: dict, seconds: float, script: str, title: str, row: str,
-               formula: str, split: str) -> list[str]:
-    """A size round's page up to its rule: ``row`` (its fields ``formula``) against the default on ``split``,
+               formula: str, split: str, default: str = "none") -> list[str]:
+    """A size round's page up to its rule: ``row`` (its fields ``formula``) against the default (its fields
+    ``default``) on ``split``,
     sample by sample, then each model against plain inference; then the same on each split of ``args.report``
     (``comparisons[split]``), reported."""
     L = [f"# {title}", "",
          recipe.generated(script, results, seconds)
          + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "
-         f"(none) and `{row}`'s (`{formula}`), against plain inference, "
+         f"({default}) and `{row}`'s (`{formula}`), against plain inference, "
          f"{recipe.measured_as(args)}, on {recipe.SPLITS[split][1].lower()}. The models were trained at 96×128.", "",
          *_split_lines(args, results, comparisons[split], row, split, "##")]
     for other in args.report:
@@ -141,10 +143,12 @@ def verdict_lines(row: str, said: dict[str, list[str] | None]) -> list[str]:
 
 
 def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: str,
-            candidates: dict = size_recipe.CANDIDATES) -> tuple[argparse.Namespace, dict, dict, float]:
+            candidates: dict | Callable[[str], dict] = size_recipe.CANDIDATES
+            ) -> tuple[argparse.Namespace, dict, dict, float]:
     """A size round's command line and cells: ``(args, results, comparisons, started)``, the comparisons of
     ``row`` with the default (`against_default`) per split, then ``(model, size)``, measured in full: ``split``
-    (the rule's) and those of ``--report``."""
+    (the rule's) and those of ``--report``. ``candidates``: the rows, or the rows of each model (a function of its
+    name)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
     ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
@@ -159,7 +163,10 @@ def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: 
     torch.set_num_threads(2)
     started = time.perf_counter()
     todo = [(m, r, sp, sz) for sp in args.splits for sz in args.sizes for m in args.models for r in args.rows]
-    results = size_recipe.collect(args, todo, candidates)
+    results = {}
+    for m in args.models:
+        results.update(size_recipe.collect(args, [t for t in todo if t[0] == m],
+                                           candidates(m) if callable(candidates) else candidates))
     names = [recipe.size_name(s) for s in args.sizes]
     comparisons = {sp: {(m, z): against_default(results[m, row, sp, z], results[m, "default", sp, z])
                         for m in args.models for z in names
