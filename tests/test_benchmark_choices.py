@@ -293,3 +293,39 @@ def test_size_anchor_rule_keeps_every_done_when_the_default_meets_and_wants_a_lo
         pytest.approx(0.006 * 2 ** 0.5)
     del comparisons["supervised", "384x512"]
     assert rule.failures(summaries, comparisons, models, sizes) is None
+
+
+def test_size_onednn_rule_wants_the_done_when_no_loss_beyond_the_spread_and_a_lower_cost():
+    rule = benchmark_module("size_onednn")
+
+    def s(hi=-0.1, cost=1.5, noisy=-0.2):
+        """A cell's summary against plain: the change's interval up to ``hi``, ``noisy``'s mean, ``cost`` x plain."""
+        return {"change": (-0.5, -0.9, hi), "time_ratio": cost,
+                "domains": {**{d: (-0.5, -0.9, -0.1) for d in DOMAINS}, "noisy": (noisy, -0.5, 0.3)}}
+
+    def paired(mean, cost=0.8):
+        return {"change": (mean, mean - 0.1, mean + 0.1), "cost": cost}
+
+    sizes, models = ["96x128", "384x512"], ["supervised", "mvsnet"]
+    summaries = {(m, r, "val5", z): s(cost=1.5 if m == "supervised" else 5.0)
+                 for m in models for r in ("default", rule.ROW) for z in sizes}
+    comparisons = {(m, z): paired(0.05) for m in models for z in sizes}  # within the spread, cheaper: passes
+    assert rule.failures(summaries, comparisons, models, sizes) == []
+    comparisons["mvsnet", "384x512"] = paired(0.15)  # worse beyond the spread (the interval from +0.05)
+    assert rule.failures(summaries, comparisons, models, sizes) == [
+        "mvsnet at 384x512: worse than the default beyond the spread (interval from +0.050)"]
+    comparisons["mvsnet", "384x512"] = paired(0.0, cost=1.0)  # not cheaper
+    assert rule.failures(summaries, comparisons, models, sizes) == ["mvsnet at 384x512: 1.00x the default's cost"]
+    comparisons["mvsnet", "384x512"] = paired(0.0)
+    summaries["supervised", rule.ROW, "val5", "96x128"] = s(noisy=0.01)  # the default meets it there, this not
+    assert rule.failures(summaries, comparisons, models, sizes) == [
+        "supervised at 96x128: the default meets the done-when, onednn-forward not (noisy worse in mean)"]
+    summaries["supervised", "default", "val5", "96x128"] = s(noisy=0.02)  # neither, and not better in mean
+    assert "neither meets the done-when" in rule.failures(summaries, comparisons, models, sizes)[0]
+    comparisons["supervised", "96x128"] = paired(-0.05)  # neither, but better in mean: allowed
+    assert rule.failures(summaries, comparisons, models, sizes) == []
+    fields = {m: rule.candidates(m)[rule.ROW][0](384) for m in models}  # the family's default with the runtime
+    assert fields["supervised"]["max_step"] == pytest.approx(0.006 * 2 ** 0.5) and "max_step" not in fields["mvsnet"]
+    assert all(f["runtime"].onednn_forward for f in fields.values())
+    del comparisons["mvsnet", "96x128"]
+    assert rule.failures(summaries, comparisons, models, sizes) is None
