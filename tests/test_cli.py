@@ -50,6 +50,8 @@ def test_train_eval_and_outputs(data, tmp_path, capsys):
     res = json.loads((ev / "metrics.json").read_text())
     assert set(res["summary"]) >= {"rel", "tau_1.03", "tau_1.10", "seconds_per_sample"}
     assert len(res["samples"]) == 4 and all(s["tta_steps"] == 2 for s in res["samples"])
+    # trained at 32 rows: the cascade recipe's bound holds at 64 rows, so at these 32 it is 0.006 sqrt(1 / 2)
+    assert all(s["tta_max_step"] == pytest.approx(0.006 * 0.5 ** 0.5) for s in res["samples"])
     mean_rel = sum(s["rel"] for s in res["samples"]) / 4
     assert res["summary"]["rel"] == pytest.approx(mean_rel)
     assert (ev / "metrics.csv").read_text().splitlines()[0].startswith("scene,ref_view,rel")

@@ -276,7 +276,8 @@ def _relative_steps(model, batch, **fields):
     bind (``lr=1e6``), for the tensors it moved."""
     tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, steps=1, lr=1e6, episodic=False,
                      **fields)
-    tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+    out = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+    assert out["tta"]["max_step"] == tta.plan.config.bound(batch["imgs"].shape[-2])  # the report says the bound
     theta = dict(model.named_parameters())
     theta = {k: v.detach() for k, v in theta.items()}
     moved = {k: float((v - theta[k]).norm() / theta[k].norm()) for k, v in tta.adapted_parameters().items()

@@ -74,7 +74,7 @@ def adapt(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime,
     report = {"loss": [*res.losses, final], "steps": kept, "skipped": plan.config.steps - kept,
               "nonfinite": res.nonfinite or fell_back, "no_gradient": res.status == NO_GRADIENT,
               "no_change": res.status == NO_CHANGE, "rejected": res.rejected, "step_scales": res.scales[:kept],
-              "nonpositive_depth": nonpositive_share(out, task), "adapted": True,
+              "nonpositive_depth": nonpositive_share(out, task), "adapted": True, "max_step": res.bound,
               "seconds": time.perf_counter() - started}
     return Adapted({**out, "tta": report}, res.params[kept], res if plan.config.steps else None, fell_back)
 
@@ -91,7 +91,8 @@ def carried(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, sta
         with substituted(model, fixed) as tied, torch.no_grad():
             out = _loop(model, photo_loss, plan, task, tied).outputs(state)
     report = {"loss": [], "steps": 0, "skipped": 0, "nonfinite": False, "no_gradient": False, "no_change": False,
-              "rejected": 0, "step_scales": [], "adapted": False, "nonpositive_depth": nonpositive_share(out, task),
+              "rejected": 0, "step_scales": [], "adapted": False, "max_step": None,
+              "nonpositive_depth": nonpositive_share(out, task),
               "seconds": time.perf_counter() - started}
     return Adapted({**out, "tta": report}, state if state is not None else {}, None)
 

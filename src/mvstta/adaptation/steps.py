@@ -62,6 +62,7 @@ class Steps:
         prediction: the model's output at ``params[-1]`` in its own modes where the run computed it, else ``None``.
         unmoved: where the run ended because a step would move no adapted parameter (``status`` `NO_CHANGE`),
             why (one of `UNMOVED`); such a step is not taken and not counted.
+        bound: the bound of each step relative to its tensor's norm (``None``: not shortened, or no run).
     """
 
     params: list[dict[str, Tensor]]
@@ -74,6 +75,7 @@ class Steps:
     final: float | None = None
     prediction: dict | None = None
     unmoved: str | None = None
+    bound: float | None = None
 
     @property
     def taken(self) -> int:
@@ -230,7 +232,7 @@ class InnerLoop:
             graph: the iterates keep their graph back to ``start`` (meta-training: ``start`` is ``theta``);
                 ``False``: each step starts from detached leaves and keeps detached iterates (test time).
         """
-        res = Steps([start])
+        res = Steps([start], bound=self.step_rule.max_step)
         if not steps:
             return res
         value, grads, res.status = self.gradient(start if graph else leaves(start), create_graph=create_graph)

@@ -358,7 +358,7 @@ def _sample_or_error(args, ds, i, device, model, backbone, tta, config, out, wri
         losses = info["loss"] or [math.nan]  # a sample predicted with a scene's carried parameters has none
         row.update(tta_steps=info["steps"], tta_loss_first=losses[0], tta_loss_last=losses[-1],
                    tta_nonfinite=info["nonfinite"], tta_rejected=info.get("rejected", 0),
-                   tta_adapted=info.get("adapted", True))
+                   tta_adapted=info.get("adapted", True), tta_max_step=info.get("max_step"))
     if write and not args.no_files and not write_sample(out, row, pred, batch, backbone,
                                                         pictures=not getattr(args, "no_pictures", False)):
         warn_without_confidence()
