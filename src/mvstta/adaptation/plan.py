@@ -1,10 +1,9 @@
 """The plan of adaptation: the recipe a `TTAConfig` describes, made concrete for one model and its inputs.
 
-`resolve_plan` replaces a config's ``"auto"`` fields (``params``, ``photo_stages``, ``max_step_rows``) by the adapter's
-recipe (``ModelAdapter.recipe``) and the
-structural ``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds, selects the
-adapted parameters and picks the adapter that scores the chosen stages: a frozen `Plan`. The config itself is left
-as it was given.
+`resolve_plan` replaces a config's ``"auto"`` fields (``params``, ``photo_stages``, ``max_step_rows``) by the
+adapter's recipe (``ModelAdapter.recipe``) and the structural ``params="coarsest-regularizer"`` by the module
+prefixes `coarsest_regularizer` finds, selects the adapted parameters and picks the adapter that scores the chosen
+stages: a frozen `Plan`. The config itself is left as it was given.
 """
 
 from __future__ import annotations

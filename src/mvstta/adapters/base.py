@@ -13,8 +13,7 @@ The contract has three parts:
    where the prediction continues (`resume`), and whether the steps may find those shortcuts from the model's own
    calls where no split is offered (`shortcuts`);
 3. **the recipe**, data: what adapts by default (`recipe`, which may read the model's `training_size`), the
-   image-size multiple (`size_multiple`) and the
-   modes the steps run in (`adapt_in_own_mode`).
+   image-size multiple (`size_multiple`) and the modes the steps run in (`adapt_in_own_mode`).
 
 The families' adapters are one file each: `cascade` (CasMVSNet and the cascade layout), `projection` (MVSNet),
 `geomvsnet`, `mvsformer`, and `expectation` (an argmax head's depth as an expectation, around any of them).

@@ -70,13 +70,9 @@ def rows_option(value: str) -> int | str | None:
     """``--tta-max-step-rows`` as the field: ``"auto"``, ``None`` for 0, else the int of rows."""
     if value == "auto":
         return value
-    try:
-        rows = int(value)
-    except ValueError:
-        raise CLIError(f"--tta-max-step-rows: expected an int of image rows >= 0 or auto, got {value!r}") from None
-    if rows < 0:
+    if not value.isdigit():  # also refuses a sign
         raise CLIError(f"--tta-max-step-rows: expected an int of image rows >= 0 or auto, got {value!r}")
-    return rows or None
+    return int(value) or None
 
 
 def dataset_for(args: argparse.Namespace, backbone: str, config: TTAConfig, sources: dict[str, str],
