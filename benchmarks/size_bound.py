@@ -103,9 +103,8 @@ def comparison_table(comparisons: dict, models: list[str], sizes: list[str], row
 def page_lines(args, results: dict, comparisons: dict, seconds: float, script: str, title: str, row: str,
                formula: str, split: str, default: str = "none") -> list[str]:
     """A size round's page up to its rule: ``row`` (its fields ``formula``) against the default (its fields
-    ``default``) on ``split``,
-    sample by sample, then each model against plain inference; then the same on each split of ``args.report``
-    (``comparisons[split]``), reported."""
+    ``default``) on ``split``, sample by sample, then each model against plain inference; then the same on each
+    split of ``args.report`` (``comparisons[split]``), reported."""
     L = [f"# {title}", "",
          recipe.generated(script, results, seconds)
          + " Each model in `TTAWrapper(model, PhotometricConsistencyLoss(), **fields)` with the default's fields "

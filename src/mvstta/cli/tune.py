@@ -61,12 +61,11 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
         "tune", help="choose the adaptation recipe for a model on validation scenes with ground truth",
         description="Scores a fixed set of candidate recipes (the defaults, 2 and 1 steps, step bounds 0.003, "
                     "0.012 and 0.024, half-resolution steps, the bound not scaled with the image height, and the "
-                    "checkpoint's stored settings) against plain "
-                    "inference on every sample of --data, and chooses the one with the lowest mean rel among those "
-                    "whose gain over plain inference is beyond the scene-to-scene spread (95 % bootstrap interval "
-                    "over scenes below zero) and that cost at most --max-cost times plain inference (none: no "
-                    "adaptation). Writes OUT/tune.md, OUT/tune.json and OUT/model.pt, the checkpoint with the chosen "
-                    "recipe stored in it.")
+                    "checkpoint's stored settings) against plain inference on every sample of --data, and chooses "
+                    "the one with the lowest mean rel among those whose gain over plain inference is beyond the "
+                    "scene-to-scene spread (95 % bootstrap interval over scenes below zero) and that cost at most "
+                    "--max-cost times plain inference (none: no adaptation). Writes OUT/tune.md, OUT/tune.json and "
+                    "OUT/model.pt, the checkpoint with the chosen recipe stored in it.")
     p.add_argument("--data", required=True, help="validation scenes with ground truth (any layout the readers "
                                                  "support); not the scenes you will report on")
     p.add_argument("--checkpoint", required=True, help="model.pt of mvstta train / meta-train, a shipped name, or "
