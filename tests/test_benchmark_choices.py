@@ -329,3 +329,28 @@ def test_size_onednn_rule_wants_the_done_when_no_loss_beyond_the_spread_and_a_lo
     assert all(f["runtime"].onednn_forward for f in fields.values())
     del comparisons["mvsnet", "96x128"]
     assert rule.failures(summaries, comparisons, models, sizes) is None
+
+
+def test_onednn_cost_rule_wants_no_size_dearer_beyond_the_spread_and_each_model_cheaper_over_the_sizes():
+    rule = benchmark_module("onednn_cost")
+    g, low, high = rule.log_interval([2.0, 0.5])  # the geometric mean of 2 and 1/2 is 1
+    assert g == pytest.approx(1.0) and low < 1 < high
+    assert rule.log_interval([0.8, 0.8, 0.8]) == pytest.approx((0.8, 0.8, 0.8))
+
+    def c(*ratios):
+        """A cell whose samples took 1 s with the default and ``ratio`` s with onednn-forward."""
+        return {"samples": [{"plain": {"seconds": 0.5}, "default": {"seconds": 1.0},
+                             "onednn-forward": {"seconds": r}} for r in ratios]}
+
+    models, sizes = ["supervised", "mvsnet"], ["96x128", "576x768"]
+    cells = {(m, z): c(0.7, 0.8, 0.75) for m in models for z in sizes}
+    assert rule.failures(cells, models, sizes) == []
+    assert rule.to_plain(cells["mvsnet", "96x128"], "default") == pytest.approx(2.0)
+    cells["mvsnet", "576x768"] = c(0.98, 1.03, 1.01)  # the same within the spread: allowed
+    assert rule.failures(cells, models, sizes) == []
+    cells["mvsnet", "576x768"] = c(1.02, 1.04, 1.03)  # dearer beyond the spread
+    assert rule.failures(cells, models, sizes)[0].startswith("mvsnet at 576x768: dearer than the default")
+    cells["mvsnet", "96x128"] = c(1.0, 1.01, 0.99)  # and then not cheaper over the sizes
+    assert rule.failures(cells, models, sizes)[-1].startswith("mvsnet over the sizes: not cheaper")
+    del cells["supervised", "96x128"]
+    assert rule.failures(cells, models, sizes) is None
