@@ -56,7 +56,7 @@ from domain_page import DOMAIN_COLOURS  # noqa: E402
 from run_experiments import fmt  # noqa: E402
 from speed_page import flat, mean_rel, time_ratio  # noqa: E402
 
-from mvstta import AUTO, PhotometricConsistencyLoss, TTAConfig, TTAWrapper  # noqa: E402
+from mvstta import AUTO, PhotometricConsistencyLoss, Runtime, TTAConfig, TTAWrapper  # noqa: E402
 from mvstta.adapters import CascadeAdapter, ProjectionAdapter  # noqa: E402
 from mvstta.data import ground_truth, open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
@@ -120,6 +120,11 @@ def expected_minutes(rows: int, splits: int, sizes: list[tuple[int, int]], sampl
 
 def checkpoint_file(ckpt: str) -> Path:
     return Path(ckpt) if Path(ckpt).exists() else shipped_checkpoint(ckpt)
+
+
+#: the wrapper's default runtime before benchmarks/onednn_cost.py (2026-12-24): the steps' backward passes on
+#: oneDNN, their forward passes PyTorch's; the rounds measured before it pin it, so their cells keep their keys
+BACKWARD_ONLY = Runtime(onednn_forward=False)
 
 
 #: the shipped checkpoints re-saved on 2026-12-24 with their training size added (benchmarks/ship_training_size.py,

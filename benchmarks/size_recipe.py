@@ -79,9 +79,10 @@ COST, MVSNET_COST, TRAINED = 2.0, 1.1, 96
 MODELS = {"supervised": ("casmvsnet-cpu-baseline", "CasMVSNet"), "meta": ("casmvsnet-cpu-meta", "CasMVSNet"),
           "mvsnet": (str(HERE / "checkpoints" / "mvsnet-cpu-supervised.pt"), "MVSNet")}
 #: row -> (the two lines' fields at image height H, title, whether only cascade models have it)
-#: every row's bound as given at every size, as the size rounds measured it (they came before the bound's scaling,
-#: ``max_step_rows``, which the third round chose; the cells' keys leave it out at ``None``)
-CONSTANT_BOUND = {"max_step_rows": None}
+#: every row as the size rounds measured it: its bound as given at every size (they came before the bound's scaling,
+#: ``max_step_rows``, which the third round chose; the cells' keys leave it out at ``None``) and the runtime of
+#: that day (`recipe.BACKWARD_ONLY`; a row's own ``runtime`` replaces it)
+AS_MEASURED = {"max_step_rows": None, "runtime": recipe.BACKWARD_ONLY}
 CANDIDATES: dict[str, tuple[Callable[[int], dict], str, bool]] = {
     "default": (lambda h: {}, "the two lines", False),
     "train-size": (lambda h: {"adapt_scale": min(1.0, TRAINED / h)},
@@ -202,7 +203,7 @@ def collect(args, todo: list[tuple[str, str, str, tuple[int, int]]], candidates:
     for i, (m, r, split, size) in enumerate(todo, 1):
         wanted = split in args.splits and r in args.rows and m in args.models
         ckpt = str(Path(MODELS[m][0]).resolve()) if Path(MODELS[m][0]).exists() else MODELS[m][0]
-        fields = {**CONSTANT_BOUND, **candidates[r][0](size[0])}
+        fields = {**AS_MEASURED, **candidates[r][0](size[0])}
         measure = wanted and not args.page_only
         data = args.work / "data" / recipe.size_name(size) / f"{split}-{args.scenes}"
         if measure:

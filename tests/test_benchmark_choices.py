@@ -102,8 +102,10 @@ def test_a_settings_words_say_where_its_backward_passes_run():
     assert page.describe(cfg) == words
     assert page.describe(cfg, {"onednn_backward": False}) == words
     assert page.describe(cfg, {"onednn_backward": True}) == words + ", the 3-D convolutions' backward passes on oneDNN"
-    assert page.describe(cfg, Runtime()) == page.describe(cfg, {"onednn_backward": True})  # a Runtime as its dict
-    assert page.setting_key(cfg, Runtime()) == page.setting_key(cfg, {"onednn_backward": True, "onednn_forward": False})
+    before = Runtime(onednn_forward=False)  # a Runtime as its dict
+    assert page.describe(cfg, before) == page.describe(cfg, {"onednn_backward": True})
+    assert page.setting_key(cfg, before) == page.setting_key(cfg, {"onednn_backward": True, "onednn_forward": False})
+    assert page.setting_key(cfg, Runtime()) != page.setting_key(cfg, before)  # today's default: a key of its own
 
 
 def test_a_cached_shipped_pass_is_read_back_under_the_name_asked_for_and_only_for_its_own_setting():

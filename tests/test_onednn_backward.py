@@ -86,7 +86,8 @@ def toy_runs(cfg: TTAConfig, **runtimes: dict):
 
 def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_rounding():
     _, _, runs, by_name = toy_runs(config(steps=3, lr=0.05, model_views=3),
-                                   **{str(flag): {"onednn_backward": flag} for flag in (False, True)})
+                                   **{str(flag): {"onednn_backward": flag, "onednn_forward": False}
+                                      for flag in (False, True)})
     outs, counts = {f: runs[str(f)] for f in (False, True)}, {f: by_name[str(f)] for f in (False, True)}
     # each stride-1 3-D layer's backward pass became two oneDNN convolutions (the input's and the kernel's
     # gradients), as many as PyTorch's backward passes fewer; the forward passes stayed on PyTorch's path
@@ -104,8 +105,8 @@ def test_the_wrapper_takes_the_same_steps_and_predicts_the_same_depth_to_roundin
 def test_a_runtime_option_of_the_wrapper_not_a_field_of_the_recipe():
     model = CasMVSNet(ndepths=(8, 8, 8), base_channels=4, cr_base_channels=(4, 4, 4)).eval()
     # the defaults; nothing changes off the CPU
-    assert TTAWrapper(model).runtime == Runtime(onednn_backward=True, onednn_forward=False)
-    off = Runtime(onednn_backward=False)
+    assert TTAWrapper(model).runtime == Runtime(onednn_backward=True, onednn_forward=True)
+    off = Runtime(onednn_backward=False, onednn_forward=False)
     assert TTAWrapper(model, runtime=off).runtime.onednn_backward is False
     assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta", runtime=off).runtime.onednn_backward is False
     assert "onednn_backward" not in TTAConfig().to_dict()
@@ -131,8 +132,8 @@ def test_eval_option_sets_the_wrappers_runtime_option():
     ckpt = {"tta": config(steps=2).to_dict()}
     argv = ["eval", "--data", "D", "--checkpoint", "C", "--out", "O"]
     args = build_parser().parse_args(argv)
-    assert runtime_options(args) == Runtime(onednn_backward=True, onednn_forward=False)
-    off = build_parser().parse_args([*argv, "--no-onednn-backward"])
+    assert runtime_options(args) == Runtime(onednn_backward=True, onednn_forward=True)
+    off = build_parser().parse_args([*argv, "--no-onednn-backward", "--no-onednn-forward"])
     assert runtime_options(off) == Runtime(onednn_backward=False, onednn_forward=False)
     stored, sources = tta_settings(off, ckpt)
     assert stored == TTAConfig.from_dict(ckpt["tta"])  # the recipe is the checkpoint's

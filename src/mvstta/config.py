@@ -107,12 +107,12 @@ class Runtime:
             from PyTorch's at float rounding, which can move a guard decision; in meta-training every pass, for
             any batch and inside ``vmap``.
 
-    The wrapper's default is ``Runtime()`` (backward passes on oneDNN); the trainer's `PYTORCH_RUNTIME`
+    The wrapper's default is ``Runtime()`` (the steps' passes on oneDNN); the trainer's `PYTORCH_RUNTIME`
     (PyTorch's own convolutions everywhere).
 
     Examples:
         >>> Runtime(), Runtime().onednn
-        (Runtime(onednn_backward=True, onednn_forward=False), True)
+        (Runtime(onednn_backward=True, onednn_forward=True), True)
         >>> Runtime(onednn_forward="yes")
         Traceback (most recent call last):
         ...
@@ -120,7 +120,7 @@ class Runtime:
     """
 
     onednn_backward: bool = True
-    onednn_forward: bool = False
+    onednn_forward: bool = True
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -137,7 +137,7 @@ class Runtime:
 
 
 #: PyTorch's own convolutions everywhere (`MetaAuxTrainer`'s default)
-PYTORCH_RUNTIME = Runtime(onednn_backward=False)
+PYTORCH_RUNTIME = Runtime(onednn_backward=False, onednn_forward=False)
 _RUNTIME_FIELDS = frozenset(f.name for f in fields(Runtime))
 
 

@@ -71,7 +71,7 @@ class MetaAuxTrainer:
             forward and backward as oneDNN convolutions (inside ``vmap`` sample by sample where the kernels differ
             per sample, as one batch where they are shared) instead of PyTorch's slow kernels for 3-D convolutions
             with few channels and its grouped convolution for ``vmap``'s per-sample kernels;
-            ``Runtime(onednn_backward=True)`` alone: only the backward passes of one-sample convolutions outside
+            ``Runtime(onednn_forward=False)``: only the backward passes of one-sample convolutions outside
             ``vmap``. The same meta-gradient up to float rounding; other devices, dtypes and convolutions keep
             PyTorch's dispatch.
         primary_at_start: ``w``, the weight of the primary loss of the model at ``theta`` (before the inner

@@ -1,5 +1,5 @@
-"""3-D convolutions on oneDNN with backward passes of their own (``Runtime(onednn_backward=True)``, the wrapper's
-default at test time; ``MetaAuxTrainer(runtime=Runtime(onednn_forward=True))`` in meta-training).
+"""3-D convolutions on oneDNN with backward passes of their own (``Runtime()``, the wrapper's default at test time;
+``MetaAuxTrainer(runtime=Runtime(onednn_forward=True))`` in meta-training).
 
 For one sample on the CPU, PyTorch sends most 3-D convolutions of a cost-volume regulariser with few channels to
 its slow unfold path, forward (``aten::slow_conv3d_forward``) and backward (``aten::convolution_backward``); a
@@ -12,12 +12,12 @@ the derivatives of that are convolutions again, so second derivatives (meta-trai
 ``torch.func.vmap`` the samples run one after another where the kernels differ, as one batch where they are
 shared.
 
-Test time (`onednn_conv3d`): plain inference has no backward pass, so inside an adapting call each
-eligible one-sample ``nn.Conv3d`` keeps PyTorch's own forward pass (its outputs equal to the bit) and only
-differentiates through oneDNN (`BackwardOnly`); with ``forward="graph"`` (``Runtime(onednn_forward=True)``)
-the forward passes that build a graph (the steps') run on oneDNN too, those without one (plain inference, the
-guard's last candidate, the prediction) stay PyTorch's. Meta-training (``forward="onednn"``): forward and
-backward on oneDNN, for any batch and inside ``vmap``.
+Test time (`onednn_conv3d`): with ``forward="graph"`` (``Runtime()``, the wrapper's default) each eligible
+one-sample ``nn.Conv3d`` runs the forward passes that build a graph (the steps') and their backward passes on
+oneDNN, while those without one (plain inference, the guard's last candidate, the prediction) stay PyTorch's,
+their outputs equal to the bit; with ``forward="pytorch"`` (``Runtime(onednn_forward=False)``) every forward pass
+is PyTorch's own and only the backward passes run through oneDNN (`BackwardOnly`). Meta-training
+(``forward="onednn"``): forward and backward on oneDNN, for any batch and inside ``vmap``.
 
 Eligible: CPU, float32, zero padding of at most the kernel's size - 1, stride and dilation 1, one group (at test
 time also: one sample, not ``vmap``-batched); every other convolution keeps PyTorch's dispatch.

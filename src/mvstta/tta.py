@@ -62,7 +62,7 @@ class TTAWrapper(nn.Module):
             the config's ``top_k``).
         config: a whole `TTAConfig`; ``None``: TTAConfig's defaults, the validated recipe.
         adapter: how to call the model and read its outputs; ``None`` picks one from the camera layout.
-        runtime: how the steps run on this machine (`Runtime`; ``None``: ``Runtime()``, the backward passes
+        runtime: how the steps run on this machine (`Runtime`; ``None``: ``Runtime()``, the steps' passes
             through 3-D convolutions on oneDNN on the CPU).
         **fields: any `TTAConfig` field, e.g. ``steps=2`` or ``max_step=0.01``, in place of the
             config's. ``top_k`` defaults to the loss's.

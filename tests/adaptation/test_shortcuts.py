@@ -276,6 +276,9 @@ class _CopiedStages(ps.CascadeStructure):
         return {k: dict(v) if k.startswith("stage") else v for k, v in out.items()}
 
 
+# the toys' steps change the loss by about 1e-6 of it, the guard's tolerance, so float rounding (the steps' forward
+# passes on oneDNN) can decide whether the guard keeps them and warns; what is held is that both wrappers agree
+@pytest.mark.filterwarnings("ignore:test-time adaptation kept:UserWarning")
 @pytest.mark.parametrize("variant,cached,stops", [
     ("tied", (), True), ("mode", None, None),
     ("copied", ("feature", *_fn("_hypotheses", "_combined", "homography_warp", "_variance")), False)])

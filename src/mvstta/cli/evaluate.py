@@ -98,7 +98,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                         "default)")
     p.add_argument("--onednn-forward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' forward passes through those convolutions on oneDNN too (plain "
-                        "inference and the prediction unchanged; off by default)")
+                        "inference and the prediction unchanged; on by default)")
     p.add_argument("--continual", action="store_true", help="carry adaptation from sample to sample")
     p.add_argument("--scene-samples", type=non_negative_int, metavar="K",
                    help="per-scene adaptation: adapt on each scene's first K samples (each continuing from the "
