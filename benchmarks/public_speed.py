@@ -187,7 +187,7 @@ def child(family: str, repo: Path, size: tuple[int, int], reps: int, variants: d
         "depth_equal": bool(torch.equal(a["depth"], b["depth"])),
         "plan": None if plan is None else {"cached": list(plan.cached), "stops": [list(x[:3]) for x in plan.stops],
                                            "resume": plan.resume},
-        "params": fast.plan.config.params,
+        "params": fast.plan.config.params, "runtime": fast.runtime.to_dict(),
         "variants": {k: {"spec": v, "ratio": med[k] / med["plain"], "steps": outs[k]["tta"]["steps"],
                          "loss": outs[k]["tta"]["loss"],
                          "depth_max_difference": float((outs[k]["depth"] - a["depth"]).abs().max())}
@@ -200,6 +200,13 @@ def _no_grad(fn, model):
         return fn(model)
 
 
+def runtime_words(rows: list[dict]) -> str:
+    """How the default's steps ran (`Runtime`), where the rows recorded it (those before 2026-12-24's onednn_cost
+    round did not: the steps' backward passes on oneDNN, their forward passes PyTorch's)."""
+    said = {", ".join(f"{k}={v}" for k, v in sorted(r["runtime"].items())) for r in rows if "runtime" in r}
+    return f", `Runtime({said.pop()})`" if len(said) == 1 else ""
+
+
 def record(rows: list[dict], argv: list[str], skipped: dict[str, str], date: str, where: str) -> str:
     lines = [
         "# The two lines on the unmodified public code",
@@ -207,7 +214,8 @@ def record(rows: list[dict], argv: list[str], skipped: dict[str, str], date: str
         f"`python benchmarks/public_speed.py {shlex.join(argv)}` ({date}; {where}). The public "
         "models with random weights and normalisation statistics calibrated on one procedural scene (4 views, "
         "192 hypotheses); `TTAWrapper(model, PhotometricConsistencyLoss())` with the library's defaults (3 guarded "
-        "steps of the coarsest stage's regulariser); seconds per call as multiples of plain inference, median "
+        "steps of the coarsest stage's regulariser" + runtime_words(rows) + "); seconds per call as multiples of "
+        "plain inference, median "
         "(min-max) of the repeats, alternating in one process. *With shortcuts*: the default, what the steps "
         "compute once and skip found from the model's calls (`ModelAdapter.shortcuts`); *whole model*: every step "
         "runs the whole model (`shortcuts = False`). First call: a fresh model, the wrapper's first call. *reference*: "
