@@ -124,7 +124,8 @@ def run_demo(args: argparse.Namespace) -> int:
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta.plan.config.bound(h):.4f} of its tensor's norm at {h} rows"
              if tta_cfg.max_step is not None else "")
-          + (", backward passes on oneDNN" if tta.runtime.onednn_backward else "")
+          + (", the steps' passes on oneDNN" if tta.runtime.onednn_forward
+             else ", backward passes on oneDNN" if tta.runtime.onednn_backward else "")
           + ". One scene: docs/settings.md says what to expect, docs/records/ has the measurements with their "
           "spread.")
 
