@@ -1,7 +1,8 @@
 """The steps' forward passes on oneDNN, their cost measured side by side with the default's: plain inference, the
-two lines (``Runtime()``) and the two lines with ``Runtime(onednn_forward=True)`` on the same samples, one after
-the other in one process, the order rotating over the six permutations from sample to sample; writes
-docs/records/onednn_cost.md and caches its cells in benchmarks/outputs/onednn_cost_cells.
+two lines (the default of that day, ``Runtime(onednn_forward=False)``: `recipe.BACKWARD_ONLY`) and the two lines
+with ``Runtime(onednn_forward=True)`` on the same samples, one after the other in one process, the order rotating
+over the six permutations from sample to sample; writes docs/records/onednn_cost.md and caches its cells in
+benchmarks/outputs/onednn_cost_cells.
 
     python benchmarks/onednn_cost.py [--work /work/sizes5] [--cells DIR] [--models supervised meta mvsnet]
         [--sizes 96x128 192x256 384x512 576x768] [--scenes 3] [--refs 0] [--views 3] [--page-only]
@@ -38,7 +39,6 @@ import argparse
 import itertools
 import json
 import math
-import random
 import statistics
 import sys
 import time
@@ -52,6 +52,7 @@ sys.path.insert(0, str(HERE))
 import recipe  # noqa: E402
 import size_recipe  # noqa: E402
 from adaptation_page import SHIFTED  # noqa: E402
+from run_experiments import bootstrap  # noqa: E402
 
 from mvstta import PhotometricConsistencyLoss, Runtime, TTAWrapper  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
@@ -64,10 +65,8 @@ ORDERS = list(itertools.permutations(RUNS))
 
 def log_interval(ratios: list[float], n: int = 10000, seed: int = 0) -> tuple[float, float, float]:
     """The geometric mean of ``ratios`` and the 95 % bootstrap interval of it (resampling the ratios)."""
-    logs = [math.log(r) for r in ratios]
-    rng = random.Random(seed)
-    means = sorted(statistics.fmean(rng.choices(logs, k=len(logs))) for _ in range(n))
-    return math.exp(statistics.fmean(logs)), math.exp(means[int(0.025 * n)]), math.exp(means[int(0.975 * n) - 1])
+    mean, low, high = bootstrap([math.log(r) for r in ratios], n, seed)
+    return math.exp(mean), math.exp(low), math.exp(high)
 
 
 def measure_cell(ckpt: str, root: Path, views: int, scenes: int, refs: list[int]) -> dict:
@@ -75,7 +74,7 @@ def measure_cell(ckpt: str, root: Path, views: int, scenes: int, refs: list[int]
     model, ck = load_checkpoint(ckpt)
     backbone = ck["backbone"]
     loss = PhotometricConsistencyLoss()
-    wrappers = {"default": TTAWrapper(model, loss),
+    wrappers = {"default": TTAWrapper(model, loss, runtime=recipe.BACKWARD_ONLY),  # the default when measured
                 "onednn-forward": TTAWrapper(model, loss, runtime=Runtime(onednn_forward=True))}
     batches = []
     for domain in SHIFTED:
@@ -108,6 +107,7 @@ def measure_cell(ckpt: str, root: Path, views: int, scenes: int, refs: list[int]
 def cell(args, model: str, size: tuple[int, int]) -> dict | None:
     path = args.cells / f"{model}_{recipe.size_name(size)}.json"
     if path.is_file():
+        recipe.make_data(args.work, size, SPLIT, 6, render=False)  # its scenes' command, for the page
         return json.loads(path.read_text())
     if args.page_only:
         return None
@@ -153,8 +153,10 @@ def page(args, cells: dict, seconds: float) -> list[str]:
          + f" ({timed:.0f} min of timed calls; {seconds / 60:.0f} min in this run, cached cells are reused). "
          f"{args.scenes} scenes of each shifted domain of `{SPLIT}` (seeds 8500+), reference views "
          f"{', '.join(map(str, args.refs))}, {args.views} views; on each sample plain inference, the two lines "
-         "(`Runtime()`) and the two lines with `Runtime(onednn_forward=True)`, one after the other, the order "
-         "rotating over the six permutations.", "",
+         "(the default) and the two lines with `Runtime(onednn_forward=True)`, one after the other, the order "
+         "rotating over the six permutations. The default was `Runtime(onednn_backward=True, onednn_forward=False)` "
+         "when these cells were measured (benchmarks/recipe.py's `BACKWARD_ONLY`); `Runtime()` is now "
+         "`onednn-forward`.", "",
          "| model | size | samples | plain s (median) | default: time / plain | onednn-forward: time / plain | "
          "onednn-forward / default, per sample (geometric mean, 95 % interval) | mean rel: default / "
          "onednn-forward | steps per sample: default / onednn-forward |", "|---|---|---|---|---|---|---|---|---|"]
@@ -166,7 +168,7 @@ def page(args, cells: dict, seconds: float) -> list[str]:
                 continue
             s = c["samples"]
             g, low, high = log_interval(ratios(c))
-            mean = {n: statistics.fmean(x[n][k] for x in s) for n in RUNS[1:] for k in ("rel",)}
+            mean = {n: statistics.fmean(x[n]["rel"] for x in s) for n in RUNS[1:]}
             steps = {n: statistics.fmean(x[n]["steps"] for x in s) for n in RUNS[1:]}
             L.append(f"| {m} | {z} | {len(s)} | {statistics.median(x['plain']['seconds'] for x in s):.3f} | "
                      f"{to_plain(c, 'default'):.2f} | {to_plain(c, 'onednn-forward'):.2f} | {g:.3f} [{low:.3f}, "

@@ -95,7 +95,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--onednn-backward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' backward passes through stride-1 3-D convolutions on oneDNN "
                         "(forward passes unchanged; how this machine runs, not a setting of the checkpoint; on by "
-                        "default)")
+                        "default; the passes --onednn-forward moves differentiate through oneDNN whatever this says)")
     p.add_argument("--onednn-forward", action=argparse.BooleanOptionalAction, default=None,
                    help="on the CPU, run the steps' forward passes through those convolutions on oneDNN too (plain "
                         "inference and the prediction unchanged; on by default)")
