@@ -142,17 +142,18 @@ def verdict_lines(row: str, said: dict[str, list[str] | None]) -> list[str]:
 
 
 def measure(doc: str, sizes: list[tuple[int, int]], out: Path, row: str, split: str,
-            candidates: dict | Callable[[str], dict] = size_recipe.CANDIDATES
+            candidates: dict | Callable[[str], dict] = size_recipe.CANDIDATES, models: list[str] | None = None
             ) -> tuple[argparse.Namespace, dict, dict, float]:
     """A size round's command line and cells: ``(args, results, comparisons, started)``, the comparisons of
     ``row`` with the default (`against_default`) per split, then ``(model, size)``, measured in full: ``split``
     (the rule's) and those of ``--report``. ``candidates``: the rows, or the rows of each model (a function of its
-    name)."""
+    name); ``models``: those ``--models`` defaults to (every model of the size rounds)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvstta_sizes"))
     ap.add_argument("--cells", type=Path, default=HERE / "outputs" / "size_recipe_cells",
                     help="where the measured cells are cached (committed, so the page is made again from them)")
-    ap.add_argument("--models", nargs="+", default=list(size_recipe.MODELS), choices=list(size_recipe.MODELS))
+    ap.add_argument("--models", nargs="+", default=models or list(size_recipe.MODELS),
+                    choices=list(size_recipe.MODELS))
     ap.add_argument("--report", nargs="*", default=[], choices=["test"],
                     help="splits measured and reported after the rule's (they choose nothing)")
     recipe.add_cell_options(ap, sizes, [0, 4], out, splits=False)

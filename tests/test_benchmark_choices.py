@@ -297,6 +297,41 @@ def test_size_anchor_rule_keeps_every_done_when_the_default_meets_and_wants_a_lo
     assert rule.failures(summaries, comparisons, models, sizes) is None
 
 
+def test_size_steps_rule_wants_the_done_when_a_lower_mean_and_a_clear_gain_at_the_largest_size():
+    rule = benchmark_module("size_steps")
+
+    def s(hi=-0.1, cost=1.5, noisy=-0.2):
+        """A cell's summary against plain: the change's interval up to ``hi``, ``noisy``'s mean, ``cost`` x plain."""
+        return {"change": (-0.5, -0.9, hi), "time_ratio": cost,
+                "domains": {**{d: (-0.5, -0.9, -0.1) for d in DOMAINS}, "noisy": (noisy, -0.5, 0.3)}}
+
+    def paired(mean, hi):
+        return {"change": (mean, mean - 0.3, hi)}
+
+    sizes, models = ["384x512", "576x768"], ["supervised", "meta"]
+    summaries = {(m, r, "val5", z): s() for m in models for r in rule.CANDIDATES for z in sizes}
+    comparisons = {(m, z): paired(-0.2, 0.05 if z == "384x512" else -0.01) for m in models for z in sizes}
+    # the interval against the default is asked at the largest size only
+    assert rule.failures(summaries, comparisons, models, sizes) == []
+    comparisons["meta", "576x768"] = paired(-0.2, 0.0)
+    assert rule.failures(summaries, comparisons, models, sizes) == [
+        "meta at 576x768: interval of the change against the default -0.200 [-0.500, 0.000] reaches zero"]
+    comparisons["meta", "576x768"] = paired(-0.2, -0.01)
+    comparisons["supervised", "384x512"] = paired(0.0, 0.2)
+    assert rule.failures(summaries, comparisons, models, sizes) == ["supervised at 384x512: mean change +0.000 "
+                                                                    "against the default"]
+    comparisons["supervised", "384x512"] = paired(-0.2, 0.05)
+    summaries["meta", "steps-6", "val5", "384x512"] = s(cost=2.01, noisy=0.001)  # the done-when against plain
+    assert rule.failures(summaries, comparisons, models, sizes) == [
+        "meta at 384x512: noisy worse in mean", "meta at 384x512: 2.01x plain (at most 2.00x)"]
+    # six steps from four times the training height, the default's bound at every size
+    assert rule.CANDIDATES["steps-6"][0](192) == {} and rule.CANDIDATES["steps-6"][0](384) == {
+        "max_step": pytest.approx(0.006 * 2 ** 0.5), "steps": 6}
+    assert "steps" not in rule.CANDIDATES["steps-6"][0](383)
+    del summaries["supervised", "default", "val5", "576x768"]
+    assert rule.failures(summaries, comparisons, models, sizes) is None
+
+
 def test_size_onednn_rule_wants_the_done_when_no_loss_beyond_the_spread_and_a_lower_cost():
     rule = benchmark_module("size_onednn")
 
