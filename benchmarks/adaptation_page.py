@@ -47,7 +47,8 @@ def setting_key(config, runtime: dict | None = None) -> str:
 
 
 #: TTAConfig fields (and runtime options) added after settings were measured and cached, with their defaults
-LATER_FIELDS = {"onednn_forward": False, "adapt_depths": 1.0, "adapt_crop": 1.0, "max_step_rows": None}
+LATER_FIELDS = {"onednn_forward": False, "adapt_depths": 1.0, "adapt_crop": 1.0, "max_step_rows": None,
+                "steps_rows": None}
 
 
 def flat_config(config) -> dict:

@@ -138,7 +138,8 @@ def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_
     started = time.perf_counter()
     ckpt = str(Path(args.mvsnet).resolve())
     fields = {r: {"runtime": recipe.BACKWARD_ONLY, **candidates[r][0]} for r in candidates}  # as measured then
-    keys = {r: candidate_key(ckpt, fields[r], args.scenes, args.refs, args.views) for r in candidates}
+    keys = {(r, h): candidate_key(ckpt, fields[r], args.scenes, args.refs, args.views, h)
+            for r in candidates for h in {size[0] for size in args.sizes}}
     runs = args.cells or args.work / "runs"
     results: dict = {}
     todo = [(r, sp, sz) for sp in ["val3", "test"] for sz in args.sizes for r in candidates]
@@ -147,7 +148,7 @@ def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_
         data = args.work / "data" / size_name(size) / f"{split}-{args.scenes}"
         if measure:
             data = make_data(args.work, size, split, args.scenes)
-        cells = candidate_cells(runs / r / keys[r] / f"{split}_{size_name(size)}",
+        cells = candidate_cells(runs / r / keys[r, size[0]] / f"{split}_{size_name(size)}",
                                 f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, fields[r], data,
                                 args.views, args.refs, measure)
         if len(cells) == len(SHIFTED):

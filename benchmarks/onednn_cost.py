@@ -74,8 +74,9 @@ def measure_cell(ckpt: str, root: Path, views: int, scenes: int, refs: list[int]
     model, ck = load_checkpoint(ckpt)
     backbone = ck["backbone"]
     loss = PhotometricConsistencyLoss()
-    wrappers = {"default": TTAWrapper(model, loss, runtime=recipe.BACKWARD_ONLY),  # the default when measured
-                "onednn-forward": TTAWrapper(model, loss, runtime=Runtime(onednn_forward=True))}
+    # the default when measured: its runtime, and 3 steps at every size (before the steps doubled from 384 rows)
+    wrappers = {"default": TTAWrapper(model, loss, runtime=recipe.BACKWARD_ONLY, steps_rows=None),
+                "onednn-forward": TTAWrapper(model, loss, runtime=Runtime(onednn_forward=True), steps_rows=None)}
     batches = []
     for domain in SHIFTED:
         found = recipe.samples(root, domain, get_backbone(backbone).layout, views, 0, refs)

@@ -127,10 +127,12 @@ def checkpoint_file(ckpt: str) -> Path:
 BACKWARD_ONLY = Runtime(onednn_forward=False)
 
 
-#: the shipped checkpoints re-saved on 2026-12-24 with their training size added (benchmarks/ship_training_size.py,
-#: the weights unchanged) -> their earlier files' ids: a cell measured before keeps its key where its setting does
-#: not read the training size (a setting with ``max_step_rows="auto"`` has a key of its own, `setting_key`)
-RESAVED = {"7721f7cb": "4e3b1a09", "ea1de626": "9d664ed6"}
+#: the shipped checkpoints re-saved on 2026-12-24 with their training size added, and the meta one again with
+#: ``steps_rows`` in its stored settings (benchmarks/ship_training_size.py, the weights unchanged) -> their earlier
+#: files' ids: a cell measured before keeps its key where its setting does not read the training size (a setting
+#: with ``max_step_rows="auto"`` has a key of its own, `setting_key`; one with a ``steps_rows`` above its images'
+#: height the key it had without it, `keyed`)
+RESAVED = {"7721f7cb": "4e3b1a09", "ea1de626": "9d664ed6", "578cdbc6": "9d664ed6"}
 
 
 def weights_id(ckpt: str) -> str:
@@ -140,15 +142,22 @@ def weights_id(ckpt: str) -> str:
     return RESAVED.get(digest, digest)
 
 
-def keyed(tta: TTAWrapper, backbone: str) -> TTAConfig:
+def keyed(tta: TTAWrapper, backbone: str, rows: int) -> TTAConfig:
     """The setting a cell's key names: the wrapper's config before its first call, with ``max_step_rows="auto"``
-    as the backbone's adapter resolves it (its recipe reads the model alone: `CascadeAdapter.recipe`), so that a
-    setting whose bound does not scale with the size keeps the key it had before the field existed."""
-    if tta.config.max_step_rows != AUTO:
-        return tta.config
-    b = get_backbone(backbone)
-    adapter = tta.adapter or b.adapter() or (CascadeAdapter() if b.layout == "cascade" else ProjectionAdapter())
-    return dataclasses.replace(tta.config, max_step_rows=adapter.recipe(tta.model, None).get("max_step_rows"))
+    and ``steps_rows="auto"`` as the backbone's adapter resolves them (its recipe reads the model alone:
+    `CascadeAdapter.recipe`), so that a setting whose bound does not scale with the size keeps the key it had
+    before the field existed; and ``steps_rows`` above the cell's image height ``rows`` as ``None``, the same steps
+    there (cells measured before the field existed keep their keys)."""
+    config = tta.config
+    if AUTO in (config.max_step_rows, config.steps_rows):
+        b = get_backbone(backbone)
+        adapter = tta.adapter or b.adapter() or (CascadeAdapter() if b.layout == "cascade" else ProjectionAdapter())
+        recipe = adapter.recipe(tta.model, None)
+        config = dataclasses.replace(config, **{k: recipe.get(k) for k in ("max_step_rows", "steps_rows")
+                                                if getattr(config, k) == AUTO})
+    if config.steps_rows is not None and rows < config.steps_rows:
+        config = dataclasses.replace(config, steps_rows=None)
+    return config
 
 
 def wrapper(ckpt: str, stored: bool, fields: dict | None = None) -> tuple[TTAWrapper, str]:
@@ -262,12 +271,12 @@ def add_cell_options(ap: argparse.ArgumentParser, sizes: list[tuple[int, int]], 
     ap.add_argument("--out", type=Path, default=out)
 
 
-def candidate_key(ckpt: str, fields: dict, scenes: int, refs: list[int], views: int) -> str:
-    """The cache folder's name of a candidate's cells: its setting (the two lines with ``fields``), the checkpoint's
-    weights and the counts (`setting_key`, `weights_id`)."""
+def candidate_key(ckpt: str, fields: dict, scenes: int, refs: list[int], views: int, rows: int) -> str:
+    """The cache folder's name of a candidate's cells on images of ``rows`` rows: its setting (the two lines with
+    ``fields``, `keyed`), the checkpoint's weights and the counts (`setting_key`, `weights_id`)."""
     w, backbone = wrapper(ckpt, False, fields)
-    return (f"{setting_key(keyed(w, backbone), w.runtime)}-{weights_id(ckpt)}-s{scenes}-r{'.'.join(map(str, refs))}"
-            f"-v{views}")
+    return (f"{setting_key(keyed(w, backbone, rows), w.runtime)}-{weights_id(ckpt)}-s{scenes}-"
+            f"r{'.'.join(map(str, refs))}-v{views}")
 
 
 def candidate_cells(runs: Path, label: str, ckpt: str, fields: dict, data: Path, views: int, refs: list[int],
@@ -600,16 +609,17 @@ def main() -> None:
               "calls on 2 cores (docs/records/speed.md's times), plus rendering", file=sys.stderr, flush=True)
     # the cache key: each row's setting before its first call (a changed default is measured anew), its checkpoint's
     # file and the counts
-    keys = {r: f"{setting_key(keyed(w, b), w.runtime)}-{weights_id(c)}-s{args.scenes}-"
-               f"r{'.'.join(map(str, args.refs))}-v{args.views}"
-            for r, (c, s, f) in rows.items() for w, b in [wrapper(c, s, f)]}
+    wrappers = {r: wrapper(c, s, f) for r, (c, s, f) in rows.items()}
+    keys = {(r, h): f"{setting_key(keyed(w, b, h), w.runtime)}-{weights_id(rows[r][0])}-s{args.scenes}-"
+                    f"r{'.'.join(map(str, args.refs))}-v{args.views}"
+            for r, (w, b) in wrappers.items() for h in {size[0] for size in args.sizes}}
     results: dict = {}
     todo = [(r, sp, sz) for sp in args.splits for sz in args.sizes for r in rows]
     for i, (r, split, size) in enumerate(todo, 1):
         data = make_data(args.work, size, split, args.scenes, render=not args.page_only)
         cells = {}
         for d in SHIFTED:
-            path = args.cells / r / keys[r] / f"{split}_{size_name(size)}" / f"{d}.json"
+            path = args.cells / r / keys[r, size[0]] / f"{split}_{size_name(size)}" / f"{d}.json"
             if args.page_only and not path.is_file():
                 continue
             t0, cached = time.perf_counter(), path.is_file()

@@ -81,8 +81,9 @@ MODELS = {"supervised": ("casmvsnet-cpu-baseline", "CasMVSNet"), "meta": ("casmv
 #: row -> (the two lines' fields at image height H, title, whether only cascade models have it)
 #: every row as the size rounds measured it: its bound as given at every size (they came before the bound's scaling,
 #: ``max_step_rows``, which the third round chose; the cells' keys leave it out at ``None``) and the runtime of
-#: that day (`recipe.BACKWARD_ONLY`; a row's own ``runtime`` replaces it)
-AS_MEASURED = {"max_step_rows": None, "runtime": recipe.BACKWARD_ONLY}
+#: that day (`recipe.BACKWARD_ONLY`; a row's own ``runtime`` replaces it), and its steps at every size (they came
+#: before the steps doubled from four times the training height, ``steps_rows``; a row's own ``steps`` says them)
+AS_MEASURED = {"max_step_rows": None, "steps_rows": None, "runtime": recipe.BACKWARD_ONLY}
 CANDIDATES: dict[str, tuple[Callable[[int], dict], str, bool]] = {
     "default": (lambda h: {}, "the two lines", False),
     "train-size": (lambda h: {"adapt_scale": min(1.0, TRAINED / h)},
@@ -208,7 +209,7 @@ def collect(args, todo: list[tuple[str, str, str, tuple[int, int]]], candidates:
         data = args.work / "data" / recipe.size_name(size) / f"{split}-{args.scenes}"
         if measure:
             data = recipe.make_data(args.work, size, split, args.scenes)
-        key = recipe.candidate_key(ckpt, fields, args.scenes, args.refs, args.views)
+        key = recipe.candidate_key(ckpt, fields, args.scenes, args.refs, args.views, size[0])
         where = f"{split}_{recipe.size_name(size)}"
         cells = recipe.candidate_cells(args.cells / m / key / where,
                                        f"[{i}/{len(todo)}] {m} {r} {split} {recipe.size_name(size)}", ckpt, fields,

@@ -101,10 +101,11 @@ def assert_same_snapshot(a: dict, b: dict) -> None:
 
 
 #: The settings the tests of adaptation's mechanics (guard, step rules, costs) were written for: unbounded steps of
-#: every parameter on the final depth's loss, 6 backtracks with a sufficient-decrease condition (and, for
-#: :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested in
-#: tests/adaptation/test_plan.py.
-MECHANICS = dict(params=None, photo_stages=None, max_step=None, guard={"backtracks": 6, "sufficient_decrease": 0.5})
+#: every parameter on the final depth's loss, the same steps at every size, 6 backtracks with a sufficient-decrease
+#: condition (and, for :func:`wrapper`, PyTorch's backward passes). The library's defaults (the recipe) are tested
+#: in tests/adaptation/test_plan.py.
+MECHANICS = dict(params=None, photo_stages=None, max_step=None, steps_rows=None,
+                 guard={"backtracks": 6, "sufficient_decrease": 0.5})
 
 
 def _mechanics(fields: dict) -> dict:

@@ -71,6 +71,7 @@ def test_meta_train_runs_and_changes_the_model(data, tmp_path):
     assert saved["config"]["command"] == "meta-train" and saved["config"]["max_step"] == 0.01
     assert saved["tta"]["max_step"] == 0.01  # the inner loop's bound is the one test time uses
     assert saved["tta"]["max_step_rows"] is None and saved["training_size"] == [32, 32]  # at every size, as trained
+    assert saved["tta"]["steps_rows"] is None
     assert run("meta-train", "--data", data / "train", "--init", base / "model.pt", "--out", tmp_path / "bad",
                "--iters", "1", "--max-step", "-1") == 2
 
@@ -124,7 +125,8 @@ def test_eval_adapts_with_the_checkpoints_settings_unless_an_option_overrides(da
             ("--sufficient-decrease", "guard.sufficient_decrease", 0.5, 1,
              "--sufficient-decrease: must be a float in [0, 1)"),
             ("--tta-max-step", "max_step", 0.01, -1, "--tta-max-step: must be None or a finite float > 0"),
-            ("--tta-max-step-rows", "max_step_rows", 64, -1, "--tta-max-step-rows: expected an int of image rows")):
+            ("--tta-max-step-rows", "max_step_rows", 64, -1, "--tta-max-step-rows: expected an int of image rows"),
+            ("--tta-steps-rows", "steps_rows", 16, "x", "--tta-steps-rows: expected an int of image rows")):
         assert run("eval", "--data", data / "test", "--checkpoint", meta / "model.pt", "--out", ev, "--overwrite",
                    "--num-depth", "32", "--no-files", option, str(good)) == 0
         assert f"{field}={good} (option)" in capsys.readouterr().out

@@ -361,9 +361,13 @@ def test_the_inner_loop_as_a_config_is_the_same_call_and_not_mixed_with_its_keyw
 
     model = TinyMVSNet()
     args = (model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(), torch.optim.SGD(model.parameters(), 0.1))
-    inner = TTAConfig(steps=2, lr=0.5, params=None, photo_stages=None, max_step=None, max_step_rows=None, top_k=2)
+    inner = TTAConfig(steps=2, lr=0.5, params=None, photo_stages=None, max_step=None, max_step_rows=None,
+                      steps_rows=None, top_k=2)
     a, b = MetaAuxTrainer(*args, inner=inner), MetaAuxTrainer.from_config(*args, inner)
     assert a.inner == b.inner == inner and a.param_names == b.param_names
+    # the steps' doubling on large images is read as the steps at every size (meta-training sees the training size)
+    assert MetaAuxTrainer(*args, inner=dataclasses.replace(inner, steps_rows="auto")).inner == inner
+    assert MetaAuxTrainer(*args, inner=dataclasses.replace(inner, steps_rows=16)).inner.steps_at(32) == 4
     # without a bound its scaling is moot; with one it is the adapter's choice, which a trainer does not make
     assert MetaAuxTrainer(*args, inner=dataclasses.replace(inner, max_step_rows="auto")).inner.max_step_rows == "auto"
     with pytest.raises(ValueError, match="max_step_rows='auto' leave"):
@@ -373,3 +377,19 @@ def test_the_inner_loop_as_a_config_is_the_same_call_and_not_mixed_with_its_keyw
         MetaAuxTrainer(*args, inner=inner, inner_steps=3)
     with pytest.raises(ValueError, match="inner must be a TTAConfig"):
         MetaAuxTrainer(*args, inner={"steps": 2})
+
+
+def test_the_inner_loop_doubles_its_steps_from_the_rows_its_config_gives():
+    from mvstta import TTAConfig
+
+    torch.manual_seed(0)
+    model = TinyMVSNet()
+    batch = textured_plane_scene(views=3, height=32, width=40, batch=2, seed=1)
+    for rows, inner_losses in ((32, 2), (33, 1)):  # 32-row images: from 32 rows on, twice the one step
+        inner = TTAConfig(steps=1, lr=0.5, params=None, photo_stages=None, max_step=None, max_step_rows=None,
+                          steps_rows=rows, top_k=2)
+        trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
+                                 torch.optim.SGD(model.parameters(), 0.0), inner=inner)
+        logs = trainer.step(batch)
+        inner = sorted(k for k in logs if k.startswith("inner_loss_"))
+        assert inner == [f"inner_loss_{k}" for k in range(inner_losses)]

@@ -10,6 +10,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "mvstta"
 #: Each unit (a top-level module or folder of the package) may import units of lower layers only, besides its
 #: own modules. Listed from the bottom up.
 LAYERS = [
+    {"runtime"},
     {"_checks", "_nested", "_progress", "_checkpoint", "config", "onednn_conv3d"},
     {"geometry"},
     {"data", "metrics"},

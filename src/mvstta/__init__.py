@@ -19,7 +19,7 @@ from .adapters import (
     ProjectionAdapter,
     auto_adapter,
 )
-from .config import AUTO, COARSEST_REGULARIZER, PYTORCH_RUNTIME, Guard, Runtime, TTAConfig
+from .config import AUTO, COARSEST_REGULARIZER, Guard, TTAConfig
 from .geometry import cascade_proj_matrices, compose_projection, decompose_projection, inverse_warp, relative_pose
 from .losses import (
     CascadeDepthLoss,
@@ -30,6 +30,7 @@ from .losses import (
 )
 from .meta import MetaAuxTrainer
 from .metrics import DepthMetricAccumulator, depth_metrics
+from .runtime import PYTORCH_RUNTIME, Runtime
 from .tta import TTAWrapper
 
 __version__ = "0.1.0"

@@ -7,10 +7,12 @@ from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["AUTO", "COARSEST_REGULARIZER", "PYTORCH_RUNTIME", "Guard", "Runtime", "TTAConfig"]
+from .runtime import RUNTIME_FIELDS, runtime_not_a_field
 
-#: ``params`` / ``photo_stages`` / ``max_step_rows``: the adapter's choice for the model (`recipe`), resolved
-#: at the wrapper's first call
+__all__ = ["AUTO", "COARSEST_REGULARIZER", "Guard", "TTAConfig"]
+
+#: ``params`` / ``photo_stages`` / ``max_step_rows`` / ``steps_rows``: the adapter's choice for the model
+#: (`recipe`), resolved at the wrapper's first call
 AUTO = "auto"
 #: ``params``: the modules that turn the coarsest stage's cost volume into its probability volume (the only stage's,
 #: for single-stage models), found at the first call from the model's outputs and gradients
@@ -22,6 +24,7 @@ BEFORE_THE_FIELD: dict[str, Any] = {
     "guard": False, "backtracks": 3, "backtrack_factor": 0.5, "max_coverage_drop": None, "sufficient_decrease": 0.0,
     "step_rule": "sgd", "max_step": None, "step_sizes": None, "photo_stages": None, "adapt_scale": 1.0,
     "scene_samples": None, "adapt_depths": 1.0, "adapt_crop": 1.0, "max_step_rows": None,
+    "steps_rows": None,
 }
 
 
@@ -90,64 +93,14 @@ class Guard:
 GUARD_FIELDS = tuple(f.name for f in fields(Guard))
 
 
-@dataclass(frozen=True)
-class Runtime:
-    """How the steps run on this machine: beside the recipe a `TTAConfig` holds, not part of it (a checkpoint
-    does not prescribe it; a config saved while these were its fields reads back without them,
-    `TTAConfig.from_dict`). ``TTAWrapper(..., runtime=Runtime(...))`` and ``MetaAuxTrainer(..., runtime=...)``
-    take it; both change nothing on other devices than the CPU.
-
-    Attributes:
-        onednn_backward: on the CPU, the backward passes through one-sample, stride-1 ``nn.Conv3d`` layers run as
-            oneDNN convolutions instead of PyTorch's slow unfold path; every forward pass stays PyTorch's own
-            (plain inference and the prediction equal to the bit), the gradients equal to float rounding.
-        onednn_forward: the forward passes that build a graph run those convolutions on oneDNN too (and so their
-            backward passes, whatever ``onednn_backward`` says): at test time the steps' passes (those without a
-            graph, plain inference and the prediction, stay PyTorch's), whose losses and gradients then differ
-            from PyTorch's at float rounding, which can move a guard decision; in meta-training every pass, for
-            any batch and inside ``vmap``.
-
-    The wrapper's default is ``Runtime()`` (the steps' passes on oneDNN); the trainer's `PYTORCH_RUNTIME`
-    (PyTorch's own convolutions everywhere).
-
-    Examples:
-        >>> Runtime(), Runtime().onednn
-        (Runtime(onednn_backward=True, onednn_forward=True), True)
-        >>> Runtime(onednn_forward="yes")
-        Traceback (most recent call last):
-        ...
-        ValueError: Runtime: onednn_forward must be True or False, got 'yes'
-    """
-
-    onednn_backward: bool = True
-    onednn_forward: bool = True
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            if not isinstance(getattr(self, f.name), bool):
-                raise ValueError(f"Runtime: {f.name} must be True or False, got {getattr(self, f.name)!r}")
-
-    @property
-    def onednn(self) -> bool:
-        """Whether any convolution runs on oneDNN."""
-        return self.onednn_backward or self.onednn_forward
-
-    def to_dict(self) -> dict[str, bool]:
-        return asdict(self)
-
-
-#: PyTorch's own convolutions everywhere (`MetaAuxTrainer`'s default)
-PYTORCH_RUNTIME = Runtime(onednn_backward=False, onednn_forward=False)
-_RUNTIME_FIELDS = frozenset(f.name for f in fields(Runtime))
-
-
 @dataclass
 class TTAConfig:
     """How a model adapts to a test sample, in the manner of peft's ``LoraConfig``: saved with the weights and
     read back (`to_dict` / `from_dict`).
 
-    The defaults are the recipe validated on the shifted domains (``docs/settings.md``): 3 guarded steps, each at most
-    0.006 of each adapted tensor's norm (scaled with the image height where the adapter says, ``max_step_rows``), of
+    The defaults are the recipe validated on the shifted domains (``docs/settings.md``): 3 guarded steps (twice as
+    many on large images where the adapter says, ``steps_rows``), each at most 0.006 of each adapted tensor's norm
+    (scaled with the image height where the adapter says, ``max_step_rows``), of
     the parameters the model's adapter chooses (``params="auto"``: for the cascade and MVSNet families the cost
     regulariser of the coarsest stage) on the photometric loss of the stage the adapter chooses
     (``photo_stages="auto"``: the coarsest). `TTAWrapper` adapts with it, `MetaAuxTrainer` runs its inner loop with
@@ -186,6 +139,10 @@ class TTAConfig:
             (`bound`). ``None``: ``max_step`` at every size; ``"auto"``: the adapter's choice (`recipe`): for the
             cascade family twice the height a model declares it was trained at (``model.training_size``, set by
             `mvstta.models.load_checkpoint`), else ``None``.
+        steps_rows: the image height from which the steps double: on images of at least ``steps_rows`` rows (those
+            the steps score) a call takes ``2 * steps`` (`steps_at`). ``None``: ``steps`` at every size;
+            ``"auto"``: the adapter's choice (`recipe`): for the cascade family four times the height a model
+            declares it was trained at (``model.training_size``), else ``None``.
         step_sizes: per-tensor step sizes (e.g. learned by meta-training, ``MetaAuxTrainer(learn_step_sizes=
             True)``) in place of ``lr`` for the tensors they name; every name must be an adapted parameter.
         photo_stages: cascade models: the stages whose depth the photometric loss scores, each with its own
@@ -248,6 +205,7 @@ class TTAConfig:
     adapt_depths: float = 1.0
     adapt_crop: float = 1.0
     max_step_rows: int | str | None = AUTO
+    steps_rows: int | str | None = AUTO
 
     def __post_init__(self) -> None:
         if not _is_int(self.steps) or self.steps < 0:
@@ -278,6 +236,8 @@ class TTAConfig:
         if self.max_step_rows not in (None, AUTO) and not (_is_int(self.max_step_rows) and self.max_step_rows >= 1):
             raise ValueError(f"max_step_rows must be None, 'auto' or an int >= 1 (image rows), got "
                              f"{self.max_step_rows!r}")
+        if self.steps_rows not in (None, AUTO) and not (_is_int(self.steps_rows) and self.steps_rows >= 1):
+            raise ValueError(f"steps_rows must be None, 'auto' or an int >= 1 (image rows), got {self.steps_rows!r}")
         if self.step_sizes is not None:
             if not isinstance(self.step_sizes, Mapping) or not all(isinstance(k, str) for k in self.step_sizes):
                 raise ValueError(f"step_sizes must be a dict of parameter name -> step size, got {self.step_sizes!r}")
@@ -324,6 +284,20 @@ class TTAConfig:
                              "the bound from the plan's config (tta.plan.config)")
         return self.max_step * math.sqrt(height / self.max_step_rows)
 
+    def steps_at(self, height: int) -> int:
+        """The steps a call takes on images of ``height`` rows: ``2 * steps`` from ``steps_rows`` rows, else
+        ``steps`` (also where ``steps_rows`` is ``None``; a ``ValueError`` where it is ``"auto"``, which the plan
+        resolves).
+
+        Examples:
+            >>> TTAConfig(steps_rows=384).steps_at(192), TTAConfig(steps_rows=384).steps_at(384)
+            (3, 6)
+        """
+        if self.steps_rows == AUTO:
+            raise ValueError("steps_rows='auto' is the adapter's choice, made at the wrapper's first call: take the "
+                             "steps from the plan's config (tta.plan.config)")
+        return 2 * self.steps if self.steps_rows is not None and height >= self.steps_rows else self.steps
+
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""
         return asdict(self)
@@ -342,14 +316,14 @@ class TTAConfig:
         """
         if not isinstance(data, Mapping):
             raise ValueError(f"a TTA config must be a dict, got {type(data).__name__}")
-        runtime = sorted(set(overrides) & _RUNTIME_FIELDS)
+        runtime = sorted(set(overrides) & RUNTIME_FIELDS)
         if runtime:
             raise ValueError(runtime_not_a_field(runtime))
         flat = sorted(set(overrides) & set(GUARD_FIELDS))
         if flat:
             raise ValueError(f"{', '.join(flat)}: a field of the guard; give guard=Guard({flat[0]}=...)")
         known = {f.name for f in fields(cls)}
-        data = _nested_guard({k: v for k, v in data.items() if k not in _RUNTIME_FIELDS})
+        data = _nested_guard({k: v for k, v in data.items() if k not in RUNTIME_FIELDS})
         unknown = sorted(set(data) - known) + sorted(set(overrides) - known)
         if unknown:
             raise ValueError(f"unknown TTA config key(s) {unknown}; known: {sorted(known)}")
@@ -384,12 +358,6 @@ def _nested_guard(data: dict[str, Any]) -> dict[str, Any]:
     flat = {k: data.get(k, BEFORE_THE_FIELD[k]) for k in GUARD_FIELDS}
     rest = {k: v for k, v in data.items() if k not in GUARD_FIELDS}
     return {**rest, "guard": Guard(**flat) if data.get("guard", BEFORE_THE_FIELD["guard"]) else None}
-
-
-def runtime_not_a_field(names: list[str]) -> str:
-    """The error for runtime options given where recipe fields go."""
-    return (f"{', '.join(names)}: how the steps run, not part of the recipe a TTAConfig holds; pass "
-            f"runtime=Runtime({names[0]}=...) to TTAWrapper / MetaAuxTrainer")
 
 
 def loss_top_k(photo_loss: object) -> int | None:

@@ -33,8 +33,9 @@ from .adaptation.steps import NONFINITE, InnerLoop
 from .adaptation.task import prepare, with_shared_prefix
 from .adaptation.vectorized import meta_losses, shared_split
 from .adapters import ModelAdapter, auto_adapter
-from .config import PYTORCH_RUNTIME, Runtime, TTAConfig, loss_top_k
+from .config import AUTO, TTAConfig, loss_top_k
 from .onednn_conv3d import onednn_conv3d
+from .runtime import PYTORCH_RUNTIME, Runtime
 
 __all__ = ["MetaAuxTrainer"]
 
@@ -81,7 +82,8 @@ class MetaAuxTrainer:
             ``params`` and ``model_views`` (`from_config` is this call).
 
     The inner-loop keywords make the trainer's `TTAConfig` (``trainer.inner``), saved with its
-    state. The inner steps are those of
+    state; its ``steps_rows="auto"`` is read as ``None`` (the steps at every size: the adapters double them only
+    on images of four times the training height, which meta-training does not see). The inner steps are those of
     `TTAWrapper` (one shared implementation), taken here with the graph back to ``theta``.
 
     ``step(batch)`` takes a dict with ``imgs`` ``(B, V, 3, H, W)``, ``proj_matrices``, ``depth_values`` and the
@@ -138,6 +140,8 @@ class MetaAuxTrainer:
         elif (inner_steps, inner_lr, params, model_views) != (1, 1e-4, None, None):
             raise ValueError("give the inner loop either as inner=TTAConfig(...) or as inner_steps / inner_lr / "
                              "params / model_views, not both")
+        if inner.steps_rows == AUTO:  # the steps at every size (see the class docstring)
+            inner = dataclasses.replace(inner, steps_rows=None)
         if isinstance(primary_at_start, bool) or not (isinstance(primary_at_start, (int, float))
                                                       and math.isfinite(primary_at_start) and primary_at_start >= 0):
             raise ValueError(f"primary_at_start must be a finite float >= 0, got {primary_at_start!r}")
@@ -218,7 +222,7 @@ class MetaAuxTrainer:
         adapter = self.adapter if self.adapter is not None else auto_adapter(batch["proj_matrices"])
         prepare(adapter, batch["imgs"], batch["proj_matrices"], batch["depth_values"], None,
                 self.inner.model_views)  # validates the whole batch once
-        B, steps = batch["imgs"].shape[0], self.inner.steps
+        B, steps = batch["imgs"].shape[0], self.inner.steps_at(batch["imgs"].shape[-2])
         named = dict(self.model.named_parameters())
         theta = {k: named[k] for k in self.param_names}
         inner_sums, inner_counts = [0.0] * steps, [0] * steps

@@ -22,7 +22,8 @@ from .adaptation.report import Warnings
 from .adaptation.steps import default_photo_loss
 from .adaptation.task import prepare
 from .adapters.base import ModelAdapter
-from .config import Runtime, TTAConfig
+from .config import TTAConfig
+from .runtime import Runtime
 
 __all__ = ["TTAWrapper"]
 
@@ -214,7 +215,7 @@ class TTAWrapper(nn.Module):
                                None if plan.config.episodic else self._state, started)
                 if not plan.config.episodic:
                     self._state = {k: v.detach() for k, v in result.params.items()}
-            self._warnings.say(result, plan.config.steps)
+            self._warnings.say(result)
             return result.output
 
     def _enter_scene(self, scene: Hashable | None) -> None:

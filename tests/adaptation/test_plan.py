@@ -275,7 +275,7 @@ def _relative_steps(model, batch, **fields):
     """``(plan's max_step_rows, {tensor: |step| / |tensor|})`` of one unguarded step long enough for every bound to
     bind (``lr=1e6``), for the tensors it moved."""
     tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, steps=1, lr=1e6, episodic=False,
-                     **fields)
+                     steps_rows=None, **fields)
     out = tta(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
     assert out["tta"]["max_step"] == tta.plan.config.bound(batch["imgs"].shape[-2])  # the report says the bound
     theta = dict(model.named_parameters())
@@ -326,13 +326,45 @@ def test_the_bound_stays_fixed_where_the_user_says_or_the_family_does_not_scale(
         TTAConfig().bound(96)
 
 
-def test_the_shipped_models_scale_their_bound_from_192_rows():
-    """Trained at 96x128 and saying so: the two lines and the meta checkpoint's stored settings both give 192."""
+def test_the_shipped_models_scale_their_bound_from_192_rows_and_double_their_steps_from_384():
+    """Trained at 96x128 and saying so: the two lines and the meta checkpoint's stored settings both give 192 (the
+    bound's rows) and 384 (the steps')."""
     model, ckpt = load_checkpoint("casmvsnet-cpu-baseline")
     assert model.training_size == (96, 128) and ckpt["training_size"] == [96, 128]
     b = textured_plane_scene(views=3, height=64, width=64, seed=2)
     tta = TTAWrapper(model, PhotometricConsistencyLoss())
     tta(b["imgs"], b["proj_matrices"], b["depth_values"])
     assert tta.plan.config.max_step_rows == 192 and tta.config.max_step_rows == "auto"
-    assert TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config.max_step_rows == 192
+    assert tta.plan.config.steps_rows == 384 and tta.config.steps_rows == "auto"  # 6 steps from 384 rows
+    stored = TTAWrapper.from_checkpoint("casmvsnet-cpu-meta").config
+    assert stored.max_step_rows == 192 and stored.steps_rows == 384
     assert TTAConfig.from_dict({"steps": 3}).max_step_rows is None  # stored before the field: the bound fixed
+
+
+@pytest.mark.parametrize("trained, given, rows, asked", [
+    (None, {}, None, 3),  # no training size declared: the steps at every size
+    ((8, 10), {}, 32, 6),  # 32-row images, four times the training height: twice the steps
+    ((9, 10), {}, 36, 3),  # below it
+    ((8, 10), {"steps_rows": None}, None, 3),  # given: taken as it is
+    ((64, 80), {"steps": 2, "steps_rows": 32}, 32, 4),
+])
+def test_the_cascade_recipe_doubles_the_steps_from_four_times_the_training_height(trained, given, rows, asked):
+    torch.manual_seed(0)
+    model = TinyMVSNet().eval()
+    if trained:
+        model.training_size = trained
+    b = _cascade(32, 40)
+    tta = TTAWrapper(model, PhotometricConsistencyLoss(top_k=2), guard=False, **given)
+    out = tta(b["imgs"], b["proj_matrices"], b["depth_values"])
+    assert tta.plan.config.steps_rows == rows and tta.plan.config.steps_at(32) == asked
+    assert out["tta"]["steps"] == asked and out["tta"]["skipped"] == 0 and len(out["tta"]["loss"]) == asked + 1
+
+
+def test_the_steps_rows_field_is_checked_and_resolved_before_use():
+    assert TTAConfig(steps_rows=384).steps_at(383) == 3 and TTAConfig(steps=2, steps_rows=384).steps_at(576) == 4
+    assert TTAConfig(steps=0, steps_rows=1).steps_at(576) == 0
+    with pytest.raises(ValueError, match="steps_rows must be None, 'auto' or an int >= 1"):
+        TTAConfig(steps_rows=0)
+    with pytest.raises(ValueError, match="steps_rows='auto' is the adapter's choice"):
+        TTAConfig().steps_at(96)
+    assert TTAConfig.from_dict({"steps": 3}).steps_rows is None  # stored before the field: the steps at every size

@@ -183,3 +183,21 @@ def test_meta_train_vectorize_option_is_recorded_and_trains(tmp_path):
     logs = [(runs[v] / "log.csv").read_text().splitlines()[1:] for v in (False, True)]
     primary = [[float(r.split(",")[1]) for r in rows] for rows in logs]
     assert primary[0] == pytest.approx(primary[1], rel=1e-3)  # float32: the same up to rounding
+
+
+def test_the_vectorised_inner_loop_doubles_its_steps_where_the_loop_does():
+    from mvstta import TTAConfig
+
+    model, batch = _model(), _batch()
+    inner = TTAConfig(steps=1, lr=0.03, params=LAST, model_views=3, top_k=2, photo_stages=None, max_step=None,
+                      max_step_rows=None, steps_rows=32)  # 32-row images: two steps
+    logs = {}
+    for vectorize in (False, True):
+        trainer = MetaAuxTrainer(model, PhotometricConsistencyLoss(top_k=2), CascadeDepthLoss(),
+                                 torch.optim.SGD(model.parameters(), lr=0.0), vectorize=vectorize, inner=inner)
+        model.zero_grad(set_to_none=True)
+        logs[vectorize] = trainer.compute_gradients(batch)
+    assert trainer.vectorize  # it did run vectorised
+    assert sorted(k for k in logs[True] if k.startswith("inner_loss_")) == ["inner_loss_0", "inner_loss_1"]
+    for k in ("primary_loss", "inner_loss_0", "inner_loss_1"):
+        assert logs[True][k] == pytest.approx(logs[False][k], rel=1e-9), k

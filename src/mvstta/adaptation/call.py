@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..config import Runtime
 from ..onednn_conv3d import onednn_conv3d
+from ..runtime import Runtime
 from .modes import adaptation_mode
 from .parameters import substituted, theta_and_fixed
 from .plan import Plan
@@ -47,8 +47,9 @@ class Adapted:
 
 def adapt(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime, task: Task,
           start: Mapping[str, Tensor] | None, started: float) -> Adapted:
-    """One adapting call on ``task``: ``plan.config.steps`` steps from ``start`` (``None``: the model's own
-    parameters), then the model's output at the kept parameters in its own modes, and the report.
+    """One adapting call on ``task``: the plan's steps at the images' height (`TTAConfig.steps_at`) from ``start``
+    (``None``: the model's own parameters), then the model's output at the kept parameters in its own modes, and
+    the report.
 
     Args:
         runtime: how the steps run (`Runtime`).
@@ -71,12 +72,12 @@ def adapt(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime,
         with torch.no_grad():
             loss = photometric_objective(photo_loss, task.adapter, out, task.imgs, task.proj_matrices)
         final = math.nan if loss is None else float(loss)
-    report = {"loss": [*res.losses, final], "steps": kept, "skipped": plan.config.steps - kept,
+    report = {"loss": [*res.losses, final], "steps": kept, "skipped": res.asked - kept,
               "nonfinite": res.nonfinite or fell_back, "no_gradient": res.status == NO_GRADIENT,
               "no_change": res.status == NO_CHANGE, "rejected": res.rejected, "step_scales": res.scales[:kept],
               "nonpositive_depth": nonpositive_share(out, task), "adapted": True, "max_step": res.bound,
               "seconds": time.perf_counter() - started}
-    return Adapted({**out, "tta": report}, res.params[kept], res if plan.config.steps else None, fell_back)
+    return Adapted({**out, "tta": report}, res.params[kept], res if res.asked else None, fell_back)
 
 
 def carried(model: nn.Module, photo_loss: nn.Module, plan: Plan, task: Task, state: Mapping[str, Tensor] | None,
@@ -127,7 +128,7 @@ def _steps(model: nn.Module, photo_loss: nn.Module, plan: Plan, runtime: Runtime
             adapting = with_shared_prefix(base, split)
         stepping = dataclasses.replace(adapting, kwargs={**adapting.kwargs, **stop}) if stop else adapting
         loop = InnerLoop.from_config(model, photo_loss, stepping, c, tie_weights=tied)
-        res = loop.run(phi, c.steps, modes=modes)
+        res = loop.run(phi, c.steps_at(stepping.imgs.shape[-2]), modes=modes)
         if small is not task:  # the prediction with the whole task; the objective at the adaptation's
             final = res.final
             if final is None and res.taken:

@@ -1,9 +1,10 @@
 """The plan of adaptation: the recipe a `TTAConfig` describes, made concrete for one model and its inputs.
 
-`resolve_plan` replaces a config's ``"auto"`` fields (``params``, ``photo_stages``, ``max_step_rows``) by the
-adapter's recipe (``ModelAdapter.recipe``) and the structural ``params="coarsest-regularizer"`` by the module
-prefixes `coarsest_regularizer` finds, selects the adapted parameters and picks the adapter that scores the chosen
-stages: a frozen `Plan`. The config itself is left as it was given.
+`resolve_plan` replaces a config's ``"auto"`` fields (``params``, ``photo_stages``, ``max_step_rows``,
+``steps_rows``) by the adapter's recipe (``ModelAdapter.recipe``) and the structural
+``params="coarsest-regularizer"`` by the module prefixes `coarsest_regularizer` finds, selects the adapted
+parameters and picks the adapter that scores the chosen stages: a frozen `Plan`. The config itself is left as it
+was given.
 """
 
 from __future__ import annotations
@@ -67,9 +68,10 @@ def requested(config: TTAConfig | None, fields: Mapping[str, Any], photo_loss: A
 
 def leaves_choice(config: TTAConfig) -> bool:
     """Whether ``config`` leaves a choice to the model's adapter (``"auto"``, ``"coarsest-regularizer"``; the bound's
-    scaling only where there is a bound)."""
+    scaling only where there is a bound, the steps' only where there are steps)."""
     return (AUTO in (config.params, config.photo_stages) or config.params == COARSEST_REGULARIZER
-            or (config.max_step_rows == AUTO and config.max_step is not None))
+            or (config.max_step_rows == AUTO and config.max_step is not None)
+            or (config.steps_rows == AUTO and config.steps > 0))
 
 
 def needs_inputs(config: TTAConfig, given: set[str] | None) -> bool:
@@ -129,8 +131,8 @@ def _concrete(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: 
 
     ``photo_stages="auto"`` is the adapter's recipe's where it names one; else the coarsest stage where the
     coarsest stage's regulariser adapts (and the adapter scores no stages of its own); else ``None``, the final
-    depth (or the adapter's own stages). ``max_step_rows="auto"`` is the recipe's where it names one, else
-    ``None`` (the bound at every size)."""
+    depth (or the adapter's own stages). ``max_step_rows="auto"`` and ``steps_rows="auto"`` are the recipe's where
+    it names them, else ``None`` (the bound and the steps at every size)."""
     recipe = adapter.recipe(model, proj_matrices)
     extra = {k: v for k, v in recipe.items() if k not in _AUTO_FIELDS and given is not None and k not in given}
     config = TTAConfig.from_dict(config.to_dict(), **extra)
@@ -149,8 +151,10 @@ def _concrete(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: 
                 f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
                 "regulariser in it); pass params= to choose")
     rows = recipe.get("max_step_rows") if config.max_step_rows == AUTO else config.max_step_rows
-    return dataclasses.replace(config, params=params, photo_stages=stages, max_step_rows=rows), note
+    steps_rows = recipe.get("steps_rows") if config.steps_rows == AUTO else config.steps_rows
+    return dataclasses.replace(config, params=params, photo_stages=stages, max_step_rows=rows,
+                               steps_rows=steps_rows), note
 
 
 #: the recipe's fields that a config's ``"auto"`` takes (the others a config of defaults takes where not given)
-_AUTO_FIELDS = ("params", "photo_stages", "max_step_rows")
+_AUTO_FIELDS = ("params", "photo_stages", "max_step_rows", "steps_rows")

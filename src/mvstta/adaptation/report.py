@@ -25,13 +25,13 @@ class Warnings:
             self.said.add(key)
             warnings.warn(ADAPTATION_WARNINGS[key].format(**numbers), stacklevel=5)
 
-    def say(self, result: Adapted, asked: int) -> None:
-        """The warnings a call's result calls for (``asked``: the steps the call asked for)."""
+    def say(self, result: Adapted) -> None:
+        """The warnings a call's result calls for."""
         res, report = result.steps, result.output["tta"]
         if res is not None:
             if not (res.nonfinite or res.status in (NO_GRADIENT, NO_CHANGE)):  # the steps the guard let through
                 calls, steps, kept = self.tally
-                self.tally = (calls + 1, steps + asked, kept + res.taken)
+                self.tally = (calls + 1, steps + res.asked, kept + res.taken)
                 if res.harmful and 2 * self.tally[2] < self.tally[1]:
                     self.once("rejected", **dict(zip(("calls", "asked", "kept"), self.tally)))
             if res.status == NO_GRADIENT:

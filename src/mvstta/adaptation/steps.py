@@ -63,6 +63,7 @@ class Steps:
         unmoved: where the run ended because a step would move no adapted parameter (``status`` `NO_CHANGE`),
             why (one of `UNMOVED`); such a step is not taken and not counted.
         bound: the bound of each step relative to its tensor's norm (``None``: not shortened, or no run).
+        asked: the steps the run was asked for (`TTAConfig.steps_at` the images' height).
     """
 
     params: list[dict[str, Tensor]]
@@ -76,6 +77,7 @@ class Steps:
     prediction: dict | None = None
     unmoved: str | None = None
     bound: float | None = None
+    asked: int = 0
 
     @property
     def taken(self) -> int:
@@ -232,7 +234,7 @@ class InnerLoop:
             graph: the iterates keep their graph back to ``start`` (meta-training: ``start`` is ``theta``);
                 ``False``: each step starts from detached leaves and keeps detached iterates (test time).
         """
-        res = Steps([start], bound=self.step_rule.max_step)
+        res = Steps([start], bound=self.step_rule.max_step, asked=steps)
         if not steps:
             return res
         value, grads, res.status = self.gradient(start if graph else leaves(start), create_graph=create_graph)

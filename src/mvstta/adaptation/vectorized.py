@@ -73,7 +73,7 @@ def meta_losses(model: nn.Module, photo_loss: nn.Module, primary_loss: Callable[
         loop = InnerLoop.from_config(model, photo_loss, task, inner, guarded=False, step_sizes=step_sizes,
                                      fixed=fixed, check_finite=False)
 
-        phi, values, taken = loop.run_masked(theta, inner.steps, first_order=first_order)
+        phi, values, taken = loop.run_masked(theta, inner.steps_at(task.imgs.shape[-2]), first_order=first_order)
         primary = primary_loss(loop.outputs(phi), sample)
         start = primary_loss(loop.outputs(theta), sample) if at_start else primary.new_zeros(())
         empty = primary.new_zeros(0)

@@ -197,7 +197,8 @@ class ModelAdapter:
         """The family's default adaptation of ``model``, in the manner of peft's ``target_modules=None``: what the
         wrapper uses where its config says ``"auto"``, as `TTAConfig` fields: ``"params"``, and
         optionally ``"photo_stages"`` (without it: the coarsest stage where the coarsest stage's regulariser
-        adapts, else the final depth). The generic default, for a model the adapter cannot read: every parameter
+        adapts, else the final depth), ``"max_step_rows"`` and ``"steps_rows"`` (without them: the bound and the
+        steps at every size). The generic default, for a model the adapter cannot read: every parameter
         adapts (``params=None``) on the loss of the final depth, and the wrapper says so in one warning.
         `CascadeAdapter` and `ProjectionAdapter` adapt the coarsest stage's cost regulariser
         (``params="coarsest-regularizer"``), so on that stage's loss."""

@@ -75,9 +75,11 @@ class CascadeAdapter(ModelAdapter):
         """The coarsest stage's cost regulariser, on the photometric loss of that stage's depth (or of the stages
         set on the adapter); for a model that declares the image size it was trained at (``model.training_size =
         (H, W)``), the step bound scaled with the image height from twice the training height
-        (``max_step_rows = 2 H``: on the shipped models, trained at 96 rows, ``0.006 sqrt(H / 192)``)."""
+        (``max_step_rows = 2 H``: on the shipped models, trained at 96 rows, ``0.006 sqrt(H / 192)``) and twice
+        the steps from four times it (``steps_rows = 4 H``: 6 steps from 384 rows on the shipped models)."""
         size = training_size(model)
-        return {"params": COARSEST_REGULARIZER, **({"max_step_rows": 2 * size[0]} if size else {})}
+        return {"params": COARSEST_REGULARIZER,
+                **({"max_step_rows": 2 * size[0], "steps_rows": 4 * size[0]} if size else {})}
 
     def truncation(self, model: Any) -> Mapping[str, Any] | None:
         """With ``stages`` set, the model's own ``adaptation_stop(stages)`` (the reference CasMVSNet stops after

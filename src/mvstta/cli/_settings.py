@@ -8,8 +8,9 @@ import dataclasses
 import re
 import warnings
 
-from ..config import GUARD_FIELDS, Runtime, TTAConfig
+from ..config import GUARD_FIELDS, TTAConfig
 from ..models.registry import tta_config
+from ..runtime import Runtime
 from ._data import dataset
 from ._errors import CLIError
 
@@ -19,7 +20,7 @@ _TTA_OPTIONS = {"tta_steps": "steps", "tta_lr": "lr", "params": "params", "top_k
                 "photo_stages": "photo_stages", "tta_adapt_scale": "adapt_scale",
                 "tta_adapt_depths": "adapt_depths", "tta_adapt_crop": "adapt_crop",
                 "sufficient_decrease": "sufficient_decrease", "backtracks": "backtracks",
-                "tta_max_step": "max_step", "tta_max_step_rows": "max_step_rows"}
+                "tta_max_step": "max_step", "tta_max_step_rows": "max_step_rows", "tta_steps_rows": "steps_rows"}
 #: eval options that set a field of the guard (`Guard`), not of the config itself
 _GUARD_OPTIONS = {"sufficient_decrease", "backtracks"}
 #: the views eval reads where neither an option nor the checkpoint says (a checkpoint without "tta" adapts with
@@ -52,8 +53,9 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         given["photo_stages"] = "auto"
     if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
         given["max_step"] = None
-    if "max_step_rows" in given:  # 0: the bound at every size; auto: the adapter's choice
-        given["max_step_rows"] = rows_option(given["max_step_rows"])
+    for field in ("max_step_rows", "steps_rows"):  # 0: the bound (the steps) at every size; auto: the adapter's
+        if field in given:
+            given[field] = rows_option(given[field], f"--tta-{field.replace('_', '-')}")
     k = getattr(args, "scene_samples", None)
     if k is not None:  # 0: per-sample adaptation, whatever the checkpoint stores
         given.update(scene_samples=k or None, episodic=not k and not getattr(args, "continual", False))
@@ -66,12 +68,25 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         raise CLIError(in_option_words(str(e), {**given, **in_guard})) from None
 
 
-def rows_option(value: str) -> int | str | None:
-    """``--tta-max-step-rows`` as the field: ``"auto"``, ``None`` for 0, else the int of rows."""
+def add_rows_options(p: argparse.ArgumentParser) -> None:
+    """The options of image rows at which the recipe changes with the image size (`rows_option` reads them)."""
+    p.add_argument("--tta-max-step-rows", metavar="R",
+                   help="the image height at which --tta-max-step is the bound (at H rows: T sqrt(H / R)); 0: T at "
+                        "every size; auto: the adapter's choice, for the cascade family twice the height the "
+                        "checkpoint was trained at (checkpoint's; auto without one)")
+    p.add_argument("--tta-steps-rows", metavar="R",
+                   help="the image height from which the steps double (2 x --tta-steps on images of R rows or "
+                        "more); 0: the same steps at every size; auto: the adapter's choice, for the cascade family "
+                        "four times the height the checkpoint was trained at (checkpoint's; auto without one)")
+
+
+def rows_option(value: str, flag: str = "--tta-max-step-rows") -> int | str | None:
+    """An option of image rows (``--tta-max-step-rows``, ``--tta-steps-rows``) as the field: ``"auto"``, ``None``
+    for 0, else the int of rows."""
     if value == "auto":
         return value
     if not value.isdigit():  # also refuses a sign
-        raise CLIError(f"--tta-max-step-rows: expected an int of image rows >= 0 or auto, got {value!r}")
+        raise CLIError(f"{flag}: expected an int of image rows >= 0 or auto, got {value!r}")
     return int(value) or None
 
 
@@ -124,8 +139,9 @@ def describe_settings(config: TTAConfig, sources: dict[str, str], runtime: Runti
     """One line for the user: which adaptation runs, where its settings came from, and how it runs."""
     if config.steps == 0:
         return f"adaptation: none (steps=0, from {sources['steps']}); the model sees {config.model_views} views"
-    shown = ("steps", "lr", "step_rule", "max_step", "max_step_rows", "guard", "params", "photo_stages", "adapt_scale",
-             "adapt_depths", "adapt_crop", "top_k", "model_views", "photo_views", "episodic", "scene_samples")
+    shown = ("steps", "steps_rows", "lr", "step_rule", "max_step", "max_step_rows", "guard", "params", "photo_stages",
+             "adapt_scale", "adapt_depths", "adapt_crop", "top_k", "model_views", "photo_views", "episodic",
+             "scene_samples")
     parts = [f"{k}={getattr(config, k)!r} ({sources[k]})" for k in shown if k != "guard" or config.guard is None]
     if config.guard is not None:  # the guard's fields each with where it came from
         at = shown.index("guard")

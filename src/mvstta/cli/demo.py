@@ -120,7 +120,7 @@ def run_demo(args: argparse.Namespace) -> int:
     print("\nbaseline: supervised CasMVSNet (CPU size); baseline + TTA: the same model in the two lines, "
           f"TTAWrapper(model, PhotometricConsistencyLoss()), adapting {two_lines.plan.config.params} on "
           f"{two_lines.plan.config.photo_stages}'s loss ({views} views, as the baseline); MVS-TTA: meta-trained, "
-          f"{tta_cfg.steps} adaptation "
+          f"{tta.plan.config.steps_at(h)} adaptation "
           f"step(s) of {what}{where}, lr {tta_cfg.lr:g}"
           + (f", each at most {tta.plan.config.bound(h):.4f} of its tensor's norm at {h} rows"
              if tta_cfg.max_step is not None else "")

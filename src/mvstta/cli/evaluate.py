@@ -33,6 +33,7 @@ from ._records import OutputLock, SampleRecord, changed_input, check_apart, inpu
 from ._requires import require
 from ._settings import (
     TunedSizes,
+    add_rows_options,
     check_stages,
     dataset_for,
     describe_settings,
@@ -70,10 +71,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tta-max-step", type=float, metavar="T",
                    help="shorten each tensor's step to at most T times the tensor's norm; 0: not shortened "
                         "(checkpoint's; 0.006 without one)")
-    p.add_argument("--tta-max-step-rows", metavar="R",
-                   help="the image height at which --tta-max-step is the bound (at H rows: T sqrt(H / R)); 0: T at "
-                        "every size; auto: the adapter's choice, for the cascade family twice the height the "
-                        "checkpoint was trained at (checkpoint's; auto without one)")
+    add_rows_options(p)
     p.add_argument("--sufficient-decrease", type=float, metavar="C",
                    help="with the guard, keep a step only if it lowers the loss by at least C times the decrease "
                         "its gradient predicts (Armijo), in [0, 1) (checkpoint's; 0 without one)")

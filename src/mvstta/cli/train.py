@@ -10,10 +10,11 @@ from pathlib import Path
 import torch
 
 from ..adaptation.modes import set_adaptation_mode
-from ..config import Runtime, TTAConfig
+from ..config import TTAConfig
 from ..losses import CascadeDepthLoss, ExpectationDepthLoss, HypothesisCrossEntropyLoss, PhotometricConsistencyLoss
 from ..meta import MetaAuxTrainer
 from ..models.registry import BACKBONES, build_model, get_backbone, load_checkpoint, save_checkpoint
+from ..runtime import Runtime
 from . import _dist
 from ._data import dataset
 from ._errors import CLIError, reraise

@@ -36,7 +36,8 @@ from ._records import check_apart, run_locked
 #: the candidate recipes, fixed before any is scored: name -> the TTAConfig fields that differ from the defaults
 #: (bound 0.024: for images well above the model's training size, where a larger bound gained more,
 #: docs/records/size_recipe.md; bound fixed: the bound not scaled with the image height, where the default scales it
-#: from the model's training size, docs/records/size_anchor.md)
+#: from the model's training size, docs/records/size_anchor.md; steps fixed: the steps not doubled on images of four
+#: times the training height, where the default doubles them, docs/records/size_steps.md)
 CANDIDATES: dict[str, dict] = {
     "default": {},
     "2 steps": {"steps": 2},
@@ -46,6 +47,7 @@ CANDIDATES: dict[str, dict] = {
     "bound 0.024": {"max_step": 0.024},
     "half-resolution steps": {"adapt_scale": 0.5},
     "bound fixed": {"max_step_rows": None},
+    "steps fixed": {"steps_rows": None},
 }
 PLAIN, STORED = "plain", "stored"
 #: why tune refuses scenes without ground truth: it chooses by the depth error against it
@@ -60,7 +62,8 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tune", help="choose the adaptation recipe for a model on validation scenes with ground truth",
         description="Scores a fixed set of candidate recipes (the defaults, 2 and 1 steps, step bounds 0.003, "
-                    "0.012 and 0.024, half-resolution steps, the bound not scaled with the image height, and the "
+                    "0.012 and 0.024, half-resolution steps, the bound not scaled with the image height, the steps "
+                    "not doubled on large images, and the "
                     "checkpoint's stored settings) against plain inference on every sample of --data, and chooses "
                     "the one with the lowest mean rel among those whose gain over plain inference is beyond the "
                     "scene-to-scene spread (95 % bootstrap interval over scenes below zero) and that cost at most "
