@@ -57,6 +57,32 @@ def test_an_interrupted_eval_or_tune_says_to_resume_with_the_flag(data, tmp_path
     assert words in capsys.readouterr().err
 
 
+def test_an_object_the_interrupt_cut_short_fails_silently_when_collected(data, tmp_path, monkeypatch,  # noqa: F811
+                                                                        capsys):
+    """A reader whose opening the interrupt ended fails again in its ``__del__`` (imageio's did, half opened): the
+    run still ends with the one line, and that failure reaches no hook that would print its traceback."""
+    import gc
+
+    import mvstta.cli.evaluate as evaluate_module
+
+    class HalfOpened:
+        def __del__(self):
+            raise AttributeError("'HalfOpened' object has no attribute '_to_write'")
+
+    def interrupted(*a, **k):
+        reader = HalfOpened()  # noqa: F841 (collected with the frames the interrupt unwinds)
+        raise KeyboardInterrupt
+
+    printed = []
+    monkeypatch.setattr(evaluate_module, "_sample_or_error", interrupted)
+    monkeypatch.setattr(sys, "unraisablehook", printed.append)  # as Python's own, which prints; restored after
+    assert run("eval", "--data", data / "test", "--checkpoint", "casmvsnet-cpu-baseline", "--out", tmp_path / "o",
+               "--views", "3", "--num-depth", "48") == 2
+    gc.collect()
+    assert "interrupted; what was saved is consistent" in capsys.readouterr().err
+    assert printed == [] and sys.unraisablehook == printed.append  # the hook given back once the command ended
+
+
 def test_a_cut_short_or_foreign_file_given_as_checkpoint_says_which(tmp_path):
     from mvstta.models.registry import shipped_checkpoint
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 
@@ -58,13 +59,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     set_debug(getattr(args, "debug", False))
-    previous = _terminate_as_interrupt()
+    previous, hook = _terminate_as_interrupt(), None
     try:
         with process_group(str(getattr(args, "device", "cpu"))):  # torchrun: one process of many
             return int(args.func(args) or 0)
     except CLIError as e:
         return 2 if e.quiet else fail(str(e))
     except KeyboardInterrupt:
+        hook, sys.unraisablehook = sys.unraisablehook, _after_interrupt  # until what it cut short is collected
         again = "with --resume added" if args.command in _RESUMED_BY_FLAG else "again"
         return fail(f"interrupted; what was saved is consistent: run the same command {again} to resume")
     except (ValueError, OSError, RuntimeError) as e:  # a file or input the command could not use
@@ -78,6 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if hook is not None:
+            gc.collect()
+            sys.unraisablehook = hook
+
+
+def _after_interrupt(unraisable) -> None:
+    """Drops the errors of finalizers (``__del__``) while an interrupted command ends: an object whose construction
+    or use the interrupt cut short (a half-opened image reader) fails again when it is collected, and Python would
+    print that traceback under the one-line message."""
 
 
 def _lost_peer(error: BaseException) -> bool:
