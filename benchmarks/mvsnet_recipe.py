@@ -136,9 +136,10 @@ def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_
     warnings.simplefilter("ignore", UserWarning)  # the guard's rejection warning, counted in the tables instead
     torch.set_num_threads(2)
     started = time.perf_counter()
-    ckpt = str(Path(args.mvsnet).resolve())
+    # each row's checkpoint: its own where the row names one, else --mvsnet
+    ckpts = {r: str(Path(candidates[r][2] if len(candidates[r]) > 2 else args.mvsnet).resolve()) for r in candidates}
     fields = {r: {"runtime": recipe.BACKWARD_ONLY, **candidates[r][0]} for r in candidates}  # as measured then
-    keys = {(r, h): candidate_key(ckpt, fields[r], args.scenes, args.refs, args.views, h)
+    keys = {(r, h): candidate_key(ckpts[r], fields[r], args.scenes, args.refs, args.views, h)
             for r in candidates for h in {size[0] for size in args.sizes}}
     runs = args.cells or args.work / "runs"
     results: dict = {}
@@ -149,7 +150,7 @@ def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_
         if measure:
             data = make_data(args.work, size, split, args.scenes)
         cells = candidate_cells(runs / r / keys[r, size[0]] / f"{split}_{size_name(size)}",
-                                f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpt, fields[r], data,
+                                f"[{i}/{len(todo)}] {r} {split} {size_name(size)}", ckpts[r], fields[r], data,
                                 args.views, args.refs, measure)
         if len(cells) == len(SHIFTED):
             results[(r, split, size_name(size))] = cells
