@@ -59,7 +59,23 @@ CANDIDATES = {
     "mvs-meta-1-x3": ({"steps": 1, "max_step": 0.018},
                       "the MVSNet-cpu meta-trained for it (``TRAIN``), 1 step of three times the bound", META),
 }
-ROUND = ("mvsnet_meta.py", "The MVSNet family's recipe: meta-trained for one step", __doc__, CANDIDATES, COST)
+#: written on 2026-12-25 after the verdict, when the cells showed what the rule's gain measures for this candidate
+AFTER = """
+**Read after the verdict: the pass is hollow, and nothing ships.** The rule measures a candidate's gain against its
+own plain inference. Meta-training made the MVSNet-cpu's plain inference much worse (mean rel 12.381 against the
+supervised model's 8.807 at 96x128, 13.713 against 10.409 at 192x256), and its one step mostly undoes that: adapted,
+it reaches 8.872 and 11.216, no better than the supervised model without any adaptation (8.807, 10.409) and far from
+the references adapted (the default 7.196 and 8.888, full adaptation 6.661 and 8.715); on the test scenes the same
+(7.982 and 10.087 adapted, against the supervised model's plain 7.946 and 9.470). A user would get a model no better
+than the one they started from. So the candidate is not the family's recipe, and it is not measured on the
+public MVSNet. The rule's loophole (a gain against a plain inference that the candidate itself changed) is named
+here for the next round: a candidate that changes the weights is to be judged by its adapted rel against the
+supervised model's plain and adapted rel, not against its own plain. (The meta-training's outer loss weighs the
+model only after the step, the paper's Eq. 12 with ``w = 0``; ``--primary-at-start`` weighs it before the step too,
+untried here.)
+"""
+ROUND = ("mvsnet_meta.py", "The MVSNet family's recipe: meta-trained for one step", __doc__, CANDIDATES, COST,
+         AFTER)
 
 
 def train(work: Path) -> None:

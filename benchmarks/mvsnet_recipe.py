@@ -99,7 +99,8 @@ ROUND = ("mvsnet_recipe.py", "The MVSNet family's recipe: fewer layers, steps or
 
 
 def write_page(args, results: dict, seconds: float, round_: tuple = ROUND) -> None:
-    script, title, doc, candidates, cost = round_
+    script, title, doc, candidates, cost = round_[:5]
+    after = round_[5] if len(round_) > 5 else ""  # what was written after the verdict, said as such
     sizes = [size_name(s) for s in args.sizes]
     summaries = {k: summary(v) for k, v in results.items()}
     rows = [r for r in candidates if any(k[0] == r for k in summaries)]
@@ -114,7 +115,8 @@ def write_page(args, results: dict, seconds: float, round_: tuple = ROUND) -> No
         if any(k[1] == split for k in summaries):
             L += [f"## {SPLITS[split][1]}", "", *table(split, summaries, rows, sizes), ""]
     L += ["## The rule", "", rule, "", *[f"* {x}" for x in lines], "",
-          (f"Chosen: `{choice}`." if choice else "No candidate passes the rule."), "", "## The rows", ""]
+          (f"Chosen: `{choice}`." if choice else "No candidate passes the rule."), "",
+          *([after.strip(), ""] if after else []), "## The rows", ""]
     for r in rows:
         first = next(c for k, cells in results.items() if k[0] == r for c in cells.values())
         L.append(f"* `{r}`: {candidates[r][1]}; {describe(config_of(first['config']), first['runtime'])}.")
@@ -124,7 +126,7 @@ def write_page(args, results: dict, seconds: float, round_: tuple = ROUND) -> No
 def main(round_: tuple = ROUND, out: Path = ROOT / "docs" / "records" / "mvsnet_recipe.md",
          cells: Path | None = None) -> None:
     """Measure ``round_``'s candidates (cached in ``cells``, default WORK/runs) and write its page ``out``."""
-    _, _, doc, candidates, cost = round_
+    _, _, doc, candidates, cost = round_[:5]
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mvsnet", metavar="CKPT", default=str(HERE / "checkpoints" / "mvsnet-cpu-supervised.pt"),
                     help="a supervised MVSNet-cpu checkpoint")
