@@ -58,6 +58,7 @@ from speed_page import flat, mean_rel, time_ratio  # noqa: E402
 
 from mvstta import AUTO, PhotometricConsistencyLoss, Runtime, TTAConfig, TTAWrapper  # noqa: E402
 from mvstta.adapters import CascadeAdapter, ProjectionAdapter  # noqa: E402
+from mvstta.config import ROWS_FIELDS  # noqa: E402
 from mvstta.data import ground_truth, open_dataset  # noqa: E402
 from mvstta.metrics import depth_metrics  # noqa: E402
 from mvstta.models import get_backbone, load_checkpoint, predict, shipped_checkpoint  # noqa: E402
@@ -149,12 +150,11 @@ def keyed(tta: TTAWrapper, backbone: str, rows: int) -> TTAConfig:
     before the field existed; and ``steps_rows`` above the cell's image height ``rows`` as ``None``, the same steps
     there (cells measured before the field existed keep their keys)."""
     config = tta.config
-    if AUTO in (config.max_step_rows, config.steps_rows):
+    if any(getattr(config, k) == AUTO for k in ROWS_FIELDS):
         b = get_backbone(backbone)
         adapter = tta.adapter or b.adapter() or (CascadeAdapter() if b.layout == "cascade" else ProjectionAdapter())
         recipe = adapter.recipe(tta.model, None)
-        config = dataclasses.replace(config, **{k: recipe.get(k) for k in ("max_step_rows", "steps_rows")
-                                                if getattr(config, k) == AUTO})
+        config = dataclasses.replace(config, **{k: recipe.get(k) for k in ROWS_FIELDS if getattr(config, k) == AUTO})
     if config.steps_rows is not None and rows < config.steps_rows:
         config = dataclasses.replace(config, steps_rows=None)
     return config

@@ -14,6 +14,8 @@ __all__ = ["AUTO", "COARSEST_REGULARIZER", "Guard", "TTAConfig"]
 #: ``params`` / ``photo_stages`` / ``max_step_rows`` / ``steps_rows``: the adapter's choice for the model
 #: (`recipe`), resolved at the wrapper's first call
 AUTO = "auto"
+#: the fields that name an image height at which the recipe changes with the size (``"auto"`` or an int of rows)
+ROWS_FIELDS = ("max_step_rows", "steps_rows")
 #: ``params``: the modules that turn the coarsest stage's cost volume into its probability volume (the only stage's,
 #: for single-stage models), found at the first call from the model's outputs and gradients
 COARSEST_REGULARIZER = "coarsest-regularizer"
@@ -233,11 +235,10 @@ class TTAConfig:
             if not (_is_number(self.max_step) and self.max_step > 0):
                 raise ValueError(f"max_step must be None or a finite float > 0, got {self.max_step!r}")
             self.max_step = float(self.max_step)
-        if self.max_step_rows not in (None, AUTO) and not (_is_int(self.max_step_rows) and self.max_step_rows >= 1):
-            raise ValueError(f"max_step_rows must be None, 'auto' or an int >= 1 (image rows), got "
-                             f"{self.max_step_rows!r}")
-        if self.steps_rows not in (None, AUTO) and not (_is_int(self.steps_rows) and self.steps_rows >= 1):
-            raise ValueError(f"steps_rows must be None, 'auto' or an int >= 1 (image rows), got {self.steps_rows!r}")
+        for name in ROWS_FIELDS:
+            rows = getattr(self, name)
+            if rows not in (None, AUTO) and not (_is_int(rows) and rows >= 1):
+                raise ValueError(f"{name} must be None, 'auto' or an int >= 1 (image rows), got {rows!r}")
         if self.step_sizes is not None:
             if not isinstance(self.step_sizes, Mapping) or not all(isinstance(k, str) for k in self.step_sizes):
                 raise ValueError(f"step_sizes must be a dict of parameter name -> step size, got {self.step_sizes!r}")
@@ -277,11 +278,8 @@ class TTAConfig:
             >>> TTAConfig(max_step_rows=192).bound(96), TTAConfig(max_step_rows=None).bound(576)
             (0.004242640687119286, 0.006)
         """
-        if self.max_step is None or self.max_step_rows is None:
+        if self.max_step is None or self._rows("max_step_rows", "the bound") is None:
             return self.max_step
-        if self.max_step_rows == AUTO:
-            raise ValueError("max_step_rows='auto' is the adapter's choice, made at the wrapper's first call: take "
-                             "the bound from the plan's config (tta.plan.config)")
         return self.max_step * math.sqrt(height / self.max_step_rows)
 
     def steps_at(self, height: int) -> int:
@@ -293,10 +291,16 @@ class TTAConfig:
             >>> TTAConfig(steps_rows=384).steps_at(192), TTAConfig(steps_rows=384).steps_at(384)
             (3, 6)
         """
-        if self.steps_rows == AUTO:
-            raise ValueError("steps_rows='auto' is the adapter's choice, made at the wrapper's first call: take the "
-                             "steps from the plan's config (tta.plan.config)")
-        return 2 * self.steps if self.steps_rows is not None and height >= self.steps_rows else self.steps
+        rows = self._rows("steps_rows", "the steps")
+        return 2 * self.steps if rows is not None and height >= rows else self.steps
+
+    def _rows(self, name: str, what: str) -> int | None:
+        """The rows field ``name`` (of `ROWS_FIELDS`), refused where it is still ``"auto"``."""
+        rows = getattr(self, name)
+        if rows == AUTO:
+            raise ValueError(f"{name}='auto' is the adapter's choice, made at the wrapper's first call: take {what} "
+                             "from the plan's config (tta.plan.config)")
+        return rows
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (``torch.load(weights_only=True)`` and JSON read them back)."""

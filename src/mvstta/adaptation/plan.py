@@ -17,7 +17,7 @@ from typing import Any
 from torch import Tensor, nn
 
 from ..adapters.base import ModelAdapter
-from ..config import AUTO, COARSEST_REGULARIZER, TTAConfig, loss_top_k
+from ..config import AUTO, COARSEST_REGULARIZER, ROWS_FIELDS, TTAConfig, loss_top_k
 from .parameters import select_parameter_names
 from .stages import scored_stages, with_photo_stages
 from .structure import coarsest_regularizer
@@ -150,11 +150,9 @@ def _concrete(config: TTAConfig, model: nn.Module, adapter: ModelAdapter, imgs: 
         note = (f"mvstta: adapting all {n} parameter tensors of {type(model).__name__} on the final depth's "
                 f"photometric loss, the generic default ({type(adapter).__name__} names no coarsest-stage cost "
                 "regulariser in it); pass params= to choose")
-    rows = recipe.get("max_step_rows") if config.max_step_rows == AUTO else config.max_step_rows
-    steps_rows = recipe.get("steps_rows") if config.steps_rows == AUTO else config.steps_rows
-    return dataclasses.replace(config, params=params, photo_stages=stages, max_step_rows=rows,
-                               steps_rows=steps_rows), note
+    rows = {k: recipe.get(k) if getattr(config, k) == AUTO else getattr(config, k) for k in ROWS_FIELDS}
+    return dataclasses.replace(config, params=params, photo_stages=stages, **rows), note
 
 
 #: the recipe's fields that a config's ``"auto"`` takes (the others a config of defaults takes where not given)
-_AUTO_FIELDS = ("params", "photo_stages", "max_step_rows", "steps_rows")
+_AUTO_FIELDS = ("params", "photo_stages", *ROWS_FIELDS)

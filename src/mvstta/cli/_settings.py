@@ -8,7 +8,7 @@ import dataclasses
 import re
 import warnings
 
-from ..config import GUARD_FIELDS, TTAConfig
+from ..config import GUARD_FIELDS, ROWS_FIELDS, TTAConfig
 from ..models.registry import tta_config
 from ..runtime import Runtime
 from ._data import dataset
@@ -53,7 +53,7 @@ def tta_settings(args: argparse.Namespace, ckpt: dict, layout: str = "folder") -
         given["photo_stages"] = "auto"
     if given.get("max_step") == 0:  # 0: steps not shortened, whatever the checkpoint stores
         given["max_step"] = None
-    for field in ("max_step_rows", "steps_rows"):  # 0: the bound (the steps) at every size; auto: the adapter's
+    for field in ROWS_FIELDS:  # 0: the bound (the steps) at every size; auto: the adapter's
         if field in given:
             given[field] = rows_option(given[field], f"--tta-{field.replace('_', '-')}")
     k = getattr(args, "scene_samples", None)
@@ -80,7 +80,7 @@ def add_rows_options(p: argparse.ArgumentParser) -> None:
                         "four times the height the checkpoint was trained at (checkpoint's; auto without one)")
 
 
-def rows_option(value: str, flag: str = "--tta-max-step-rows") -> int | str | None:
+def rows_option(value: str, flag: str) -> int | str | None:
     """An option of image rows (``--tta-max-step-rows``, ``--tta-steps-rows``) as the field: ``"auto"``, ``None``
     for 0, else the int of rows."""
     if value == "auto":
